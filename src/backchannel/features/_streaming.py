@@ -1,0 +1,107 @@
+"""The streaming extractor: audio in chunks of any size, each state out as soon as its step ends.
+
+A thin stateful wrapper over the functional core: it buffers samples until a step completes, calls
+:func:`~backchannel.features._frames.frame_features` on the completed steps (with the history the
+core needs), and :func:`~backchannel.features._functionals.window_functionals` on the last window
+of frames. The batch extractor calls the same two functions on the whole recording.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import soxr
+
+from backchannel.config import FeatureConfig
+from backchannel.errors import ParameterError
+from backchannel.features._audio import check_finite
+from backchannel.features._frames import FrameCarry, frame_features
+from backchannel.features._functionals import window_functionals
+
+__all__ = ["StreamingExtractor"]
+
+
+class StreamingExtractor:
+    """Turn a live audio stream into frame features and 209-dim states, step by step.
+
+    Parameters
+    ----------
+    config : FeatureConfig, optional
+        The feature pipeline (validated here, so a bad one fails at start-up).
+    input_rate : int, optional
+        Hz of the pushed audio; anything but ``config.sample_rate`` goes through libsoxr's
+        streaming resampler.
+
+    Examples
+    --------
+    >>> ex = StreamingExtractor()
+    >>> states = [ex.push(np.zeros(400, np.float32)) for _ in range(40)]
+    >>> [s.shape for s in states[-2:]]
+    [(0, 209), (1, 209)]
+    >>> ex.steps
+    40
+    """
+
+    def __init__(self, config: FeatureConfig | None = None, *, input_rate: int | None = None) -> None:
+        self.config = config or FeatureConfig()
+        rate = input_rate or self.config.sample_rate
+        if rate <= 0:
+            raise ParameterError(f"input_rate={input_rate} must be > 0")
+        self._resampler = (
+            None
+            if rate == self.config.sample_rate
+            else soxr.ResampleStream(rate, self.config.sample_rate, 1, dtype="float32", quality="HQ")
+        )
+        self.input_rate = rate
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: the next sample is the start of a new recording."""
+        c = self.config
+        self._buffer = np.zeros(c.context, np.float32)
+        self._carry = FrameCarry()
+        self._history = np.empty((0, c.n_frame_features), np.float32)
+        self.steps = 0
+        """whole steps seen so far"""
+        self.last_frames = np.empty((0, c.n_frame_features), np.float32)
+        """frame features of the steps completed by the last push"""
+
+    def push(self, samples: np.ndarray) -> np.ndarray:
+        """Feed audio; return the states of the steps it completed.
+
+        Parameters
+        ----------
+        samples : np.ndarray [shape=(n,)]
+            Finite mono audio at ``input_rate``, any length (0 included).
+
+        Returns
+        -------
+        np.ndarray [shape=(k, 209)], float32
+            One row per step completed by this push that has 1 s of history (often 0 or 1 rows).
+        """
+        x = np.asarray(samples)
+        if x.ndim != 1:
+            raise ParameterError(f"samples must be 1-D mono, found shape {x.shape}")
+        x = x.astype(np.float32, copy=False)
+        check_finite(x, sample_rate=self.input_rate, where="stream")
+        if self._resampler is not None:
+            x = self._resampler.resample_chunk(x)
+        return self._consume(x)
+
+    def _consume(self, x: np.ndarray) -> np.ndarray:
+        c = self.config
+        buf = np.concatenate([self._buffer, x]) if x.size else self._buffer
+        n = (buf.shape[0] - c.context) // c.hop_length
+        if n == 0:
+            self._buffer = buf
+            self.last_frames = self._history[:0]
+            return np.empty((0, c.n_state_features), np.float32)
+        used = c.context + n * c.hop_length
+        frames, self._carry = frame_features(y=buf[:used], config=c, carry=self._carry)
+        self._buffer = buf[n * c.hop_length :].copy()
+        self.steps += n
+        self.last_frames = frames
+        window = c.window_frames
+        history = np.concatenate([self._history, frames]) if self._history.size else frames
+        states = window_functionals(frames=history, window=window)
+        self._history = history[-(window - 1) :].copy()
+        return states
