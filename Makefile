@@ -40,6 +40,7 @@ test-fast: $(STAMP) system-deps
 
 bench: $(STAMP) system-deps
 	$(BIN)/python benchmarks/features.py
+	$(BIN)/python benchmarks/corpus.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

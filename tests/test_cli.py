@@ -12,16 +12,8 @@ import pytest
 import soundfile as sf
 
 from backchannel import state_names
-from backchannel.cli import main
 
-
-def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    try:
-        code = main(list(args))
-    except SystemExit as exc:
-        code = exc.code
-    out = capsys.readouterr()
-    return int(code or 0), out.out, out.err
+from cli_runner import run
 
 
 def test_help_lists_subcommands(capsys) -> None:

@@ -104,6 +104,72 @@ def features_names(frames: bool) -> None:
         click.echo(name)
 
 
+@cli.group()
+def corpus() -> None:
+    """Corpora of dyadic dialogs: IEMOCAP's layout or the folder format (with ELAN/TextGrid)."""
+
+
+_FORMAT = click.option(
+    "--format",
+    "corpus_format",
+    type=click.Choice(["auto", "iemocap", "folder"]),
+    default="auto",
+    show_default=True,
+    help="How to read PATH.",
+)
+_OVERLAY = click.option(
+    "--overlay",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Folder of per-dialog user annotations (<dialog>.csv / .eaf / .TextGrid) laid over the corpus.",
+)
+
+
+@corpus.command("inspect")
+@click.argument("path", type=click.Path(path_type=Path))
+@_FORMAT
+@_OVERLAY
+@click.option(
+    "--json", "as_json", is_flag=True, help="Print the summary as JSON (stable schema, docs/corpus-format.md)."
+)
+@click.option("--strict", is_flag=True, help="Any problem is an error (status 2).")
+def corpus_inspect(path: Path, corpus_format: str, overlay: Path | None, as_json: bool, strict: bool) -> None:
+    """Summarise a corpus: dialogs, hours, events per speaker, laugh steps, connection events, problems.
+
+    Exit status: 0 when no problem was found, 1 when problems were found (and reported), 2 on error.
+    """
+    import json
+
+    from backchannel.corpus import format_summary, read_corpus, summarize
+
+    result = read_corpus(path, format=corpus_format, overlay=overlay, strict=strict)  # type: ignore[arg-type]
+    summary = summarize(result)
+    click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
+    if summary["problems"]:
+        sys.exit(1)
+
+
+@corpus.command("plot")
+@click.argument("path", type=click.Path(path_type=Path))
+@click.argument("dialog")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="FIG.png")
+@click.option("--start", type=float, default=0.0, show_default=True, help="Seconds.")
+@click.option("--end", type=float, default=None, help="Seconds (default: the end of the dialog).")
+@_FORMAT
+@_OVERLAY
+def corpus_plot(
+    path: Path, dialog: str, out: Path, start: float, end: float | None, corpus_format: str, overlay: Path | None
+) -> None:
+    """Draw a timeline of DIALOG: both speakers' energy, utterances, laughs, nods, gaze, backchannels."""
+    from backchannel.corpus import plot_dialog, read_corpus
+
+    if not out.parent.is_dir():
+        raise ParameterError(f"{out}: the folder {out.parent} does not exist")
+    result = read_corpus(path, format=corpus_format, overlay=overlay)  # type: ignore[arg-type]
+    plot_dialog(result.dialog(dialog), out, start=start, end=end)
+    click.echo(f"wrote {out}", err=True)
+
+
 def main(argv: list[str] | None = None) -> Any:
     """Entry point of the console script: run the CLI, turning toolkit errors into status 2."""
     try:
