@@ -170,6 +170,50 @@ def corpus_plot(
     click.echo(f"wrote {out}", err=True)
 
 
+@cli.group()
+def simulate() -> None:
+    """The simulated dyadic world: the built-in corpus and ground truth for off-policy evaluation."""
+
+
+@simulate.command("corpus")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--dialogs", type=int, default=None, help="Dialogs (default 151, IEMOCAP's count).")
+@click.option("--minutes", type=float, default=None, help="Minutes per dialog (default 4.5).")
+@click.option("--sessions", type=int, default=None, help="Sessions of two persons each (default 5).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--workers", type=int, default=None, help="Processes (default: all cores); the output does not depend on it."
+)
+@click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+def simulate_corpus_command(
+    out: Path,
+    dialogs: int | None,
+    minutes: float | None,
+    sessions: int | None,
+    seed: int,
+    workers: int | None,
+    overwrite: bool,
+) -> None:
+    """Write a simulated corpus to OUT in the folder format (hidden truth in OUT/_hidden/).
+
+    An unfinished corpus of the same settings is resumed dialog by dialog; any other existing OUT is
+    refused unless --overwrite.
+    """
+    import dataclasses
+
+    from backchannel.sim import SimConfig, simulate_corpus
+
+    changes = {k: v for k, v in {"dialogs": dialogs, "minutes": minutes, "sessions": sessions}.items() if v is not None}
+    config = dataclasses.replace(SimConfig(), **changes)  # type: ignore[arg-type]
+    started = time.perf_counter()
+    simulate_corpus(out, config=config, seed=seed, workers=workers, overwrite=overwrite, progress=True)
+    hours = config.dialogs * config.minutes / 60
+    seconds = time.perf_counter() - started
+    click.echo(
+        f"wrote {out}: {config.dialogs} dialogs, {hours:.2f} h of two-channel audio in {seconds:.0f} s", err=True
+    )
+
+
 def main(argv: list[str] | None = None) -> Any:
     """Entry point of the console script: run the CLI, turning toolkit errors into status 2."""
     try:

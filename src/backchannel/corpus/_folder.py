@@ -36,7 +36,14 @@ from backchannel.corpus._model import (
 )
 from backchannel.errors import DataError
 
-__all__ = ["CORPUS_FILE", "EventRecord", "FolderCorpusWriter", "DialogRecord", "read_folder_corpus"]
+__all__ = [
+    "CORPUS_FILE",
+    "DialogRecord",
+    "EventRecord",
+    "FolderCorpusWriter",
+    "read_folder_corpus",
+    "write_dialog_folder",
+]
 
 CORPUS_FILE = "corpus.toml"
 FORMAT_NAME = "backchannel-folder"
@@ -317,6 +324,9 @@ class FolderCorpusWriter:
         }
         if resume and (self.root / CORPUS_FILE).exists():
             self._config["dialogs"] = dict(_load_toml(self.root / CORPUS_FILE).get("dialogs", {}))
+            for leftover in self.root.glob(".*.*"):  # temporaries of a write that was killed
+                if leftover.is_dir() and leftover.name[1:].split(".")[0] not in self._config["dialogs"]:
+                    shutil.rmtree(leftover, ignore_errors=True)
         self._save()
 
     @property
@@ -332,32 +342,45 @@ class FolderCorpusWriter:
 
     def write(self, record: DialogRecord) -> None:
         """Write one dialog's folder (atomically) and list it in corpus.toml."""
-        tmp = Path(tempfile.mkdtemp(prefix=f".{record.id}.", dir=self.root))
-        try:
-            entry: dict[str, Any] = {"session": record.session, "speakers": list(record.speakers)}
-            if record.stereo:
-                data = np.stack([record.audio[s] for s in record.speakers], axis=1)
-                sf.write(tmp / "dialog.wav", data, record.sample_rate, subtype="PCM_16")
-                entry["audio"] = "dialog.wav"
-                entry["channels"] = {s: i for i, s in enumerate(record.speakers)}
-            else:
-                entry["audio"] = {}
-                for s in record.speakers:
-                    sf.write(tmp / f"{s}.wav", record.audio[s], record.sample_rate, subtype="PCM_16")
-                    entry["audio"][s] = f"{s}.wav"
-            with (tmp / "events.csv").open("w", newline="", encoding="utf-8") as f:
-                out = csv.writer(f, lineterminator="\n")
-                out.writerow(EVENTS_HEADER)
-                for e in sorted(record.events, key=lambda e: (e.start, e.end, e.speaker, e.kind)):
-                    out.writerow([e.speaker, e.kind, f"{e.start:.6f}", f"{e.end:.6f}", e.text])
-            if record.metadata:
-                entry["metadata"] = dict(record.metadata)
-            final = self.root / record.id
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        self._config["dialogs"][record.id] = entry
+        self.add(record.id, write_dialog_folder(self.root, record))
+
+    def add(self, dialog_id: str, entry: dict[str, Any]) -> None:
+        """List a dialog folder already written (by :func:`write_dialog_folder`, perhaps elsewhere)."""
+        self._config["dialogs"][dialog_id] = entry
+        self._config["dialogs"] = dict(sorted(self._config["dialogs"].items()))
         self._save()
+
+
+def write_dialog_folder(root: Path, record: DialogRecord) -> dict[str, Any]:
+    """Write ``root/<id>/`` (audio, events.csv) atomically; return its corpus.toml entry.
+
+    Safe to call from worker processes: it touches nothing but its own folder.
+    """
+    tmp = Path(tempfile.mkdtemp(prefix=f".{record.id}.", dir=root))
+    try:
+        entry: dict[str, Any] = {"session": record.session, "speakers": list(record.speakers)}
+        if record.stereo:
+            data = np.stack([record.audio[s] for s in record.speakers], axis=1)
+            sf.write(tmp / "dialog.wav", data, record.sample_rate, subtype="PCM_16")
+            entry["audio"] = "dialog.wav"
+            entry["channels"] = {s: i for i, s in enumerate(record.speakers)}
+        else:
+            entry["audio"] = {}
+            for s in record.speakers:
+                sf.write(tmp / f"{s}.wav", record.audio[s], record.sample_rate, subtype="PCM_16")
+                entry["audio"][s] = f"{s}.wav"
+        with (tmp / "events.csv").open("w", newline="", encoding="utf-8") as f:
+            out = csv.writer(f, lineterminator="\n")
+            out.writerow(EVENTS_HEADER)
+            for e in sorted(record.events, key=lambda e: (e.start, e.end, e.speaker, e.kind)):
+                out.writerow([e.speaker, e.kind, f"{e.start:.6f}", f"{e.end:.6f}", e.text])
+        if record.metadata:
+            entry["metadata"] = dict(record.metadata)
+        final = root / record.id
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return entry

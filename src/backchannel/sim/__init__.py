@@ -1,0 +1,55 @@
+"""A simulated dyadic world: the built-in corpus, and the ground truth that off-policy evaluation is checked against.
+
+``simulate_corpus`` writes the corpus (folder format, hidden truth beside it); ``World`` is the
+vectorised dynamics; ``BackchannelEnv`` / ``BackchannelVectorEnv`` (``gymnasium.make("backchannel/LaughSim-v0")``)
+put an agent in it; ``deployed_value`` and ``branch_value`` give a policy's true value.
+"""
+
+from backchannel.sim._config import SimConfig
+from backchannel.sim._corpus import HIDDEN, dialog_ids, simulate_corpus, simulate_dialogs
+from backchannel.sim._env import ENV_ID, BackchannelEnv, BackchannelVectorEnv, register_envs
+from backchannel.sim._truth import (
+    AlwaysNever,
+    BoutPolicy,
+    Estimate,
+    OraclePolicy,
+    PolicyView,
+    RandomBouts,
+    RestrictedOracle,
+    SimPolicy,
+    branch_value,
+    deployed_value,
+    deployed_values,
+    window_values,
+)
+from backchannel.sim._world import EventLog, PersonParams, StepOut, World
+
+register_envs()
+
+__all__ = [
+    "ENV_ID",
+    "HIDDEN",
+    "AlwaysNever",
+    "BackchannelEnv",
+    "BackchannelVectorEnv",
+    "BoutPolicy",
+    "Estimate",
+    "EventLog",
+    "OraclePolicy",
+    "PersonParams",
+    "PolicyView",
+    "RandomBouts",
+    "RestrictedOracle",
+    "SimConfig",
+    "SimPolicy",
+    "StepOut",
+    "World",
+    "branch_value",
+    "deployed_value",
+    "deployed_values",
+    "dialog_ids",
+    "register_envs",
+    "simulate_corpus",
+    "simulate_dialogs",
+    "window_values",
+]

@@ -1,0 +1,389 @@
+"""Ground truth: the true value of a laugh policy in the simulated world, with Monte Carlo intervals.
+
+A *policy* maps what it sees at each step to P(laugh). It is called once per step for a batch of
+rows, ``policy(view) -> (N,) probabilities``, where ``view`` carries the 209-dim observation (when the
+policy asks for it, ``needs_observation = True``) and, for the oracles the checks need, the world's
+hidden state. ``policy.reset(n)`` starts n new dialogs (recurrent policies clear their memory).
+
+The value of a policy at a step is the discounted return over the next ``horizon`` steps,
+``sum_k gamma^k r_{t+k}``, with ``r`` the pace of connection events in ``[t, t + 15 s)`` (truncated
+at the dialog's end, as in the dataset). Two quantities:
+
+(a) :func:`deployed_value`: the policy acts for whole dialogs; the mean over every window start.
+(b) :func:`branch_value`: from start points of a recorded dialog, the recorded history up to the
+    start, the policy for ``horizon`` steps, then the recorded behaviour again — exactly what
+    step-wise importance sampling estimates from the recording.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from backchannel.sim._config import SimConfig
+from backchannel.sim._world import PersonParams, StepOut, World
+
+__all__ = [
+    "AlwaysNever",
+    "BoutPolicy",
+    "BranchResult",
+    "Estimate",
+    "OraclePolicy",
+    "PolicyView",
+    "RandomBouts",
+    "RestrictedOracle",
+    "SimPolicy",
+    "branch_value",
+    "deployed_value",
+    "deployed_values",
+    "window_values",
+]
+
+
+@dataclass
+class PolicyView:
+    """What a policy may look at this step (rows of a batch)."""
+
+    observation: np.ndarray | None  # (N, 209) float32 state of the user's audio, if asked for
+    hidden: StepOut  # the world's last step (oracles only)
+    user: np.ndarray  # (N,) int: which person is the user in each row
+    t: np.ndarray  # (N,) int: step of each row
+
+
+class SimPolicy(Protocol):
+    """A laugh policy the simulator can run."""
+
+    needs_observation: bool
+
+    def reset(self, n: int) -> None: ...
+
+    def __call__(self, view: PolicyView) -> np.ndarray: ...
+
+
+class AlwaysNever:
+    """Never laughs."""
+
+    needs_observation = False
+
+    def reset(self, n: int) -> None:
+        self.n = n
+
+    def __call__(self, view: PolicyView) -> np.ndarray:
+        return np.zeros(len(view.user))
+
+
+class BoutPolicy:
+    """Turns "start a laugh now" decisions into laughs of a human length (then a short pause).
+
+    Subclasses say when to start (:meth:`start`); the bout lasts ``bout_s`` seconds.
+    """
+
+    needs_observation = False
+
+    def __init__(self, config: SimConfig, *, bout_s: float | None = None) -> None:
+        self.c = config
+        self.bout = config.steps(bout_s if bout_s is not None else config.laugh_median_s)
+
+    def reset(self, n: int) -> None:
+        self.until = np.zeros(n, np.int64)
+        self.ready = np.zeros(n, np.int64)
+
+    def start(self, view: PolicyView) -> np.ndarray:
+        raise NotImplementedError
+
+    def __call__(self, view: PolicyView) -> np.ndarray:
+        laughing = view.t < self.until
+        go = ~laughing & (view.t >= self.ready) & self.start(view)
+        self.until = np.where(go, view.t + self.bout, self.until)
+        self.ready = np.where(go, view.t + self.bout + self.c.steps(1.0), self.ready)
+        return (view.t < self.until).astype(np.float64)
+
+
+class RandomBouts(BoutPolicy):
+    """Laughs at random times, as long as humans do, so that ``fraction`` of steps laugh."""
+
+    def __init__(self, config: SimConfig, *, fraction: float = 0.015, seed: int = 0) -> None:
+        super().__init__(config)
+        self.rate = fraction / (self.bout * (1 - fraction))
+        self.rng = np.random.default_rng(seed)
+
+    def start(self, view: PolicyView) -> np.ndarray:
+        return np.asarray(self.rng.random(len(view.user)) < self.rate)
+
+
+class OraclePolicy(BoutPolicy):
+    """Sees the hidden opportunities: laughs at the start of every one of the user's."""
+
+    def start(self, view: PolicyView) -> np.ndarray:
+        return np.asarray(view.hidden.opportunity[np.arange(len(view.user)), view.user])
+
+
+class RestrictedOracle(BoutPolicy):
+    """Sees the humour cue only as far back as a 1-second state window reaches.
+
+    It laughs when the user's turn ends (the opportunity opens) only if the cue was audible in the
+    last ``window_s`` of the user's speech at strength ``threshold`` or more — the residue after a
+    cue, which is all that a memoryless policy on 1-second states can ever see.
+    """
+
+    def __init__(self, config: SimConfig, *, threshold: float = 0.2, window_s: float = 1.0) -> None:
+        super().__init__(config)
+        self.threshold = threshold
+        self.window = config.steps(window_s)
+
+    def reset(self, n: int) -> None:
+        super().reset(n)
+        self.history = np.zeros((n, self.window))
+        self.was_speaking = np.zeros(n, bool)
+
+    def start(self, view: PolicyView) -> np.ndarray:
+        rows = np.arange(len(view.user))
+        cue = view.hidden.cue[rows, view.user]
+        speaking = view.hidden.speaking[rows, view.user]
+        self.history = np.roll(self.history, -1, axis=1)
+        self.history[:, -1] = cue
+        turn_ended = self.was_speaking & ~speaking
+        self.was_speaking = speaking
+        return np.asarray(turn_ended & (self.history.max(axis=1) >= self.threshold))
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A Monte Carlo estimate with its 95 % confidence interval."""
+
+    mean: float
+    low: float
+    high: float
+    n: int
+    """independent samples behind it (dialogs or rollouts)"""
+
+    @staticmethod
+    def of(samples: Sequence[float] | np.ndarray) -> Estimate:
+        x = np.asarray(samples, dtype=np.float64)
+        half = 1.96 * x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else float("inf")
+        return Estimate(float(x.mean()), float(x.mean() - half), float(x.mean() + half), len(x))
+
+    def __str__(self) -> str:
+        return f"{self.mean:.3f} [{self.low:.3f}, {self.high:.3f}]"
+
+
+def window_values(ce: np.ndarray, *, config: SimConfig, horizon: int = 200, gamma: float = 0.99) -> np.ndarray:
+    """Discounted returns over ``horizon`` steps from every start of one dialog's CE counts.
+
+    ``ce`` is (n_steps,) connection events per step; the reward at t is the pace over
+    ``[t, t + window)``, truncated at the end. Returns (n_steps - horizon + 1,) values.
+    """
+    window = config.steps(config.reward_window_s)
+    c = np.concatenate([[0], np.cumsum(ce)])
+    n = len(ce)
+    ends = np.minimum(np.arange(n) + window, n)
+    reward = (c[ends] - c[:n]) / config.reward_window_s
+    kernel = gamma ** np.arange(horizon)
+    return np.asarray(np.convolve(reward, kernel[::-1], mode="valid"), dtype=np.float64)
+
+
+def _persons(config: SimConfig, n: int, seed: int) -> list[tuple[PersonParams, PersonParams]]:
+    from backchannel.sim._people import session_persons
+
+    return [session_persons(config, seed, i % config.sessions) for i in range(n)]
+
+
+def deployed_value(
+    policy: SimPolicy | None,
+    *,
+    config: SimConfig | None = None,
+    dialogs: int = 40,
+    seed: int = 0,
+    horizon: int = 200,
+    gamma: float = 0.99,
+) -> Estimate:
+    """(a) The policy laughs for person 1 over whole dialogs (person 0 is the user); ``None`` runs the
+    recorded behaviour. The mean over dialogs of the mean window value, with a 95 % interval over
+    dialogs (independent samples)."""
+    return Estimate.of(deployed_values(policy, config=config, dialogs=dialogs, seed=seed, horizon=horizon, gamma=gamma))
+
+
+def deployed_values(
+    policy: SimPolicy | None,
+    *,
+    config: SimConfig | None = None,
+    dialogs: int = 40,
+    seed: int = 0,
+    horizon: int = 200,
+    gamma: float = 0.99,
+) -> np.ndarray:
+    """Per dialog, the mean window value of ``policy`` deployed (see :func:`deployed_value`).
+
+    The same ``seed`` gives the same dialogs (persons and random numbers) for every policy, so
+    differences between policies are paired: compare them with :meth:`Estimate.of` of the
+    differences, whose intervals are far narrower than those of the values themselves."""
+    c = config or SimConfig()
+    persons = _persons(c, dialogs, seed)
+    seeds: list[np.random.SeedSequence | int] = [np.random.SeedSequence([seed, 7, i]) for i in range(dialogs)]
+    controlled = np.zeros((dialogs, 2), bool)
+    if policy is not None:
+        controlled[:, 1] = True
+        policy.reset(dialogs)
+    world = World(c, persons, seeds, controlled=controlled)
+    sampler = np.random.default_rng([seed, 8])
+    user = np.zeros(dialogs, np.int64)
+    ce = np.zeros((c.n_steps, dialogs), np.int64)
+    hidden = world.step(None if policy is None else np.zeros(dialogs))
+    ce[0] = hidden.ce
+    for k in range(1, c.n_steps):
+        actions = None
+        if policy is not None:
+            view = PolicyView(None, hidden, user, world.t.copy())
+            actions = (sampler.random(dialogs) < policy(view)).astype(np.int64)
+        hidden = world.step(actions)
+        ce[k] = hidden.ce
+    return np.array(
+        [window_values(ce[:, i], config=c, horizon=horizon, gamma=gamma).mean() for i in range(dialogs)],
+        dtype=np.float64,
+    )
+
+
+@dataclass(frozen=True)
+class BranchResult:
+    """Ground truth (b) for one policy on one recorded dialog and role."""
+
+    starts: np.ndarray  # (B,) branch steps
+    values: np.ndarray  # (B, K) discounted return of each rollout
+    recorded: np.ndarray  # (B,) the recorded behaviour's own return from each start
+
+    def estimate(self) -> Estimate:
+        """The mean over branch points of the rollout means, with a 95 % interval."""
+        return Estimate.of(self.values.mean(axis=1))
+
+
+def branch_value(
+    policy: SimPolicy | None,
+    *,
+    config: SimConfig | None = None,
+    seed: int = 0,
+    dialog: int = 0,
+    agent: int = 1,
+    starts: Sequence[int] | np.ndarray,
+    rollouts: int = 4,
+    horizon: int = 200,
+    gamma: float = 0.99,
+    warm_up: int = 40,
+) -> BranchResult:
+    """(b) Branch rollouts from start points of recorded dialog ``dialog`` of the corpus ``seed`` makes.
+
+    For each start t: the world, its audio and the user's feature extractor are copied from the
+    recording at ``t - warm_up``; the agent replays its recorded laughs until t while the policy
+    watches (so a recurrent policy has memory); from t the policy laughs for ``horizon`` steps with
+    fresh randomness per rollout; then the recorded behaviour model takes over until the reward
+    window of the last step has passed. The value is ``sum_k gamma^k pace(t + k)``, pace future-aligned
+    and truncated at the dialog end, exactly the quantity step-wise WIS estimates from the recording.
+    """
+    import copy
+
+    from backchannel.config import FeatureConfig
+    from backchannel.features import StreamingExtractor
+    from backchannel.sim._corpus import dialog_ids, mix, render_seeds, render_steps, world_seed
+    from backchannel.sim._people import session_persons
+    from backchannel.sim._render import RenderState
+
+    c = config or SimConfig()
+    user = 1 - agent
+    starts = np.asarray(sorted(int(s) for s in starts), np.int64)
+    if len(starts) == 0 or starts[0] < warm_up + c.steps(1.0) or starts[-1] >= c.n_steps:
+        raise ValueError(
+            f"starts must lie in [{warm_up + c.steps(1.0)}, {c.n_steps}), found {starts[:1]}..{starts[-1:]}"
+        )
+    session = dialog_ids(c)[dialog][1]
+    pair = session_persons(c, seed, session)
+    voices = np.array([[[p.f0, *p.formants] for p in pair]])
+
+    # 1. the recording, with snapshots where the branches begin
+    recorder = World(c, [pair], [world_seed(seed, dialog)])
+    render = RenderState(voices, render_seeds(seed, dialog)[None])
+    extractor = StreamingExtractor(FeatureConfig())
+    snapshot_steps = set((starts - warm_up).tolist())
+    snapshots: dict[int, tuple[World, RenderState, StreamingExtractor]] = {}
+    ce = np.zeros(c.n_steps, np.int64)
+    laughing = np.zeros(c.n_steps, bool)
+    for k in range(c.n_steps):
+        if k in snapshot_steps:
+            snapshots[k] = (
+                recorder.copy_rows([0]),
+                RenderState.concat([render], [np.array([0])]),
+                copy.deepcopy(extractor),
+            )
+        out = recorder.step()
+        ce[k] = out.ce[0]
+        laughing[k] = out.laughing[0, agent]
+        own = render_steps(render, [out], c)
+        extractor.push(mix(own, c.crosstalk)[0, user])
+
+    # 2. all rollouts of all branches at once
+    b_count, k_count = len(starts), rollouts
+    order = [int(s - warm_up) for s in starts for _ in range(k_count)]
+    world = World.concat([snapshots[s][0] for s in order], [np.array([0])] * len(order))
+    world.controlled = np.zeros((len(order), 2), bool)
+    world.controlled[:, agent] = policy is not None  # the behaviour model alone retraces the recording
+    watch = policy is not None and policy.needs_observation
+    audio = RenderState.concat([snapshots[s][1] for s in order], [np.array([0])] * len(order))
+    extractors = [copy.deepcopy(snapshots[s][2]) for s in order] if watch else []
+    if policy is not None:
+        policy.reset(len(order))
+    sampler = np.random.default_rng([seed, 6, dialog, agent])
+    t0 = np.repeat(starts, k_count)
+    tail = c.steps(c.reward_window_s)
+    row_ce = np.zeros((len(order), warm_up + horizon + tail), np.int64)
+    obs = np.zeros((len(order), 209), np.float32)
+    hidden: StepOut | None = None
+    users = np.full(len(order), user)
+    for j in range(warm_up + horizon + tail):
+        step_index = world.t.copy()
+        if j == warm_up:
+            fresh: list[np.random.SeedSequence | int] = [
+                np.random.SeedSequence([seed, 5, dialog, b, k]) for b in range(b_count) for k in range(k_count)
+            ]
+            world.reseed(np.arange(len(order)), fresh)
+        if j < warm_up:
+            actions = laughing[np.minimum(step_index, c.n_steps - 1)].astype(np.int64)
+            if watch and hidden is not None:
+                policy(PolicyView(obs, hidden, users, step_index))  # type: ignore[misc]  # watches the prefix
+        elif policy is None:
+            actions = np.zeros(len(order), np.int64)
+        elif j < warm_up + horizon:
+            view = PolicyView(obs if policy.needs_observation else None, hidden, users, step_index)  # type: ignore[arg-type]
+            actions = (sampler.random(len(order)) < policy(view)).astype(np.int64)
+        else:
+            if j == warm_up + horizon:
+                world.release(agent)  # the recorded behaviour takes over again
+            actions = np.zeros(len(order), np.int64)
+        out = world.step(actions)
+        hidden = out
+        row_ce[:, j] = np.where(step_index < c.n_steps, out.ce, 0)
+        if watch and j < warm_up + horizon:
+            own = render_steps(audio, [out], c)
+            mic = mix(own, c.crosstalk)[:, user]
+            for i, ex in enumerate(extractors):
+                states = ex.push(mic[i])
+                if len(states):
+                    obs[i] = states[-1]
+
+    # 3. returns from each start; before the branch the rollouts retrace the recording exactly
+    values = np.array(
+        [_truncated_return(row_ce[r, warm_up:], int(t0[r]), c, horizon, gamma) for r in range(len(order))]
+    )
+    recorded = np.array([_truncated_return(ce[t:], int(t), c, horizon, gamma) for t in starts])
+    return BranchResult(starts=starts, values=values.reshape(b_count, k_count), recorded=recorded)
+
+
+def _truncated_return(future_ce: np.ndarray, t: int, c: SimConfig, horizon: int, gamma: float) -> float:
+    """sum_k gamma^k pace(t + k) from the CE counts from step t on, truncated at the dialog end."""
+    left = max(0, c.n_steps - t)
+    counts = np.concatenate([[0], np.cumsum(future_ce[:left])])
+    m = min(horizon, left)
+    ends = np.minimum(np.arange(m) + c.steps(c.reward_window_s), len(counts) - 1)
+    pace = (counts[ends] - counts[:m]) / c.reward_window_s
+    return float(np.dot(gamma ** np.arange(m), pace))

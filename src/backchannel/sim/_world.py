@@ -1,0 +1,419 @@
+"""The simulated world's dynamics, one 25 ms step at a time, for many dialogs at once (vectorised).
+
+Each row of the arrays is one dialog with two persons (columns 0 and 1). Every row draws its random
+numbers from its own generator in fixed blocks, so a row's history depends only on its own seed,
+never on how many rows run beside it: a corpus is the same whatever the worker count, and a dialog
+re-run alone retraces the recorded one exactly.
+
+A person may be *controlled* (an agent's laugh decisions drive their laughs) or follow the recorded
+behaviour model (laughs at some opportunities, late at others, now and then spontaneously).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from backchannel.sim._config import SimConfig
+
+__all__ = ["EventLog", "PersonParams", "StepOut", "World"]
+
+_BLOCK = 256  # steps of random numbers drawn at a time per row
+_K = 24  # uniforms per row per step
+
+# columns of the per-step uniforms
+(U_TURN, U_LEN, U_HUMOR, U_RESIDUE, U_SWITCH, U_GAP, U_PLAN, U_LATE, U_WHEN, U_LLEN) = range(10)
+U_NOD, U_SHAKE, U_SMILE, U_BC, U_GAZE, U_SPONT = 11, 13, 15, 17, 19, 21  # two columns each (persons 0 and 1)
+
+
+@dataclass(frozen=True)
+class PersonParams:
+    """A simulated person: a voice and a personality baseline."""
+
+    f0: float
+    """Hz, the voice's mean pitch"""
+    formants: tuple[float, float, float]
+    """Hz, the vocal tract's three resonances"""
+    baseline: float
+    """engagement the person relaxes to"""
+    talkativeness: float = 1.0
+    """factor on turn length"""
+
+
+@dataclass
+class EventLog:
+    """Events and hidden traces of each row, for writing a corpus (not needed for rollouts)."""
+
+    events: list[list[tuple[int, str, int, int]]] = field(default_factory=list)
+    """per row: (person, kind, start step, end step)"""
+    opportunities: list[list[tuple[int, int, int, bool]]] = field(default_factory=list)
+    """per row: (owner, start step, end step, hit)"""
+    engagement: list[list[np.ndarray]] = field(default_factory=list)
+    """per row: one (2,) array of engagement per step"""
+    cue: list[list[np.ndarray]] = field(default_factory=list)
+    """per row: one (2,) array of cue strength per step (1 = full cue, the residue after it)"""
+    ce: list[list[int]] = field(default_factory=list)
+    """per row: connection events per step"""
+
+
+@dataclass
+class StepOut:
+    """What one step produced, per row."""
+
+    ce: np.ndarray  # (N,) int: connection events at this step (both persons)
+    speaking: np.ndarray  # (N, 2) bool
+    laughing: np.ndarray  # (N, 2) bool
+    backchannel: np.ndarray  # (N, 2) bool, a verbal "mm-hmm"
+    cue: np.ndarray  # (N, 2) float: the humour cue in this person's voice (0 none, 1 full)
+    opportunity: np.ndarray  # (N, 2) bool: a laugh by the partner is welcome now (owner's window)
+    engagement: np.ndarray  # (N, 2) float
+
+
+class World:
+    """N simulated dialogs advancing in lock step.
+
+    Parameters
+    ----------
+    config : SimConfig
+    persons : list of (PersonParams, PersonParams), one pair per row
+    seeds : list of int or numpy SeedSequence, one per row
+    controlled : (N, 2) bool, optional
+        Persons whose laughs come from :meth:`step`'s ``actions`` instead of the behaviour model.
+    log : bool
+        Keep an :class:`EventLog` (for writing a corpus).
+    """
+
+    def __init__(
+        self,
+        config: SimConfig,
+        persons: list[tuple[PersonParams, PersonParams]],
+        seeds: Sequence[np.random.SeedSequence | int],
+        *,
+        controlled: np.ndarray | None = None,
+        log: bool = False,
+    ) -> None:
+        self.c = config
+        n = len(persons)
+        self.n = n
+        self.persons = persons
+        self.generators = [np.random.default_rng(s) for s in seeds]
+        self.controlled = np.zeros((n, 2), bool) if controlled is None else np.asarray(controlled, bool)
+        c = config
+        self.dt = c.step_s
+        self.t = np.zeros(n, np.int64)
+        self.baseline = np.array([[p.baseline for p in pair] for pair in persons])
+        self.talk = np.array([[p.talkativeness for p in pair] for pair in persons])
+        self.E = self.baseline.copy()
+        self.A = np.zeros((n, 2))
+        self.speaking = np.zeros((n, 2), bool)
+        self.turn_start = np.zeros((n, 2), np.int64)
+        self.turn_end = np.full((n, 2), -(10**9), np.int64)
+        self.humor = np.zeros((n, 2), bool)
+        self.cue_end = np.zeros((n, 2), np.int64)
+        self.residue = np.zeros((n, 2))
+        self.next_start = np.full(n, c.steps(0.5), np.int64)
+        self.next_speaker = np.zeros(n, np.int64)
+        self.last_turn_by = np.full(n, -1, np.int64)
+        self.opp_start = np.full((n, 2), -1, np.int64)
+        self.opp_end = np.full((n, 2), -1, np.int64)
+        self.opp_hit = np.zeros((n, 2), bool)
+        self.plan_start = np.full((n, 2), -1, np.int64)
+        self.plan_len = np.zeros((n, 2), np.int64)
+        self.laugh_until = np.zeros((n, 2), np.int64)
+        self.laughing = np.zeros((n, 2), bool)
+        self.nod_until = np.zeros((n, 2), np.int64)
+        self.shake_until = np.zeros((n, 2), np.int64)
+        self.smile_until = np.zeros((n, 2), np.int64)
+        self.bc_until = np.zeros((n, 2), np.int64)
+        self.gaze = np.zeros((n, 2), bool)
+        self._u = np.empty((n, _BLOCK, _K), np.float64)
+        self._u_at = np.full(n, -1, np.int64)  # first step of each row's current block
+        self.log = EventLog() if log else None
+        if self.log is not None:
+            for _ in range(n):
+                self.log.events.append([])
+                self.log.opportunities.append([])
+                self.log.engagement.append([])
+                self.log.cue.append([])
+                self.log.ce.append([])
+        self._open: dict[tuple[int, int, str], int] = {}  # (row, person, kind) -> start step
+        self._ce_pending = np.zeros(n, np.int64)  # adjacency pairs found while starting turns
+
+    # -------------------------------------------------------------------------------- plumbing
+
+    def _uniforms(self) -> np.ndarray:
+        """(N, K) uniforms for this step, from each row's own generator in fixed blocks."""
+        block = self.t // _BLOCK
+        stale = np.flatnonzero(self._u_at != block)
+        for i in stale:
+            self._u[i] = self.generators[i].random((_BLOCK, _K))
+            self._u_at[i] = block[i]
+        return self._u[np.arange(self.n), self.t % _BLOCK]
+
+    def reseed(self, rows: np.ndarray, seeds: Sequence[np.random.SeedSequence | int]) -> None:
+        """Give ``rows`` new generators from now on (branch rollouts diverge from the recording here)."""
+        for i, s in zip(rows, seeds, strict=True):
+            self.generators[i] = np.random.default_rng(s)
+            self._u_at[i] = -1
+            # the rest of the current block is redrawn so that the future is the new generator's
+            block_start = self.t[i] - self.t[i] % _BLOCK
+            self._u[i] = self.generators[i].random((_BLOCK, _K))
+            self._u_at[i] = block_start // _BLOCK
+
+    def copy_rows(self, rows: np.ndarray | list[int]) -> World:
+        """A new World whose rows are copies of ``rows`` of this one: states *and* generators, so a
+        copy retraces its original exactly until :meth:`reseed`."""
+        return World.concat([self], [np.asarray(rows)])
+
+    @staticmethod
+    def concat(worlds: list[World], rows: list[np.ndarray] | None = None) -> World:
+        """Stack rows of several worlds (all of them, or ``rows[k]`` of ``worlds[k]``) into one."""
+        import copy
+
+        rows = rows or [np.arange(w.n) for w in worlds]
+        first = worlds[0]
+        new = World.__new__(World)
+        new.c, new.dt = first.c, first.dt
+        new.n = int(sum(len(r) for r in rows))
+        new.persons = [w.persons[i] for w, r in zip(worlds, rows, strict=True) for i in r]
+        new.generators = [copy.deepcopy(w.generators[i]) for w, r in zip(worlds, rows, strict=True) for i in r]
+        for name, value in vars(first).items():
+            if isinstance(value, np.ndarray) and value.shape[:1] == (first.n,):
+                setattr(new, name, np.concatenate([getattr(w, name)[r] for w, r in zip(worlds, rows, strict=True)]))
+        new.log = None
+        new._open = {}
+        return new
+
+    def _emit(
+        self, row: int | np.integer, person: int | np.integer, kind: str, start: int | np.integer, end: int | np.integer
+    ) -> None:
+        if self.log is not None:
+            self.log.events[int(row)].append((int(person), kind, int(start), int(end)))
+
+    def _lognormal_steps(self, median_s: np.ndarray, sigma: float, u: np.ndarray) -> np.ndarray:
+        z = math.sqrt(2.0) * _erfinv(2 * np.clip(u, 1e-6, 1 - 1e-6) - 1)
+        return np.maximum(1, np.round(median_s * np.exp(sigma * z) / self.dt)).astype(np.int64)
+
+    # -------------------------------------------------------------------------------- the step
+
+    def step(self, actions: np.ndarray | None = None) -> StepOut:
+        """Advance every row by one step; ``actions[i]`` (0/1) drives row i's controlled person."""
+        c, dt, t = self.c, self.dt, self.t
+        n = self.n
+        rows = np.arange(n)
+        u = self._uniforms()
+        ce = np.zeros(n, np.int64)
+
+        # turns that end now
+        ending = self.speaking & (t[:, None] >= self.turn_end)
+        for i, p in zip(*np.nonzero(ending), strict=True):
+            self.speaking[i, p] = False
+            self._emit(i, p, "utterance", self.turn_start[i, p], t[i])
+            if self.humor[i, p]:
+                self.opp_start[i, p] = t[i]
+                self.opp_end[i, p] = t[i] + c.steps(c.opportunity_s)
+                self.opp_hit[i, p] = False
+                self._plan_laugh(int(i), int(1 - p), u[i])
+
+        # turns that start now
+        self._ce_pending[:] = 0
+        for i in np.flatnonzero(t >= self.next_start):
+            self._start_turn(int(i), int(self.next_speaker[i]), u[i])
+        ce += self._ce_pending
+
+        # opportunities that close unanswered
+        closing = (self.opp_end >= 0) & (t[:, None] >= self.opp_end)
+        for i, p in zip(*np.nonzero(closing), strict=True):
+            if not self.opp_hit[i, p]:
+                self.E[i, p] -= c.ignored_loss * self.E[i, p]
+            if self.log is not None:
+                self.log.opportunities[i].append(
+                    (int(p), int(self.opp_start[i, p]), int(self.opp_end[i, p]), bool(self.opp_hit[i, p]))
+                )
+            self.opp_start[i, p] = self.opp_end[i, p] = -1
+
+        # laughs: controlled persons follow the actions, the others their plans
+        for p in (0, 1):
+            free = ~self.controlled[:, p] & (self.plan_start[:, p] < 0) & (t >= self.laugh_until[:, p])
+            spont = u[:, U_SPONT + p] < c.spontaneous_rate * dt
+            for i in np.flatnonzero(free & spont):
+                self.plan_start[i, p] = t[i]
+                self.plan_len[i, p] = self._lognormal_steps(np.array(c.laugh_median_s), 0.35, np.array(u[i, U_LLEN]))
+        begin = (self.plan_start >= 0) & (t[:, None] >= self.plan_start)
+        self.laugh_until = np.where(begin, t[:, None] + self.plan_len, self.laugh_until)
+        self.plan_start = np.where(begin, -1, self.plan_start)
+        laughing = t[:, None] < self.laugh_until
+        if actions is not None:
+            a = np.asarray(actions).reshape(n) > 0
+            laughing = np.where(self.controlled, a[:, None], laughing)
+        onset = laughing & ~self.laughing
+        for i, p in zip(*np.nonzero(onset), strict=True):
+            ce[i] += 1
+            q = 1 - p
+            if (
+                self.opp_start[i, q] >= 0
+                and self.opp_start[i, q] <= t[i] < self.opp_end[i, q]
+                and not self.opp_hit[i, q]
+            ):
+                self.E[i, q] += c.hit_gain * (1 - self.E[i, q])
+                self.opp_hit[i, q] = True
+            else:
+                self.E[i, q] -= c.out_of_place_loss * self.E[i, q]
+            self.A[i, q] += 1.0
+        ended = self.laughing & ~laughing
+        for i, p in zip(*np.nonzero(ended), strict=True):
+            self._emit(i, p, "laugh", self._open.pop((int(i), int(p), "laugh"), t[i] - 1), t[i])
+        for i, p in zip(*np.nonzero(onset), strict=True):
+            self._open[(int(i), int(p), "laugh")] = int(t[i])
+        self.laughing = laughing
+
+        # engagement relaxes, annoyance decays and wears it down
+        self.E += (self.baseline - self.E) * (dt / c.drift_tau_s)
+        self.A *= math.exp(-dt / c.annoyance_tau_s)
+        self.E -= c.annoyance_rate * np.maximum(0.0, self.A - c.annoyance_threshold) * dt
+        np.clip(self.E, 0.0, 1.0, out=self.E)
+
+        # the listeners' connection events and backchannels
+        listening = self.speaking[:, ::-1] & ~self.speaking
+        e = self.E
+        for p in (0, 1):
+            lp = listening[:, p]
+            nod = lp & (t >= self.nod_until[:, p]) & (u[:, U_NOD + p] < (c.nod_base + c.nod_gain * e[:, p] ** 2) * dt)
+            shake = lp & (t >= self.shake_until[:, p]) & (u[:, U_SHAKE + p] < c.shake_rate * (1.5 - e[:, p]) * dt)
+            smile = (t >= self.smile_until[:, p]) & (u[:, U_SMILE + p] < (c.smile_base + c.smile_gain * e[:, p]) * dt)
+            bc = (
+                lp
+                & (t >= self.bc_until[:, p])
+                & ~laughing[:, p]
+                & (u[:, U_BC + p] < c.listener_backchannel_rate * e[:, p] * dt)
+            )
+            for mask, until, kind, length in (
+                (nod, self.nod_until, "nod", 0.5),
+                (shake, self.shake_until, "head_shake", 0.6),
+                (smile, self.smile_until, "smile", 1.5),
+                (bc, self.bc_until, "backchannel", 0.4),
+            ):
+                steps = c.steps(length)
+                until[mask, p] = t[mask] + steps
+                if kind != "backchannel":
+                    ce += mask
+                for i in np.flatnonzero(mask):
+                    self._emit(i, p, kind, t[i], t[i] + steps)
+        # gaze toggles; a mutual-gaze onset is the moment both look at each other
+        mutual_before = self.gaze[:, 0] & self.gaze[:, 1]
+        for p in (0, 1):
+            stop_rate = 1.0 / (c.gaze_on_s + c.gaze_on_gain_s * e[:, p])
+            start_rate = 1.0 / np.maximum(0.3, c.gaze_off_s - c.gaze_off_gain_s * e[:, p])
+            flip = u[:, U_GAZE + p] < np.where(self.gaze[:, p], stop_rate, start_rate) * dt
+            for i in np.flatnonzero(flip & self.gaze[:, p]):
+                self._emit(i, p, "gaze", self._open.pop((int(i), p, "gaze"), t[i]), t[i])
+            for i in np.flatnonzero(flip & ~self.gaze[:, p]):
+                self._open[(int(i), p, "gaze")] = int(t[i])
+            self.gaze[:, p] ^= flip
+        ce += (self.gaze[:, 0] & self.gaze[:, 1]) & ~mutual_before
+
+        cue = np.zeros((n, 2))
+        for p in (0, 1):
+            s = self.speaking[:, p] & self.humor[:, p]
+            cue[:, p] = np.where(s & (t < self.cue_end[:, p]), 1.0, np.where(s, self.residue[:, p], 0.0))
+        opportunity = (self.opp_start >= 0) & (t[:, None] >= self.opp_start) & (t[:, None] < self.opp_end)
+        out = StepOut(
+            ce=ce,
+            speaking=self.speaking.copy(),
+            laughing=laughing.copy(),
+            backchannel=t[:, None] < self.bc_until,
+            cue=cue,
+            opportunity=opportunity,
+            engagement=self.E.copy(),
+        )
+        if self.log is not None:
+            for i in rows:
+                self.log.engagement[i].append(self.E[i].astype(np.float32))
+                self.log.cue[i].append(cue[i].astype(np.float32))
+                self.log.ce[i].append(int(ce[i]))
+        self.t = t + 1
+        return out
+
+    def finish(self) -> None:
+        """Close the events still open at the end (turns, laughs, gaze) in the log."""
+        if self.log is None:
+            return
+        for i in range(self.n):
+            for p in (0, 1):
+                if self.speaking[i, p]:
+                    self._emit(i, p, "utterance", self.turn_start[i, p], self.t[i])
+        for (i, p, kind), start in list(self._open.items()):
+            self._emit(i, p, kind, start, self.t[i])
+        self._open.clear()
+
+    # -------------------------------------------------------------------------------- helpers
+
+    def _start_turn(self, i: int, p: int, u: np.ndarray) -> None:
+        c = self.c
+        t = int(self.t[i])
+        q = 1 - p
+        if self.last_turn_by[i] == q and t - self.turn_end[i, q] <= c.steps(c.adjacency_gap_s):
+            self._ce_pending[i] += 1
+        e = self.E[i, p]
+        median = c.turn_log_median_s * self.talk[i, p] * (1 + c.turn_engagement_gain * (e - 0.5))
+        length = int(self._lognormal_steps(np.array(median), c.turn_log_sigma, np.array(u[U_LEN])))
+        humorous = u[U_HUMOR] < c.humor_prob * (0.5 + e)
+        if humorous:
+            length = max(length, c.steps(c.cue_s + c.min_gap_after_cue_s))
+            self.cue_end[i, p] = t + c.steps(c.cue_s)
+            self.residue[i, p] = u[U_RESIDUE] * c.cue_residue_max
+        if self.speaking[i, p]:  # the same person goes on: the previous turn ends here
+            self._emit(i, p, "utterance", self.turn_start[i, p], t)
+        self.speaking[i, p] = True
+        self.humor[i, p] = humorous
+        self.turn_start[i, p] = t
+        self.turn_end[i, p] = t + length
+        self.last_turn_by[i] = p
+        nxt = q if u[U_SWITCH] < c.switch_prob else p
+        responder_e = self.E[i, nxt]
+        z = math.sqrt(2.0) * float(_erfinv(2 * min(max(u[U_GAP], 1e-6), 1 - 1e-6) - 1))
+        gap = c.gap_mean_s - c.gap_engagement_gain_s * (responder_e - 0.5) + c.gap_sd_s * z
+        if nxt == p:
+            gap = max(gap, 0.3)
+        gap = max(gap, -0.4 * length * c.step_s)  # overlaps, but never over most of the turn
+        self.next_speaker[i] = nxt
+        self.next_start[i] = t + length + int(round(gap / c.step_s))
+        self.next_start[i] = max(self.next_start[i], t + 1)
+
+    def release(self, person: int) -> None:
+        """Hand ``person`` back to the behaviour model in every row; opportunities of the partner
+        that opened while the person was controlled get the plan the model would have made."""
+        self.controlled[:, person] = False
+        q = 1 - person
+        u = self._uniforms()
+        for i in np.flatnonzero((self.opp_start[:, q] >= 0) & ~self.opp_hit[:, q] & (self.plan_start[:, person] < 0)):
+            now = self.t[i]
+            self.t[i] = self.opp_start[i, q]
+            self._plan_laugh(int(i), person, u[i])
+            self.t[i] = now
+            if 0 <= self.plan_start[i, person] < now:
+                self.plan_start[i, person] = now
+
+    def _plan_laugh(self, i: int, p: int, u: np.ndarray) -> None:
+        """The recorded behaviour of person p at an opportunity the partner just opened."""
+        c = self.c
+        if self.controlled[i, p] or u[U_PLAN] >= c.hit_prob:
+            return
+        t = int(self.t[i])
+        window = c.steps(c.opportunity_s)
+        if u[U_LATE] < c.late_prob:
+            start = t + window + c.steps(0.2 + 1.8 * u[U_WHEN])
+        else:
+            start = t + int(u[U_WHEN] * 0.7 * window)
+        self.plan_start[i, p] = start
+        self.plan_len[i, p] = self._lognormal_steps(np.array(c.laugh_median_s), 0.35, np.array(u[U_LLEN]))
+
+
+def _erfinv(y: np.ndarray | float) -> np.ndarray:
+    """Inverse error function (scipy's), for turning uniforms into normals without another draw."""
+    import scipy.special
+
+    return np.asarray(scipy.special.erfinv(y))

@@ -1,0 +1,184 @@
+"""The simulated corpus (reproducible, resumable, readable), its audio, the Gymnasium environment and
+ground truth (b)."""
+
+from __future__ import annotations
+
+import filecmp
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from backchannel import DataError, extract_frames
+from backchannel.corpus import read_corpus, summarize
+from backchannel.sim import (
+    ENV_ID,
+    HIDDEN,
+    AlwaysNever,
+    BackchannelEnv,
+    BackchannelVectorEnv,
+    Estimate,
+    OraclePolicy,
+    SimConfig,
+    branch_value,
+    simulate_corpus,
+)
+
+SMALL = SimConfig(dialogs=4, sessions=2, minutes=0.75)
+
+
+def _same_tree(a: Path, b: Path) -> None:
+    files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert files_a == files_b
+    for rel in files_a:
+        assert filecmp.cmp(a / rel, b / rel, shallow=False), rel
+
+
+@pytest.fixture(scope="module")
+def corpus_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "corpus"
+    simulate_corpus(out, config=SMALL, seed=5, workers=1)
+    return out
+
+
+def test_byte_identical_whatever_the_worker_count(corpus_dir: Path, tmp_path: Path) -> None:
+    again = tmp_path / "two_workers"
+    simulate_corpus(again, config=SMALL, seed=5, workers=2, batch=1)
+    _same_tree(corpus_dir, again)
+    other = tmp_path / "other_seed"
+    simulate_corpus(other, config=SMALL, seed=6, workers=1)
+    assert not filecmp.cmp(corpus_dir / "sim1_000" / "S1_A.wav", other / "sim1_000" / "S1_A.wav", shallow=False)
+
+
+def test_the_corpus_reads_like_any_corpus(corpus_dir: Path) -> None:
+    corpus = read_corpus(corpus_dir)
+    assert corpus.format == "folder" and len(corpus) == 4 and corpus.sessions == ["S1", "S2"]
+    assert not corpus.all_problems()
+    summary = summarize(corpus)
+    assert summary["connection_events"]["missing"] == [] or summary["connection_events"]["missing"] == ["laugh"]
+    hidden = np.load(corpus_dir / HIDDEN / "sim1_000.npz")
+    assert hidden["engagement"].shape == (SMALL.n_steps, 2) and hidden["ce"].shape == (SMALL.n_steps,)
+    assert "_hidden" not in {d.id for d in corpus}  # the pipeline never reads it
+
+
+def test_existing_output_is_refused(corpus_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(DataError, match="complete .*--overwrite"):
+        simulate_corpus(corpus_dir, config=SMALL, seed=5)
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "x.txt").write_text("x")
+    with pytest.raises(DataError, match="not a corpus"):
+        simulate_corpus(tmp_path / "junk", config=SMALL)
+
+
+def test_killed_generation_resumes_to_the_same_corpus(corpus_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    code = (
+        "from backchannel.sim import SimConfig, simulate_corpus\n"
+        f"simulate_corpus({str(out)!r}, config=SimConfig(dialogs=4, sessions=2, minutes=0.75),"
+        " seed=5, workers=1, batch=1)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "sim1_001").exists():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.name for p in out.iterdir() if p.name.startswith("sim"))
+    assert 1 <= len(done) < 4, done
+    simulate_corpus(out, config=SMALL, seed=5, workers=2)
+    _same_tree(corpus_dir, out)
+
+
+def test_laughs_are_high_pitched_bursts(tmp_path: Path) -> None:
+    """In the rendered audio, the toolkit's own pitch tracker hears laughs well above the person's speech."""
+    simulate_corpus(tmp_path / "c", config=SimConfig(dialogs=3, sessions=1, minutes=2.5), seed=5, workers=2)
+    corpus = read_corpus(tmp_path / "c")
+    laugh_f0, speech_f0 = [], []
+    for d in corpus:
+        for s in d.speakers:
+            f = extract_frames(s.audio.read())
+            voiced = f[:, 14] > 0
+            for kind, sink in (("laugh", laugh_f0), ("utterance", speech_f0)):
+                for e in s.of(kind):  # type: ignore[arg-type]
+                    a, b = int(e.start / 0.025), int(e.end / 0.025)
+                    sel = voiced[a:b]
+                    sink += list(f[a:b, 14][sel] / np.median(f[voiced, 14]))
+    assert len(laugh_f0) > 20
+    assert np.median(laugh_f0) > 1.4 * np.median(speech_f0)
+
+
+def test_gymnasium_environment() -> None:
+    env = gym.make(ENV_ID, minutes=0.5)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (209,) and obs.dtype == np.float32 and info["step"] == 40  # 1 s of history first
+    total_ce, truncated, steps = 0, False, 0
+    while not truncated:
+        obs, reward, terminated, truncated, info = env.step(1 if steps % 200 == 0 else 0)
+        assert not terminated and np.isfinite(obs).all() and reward >= 0
+        total_ce += info["ce"]
+        steps += 1
+    assert steps == SimConfig(minutes=0.5).n_steps - 40 and total_ce > 0
+    again = BackchannelEnv(minutes=0.5)
+    obs2, _ = again.reset(seed=3)
+    np.testing.assert_array_equal(obs2, env.reset(seed=3)[0])  # seeded
+
+
+def test_vector_environment_runs_many_dialogs_at_once() -> None:
+    venv = BackchannelVectorEnv(8, minutes=0.25)
+    obs, info = venv.reset(seed=0)
+    assert obs.shape == (8, 209) and len(set(info["dialog_seed"])) == 8
+    n_steps = SimConfig(minutes=0.25).n_steps - 40
+    for _ in range(n_steps):
+        obs, reward, terminated, truncated, info = venv.step(np.zeros(8, np.int64))
+        assert reward.shape == (8,) and not terminated.any()
+    assert truncated.all()
+    obs, reward, terminated, truncated, info = venv.step(np.zeros(8, np.int64))  # next-step autoreset
+    assert not truncated.any() and (reward == 0).all()
+
+
+def test_branch_rollouts_of_the_recorded_behaviour_match_the_recording() -> None:
+    """Ground truth (b) is unbiased: the behaviour model's rollouts average to the recorded values."""
+    c = SimConfig(dialogs=8, minutes=2.0)
+    starts = np.arange(80, c.n_steps - 10, 97)
+    diffs = []
+    for d in range(8):
+        r = branch_value(None, config=c, seed=2, dialog=d, starts=starts, rollouts=4)
+        diffs.append(r.values.mean() - r.recorded.mean())
+    gap = Estimate.of(diffs)
+    assert gap.low < 0 < gap.high, gap
+    oracle = branch_value(OraclePolicy(c), config=c, seed=2, dialog=0, starts=starts, rollouts=4)
+    never = branch_value(AlwaysNever(), config=c, seed=2, dialog=0, starts=starts, rollouts=4)
+    assert Estimate.of(oracle.values.mean(1) - never.values.mean(1)).low > 0
+
+
+def test_env_observation_is_the_extractors_state_of_the_user_microphone() -> None:
+    """The observation is exactly what the toolkit's extractor makes of the user's microphone."""
+    from backchannel import extract_states
+
+    env = BackchannelEnv(minutes=0.25)
+    first, _ = env.reset(seed=11)
+    assert env._dialogs is not None
+    mic = []  # the warm-up's audio is inside the extractor; replay the whole dialog to collect it
+    replay = BackchannelEnv(minutes=0.25)
+    replay.reset(seed=11)
+    observations = [first]
+    for _ in range(100):
+        obs, *_ = env.step(0)
+        observations.append(obs)
+    # rebuild the microphone signal of the same dialog step by step
+    from backchannel.sim._env import _Dialogs
+
+    dialogs = _Dialogs(env.config, 1, [env._dialogs and int(np.random.default_rng(11).integers(2**31))])
+    for _ in range(140):
+        dialogs.advance(np.zeros(1, np.int64))
+        mic.append(dialogs.last_mic[0])
+    batch = extract_states(np.concatenate(mic))
+    np.testing.assert_array_equal(np.array(observations), batch[: len(observations)])
