@@ -41,6 +41,7 @@ test-fast: $(STAMP) system-deps
 bench: $(STAMP) system-deps
 	$(BIN)/python benchmarks/features.py
 	$(BIN)/python benchmarks/corpus.py
+	$(BIN)/python benchmarks/sim.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,81 +1,82 @@
-"""The demo: speak a short dialog turn with espeak-ng, extract its states, and summarise them.
+"""The demo on the built-in simulated corpus: simulate, inspect, extract states, and the true values.
 
-Until the simulated corpus lands this is the main job on built-in data: audio -> 19 frame features
--> 209-dim states, batch and streaming, with the figures a user checks first.
+Until the dataset and learning boxes land this is the main job: a small simulated corpus in the
+folder format, what ``corpus inspect`` sees in it, the 209-dim states of one user channel (batch and
+streaming, equal bit for bit), and the ground-truth value of the five reference policies.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from backchannel import StreamingExtractor, extract_file, frame_feature_names, read_audio
-from backchannel.features import extract_frames, write_table
-
-LINES = [
-    ("en-us+m3", 150, 40, "So I told him the cat had eaten the homework, and he actually believed me."),
-    ("en+f2", 175, 75, "No! He did not. Oh my goodness, that is hilarious."),
-    ("en-us+m3", 150, 40, "I know, right? I could hardly keep a straight face."),
-]
-
-
-def speak(folder: Path) -> Path:
-    exe = shutil.which("espeak-ng")
-    if exe is None:
-        sys.exit("error: espeak-ng is not installed (make demo installs it with apt-get)")
-    import soundfile as sf
-
-    parts = []
-    for i, (voice, speed, pitch, text) in enumerate(LINES):
-        wav = folder / f"line{i}.wav"
-        subprocess.run([exe, "-v", voice, "-s", str(speed), "-p", str(pitch), "-w", str(wav), text], check=True)
-        y = read_audio(wav).samples
-        parts += [y, np.zeros(8000, np.float32)]
-        wav.unlink()
-    out = folder / "speech.wav"
-    sf.write(out, np.concatenate(parts), 16000, subtype="PCM_16")
-    return out
+from backchannel import StreamingExtractor, extract_states
+from backchannel.corpus import format_summary, read_corpus, summarize
+from backchannel.sim import (
+    AlwaysNever,
+    Estimate,
+    OraclePolicy,
+    RandomBouts,
+    RestrictedOracle,
+    SimConfig,
+    deployed_values,
+    simulate_corpus,
+)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("demo-output"))
+    parser.add_argument("--dialogs", type=int, default=10)
+    parser.add_argument("--minutes", type=float, default=1.5)
     args = parser.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
+    if args.out.exists():
+        shutil.rmtree(args.out)
+    args.out.mkdir(parents=True)
 
-    wav = speak(args.out)
+    config = dataclasses.replace(SimConfig(), dialogs=args.dialogs, minutes=args.minutes)
     start = time.perf_counter()
-    table = extract_file(wav)
-    seconds = time.perf_counter() - start
-    write_table(table, args.out / "states.npy")
-    audio = read_audio(wav).samples
-    frames = extract_frames(audio)
-    write_table(extract_file(wav, frames=True), args.out / "frames.csv")
+    simulate_corpus(args.out / "corpus", config=config, seed=0, progress=True)
+    print(
+        f"simulated {config.dialogs} dialogs x {config.minutes} min in {time.perf_counter() - start:.1f} s "
+        f"-> {args.out / 'corpus'}\n"
+    )
 
+    corpus = read_corpus(args.out / "corpus")
+    print(format_summary(summarize(corpus)))
+
+    user = corpus.dialogs[0].speakers[0]
+    audio = user.audio.read()
+    start = time.perf_counter()
+    states = extract_states(audio)
+    batch_s = time.perf_counter() - start
     ex = StreamingExtractor()
     streamed = np.concatenate([ex.push(audio[i : i + 400]) for i in range(0, len(audio), 400)])
-
-    duration = len(audio) / 16000
-    voiced = frames[:, 14] > 0
-    print(f"demo: {duration:.1f} s of espeak-ng speech -> {wav}")
-    print(f"  states: {table.values.shape[0]} x {table.values.shape[1]} (first at {table.times[0]:.3f} s, every 25 ms)")
-    print(f"  batch extraction: {seconds * 1000:.0f} ms including start-up")
-    print(f"  streaming (25 ms chunks) equals batch: {np.array_equal(streamed, table.values)}")
+    np.save(args.out / "states.npy", states)
     print(
-        f"  voiced frames: {100 * voiced.mean():.0f} %, F0 {np.percentile(frames[voiced, 14], 5):.0f}-"
-        f"{np.percentile(frames[voiced, 14], 95):.0f} Hz (5-95 %)"
+        f"\nstates of {user.id} in {corpus.dialogs[0].id}: {states.shape[0]} x {states.shape[1]} in {batch_s * 1000:.0f} ms;"
+        f" streaming in 25 ms chunks equals batch: {np.array_equal(streamed, states)}"
     )
-    print("  frame features (mean / std over the recording):")
-    names = frame_feature_names()
-    for i in (0, 1, 2, 13, 14, 15):
-        print(f"    {names[i]:<12} {frames[:, i].mean():9.2f} {frames[:, i].std():9.2f}")
-    print(f"  wrote {args.out / 'states.npy'} (+ .json) and {args.out / 'frames.csv'} (+ .json)")
+
+    truth = dataclasses.replace(SimConfig(), minutes=3.0)
+    policies = {
+        "never laugh": AlwaysNever(),
+        "recorded behaviour": None,
+        "random 1.5 % of steps": RandomBouts(truth),
+        "oracle": OraclePolicy(truth),
+        "oracle, last 1 s of cue only": RestrictedOracle(truth),
+    }
+    print("\ntrue value of laugh policies (discounted 200-step return, deployed over 30 simulated dialogs of 3 min):")
+    values = {name: deployed_values(p, config=truth, dialogs=30, seed=1) for name, p in policies.items()}
+    for name, v in values.items():
+        gap = v - values["recorded behaviour"]
+        versus = "" if name == "recorded behaviour" else f"   minus recorded {Estimate.of(gap)}"
+        print(f"  {name:<30} {Estimate.of(v)}{versus}")
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from backchannel.sim import (
     OraclePolicy,
     SimConfig,
     branch_value,
+    branch_values,
     simulate_corpus,
 )
 
@@ -154,9 +155,11 @@ def test_branch_rollouts_of_the_recorded_behaviour_match_the_recording() -> None
         diffs.append(r.values.mean() - r.recorded.mean())
     gap = Estimate.of(diffs)
     assert gap.low < 0 < gap.high, gap
-    oracle = branch_value(OraclePolicy(c), config=c, seed=2, dialog=0, starts=starts, rollouts=4)
-    never = branch_value(AlwaysNever(), config=c, seed=2, dialog=0, starts=starts, rollouts=4)
-    assert Estimate.of(oracle.values.mean(1) - never.values.mean(1)).low > 0
+    dialogs, many = list(range(8)), [starts] * 8
+    oracle = branch_values(OraclePolicy(c), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
+    never = branch_values(AlwaysNever(), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
+    gain = np.concatenate([o.values.mean(1) - n.values.mean(1) for o, n in zip(oracle, never, strict=True)])
+    assert Estimate.of(gain).low > 0
 
 
 def test_env_observation_is_the_extractors_state_of_the_user_microphone() -> None:

@@ -42,9 +42,9 @@ class SimConfig:
     """sigma of log turn length"""
     turn_engagement_gain: float = 0.6
     """turns get longer by this factor times (engagement - 0.5)"""
-    gap_mean_s: float = 1.0
+    gap_mean_s: float = 0.6
     """mean gap between turns (negative gaps are overlaps)"""
-    gap_sd_s: float = 0.5
+    gap_sd_s: float = 0.8
     """spread of the gap"""
     gap_engagement_gain_s: float = 1.0
     """an engaged responder answers this much faster per unit of (engagement - 0.5)"""
@@ -98,11 +98,11 @@ class SimConfig:
     # connection events (rates per second, made of engagement e)
     nod_base: float = 0.005
     """nods per second of listening: base + gain * e^2"""
-    nod_gain: float = 0.35
+    nod_gain: float = 0.3
     """see nod_base"""
     smile_base: float = 0.003
     """smiles per second: base + gain * e"""
-    smile_gain: float = 0.06
+    smile_gain: float = 0.04
     """see smile_base"""
     shake_rate: float = 0.006
     """head shakes per second of listening, times (1.5 - e)"""
@@ -110,9 +110,9 @@ class SimConfig:
     """mean look at the partner: on + gain * e seconds"""
     gaze_on_gain_s: float = 6.0
     """see gaze_on_s"""
-    gaze_off_s: float = 9.0
+    gaze_off_s: float = 14.0
     """mean look away: off - gain * e seconds"""
-    gaze_off_gain_s: float = 4.0
+    gaze_off_gain_s: float = 5.0
     """see gaze_off_s"""
     adjacency_gap_s: float = 0.5
     """a turn that starts within this of the partner's turn end is an adjacency pair"""

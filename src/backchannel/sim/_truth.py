@@ -38,6 +38,7 @@ __all__ = [
     "RestrictedOracle",
     "SimPolicy",
     "branch_value",
+    "branch_values",
     "deployed_value",
     "deployed_values",
     "window_values",
@@ -281,7 +282,37 @@ def branch_value(
     fresh randomness per rollout; then the recorded behaviour model takes over until the reward
     window of the last step has passed. The value is ``sum_k gamma^k pace(t + k)``, pace future-aligned
     and truncated at the dialog end, exactly the quantity step-wise WIS estimates from the recording.
+    ``policy=None`` runs the recorded behaviour model from t on (its rollouts average to the
+    recording's own value). Several dialogs at once: :func:`branch_values` (much faster).
     """
+    return branch_values(
+        policy,
+        config=config,
+        seed=seed,
+        dialogs=[dialog],
+        agent=agent,
+        starts=[np.asarray(starts)],
+        rollouts=rollouts,
+        horizon=horizon,
+        gamma=gamma,
+        warm_up=warm_up,
+    )[0]
+
+
+def branch_values(
+    policy: SimPolicy | None,
+    *,
+    config: SimConfig | None = None,
+    seed: int = 0,
+    dialogs: Sequence[int],
+    agent: int = 1,
+    starts: Sequence[Sequence[int] | np.ndarray],
+    rollouts: int = 4,
+    horizon: int = 200,
+    gamma: float = 0.99,
+    warm_up: int = 40,
+) -> list[BranchResult]:
+    """:func:`branch_value` for several dialogs in one vectorised run; one result per dialog."""
     import copy
 
     from backchannel.config import FeatureConfig
@@ -292,50 +323,59 @@ def branch_value(
 
     c = config or SimConfig()
     user = 1 - agent
-    starts = np.asarray(sorted(int(s) for s in starts), np.int64)
-    if len(starts) == 0 or starts[0] < warm_up + c.steps(1.0) or starts[-1] >= c.n_steps:
-        raise ValueError(
-            f"starts must lie in [{warm_up + c.steps(1.0)}, {c.n_steps}), found {starts[:1]}..{starts[-1:]}"
-        )
-    session = dialog_ids(c)[dialog][1]
-    pair = session_persons(c, seed, session)
-    voices = np.array([[[p.f0, *p.formants] for p in pair]])
+    ids = dialog_ids(c)
+    starts_sorted = [np.asarray(sorted(int(x) for x in st), np.int64) for st in starts]
+    for st in starts_sorted:
+        if len(st) == 0 or st[0] < warm_up + c.steps(1.0) or st[-1] >= c.n_steps:
+            raise ValueError(f"starts must lie in [{warm_up + c.steps(1.0)}, {c.n_steps}), found {st[:1]}..{st[-1:]}")
+    n_dialogs = len(dialogs)
+    pairs = [session_persons(c, seed, ids[d][1]) for d in dialogs]
+    watch = policy is not None and policy.needs_observation
+    tail = c.steps(c.reward_window_s)
 
-    # 1. the recording, with snapshots where the branches begin
-    recorder = World(c, [pair], [world_seed(seed, dialog)])
-    render = RenderState(voices, render_seeds(seed, dialog)[None])
-    extractor = StreamingExtractor(FeatureConfig())
-    snapshot_steps = set((starts - warm_up).tolist())
-    snapshots: dict[int, tuple[World, RenderState, StreamingExtractor]] = {}
-    ce = np.zeros(c.n_steps, np.int64)
-    laughing = np.zeros(c.n_steps, bool)
-    for k in range(c.n_steps):
-        if k in snapshot_steps:
-            snapshots[k] = (
-                recorder.copy_rows([0]),
-                RenderState.concat([render], [np.array([0])]),
-                copy.deepcopy(extractor),
+    # 1. the recordings (all dialogs together), with snapshots where the branches begin
+    recorder = World(c, pairs, [world_seed(seed, d) for d in dialogs])
+    render = RenderState(
+        np.array([[[p.f0, *p.formants] for p in pair] for pair in pairs]),
+        np.stack([render_seeds(seed, d) for d in dialogs]),
+    )
+    extractors_rec = [StreamingExtractor(FeatureConfig()) for _ in dialogs] if watch else []
+    wanted: dict[int, list[int]] = {}
+    for row, st in enumerate(starts_sorted):
+        for s in set((st - warm_up).tolist()):
+            wanted.setdefault(s, []).append(row)
+    snapshots: dict[tuple[int, int], tuple[World, RenderState, StreamingExtractor | None]] = {}
+    last = min(c.n_steps, max(int(st[-1]) for st in starts_sorted) + horizon + tail)
+    ce = np.zeros((n_dialogs, c.n_steps), np.int64)
+    laughing = np.zeros((n_dialogs, c.n_steps), bool)
+    for k in range(last):
+        for row in wanted.get(k, []):
+            snapshots[(row, k)] = (
+                recorder.copy_rows([row]),
+                RenderState.concat([render], [np.array([row])]),
+                copy.deepcopy(extractors_rec[row]) if watch else None,
             )
         out = recorder.step()
-        ce[k] = out.ce[0]
-        laughing[k] = out.laughing[0, agent]
-        own = render_steps(render, [out], c)
-        extractor.push(mix(own, c.crosstalk)[0, user])
+        ce[:, k] = out.ce
+        laughing[:, k] = out.laughing[:, agent]
+        if watch:
+            mic = mix(render_steps(render, [out], c), c.crosstalk)[:, user]
+            for row, ex in enumerate(extractors_rec):
+                ex.push(mic[row])
 
-    # 2. all rollouts of all branches at once
-    b_count, k_count = len(starts), rollouts
-    order = [int(s - warm_up) for s in starts for _ in range(k_count)]
-    world = World.concat([snapshots[s][0] for s in order], [np.array([0])] * len(order))
+    # 2. all rollouts of all branches of all dialogs at once
+    order = [(row, int(s), k) for row, st in enumerate(starts_sorted) for s in st for k in range(rollouts)]
+    keys = [(row, s - warm_up) for row, s, _ in order]
+    one = [np.array([0])] * len(order)
+    world = World.concat([snapshots[key][0] for key in keys], one)
     world.controlled = np.zeros((len(order), 2), bool)
     world.controlled[:, agent] = policy is not None  # the behaviour model alone retraces the recording
-    watch = policy is not None and policy.needs_observation
-    audio = RenderState.concat([snapshots[s][1] for s in order], [np.array([0])] * len(order))
-    extractors = [copy.deepcopy(snapshots[s][2]) for s in order] if watch else []
+    audio = RenderState.concat([snapshots[key][1] for key in keys], one)
+    extractors: list[StreamingExtractor] = [copy.deepcopy(snapshots[key][2]) for key in keys] if watch else []  # type: ignore[misc]
     if policy is not None:
         policy.reset(len(order))
-    sampler = np.random.default_rng([seed, 6, dialog, agent])
-    t0 = np.repeat(starts, k_count)
-    tail = c.steps(c.reward_window_s)
+    dialog_of = np.array([row for row, _, _ in order])
+    samplers = [np.random.default_rng([seed, 6, d, agent]) for d in dialogs]
     row_ce = np.zeros((len(order), warm_up + horizon + tail), np.int64)
     obs = np.zeros((len(order), 209), np.float32)
     hidden: StepOut | None = None
@@ -344,18 +384,23 @@ def branch_value(
         step_index = world.t.copy()
         if j == warm_up:
             fresh: list[np.random.SeedSequence | int] = [
-                np.random.SeedSequence([seed, 5, dialog, b, k]) for b in range(b_count) for k in range(k_count)
+                np.random.SeedSequence([seed, 5, dialogs[row], s, k]) for row, s, k in order
             ]
             world.reseed(np.arange(len(order)), fresh)
         if j < warm_up:
-            actions = laughing[np.minimum(step_index, c.n_steps - 1)].astype(np.int64)
+            actions = laughing[dialog_of, np.minimum(step_index, c.n_steps - 1)].astype(np.int64)
             if watch and hidden is not None:
                 policy(PolicyView(obs, hidden, users, step_index))  # type: ignore[misc]  # watches the prefix
         elif policy is None:
             actions = np.zeros(len(order), np.int64)
         elif j < warm_up + horizon:
-            view = PolicyView(obs if policy.needs_observation else None, hidden, users, step_index)  # type: ignore[arg-type]
-            actions = (sampler.random(len(order)) < policy(view)).astype(np.int64)
+            view = PolicyView(obs if watch else None, hidden, users, step_index)  # type: ignore[arg-type]
+            p = policy(view)
+            u = np.empty(len(order))
+            for row, rng in enumerate(samplers):
+                mask = dialog_of == row
+                u[mask] = rng.random(int(mask.sum()))
+            actions = (u < p).astype(np.int64)
         else:
             if j == warm_up + horizon:
                 world.release(agent)  # the recorded behaviour takes over again
@@ -364,8 +409,7 @@ def branch_value(
         hidden = out
         row_ce[:, j] = np.where(step_index < c.n_steps, out.ce, 0)
         if watch and j < warm_up + horizon:
-            own = render_steps(audio, [out], c)
-            mic = mix(own, c.crosstalk)[:, user]
+            mic = mix(render_steps(audio, [out], c), c.crosstalk)[:, user]
             for i, ex in enumerate(extractors):
                 states = ex.push(mic[i])
                 if len(states):
@@ -373,10 +417,18 @@ def branch_value(
 
     # 3. returns from each start; before the branch the rollouts retrace the recording exactly
     values = np.array(
-        [_truncated_return(row_ce[r, warm_up:], int(t0[r]), c, horizon, gamma) for r in range(len(order))]
+        [_truncated_return(row_ce[r, warm_up:], s, c, horizon, gamma) for r, (_, s, _) in enumerate(order)]
     )
-    recorded = np.array([_truncated_return(ce[t:], int(t), c, horizon, gamma) for t in starts])
-    return BranchResult(starts=starts, values=values.reshape(b_count, k_count), recorded=recorded)
+    results = []
+    offset = 0
+    for row, st in enumerate(starts_sorted):
+        n = len(st) * rollouts
+        recorded = np.array([_truncated_return(ce[row, t:], int(t), c, horizon, gamma) for t in st])
+        results.append(
+            BranchResult(starts=st, values=values[offset : offset + n].reshape(len(st), rollouts), recorded=recorded)
+        )
+        offset += n
+    return results
 
 
 def _truncated_return(future_ce: np.ndarray, t: int, c: SimConfig, horizon: int, gamma: float) -> float:

@@ -361,8 +361,8 @@ class World:
         median = c.turn_log_median_s * self.talk[i, p] * (1 + c.turn_engagement_gain * (e - 0.5))
         length = int(self._lognormal_steps(np.array(median), c.turn_log_sigma, np.array(u[U_LEN])))
         humorous = u[U_HUMOR] < c.humor_prob * (0.5 + e)
-        if humorous:
-            length = max(length, c.steps(c.cue_s + c.min_gap_after_cue_s))
+        if humorous:  # a humorous turn runs on past its cue: the minimum, plus part of a usual turn
+            length = c.steps(c.cue_s + c.min_gap_after_cue_s) + length // 2
             self.cue_end[i, p] = t + c.steps(c.cue_s)
             self.residue[i, p] = u[U_RESIDUE] * c.cue_residue_max
         if self.speaking[i, p]:  # the same person goes on: the previous turn ends here
