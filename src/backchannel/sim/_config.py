@@ -128,6 +128,9 @@ class SimConfig:
     """laughs per second out of nowhere"""
     laugh_median_s: float = 1.2
     """median laugh length (log-normal, sigma 0.35)"""
+    laugh_merge_s: float = 0.75
+    """a laugh resumed within this of the person's last one continues it: no new connection event,
+    but half a unit of the partner's annoyance (so flickering laughter cannot buy reward)"""
 
     # audio
     noise_floor_db: float = -62.0

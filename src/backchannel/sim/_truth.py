@@ -29,6 +29,8 @@ from backchannel.sim._world import PersonParams, StepOut, World
 
 __all__ = [
     "AlwaysNever",
+    "CallablePolicy",
+    "as_policy",
     "BoutPolicy",
     "BranchResult",
     "Estimate",
@@ -63,6 +65,30 @@ class SimPolicy(Protocol):
     def reset(self, n: int) -> None: ...
 
     def __call__(self, view: PolicyView) -> np.ndarray: ...
+
+
+class CallablePolicy:
+    """A plain function ``f(observations (N, 209)) -> P(laugh) (N,)`` as a :class:`SimPolicy`."""
+
+    needs_observation = True
+
+    def __init__(self, fn: object) -> None:
+        self.fn = fn
+
+    def reset(self, n: int) -> None:
+        self.n = n
+
+    def __call__(self, view: PolicyView) -> np.ndarray:
+        return np.asarray(self.fn(view.observation), dtype=np.float64).reshape(len(view.user))  # type: ignore[operator]
+
+
+def as_policy(policy: object) -> SimPolicy | None:
+    """``policy`` itself when it has ``reset`` and ``needs_observation``; a plain callable wrapped."""
+    if policy is None or (hasattr(policy, "reset") and hasattr(policy, "needs_observation")):
+        return policy  # type: ignore[return-value]
+    if callable(policy):
+        return CallablePolicy(policy)
+    raise TypeError(f"a policy must be callable, found {type(policy).__name__}")
 
 
 class AlwaysNever:
@@ -223,6 +249,7 @@ def deployed_values(
     differences between policies are paired: compare them with :meth:`Estimate.of` of the
     differences, whose intervals are far narrower than those of the values themselves."""
     c = config or SimConfig()
+    policy = as_policy(policy)
     persons = _persons(c, dialogs, seed)
     seeds: list[np.random.SeedSequence | int] = [np.random.SeedSequence([seed, 7, i]) for i in range(dialogs)]
     controlled = np.zeros((dialogs, 2), bool)
@@ -233,12 +260,32 @@ def deployed_values(
     sampler = np.random.default_rng([seed, 8])
     user = np.zeros(dialogs, np.int64)
     ce = np.zeros((c.n_steps, dialogs), np.int64)
+    watch = policy is not None and policy.needs_observation
+    if watch:  # the policy hears the user's microphone through the streaming extractor
+        from backchannel.config import FeatureConfig
+        from backchannel.features import StreamingExtractor
+        from backchannel.sim._corpus import mix, render_steps
+        from backchannel.sim._render import RenderState
+
+        voices = np.array([[[p.f0, *p.formants] for p in pair] for pair in persons])
+        audio = RenderState(
+            voices,
+            np.stack([np.random.SeedSequence([seed, 9, i]).generate_state(2, np.uint64) for i in range(dialogs)]),
+        )
+        extractors = [StreamingExtractor(FeatureConfig()) for _ in range(dialogs)]
+    obs = np.zeros((dialogs, 209), np.float32)
     hidden = world.step(None if policy is None else np.zeros(dialogs))
     ce[0] = hidden.ce
     for k in range(1, c.n_steps):
+        if watch:
+            mic = mix(render_steps(audio, [hidden], c), c.crosstalk)[:, 0]
+            for i, ex in enumerate(extractors):
+                states = ex.push(mic[i])
+                if len(states):
+                    obs[i] = states[-1]
         actions = None
         if policy is not None:
-            view = PolicyView(None, hidden, user, world.t.copy())
+            view = PolicyView(obs if watch else None, hidden, user, world.t.copy())
             actions = (sampler.random(dialogs) < policy(view)).astype(np.int64)
         hidden = world.step(actions)
         ce[k] = hidden.ce
@@ -322,6 +369,7 @@ def branch_values(
     from backchannel.sim._render import RenderState
 
     c = config or SimConfig()
+    policy = as_policy(policy)
     user = 1 - agent
     ids = dialog_ids(c)
     starts_sorted = [np.asarray(sorted(int(x) for x in st), np.int64) for st in starts]

@@ -124,6 +124,7 @@ class World:
         self.plan_len = np.zeros((n, 2), np.int64)
         self.laugh_until = np.zeros((n, 2), np.int64)
         self.laughing = np.zeros((n, 2), bool)
+        self.laugh_end = np.full((n, 2), -(10**9), np.int64)  # step the person's last laugh ended
         self.nod_until = np.zeros((n, 2), np.int64)
         self.shake_until = np.zeros((n, 2), np.int64)
         self.smile_until = np.zeros((n, 2), np.int64)
@@ -186,6 +187,17 @@ class World:
         new.log = None
         new._open = {}
         return new
+
+    def _reopen_laugh(self, row: int, person: int) -> None:
+        """Continue the person's last laugh: take its logged event back and keep it open."""
+        start = int(self.t[row])
+        if self.log is not None:
+            events = self.log.events[row]
+            for k in range(len(events) - 1, -1, -1):
+                if events[k][0] == person and events[k][1] == "laugh":
+                    start = events.pop(k)[2]
+                    break
+        self._open[(row, person, "laugh")] = start
 
     def _emit(
         self, row: int | np.integer, person: int | np.integer, kind: str, start: int | np.integer, end: int | np.integer
@@ -250,9 +262,15 @@ class World:
             a = np.asarray(actions).reshape(n) > 0
             laughing = np.where(self.controlled, a[:, None], laughing)
         onset = laughing & ~self.laughing
+        merge = c.steps(c.laugh_merge_s)
         for i, p in zip(*np.nonzero(onset), strict=True):
-            ce[i] += 1
             q = 1 - p
+            if t[i] - self.laugh_end[i, p] < merge:
+                # the same laugh resumed after a breath: no new connection event, but flickering annoys
+                self.A[i, q] += 0.5
+                self._reopen_laugh(int(i), int(p))
+                continue
+            ce[i] += 1
             if (
                 self.opp_start[i, q] >= 0
                 and self.opp_start[i, q] <= t[i] < self.opp_end[i, q]
@@ -263,11 +281,11 @@ class World:
             else:
                 self.E[i, q] -= c.out_of_place_loss * self.E[i, q]
             self.A[i, q] += 1.0
+            self._open[(int(i), int(p), "laugh")] = int(t[i])
         ended = self.laughing & ~laughing
         for i, p in zip(*np.nonzero(ended), strict=True):
             self._emit(i, p, "laugh", self._open.pop((int(i), int(p), "laugh"), t[i] - 1), t[i])
-        for i, p in zip(*np.nonzero(onset), strict=True):
-            self._open[(int(i), int(p), "laugh")] = int(t[i])
+            self.laugh_end[i, p] = t[i]
         self.laughing = laughing
 
         # engagement relaxes, annoyance decays and wears it down
