@@ -42,6 +42,7 @@ bench: $(STAMP) system-deps
 	$(BIN)/python benchmarks/features.py
 	$(BIN)/python benchmarks/corpus.py
 	$(BIN)/python benchmarks/sim.py
+	$(BIN)/python benchmarks/dataset.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -214,6 +214,100 @@ def simulate_corpus_command(
     )
 
 
+@cli.group()
+def dataset() -> None:
+    """The batch: tuples with the engagement reward, both roles of every dialog, folds, a resumable store."""
+
+
+def _dataset_config(path: Path | None) -> Any:
+    from backchannel.dataset import DatasetConfig
+
+    if path is None:
+        return DatasetConfig()
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ParameterError(f"{path}: expected a TOML config file ({exc})") from None
+    try:
+        return DatasetConfig.from_dict(data)
+    except (TypeError, ParameterError) as exc:
+        raise ParameterError(f"{path}: {exc}") from None
+
+
+@dataset.command("build")
+@click.argument("corpus_path", metavar="CORPUS", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="DATASET folder.")
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="TOML with [features], [reward] tables and folds = session|speaker.",
+)
+@click.option(
+    "--workers", type=int, default=None, help="Processes (default: all cores); the output does not depend on it."
+)
+@click.option("--strict", is_flag=True, help="Corpus problems and missing connection-event kinds are errors.")
+@click.option("--force", is_flag=True, help="Rebuild even if DATASET was built from another config or corpus.")
+def dataset_build(
+    corpus_path: Path, out: Path, config_path: Path | None, workers: int | None, strict: bool, force: bool
+) -> None:
+    """Build the dataset of CORPUS (resumes an interrupted build; refuses a changed config or corpus)."""
+    from backchannel.dataset import Dataset, build_dataset, dataset_summary, format_dataset_summary
+
+    started = time.perf_counter()
+    build_dataset(
+        corpus_path,
+        out,
+        config=_dataset_config(config_path),
+        workers=workers,
+        strict=strict,
+        force=force,
+        progress=True,
+        warn=lambda m: click.echo(m, err=True),
+    )
+    click.echo(format_dataset_summary(dataset_summary(Dataset(out))))
+    click.echo(f"built in {time.perf_counter() - started:.0f} s", err=True)
+
+
+@dataset.command("info")
+@click.argument("path", metavar="DATASET", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON.")
+def dataset_info(path: Path, as_json: bool) -> None:
+    """Tuples, trajectories, laugh fraction, rewards, the behaviour's 200-step return, fold sizes."""
+    import json
+
+    from backchannel.dataset import Dataset, dataset_summary, format_dataset_summary
+
+    summary = dataset_summary(Dataset(path))
+    click.echo(json.dumps(summary, indent=2) if as_json else format_dataset_summary(summary))
+
+
+@dataset.command("plot")
+@click.argument("path", metavar="DATASET", type=click.Path(path_type=Path))
+@click.argument("trajectory", type=int)
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="FIG.png")
+def dataset_plot(path: Path, trajectory: int, out: Path) -> None:
+    """Draw trajectory TRAJECTORY: a few state features, the actions and the reward over time."""
+    from backchannel.dataset import Dataset, plot_trajectory
+
+    plot_trajectory(Dataset(path), trajectory, out)
+    click.echo(f"wrote {out}", err=True)
+
+
+@dataset.command("export")
+@click.argument("path", metavar="DATASET", type=click.Path(path_type=Path))
+@click.option("--to", "fmt", type=click.Choice(["minari"]), required=True, help="The format.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="DIR (Minari's MINARI_DATASETS_PATH).")
+@click.option("--id", "dataset_id", default="backchannel/laughs-v0", show_default=True, help="Minari dataset id.")
+def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
+    """Export DATASET to the ecosystem's formats (Minari; d3rlpy's is an open issue)."""
+    from backchannel.dataset import Dataset, export_minari
+
+    target = export_minari(Dataset(path), out, dataset_id=dataset_id)
+    click.echo(f"wrote {target} (MINARI_DATASETS_PATH={out} minari.load_dataset({dataset_id!r}))", err=True)
+
+
 def main(argv: list[str] | None = None) -> Any:
     """Entry point of the console script: run the CLI, turning toolkit errors into status 2."""
     try:

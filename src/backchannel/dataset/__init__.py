@@ -1,0 +1,30 @@
+"""The batch: tuples with the engagement reward, both roles of every dialog, folds, a resumable store.
+
+``build_dataset(corpus, out)`` builds it; ``Dataset(out)`` opens it memory-mapped.
+"""
+
+from backchannel.dataset._build import DatasetConfig, build_dataset, corpus_fingerprint, missing_kinds
+from backchannel.dataset._export import export_minari
+from backchannel.dataset._info import behavior_return, dataset_summary, format_dataset_summary, plot_trajectory
+from backchannel.dataset._reward import CE_KINDS, RewardConfig, actions_of, ce_per_step, connection_events, pace
+from backchannel.dataset._store import Dataset, Trajectory
+
+__all__ = [
+    "CE_KINDS",
+    "Dataset",
+    "DatasetConfig",
+    "RewardConfig",
+    "Trajectory",
+    "actions_of",
+    "behavior_return",
+    "build_dataset",
+    "ce_per_step",
+    "connection_events",
+    "corpus_fingerprint",
+    "dataset_summary",
+    "export_minari",
+    "format_dataset_summary",
+    "missing_kinds",
+    "pace",
+    "plot_trajectory",
+]

@@ -1,0 +1,356 @@
+"""Building the batch: every dialog seen from both roles, as states, actions and rewards on disk.
+
+``build_dataset(corpus, out)`` reads the corpus, and for every dialog x role (one speaker the
+environment, the other the agent) extracts the environment speaker's states, the agent's laughs as
+actions and the connection events of both as the reward. Each trajectory is computed by a worker
+process and committed atomically as a shard; when all are there they are joined into memory-mapped
+arrays and the manifest is written last. A build killed at any point resumes from its shards and
+ends byte-identical to an uninterrupted one; the output does not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from backchannel._version import __version__
+from backchannel.config import FeatureConfig, config_hash
+from backchannel.corpus import Corpus, Dialog, Problem, read_corpus
+from backchannel.dataset._reward import RewardConfig, actions_of, ce_per_step, connection_events, pace
+from backchannel.dataset._store import FORMAT, VERSION
+from backchannel.errors import BackchannelError, DataError, ParameterError
+from backchannel.features import extract_states
+
+__all__ = ["DatasetConfig", "build_dataset", "corpus_fingerprint", "missing_kinds"]
+
+SHARDS = ".shards"
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Everything that decides a dataset's numbers: features, reward, folds."""
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    folds: Literal["session", "speaker"] = "session"
+    """leave one session out (IEMOCAP: 5 folds, 4:1), or leave one speaker out"""
+
+    def __post_init__(self) -> None:
+        if self.folds not in ("session", "speaker"):
+            raise ParameterError(f"DatasetConfig.folds={self.folds!r} must be session|speaker")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"features": self.features.to_dict(), "reward": self.reward.to_dict(), "folds": self.folds}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DatasetConfig:
+        return cls(
+            features=FeatureConfig.from_dict(data.get("features", {})),
+            reward=RewardConfig.from_dict(data.get("reward", {})),
+            folds=data.get("folds", "session"),
+        )
+
+    def hash(self) -> str:
+        """Hash of the content (16 hex digits)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def corpus_fingerprint(corpus: Corpus) -> str:
+    """A hash of what the corpus holds: dialogs, speakers, events, and each audio file's size and edges.
+
+    Reading every sample would cost as much as the build; the size and the first and last 64 KiB of
+    each file catch any re-recording or truncation, and the events are hashed whole.
+    """
+    h = hashlib.sha256()
+    seen: set[Path] = set()
+    for d in sorted(corpus.dialogs, key=lambda d: d.id):
+        h.update(f"{d.id}|{d.session}".encode())
+        for s in d.speakers:
+            h.update(f"|{s.id}|{s.audio.path.name}|{s.audio.channel}".encode())
+            for e in s.events:
+                h.update(f"{e.kind},{e.start:.6f},{e.end:.6f};".encode())
+            if s.audio.path not in seen:
+                seen.add(s.audio.path)
+                size = s.audio.path.stat().st_size
+                h.update(str(size).encode())
+                with s.audio.path.open("rb") as f:
+                    h.update(f.read(65536))
+                    f.seek(max(0, size - 65536))
+                    h.update(f.read(65536))
+    return h.hexdigest()[:16]
+
+
+def missing_kinds(corpus: Corpus, reward: RewardConfig) -> dict[str, int]:
+    """For each CE kind the reward asks for, how many dialogs have none of it."""
+    counts = dict.fromkeys(reward.kinds, 0)
+    for d in corpus.dialogs:
+        a, b = d.speakers
+        for kind in reward.kinds:
+            if kind == "mutual_gaze":
+                present = bool(a.of("gaze")) and bool(b.of("gaze"))
+            elif kind == "adjacency_pair":
+                present = bool(a.of("utterance")) and bool(b.of("utterance"))
+            else:
+                present = bool(a.of(kind)) or bool(b.of(kind))  # type: ignore[arg-type]
+            counts[kind] += not present
+    return {k: v for k, v in counts.items() if v}
+
+
+def _atomic_npz(path: Path, **arrays: np.ndarray) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)  # type: ignore[arg-type]
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_json(path: Path, data: Any) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=1, sort_keys=True)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, shard: str) -> dict[str, Any]:
+    """Worker: one dialog from one role, written as a shard. Returns its summary (or its problem)."""
+    config = DatasetConfig.from_dict(json.loads(config_json))
+    f = config.features
+    try:
+        audio = dialog.speaker(environment).audio.read(sample_rate=f.sample_rate)
+    except BackchannelError as exc:
+        return {"problem": f"{dialog.id} ({environment} as user): {exc}; trajectory skipped"}
+    n_steps = audio.shape[0] // f.hop_length
+    first = f.window_frames - 1
+    if n_steps <= first + 1:
+        return {
+            "problem": f"{dialog.id} ({environment} as user): {audio.shape[0] / f.sample_rate:.2f} s of audio, "
+            f"shorter than the {f.window_frames * f.step_seconds:.2f} s a state needs; trajectory skipped"
+        }
+    states = extract_states(audio, config=f, where=f"{dialog.id}/{environment}")
+    events = connection_events(dialog, environment=environment, agent=agent, config=config.reward)
+    ce = ce_per_step(events, step_s=f.step_seconds, n_steps=n_steps)
+    rewards = pace(ce, step_s=f.step_seconds, config=config.reward)[first:]
+    actions = actions_of(dialog.speaker(agent), n_steps=n_steps, step_s=f.step_seconds)[first:]
+    s64 = states.astype(np.float64)
+    _atomic_npz(
+        Path(shard),
+        states=states,
+        actions=actions,
+        rewards=rewards,
+        sum=s64.sum(axis=0),
+        sumsq=(s64 * s64).sum(axis=0),
+        ce=np.array([len(v) for v in events.values()]),
+    )
+    return {"length": int(states.shape[0]), "first_step": first}
+
+
+def _plan(corpus: Corpus) -> list[dict[str, Any]]:
+    plan = []
+    for d in sorted(corpus.dialogs, key=lambda d: d.id):
+        a, b = d.speakers
+        for env, agent in ((a.id, b.id), (b.id, a.id)):
+            plan.append({"dialog": d.id, "session": d.session, "environment": env, "agent": agent})
+    return plan
+
+
+def _folds(kind: str, plan: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    key = "session" if kind == "session" else "environment"
+    groups = sorted({p[key] for p in plan})
+    folds = []
+    for g in groups:
+        test = [i for i, p in enumerate(plan) if p[key] == g]
+        train = [i for i, p in enumerate(plan) if p[key] != g]
+        folds.append({"held_out": g, "by": kind, "train": train, "test": test})
+    return folds
+
+
+def build_dataset(
+    corpus: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    config: DatasetConfig | None = None,
+    workers: int | None = None,
+    strict: bool = False,
+    force: bool = False,
+    progress: bool = False,
+    warn: Callable[[str], None] | None = None,
+) -> Path:
+    """Build (or resume, or confirm) the dataset of ``corpus`` at ``out``; see the module docstring.
+
+    A dataset (or an unfinished build) of another config or corpus at ``out`` is refused, naming what
+    changed, unless ``force``. ``strict`` turns corpus problems and missing CE kinds into errors.
+    """
+    config = config or DatasetConfig()
+    warn = warn or (lambda message: print(message, file=sys.stderr))
+    root = Path(out)
+    source = read_corpus(Path(corpus), strict=strict)
+    problems: list[Problem] = source.all_problems()
+    lacking = missing_kinds(source, config.reward)
+    if lacking:
+        message = "the reward counts connection events that dialogs lack: " + ", ".join(
+            f"{k} (missing in {v} of {len(source)} dialogs)" for k, v in lacking.items()
+        )
+        if strict:
+            raise DataError(f"{corpus}: {message}")
+        warn(f"warning: {corpus}: {message}")
+    plan = _plan(source)
+    if not plan:
+        raise DataError(f"{corpus}: no readable dialogs to build a dataset from")
+    identity = {"config_hash": config.hash(), "corpus_fingerprint": corpus_fingerprint(source)}
+
+    for marker in (root / "manifest.json", root / SHARDS / "build.json"):
+        if marker.exists() and not force:
+            old = json.loads(marker.read_text())
+            changed = [k for k in identity if old.get(k) != identity[k]]
+            if changed:
+                what = " and ".join("the config" if k == "config_hash" else "the corpus" for k in changed)
+                raise DataError(
+                    f"{root}: built from another {what.replace('the ', '')} ({what} changed); pass --force to rebuild"
+                )
+            if marker.name == "manifest.json":
+                shutil.rmtree(root / SHARDS, ignore_errors=True)  # a build killed after its manifest
+                return root  # already built from the same inputs
+    if force and root.exists():
+        shutil.rmtree(root)
+    (root / SHARDS).mkdir(parents=True, exist_ok=True)
+    _atomic_json(root / SHARDS / "build.json", identity)
+
+    dialogs = {d.id: d for d in source.dialogs}
+    config_json = json.dumps(config.to_dict())
+    shard = [str(root / SHARDS / f"{i:05d}.npz") for i in range(len(plan))]
+    summaries: dict[int, dict[str, Any]] = {}
+    todo = []
+    for i in range(len(plan)):
+        done = root / SHARDS / f"{i:05d}.json"
+        if done.exists():
+            summaries[i] = json.loads(done.read_text())
+        else:
+            todo.append(i)
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(plan), initial=len(plan) - len(todo), unit="trajectory", disable=not progress)
+
+    def finish(i: int, summary: dict[str, Any]) -> None:
+        summaries[i] = summary
+        _atomic_json(root / SHARDS / f"{i:05d}.json", summary)  # the shard is committed before this
+        bar.update(1)
+
+    n_workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    args = [(dialogs[plan[i]["dialog"]], plan[i]["environment"], plan[i]["agent"], config_json, shard[i]) for i in todo]
+    if n_workers == 1:
+        for i, a in zip(todo, args, strict=True):
+            finish(i, _trajectory(*a))
+    else:
+        with ProcessPoolExecutor(max_workers=n_workers) as pool:
+            futures = {pool.submit(_trajectory, *a): i for i, a in zip(todo, args, strict=True)}
+            for future in as_completed(futures):
+                finish(futures[future], future.result())
+    bar.close()
+
+    # join the shards (in plan order) into memory-mapped arrays, then the manifest
+    kept = [i for i in range(len(plan)) if "length" in summaries[i]]
+    for i in range(len(plan)):
+        if "problem" in summaries[i]:
+            problems.append(Problem(plan[i]["dialog"], summaries[i]["problem"], "error"))
+            warn(f"warning: {summaries[i]['problem']}")
+    if not kept:
+        raise DataError(f"{corpus}: every trajectory failed; nothing to build")
+    total = sum(summaries[i]["length"] for i in kept)
+    dim = config.features.n_state_features
+    arrays = {
+        "states": np.lib.format.open_memmap(root / ".states.npy.tmp", mode="w+", dtype=np.float32, shape=(total, dim)),
+        "actions": np.lib.format.open_memmap(root / ".actions.npy.tmp", mode="w+", dtype=np.uint8, shape=(total,)),
+        "rewards": np.lib.format.open_memmap(root / ".rewards.npy.tmp", mode="w+", dtype=np.float32, shape=(total,)),
+    }
+    trajectories = []
+    sums = {}
+    offset = 0
+    for new_index, i in enumerate(kept):
+        with np.load(shard[i]) as data:
+            n = int(summaries[i]["length"])
+            for name, array in arrays.items():
+                array[offset : offset + n] = data[name]
+            sums[new_index] = (data["sum"].copy(), data["sumsq"].copy(), n)
+        p = plan[i]
+        trajectories.append(
+            {
+                "index": new_index,
+                "dialog": p["dialog"],
+                "session": p["session"],
+                "environment": p["environment"],
+                "agent": p["agent"],
+                "offset": offset,
+                "length": n,
+                "first_step": int(summaries[i]["first_step"]),
+                "step_s": config.features.step_seconds,
+            }
+        )
+        offset += n
+    for name, array in arrays.items():
+        array.flush()
+        del array
+        os.replace(root / f".{name}.npy.tmp", root / f"{name}.npy")
+    arrays.clear()
+
+    folds = _folds(config.folds, trajectories)
+    stats = {}
+    for k, fold in enumerate(folds):
+        s = sum(sums[i][0] for i in fold["train"])
+        ss = sum(sums[i][1] for i in fold["train"])
+        count = sum(sums[i][2] for i in fold["train"])
+        mean = s / max(count, 1)
+        var = np.maximum(ss / max(count, 1) - mean * mean, 0.0)
+        stats[f"mean_{k}"] = mean
+        stats[f"std_{k}"] = np.maximum(np.sqrt(var), 1e-6)
+    _atomic_json(root / "folds.json", folds)
+    _atomic_npz(root / "normalization.npz", **stats)
+
+    import importlib.metadata as md
+
+    versions = {"backchannel": __version__}
+    for package in ("numpy", "scipy", "numba", "soundfile", "soxr"):
+        try:
+            versions[package] = md.version(package)
+        except md.PackageNotFoundError:
+            pass
+    manifest = {
+        "format": FORMAT,
+        "version": VERSION,
+        **identity,
+        "config": config.to_dict(),
+        "feature_config_hash": config_hash(config.features),
+        "corpus": {"path": str(corpus), "name": source.name, "format": source.format, "dialogs": len(source)},
+        "versions": versions,
+        "counts": {
+            "tuples": total,
+            "trajectories": len(trajectories),
+            "state_dim": dim,
+            "sessions": sorted({t["session"] for t in trajectories}),
+        },
+        "missing_ce_kinds": lacking,
+        "problems": [dataclasses.asdict(p) for p in problems],
+        "trajectories": trajectories,
+    }
+    _atomic_json(root / "manifest.json", manifest)
+    shutil.rmtree(root / SHARDS, ignore_errors=True)
+    return root
