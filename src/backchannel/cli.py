@@ -23,15 +23,19 @@ from backchannel.errors import BackchannelError, ParameterError
 __all__ = ["cli", "main"]
 
 
+def _read_toml(path: Path) -> dict[str, Any]:
+    """A TOML config file as a dict, or a ParameterError naming the file."""
+    try:
+        return tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ParameterError(f"{path}: expected a TOML config file ({exc})") from None
+
+
 def _load_feature_config(path: Path | None) -> FeatureConfig:
     """A FeatureConfig from the ``[features]`` table of a TOML file (defaults for what it omits)."""
     if path is None:
         return FeatureConfig()
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ParameterError(f"{path}: expected a TOML config file ({exc})") from None
-    table = data.get("features", {})
+    table = _read_toml(path).get("features", {})
     if not isinstance(table, dict):
         raise ParameterError(f"{path}: [features] must be a table, found {type(table).__name__}")
     try:
@@ -224,10 +228,7 @@ def _dataset_config(path: Path | None) -> Any:
 
     if path is None:
         return DatasetConfig()
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ParameterError(f"{path}: expected a TOML config file ({exc})") from None
+    data = _read_toml(path)
     try:
         return DatasetConfig.from_dict(data)
     except (TypeError, ParameterError) as exc:
