@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml Makefile | sha1sum | cut -c1-12)
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test test-fast bench lint format typecheck system-deps clean
+.PHONY: demo test test-fast bench lint format typecheck system-deps peers clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,20 @@ $(STAMP): pyproject.toml Makefile | $(BIN)/python
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 
+# The peer libraries that cannot share .venv (d3rlpy 2.8.1 pins gymnasium 1.0): their own environment,
+# used by the tests and benchmarks that check our exports and figures against them.
+PEERS       := .venv-peers
+PEERS_STAMP := $(PEERS)/.installed-d3rlpy-2.8.1
+
+$(PEERS_STAMP):
+	$(PYTHON) -m venv $(PEERS)
+	$(PEERS)/bin/python -m pip install --quiet --upgrade pip
+	$(PEERS)/bin/pip install --quiet torch==2.13.0
+	$(PEERS)/bin/pip install --quiet d3rlpy==2.8.1
+	touch $(PEERS_STAMP)
+
+peers: $(PEERS_STAMP)
+
 # espeak-ng speaks the real synthetic speech that the tests, the demo and the benchmarks analyse.
 system-deps:
 	@command -v espeak-ng >/dev/null 2>&1 || { \
@@ -29,7 +43,7 @@ system-deps:
 demo: $(STAMP) system-deps
 	$(BIN)/python scripts/demo.py --out demo-output
 
-test: $(STAMP) system-deps
+test: $(STAMP) $(PEERS_STAMP) system-deps
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
@@ -38,7 +52,7 @@ test: $(STAMP) system-deps
 test-fast: $(STAMP) system-deps
 	$(BIN)/pytest -m "not slow" -x -q
 
-bench: $(STAMP) system-deps
+bench: $(STAMP) $(PEERS_STAMP) system-deps
 	$(BIN)/python benchmarks/features.py
 	$(BIN)/python benchmarks/corpus.py
 	$(BIN)/python benchmarks/sim.py
@@ -56,5 +70,5 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 clean:
-	rm -rf $(VENV) demo-output benchmarks/.cache .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(PEERS) demo-output benchmarks/.cache .pytest_cache .mypy_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

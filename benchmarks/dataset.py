@@ -4,9 +4,9 @@
    about 3.2 million tuples of 209 float32): wall time on all cores and the peak resident memory of
    the build and its workers (goals: <= 15 minutes, <= 4 GiB).
 2. Random minibatches of 256 tuples (s, a, r, s') gathered from the memory-mapped store, warm
-   page cache: tuples per second (goal: >= 1 million/s). The peer figure the issue asks for,
-   d3rlpy's replay buffer on the d3rlpy export, needs the d3rlpy export (not built yet) and d3rlpy,
-   whose pins (gymnasium 1.0) clash with this environment's; it is not measured here.
+   page cache: tuples per second (goal: >= 1 million/s), side by side with d3rlpy's own replay
+   buffer (``sample_transition_batch(256)``) on the d3rlpy export of the same dataset, run in the
+   peer environment (.venv-peers; d3rlpy pins gymnasium 1.0).
 """
 
 from __future__ import annotations
@@ -64,6 +64,35 @@ def main() -> None:
         ds.sample(rows)
     rate = batches * 256 / (time.perf_counter() - start)
     print(f"minibatches of 256 from the memory-mapped store: {rate:,.0f} tuples/s (goal >= 1,000,000)")
+
+    peer = Path(__file__).resolve().parent.parent / ".venv-peers" / "bin" / "python"
+    if not peer.exists():
+        print("d3rlpy: the peer environment is missing (make peers); no side-by-side figure")
+        return
+    import json
+    import subprocess
+
+    from backchannel.dataset import export_d3rlpy
+
+    h5 = export_d3rlpy(ds, CACHE / "dataset-bench.h5")
+    code = f"""
+import json, time, d3rlpy
+with open({str(h5)!r}, "rb") as f:
+    rb = d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())
+rb.sample_transition_batch(256)
+start = time.perf_counter()
+for _ in range(300):
+    rb.sample_transition_batch(256)
+print(json.dumps({{"rate": 300 * 256 / (time.perf_counter() - start), "transitions": rb.transition_count}}))
+"""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([str(peer), "-W", "ignore", "-c", code], capture_output=True, text=True, env=env, check=True)
+    d3 = json.loads(done.stdout.strip().splitlines()[-1])
+    h5.unlink()
+    print(
+        f"d3rlpy 2.8.1 ReplayBuffer.sample_transition_batch(256) on the export: {d3['rate']:,.0f} tuples/s "
+        f"({d3['transitions']:,} transitions); ours is {rate / d3['rate']:.1f}x"
+    )
 
 
 if __name__ == "__main__":

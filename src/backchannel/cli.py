@@ -298,15 +298,19 @@ def dataset_plot(path: Path, trajectory: int, out: Path) -> None:
 
 @dataset.command("export")
 @click.argument("path", metavar="DATASET", type=click.Path(path_type=Path))
-@click.option("--to", "fmt", type=click.Choice(["minari"]), required=True, help="The format.")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="DIR (Minari's MINARI_DATASETS_PATH).")
+@click.option("--to", "fmt", type=click.Choice(["minari", "d3rlpy"]), required=True, help="The format.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="minari: DIR; d3rlpy: FILE.h5.")
 @click.option("--id", "dataset_id", default="backchannel/laughs-v0", show_default=True, help="Minari dataset id.")
 def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
-    """Export DATASET to the ecosystem's formats (Minari; d3rlpy's is an open issue)."""
-    from backchannel.dataset import Dataset, export_minari
+    """Export DATASET as a Minari dataset or a d3rlpy MDPDataset file (timeouts at dialog ends)."""
+    from backchannel.dataset import Dataset, export_d3rlpy, export_minari
 
-    target = export_minari(Dataset(path), out, dataset_id=dataset_id)
-    click.echo(f"wrote {target} (MINARI_DATASETS_PATH={out} minari.load_dataset({dataset_id!r}))", err=True)
+    if fmt == "minari":
+        target = export_minari(Dataset(path), out, dataset_id=dataset_id)
+        click.echo(f"wrote {target} (MINARI_DATASETS_PATH={out} minari.load_dataset({dataset_id!r}))", err=True)
+    else:
+        target = export_d3rlpy(Dataset(path), out)
+        click.echo(f"wrote {target} (d3rlpy.dataset.ReplayBuffer.load(open(..., 'rb'), InfiniteBuffer()))", err=True)
 
 
 def main(argv: list[str] | None = None) -> Any:

@@ -230,3 +230,36 @@ def test_minari_export_loads_with_minari(built: Path, tmp_path: Path, monkeypatc
         np.testing.assert_array_equal(episode.actions, ds.actions[t.rows][:-1])
         np.testing.assert_allclose(episode.rewards, ds.rewards[t.rows][:-1])
         assert episode.truncations[-1] and not episode.terminations.any()
+
+
+def test_d3rlpy_export_loads_with_d3rlpy(built: Path, tmp_path: Path) -> None:
+    """d3rlpy itself (in the peer environment) reads the export: episodes, transitions, every value."""
+    from backchannel.dataset import export_d3rlpy
+
+    from peers import run_peer
+
+    ds = Dataset(built)
+    path = export_d3rlpy(ds, tmp_path / "d3.h5")
+    code = f"""
+import json, numpy as np, d3rlpy
+with open({str(path)!r}, "rb") as f:
+    rb = d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())
+eps = rb.episodes
+print(json.dumps({{
+    "episodes": len(eps), "transitions": rb.transition_count,
+    "action_space": str(rb.dataset_info.action_space), "action_size": rb.dataset_info.action_size,
+    "terminated": [bool(e.terminated) for e in eps],
+    "obs_sums": [float(np.asarray(e.observations, np.float64).sum()) for e in eps],
+    "actions": [int(np.asarray(e.actions).sum()) for e in eps],
+    "rewards": [float(np.asarray(e.rewards, np.float64).sum()) for e in eps],
+}}))
+"""
+    got = run_peer(code)
+    assert got["episodes"] == len(ds.trajectories)
+    assert got["transitions"] == sum(t.length - 1 for t in ds.trajectories)  # timeouts at the dialog ends
+    assert got["action_space"] == "ActionSpace.DISCRETE" and got["action_size"] == 2
+    assert not any(got["terminated"])
+    for t, obs, acts, rews in zip(ds.trajectories, got["obs_sums"], got["actions"], got["rewards"], strict=True):
+        assert obs == pytest.approx(float(np.asarray(ds.states[t.rows], np.float64).sum()), rel=1e-9)
+        assert acts == int(np.asarray(ds.actions[t.rows]).sum())
+        assert rews == pytest.approx(float(np.asarray(ds.rewards[t.rows], np.float64).sum()), rel=1e-9)

@@ -23,6 +23,7 @@ import numpy as np
 import soundfile as sf
 import tomli_w
 
+from backchannel._io import publish
 from backchannel.corpus._annotations import TierRule, map_annotations, read_annotation_file
 from backchannel.corpus._model import (
     EVENT_KINDS,
@@ -338,6 +339,7 @@ class FolderCorpusWriter:
         fd, tmp = tempfile.mkstemp(prefix=".corpus.", suffix=".toml", dir=self.root)
         with os.fdopen(fd, "wb") as f:
             tomli_w.dump(self._config, f)
+        publish(tmp)
         os.replace(tmp, self.root / CORPUS_FILE)
 
     def write(self, record: DialogRecord) -> None:
@@ -376,6 +378,7 @@ def write_dialog_folder(root: Path, record: DialogRecord) -> dict[str, Any]:
                 out.writerow([e.speaker, e.kind, f"{e.start:.6f}", f"{e.end:.6f}", e.text])
         if record.metadata:
             entry["metadata"] = dict(record.metadata)
+        publish(tmp)
         final = root / record.id
         if final.exists():
             shutil.rmtree(final)

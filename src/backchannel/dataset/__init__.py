@@ -4,7 +4,7 @@
 """
 
 from backchannel.dataset._build import DatasetConfig, build_dataset, corpus_fingerprint, missing_kinds
-from backchannel.dataset._export import export_minari
+from backchannel.dataset._export import export_d3rlpy, export_minari
 from backchannel.dataset._info import behavior_return, dataset_summary, format_dataset_summary, plot_trajectory
 from backchannel.dataset._reward import CE_KINDS, RewardConfig, actions_of, ce_per_step, connection_events, pace
 from backchannel.dataset._store import Dataset, Trajectory
@@ -22,6 +22,7 @@ __all__ = [
     "connection_events",
     "corpus_fingerprint",
     "dataset_summary",
+    "export_d3rlpy",
     "export_minari",
     "format_dataset_summary",
     "missing_kinds",

@@ -25,6 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from backchannel._io import publish
 from backchannel._version import __version__
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.corpus import Corpus, Dialog, Problem, read_corpus
@@ -113,6 +114,7 @@ def _atomic_npz(path: Path, **arrays: np.ndarray) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **arrays)  # type: ignore[arg-type]
+        publish(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -125,6 +127,7 @@ def _atomic_json(path: Path, data: Any) -> None:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=1, sort_keys=True)
             f.write("\n")
+        publish(tmp)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

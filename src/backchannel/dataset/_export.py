@@ -1,9 +1,13 @@
-"""The batch in the ecosystem's formats: a Minari dataset (Farama's standard for offline RL data).
+"""The batch in the ecosystem's formats: Minari (Farama's standard) and d3rlpy's MDPDataset file.
 
-Each trajectory becomes one Minari episode: its n states are the n observations, and the n - 1
-transitions between them carry the actions and rewards (the last row has no next state: the dialog
-ended, a truncation). ``minari.load_dataset`` reads it back with gymnasium spaces
-``Box(209)`` / ``Discrete(2)``.
+Minari: each trajectory becomes one episode whose n states are its n observations and whose n - 1
+transitions carry the actions and rewards (the last row has no next state: the dialog ended, a
+truncation); ``minari.load_dataset`` reads it back with spaces ``Box(209)`` / ``Discrete(2)``.
+
+d3rlpy: the HDF5 layout of ``d3rlpy.dataset.ReplayBuffer.dump`` (dataset version 2.1): per episode
+``observations_i`` (n, 209) float32, ``actions_i`` (n, 1) int64, ``rewards_i`` (n, 1) float32 and
+``terminated_i`` False — an episode that is not terminated ends in a timeout, so d3rlpy counts its
+n - 1 transitions, the same tuples as the store. ``ReplayBuffer.load`` reads it.
 """
 
 from __future__ import annotations
@@ -14,10 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from backchannel._io import publish
 from backchannel.dataset._store import Dataset
 from backchannel.errors import DataError
 
-__all__ = ["export_minari"]
+__all__ = ["export_d3rlpy", "export_minari"]
 
 
 def export_minari(dataset: Dataset, out: str | os.PathLike[str], *, dataset_id: str = "backchannel/laughs-v0") -> Path:
@@ -68,3 +73,39 @@ def export_minari(dataset: Dataset, out: str | os.PathLike[str], *, dataset_id: 
         else:
             os.environ["MINARI_DATASETS_PATH"] = previous
     return root / dataset_id
+
+
+D3RLPY_DATASET_VERSION = "2.1"
+
+
+def export_d3rlpy(dataset: Dataset, out: str | os.PathLike[str]) -> Path:
+    """Write ``dataset`` as a d3rlpy MDPDataset file (``ReplayBuffer.load`` reads it), atomically."""
+    import tempfile
+
+    try:
+        import h5py
+    except ImportError as exc:
+        raise DataError(f"the d3rlpy export needs h5py ({exc})") from None
+    target = Path(out)
+    if target.suffix.lower() not in (".h5", ".hdf5"):
+        raise DataError(f"{target}: the d3rlpy export is an HDF5 file; name it FILE.h5")
+    if not target.parent.is_dir():
+        raise DataError(f"{target}: the folder {target.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as h5:
+            h5.create_dataset("columns", data=["observations", "actions", "rewards", "terminated"])
+            h5.create_dataset("num_episodes", data=len(dataset.trajectories))
+            for i, t in enumerate(dataset):
+                h5.create_dataset(f"observations_{i}", data=np.asarray(dataset.states[t.rows], np.float32))
+                h5.create_dataset(f"actions_{i}", data=np.asarray(dataset.actions[t.rows], np.int64)[:, None])
+                h5.create_dataset(f"rewards_{i}", data=np.asarray(dataset.rewards[t.rows], np.float32)[:, None])
+                h5.create_dataset(f"terminated_{i}", data=False)
+            h5.create_dataset("version", data=D3RLPY_DATASET_VERSION)
+        publish(tmp)
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return target

@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from backchannel._io import publish
 from backchannel._version import __version__
 from backchannel.config import FeatureConfig
 from backchannel.errors import DataError, ParameterError
@@ -157,6 +158,7 @@ def _atomic_write(target: Path, write: Any) -> None:
     os.close(fd)
     try:
         write(Path(tmp))
+        publish(tmp)
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from backchannel._io import publish
 from backchannel.corpus import DialogRecord, EventRecord, FolderCorpusWriter
 from backchannel.corpus._folder import CORPUS_FILE, write_dialog_folder
 from backchannel.errors import DataError
@@ -169,6 +170,7 @@ def _write_batch(out: str, config_json: str, seed: int, indices: list[int]) -> l
         fd, tmp = tempfile.mkstemp(prefix=f".{d.id}.", suffix=".npz", dir=root / HIDDEN)
         with os.fdopen(fd, "wb") as f:
             np.savez_compressed(f, **d.hidden)  # type: ignore[arg-type]
+        publish(tmp)
         os.replace(tmp, root / HIDDEN / f"{d.id}.npz")
         entries.append((d.id, entry))
     return entries
