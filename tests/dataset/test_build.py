@@ -263,3 +263,13 @@ print(json.dumps({{
         assert obs == pytest.approx(float(np.asarray(ds.states[t.rows], np.float64).sum()), rel=1e-9)
         assert acts == int(np.asarray(ds.actions[t.rows]).sum())
         assert rews == pytest.approx(float(np.asarray(ds.rewards[t.rows], np.float64).sum()), rel=1e-9)
+
+
+def test_leave_one_speaker_out_folds(corpus: Path, tmp_path: Path) -> None:
+    build_dataset(corpus, tmp_path / "spk", config=DatasetConfig(folds="speaker"), warn=lambda m: None)
+    ds = Dataset(tmp_path / "spk")
+    speakers = sorted({t.environment for t in ds})
+    assert [f["held_out"] for f in ds.folds] == speakers and all(f["by"] == "speaker" for f in ds.folds)
+    for k, fold in enumerate(ds.folds):
+        assert {t.environment for t in ds.split(k, "test")} == {fold["held_out"]}
+        assert fold["held_out"] not in {t.environment for t in ds.split(k, "train")}
