@@ -1,0 +1,148 @@
+r"""The batch learners' losses: DQN, Double DQN, discrete CQL and discrete BCQ, and the supervised baseline.
+
+All take Q-values already computed (so feed-forward and recurrent networks share them): ``q``
+(B, A) of the online net at s, ``q_next_online`` and ``q_next_target`` (B, A) at s', the actions,
+rewards and a mask of rows whose s' exists (the last row of a dialog is a truncation: it has no
+next state and is left out).
+
+.. math::
+
+    y_{\text{DQN}} = r + \gamma \max_{a'} Q_{\bar\theta}(s', a') \qquad
+    y_{\text{DDQN}} = r + \gamma\, Q_{\bar\theta}(s', \arg\max_{a'} Q_\theta(s', a'))
+
+    L_{\text{CQL}} = L_{\text{TD}}(y_{\text{DDQN}})
+        + \alpha\, \mathbb{E}\big[\log \textstyle\sum_a e^{Q_\theta(s, a)} - Q_\theta(s, a)\big]
+
+    y_{\text{BCQ}} = r + \gamma\, Q_{\bar\theta}\big(s', \arg\max_{a':\, G(a'|s') / \max_b G(b|s') \ge \tau}
+        Q_\theta(s', a')\big)
+
+References:
+    V. Mnih et al., "Human-level control through deep reinforcement learning", Nature 2015.
+    H. van Hasselt et al., "Deep reinforcement learning with double Q-learning", AAAI 2016.
+    A. Kumar et al., "Conservative Q-learning for offline reinforcement learning", NeurIPS 2020.
+    S. Fujimoto et al., "Benchmarking batch deep reinforcement learning algorithms", 2019 (discrete BCQ).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+
+from backchannel.errors import ParameterError
+
+__all__ = ["LEARNERS", "LearnerConfig", "Losses", "q_loss", "supervised_loss", "td_target"]
+
+LEARNERS = ("dqn", "double-dqn", "cql", "bcq")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """The learner: which target, which TD loss, and the conservative learners' weights."""
+
+    kind: Literal["dqn", "double-dqn", "cql", "bcq"] = "double-dqn"
+    """dqn, double-dqn, cql (discrete, on the double-DQN target) or bcq (discrete)"""
+    gamma: float = 0.99
+    """discount"""
+    td_loss: Literal["mse", "huber"] = "huber"
+    """squared or Huber (smooth L1) TD error"""
+    cql_alpha: float = 1.0
+    """weight of CQL's conservative term"""
+    bcq_threshold: float = 0.3
+    """BCQ keeps actions whose imitation probability is at least this fraction of the most likely's"""
+
+    def __post_init__(self) -> None:
+        if self.kind not in LEARNERS:
+            raise ParameterError(f"LearnerConfig.kind={self.kind!r} must be one of {', '.join(LEARNERS)}")
+        if not 0 <= self.gamma < 1:
+            raise ParameterError(f"LearnerConfig.gamma={self.gamma!r} must be in [0, 1)")
+        if self.td_loss not in ("mse", "huber"):
+            raise ParameterError(f"LearnerConfig.td_loss={self.td_loss!r} must be mse|huber")
+        if self.cql_alpha < 0 or not 0 <= self.bcq_threshold <= 1:
+            raise ParameterError("LearnerConfig.cql_alpha must be >= 0 and bcq_threshold in [0, 1]")
+
+
+@dataclass(frozen=True)
+class Losses:
+    """One update's losses (floats, for logging)."""
+
+    total: float
+    td: float
+    conservative: float = 0.0
+    imitation: float = 0.0
+    mean_q: float = 0.0
+
+
+def td_target(
+    config: LearnerConfig,
+    rewards: torch.Tensor,
+    q_next_online: torch.Tensor,
+    q_next_target: torch.Tensor,
+    *,
+    bc_logits_next: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """The bootstrapped target y (B,) of the configured learner (no gradient flows through it)."""
+    with torch.no_grad():
+        if config.kind == "dqn":
+            nxt = q_next_target.max(dim=-1).values
+        else:
+            scores = q_next_online
+            if config.kind == "bcq":
+                if bc_logits_next is None:
+                    raise ParameterError("BCQ needs the imitation network's logits at s'")
+                probs = F.softmax(bc_logits_next, dim=-1)
+                allowed = probs / probs.max(dim=-1, keepdim=True).values >= config.bcq_threshold
+                scores = torch.where(allowed, q_next_online, torch.full_like(q_next_online, -torch.inf))
+            best = scores.argmax(dim=-1, keepdim=True)
+            nxt = q_next_target.gather(-1, best).squeeze(-1)
+        return rewards + config.gamma * nxt
+
+
+def q_loss(
+    config: LearnerConfig,
+    q: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    q_next_online: torch.Tensor,
+    q_next_target: torch.Tensor,
+    mask: torch.Tensor,
+    *,
+    bc_logits: torch.Tensor | None = None,
+    bc_logits_next: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, Losses]:
+    """The loss to minimise for one batch of (possibly sequence) rows; ``mask`` selects valid rows."""
+    y = td_target(config, rewards, q_next_online, q_next_target, bc_logits_next=bc_logits_next)
+    q_taken = q.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    m = mask.float()
+    count = m.sum().clamp(min=1.0)
+    if config.td_loss == "mse":
+        err = (q_taken - y) ** 2
+    else:
+        err = F.smooth_l1_loss(q_taken, y, reduction="none")
+    td = (err * m).sum() / count
+    total = td
+    conservative = torch.zeros(())
+    imitation = torch.zeros(())
+    if config.kind == "cql":
+        conservative = ((torch.logsumexp(q, dim=-1) - q_taken) * m).sum() / count
+        total = total + config.cql_alpha * conservative
+    if config.kind == "bcq":
+        if bc_logits is None:
+            raise ParameterError("BCQ needs the imitation network's logits at s")
+        ce = F.cross_entropy(bc_logits.reshape(-1, bc_logits.shape[-1]), actions.long().reshape(-1), reduction="none")
+        imitation = (ce * m.reshape(-1)).sum() / count
+        total = total + imitation
+    mean_q = float((q_taken.detach() * m).sum() / count)
+    losses = Losses(
+        float(total.detach()), float(td.detach()), float(conservative.detach()), float(imitation.detach()), mean_q
+    )
+    return total, losses
+
+
+def supervised_loss(logits: torch.Tensor, actions: torch.Tensor, *, laugh_weight: float = 1.0) -> torch.Tensor:
+    """The supervised baseline: cross-entropy on the laugh labels, laughs weighted by ``laugh_weight``
+    (laughs are about 1.5 % of steps; ``laugh_weight = 1 / 0.015`` balances the classes)."""
+    weight = torch.tensor([1.0, laugh_weight], dtype=logits.dtype, device=logits.device)
+    return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.long().reshape(-1), weight=weight)
