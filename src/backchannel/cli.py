@@ -313,6 +313,58 @@ def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
         click.echo(f"wrote {target} (d3rlpy.dataset.ReplayBuffer.load(open(..., 'rb'), InfiniteBuffer()))", err=True)
 
 
+@cli.command("train")
+@click.argument("dataset_path", metavar="DATASET", type=click.Path(path_type=Path))
+@click.option(
+    "--model", type=click.Choice(["mlp", "fc-lstm", "lstm2", "linear", "supervised"]), default="mlp", show_default=True
+)
+@click.option(
+    "--learner", type=click.Choice(["dqn", "double-dqn", "cql", "bcq"]), default="double-dqn", show_default=True
+)
+@click.option("--fold", type=int, default=0, show_default=True)
+@click.option("--samples", type=int, default=1_000_000, show_default=True, help="Training transitions.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="RUN folder.")
+@click.option("--seq-len", type=int, default=80, show_default=True, help="L, steps per window (recurrent models).")
+@click.option("--burn-in", type=int, default=0, show_default=True)
+@click.option("--lr", type=float, default=1e-4, show_default=True)
+@click.option("--eval-every", type=int, default=100_000, show_default=True, help="Samples between metric rows.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="Continue RUN from its last checkpoint.")
+def train_command(
+    dataset_path: Path,
+    model: str,
+    learner: str,
+    fold: int,
+    samples: int,
+    out: Path,
+    seq_len: int,
+    burn_in: int,
+    lr: float,
+    eval_every: int,
+    seed: int,
+    resume: bool,
+) -> None:
+    """Learn a Q-function (or the supervised baseline) on one fold of DATASET; curves in RUN/metrics.csv."""
+    from backchannel.learn import LearnerConfig, TrainConfig, train
+
+    config = TrainConfig(
+        model=model,  # type: ignore[arg-type]
+        learner=LearnerConfig(kind=learner),  # type: ignore[arg-type]
+        fold=fold,
+        samples=samples,
+        seq_len=seq_len,
+        burn_in=burn_in,
+        lr=lr,
+        eval_every=eval_every,
+        seed=seed,
+        checkpoint_every=max(eval_every, samples // 10),
+    )
+    result = train(dataset_path, out, config, resume=resume, progress=True)
+    click.echo(
+        f"{out}: {result['status']} after {result['samples']:,} samples ({result['updates']:,} updates)", err=True
+    )
+
+
 def main(argv: list[str] | None = None) -> Any:
     """Entry point of the console script: run the CLI, turning toolkit errors into status 2."""
     try:

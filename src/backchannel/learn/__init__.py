@@ -1,13 +1,20 @@
-"""Batch Q-learning: the Q-networks, the learners' losses, and pickle-free checkpoints.
-
-(The samplers, the training loop and ``backchannel train`` are the rest of issue 6.)
-"""
+"""Batch Q-learning: the Q-networks, the learners' losses, samplers, the training loop, checkpoints."""
 
 from backchannel.learn._checkpoint import load_network, save_network
 from backchannel.learn._losses import LEARNERS, LearnerConfig, Losses, q_loss, supervised_loss, td_target
 from backchannel.learn._networks import NETWORKS, NetworkConfig, QNetwork, make_network
+from backchannel.learn._samplers import Batch, SequenceSampler, TupleSampler
+from backchannel.learn._train import METRICS, TrainConfig, bellman_residual, load_policy, train
 
 __all__ = [
+    "METRICS",
+    "Batch",
+    "SequenceSampler",
+    "TrainConfig",
+    "TupleSampler",
+    "bellman_residual",
+    "load_policy",
+    "train",
     "LEARNERS",
     "NETWORKS",
     "LearnerConfig",

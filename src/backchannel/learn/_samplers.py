@@ -1,0 +1,81 @@
+"""Minibatches from the stored batch: shuffled tuples (feed-forward nets) or windows of L steps (recurrent).
+
+A trajectory's last row has no next state (the dialog ended): it is never the first half of a tuple.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from backchannel.dataset import Dataset, Trajectory
+
+__all__ = ["Batch", "SequenceSampler", "TupleSampler"]
+
+
+@dataclass
+class Batch:
+    """States (B, 209) or (B, L + 1, 209) with the next state last; actions and rewards (B[, L]);
+    ``mask`` (B[, L]) marks the rows that count in the loss (burn-in steps do not)."""
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    mask: torch.Tensor
+
+
+class TupleSampler:
+    """Uniformly random tuples (s, a, r, s') from the given trajectories (experience replay)."""
+
+    def __init__(self, dataset: Dataset, trajectories: list[Trajectory], batch: int) -> None:
+        self.dataset = dataset
+        self.rows = np.concatenate([np.arange(t.offset, t.offset + t.length - 1) for t in trajectories])
+        self.batch = batch
+
+    def sample(self, rng: np.random.Generator) -> Batch:
+        rows = np.sort(self.rows[rng.integers(len(self.rows), size=self.batch)])
+        both = np.stack([rows, rows + 1], axis=1)
+        states = np.asarray(self.dataset.states[both.ravel()]).reshape(self.batch, 2, -1)
+        return Batch(
+            torch.from_numpy(states),
+            torch.from_numpy(np.asarray(self.dataset.actions[rows], np.int64)),
+            torch.from_numpy(np.asarray(self.dataset.rewards[rows], np.float32)),
+            torch.ones(self.batch, dtype=torch.bool),
+        )
+
+
+class SequenceSampler:
+    """Windows of ``length`` steps (and the state after them) from random starts of random trajectories.
+
+    The recurrent net starts each window from a zero state; the first ``burn_in`` steps only warm it up.
+    """
+
+    def __init__(
+        self, dataset: Dataset, trajectories: list[Trajectory], batch: int, length: int, burn_in: int = 0
+    ) -> None:
+        self.dataset = dataset
+        self.trajectories = [t for t in trajectories if t.length > length + 1]
+        if not self.trajectories:
+            raise ValueError(f"no trajectory is longer than {length + 1} steps")
+        self.batch, self.length, self.burn_in = batch, length, burn_in
+
+    def sample(self, rng: np.random.Generator) -> Batch:
+        picks = rng.integers(len(self.trajectories), size=self.batch)
+        starts = np.array(
+            [self.trajectories[p].offset + rng.integers(self.trajectories[p].length - self.length) for p in picks]
+        )
+        rows = starts[:, None] + np.arange(self.length + 1)[None, :]
+        order = np.argsort(rows.ravel())
+        flat = np.empty((rows.size, self.dataset.states.shape[1]), np.float32)
+        flat[order] = np.asarray(self.dataset.states[rows.ravel()[order]])
+        states = flat.reshape(self.batch, self.length + 1, -1)
+        mask = torch.ones(self.batch, self.length, dtype=torch.bool)
+        mask[:, : self.burn_in] = False
+        return Batch(
+            torch.from_numpy(states),
+            torch.from_numpy(np.asarray(self.dataset.actions[rows[:, :-1]], np.int64)),
+            torch.from_numpy(np.asarray(self.dataset.rewards[rows[:, :-1]], np.float32)),
+            mask,
+        )

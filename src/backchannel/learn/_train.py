@@ -1,0 +1,384 @@
+"""The training loop: batch Q-learning (or the supervised baseline) on one fold, with metrics and resume.
+
+Reads top to bottom: config -> seeds -> data -> networks -> loop (update, target sync, metrics every
+``eval_every`` samples, checkpoint every ``checkpoint_every``) -> final model. ``RUN/metrics.csv``
+holds the paper's curves against training samples: the Bellman residual (paper eq. 5) and mean Q on
+the training and the test split. A run killed or stopped resumes from its last checkpoint to the
+same numbers (CPU, same seed). Divergence is a result: training stops and the status says where.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from backchannel._io import publish
+from backchannel.dataset import Dataset, Trajectory
+from backchannel.errors import CheckpointError, ParameterError
+from backchannel.learn._checkpoint import load_network, save_network
+from backchannel.learn._losses import LearnerConfig, q_loss, supervised_loss
+from backchannel.learn._networks import NetworkConfig, QNetwork
+from backchannel.learn._samplers import SequenceSampler, TupleSampler
+
+__all__ = ["METRICS", "TrainConfig", "bellman_residual", "load_policy", "train"]
+
+METRICS = [
+    "samples",
+    "updates",
+    "loss",
+    "train_bellman_residual",
+    "test_bellman_residual",
+    "train_mean_q",
+    "test_mean_q",
+    "seconds",
+    "status",
+]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: the model, the learner, the fold and the budget."""
+
+    model: Literal["linear", "mlp", "fc-lstm", "lstm2", "supervised"] = "mlp"
+    """a Q-network, or the supervised baseline (the MLP with softmax and cross-entropy)"""
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    fold: int = 0
+    samples: int = 1_000_000
+    """training transitions (a feed-forward batch counts its tuples, a sequence batch its loss steps)"""
+    batch: int = 256
+    """tuples per update (feed-forward)"""
+    sequences: int = 32
+    """windows per update (recurrent)"""
+    seq_len: int = 80
+    """L, steps per window (80 = 2 s)"""
+    burn_in: int = 0
+    """steps at the start of each window that only warm the LSTM"""
+    lr: float = 1e-4
+    """Adam's learning rate"""
+    target_update: int = 1000
+    """hard target sync every this many updates (0 with polyak > 0)"""
+    polyak: float = 0.0
+    """soft target update rate tau (0: hard updates)"""
+    laugh_weight: float = 1.0
+    """supervised baseline: weight of the laugh class in the cross-entropy"""
+    eval_every: int = 100_000
+    """samples between metric rows"""
+    eval_rows: int = 200_000
+    """at most this many rows of each split enter a metric (spread evenly; all when smaller)"""
+    checkpoint_every: int = 200_000
+    """samples between checkpoints"""
+    seed: int = 0
+    diverge_at: float = 1e5
+    """|loss| or |mean Q| beyond this (or not finite) means divergence"""
+
+    def __post_init__(self) -> None:
+        if self.model not in ("linear", "mlp", "fc-lstm", "lstm2", "supervised"):
+            raise ParameterError(f"TrainConfig.model={self.model!r} must be linear|mlp|fc-lstm|lstm2|supervised")
+        for name in ("samples", "batch", "sequences", "seq_len", "eval_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ParameterError(f"TrainConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if not 0 <= self.burn_in < self.seq_len:
+            raise ParameterError(f"TrainConfig.burn_in={self.burn_in!r} must be in [0, seq_len)")
+        if not 0 <= self.polyak <= 1:
+            raise ParameterError(f"TrainConfig.polyak={self.polyak!r} must be in [0, 1]")
+
+    @property
+    def recurrent(self) -> bool:
+        return self.model in ("fc-lstm", "lstm2")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        data = dict(data)
+        data["learner"] = LearnerConfig(**data.get("learner", {}))
+        return cls(**data)
+
+
+def _network(config: TrainConfig) -> QNetwork:
+    return QNetwork(NetworkConfig(kind="mlp" if config.model == "supervised" else config.model))
+
+
+@torch.no_grad()
+def _q_over(net: QNetwork, dataset: Dataset, trajectories: list[Trajectory], limit: int) -> tuple[np.ndarray, ...]:
+    """Q at every kept row and at its next row, with the actions and rewards (recurrent: stateful per dialog)."""
+    q_s, q_n, acts, rews = [], [], [], []
+    total = sum(t.length - 1 for t in trajectories)
+    stride = max(1, math.ceil(total / limit))
+    for t in trajectories:
+        x = torch.from_numpy(np.array(dataset.states[t.rows]))  # a copy: the memory map is read-only
+        if net.recurrent:
+            q = net(x[None])[0][0]
+        else:
+            q = net(x)[0]
+        keep = np.arange(0, t.length - 1, stride)
+        q_s.append(q[keep].numpy())
+        q_n.append(q[keep + 1].numpy())
+        acts.append(np.asarray(dataset.actions[t.rows])[keep])
+        rews.append(np.asarray(dataset.rewards[t.rows])[keep])
+    return np.concatenate(q_s), np.concatenate(q_n), np.concatenate(acts), np.concatenate(rews)
+
+
+def bellman_residual(
+    net: QNetwork, dataset: Dataset, trajectories: list[Trajectory], *, gamma: float = 0.99, limit: int = 10**9
+) -> tuple[float, float]:
+    """Paper eq. 5 over a split, ``mean (Q(s, a) - [r + gamma max_a' Q(s', a')])^2``, and the mean Q(s, a)."""
+    q, qn, a, r = _q_over(net, dataset, trajectories, limit)
+    taken = q[np.arange(len(a)), a.astype(np.int64)]
+    residual = taken - (r + gamma * qn.max(axis=1))
+    return float(np.mean(residual**2)), float(np.mean(taken))
+
+
+def _save_state(root: Path, state: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
+    tmp = Path(tempfile.mkdtemp(prefix=".checkpoint.", dir=root))
+    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
+    (tmp / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True, default=int))
+    publish(tmp)
+    final = root / "checkpoint"
+    old = root / ".checkpoint.old"
+    if final.exists():
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".metrics.", suffix=".csv", dir=path.parent)
+    with os.fdopen(fd, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRICS, lineterminator="\n")
+        w.writeheader()
+        for row in rows:
+            w.writerow(row)
+    publish(tmp)
+    os.replace(tmp, path)
+
+
+def train(
+    dataset_path: str | os.PathLike[str],
+    run: str | os.PathLike[str],
+    config: TrainConfig | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Train on fold ``config.fold`` of the dataset; write ``run``; return the final status."""
+    config = config or TrainConfig()
+    root = Path(run)
+    if root.exists() and any(root.iterdir()) and not resume:
+        raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")
+    root.mkdir(parents=True, exist_ok=True)
+
+    # seeding, data, networks
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    ds = Dataset(dataset_path)
+    train_split, test_split = ds.split(config.fold, "train"), ds.split(config.fold, "test")
+    net = _network(config)
+    mean, std = ds.normalization(config.fold)
+    net.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
+    target = copy.deepcopy(net)
+    bc = _network(config) if config.learner.kind == "bcq" else None
+    if bc is not None:
+        bc.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
+    params = list(net.parameters()) + (list(bc.parameters()) if bc is not None else [])
+    opt = torch.optim.Adam(params, lr=config.lr)
+    sampler: TupleSampler | SequenceSampler
+    if config.recurrent:
+        sampler = SequenceSampler(ds, train_split, config.sequences, config.seq_len, config.burn_in)
+        per_update = config.sequences * (config.seq_len - config.burn_in)
+    else:
+        sampler = TupleSampler(ds, train_split, config.batch)
+        per_update = config.batch
+
+    samples = updates = 0
+    rows: list[dict[str, Any]] = []
+    status = "running"
+    if resume and (root / "checkpoint").exists():
+        state = json.loads((root / "checkpoint" / "state.json").read_text())
+        if state["config"] != json.loads(json.dumps(config.to_dict())):
+            raise CheckpointError(f"{root}: was trained with another config; start a new RUN")
+        tensors = load_file(str(root / "checkpoint" / "state.safetensors"))
+        net.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("online.")})
+        target.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("target.")})
+        if bc is not None:
+            bc.load_state_dict({k[3:]: v for k, v in tensors.items() if k.startswith("bc.")})
+        opt_state = state["optimizer"]
+        for i, p in enumerate(params):
+            if f"opt.{i}.exp_avg" in tensors:
+                opt.state[p] = {
+                    "step": tensors[f"opt.{i}.step"],
+                    "exp_avg": tensors[f"opt.{i}.exp_avg"],
+                    "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"],
+                }
+        opt.param_groups[0]["lr"] = opt_state["lr"]
+        torch.set_rng_state(tensors["torch_rng"])
+        rng.bit_generator.state = state["numpy_rng"]
+        samples, updates = state["samples"], state["updates"]
+        with (root / "metrics.csv").open() as f:
+            rows = [r for r in csv.DictReader(f) if int(r["samples"]) <= samples]
+        status = state["status"]
+    (root / "config.json").write_text(json.dumps(config.to_dict(), indent=1, sort_keys=True) + "\n")
+    started = time.perf_counter()
+    from tqdm import tqdm
+
+    bar = tqdm(total=config.samples, initial=samples, unit="sample", unit_scale=True, disable=not progress)
+    next_eval = (samples // config.eval_every + 1) * config.eval_every
+    next_checkpoint = (samples // config.checkpoint_every + 1) * config.checkpoint_every
+    loss_value = float("nan")
+
+    def metrics() -> dict[str, Any]:
+        net.eval()
+        gamma = config.learner.gamma
+        tr, trq = bellman_residual(net, ds, train_split, gamma=gamma, limit=config.eval_rows)
+        te, teq = bellman_residual(net, ds, test_split, gamma=gamma, limit=config.eval_rows)
+        net.train()
+        return {
+            "samples": samples,
+            "updates": updates,
+            "loss": f"{loss_value:.6g}",
+            "train_bellman_residual": f"{tr:.6g}",
+            "test_bellman_residual": f"{te:.6g}",
+            "train_mean_q": f"{trq:.6g}",
+            "test_mean_q": f"{teq:.6g}",
+            "seconds": f"{time.perf_counter() - started:.1f}",
+            "status": "ok",
+        }
+
+    def checkpoint() -> None:
+        tensors = {f"online.{k}": v for k, v in net.state_dict().items()}
+        tensors |= {f"target.{k}": v for k, v in target.state_dict().items()}
+        if bc is not None:
+            tensors |= {f"bc.{k}": v for k, v in bc.state_dict().items()}
+        for i, p in enumerate(params):
+            st = opt.state.get(p)
+            if st:
+                tensors |= {
+                    f"opt.{i}.step": st["step"],
+                    f"opt.{i}.exp_avg": st["exp_avg"],
+                    f"opt.{i}.exp_avg_sq": st["exp_avg_sq"],
+                }
+        tensors["torch_rng"] = torch.get_rng_state()
+        state = {
+            "config": config.to_dict(),
+            "samples": samples,
+            "updates": updates,
+            "status": status,
+            "optimizer": {"lr": opt.param_groups[0]["lr"]},
+            "numpy_rng": rng.bit_generator.state,
+        }
+        _save_state(root, state, tensors)
+        _write_metrics(root / "metrics.csv", rows)
+
+    # the loop
+    while status == "running" and samples < config.samples:
+        batch = sampler.sample(rng)
+        if config.recurrent:
+            q_all, _ = net(batch.states)
+            q, q_next_online = q_all[:, :-1], q_all[:, 1:].detach()
+            with torch.no_grad():
+                q_next_target = target(batch.states)[0][:, 1:]
+                bn = None if bc is None else bc(batch.states)[0][:, 1:]
+            b = None if bc is None else bc(batch.states)[0][:, :-1]
+        else:
+            both = batch.states.reshape(-1, batch.states.shape[-1])
+            q_both, _ = net(both)
+            q_both = q_both.reshape(batch.states.shape[0], 2, -1)
+            q, q_next_online = q_both[:, 0], q_both[:, 1].detach()
+            with torch.no_grad():
+                q_next_target = target(batch.states[:, 1])[0]
+                bn = None if bc is None else bc(batch.states[:, 1])[0]
+            b = None if bc is None else bc(batch.states[:, 0])[0]
+        if config.model == "supervised":
+            loss = supervised_loss(q, batch.actions, laugh_weight=config.laugh_weight)
+        else:
+            loss, _ = q_loss(
+                config.learner,
+                q,
+                batch.actions,
+                batch.rewards,
+                q_next_online,
+                q_next_target,
+                batch.mask,
+                bc_logits=b,
+                bc_logits_next=bn,
+            )
+        opt.zero_grad()
+        loss.backward()  # type: ignore[no-untyped-call]
+        opt.step()
+        updates += 1
+        samples += per_update
+        bar.update(per_update)
+        loss_value = float(loss.detach())
+        mean_q = float(q.detach().mean())
+        if (
+            not (math.isfinite(loss_value) and math.isfinite(mean_q))
+            or max(abs(loss_value), abs(mean_q)) > config.diverge_at
+        ):
+            status = f"diverged at sample {samples}"
+            rows.append(
+                {
+                    "samples": samples,
+                    "updates": updates,
+                    "loss": f"{loss_value:.6g}",
+                    "train_bellman_residual": "",
+                    "test_bellman_residual": "",
+                    "train_mean_q": f"{mean_q:.6g}",
+                    "test_mean_q": "",
+                    "seconds": f"{time.perf_counter() - started:.1f}",
+                    "status": status,
+                }
+            )
+            break
+        if config.polyak > 0:
+            with torch.no_grad():
+                for pt, po in zip(target.parameters(), net.parameters(), strict=True):
+                    pt.mul_(1 - config.polyak).add_(config.polyak * po)
+        elif updates % config.target_update == 0:
+            target.load_state_dict(net.state_dict())
+        if samples >= next_eval:
+            rows.append(metrics())
+            next_eval += config.eval_every
+        if samples >= next_checkpoint:
+            checkpoint()
+            next_checkpoint += config.checkpoint_every
+    bar.close()
+    if status == "running":
+        status = "finished"
+    checkpoint()
+    save_network(
+        net,
+        root / "model",
+        extra={
+            "status": status,
+            "samples": samples,
+            "fold": config.fold,
+            "dataset": str(dataset_path),
+            "train_config": config.to_dict(),
+        },
+    )
+    result = {"status": status, "samples": samples, "updates": updates}
+    (root / "status.json").write_text(json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def load_policy(run: str | os.PathLike[str]) -> QNetwork:
+    """The trained network of a RUN (its ``model/``), in evaluation mode, taking raw states."""
+    net = load_network(Path(run) / "model")
+    net.eval()
+    return net

@@ -1,0 +1,115 @@
+"""The training loop on a small simulated dataset: every model and learner, resume, divergence."""
+
+from __future__ import annotations
+
+import csv
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from backchannel import CheckpointError
+from backchannel.dataset import Dataset, build_dataset
+from backchannel.learn import METRICS, LearnerConfig, TrainConfig, bellman_residual, load_policy, train
+from backchannel.sim import SimConfig, simulate_corpus
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("learn")
+    simulate_corpus(root / "c", config=SimConfig(dialogs=4, sessions=2, minutes=1.0), seed=1, workers=2)
+    build_dataset(root / "c", root / "d", warn=lambda m: None)
+    return root / "d"
+
+
+def small(model: str, learner: str = "double-dqn", **kw) -> TrainConfig:
+    base = {
+        "samples": 3000,
+        "batch": 64,
+        "sequences": 4,
+        "seq_len": 20,
+        "eval_every": 1000,
+        "eval_rows": 2000,
+        "checkpoint_every": 1000,
+        "target_update": 10,
+        "lr": 1e-3,
+    }
+    base.update(kw)
+    return TrainConfig(model=model, learner=LearnerConfig(kind=learner), **base)  # type: ignore[arg-type]
+
+
+def metrics(run: Path) -> list[dict[str, str]]:
+    with (run / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize(
+    "model,learner",
+    [
+        ("mlp", "dqn"),
+        ("mlp", "double-dqn"),
+        ("mlp", "cql"),
+        ("mlp", "bcq"),
+        ("linear", "double-dqn"),
+        ("fc-lstm", "double-dqn"),
+        ("fc-lstm", "cql"),
+        ("lstm2", "bcq"),
+        ("supervised", "dqn"),
+    ],
+)
+def test_every_model_and_learner_trains(dataset: Path, tmp_path: Path, model: str, learner: str) -> None:
+    result = train(dataset, tmp_path / "run", small(model, learner))
+    assert result["status"] == "finished" and result["samples"] >= 3000
+    rows = metrics(tmp_path / "run")
+    assert list(rows[0]) == METRICS and len(rows) >= 2
+    assert all(np.isfinite(float(r["test_bellman_residual"])) for r in rows)
+    policy = load_policy(tmp_path / "run")
+    ds = Dataset(dataset)
+    residual, mean_q = bellman_residual(policy, ds, ds.split(0, "test"))
+    assert np.isfinite(residual) and np.isfinite(mean_q)
+    x = torch.from_numpy(np.array(ds.states[:50]))
+    q = policy(x[None] if policy.recurrent else x)[0]
+    assert q.shape[-1] == 2  # raw states in: the normalisation travels inside the model
+
+
+def test_q_values_grow_towards_the_return_scale(dataset: Path, tmp_path: Path) -> None:
+    """Rewards are positive paces: bootstrapping lifts Q from about 0 towards r / (1 - gamma)."""
+    train(dataset, tmp_path / "run", small("mlp", samples=20000, eval_every=4000))
+    rows = metrics(tmp_path / "run")
+    first, last = float(rows[0]["train_mean_q"]), float(rows[-1]["train_mean_q"])
+    reward = float(np.mean(Dataset(dataset).rewards))
+    assert 0 < first < last < 1.5 * reward / (1 - 0.99)
+
+
+def test_resume_continues_to_the_same_metrics(dataset: Path, tmp_path: Path) -> None:
+    config = small("mlp", samples=12000, eval_every=1000, checkpoint_every=2000)
+    train(dataset, tmp_path / "whole", config)
+    run = tmp_path / "killed"
+    code = (
+        "from backchannel.learn import LearnerConfig, TrainConfig, train\n"
+        f"config = TrainConfig.from_dict({config.to_dict()!r})\n"
+        f"train({str(dataset)!r}, {str(run)!r}, config)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 120
+    while time.time() < deadline and not (run / "checkpoint" / "state.json").exists():
+        time.sleep(0.02)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    train(dataset, run, config, resume=True)
+    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in metrics(run)]
+    assert strip == [{k: v for k, v in r.items() if k != "seconds"} for r in metrics(tmp_path / "whole")]
+    with pytest.raises(CheckpointError, match="exists; pass --resume"):
+        train(dataset, run, config)
+
+
+def test_divergence_is_a_result(dataset: Path, tmp_path: Path) -> None:
+    result = train(dataset, tmp_path / "run", small("linear", "dqn", lr=50.0, diverge_at=100.0, samples=50000))
+    assert result["status"].startswith("diverged at sample ")
+    assert metrics(tmp_path / "run")[-1]["status"] == result["status"]
