@@ -57,6 +57,7 @@ bench: $(STAMP) $(PEERS_STAMP) system-deps
 	$(BIN)/python benchmarks/corpus.py
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/dataset.py
+	$(BIN)/python benchmarks/learn.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

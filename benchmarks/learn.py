@@ -1,0 +1,84 @@
+"""Training throughput: our MLP DQN against d3rlpy's DQN, same network, batch and data, one run.
+
+Uses the dataset `benchmarks/dataset.py` builds (the default simulated corpus, fold 0). Ours: the
+training loop (sampling from the memory-mapped store, update, target sync) for 2,000 updates of 256
+tuples, and the FC-LSTM with 32 windows of L = 80. d3rlpy 2.8.1 (in .venv-peers): `DQN.fit` on our
+d3rlpy export with the same 209-100-25-2 network, batch 256, Adam 1e-4 and target interval 1,000.
+Both single-threaded. The issue's goal is >= 10x d3rlpy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch  # noqa: E402
+
+from backchannel.dataset import Dataset, export_d3rlpy  # noqa: E402
+from backchannel.learn import LearnerConfig, TrainConfig, train  # noqa: E402
+
+CACHE = Path(__file__).parent / ".cache"
+
+
+def ours(dataset: Path, model: str, updates: int) -> float:
+    torch.set_num_threads(1)
+    per = 256 if model == "mlp" else 32 * 80
+    config = TrainConfig(
+        model=model,
+        learner=LearnerConfig(kind="dqn"),
+        samples=per * updates,
+        eval_every=10**12,
+        checkpoint_every=10**12,
+        target_update=1000,
+        lr=1e-4,
+    )  # type: ignore[arg-type]
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        train(dataset, Path(tmp) / "run", config)
+        return per * updates / (time.perf_counter() - start)
+
+
+def main() -> None:
+    dataset = CACHE / "dataset-bench"
+    if not (dataset / "manifest.json").exists():
+        raise SystemExit("run benchmarks/dataset.py first (it builds the dataset this one trains on)")
+    mlp = ours(dataset, "mlp", 2000)
+    lstm = ours(dataset, "fc-lstm", 100)
+    print(f"ours, MLP DQN, batch 256: {mlp:,.0f} transitions/s; FC-LSTM, 32 x L=80: {lstm:,.0f} transitions/s")
+    peer = Path(__file__).resolve().parent.parent / ".venv-peers" / "bin" / "python"
+    if not peer.exists():
+        print("d3rlpy: the peer environment is missing (make peers)")
+        return
+    h5 = export_d3rlpy(Dataset(dataset), CACHE / "learn-bench.h5")
+    code = f"""
+import json, time, d3rlpy, torch
+torch.set_num_threads(1)
+with open({str(h5)!r}, "rb") as f:
+    rb = d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())
+dqn = d3rlpy.algos.DQNConfig(batch_size=256, learning_rate=1e-4, target_update_interval=1000,
+    encoder_factory=d3rlpy.models.VectorEncoderFactory(hidden_units=[100, 25])).create(device="cpu:0")
+dqn.build_with_dataset(rb)
+dqn.fit(rb, n_steps=200, n_steps_per_epoch=200, show_progress=False, save_interval=10**9,
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+start = time.perf_counter()
+dqn.fit(rb, n_steps=2000, n_steps_per_epoch=2000, show_progress=False, save_interval=10**9,
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+print(json.dumps({{"rate": 2000 * 256 / (time.perf_counter() - start)}}))
+"""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([str(peer), "-W", "ignore", "-c", code], capture_output=True, text=True, env=env, check=True)
+    h5.unlink()
+    d3 = json.loads(done.stdout.strip().splitlines()[-1])["rate"]
+    print(
+        f"d3rlpy 2.8.1 DQN.fit, same network and batch: {d3:,.0f} transitions/s; ours is {mlp / d3:.1f}x (goal >= 10x)"
+    )
+
+
+if __name__ == "__main__":
+    main()
