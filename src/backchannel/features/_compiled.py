@@ -17,7 +17,13 @@ __all__ = ["cepstrum", "centred_frames", "decimate", "intensity_db", "pick_pitch
 
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def windowed_frames(
-    y: np.ndarray, first_end: int, hop: int, window: np.ndarray, out: np.ndarray, weighted_sum: np.ndarray
+    y: np.ndarray,
+    first_end: int,
+    hop: int,
+    window: np.ndarray,
+    window_sq: np.ndarray,
+    out: np.ndarray,
+    weighted_sum: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
     """Row i of ``out`` = y[e - L : e] * window, e = first_end + i * hop, zero-padded to the row width.
 
@@ -25,7 +31,6 @@ def windowed_frames(
     """
     n = out.shape[0]
     length = window.shape[0]
-    window_sq = window * window
     for i in range(n):
         frame = y[first_end + i * hop - length : first_end + i * hop]
         row = out[i]

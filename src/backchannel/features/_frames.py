@@ -71,7 +71,7 @@ def mfcc(*, y: np.ndarray, n_frames: int, config: FeatureConfig) -> tuple[np.nda
     k = kernels(config)
     windowed = np.empty((n_frames, config.n_fft), np.float32)
     dc = np.empty(n_frames, np.float64)
-    windowed_frames(y, _first_end(config), config.hop_length, k.mfcc_window, windowed, dc)
+    windowed_frames(y, _first_end(config), config.hop_length, k.mfcc_window, k.window_sq, windowed, dc)
     spectrum = scipy.fft.rfft(windowed, axis=1)
     coefficients = np.empty((n_frames, config.n_mfcc), np.float32)
     energy = np.empty(n_frames, np.float64)

@@ -101,8 +101,7 @@ class TrainConfig:
         return self.model in ("fc-lstm", "lstm2")
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        return d
+        return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:

@@ -64,7 +64,6 @@ class _Dialogs:
         self.extractors = [StreamingExtractor(FeatureConfig()) for _ in range(n)]
         self.window = config.steps(config.reward_window_s)
         self.ce_history = np.zeros((n, self.window), np.int64)
-        self.last: StepOut | None = None
         self.steps = 0
 
     def advance(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, StepOut]:
@@ -81,7 +80,6 @@ class _Dialogs:
                 have[i] = True
         self.ce_history = np.roll(self.ce_history, -1, axis=1)
         self.ce_history[:, -1] = out.ce
-        self.last = out
         self.steps += 1
         return obs, have, out
 
