@@ -328,7 +328,20 @@ def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
 @click.option("--burn-in", type=int, default=0, show_default=True)
 @click.option("--lr", type=float, default=1e-4, show_default=True)
 @click.option("--eval-every", type=int, default=100_000, show_default=True, help="Samples between metric rows.")
+@click.option("--batch", type=int, default=256, show_default=True, help="Tuples per update (feed-forward).")
+@click.option("--sequences", type=int, default=32, show_default=True, help="Windows per update (recurrent).")
+@click.option("--target-update", type=int, default=1000, show_default=True, help="Updates between target syncs.")
+@click.option("--polyak", type=float, default=0.0, show_default=True, help="Soft target rate tau (0: hard syncs).")
+@click.option("--td-loss", type=click.Choice(["huber", "mse"]), default="huber", show_default=True)
+@click.option("--gamma", type=float, default=0.99, show_default=True)
+@click.option("--cql-alpha", type=float, default=1.0, show_default=True)
+@click.option("--bcq-threshold", type=float, default=0.3, show_default=True)
+@click.option("--laugh-weight", type=float, default=1.0, show_default=True, help="Supervised: laugh-class weight.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--device", default="auto", show_default=True, help="auto (a GPU when present), cpu or cuda[:N].")
+@click.option(
+    "--tensorboard/--no-tensorboard", default=True, show_default=True, help="Mirror metrics to RUN/tensorboard."
+)
 @click.option("--resume", is_flag=True, help="Continue RUN from its last checkpoint.")
 def train_command(
     dataset_path: Path,
@@ -341,7 +354,18 @@ def train_command(
     burn_in: int,
     lr: float,
     eval_every: int,
+    batch: int,
+    sequences: int,
+    target_update: int,
+    polyak: float,
+    td_loss: str,
+    gamma: float,
+    cql_alpha: float,
+    bcq_threshold: float,
+    laugh_weight: float,
     seed: int,
+    device: str,
+    tensorboard: bool,
     resume: bool,
 ) -> None:
     """Learn a Q-function (or the supervised baseline) on one fold of DATASET; curves in RUN/metrics.csv."""
@@ -349,8 +373,19 @@ def train_command(
 
     config = TrainConfig(
         model=model,  # type: ignore[arg-type]
-        learner=LearnerConfig(kind=learner),  # type: ignore[arg-type]
+        learner=LearnerConfig(
+            kind=learner,  # type: ignore[arg-type]
+            gamma=gamma,
+            td_loss=td_loss,  # type: ignore[arg-type]
+            cql_alpha=cql_alpha,
+            bcq_threshold=bcq_threshold,
+        ),
         fold=fold,
+        batch=batch,
+        sequences=sequences,
+        target_update=target_update,
+        polyak=polyak,
+        laugh_weight=laugh_weight,
         samples=samples,
         seq_len=seq_len,
         burn_in=burn_in,
@@ -359,7 +394,7 @@ def train_command(
         seed=seed,
         checkpoint_every=max(eval_every, samples // 10),
     )
-    result = train(dataset_path, out, config, resume=resume, progress=True)
+    result = train(dataset_path, out, config, resume=resume, progress=True, device=device, tensorboard=tensorboard)
     click.echo(
         f"{out}: {result['status']} after {result['samples']:,} samples ({result['updates']:,} updates)", err=True
     )

@@ -113,3 +113,28 @@ def test_divergence_is_a_result(dataset: Path, tmp_path: Path) -> None:
     result = train(dataset, tmp_path / "run", small("linear", "dqn", lr=50.0, diverge_at=100.0, samples=50000))
     assert result["status"].startswith("diverged at sample ")
     assert metrics(tmp_path / "run")[-1]["status"] == result["status"]
+
+
+def test_tensorboard_mirrors_the_metrics(dataset: Path, tmp_path: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    train(dataset, tmp_path / "run", small("mlp"))
+    board = EventAccumulator(str(tmp_path / "run" / "tensorboard"))
+    board.Reload()
+    rows = metrics(tmp_path / "run")
+    events = board.Scalars("test_bellman_residual")
+    assert [e.step for e in events] == [int(r["samples"]) for r in rows]
+    assert np.allclose([e.value for e in events], [float(r["test_bellman_residual"]) for r in rows], rtol=1e-5)
+
+
+def test_device_choice() -> None:
+    from backchannel import ParameterError
+    from backchannel.learn import resolve_device
+
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ParameterError, match="expected auto, cpu or cuda"):
+        resolve_device("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ParameterError, match="no CUDA GPU"):
+            resolve_device("cuda")

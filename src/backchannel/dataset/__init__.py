@@ -3,6 +3,7 @@
 ``build_dataset(corpus, out)`` builds it; ``Dataset(out)`` opens it memory-mapped.
 """
 
+from backchannel.dataset._arrays import ArrayTrajectory, dataset_from_arrays
 from backchannel.dataset._build import DatasetConfig, build_dataset, corpus_fingerprint, missing_kinds
 from backchannel.dataset._export import export_d3rlpy, export_minari
 from backchannel.dataset._info import behavior_return, dataset_summary, format_dataset_summary, plot_trajectory
@@ -10,6 +11,7 @@ from backchannel.dataset._reward import CE_KINDS, RewardConfig, actions_of, ce_p
 from backchannel.dataset._store import Dataset, Trajectory
 
 __all__ = [
+    "ArrayTrajectory",
     "CE_KINDS",
     "Dataset",
     "DatasetConfig",
@@ -21,6 +23,7 @@ __all__ = [
     "ce_per_step",
     "connection_events",
     "corpus_fingerprint",
+    "dataset_from_arrays",
     "dataset_summary",
     "export_d3rlpy",
     "export_minari",

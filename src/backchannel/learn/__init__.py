@@ -4,7 +4,7 @@ from backchannel.learn._checkpoint import load_network, save_network
 from backchannel.learn._losses import LEARNERS, LearnerConfig, Losses, q_loss, supervised_loss, td_target
 from backchannel.learn._networks import NETWORKS, NetworkConfig, QNetwork, make_network
 from backchannel.learn._samplers import Batch, SequenceSampler, TupleSampler
-from backchannel.learn._train import METRICS, TrainConfig, bellman_residual, load_policy, train
+from backchannel.learn._train import METRICS, TrainConfig, bellman_residual, load_policy, resolve_device, train
 
 __all__ = [
     "METRICS",
@@ -14,6 +14,7 @@ __all__ = [
     "TupleSampler",
     "bellman_residual",
     "load_policy",
+    "resolve_device",
     "train",
     "LEARNERS",
     "NETWORKS",

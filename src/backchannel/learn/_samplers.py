@@ -25,6 +25,12 @@ class Batch:
     rewards: torch.Tensor
     mask: torch.Tensor
 
+    def to(self, device: torch.device) -> Batch:
+        """The batch on ``device`` (itself when already there)."""
+        if device.type == "cpu":
+            return self
+        return Batch(*(t.to(device, non_blocking=True) for t in (self.states, self.actions, self.rewards, self.mask)))
+
 
 class TupleSampler:
     """Uniformly random tuples (s, a, r, s') from the given trajectories (experience replay)."""

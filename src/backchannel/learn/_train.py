@@ -34,7 +34,7 @@ from backchannel.learn._losses import LearnerConfig, q_loss, supervised_loss
 from backchannel.learn._networks import NetworkConfig, QNetwork
 from backchannel.learn._samplers import SequenceSampler, TupleSampler
 
-__all__ = ["METRICS", "TrainConfig", "bellman_residual", "load_policy", "train"]
+__all__ = ["METRICS", "TrainConfig", "bellman_residual", "load_policy", "resolve_device", "train"]
 
 METRICS = [
     "samples",
@@ -110,8 +110,49 @@ class TrainConfig:
         return cls(**data)
 
 
-def _network(config: TrainConfig) -> QNetwork:
-    return QNetwork(NetworkConfig(kind="mlp" if config.model == "supervised" else config.model))
+def resolve_device(device: str) -> torch.device:
+    """``auto`` is CUDA when a GPU is present and the CPU otherwise; ``cpu``/``cuda[:N]`` as given."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except RuntimeError:
+        raise ParameterError(f"device {device!r}: expected auto, cpu or cuda[:N]") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ParameterError(f"device {device!r}: no CUDA GPU is available here (use auto or cpu)")
+    if resolved.type not in ("cpu", "cuda"):
+        raise ParameterError(f"device {device!r}: expected auto, cpu or cuda[:N]")
+    return resolved
+
+
+class _Board:
+    """TensorBoard scalars beside metrics.csv (``RUN/tensorboard``); silent when tensorboard is absent."""
+
+    def __init__(self, root: Path, enabled: bool, start: int) -> None:
+        self.writer: Any = None
+        if not enabled:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:  # tensorboard is a declared dependency; a trimmed install just loses the mirror
+            return
+        self.writer = SummaryWriter(str(root / "tensorboard"), purge_step=start or None)
+
+    def row(self, row: dict[str, Any]) -> None:
+        if self.writer is None:
+            return
+        for key in METRICS[2:-1]:
+            if row.get(key) not in ("", None):
+                self.writer.add_scalar(key, float(row[key]), int(row["samples"]))
+        self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _network(config: TrainConfig, inputs: int) -> QNetwork:
+    return QNetwork(NetworkConfig(kind="mlp" if config.model == "supervised" else config.model, inputs=inputs))
 
 
 @torch.no_grad()
@@ -121,14 +162,18 @@ def _q_over(net: QNetwork, dataset: Dataset, trajectories: list[Trajectory], lim
     total = sum(t.length - 1 for t in trajectories)
     stride = max(1, math.ceil(total / limit))
     for t in trajectories:
-        x = torch.from_numpy(np.array(dataset.states[t.rows]))  # a copy: the memory map is read-only
-        if net.recurrent:
-            q = net(x[None])[0][0]
-        else:
-            q = net(x)[0]
         keep = np.arange(0, t.length - 1, stride)
-        q_s.append(q[keep].numpy())
-        q_n.append(q[keep + 1].numpy())
+        if net.recurrent:  # stateful over the whole dialog, as the agent runs
+            x = torch.from_numpy(np.array(dataset.states[t.rows])).to(net.mean.device)  # the map is read-only
+            q = net(x[None])[0][0].cpu()
+            q_s.append(q[keep].numpy())
+            q_n.append(q[keep + 1].numpy())
+        else:  # only the rows that enter the metric, and their successors
+            rows = t.offset + np.stack([keep, keep + 1], axis=1).ravel()
+            x = torch.from_numpy(np.asarray(dataset.states[rows], np.float32)).to(net.mean.device)
+            q = net(x)[0].cpu().reshape(len(keep), 2, -1)
+            q_s.append(q[:, 0].numpy())
+            q_n.append(q[:, 1].numpy())
         acts.append(np.asarray(dataset.actions[t.rows])[keep])
         rews.append(np.asarray(dataset.rewards[t.rows])[keep])
     return np.concatenate(q_s), np.concatenate(q_n), np.concatenate(acts), np.concatenate(rews)
@@ -175,9 +220,17 @@ def train(
     *,
     resume: bool = False,
     progress: bool = False,
+    device: str = "cpu",
+    tensorboard: bool = True,
 ) -> dict[str, Any]:
-    """Train on fold ``config.fold`` of the dataset; write ``run``; return the final status."""
+    """Train on fold ``config.fold`` of the dataset; write ``run``; return the final status.
+
+    ``device`` is ``auto`` (a GPU when present), ``cpu`` or ``cuda[:N]``; resuming reproduces an
+    uninterrupted run exactly on the CPU (GPU kernels need not be deterministic). ``tensorboard``
+    mirrors every metrics row to ``RUN/tensorboard``.
+    """
     config = config or TrainConfig()
+    dev = resolve_device(device)
     root = Path(run)
     if root.exists() and any(root.iterdir()) and not resume:
         raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")
@@ -188,15 +241,20 @@ def train(
     rng = np.random.default_rng(config.seed)
     ds = Dataset(dataset_path)
     train_split, test_split = ds.split(config.fold, "train"), ds.split(config.fold, "test")
-    net = _network(config)
+    dim = int(ds.states.shape[1])
+    net = _network(config, dim)
     mean, std = ds.normalization(config.fold)
     net.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
     target = copy.deepcopy(net)
-    bc = _network(config) if config.learner.kind == "bcq" else None
+    bc = _network(config, dim) if config.learner.kind == "bcq" else None
     if bc is not None:
         bc.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
+    for module in (net, target, bc):
+        if module is not None:
+            module.to(dev)
     params = list(net.parameters()) + (list(bc.parameters()) if bc is not None else [])
-    opt = torch.optim.Adam(params, lr=config.lr)
+    # fused Adam: one kernel for all parameters instead of a dozen small ops per tensor
+    opt = torch.optim.Adam(params, lr=config.lr, fused=True)
     sampler: TupleSampler | SequenceSampler
     if config.recurrent:
         sampler = SequenceSampler(ds, train_split, config.sequences, config.seq_len, config.burn_in)
@@ -212,7 +270,7 @@ def train(
         state = json.loads((root / "checkpoint" / "state.json").read_text())
         if state["config"] != json.loads(json.dumps(config.to_dict())):
             raise CheckpointError(f"{root}: was trained with another config; start a new RUN")
-        tensors = load_file(str(root / "checkpoint" / "state.safetensors"))
+        tensors = load_file(str(root / "checkpoint" / "state.safetensors"), device=str(dev))
         net.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("online.")})
         target.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("target.")})
         if bc is not None:
@@ -221,12 +279,12 @@ def train(
         for i, p in enumerate(params):
             if f"opt.{i}.exp_avg" in tensors:
                 opt.state[p] = {
-                    "step": tensors[f"opt.{i}.step"],
+                    "step": tensors[f"opt.{i}.step"].float(),
                     "exp_avg": tensors[f"opt.{i}.exp_avg"],
                     "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"],
                 }
         opt.param_groups[0]["lr"] = opt_state["lr"]
-        torch.set_rng_state(tensors["torch_rng"])
+        torch.set_rng_state(tensors["torch_rng"].cpu())
         rng.bit_generator.state = state["numpy_rng"]
         samples, updates = state["samples"], state["updates"]
         with (root / "metrics.csv").open() as f:
@@ -240,6 +298,7 @@ def train(
     next_eval = (samples // config.eval_every + 1) * config.eval_every
     next_checkpoint = (samples // config.checkpoint_every + 1) * config.checkpoint_every
     loss_value = float("nan")
+    board = _Board(root, tensorboard, samples)
 
     def metrics() -> dict[str, Any]:
         net.eval()
@@ -286,7 +345,8 @@ def train(
 
     # the loop
     while status == "running" and samples < config.samples:
-        batch = sampler.sample(rng)
+        batch = sampler.sample(rng).to(dev)
+        # gradients flow only through Q(s, .): s' goes through the online and target nets without them
         if config.recurrent:
             q_all, _ = net(batch.states)
             q, q_next_online = q_all[:, :-1], q_all[:, 1:].detach()
@@ -295,14 +355,16 @@ def train(
                 bn = None if bc is None else bc(batch.states)[0][:, 1:]
             b = None if bc is None else bc(batch.states)[0][:, :-1]
         else:
-            both = batch.states.reshape(-1, batch.states.shape[-1])
-            q_both, _ = net(both)
-            q_both = q_both.reshape(batch.states.shape[0], 2, -1)
-            q, q_next_online = q_both[:, 0], q_both[:, 1].detach()
+            s0, s1 = batch.states[:, 0], batch.states[:, 1]
+            q, _ = net(s0)
             with torch.no_grad():
-                q_next_target = target(batch.states[:, 1])[0]
-                bn = None if bc is None else bc(batch.states[:, 1])[0]
-            b = None if bc is None else bc(batch.states[:, 0])[0]
+                if config.model == "supervised":  # cross-entropy at s only
+                    q_next_online = q_next_target = q
+                else:
+                    q_next_online = net(s1)[0] if config.learner.kind != "dqn" else q
+                    q_next_target = target(s1)[0]
+                bn = None if bc is None else bc(s1)[0]
+            b = None if bc is None else bc(s0)[0]
         if config.model == "supervised":
             loss = supervised_loss(q, batch.actions, laugh_weight=config.laugh_weight)
         else:
@@ -325,6 +387,8 @@ def train(
         bar.update(per_update)
         loss_value = float(loss.detach())
         mean_q = float(q.detach().mean())
+        if progress and updates % 50 == 0:
+            bar.set_postfix(loss=f"{loss_value:.4g}", q=f"{mean_q:.3g}", refresh=False)
         if (
             not (math.isfinite(loss_value) and math.isfinite(mean_q))
             or max(abs(loss_value), abs(mean_q)) > config.diverge_at
@@ -343,6 +407,7 @@ def train(
                     "status": status,
                 }
             )
+            board.row(rows[-1])
             break
         if config.polyak > 0:
             with torch.no_grad():
@@ -352,11 +417,13 @@ def train(
             target.load_state_dict(net.state_dict())
         if samples >= next_eval:
             rows.append(metrics())
+            board.row(rows[-1])
             next_eval += config.eval_every
         if samples >= next_checkpoint:
             checkpoint()
             next_checkpoint += config.checkpoint_every
     bar.close()
+    board.close()
     if status == "running":
         status = "finished"
     checkpoint()

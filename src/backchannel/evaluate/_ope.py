@@ -1,0 +1,690 @@
+r"""Off-policy estimators over windows of H steps that start at every step of every trajectory.
+
+The evaluation data are trajectories (one dialog seen from one role) of 25 ms steps, concatenated
+row by row. A *window* is H consecutive steps of one trajectory; windows start at every step
+(paper: "trajectories of length 200 samples with shifts at every sample"), so they overlap by
+H - 1 steps. Window i's importance weight at its step t is
+
+.. math::
+
+    \rho_t^{(i)} = \prod_{k=0}^{t} \frac{\pi(a_k \mid s_k)}{\pi_b(a_k \mid s_k)},
+
+and the estimators are (n windows, :math:`w_t^{(i)} = \rho_t^{(i)} / \sum_j \rho_t^{(j)}`,
+:math:`\hat v(s) = \sum_a \pi(a \mid s)\, \hat q(s, a)`):
+
+.. math::
+
+    \hat V_{\text{step-WIS}} = \sum_{t=0}^{H-1} \gamma^t \sum_i w_t^{(i)} r_t^{(i)} \qquad \text{(paper eq. 6)}
+
+    \hat V_{\text{WIS}} = \sum_{t=0}^{H-1} \gamma^t \sum_i
+        \frac{\rho_{H-1}^{(i)}}{\sum_j \rho_{H-1}^{(j)}} r_t^{(i)} \qquad
+    \hat V_{\text{PDIS}} = \frac1n \sum_i \sum_{t=0}^{H-1} \gamma^t \rho_t^{(i)} r_t^{(i)}
+
+    \hat V_{\text{WDR}} = \sum_{t=0}^{H-1} \gamma^t \sum_i \Big( w_t^{(i)}
+        \big(r_t^{(i)} - \hat q(s_t^{(i)}, a_t^{(i)})\big) + w_{t-1}^{(i)}\, \hat v(s_t^{(i)}) \Big),
+        \quad w_{-1}^{(i)} = \tfrac1n
+
+and the per-decision DR is WDR with :math:`w_t = \rho_t / n` (unbiased when :math:`\pi_b` is the true
+behaviour policy, whatever :math:`\hat q`). The behaviour data's own value is step-WIS with
+:math:`\pi = \pi_b`: the mean discounted return of a window.
+
+**Windows that would run past a trajectory's end** (``OPEConfig.partial_windows``): ``"drop"`` (the
+default) keeps only full windows, starts ``0 .. length - H``, so a trajectory shorter than H gives
+none. ``"truncate"`` starts a window at every step and cuts it at the trajectory's end; every sum
+and every normalisation at step t then runs over the windows *alive* at t (``1/n`` becomes
+``1/n_t``, and :math:`w_{t-1}` is normalised over the windows alive at t). That treats a cut
+window's missing steps as like the others' (missing at random), not as zero reward. With only full
+windows both modes give the same numbers.
+
+**Log space.** At 40 Hz a product of 200 ratios easily leaves float64 (a laugh where
+:math:`\pi_b(\text{laugh}) = 0.015` and :math:`\pi = 0.95` is a ratio of 63; 200 steps of 0.05 / 0.985
+are 1e-259). The weights are therefore kept as :math:`\log \rho_t = \sum_{k \le t} \log(\pi / \pi_b)`,
+summed in each window, and every sum over windows at a step t is taken as
+:math:`e^{M_t} \sum_i e^{\log \rho_t^{(i)} - M_t}` with :math:`M_t` the largest log-weight at t, so
+the normalised weights never under- or overflow. A zero target probability gives a log-weight of
+-inf (weight 0); a step at which every window has weight 0 adds nothing to a weighted estimate
+(its effective sample size is 0). The unweighted estimators (PDIS, per-decision DR) multiply by
+:math:`e^{M_t}` at the end and are ``inf`` when that is beyond float64: the estimate itself is.
+
+**Per-trajectory statistics.** One compiled pass over each trajectory gives, per step t, the
+largest log-weight and the scaled sums :math:`\sum_i e^{\log\rho - m}`, :math:`\sum_i e^{2(\log\rho - m)}`
+and :math:`\sum_i e^{\log\rho - m} x_t^{(i)}` over that trajectory's windows. Every estimate, on
+the full data or on a bootstrap resample of trajectories, is a rescaled weighted sum of these
+(J, H) arrays, so a resample costs O(J H), not O(N H).
+
+References:
+    D. Precup, R. S. Sutton, S. Singh, "Eligibility traces for off-policy policy evaluation", ICML 2000.
+    P. S. Thomas, E. Brunskill, "Data-efficient off-policy policy evaluation for reinforcement
+    learning", ICML 2016 (weighted doubly robust).
+    N. Jiang, L. Li, "Doubly robust off-policy value evaluation for reinforcement learning", ICML 2016.
+    L. Kish, "Survey Sampling", 1965 (effective sample size).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any, Literal, Protocol
+
+import numba
+import numpy as np
+
+from backchannel.errors import ParameterError
+
+__all__ = [
+    "ESTIMATORS",
+    "OPEConfig",
+    "OPEData",
+    "OPEEstimator",
+    "OPEResult",
+    "behavior_value",
+    "per_decision_dr",
+    "per_decision_is",
+    "step_wis",
+    "trajectory_wis",
+    "weighted_dr",
+]
+
+# Which log-weight a sum at step t uses: rho_t, rho_{t-1} (rho_{-1} = 1) or the window's last rho.
+_STEP, _PREVIOUS, _FINAL = 0, 1, 2
+# Resamples combined at once: bounds the (resamples, trajectories, H) temporaries.
+_BOOTSTRAP_CHUNK = 32
+
+
+@dataclass(frozen=True)
+class OPEConfig:
+    """How the windows are cut and how the confidence interval is drawn.
+
+    The defaults are the paper's: windows of 200 steps (5 s at 40 Hz) starting at every step,
+    gamma = 0.99. The interval is a percentile bootstrap over trajectories (see :func:`step_wis`).
+    """
+
+    horizon: int = 200
+    """H, steps per window (200 = 5 s at 25 ms a step)"""
+    gamma: float = 0.99
+    """discount per step, in (0, 1]"""
+    partial_windows: Literal["drop", "truncate"] = "drop"
+    """drop: only full windows (starts 0 .. length - H); truncate: a window at every start, cut at the
+    trajectory's end, each step normalised over the windows alive at it"""
+    n_bootstrap: int = 200
+    """bootstrap resamples of the trajectories for the confidence interval (0: no interval)"""
+    confidence: float = 0.95
+    """coverage of the percentile interval, in (0, 1)"""
+    seed: int = 0
+    """seed of the bootstrap's resampling"""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ParameterError(f"OPEConfig.horizon={self.horizon!r} must be an integer >= 1")
+        if not (isinstance(self.gamma, int | float) and 0 < self.gamma <= 1):
+            raise ParameterError(f"OPEConfig.gamma={self.gamma!r} must be in (0, 1]")
+        if self.partial_windows not in ("drop", "truncate"):
+            raise ParameterError(f"OPEConfig.partial_windows={self.partial_windows!r} must be 'drop' or 'truncate'")
+        if isinstance(self.n_bootstrap, bool) or not isinstance(self.n_bootstrap, int) or self.n_bootstrap < 0:
+            raise ParameterError(f"OPEConfig.n_bootstrap={self.n_bootstrap!r} must be an integer >= 0")
+        if not (isinstance(self.confidence, int | float) and 0 < self.confidence < 1):
+            raise ParameterError(f"OPEConfig.confidence={self.confidence!r} must be in (0, 1)")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ParameterError(f"OPEConfig.seed={self.seed!r} must be an integer >= 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> OPEConfig:
+        return cls(**data)
+
+
+def _vector(name: str, value: Any, n: int | None, dtype: type) -> np.ndarray:
+    array: np.ndarray = np.ascontiguousarray(value, dtype=dtype)
+    if array.ndim != 1 or (n is not None and array.shape[0] != n):
+        expected = "(N,)" if n is None else f"(N,) = ({n},)"
+        raise ParameterError(f"OPEData.{name} has shape {array.shape}; expected {expected}")
+    return array
+
+
+def _first_bad(name: str, bad: np.ndarray, values: np.ndarray, expected: str) -> None:
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise ParameterError(f"OPEData.{name} must be {expected}; found {values[row].item()!r} at row {row}")
+
+
+@dataclass(frozen=True, eq=False)
+class OPEData:
+    """The evaluation rows: concatenated trajectories with the two policies' laugh probabilities.
+
+    Arrays are converted (float64, contiguous) and checked on construction; replace the target
+    policy with ``dataclasses.replace(data, target_laugh=...)`` (checked again).
+
+    Parameters
+    ----------
+    rewards : np.ndarray [shape=(N,)]
+        r_t, finite.
+    actions : np.ndarray [shape=(N,)]
+        a_t of the data, 0 (no laugh) or 1 (laugh).
+    target_laugh : np.ndarray [shape=(N,)]
+        pi(laugh | s_t) of the evaluated policy, in [0, 1].
+    behavior_laugh : np.ndarray [shape=(N,)]
+        pi_b(laugh | s_t), strictly inside (0, 1): the ratios divide by pi_b(a_t | s_t).
+    lengths : np.ndarray [shape=(n_trajectories,)]
+        steps per trajectory, each >= 1, in row order; they sum to N.
+    q_hat : np.ndarray [shape=(N, 2)] or None
+        Q^pi(s_t, a) for a = 0, 1 from a fitted-Q evaluation of the target policy; needed by the
+        doubly robust estimators only.
+    """
+
+    rewards: np.ndarray  # (N,) float64
+    actions: np.ndarray  # (N,) int8, 0/1
+    target_laugh: np.ndarray  # (N,) float64 in [0, 1]
+    behavior_laugh: np.ndarray  # (N,) float64 in (0, 1)
+    lengths: np.ndarray  # (n_trajectories,) int64
+    q_hat: np.ndarray | None = None  # (N, 2) float64
+
+    def __post_init__(self) -> None:
+        rewards = _vector("rewards", self.rewards, None, np.float64)
+        n = rewards.shape[0]
+        if n == 0:
+            raise ParameterError("OPEData has no rows")
+        _first_bad("rewards", ~np.isfinite(rewards), rewards, "finite")
+        raw_actions = _vector("actions", self.actions, n, np.float64)
+        _first_bad("actions", (raw_actions != 0) & (raw_actions != 1), raw_actions, "0 or 1")
+        target = _vector("target_laugh", self.target_laugh, n, np.float64)
+        _first_bad("target_laugh", ~((target >= 0) & (target <= 1)), target, "in [0, 1]")
+        behavior = _vector("behavior_laugh", self.behavior_laugh, n, np.float64)
+        _first_bad(
+            "behavior_laugh",
+            ~((behavior > 0) & (behavior < 1)),
+            behavior,
+            "strictly inside (0, 1) (the importance ratios divide by it)",
+        )
+        raw_lengths = np.asarray(self.lengths)
+        if raw_lengths.ndim != 1 or raw_lengths.shape[0] == 0:
+            raise ParameterError(f"OPEData.lengths has shape {raw_lengths.shape}; expected (n_trajectories,)")
+        if not np.issubdtype(raw_lengths.dtype, np.integer):
+            raise ParameterError(f"OPEData.lengths must be integers; found dtype {raw_lengths.dtype}")
+        lengths = np.ascontiguousarray(raw_lengths, dtype=np.int64)
+        _first_bad("lengths", lengths < 1, lengths, ">= 1")
+        if int(lengths.sum()) != n:
+            raise ParameterError(f"OPEData.lengths sum to {int(lengths.sum())}, but there are {n} rows")
+        q_hat = None
+        if self.q_hat is not None:
+            q_hat = np.ascontiguousarray(self.q_hat, dtype=np.float64)
+            if q_hat.shape != (n, 2):
+                raise ParameterError(f"OPEData.q_hat has shape {q_hat.shape}; expected (N, 2) = ({n}, 2)")
+            flat = q_hat.reshape(-1)
+            bad = ~np.isfinite(flat)
+            if bad.any():
+                row = int(np.argmax(bad)) // 2
+                raise ParameterError(f"OPEData.q_hat must be finite; found {q_hat[row].tolist()!r} at row {row}")
+        for name, value in (
+            ("rewards", rewards),
+            ("actions", raw_actions.astype(np.int8)),
+            ("target_laugh", target),
+            ("behavior_laugh", behavior),
+            ("lengths", lengths),
+            ("q_hat", q_hat),
+        ):
+            object.__setattr__(self, name, value)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.rewards.shape[0])
+
+    @property
+    def n_trajectories(self) -> int:
+        return int(self.lengths.shape[0])
+
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """First row of each trajectory, (n_trajectories,) int64."""
+        return np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
+
+    @cached_property
+    def log_ratios(self) -> np.ndarray:
+        """log pi(a_t|s_t) - log pi_b(a_t|s_t), (N,); -inf where the target policy cannot take a_t."""
+        laugh = self.actions == 1
+        target = np.where(laugh, self.target_laugh, 1.0 - self.target_laugh)
+        behavior = np.where(laugh, self.behavior_laugh, 1.0 - self.behavior_laugh)
+        with np.errstate(divide="ignore"):
+            return np.log(target) - np.log(behavior)
+
+    def _require_q_hat(self, estimator: str) -> np.ndarray:
+        if self.q_hat is None:
+            raise ParameterError(f"{estimator} needs OPEData.q_hat (Q^pi(s, a) of a fitted-Q evaluation); it is None")
+        return self.q_hat
+
+
+@dataclass(frozen=True)
+class OPEResult:
+    """One estimate with its bootstrap interval and effective sample size.
+
+    ``ess_last`` and ``ess_min`` are Kish's effective sample size (sum w)^2 / sum w^2 of the
+    estimator's importance weights over the windows alive at a step t: at the last step
+    (t = H - 1, where the weights are most uneven) and the smallest over t. With pi = pi_b both
+    equal the number of windows. A value far below ``n_windows`` says a few windows carry the
+    estimate. The trajectory-wise estimator's weights are the windows' last-step rho at every t.
+    """
+
+    estimator: str
+    """which estimator (a key of ESTIMATORS)"""
+    value: float
+    """the estimated value of the target policy over H steps (discounted sum of rewards)"""
+    ci_low: float
+    """lower end of the percentile bootstrap interval (nan when n_bootstrap = 0)"""
+    ci_high: float
+    """upper end of the percentile bootstrap interval (nan when n_bootstrap = 0)"""
+    confidence: float
+    """the interval's nominal coverage"""
+    n_bootstrap: int
+    """resamples of trajectories behind the interval"""
+    ess_last: float
+    """Kish effective sample size of the weights at the window's last step"""
+    ess_min: float
+    """the smallest Kish effective sample size over the steps of a window"""
+    n_windows: int
+    """windows that entered the estimate"""
+    n_trajectories: int
+    """trajectories with at least one window"""
+    horizon: int
+    """H, steps per window"""
+    gamma: float
+    """discount per step"""
+    partial_windows: str
+    """how windows at a trajectory's end were treated (OPEConfig.partial_windows)"""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready values; a nan (no interval) becomes None."""
+        out = dataclasses.asdict(self)
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in out.items()}
+
+
+class OPEEstimator(Protocol):
+    """What every estimator of this module is: evaluation rows and a config in, one result out."""
+
+    def __call__(self, data: OPEData, config: OPEConfig | None = None) -> OPEResult: ...
+
+
+# exp(y) for y <= 0 as a loop LLVM can vectorise (no libm call): y = k ln 2 + r, |r| <= ln 2 / 2, a
+# degree-13 Taylor polynomial for e^r (error < 1e-17) and 2^k from its exponent bits. Within 2.3e-16
+# of math.exp on [-708, 0]; below -708 (e^y < 3e-308, nothing next to the max's e^0 = 1) it is 0.
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_TAYLOR = tuple(1.0 / math.factorial(i) for i in range(14))
+_FAST = {"reassoc", "contract"}
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})  # no reassociation: it would undo the r split
+def _exp_shifted(log_weight: np.ndarray, shift: float, n: int, out: np.ndarray, bits: np.ndarray) -> None:
+    """out[:n] = exp(log_weight[:n] - shift), for arguments <= 0 (-inf gives 0)."""  # pragma: no cover - compiled
+    c = _TAYLOR
+    for s in range(n):
+        y = log_weight[s] - shift
+        tiny = y < -708.0
+        y = max(y, -708.0)
+        k = np.floor(y * _LOG2E + 0.5)
+        r = y - k * _LN2_HI - k * _LN2_LO
+        p = c[13]
+        p = p * r + c[12]
+        p = p * r + c[11]
+        p = p * r + c[10]
+        p = p * r + c[9]
+        p = p * r + c[8]
+        p = p * r + c[7]
+        p = p * r + c[6]
+        p = p * r + c[5]
+        p = p * r + c[4]
+        p = p * r + c[3]
+        p = p * r + c[2]
+        p = p * r + c[1]
+        p = p * r + c[0]
+        bits[s] = (np.int64(k) + 1023) << 52
+        out[s] = 0.0 if tiny else p
+    scale = bits.view(np.float64)
+    for s in range(n):
+        out[s] *= scale[s]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
+def _trajectory_stats(
+    log_ratio: np.ndarray,
+    values: np.ndarray,
+    offsets: np.ndarray,
+    lengths: np.ndarray,
+    horizon: int,
+    truncate: bool,
+    kind: int,
+    top: np.ndarray,
+    total: np.ndarray,
+    square: np.ndarray,
+    sums: np.ndarray,
+    alive: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """Per trajectory j and window step t, over the windows of j alive at t (a prefix of the starts):
+    ``top[j, t]`` the largest log-weight m, ``total`` = sum e^(lw - m), ``square`` = sum e^(2 (lw - m)),
+    ``sums[j, c, t]`` = sum e^(lw - m) values[c, start + t], ``alive`` their number. The log-weight lw
+    is log rho_t (kind 0), log rho_{t-1} (1; 0 at t = 0) or the window's last log rho (2).
+
+    The loop runs over t outside and window starts inside, so log rho_t of every window is one add
+    to its log rho_{t-1}, and each inner loop is a pass over a contiguous vector.
+    """
+    n_values = values.shape[0]
+    for j in range(lengths.shape[0]):
+        first = offsets[j]
+        length = lengths[j]
+        starts = length if truncate else length - horizon + 1
+        if starts <= 0:
+            continue
+        log_rho = np.zeros(starts)
+        if kind == 2:
+            for t in range(horizon):
+                for s in range(min(starts, length - t)):
+                    log_rho[s] += log_ratio[first + s + t]
+        weight = np.empty(starts)
+        bits = np.empty(starts, np.int64)
+        for t in range(horizon):
+            n_alive = min(starts, length - t)
+            if n_alive <= 0:
+                break
+            lw = log_rho
+            if kind == 0:
+                for s in range(n_alive):
+                    log_rho[s] += log_ratio[first + s + t]
+            m = -np.inf
+            for s in range(n_alive):
+                m = max(m, lw[s])
+            top[j, t] = m
+            alive[j, t] = n_alive
+            if m > -np.inf:
+                _exp_shifted(lw, m, n_alive, weight, bits)
+                acc = 0.0
+                acc2 = 0.0
+                for s in range(n_alive):
+                    acc += weight[s]
+                    acc2 += weight[s] * weight[s]
+                total[j, t] = acc
+                square[j, t] = acc2
+                for c in range(n_values):
+                    row = values[c, first + t : first + t + n_alive]
+                    acc = 0.0
+                    for s in range(n_alive):
+                        acc += weight[s] * row[s]
+                    sums[j, c, t] = acc
+            if kind == 1:
+                for s in range(n_alive):
+                    log_rho[s] += log_ratio[first + s + t]
+
+
+@dataclass(frozen=True)
+class _Stats:
+    """Per-trajectory sums of one log-weight kind (see _trajectory_stats); all (J, H) or (J, C, H)."""
+
+    top: np.ndarray
+    total: np.ndarray
+    square: np.ndarray
+    sums: np.ndarray
+    alive: np.ndarray
+
+
+def _stats(data: OPEData, config: OPEConfig, kind: int, values: np.ndarray, log_ratio: np.ndarray) -> _Stats:
+    j, h = data.n_trajectories, config.horizon
+    out = _Stats(
+        top=np.full((j, h), -np.inf),
+        total=np.zeros((j, h)),
+        square=np.zeros((j, h)),
+        sums=np.zeros((j, values.shape[0], h)),
+        alive=np.zeros((j, h), np.int64),
+    )
+    _trajectory_stats(
+        log_ratio,
+        np.ascontiguousarray(values),
+        data.offsets,
+        data.lengths,
+        h,
+        config.partial_windows == "truncate",
+        kind,
+        out.top,
+        out.total,
+        out.square,
+        out.sums,
+        out.alive,
+    )
+    return out
+
+
+@dataclass(frozen=True)
+class _Combined:
+    """Sums over the windows of a multiset of trajectories, per resample b: (B, H) or (B, C, H)."""
+
+    top: np.ndarray
+    total: np.ndarray
+    square: np.ndarray
+    sums: np.ndarray
+    alive: np.ndarray
+
+
+def _combine(stats: _Stats, counts: np.ndarray) -> _Combined:
+    """Add the trajectories' sums with multiplicities ``counts`` (B, J), rescaled to a common max per t."""
+    used = (counts[:, :, None] > 0) & (stats.top[None] > -np.inf)  # (B, J, H)
+    top = np.where(used, stats.top[None], -np.inf).max(axis=1)  # (B, H)
+    shift = np.where(np.isfinite(top), top, 0.0)
+    scale = np.exp(np.where(used, stats.top[None] - shift[:, None, :], -np.inf))  # (B, J, H), <= 1
+    weight = counts[:, :, None] * scale
+    return _Combined(
+        top=top,
+        total=np.einsum("bjh,jh->bh", weight, stats.total),
+        square=np.einsum("bjh,jh->bh", counts[:, :, None] * scale * scale, stats.square),
+        sums=np.einsum("bjh,jch->bch", weight, stats.sums),
+        alive=np.einsum("bj,jh->bh", counts.astype(np.float64), stats.alive.astype(np.float64)),
+    )
+
+
+def _weighted_mean(c: _Combined, index: int) -> np.ndarray:
+    """sum_i w_t^(i) x_t^(i) with w normalised over the windows alive at t; 0 where every weight is 0."""
+    positive = c.total > 0
+    return np.where(positive, c.sums[:, index] / np.where(positive, c.total, 1.0), 0.0)
+
+
+def _plain_mean(c: _Combined, index: int) -> np.ndarray:
+    """(1 / n_t) sum_i rho_t^(i) x_t^(i), put together in log space; inf where it leaves float64."""
+    x = c.sums[:, index]
+    keep = (x != 0) & (c.alive > 0) & np.isfinite(c.top)
+    with np.errstate(divide="ignore", over="ignore"):
+        log_size = np.where(keep, np.log(np.abs(np.where(keep, x, 1.0))), 0.0)
+        log_size += np.where(keep, c.top - np.log(np.where(keep, c.alive, 1.0)), 0.0)
+        return np.where(keep, np.sign(x) * np.exp(log_size), 0.0)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """An estimator as sum_t gamma^t sum_terms mean_t(term): each term a log-weight kind and its values."""
+
+    name: str
+    terms: tuple[tuple[int, np.ndarray], ...]
+    weighted: bool
+    log_ratio: np.ndarray
+
+
+def _values(combined: list[_Combined], plan: _Plan, gamma: float, horizon: int) -> np.ndarray:
+    mean = _weighted_mean if plan.weighted else _plain_mean
+    per_step = sum(mean(c, 0) for c in combined)
+    discount = gamma ** np.arange(horizon)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.asarray(per_step @ discount)
+
+
+def _run(data: OPEData, config: OPEConfig | None, plan: _Plan) -> OPEResult:
+    config = config or OPEConfig()
+    stats = [_stats(data, config, kind, values[None], plan.log_ratio) for kind, values in plan.terms]
+    n_windows = int(stats[0].alive[:, 0].sum())
+    if n_windows == 0:
+        longest = int(data.lengths.max())
+        raise ParameterError(
+            f"no full window of horizon={config.horizon}: the longest trajectory has {longest} steps "
+            "(use a shorter horizon or partial_windows='truncate')"
+        )
+    everything = np.ones((1, data.n_trajectories))
+    full = [_combine(s, everything) for s in stats]
+    value = float(_values(full, plan, config.gamma, config.horizon)[0])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ess = np.where(full[0].square[0] > 0, full[0].total[0] ** 2 / full[0].square[0], 0.0)
+    ess = np.where(full[0].alive[0] > 0, ess, np.nan)
+
+    bearing = np.flatnonzero(stats[0].alive[:, 0] > 0)  # trajectories with at least one window
+    low = high = math.nan
+    if config.n_bootstrap > 0:
+        rng = np.random.default_rng(config.seed)
+        draws = rng.multinomial(bearing.size, np.full(bearing.size, 1.0 / bearing.size), size=config.n_bootstrap)
+        counts = np.zeros((config.n_bootstrap, data.n_trajectories))
+        counts[:, bearing] = draws
+        boot = np.concatenate(
+            [
+                _values(
+                    [_combine(s, counts[i : i + _BOOTSTRAP_CHUNK]) for s in stats], plan, config.gamma, config.horizon
+                )
+                for i in range(0, config.n_bootstrap, _BOOTSTRAP_CHUNK)
+            ]
+        )
+        alpha = 1.0 - config.confidence
+        low, high = (float(x) for x in np.quantile(boot, [alpha / 2, 1 - alpha / 2]))
+    return OPEResult(
+        estimator=plan.name,
+        value=value,
+        ci_low=low,
+        ci_high=high,
+        confidence=config.confidence,
+        n_bootstrap=config.n_bootstrap,
+        ess_last=float(ess[~np.isnan(ess)][-1]),
+        ess_min=float(np.nanmin(ess)),
+        n_windows=n_windows,
+        n_trajectories=int(bearing.size),
+        horizon=config.horizon,
+        gamma=float(config.gamma),
+        partial_windows=config.partial_windows,
+    )
+
+
+def _dr_terms(data: OPEData, estimator: str) -> tuple[tuple[int, np.ndarray], ...]:
+    q_hat = data._require_q_hat(estimator)
+    taken = np.where(data.actions == 1, q_hat[:, 1], q_hat[:, 0])
+    v_hat = (1.0 - data.target_laugh) * q_hat[:, 0] + data.target_laugh * q_hat[:, 1]
+    return ((_STEP, data.rewards - taken), (_PREVIOUS, v_hat))
+
+
+def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
+    r"""Step-wise weighted importance sampling, paper eq. 6, over windows of H steps.
+
+    .. math:: \hat V = \sum_i \sum_{t=0}^{H-1} \gamma^t \frac{\rho_t^{(i)}}{\sum_j \rho_t^{(j)}} r_t^{(i)}
+
+    with i over the windows (one per start step; see the module docstring for windows at a
+    trajectory's end) and the weights in log space.
+
+    The interval is a percentile bootstrap that resamples *trajectories* with replacement and
+    recomputes the estimator, normalisation included, inside each resample. Windows are not
+    resampled: neighbouring windows share H - 1 of their H steps, so treating them as independent
+    would understate the variance by about a factor of H.
+
+    Parameters
+    ----------
+    data : OPEData
+        The evaluation rows with pi(laugh|s) and pi_b(laugh|s).
+    config : OPEConfig or None
+        Horizon, discount, partial windows, bootstrap; None for the defaults.
+
+    Returns
+    -------
+    OPEResult
+        ``value`` is the estimate; ``ess_*`` are of the weights rho_t.
+
+    Raises
+    ------
+    ParameterError
+        When no trajectory has a window (all shorter than H with partial_windows='drop').
+
+    Examples
+    --------
+    Three steps, H = 2 (windows at steps 0 and 1), ratios 1.5, 0.5, 1.5: at t = 0 the weights are
+    1.5 and 0.5 on rewards 1 and 2, at t = 1 they are 0.75 and 0.75 on rewards 2 and 3.
+
+    >>> import numpy as np
+    >>> data = OPEData(rewards=np.array([1.0, 2.0, 3.0]), actions=np.array([1, 0, 1]),
+    ...                target_laugh=np.full(3, 0.75), behavior_laugh=np.full(3, 0.5), lengths=np.array([3]))
+    >>> step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0)).value  # 1.25 + 0.5 * 2.5
+    2.5
+    """
+    return _run(data, config, _Plan("step_wis", ((_STEP, data.rewards),), True, data.log_ratios))
+
+
+def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
+    r"""Trajectory-wise weighted importance sampling: each window weighted by its whole-window ratio.
+
+    .. math:: \hat V = \sum_i \frac{\rho_{H-1}^{(i)}}{\sum_j \rho_{H-1}^{(j)}} \sum_{t=0}^{H-1} \gamma^t r_t^{(i)}
+
+    With ``partial_windows='truncate'`` a cut window's weight is its rho at its own last step,
+    normalised at each t over the windows alive at t. Interval as in :func:`step_wis`.
+    """
+    return _run(data, config, _Plan("trajectory_wis", ((_FINAL, data.rewards),), True, data.log_ratios))
+
+
+def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
+    r"""Per-decision importance sampling (unweighted), unbiased with the true pi_b.
+
+    .. math:: \hat V = \frac1n \sum_i \sum_{t=0}^{H-1} \gamma^t \rho_t^{(i)} r_t^{(i)}
+
+    (1/n_t over the windows alive at t with ``partial_windows='truncate'``). Its variance grows
+    with the spread of rho_t, which at 40 Hz is huge: prefer the weighted estimators. ``inf``
+    when the estimate is beyond float64. Interval as in :func:`step_wis`.
+    """
+    return _run(data, config, _Plan("per_decision_is", ((_STEP, data.rewards),), False, data.log_ratios))
+
+
+def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
+    r"""Weighted doubly robust (Thomas & Brunskill 2016) with a fitted-Q model of the target policy.
+
+    .. math::
+
+        \hat V = \sum_{t=0}^{H-1} \gamma^t \sum_i \Big( w_t^{(i)} \big(r_t^{(i)} - \hat q(s_t^{(i)}, a_t^{(i)})\big)
+            + w_{t-1}^{(i)} \hat v(s_t^{(i)}) \Big)
+
+    with :math:`w_t = \rho_t / \sum_j \rho_t^{(j)}`, :math:`w_{-1} = 1/n` and
+    :math:`\hat v(s) = \sum_a \pi(a|s) \hat q(s, a)`; ``data.q_hat`` must be set. A good
+    :math:`\hat q` removes most of the weights' variance; a bad one costs little (consistent
+    like step-WIS). Interval as in :func:`step_wis`.
+    """
+    terms = _dr_terms(data, "weighted_dr")
+    return _run(data, config, _Plan("weighted_dr", terms, True, data.log_ratios))
+
+
+def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
+    r"""Per-decision doubly robust (Jiang & Li 2016): :func:`weighted_dr` with :math:`w_t = \rho_t / n`.
+
+    Exactly unbiased for the H-step value from the windows' start-state distribution when pi_b is
+    the true behaviour policy, whatever ``data.q_hat``; with the true Q its variance is that of the
+    transitions alone. Interval as in :func:`step_wis`.
+    """
+    terms = _dr_terms(data, "per_decision_dr")
+    return _run(data, config, _Plan("per_decision_dr", terms, False, data.log_ratios))
+
+
+def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
+    r"""The behaviour data's own value: step-WIS with pi = pi_b, the mean discounted window return.
+
+    .. math:: \hat V = \frac1n \sum_i \sum_{t=0}^{H-1} \gamma^t r_t^{(i)}
+
+    (paper: "the batch data consists of an average value of 21.47"). ``data.target_laugh`` is not
+    used. Interval as in :func:`step_wis`; the ESS is the number of windows.
+    """
+    return _run(data, config, _Plan("behavior_value", ((_STEP, data.rewards),), True, np.zeros(data.n_steps)))
+
+
+ESTIMATORS: dict[str, OPEEstimator] = {
+    "step_wis": step_wis,
+    "trajectory_wis": trajectory_wis,
+    "per_decision_is": per_decision_is,
+    "weighted_dr": weighted_dr,
+    "per_decision_dr": per_decision_dr,
+    "behavior_value": behavior_value,
+}
+"""The estimators by name (the name each puts in OPEResult.estimator)."""

@@ -1,0 +1,377 @@
+"""The off-policy estimators: eq. 6 by hand, a brute-force twin, DR's unbiasedness, log space, bootstrap, errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import mpmath
+import numpy as np
+import pytest
+
+from backchannel.errors import ParameterError
+from backchannel.evaluate import _ope
+from backchannel.evaluate._ope import (
+    ESTIMATORS,
+    OPEConfig,
+    OPEData,
+    behavior_value,
+    per_decision_dr,
+    per_decision_is,
+    step_wis,
+    trajectory_wis,
+    weighted_dr,
+)
+
+
+def random_data(rng: np.random.Generator, lengths: list[int], *, zeros: bool = False) -> OPEData:
+    n = sum(lengths)
+    target = rng.uniform(0, 1, n)
+    if zeros:  # the target policy cannot take some logged actions: rho = 0 from there on
+        target[rng.random(n) < 0.04] = 0.0
+        target[rng.random(n) < 0.04] = 1.0
+    return OPEData(
+        rewards=rng.normal(0.3, 1.0, n),
+        actions=rng.integers(0, 2, n),
+        target_laugh=target,
+        behavior_laugh=rng.uniform(0.1, 0.9, n),
+        lengths=np.array(lengths),
+        q_hat=rng.normal(0, 1, (n, 2)),
+    )
+
+
+def brute_force(data: OPEData, horizon: int, gamma: float, partial: str) -> dict[str, float]:
+    """Every estimator window by window with plain products of ratios (an independent implementation)."""
+    laugh = data.actions == 1
+    ratio = np.where(laugh, data.target_laugh, 1 - data.target_laugh) / np.where(
+        laugh, data.behavior_laugh, 1 - data.behavior_laugh
+    )
+    q = data.q_hat
+    assert q is not None
+    taken = np.where(laugh, q[:, 1], q[:, 0])
+    v_hat = (1 - data.target_laugh) * q[:, 0] + data.target_laugh * q[:, 1]
+    windows = []  # each window as its rows
+    first = 0
+    for length in data.lengths:
+        last_start = length - 1 if partial == "truncate" else length - horizon
+        for s in range(last_start + 1):
+            windows.append(np.arange(first + s, first + min(s + horizon, length)))
+        first += length
+    out = dict.fromkeys(["step_wis", "trajectory_wis", "per_decision_is", "weighted_dr", "per_decision_dr"], 0.0)
+    out["behavior_value"] = 0.0
+    ess = []
+
+    def normalised(weights: list[float], xs: list[float]) -> float:
+        total = sum(weights)
+        return sum(w * x for w, x in zip(weights, xs, strict=True)) / total if total > 0 else 0.0
+
+    for t in range(horizon):
+        alive = [w for w in windows if len(w) > t]
+        if not alive:
+            break
+        rho = [float(np.prod(ratio[w[: t + 1]])) for w in alive]
+        rho_before = [float(np.prod(ratio[w[:t]])) for w in alive]  # empty product at t = 0: 1
+        rho_final = [float(np.prod(ratio[w])) for w in alive]
+        r = [float(data.rewards[w[t]]) for w in alive]
+        residual = [float(data.rewards[w[t]] - taken[w[t]]) for w in alive]
+        v = [float(v_hat[w[t]]) for w in alive]
+        n_t = len(alive)
+        g = gamma**t
+        out["step_wis"] += g * normalised(rho, r)
+        out["trajectory_wis"] += g * normalised(rho_final, r)
+        out["per_decision_is"] += g * sum(p * x for p, x in zip(rho, r, strict=True)) / n_t
+        out["weighted_dr"] += g * (normalised(rho, residual) + normalised(rho_before, v))
+        out["per_decision_dr"] += (
+            g * sum(p * x + pb * y for p, x, pb, y in zip(rho, residual, rho_before, v, strict=True)) / n_t
+        )
+        out["behavior_value"] += g * sum(r) / n_t
+        ess.append(sum(rho) ** 2 / sum(p * p for p in rho) if any(rho) else 0.0)
+    out["ess_last"] = ess[-1]
+    out["ess_min"] = min(ess)
+    out["n_windows"] = len(windows)
+    return out
+
+
+def test_step_wis_by_hand():
+    # One trajectory of 3 steps, H = 2: windows start at steps 0 and 1. Ratios pi/pi_b:
+    # laugh 0.75 / 0.5 = 1.5, no laugh 0.25 / 0.5 = 0.5, so steps (a = 1, 0, 1) give 1.5, 0.5, 1.5.
+    # Window 0: rho = 1.5, 0.75 on rewards 1, 2.  Window 1: rho = 0.5, 0.75 on rewards 2, 3.
+    # t = 0: (1.5 * 1 + 0.5 * 2) / 2 = 1.25;  t = 1: (0.75 * 2 + 0.75 * 3) / 1.5 = 2.5
+    # V = 1.25 + 0.5 * 2.5 = 2.5
+    data = OPEData(
+        rewards=np.array([1.0, 2.0, 3.0]),
+        actions=np.array([1, 0, 1]),
+        target_laugh=np.full(3, 0.75),
+        behavior_laugh=np.full(3, 0.5),
+        lengths=np.array([3]),
+    )
+    result = step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0))
+    assert result.value == pytest.approx(2.5, rel=1e-14)
+    assert result.n_windows == 2
+    assert result.ess_last == pytest.approx(2.0)  # equal weights 0.75, 0.75
+    assert result.ess_min == pytest.approx(4 / 2.5)  # (1.5 + 0.5)^2 / (1.5^2 + 0.5^2)
+
+
+def test_on_policy_equals_the_data_average(rng):
+    lengths = [300, 520, 260]
+    n = sum(lengths)
+    behavior = rng.uniform(0.01, 0.2, n)
+    data = OPEData(
+        rewards=rng.uniform(0.1, 0.4, n),
+        actions=(rng.random(n) < behavior).astype(int),
+        target_laugh=behavior,
+        behavior_laugh=behavior,
+        lengths=np.array(lengths),
+    )
+    config = OPEConfig(horizon=50, gamma=0.99, n_bootstrap=0)
+    discount = 0.99 ** np.arange(50)
+    returns = np.concatenate(
+        [
+            np.lib.stride_tricks.sliding_window_view(r, 50) @ discount
+            for r in np.split(data.rewards, np.cumsum(lengths)[:-1])
+        ]
+    )
+    for estimate in (step_wis, trajectory_wis, per_decision_is, behavior_value):
+        result = estimate(data, config)
+        assert result.value == pytest.approx(returns.mean(), rel=1e-12), result.estimator
+        assert result.n_windows == returns.size
+        assert result.ess_last == pytest.approx(returns.size, rel=1e-12)  # ESS = n when pi = pi_b
+        assert result.ess_min == pytest.approx(returns.size, rel=1e-12)
+
+
+@pytest.mark.parametrize("partial", ["drop", "truncate"])
+def test_agrees_with_brute_force(rng, partial):
+    data = random_data(rng, [23, 5, 40, 11, 1, 17, 9], zeros=True)
+    config = OPEConfig(horizon=9, gamma=0.9, partial_windows=partial, n_bootstrap=0)
+    expected = brute_force(data, 9, 0.9, partial)
+    for name, estimate in ESTIMATORS.items():
+        result = estimate(data, config)
+        assert result.estimator == name
+        assert result.value == pytest.approx(expected[name], rel=1e-11, abs=1e-12), name
+        assert result.n_windows == expected["n_windows"]
+    result = step_wis(data, config)
+    assert result.ess_last == pytest.approx(expected["ess_last"], rel=1e-11)
+    assert result.ess_min == pytest.approx(expected["ess_min"], rel=1e-11)
+
+
+def test_doubly_robust_reduces_to_importance_sampling_without_a_model(rng):
+    data = random_data(rng, [60, 45])
+    data = dataclasses.replace(data, q_hat=np.zeros((105, 2)))
+    config = OPEConfig(horizon=12, n_bootstrap=0)
+    assert weighted_dr(data, config).value == pytest.approx(step_wis(data, config).value, rel=1e-13)
+    assert per_decision_dr(data, config).value == pytest.approx(per_decision_is(data, config).value, rel=1e-13)
+
+
+class TinyMDP:
+    """3 states, laugh or not; stochastic transitions, rewards by (s, a). Episodes are exactly one window."""
+
+    def __init__(self, rng: np.random.Generator, horizon: int = 6, gamma: float = 0.9):
+        self.horizon, self.gamma = horizon, gamma
+        self.next = rng.dirichlet(np.ones(3), size=(3, 2))  # P(s' | s, a)
+        self.reward = rng.uniform(0, 1, (3, 2))
+        self.start = np.array([0.5, 0.3, 0.2])
+        self.behavior = np.array([0.2, 0.5, 0.7])  # pi_b(laugh | s)
+        self.target = np.array([0.8, 0.1, 0.4])  # pi(laugh | s)
+
+    def q_values(self) -> np.ndarray:
+        """Q_h(s, a) of the target policy with h steps to go, h = 0..H: (H + 1, 3, 2)."""
+        pi = np.stack([1 - self.target, self.target], axis=1)
+        q = np.zeros((self.horizon + 1, 3, 2))
+        for h in range(1, self.horizon + 1):
+            v_next = (pi * q[h - 1]).sum(axis=1)
+            q[h] = self.reward + self.gamma * self.next @ v_next
+        return q
+
+    def true_value(self) -> float:
+        pi = np.stack([1 - self.target, self.target], axis=1)
+        return float(self.start @ (pi * self.q_values()[self.horizon]).sum(axis=1))
+
+    def sample(self, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """n episodes under pi_b: states, actions, rewards, each (n, H)."""
+        states = np.zeros((n, self.horizon), np.int64)
+        actions = np.zeros((n, self.horizon), np.int64)
+        s = rng.choice(3, size=n, p=self.start)
+        for t in range(self.horizon):
+            states[:, t] = s
+            actions[:, t] = rng.random(n) < self.behavior[s]
+            cumulative = self.next[s, actions[:, t]].cumsum(axis=1)
+            s = np.minimum((rng.random(n)[:, None] > cumulative).sum(axis=1), 2)
+        return states, actions, self.reward[states, actions]
+
+
+def test_per_decision_dr_is_unbiased_on_a_small_mdp(rng):
+    mdp = TinyMDP(rng)
+    truth = mdp.true_value()
+    h = mdp.horizon
+    config = OPEConfig(horizon=h, gamma=mdp.gamma, n_bootstrap=0)
+    wrong_q = rng.normal(2.0, 1.0, (3, 2))  # an arbitrary, wrong model
+    true_q = mdp.q_values()[h - np.arange(h)]  # (H, 3, 2): step t has H - t steps to go
+    estimates: dict[str, list[float]] = {"wrong": [], "true": [], "pdis": []}
+    n, datasets = 50, 400
+    for _ in range(datasets):
+        states, actions, rewards = mdp.sample(rng, n)
+        base = OPEData(
+            rewards=rewards.ravel(),
+            actions=actions.ravel(),
+            target_laugh=mdp.target[states].ravel(),
+            behavior_laugh=mdp.behavior[states].ravel(),
+            lengths=np.full(n, h),
+            q_hat=wrong_q[states].reshape(-1, 2),
+        )
+        estimates["wrong"].append(per_decision_dr(base, config).value)
+        exact = dataclasses.replace(base, q_hat=true_q[np.arange(h), states].reshape(-1, 2))
+        estimates["true"].append(per_decision_dr(exact, config).value)
+        estimates["pdis"].append(per_decision_is(base, config).value)
+    for name in ("wrong", "true", "pdis"):
+        values = np.array(estimates[name])
+        standard_error = values.std(ddof=1) / math.sqrt(datasets)
+        assert abs(values.mean() - truth) < 4 * standard_error, name
+    # With the true Q only the transitions' randomness is left: far below importance sampling's.
+    assert np.std(estimates["true"]) < 0.5 * np.std(estimates["pdis"])
+
+
+def test_log_space_survives_what_a_direct_product_cannot(rng):
+    # 2,000 steps at the paper's odds, pi_b(laugh) = 0.015. First half: the data laugh 90% of the
+    # time and the target laughs at 0.95 (a ratio of 63 a laugh: rho reaches e^700 and beyond);
+    # second half: no laughs where the target laughs at 0.99 (0.01 / 0.985 a step: rho < 1e-400).
+    # The direct products of ratios leave float64 both ways.
+    n, h, gamma = 2000, 200, 0.99
+    first = np.arange(n) < n // 2
+    behavior = np.full(n, 0.015)
+    actions = np.where(first, rng.random(n) < 0.9, 0).astype(int)
+    target = np.where(first, 0.95, 0.99)
+    rewards = rng.uniform(0.1, 0.4, n)
+    data = OPEData(
+        rewards=rewards, actions=actions, target_laugh=target, behavior_laugh=behavior, lengths=np.array([n])
+    )
+    ratio = np.where(actions == 1, target / behavior, (1 - target) / (1 - behavior))
+    windows = np.lib.stride_tricks.sliding_window_view(ratio, h)
+    with np.errstate(over="ignore", under="ignore"):
+        direct = np.cumprod(windows, axis=1)
+    assert np.isinf(direct).any() and (direct == 0).any()  # the naive estimate is not computable
+
+    result = step_wis(data, OPEConfig(horizon=h, gamma=gamma, n_bootstrap=0))
+    assert np.isfinite(result.value)
+
+    # Reference: exact products in mpmath (prefix products, rho_t(s) = P[s + t + 1] / P[s]).
+    mpmath.mp.dps = 40
+    prefix = [mpmath.mpf(1)]
+    for x in ratio:
+        prefix.append(prefix[-1] * mpmath.mpf(float(x)))
+    starts = n - h + 1
+    expected = mpmath.mpf(0)
+    for t in range(h):
+        rho = [prefix[s + t + 1] / prefix[s] for s in range(starts)]
+        numerator = mpmath.fsum(p * mpmath.mpf(float(rewards[s + t])) for s, p in enumerate(rho))
+        expected += mpmath.mpf(gamma) ** t * numerator / mpmath.fsum(rho)
+    assert result.value == pytest.approx(float(expected), rel=1e-11)
+
+
+def test_fast_exponential_matches_math_exp():
+    y = np.concatenate([-np.geomspace(1e-300, 708, 200_000), [0.0, -0.3465735902799727, -707.9, -709.0, -np.inf]])
+    out = np.empty_like(y)
+    _ope._exp_shifted(y, 0.0, y.size, out, np.empty(y.size, np.int64))
+    reference = np.array([math.exp(v) if v >= -708 else 0.0 for v in y])
+    assert np.all(np.abs(out - reference) <= 3e-16 * reference)
+
+
+def test_bootstrap_recomputes_the_normalisation_per_resample(rng):
+    data = random_data(rng, [30, 25, 41, 19])
+    config = OPEConfig(horizon=10, n_bootstrap=0)
+    counts = np.array([[2.0, 0.0, 1.0, 1.0]])  # trajectory 0 twice, 1 left out
+    stats = _ope._stats(data, config, _ope._STEP, data.rewards[None], data.log_ratios)
+    plan = _ope._Plan("step_wis", ((_ope._STEP, data.rewards),), True, data.log_ratios)
+    combined = _ope._values([_ope._combine(stats, counts)], plan, config.gamma, config.horizon)[0]
+    pieces = [0, 0, 2, 3]
+    offsets = np.concatenate([[0], np.cumsum(data.lengths)])
+    rows = np.concatenate([np.arange(offsets[j], offsets[j + 1]) for j in pieces])
+    resampled = OPEData(
+        rewards=data.rewards[rows],
+        actions=data.actions[rows],
+        target_laugh=data.target_laugh[rows],
+        behavior_laugh=data.behavior_laugh[rows],
+        lengths=data.lengths[pieces],
+    )
+    assert combined == pytest.approx(step_wis(resampled, config).value, rel=1e-12)
+
+
+def synthetic(rng: np.random.Generator, n_trajectories: int) -> OPEData:
+    lengths = rng.integers(400, 800, n_trajectories)
+    n = int(lengths.sum())
+    behavior = np.full(n, 0.1)
+    return OPEData(
+        rewards=rng.uniform(0.1, 0.4, n) + np.repeat(rng.normal(0, 0.1, n_trajectories), lengths),
+        actions=(rng.random(n) < behavior).astype(int),
+        target_laugh=np.where(rng.random(n) < 0.1, 0.95, 0.05),
+        behavior_laugh=behavior,
+        lengths=lengths,
+    )
+
+
+def test_bootstrap_interval_contains_the_estimate_and_narrows_with_data(rng):
+    config = OPEConfig(horizon=40, n_bootstrap=200, seed=3)
+    widths = []
+    for n_trajectories in (8, 96):
+        for estimate in (step_wis, behavior_value):
+            result = estimate(synthetic(rng, n_trajectories), config)
+            assert result.ci_low <= result.value <= result.ci_high, (estimate, n_trajectories)
+            if estimate is step_wis:
+                widths.append(result.ci_high - result.ci_low)
+    assert widths[1] < 0.6 * widths[0]  # 12x the data: about sqrt(12) = 3.5x narrower
+    again = step_wis(synthetic(np.random.default_rng(1), 8), config)
+    assert again == step_wis(synthetic(np.random.default_rng(1), 8), config)  # seeded
+
+
+def test_result_is_json_ready(rng):
+    result = step_wis(random_data(rng, [30, 30]), OPEConfig(horizon=5, n_bootstrap=0))
+    text = json.dumps(result.to_dict(), allow_nan=False)
+    assert json.loads(text)["ci_low"] is None
+    assert OPEConfig.from_dict(OPEConfig(horizon=7).to_dict()) == OPEConfig(horizon=7)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"rewards": np.zeros((10, 1))}, r"rewards has shape \(10, 1\)"),
+        ({"rewards": np.r_[np.zeros(9), np.nan]}, "rewards must be finite; found nan at row 9"),
+        ({"actions": np.r_[np.zeros(9), 2]}, "actions must be 0 or 1; found 2.0 at row 9"),
+        ({"actions": np.zeros(9)}, r"actions has shape \(9,\); expected \(N,\) = \(10,\)"),
+        ({"target_laugh": np.r_[np.zeros(9), 1.5]}, r"target_laugh must be in \[0, 1\]; found 1.5 at row 9"),
+        ({"behavior_laugh": np.r_[np.full(9, 0.5), 0.0]}, r"strictly inside \(0, 1\).*found 0.0 at row 9"),
+        ({"behavior_laugh": np.r_[np.full(9, 0.5), 1.0]}, "found 1.0 at row 9"),
+        ({"lengths": [4, 5]}, "lengths sum to 9, but there are 10 rows"),
+        ({"lengths": [10, 0]}, "lengths must be >= 1; found 0 at row 1"),
+        ({"lengths": [4.0, 6.0]}, "lengths must be integers"),
+        ({"q_hat": np.zeros((10, 3))}, r"q_hat has shape \(10, 3\); expected \(N, 2\)"),
+    ],
+)
+def test_bad_input_says_what_it_found(change, message):
+    good = {
+        "rewards": np.zeros(10),
+        "actions": np.zeros(10),
+        "target_laugh": np.full(10, 0.5),
+        "behavior_laugh": np.full(10, 0.5),
+        "lengths": [4, 6],
+    }
+    with pytest.raises(ParameterError, match=message):
+        OPEData(**{**good, **change})
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("horizon", 0), ("gamma", 0.0), ("gamma", 1.5), ("partial_windows", "pad"), ("n_bootstrap", -1)]
+    + [("confidence", 1.0), ("seed", -2), ("horizon", 2.5)],
+)
+def test_bad_config(field, value):
+    with pytest.raises(ParameterError, match=f"OPEConfig.{field}="):
+        OPEConfig(**{field: value})
+
+
+def test_estimators_refuse_what_they_cannot_do(rng):
+    data = dataclasses.replace(random_data(rng, [20, 30]), q_hat=None)
+    with pytest.raises(ParameterError, match="weighted_dr needs OPEData.q_hat"):
+        weighted_dr(data)
+    with pytest.raises(ParameterError, match="no full window of horizon=200: the longest trajectory has 30 steps"):
+        step_wis(data)
+    assert step_wis(data, OPEConfig(partial_windows="truncate", n_bootstrap=0)).n_windows == 50

@@ -1,0 +1,99 @@
+"""Target policies (greedy, laugh rate) and fitted-Q evaluation against a closed-form Q^pi."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from backchannel import ParameterError
+from backchannel.dataset import ArrayTrajectory, Dataset, dataset_from_arrays
+from backchannel.evaluate._fqe import FQEConfig, fit_fqe
+from backchannel.evaluate._targets import NetworkPolicy, laugh_scores, q_values, target_policies
+from backchannel.learn import NetworkConfig, QNetwork
+
+
+def test_laugh_score_is_the_softmax_of_q() -> None:
+    q = np.array([[0.0, 0.0], [1.0, 3.0], [800.0, -800.0]])
+    expected = np.exp(q[:, 1] - q.max(1)) / np.exp(q - q.max(1, keepdims=True)).sum(1)
+    assert np.allclose(laugh_scores(q), expected)
+
+
+def test_rate_policies_laugh_the_fraction_asked_for() -> None:
+    scores = np.random.default_rng(0).random(20000)
+    policies = target_policies(scores, fractions=(0.005, 0.05, 0.5))
+    greedy = policies[0]
+    assert greedy.kind == "greedy" and abs(greedy.fraction - np.mean(scores > 0.5)) < 1e-12
+    for p, f in zip(policies[1:], (0.005, 0.05, 0.5), strict=True):
+        chosen = p.chooses_laugh(scores)
+        assert chosen.sum() == round(f * len(scores))
+        prob = p.laugh_probability(scores)
+        assert np.allclose(np.unique(prob), [0.05, 0.95])
+        assert np.all(prob[chosen] == 0.95)
+    with pytest.raises(ParameterError, match="must be in \\(0, 1\\)"):
+        target_policies(scores, fractions=(1.5,))
+
+
+def test_a_recurrent_policy_in_the_simulator_sees_what_it_sees_offline() -> None:
+    """Stepping NetworkPolicy row by row gives the probabilities of running the whole sequence at once."""
+    torch.manual_seed(0)
+    net = QNetwork(NetworkConfig(kind="fc-lstm", inputs=6)).eval()
+    x = np.random.default_rng(1).normal(size=(3, 50, 6)).astype(np.float32)
+    with torch.no_grad():
+        whole = laugh_scores(net(torch.from_numpy(x))[0].reshape(-1, 2).numpy().astype(np.float64)).reshape(3, 50)
+    policy = target_policies(whole.ravel(), fractions=(0.2,))[1]
+    sim = NetworkPolicy(net, policy)
+    sim.reset(3)
+
+    class View:
+        observation: np.ndarray
+
+    stepped = []
+    for t in range(50):
+        view = View()
+        view.observation = x[:, t]
+        stepped.append(sim(view))
+    assert np.array_equal(np.stack(stepped, axis=1), policy.laugh_probability(whole))
+
+
+def chain(rng: np.random.Generator, n: int, p_laugh: float) -> ArrayTrajectory:
+    """A 3-state Markov chain that actions do not move; r(s, a) = R[s, a]."""
+    P = np.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.2], [0.3, 0.0, 0.7]])
+    R = np.array([[0.1, 0.0], [0.2, 1.0], [0.0, -0.5]])
+    s = np.zeros(n, np.int64)
+    for t in range(1, n):
+        s[t] = rng.choice(3, p=P[s[t - 1]])
+    a = (rng.random(n) < p_laugh).astype(np.uint8)
+    states = np.eye(3, dtype=np.float32)[s] + rng.normal(0, 0.01, (n, 3)).astype(np.float32)
+    return ArrayTrajectory(states, a, R[s, a].astype(np.float32), session="A")
+
+
+def test_fqe_recovers_the_closed_form_q_of_the_target_policy(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    root = dataset_from_arrays(tmp_path / "ds", [chain(rng, 6000, 0.5) for _ in range(3)])
+    ds = Dataset(root)
+    P = np.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.2], [0.3, 0.0, 0.7]])
+    R = np.array([[0.1, 0.0], [0.2, 1.0], [0.0, -0.5]])
+    pi = np.array([0.2, 0.9, 0.1])  # pi(laugh | s) of the target policy
+    gamma = 0.9
+    v = np.linalg.solve(np.eye(3) - gamma * P, (1 - pi) * R[:, 0] + pi * R[:, 1])
+    q_true = R + gamma * (P @ v)[:, None]
+    s = ds.states[:].argmax(axis=1)
+    q = fit_fqe(ds, ds.trajectories, pi[s], FQEConfig(updates=3000, gamma=gamma, lr=3e-3, target_update=100))
+    error = np.abs(q - q_true[s]).max(axis=0)
+    assert np.all(error < 0.05 * np.abs(q_true).max()), (error, q_true)
+    with pytest.raises(ParameterError, match="expected"):
+        fit_fqe(ds, ds.trajectories, pi[s][:-1])
+
+
+def test_q_values_follow_the_split_order(tmp_path: Path) -> None:
+    rng = np.random.default_rng(2)
+    root = dataset_from_arrays(tmp_path / "ds", [chain(rng, 100 + 10 * i, 0.5) for i in range(3)])
+    ds = Dataset(root)
+    net = QNetwork(NetworkConfig(kind="mlp", inputs=3)).eval()
+    q = q_values(net, ds, ds.trajectories[::-1])
+    with torch.no_grad():
+        direct = net(torch.from_numpy(np.array(ds.states[ds.trajectories[-1].rows])))[0].numpy()
+    assert q.shape == (len(ds), 2) and np.allclose(q[: len(direct)], direct, atol=1e-6)
