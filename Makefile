@@ -34,14 +34,26 @@ $(PEERS_STAMP):
 
 peers: $(PEERS_STAMP)
 
+# SCOPE-RL (for benchmarks/ope.py only; it also pins gymnasium 1.0): its own environment, made by `make bench`.
+SCOPE       := .venv-scope
+SCOPE_STAMP := $(SCOPE)/.installed-scope-rl-0.2.1
+
+$(SCOPE_STAMP):
+	$(PYTHON) -m venv $(SCOPE)
+	$(SCOPE)/bin/python -m pip install --quiet --upgrade pip
+	$(SCOPE)/bin/pip install --quiet torch==2.13.0
+	$(SCOPE)/bin/pip install --quiet scope-rl==0.2.1
+	touch $(SCOPE_STAMP)
+
 # espeak-ng speaks the real synthetic speech that the tests, the demo and the benchmarks analyse.
 system-deps:
 	@command -v espeak-ng >/dev/null 2>&1 || { \
 		echo "installing espeak-ng (apt)"; \
 		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq espeak-ng >/dev/null; }
 
+# the main job: the paper's experiment on a small simulated corpus, every figure (demo-output/index.html)
 demo: $(STAMP) system-deps
-	$(BIN)/python scripts/demo.py --out demo-output
+	$(BIN)/backchannel reproduce --quick --out demo-output
 
 test: $(STAMP) $(PEERS_STAMP) system-deps
 	$(BIN)/ruff check .
@@ -52,12 +64,15 @@ test: $(STAMP) $(PEERS_STAMP) system-deps
 test-fast: $(STAMP) system-deps
 	$(BIN)/pytest -m "not slow" -x -q
 
-bench: $(STAMP) $(PEERS_STAMP) system-deps
+bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps
 	$(BIN)/python benchmarks/features.py
 	$(BIN)/python benchmarks/corpus.py
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/dataset.py
 	$(BIN)/python benchmarks/learn.py
+	$(BIN)/python benchmarks/learn_peer.py
+	$(BIN)/python benchmarks/behavior.py
+	$(BIN)/python benchmarks/ope.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -44,6 +44,22 @@ def ours(dataset: Path, model: str, updates: int) -> float:
         return per * updates / (time.perf_counter() - start)
 
 
+def arithmetic_floor(batch: int = 256, repeats: int = 300) -> float:
+    """Transitions/s if an update cost only its matrix products: the online net forward at s and s', the
+    target net at s', and the backward pass (about twice a forward) -- 5 forward-sized products per tuple."""
+    torch.set_num_threads(1)
+    w = [torch.randn(209, 100), torch.randn(100, 25), torch.randn(25, 2)]
+    x = torch.randn(5 * batch, 209)
+    for _ in range(20):
+        x @ w[0]
+    start = time.perf_counter()
+    for _ in range(repeats):
+        h = torch.relu(x @ w[0])
+        h = torch.relu(h @ w[1])
+        h @ w[2]
+    return batch * repeats / (time.perf_counter() - start)
+
+
 def main() -> None:
     dataset = CACHE / "dataset-bench"
     if not (dataset / "manifest.json").exists():
@@ -77,6 +93,11 @@ print(json.dumps({{"rate": 2000 * 256 / (time.perf_counter() - start)}}))
     d3 = json.loads(done.stdout.strip().splitlines()[-1])["rate"]
     print(
         f"d3rlpy 2.8.1 DQN.fit, same network and batch: {d3:,.0f} transitions/s; ours is {mlp / d3:.1f}x (goal >= 10x)"
+    )
+    floor = arithmetic_floor()
+    print(
+        f"the arithmetic floor of one update (its matrix products alone, one thread): {floor:,.0f} transitions/s "
+        f"= {floor / d3:.1f}x d3rlpy; ours reaches {mlp / floor:.0%} of it"
     )
 
 

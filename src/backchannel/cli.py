@@ -326,11 +326,11 @@ def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="RUN folder.")
 @click.option("--seq-len", type=int, default=80, show_default=True, help="L, steps per window (recurrent models).")
 @click.option("--burn-in", type=int, default=0, show_default=True)
-@click.option("--lr", type=float, default=1e-4, show_default=True)
+@click.option("--lr", type=float, default=3e-4, show_default=True)
 @click.option("--eval-every", type=int, default=100_000, show_default=True, help="Samples between metric rows.")
 @click.option("--batch", type=int, default=256, show_default=True, help="Tuples per update (feed-forward).")
 @click.option("--sequences", type=int, default=32, show_default=True, help="Windows per update (recurrent).")
-@click.option("--target-update", type=int, default=1000, show_default=True, help="Updates between target syncs.")
+@click.option("--target-update", type=int, default=100, show_default=True, help="Updates between target syncs.")
 @click.option("--polyak", type=float, default=0.0, show_default=True, help="Soft target rate tau (0: hard syncs).")
 @click.option("--td-loss", type=click.Choice(["huber", "mse"]), default="huber", show_default=True)
 @click.option("--gamma", type=float, default=0.99, show_default=True)
@@ -366,6 +366,7 @@ def train_command(
     seed: int,
     device: str,
     tensorboard: bool,
+    threads: int,
     resume: bool,
 ) -> None:
     """Learn a Q-function (or the supervised baseline) on one fold of DATASET; curves in RUN/metrics.csv."""
@@ -394,10 +395,123 @@ def train_command(
         seed=seed,
         checkpoint_every=max(eval_every, samples // 10),
     )
-    result = train(dataset_path, out, config, resume=resume, progress=True, device=device, tensorboard=tensorboard)
+    result = train(
+        dataset_path, out, config, resume=resume, progress=True, device=device, tensorboard=tensorboard, threads=threads
+    )
     click.echo(
         f"{out}: {result['status']} after {result['samples']:,} samples ({result['updates']:,} updates)", err=True
     )
+
+
+@cli.command("evaluate")
+@click.argument("runs", metavar="RUN...", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--dataset", "dataset_path", required=True, type=click.Path(path_type=Path), help="The DATASET.")
+@click.option("--fold", type=int, default=0, show_default=True, help="Its test split is evaluated.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="EVAL folder.")
+@click.option(
+    "--truth", is_flag=True, help="Also the true values (simulated corpus): branch rollouts of the same windows."
+)
+@click.option("--horizon", type=int, default=200, show_default=True, help="H, steps per window.")
+@click.option(
+    "--k", "neighbours", type=int, default=None, help="Neighbours of the behaviour policy (default: its config)."
+)
+@click.option("--fractions", default=None, help="Laugh-rate sweep, comma-separated (e.g. 0.005,0.015,0.05).")
+@click.option("--bootstrap", type=int, default=200, show_default=True, help="Bootstrap resamples (0: no intervals).")
+@click.option(
+    "--fqe-updates", type=int, default=3000, show_default=True, help="FQE updates for the DR estimator (0: no DR)."
+)
+def evaluate_command(
+    runs: tuple[Path, ...],
+    dataset_path: Path,
+    fold: int,
+    out: Path,
+    truth: bool,
+    horizon: int,
+    neighbours: int | None,
+    fractions: str | None,
+    bootstrap: int,
+    fqe_updates: int,
+) -> None:
+    """Off-policy evaluation of trained RUNs on a fold's test split (and, with --truth, the true values)."""
+    import dataclasses
+
+    from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
+
+    behavior = BehaviorConfig() if neighbours is None else dataclasses.replace(BehaviorConfig(), k=neighbours)
+    try:
+        sweep = tuple(float(f) for f in fractions.split(",")) if fractions else None
+    except ValueError:
+        raise click.BadParameter(
+            f"{fractions!r}: expected numbers separated by commas", param_hint="--fractions"
+        ) from None
+    kwargs: dict[str, Any] = {
+        "ope": OPEConfig(horizon=horizon, n_bootstrap=bootstrap),
+        "behavior": behavior,
+    }
+    if fqe_updates > 0:
+        kwargs["fqe"] = FQEConfig(updates=fqe_updates)
+    else:
+        kwargs["estimators"] = tuple(e for e in EvaluateConfig().estimators if not e.endswith("_dr"))
+    if sweep is not None:
+        kwargs["fractions"] = sweep
+        kwargs["truth_fractions"] = tuple(f for f in EvaluateConfig().truth_fractions if f in sweep)
+    results = evaluate_runs(
+        runs, dataset_path, fold, out, EvaluateConfig(**kwargs), truth=truth, log=lambda m: click.echo(m, err=True)
+    )
+    click.echo(format_evaluation(results))
+    click.echo(f"wrote {out}/results.json, results.csv, steps.csv.gz, ope.png, calibration.png", err=True)
+
+
+def format_evaluation(results: dict[str, Any]) -> str:
+    """The headline table: each run's best rate policy and greedy policy by step-wise WIS, and the batch data."""
+    lines = ["| run | policy | laughs | step-WIS [95 % CI] | true value |", "|---|---|---|---|---|"]
+    for name, entry in results["runs"].items():
+        policies = entry["policies"]
+        best = max(
+            (p for p in policies if policies[p]["kind"] == "rate"),
+            key=lambda p: policies[p]["estimates"]["step_wis"]["value"],
+        )
+        for pname in ("greedy", best):
+            r = policies[pname]
+            e = r["estimates"]["step_wis"]
+            t = r.get("truth", {}).get("value")
+            lines.append(
+                f"| {name} | {pname} | {100 * r['fraction']:.1f} % | {e['value']:.2f} [{e['ci_low']:.2f}, "
+                f"{e['ci_high']:.2f}] | {'' if t is None else f'{t:.2f}'} |"
+            )
+    b = results["behavior"]
+    t = b.get("truth", {}).get("value")
+    lines.append(
+        f"| batch data | recorded | {100 * results['data_laugh_fraction']:.1f} % | {b['value']['value']:.2f} | "
+        f"{'' if t is None else f'{t:.2f}'} |"
+    )
+    return "\n".join(lines)
+
+
+@cli.command("reproduce")
+@click.option(
+    "--corpus", default="sim", show_default=True, help="sim (the built-in simulated corpus) or a corpus PATH."
+)
+@click.option("--quick", is_flag=True, help="A small simulated corpus and short runs: every figure in minutes.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="REPORT folder (rerun to resume).")
+def reproduce_command(corpus: str, quick: bool, out: Path) -> None:
+    """The paper's whole experiment: dataset, 5 folds x every model, evaluation, ground truth, the report."""
+    from backchannel.report import ReproduceConfig, reproduce
+
+    config = ReproduceConfig.quick() if quick else ReproduceConfig.full()
+    if quick and corpus != "sim":
+        config = ReproduceConfig(folds=config.folds, samples=config.samples, eval_every=config.eval_every)
+    index = reproduce(out, corpus=corpus, config=config, log=lambda m: click.echo(m, err=True), progress=False)
+    click.echo(f"wrote {index} and {out / 'report.md'}", err=True)
+
+
+@cli.command("report")
+@click.argument("report", metavar="REPORT", type=click.Path(path_type=Path))
+def report_command(report: Path) -> None:
+    """Redraw REPORT's figures and tables from what reproduce wrote (nothing is recomputed)."""
+    from backchannel.report import render_report
+
+    click.echo(f"wrote {render_report(report)}", err=True)
 
 
 def main(argv: list[str] | None = None) -> Any:

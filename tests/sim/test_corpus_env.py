@@ -28,6 +28,7 @@ from backchannel.sim import (
     SimConfig,
     branch_value,
     branch_values,
+    branch_values_many,
     simulate_corpus,
 )
 
@@ -160,6 +161,17 @@ def test_branch_rollouts_of_the_recorded_behaviour_match_the_recording() -> None
     never = branch_values(AlwaysNever(), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
     gain = np.concatenate([o.values.mean(1) - n.values.mean(1) for o, n in zip(oracle, never, strict=True)])
     assert Estimate.of(gain).low > 0
+
+
+def test_several_policies_sharing_one_recording_pass_get_what_each_gets_alone() -> None:
+    c = SimConfig(dialogs=3, minutes=1.0)
+    starts = [np.arange(80, c.n_steps - 300, 301)] * 3
+    kw = {"config": c, "seed": 5, "dialogs": [0, 1, 2], "starts": starts, "rollouts": 2}
+    together = branch_values_many([OraclePolicy(c), None, AlwaysNever()], **kw)
+    for policy, result in zip([OraclePolicy(c), None, AlwaysNever()], together, strict=True):
+        alone = branch_values(policy, **kw)
+        for a, b in zip(alone, result, strict=True):
+            assert np.array_equal(a.values, b.values) and np.array_equal(a.recorded, b.recorded)
 
 
 def test_env_observation_is_the_extractors_state_of_the_user_microphone() -> None:

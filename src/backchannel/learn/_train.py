@@ -67,10 +67,10 @@ class TrainConfig:
     """L, steps per window (80 = 2 s)"""
     burn_in: int = 0
     """steps at the start of each window that only warm the LSTM"""
-    lr: float = 1e-4
-    """Adam's learning rate"""
-    target_update: int = 1000
-    """hard target sync every this many updates (0 with polyak > 0)"""
+    lr: float = 3e-4
+    """Adam's learning rate (chosen by experiment: docs/learning.md)"""
+    target_update: int = 100
+    """hard target sync every this many updates (chosen by experiment: docs/learning.md)"""
     polyak: float = 0.0
     """soft target update rate tau (0: hard updates)"""
     laugh_weight: float = 1.0
@@ -161,6 +161,9 @@ def _q_over(net: QNetwork, dataset: Dataset, trajectories: list[Trajectory], lim
     q_s, q_n, acts, rews = [], [], [], []
     total = sum(t.length - 1 for t in trajectories)
     stride = max(1, math.ceil(total / limit))
+    if net.recurrent and stride > 1:  # whole dialogs (stateful), so a subset of them rather than of rows
+        trajectories = trajectories[::stride]
+        stride = 1
     for t in trajectories:
         keep = np.arange(0, t.length - 1, stride)
         if net.recurrent:  # stateful over the whole dialog, as the agent runs
@@ -222,15 +225,20 @@ def train(
     progress: bool = False,
     device: str = "cpu",
     tensorboard: bool = True,
+    threads: int | None = 1,
 ) -> dict[str, Any]:
     """Train on fold ``config.fold`` of the dataset; write ``run``; return the final status.
 
     ``device`` is ``auto`` (a GPU when present), ``cpu`` or ``cuda[:N]``; resuming reproduces an
     uninterrupted run exactly on the CPU (GPU kernels need not be deterministic). ``tensorboard``
-    mirrors every metrics row to ``RUN/tensorboard``.
+    mirrors every metrics row to ``RUN/tensorboard``. ``threads`` caps PyTorch's CPU threads (one by
+    default: these networks are too small to gain from more, and several jobs sharing a few cores
+    with one OpenMP pool each slow each other down many times over; None leaves PyTorch's choice).
     """
     config = config or TrainConfig()
     dev = resolve_device(device)
+    if threads is not None:
+        torch.set_num_threads(threads)
     root = Path(run)
     if root.exists() and any(root.iterdir()) and not resume:
         raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")

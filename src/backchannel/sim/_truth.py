@@ -17,6 +17,7 @@ at the dialog's end, as in the dataset). Two quantities:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,6 +42,7 @@ __all__ = [
     "SimPolicy",
     "branch_value",
     "branch_values",
+    "branch_values_many",
     "deployed_value",
     "deployed_values",
     "window_values",
@@ -360,6 +362,43 @@ def branch_values(
     warm_up: int = 40,
 ) -> list[BranchResult]:
     """:func:`branch_value` for several dialogs in one vectorised run; one result per dialog."""
+    return branch_values_many(
+        [policy],
+        config=config,
+        seed=seed,
+        dialogs=dialogs,
+        agent=agent,
+        starts=starts,
+        rollouts=rollouts,
+        horizon=horizon,
+        gamma=gamma,
+        warm_up=warm_up,
+    )[0]
+
+
+def _rows(out: StepOut, rows: np.ndarray) -> StepOut:
+    return StepOut(*(getattr(out, f.name)[rows] for f in dataclasses.fields(StepOut)))
+
+
+def branch_values_many(
+    policies: Sequence[SimPolicy | object | None],
+    *,
+    config: SimConfig | None = None,
+    seed: int = 0,
+    dialogs: Sequence[int],
+    agent: int = 1,
+    starts: Sequence[Sequence[int] | np.ndarray],
+    rollouts: int = 4,
+    horizon: int = 200,
+    gamma: float = 0.99,
+    warm_up: int = 40,
+) -> list[list[BranchResult]]:
+    """:func:`branch_values` for several policies at once: one recording pass shared by all of them.
+
+    Returns, per policy, one result per dialog. The rollouts of different policies are rows of one
+    vectorised world; each policy sees (and is reset for) its own rows only, with the same fresh
+    randomness per (start, rollout) as when it runs alone.
+    """
     import copy
 
     from backchannel.config import FeatureConfig
@@ -369,7 +408,7 @@ def branch_values(
     from backchannel.sim._render import RenderState
 
     c = config or SimConfig()
-    policy = as_policy(policy)
+    chosen = [as_policy(p) for p in policies]
     user = 1 - agent
     ids = dialog_ids(c)
     starts_sorted = [np.asarray(sorted(int(x) for x in st), np.int64) for st in starts]
@@ -378,7 +417,7 @@ def branch_values(
             raise ValueError(f"starts must lie in [{warm_up + c.steps(1.0)}, {c.n_steps}), found {st[:1]}..{st[-1:]}")
     n_dialogs = len(dialogs)
     pairs = [session_persons(c, seed, ids[d][1]) for d in dialogs]
-    watch = policy is not None and policy.needs_observation
+    watch = any(p is not None and p.needs_observation for p in chosen)
     tail = c.steps(c.reward_window_s)
 
     # 1. the recordings (all dialogs together), with snapshots where the branches begin
@@ -412,16 +451,21 @@ def branch_values(
                 ex.push(mic[row])
 
     # 2. all rollouts of all branches of all dialogs at once
-    order = [(row, int(s), k) for row, st in enumerate(starts_sorted) for s in st for k in range(rollouts)]
+    one_policy = [(row, int(s), k) for row, st in enumerate(starts_sorted) for s in st for k in range(rollouts)]
+    order = one_policy * len(chosen)
+    policy_of = np.repeat(np.arange(len(chosen)), len(one_policy))
+    groups = [np.flatnonzero(policy_of == i) for i in range(len(chosen))]
     keys = [(row, s - warm_up) for row, s, _ in order]
     one = [np.array([0])] * len(order)
     world = World.concat([snapshots[key][0] for key in keys], one)
     world.controlled = np.zeros((len(order), 2), bool)
-    world.controlled[:, agent] = policy is not None  # the behaviour model alone retraces the recording
+    # rows of the behaviour (policy None) stay with the behaviour model, which alone retraces the recording
+    world.controlled[:, agent] = np.array([chosen[i] is not None for i in policy_of], bool)
     audio = RenderState.concat([snapshots[key][1] for key in keys], one)
     extractors: list[StreamingExtractor] = [copy.deepcopy(snapshots[key][2]) for key in keys] if watch else []  # type: ignore[misc]
-    if policy is not None:
-        policy.reset(len(order))
+    for i, p in enumerate(chosen):
+        if p is not None:
+            p.reset(len(groups[i]))
     dialog_of = np.array([row for row, _, _ in order])
     samplers = [np.random.default_rng([seed, 6, d, agent]) for d in dialogs]
     row_ce = np.zeros((len(order), warm_up + horizon + tail), np.int64)
@@ -437,18 +481,24 @@ def branch_values(
             world.reseed(np.arange(len(order)), fresh)
         if j < warm_up:
             actions = laughing[dialog_of, np.minimum(step_index, c.n_steps - 1)].astype(np.int64)
-            if watch and hidden is not None:
-                policy(PolicyView(obs, hidden, users, step_index))  # type: ignore[misc]  # watches the prefix
-        elif policy is None:
-            actions = np.zeros(len(order), np.int64)
+            if hidden is not None:
+                for i, p in enumerate(chosen):  # recurrent policies watch the prefix
+                    if p is not None and p.needs_observation:
+                        g = groups[i]
+                        p(PolicyView(obs[g], _rows(hidden, g), users[g], step_index[g]))
         elif j < warm_up + horizon:
-            view = PolicyView(obs if watch else None, hidden, users, step_index)  # type: ignore[arg-type]
-            p = policy(view)
             u = np.empty(len(order))
-            for row, rng in enumerate(samplers):
-                mask = dialog_of == row
-                u[mask] = rng.random(int(mask.sum()))
-            actions = (u < p).astype(np.int64)
+            for row, rng in enumerate(samplers):  # the same draws for every policy's copy of a rollout
+                draws = rng.random(int((dialog_of[groups[0]] == row).sum()))
+                for g in groups:
+                    u[g[dialog_of[g] == row]] = draws
+            actions = np.zeros(len(order), np.int64)
+            for i, p in enumerate(chosen):
+                if p is None:
+                    continue
+                g = groups[i]
+                view = PolicyView(obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], step_index[g])  # type: ignore[arg-type]
+                actions[g] = (u[g] < p(view)).astype(np.int64)
         else:
             if j == warm_up + horizon:
                 world.release(agent)  # the recorded behaviour takes over again
@@ -467,16 +517,25 @@ def branch_values(
     values = np.array(
         [_truncated_return(row_ce[r, warm_up:], s, c, horizon, gamma) for r, (_, s, _) in enumerate(order)]
     )
-    results = []
-    offset = 0
-    for row, st in enumerate(starts_sorted):
-        n = len(st) * rollouts
-        recorded = np.array([_truncated_return(ce[row, t:], int(t), c, horizon, gamma) for t in st])
-        results.append(
-            BranchResult(starts=st, values=values[offset : offset + n].reshape(len(st), rollouts), recorded=recorded)
-        )
-        offset += n
-    return results
+    recorded = [
+        np.array([_truncated_return(ce[row, t:], int(t), c, horizon, gamma) for t in st])
+        for row, st in enumerate(starts_sorted)
+    ]
+    everything = []
+    for i in range(len(chosen)):
+        mine = values[groups[i]]
+        results = []
+        offset = 0
+        for row, st in enumerate(starts_sorted):
+            n = len(st) * rollouts
+            results.append(
+                BranchResult(
+                    starts=st, values=mine[offset : offset + n].reshape(len(st), rollouts), recorded=recorded[row]
+                )
+            )
+            offset += n
+        everything.append(results)
+    return everything
 
 
 def _truncated_return(future_ce: np.ndarray, t: int, c: SimConfig, horizon: int, gamma: float) -> float:

@@ -1,0 +1,77 @@
+"""Evaluation without a human: behaviour policy, target policies, off-policy estimators, FQE, ground truth.
+
+``evaluate_runs`` (``backchannel evaluate``) ties them together for trained runs on one fold.
+"""
+
+from backchannel.evaluate._behavior import (
+    BehaviorConfig,
+    BehaviorModel,
+    Calibration,
+    FoldBehavior,
+    behavior_for_fold,
+    calibration,
+    exact_neighbours,
+    fit_behavior,
+    plot_calibration,
+    recall_at_k,
+    smoothed_probability,
+)
+from backchannel.evaluate._evaluate import EvaluateConfig, evaluate_runs, load_results, spearman, truth_table
+from backchannel.evaluate._fqe import FQEConfig, fit_fqe
+from backchannel.evaluate._ope import (
+    ESTIMATORS,
+    OPEConfig,
+    OPEData,
+    OPEResult,
+    behavior_value,
+    per_decision_dr,
+    per_decision_is,
+    step_wis,
+    trajectory_wis,
+    weighted_dr,
+)
+from backchannel.evaluate._targets import (
+    DEFAULT_FRACTIONS,
+    NetworkPolicy,
+    TargetPolicy,
+    laugh_scores,
+    q_values,
+    target_policies,
+)
+
+__all__ = [
+    "DEFAULT_FRACTIONS",
+    "ESTIMATORS",
+    "BehaviorConfig",
+    "BehaviorModel",
+    "Calibration",
+    "EvaluateConfig",
+    "FQEConfig",
+    "FoldBehavior",
+    "NetworkPolicy",
+    "OPEConfig",
+    "OPEData",
+    "OPEResult",
+    "TargetPolicy",
+    "behavior_for_fold",
+    "behavior_value",
+    "calibration",
+    "evaluate_runs",
+    "exact_neighbours",
+    "fit_behavior",
+    "fit_fqe",
+    "laugh_scores",
+    "load_results",
+    "per_decision_dr",
+    "per_decision_is",
+    "plot_calibration",
+    "q_values",
+    "recall_at_k",
+    "smoothed_probability",
+    "spearman",
+    "step_wis",
+    "target_policies",
+    "trajectory_wis",
+    "truth_table",
+    "weighted_dr",
+]

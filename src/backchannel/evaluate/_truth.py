@@ -1,0 +1,151 @@
+"""Ground truth for off-policy evaluation: the true values of target policies in the simulated world.
+
+A dataset built from the simulated corpus remembers the corpus it came from; the corpus remembers
+the world (``SimConfig`` and seed) that recorded it. So the same windows that the estimators weigh
+can be *replayed*: :func:`backchannel.sim.branch_values` copies the world at a window's first step,
+lets the target policy act (hearing the user's audio through the streaming extractor, the network
+stepping its recurrent state) for H steps, and sums the discounted pace that follows. The mean over
+a sample of start points estimates the mean over all windows, which is what step-wise WIS claims.
+``deployed_values`` adds the policy's value when it acts for whole fresh dialogs.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from backchannel.dataset import Dataset, Trajectory
+from backchannel.errors import DataError
+from backchannel.evaluate._targets import NetworkPolicy, TargetPolicy
+from backchannel.learn import QNetwork
+from backchannel.sim import SimConfig, branch_values_many, deployed_values
+from backchannel.sim._corpus import dialog_ids, speaker_ids
+
+__all__ = ["SimulatedOrigin", "TruthPoints", "simulated_origin", "truth_points", "true_window_values"]
+
+
+@dataclass(frozen=True)
+class SimulatedOrigin:
+    """The world that recorded a dataset's corpus."""
+
+    config: SimConfig
+    seed: int
+    corpus: Path
+
+
+def simulated_origin(dataset: Dataset) -> SimulatedOrigin:
+    """The simulator config and seed behind ``dataset``; a clear error when it is not simulated."""
+    path = dataset.manifest.get("corpus", {}).get("path")
+    if not path:
+        raise DataError(f"{dataset.path}: the manifest names no corpus; ground truth needs the simulated corpus")
+    toml = Path(path) / "corpus.toml"
+    if not toml.is_file():
+        raise DataError(f"{toml}: not found; ground truth needs the simulated corpus the dataset was built from")
+    meta: dict[str, Any] = tomllib.loads(toml.read_text()).get("metadata", {})
+    if meta.get("generator") != "backchannel.sim":
+        raise DataError(f"{toml}: not a simulated corpus (generator {meta.get('generator')!r}); no ground truth")
+    return SimulatedOrigin(SimConfig.from_dict(meta["config"]), int(meta["seed"]), Path(path))
+
+
+@dataclass(frozen=True)
+class TruthPoints:
+    """Window starts to replay: per test trajectory, rows (into the dataset) and simulator steps."""
+
+    trajectory: np.ndarray  # (P,) index into the split's trajectories
+    row: np.ndarray  # (P,) the window's first row within its trajectory
+    step: np.ndarray  # (P,) the simulator step of that row
+
+
+def truth_points(
+    trajectories: Sequence[Trajectory], origin: SimulatedOrigin, *, per_trajectory: int, horizon: int, seed: int = 0
+) -> TruthPoints:
+    """Evenly spaced, jittered full-window starts in every trajectory (the estimators' ``drop`` windows)."""
+    rng = np.random.default_rng(seed)
+    warm = 40 + origin.config.steps(1.0)
+    tj, rows, steps = [], [], []
+    for i, t in enumerate(trajectories):
+        lo = max(0, warm - t.first_step)
+        hi = t.length - horizon  # a full window: its first row at most length - H
+        if hi <= lo:
+            continue
+        edges = np.linspace(lo, hi, per_trajectory + 1)
+        picks = np.unique(np.minimum(hi, (edges[:-1] + rng.random(per_trajectory) * np.diff(edges)).astype(np.int64)))
+        tj.append(np.full(len(picks), i))
+        rows.append(picks)
+        steps.append(picks + t.first_step)
+    if not tj:
+        raise DataError("no test trajectory is long enough for a ground-truth window")
+    return TruthPoints(np.concatenate(tj), np.concatenate(rows), np.concatenate(steps))
+
+
+def _dialog_and_agent(t: Trajectory, config: SimConfig) -> tuple[int, int]:
+    ids = {name: (i, session) for i, (name, session) in enumerate(dialog_ids(config))}
+    if t.dialog not in ids:
+        raise DataError(f"trajectory {t.dialog!r} is not a dialog of this simulated corpus")
+    index, session = ids[t.dialog]
+    speakers = speaker_ids(session)
+    if t.agent not in speakers:
+        raise DataError(f"trajectory {t.dialog!r}: agent {t.agent!r} is not one of {speakers}")
+    return index, speakers.index(t.agent)
+
+
+def true_window_values(
+    policies: Sequence[tuple[QNetwork, TargetPolicy] | None],
+    trajectories: Sequence[Trajectory],
+    points: TruthPoints,
+    origin: SimulatedOrigin,
+    *,
+    rollouts: int = 2,
+    horizon: int = 200,
+    gamma: float = 0.99,
+) -> np.ndarray:
+    """(policies, P): the mean true value over ``rollouts`` of each point's window (None: the recorded behaviour).
+
+    All policies share one replay of the recordings (``branch_values_many``).
+    """
+    sim_policies = [None if p is None else NetworkPolicy(*p) for p in policies]
+    values = np.full((len(policies), len(points.step)), np.nan)
+    by_agent: dict[int, list[int]] = {}
+    for i in np.unique(points.trajectory):
+        _, agent = _dialog_and_agent(trajectories[int(i)], origin.config)
+        by_agent.setdefault(agent, []).append(int(i))
+    for agent, members in by_agent.items():
+        dialogs = [_dialog_and_agent(trajectories[i], origin.config)[0] for i in members]
+        starts = [points.step[points.trajectory == i] for i in members]
+        per_policy = branch_values_many(
+            sim_policies,
+            config=origin.config,
+            seed=origin.seed,
+            dialogs=dialogs,
+            agent=agent,
+            starts=starts,
+            rollouts=rollouts,
+            horizon=horizon,
+            gamma=gamma,
+        )
+        for k, results in enumerate(per_policy):
+            for i, result in zip(members, results, strict=True):
+                mask = points.trajectory == i
+                order = np.argsort(points.step[mask], kind="stable")
+                v = np.empty(mask.sum())
+                v[order] = result.values.mean(axis=1)
+                values[k, mask] = v
+    return values
+
+
+def true_deployed_value(
+    policy: tuple[QNetwork, TargetPolicy] | None, origin: SimulatedOrigin, *, dialogs: int, horizon: int = 200
+) -> np.ndarray:
+    """Per fresh dialog, the mean window value when the policy acts for the whole dialog."""
+    return deployed_values(
+        None if policy is None else NetworkPolicy(*policy),
+        config=origin.config,
+        dialogs=dialogs,
+        seed=origin.seed + 1_000_003,
+        horizon=horizon,
+    )

@@ -1,0 +1,312 @@
+"""The report of a reproduction: figures and tables from ``REPORT/work``, as ``report.md`` and ``index.html``.
+
+Everything here reads what the experiment wrote (training metrics, evaluation results), so
+``backchannel report REPORT`` redraws it without recomputing anything, and every number it shows
+comes from a file whose command the report prints.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from backchannel.errors import CheckpointError
+
+__all__ = ["PAPER", "render_report"]
+
+PAPER = {"fc-lstm-80": 30.7, "mlp": 24.8, "batch data": 21.47}
+"""the paper's OPE values (its Fig. 4): the best FC-LSTM and MLP policies, and the batch data"""
+
+
+def _metrics(run: Path) -> dict[str, np.ndarray]:
+    with (run / "metrics.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r["status"] == "ok"]
+    keys = ("samples", "train_bellman_residual", "test_bellman_residual", "train_mean_q", "test_mean_q")
+    return {k: np.array([float(r[k]) for r in rows]) for k in keys}
+
+
+def _curves(work: Path, names: list[str], folds: list[int], key: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per run name, samples and the mean of ``key`` over the folds (on the samples all folds share)."""
+    out = {}
+    for name in names:
+        series = [
+            _metrics(work / "runs" / f"fold{k}" / name) for k in folds if (work / "runs" / f"fold{k}" / name).exists()
+        ]
+        series = [s for s in series if len(s["samples"])]
+        if not series:
+            continue
+        n = min(len(s["samples"]) for s in series)
+        out[name] = (series[0]["samples"][:n], np.mean([s[key][:n] for s in series], axis=0))
+    return out
+
+
+def _line_figure(
+    curves: dict[str, tuple[np.ndarray, np.ndarray]], ylabel: str, title: str, path: Path, log: bool
+) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for i, (name, (x, y)) in enumerate(curves.items()):
+        ax.plot(x, y, color=f"C{i % 10}", label=name)
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("training samples")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _best_rate(results: list[dict[str, Any]], name: str) -> tuple[float, float, float]:
+    """The best mean (over folds) step-WIS value over the swept laugh rates, its laugh fraction, and the spread."""
+    per_policy: dict[str, list[tuple[float, float]]] = {}
+    for r in results:
+        entry = r["runs"].get(name)
+        if entry is None:
+            continue
+        for pname, record in entry["policies"].items():
+            if record["kind"] == "rate":
+                per_policy.setdefault(pname, []).append((record["estimates"]["step_wis"]["value"], record["fraction"]))
+    if not per_policy:
+        return float("nan"), float("nan"), float("nan")
+    means = {p: np.mean(np.array(v), axis=0) for p, v in per_policy.items()}
+    best = max(means, key=lambda p: means[p][0])
+    values = np.array(per_policy[best])[:, 0]
+    return float(means[best][0]), float(means[best][1]), float(values.std(ddof=1)) if len(values) > 1 else 0.0
+
+
+def _table_md(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _table_html(header: list[str], rows: list[list[str]]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def render_report(out: str | os.PathLike[str], *, command: str = "backchannel reproduce --out REPORT") -> Path:
+    """Write ``report.md``, ``index.html`` and the PNGs of the experiment in ``out/work``; returns index.html."""
+    from backchannel.evaluate._figures import plot_ope_sweep
+
+    root = Path(out)
+    work = root / "work"
+    if not (work / "experiment.json").exists():
+        raise CheckpointError(f"{root}: no experiment here (work/experiment.json is missing)")
+    experiment = json.loads((work / "experiment.json").read_text())
+    specs = experiment["config"]["models"]
+    folds = sorted(int(p.name[4:]) for p in (work / "eval").glob("fold*") if (p / "results.json").exists())
+    if not folds:
+        raise CheckpointError(f"{root}: no fold has been evaluated yet; run reproduce first")
+    results = [json.loads((work / "eval" / f"fold{k}" / "results.json").read_text()) for k in folds]
+    paper_names = [s["name"] for s in specs if s["section"] == "paper"]
+    conservative = [s["name"] for s in specs if s["section"] == "conservative"]
+    figures = root / "figures"
+    figures.mkdir(exist_ok=True)
+    sections: list[tuple[str, str, list[tuple[str, str]]]] = []  # (title, markdown text, [(kind, payload)])
+
+    # the paper's figures 2 and 3: training curves
+    q_names = [n for n in paper_names if n != "supervised"]
+    _line_figure(
+        _curves(work, q_names, folds, "test_bellman_residual"),
+        "Bellman residual (eq. 5), test split",
+        f"Bellman residual against training samples (mean of {len(folds)} folds)",
+        figures / "bellman_residual.png",
+        log=True,
+    )
+    _line_figure(
+        _curves(work, q_names, folds, "test_mean_q"),
+        "mean Q(s, a), test split",
+        f"Mean Q against training samples (mean of {len(folds)} folds)",
+        figures / "mean_q.png",
+        log=False,
+    )
+    plot_ope_sweep(
+        [{**r, "runs": {n: r["runs"][n] for n in paper_names if n in r["runs"]}} for r in results],
+        figures / "ope.png",
+        title=f"Step-wise WIS against the fraction of laughs ({len(folds)} folds)",
+    )
+    if conservative:
+        keep = ["mlp", "fc-lstm-80", *conservative]
+        plot_ope_sweep(
+            [{**r, "runs": {n: r["runs"][n] for n in keep if n in r["runs"]}} for r in results],
+            figures / "ope_conservative.png",
+            title="Conservative learners against DQN: step-wise WIS",
+        )
+    calibration = work / "eval" / f"fold{folds[0]}" / "calibration.png"
+    if calibration.exists():
+        shutil.copyfile(calibration, figures / "calibration.png")
+
+    fold_list = ",".join(str(k) for k in folds)
+    train_cmd = (
+        "backchannel train REPORT/work/dataset --model MODEL --learner LEARNER --fold K "
+        f"--samples {experiment['config']['samples']} --lr {experiment['config']['lr']} "
+        f"--target-update {experiment['config']['target_sync_samples']} / (samples per update) "
+        f"--eval-every {experiment['config']['eval_every']} "
+        "--out REPORT/work/runs/foldK/NAME"
+    )
+    eval_cmd = (
+        "backchannel evaluate REPORT/work/runs/foldK/* --dataset REPORT/work/dataset --fold K "
+        "--out REPORT/work/eval/foldK [--truth]"
+    )
+    redraw = "backchannel report REPORT"
+
+    # the headline table beside the paper
+    header = ["", "best step-WIS value (mean over folds)", "at laughs", "fold spread (sd)", "paper"]
+    rows = []
+    for name in paper_names + conservative:
+        v, f, sd = _best_rate(results, name)
+        rows.append([name, f"{v:.2f}", f"{100 * f:.1f} %", f"{sd:.2f}", f"{PAPER[name]:.1f}" if name in PAPER else ""])
+    batch = [r["behavior"]["value"]["value"] for r in results]
+    rows.append(
+        ["batch data", f"{np.mean(batch):.2f}", f"{100 * np.mean([r['data_laugh_fraction'] for r in results]):.1f} %"]
+        + [f"{np.std(batch, ddof=1) if len(batch) > 1 else 0:.2f}", f"{PAPER['batch data']:.2f}"]
+    )
+    sections.append(
+        (
+            "Off-policy values beside the paper's",
+            "Each model's best laugh-rate policy by step-wise WIS (paper eq. 6, H = 200, 0.95 on the chosen action), "
+            "the mean over folds; the batch data's own value is the same estimate with pi = pi_b.",
+            [
+                ("table", json.dumps([header, rows])),
+                ("figure", "figures/ope.png"),
+                ("command", f"{train_cmd}\n{eval_cmd}\n{redraw}"),
+            ],
+        )
+    )
+    sections.append(
+        (
+            "Training curves (paper Fig. 2 and 3)",
+            "Bellman residual (eq. 5) and mean Q(s, a) on the test split, against training samples.",
+            [
+                ("figure", "figures/bellman_residual.png"),
+                ("figure", "figures/mean_q.png"),
+                ("command", f"{train_cmd}\n{redraw}"),
+            ],
+        )
+    )
+    if conservative:
+        sections.append(
+            (
+                "Beyond the paper: conservative offline learners",
+                "Discrete CQL and BCQ on the MLP and the FC-LSTM, evaluated the same way.",
+                [("figure", "figures/ope_conservative.png"), ("command", f"{train_cmd}\n{eval_cmd}\n{redraw}")],
+            )
+        )
+
+    # ground truth
+    truth_results = [r for r in results if "truth_table" in r]
+    if truth_results:
+        header_t = ["estimator", "policies", "bias", "RMSE", "rank correlation (Spearman)"]
+        rows_t = []
+        for r in truth_results:
+            for estimator, t in r["truth_table"].items():
+                rows_t.append(
+                    [f"{estimator} (fold {r['fold']})", str(t["policies"]), f"{t['bias']:+.2f}", f"{t['rmse']:.2f}"]
+                    + [f"{t['spearman']:.2f}"]
+                )
+        header_p = ["run", "policy", "laughs", "step-WIS [95 % CI]", "true value ± sem", "inside the CI?"]
+        rows_p = []
+        misleading = []
+        for r in truth_results:
+            b = r["behavior"]
+            rows_p.append(
+                ["batch data", "recorded", f"{100 * r['data_laugh_fraction']:.1f} %", f"{b['value']['value']:.2f}"]
+                + [f"{b['truth']['value']:.2f} ± {b['truth']['sem']:.2f}", ""]
+            )
+            for name, entry in r["runs"].items():
+                for pname, record in entry["policies"].items():
+                    if "truth" not in record:
+                        continue
+                    e = record["estimates"]["step_wis"]
+                    t = record["truth"]
+                    inside = e["ci_low"] <= t["value"] <= e["ci_high"]
+                    rows_p.append(
+                        [name, pname, f"{100 * record['fraction']:.1f} %"]
+                        + [f"{e['value']:.2f} [{e['ci_low']:.2f}, {e['ci_high']:.2f}]"]
+                        + [f"{t['value']:.2f} ± {t['sem']:.2f}", "yes" if inside else "NO"]
+                    )
+                    if not inside:
+                        misleading.append(f"{name}/{pname} ({e['value']:.2f} estimated, {t['value']:.2f} true)")
+        verdict = (
+            "Where OPE misleads: step-wise WIS's interval misses the true value for "
+            + (", ".join(misleading) if misleading else "no policy evaluated against the truth")
+            + ". A rank correlation near or below 0 means the estimates would pick the wrong policy."
+        )
+        sections.append(
+            (
+                "Ground truth: the estimates against the simulated world",
+                "The same policies replayed on the same windows (branch rollouts of the simulator, the network "
+                "hearing the user's audio), so each estimate can be checked. " + verdict,
+                [
+                    ("table", json.dumps([header_t, rows_t])),
+                    ("table", json.dumps([header_p, rows_p])),
+                    ("command", f"{eval_cmd.replace(' [--truth]', ' --truth')}\n{redraw}"),
+                ],
+            )
+        )
+    if (figures / "calibration.png").exists():
+        cal = results[0]["behavior"]["calibration"]
+        brier = cal.get("brier", cal.get("brier_score", float("nan")))
+        sections.append(
+            (
+                "The behaviour policy",
+                "pi_b(laugh | s) by nearest neighbours over the training states, on held-out steps of fold "
+                f"{folds[0]}: "
+                f"Brier score {float(brier):.4f}.",
+                [("figure", "figures/calibration.png"), ("command", f"{eval_cmd}\n{redraw}")],
+            )
+        )
+    timings = json.loads((work / "timings.json").read_text()) if (work / "timings.json").exists() else {}
+    intro = (
+        f"Reproduced with `{command}` (folds {fold_list}; "
+        f"{experiment['config']['samples']:,} training samples per run). "
+        "Redraw with `backchannel report REPORT`."
+    )
+    if timings:
+        intro += " Time of the last invocation: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()) + "."
+    _write(root, intro, sections)
+    return root / "index.html"
+
+
+def _write(root: Path, intro: str, sections: list[tuple[str, str, list[tuple[str, str]]]]) -> None:
+    md = ["# Batch recurrent Q-learning for backchannel generation: reproduction", "", intro, ""]
+    body = [f"<h1>Batch recurrent Q-learning for backchannel generation: reproduction</h1><p>{html.escape(intro)}</p>"]
+    for title, text, items in sections:
+        md += [f"## {title}", "", text, ""]
+        body.append(f"<h2>{html.escape(title)}</h2><p>{html.escape(text)}</p>")
+        for kind, payload in items:
+            if kind == "figure":
+                md += [f"![{title}]({payload})", ""]
+                body.append(f'<p><img src="{payload}" alt="{html.escape(title)}" style="max-width:100%"></p>')
+            elif kind == "table":
+                header, rows = json.loads(payload)
+                md += [_table_md(header, rows), ""]
+                body.append(_table_html(header, rows))
+            else:
+                md += ["Recompute:", "", "```", payload, "```", ""]
+                body.append(f"<p>Recompute:</p><pre>{html.escape(payload)}</pre>")
+    (root / "report.md").write_text("\n".join(md))
+    style = (
+        "body{font-family:sans-serif;max-width:60em;margin:2em auto;line-height:1.4}"
+        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}"
+        "pre{background:#f4f4f4;padding:.6em;overflow-x:auto}"
+    )
+    page = "<!doctype html><html><head><meta charset='utf-8'><title>backchannel reproduction</title>"
+    page += f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n"
+    (root / "index.html").write_text(page)

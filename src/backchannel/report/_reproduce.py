@@ -1,0 +1,217 @@
+"""``backchannel reproduce``: the paper's whole experiment, resumable, written as a report.
+
+Reads top to bottom: corpus (simulated, or a path) -> dataset -> per fold, every model of the paper
+(MLP, FC-LSTM L = 80, FC-LSTM L = 240, LSTM-2, linear, supervised) and the conservative learners
+(CQL, BCQ on the MLP and the FC-LSTM) -> per fold, ``evaluate`` of all of them (ground truth on the
+simulated corpus) -> the report (``report.md``, ``index.html``, PNGs). Every stage leaves a
+finished marker in ``REPORT/work``; a rerun skips what is finished and resumes a killed training
+run from its checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from backchannel.errors import CheckpointError, ParameterError
+
+__all__ = ["MODELS", "ReproduceConfig", "RunSpec", "reproduce"]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One trained model of the experiment."""
+
+    name: str
+    model: str
+    learner: str
+    seq_len: int = 80
+    section: str = "paper"
+    """paper: the paper's models; conservative: the learners the paper did not have"""
+
+
+MODELS = (
+    RunSpec("mlp", "mlp", "dqn"),
+    RunSpec("fc-lstm-80", "fc-lstm", "dqn", 80),
+    RunSpec("fc-lstm-240", "fc-lstm", "dqn", 240),
+    RunSpec("lstm2", "lstm2", "dqn", 80),
+    RunSpec("linear", "linear", "dqn"),
+    RunSpec("supervised", "supervised", "dqn"),
+    RunSpec("mlp-cql", "mlp", "cql", section="conservative"),
+    RunSpec("mlp-bcq", "mlp", "bcq", section="conservative"),
+    RunSpec("fc-lstm-80-cql", "fc-lstm", "cql", 80, section="conservative"),
+    RunSpec("fc-lstm-80-bcq", "fc-lstm", "bcq", 80, section="conservative"),
+)
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """The experiment's size. ``full()`` is the paper's (on 2 cores in under 2 hours); ``quick()`` the demo."""
+
+    dialogs: int = 151
+    """simulated corpus only"""
+    minutes: float = 4.5
+    """simulated corpus only: minutes per dialog"""
+    folds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    samples: int = 1_000_000
+    """training transitions per run"""
+    eval_every: int = 100_000
+    lr: float = 3e-4
+    target_sync_samples: int = 25_600
+    """training samples between hard target syncs (MLP: every 100 updates of 256; FC-LSTM: every 10 of 32 x 80)"""
+    truth_folds: tuple[int, ...] = (0,)
+    """folds whose policies get ground truth (simulated corpus only; each policy costs a replay)"""
+    truth_per_trajectory: int = 4
+    truth_fractions: tuple[float, ...] = (0.015, 0.05, 0.2)
+    """the rate policies (besides greedy) that get ground truth"""
+    fqe_updates: int = 3000
+    """fitted-Q evaluation of each greedy policy, for the doubly robust estimator"""
+    models: tuple[RunSpec, ...] = MODELS
+    seed: int = 0
+
+    @classmethod
+    def full(cls) -> ReproduceConfig:
+        return cls()
+
+    @classmethod
+    def quick(cls) -> ReproduceConfig:
+        """A small corpus and short runs: every stage and every figure in a few minutes."""
+        return cls(
+            dialogs=20,
+            minutes=1.5,
+            folds=(0, 1),
+            samples=200_000,
+            eval_every=20_000,
+            truth_per_trajectory=2,
+            truth_fractions=(0.05,),
+            fqe_updates=800,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _marker(path: Path, content: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(content, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def reproduce(
+    out: str | os.PathLike[str],
+    *,
+    corpus: str = "sim",
+    config: ReproduceConfig | None = None,
+    log: Callable[[str], None] = lambda message: None,
+    progress: bool = False,
+) -> Path:
+    """Run (or resume) the experiment into ``out``; returns the path of ``out/index.html``."""
+    from backchannel.dataset import Dataset, build_dataset
+    from backchannel.learn import LearnerConfig, TrainConfig, train
+    from backchannel.report._render import render_report
+    from backchannel.sim import SimConfig, simulate_corpus
+
+    c = config or ReproduceConfig.full()
+    root = Path(out)
+    work = root / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    identity = {"corpus": corpus, "config": c.to_dict()}
+    stamp = work / "experiment.json"
+    if stamp.exists():
+        if json.loads(stamp.read_text()) != json.loads(json.dumps(identity)):
+            raise CheckpointError(f"{root}: holds another experiment (other corpus or config); choose another REPORT")
+    else:
+        _marker(stamp, identity)
+    started = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    # 1. corpus and dataset
+    simulated = corpus == "sim"
+    corpus_path = work / "corpus" if simulated else Path(corpus)
+    if simulated:
+        t0 = time.perf_counter()
+        sim = SimConfig(dialogs=c.dialogs, minutes=c.minutes)
+        if not (work / "corpus.done").exists():
+            log(f"simulating {c.dialogs} dialogs x {c.minutes} min")
+            simulate_corpus(corpus_path, config=sim, seed=c.seed, progress=progress)
+            _marker(work / "corpus.done", {"dialogs": c.dialogs})
+        timings["corpus"] = time.perf_counter() - t0
+    elif not corpus_path.exists():
+        raise ParameterError(f"{corpus_path}: no such corpus")
+    t0 = time.perf_counter()
+    dataset_path = work / "dataset"
+    log("building the dataset")
+    build_dataset(corpus_path, dataset_path, progress=progress, warn=log)
+    ds = Dataset(dataset_path)
+    timings["dataset"] = time.perf_counter() - t0
+    folds = [k for k in c.folds if k < len(ds.folds)]
+    if not folds:
+        raise ParameterError(f"{dataset_path}: none of folds {c.folds} exists (it has {len(ds.folds)})")
+
+    # 2. training
+    t0 = time.perf_counter()
+    for k in folds:
+        for spec in c.models:
+            run = work / "runs" / f"fold{k}" / spec.name
+            if (run / "status.json").exists():
+                continue
+            run_config = TrainConfig(
+                model=spec.model,  # type: ignore[arg-type]
+                learner=LearnerConfig(kind=spec.learner),  # type: ignore[arg-type]
+                fold=k,
+                samples=c.samples,
+                seq_len=spec.seq_len,
+                lr=c.lr,
+                target_update=max(
+                    1, c.target_sync_samples // (32 * spec.seq_len if spec.model in ("fc-lstm", "lstm2") else 256)
+                ),
+                eval_every=c.eval_every,
+                checkpoint_every=max(c.eval_every, c.samples // 5),
+                seed=c.seed,
+            )
+            log(f"fold {k}: training {spec.name} ({c.samples:,} samples)")
+            train(dataset_path, run, run_config, resume=run.exists(), progress=progress, device="auto")
+    timings["training"] = time.perf_counter() - t0
+
+    # 3. evaluation
+    from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
+
+    t0 = time.perf_counter()
+    for k in folds:
+        target = work / "eval" / f"fold{k}"
+        runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
+        done = target / "results.json"
+        if done.exists() and sorted(json.loads(done.read_text())["runs"]) == sorted(r.name for r in runs):
+            continue
+        truth = simulated and k in c.truth_folds
+        log(f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}")
+        evaluate_runs(
+            runs,
+            dataset_path,
+            k,
+            target,
+            EvaluateConfig(
+                ope=OPEConfig(),
+                truth_per_trajectory=c.truth_per_trajectory,
+                truth_fractions=c.truth_fractions,
+                fqe=FQEConfig(updates=c.fqe_updates),
+            ),
+            truth=truth,
+            log=log,
+        )
+    timings["evaluation"] = time.perf_counter() - t0
+    timings["total (this invocation)"] = time.perf_counter() - started
+    _marker(work / "timings.json", timings)
+    log("writing the report")
+    return render_report(root, command=_command(corpus, c))
+
+
+def _command(corpus: str, c: ReproduceConfig) -> str:
+    quick = c == ReproduceConfig.quick()
+    return f"backchannel reproduce --corpus {corpus}{' --quick' if quick else ''} --out REPORT"

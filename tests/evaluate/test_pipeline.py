@@ -1,0 +1,126 @@
+"""``evaluate`` end to end on a small simulated corpus: files, recomputability, ground truth, the CLI."""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backchannel.dataset import build_dataset
+from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
+from backchannel.evaluate._ope import OPEData, step_wis
+from backchannel.evaluate._truth import simulated_origin
+from backchannel.learn import LearnerConfig, TrainConfig, train
+from backchannel.sim import SimConfig, simulate_corpus
+
+from cli_runner import run
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Path]]:
+    root = tmp_path_factory.mktemp("evaluate")
+    simulate_corpus(root / "c", config=SimConfig(dialogs=4, sessions=2, minutes=1.0), seed=3, workers=2)
+    build_dataset(root / "c", root / "d", warn=lambda m: None)
+    runs = []
+    for model in ("mlp", "fc-lstm"):
+        config = TrainConfig(
+            model=model,  # type: ignore[arg-type]
+            learner=LearnerConfig(kind="double-dqn"),
+            samples=4000,
+            batch=64,
+            sequences=4,
+            seq_len=20,
+            eval_every=2000,
+            eval_rows=2000,
+            target_update=20,
+            lr=1e-3,
+        )
+        train(root / "d", root / model, config, tensorboard=False)
+        runs.append(root / model)
+    return root / "d", runs
+
+
+def small_config() -> EvaluateConfig:
+    return EvaluateConfig(
+        ope=OPEConfig(n_bootstrap=20),
+        behavior=BehaviorConfig(progress=False),
+        fqe=FQEConfig(updates=200),
+        fractions=(0.02, 0.2),
+        truth_fractions=(0.2,),
+        truth_per_trajectory=1,
+        truth_rollouts=1,
+    )
+
+
+def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: Path) -> None:
+    dataset, runs = trained
+    results = evaluate_runs(runs, dataset, 0, tmp_path / "eval", small_config(), truth=True)
+    for name in ("results.json", "results.csv", "steps.csv.gz", "ope.png", "calibration.png"):
+        assert (tmp_path / "eval" / name).stat().st_size > 0, name
+    assert json.loads((tmp_path / "eval" / "results.json").read_text())["fold"] == 0
+    policies = results["runs"]["mlp"]["policies"]
+    assert set(policies) == {"greedy", "rate-0.02", "rate-0.2"}
+    assert "weighted_dr" in policies["greedy"]["estimates"]  # FQE for the greedy policy
+    assert "truth" in policies["greedy"] and "truth" in policies["rate-0.2"] and "truth" not in policies["rate-0.02"]
+    assert np.isfinite(results["behavior"]["truth"]["value"])
+    assert set(results["truth_table"]) >= {"step_wis", "trajectory_wis"}
+
+    # every estimate is recomputable from the per-step table alone
+    with gzip.open(tmp_path / "eval" / "steps.csv.gz", "rt") as f:
+        rows = list(csv.DictReader(f))
+    trajectories = [int(r["trajectory"]) for r in rows]
+    lengths = np.diff(np.flatnonzero(np.diff(trajectories, prepend=-1, append=-2) != 0))
+    column = np.array([float(r["fc-lstm:rate-0.2"]) for r in rows])
+    data = OPEData(
+        rewards=np.array([float(r["reward"]) for r in rows]),
+        actions=np.array([int(r["action"]) for r in rows]),
+        target_laugh=column,
+        behavior_laugh=np.array([float(r["behavior_laugh"]) for r in rows]),
+        lengths=lengths,
+    )
+    again = step_wis(data, OPEConfig(n_bootstrap=0)).value
+    reported = results["runs"]["fc-lstm"]["policies"]["rate-0.2"]["estimates"]["step_wis"]["value"]
+    assert again == pytest.approx(reported, rel=1e-5)
+
+
+def test_the_truth_needs_the_simulated_corpus(trained, tmp_path: Path) -> None:
+    from backchannel import DataError
+    from backchannel.dataset import Dataset
+
+    dataset, _ = trained
+    ds = Dataset(dataset)
+    assert simulated_origin(ds).config.dialogs == 4
+    ds.manifest["corpus"]["path"] = str(tmp_path / "gone")
+    with pytest.raises(DataError, match="corpus.toml: not found"):
+        simulated_origin(ds)
+
+
+def test_evaluate_cli(trained, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    dataset, runs = trained
+    code, out, err = run(
+        capsys,
+        "evaluate",
+        *map(str, runs),
+        "--dataset",
+        str(dataset),
+        "--fold",
+        "1",
+        "--out",
+        str(tmp_path / "e"),
+        "--fractions",
+        "0.05,0.3",
+        "--bootstrap",
+        "10",
+        "--fqe-updates",
+        "0",
+    )
+    assert code == 0, err
+    assert "| batch data | recorded |" in out and "| mlp | greedy |" in out
+    code, _, err = run(
+        capsys, "evaluate", str(runs[0]), "--dataset", str(dataset), "--out", str(tmp_path / "x"), "--fractions", "a,b"
+    )
+    assert code == 2 and "expected numbers" in err
