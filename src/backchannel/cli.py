@@ -342,6 +342,7 @@ def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
 @click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True, help="Mirror metrics to RUN/tensorboard."
 )
+@click.option("--threads", type=int, default=1, show_default=True, help="PyTorch CPU threads.")
 @click.option("--resume", is_flag=True, help="Continue RUN from its last checkpoint.")
 def train_command(
     dataset_path: Path,

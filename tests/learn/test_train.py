@@ -138,3 +138,14 @@ def test_device_choice() -> None:
     if not torch.cuda.is_available():
         with pytest.raises(ParameterError, match="no CUDA GPU"):
             resolve_device("cuda")
+
+
+def test_train_cli(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cli_runner import run
+
+    args = ["train", str(dataset), "--model", "mlp", "--samples", "2000", "--eval-every", "1000"]
+    code, _, err = run(capsys, *args, "--batch", "64", "--device", "auto", "--out", str(tmp_path / "run"))
+    assert code == 0, err
+    assert "finished after" in err and len(metrics(tmp_path / "run")) == 2
+    code, _, err = run(capsys, *args, "--device", "tpu", "--out", str(tmp_path / "other"))
+    assert code == 2 and "expected auto, cpu or cuda" in err

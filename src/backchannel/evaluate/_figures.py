@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +45,11 @@ def plot_ope_sweep(
                 curves.setdefault(pname, []).append((record["fraction"], e["value"], e["ci_low"], e["ci_high"], truth))
         if not curves:
             continue
-        rows = np.array(sorted((np.mean(np.array(v, float), axis=0) for v in curves.values()), key=lambda r: r[0]))
+        with warnings.catch_warnings():  # folds without ground truth leave nan in the truth column
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rows = np.array(
+                sorted((np.nanmean(np.array(v, float), axis=0) for v in curves.values()), key=lambda r: r[0])
+            )
         color = f"C{i % 10}"
         ax.plot(rows[:, 0] * 100, rows[:, 1], "o-", color=color, label=name)
         ax.fill_between(rows[:, 0] * 100, rows[:, 2], rows[:, 3], color=color, alpha=0.15, linewidth=0)

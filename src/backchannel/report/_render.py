@@ -156,7 +156,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
     train_cmd = (
         "backchannel train REPORT/work/dataset --model MODEL --learner LEARNER --fold K "
         f"--samples {experiment['config']['samples']} --lr {experiment['config']['lr']} "
-        f"--target-update {experiment['config']['target_sync_samples']} / (samples per update) "
+        f"--target-update C (C = {experiment['config']['target_sync_samples']} samples / samples per update) "
         f"--eval-every {experiment['config']['eval_every']} "
         "--out REPORT/work/runs/foldK/NAME"
     )
@@ -217,7 +217,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
         for r in truth_results:
             for estimator, t in r["truth_table"].items():
                 rows_t.append(
-                    [f"{estimator} (fold {r['fold']})", str(t["policies"]), f"{t['bias']:+.2f}", f"{t['rmse']:.2f}"]
+                    [f"{estimator} (fold {r['fold']})", str(t["policies"]), f"{t['bias']:+.3g}", f"{t['rmse']:.3g}"]
                     + [f"{t['spearman']:.2f}"]
                 )
         header_p = ["run", "policy", "laughs", "step-WIS [95 % CI]", "true value ± sem", "inside the CI?"]
