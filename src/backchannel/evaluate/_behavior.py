@@ -70,7 +70,7 @@ class BehaviorConfig:
     k: int = 100
     """neighbours per query"""
     prior_strength: float = 10.0
-    """alpha, pseudo-count of the Beta prior at the training base rate; > 0 keeps pi_b inside (0, 1)"""
+    """alpha, pseudo-count of the Beta prior at the base rate; > 0 keeps pi_b inside (0, 1) (10: docs/evaluation.md)"""
     index: Literal["ivfpq", "flat"] = "ivfpq"
     """``ivfpq``: approximate (PCA, inverted file, fast-scan PQ, exact re-ranking); ``flat``: exact brute force"""
     pca_dims: int | None = 128
@@ -203,7 +203,7 @@ class BehaviorModel:
     >>> rng = np.random.default_rng(0)
     >>> x = rng.normal(size=(2000, 3)).astype(np.float32)
     >>> a = (x[:, 0] > 1).astype(np.uint8)
-    >>> cfg = BehaviorConfig(k=20, index="flat", progress=False)
+    >>> cfg = BehaviorConfig(k=20, prior_strength=1.0, index="flat", progress=False)
     >>> model = fit_behavior(x, a, mean=np.zeros(3), std=np.ones(3), config=cfg)
     >>> p = model.laugh_probability(np.array([[2.0, 0, 0], [-2.0, 0, 0]], np.float32))
     >>> bool(p[0] > 0.8 and p[1] < 0.02)

@@ -119,10 +119,10 @@ def _behavior(
         train_rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train])
         mean, std = ds.normalization(fold)
         log(f"behavior policy: {config.k} nearest neighbours over {len(train_rows):,} training states")
-        model = fit_behavior(
-            ds.states[train_rows], np.asarray(ds.actions[train_rows]), mean=mean, std=std, config=config
-        )
-        p = np.asarray(model.laugh_probability(ds.states[rows]), np.float64)
+        # rows= reads the memory map in chunks instead of copying the training split first
+        actions = np.asarray(ds.actions[train_rows])
+        model = fit_behavior(ds.states, actions, mean=mean, std=std, config=config, rows=train_rows)
+        p = np.asarray(model.laugh_probability(ds.states, rows=rows), np.float64)
         fd, tmp = tempfile.mkstemp(prefix=".behavior.", suffix=".npz", dir=out)
         with os.fdopen(fd, "wb") as f:
             np.savez(f, laugh=p)
@@ -130,7 +130,7 @@ def _behavior(
         os.replace(tmp, cache)
     cal = calibration(p, np.asarray(ds.actions[rows]))
     plot_calibration(cal, out / "calibration.png")
-    return p, cal.to_dict() if hasattr(cal, "to_dict") else dataclasses.asdict(cal)
+    return p, cal.to_dict()
 
 
 def evaluate_runs(
