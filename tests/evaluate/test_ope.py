@@ -309,16 +309,20 @@ def synthetic(rng: np.random.Generator, n_trajectories: int) -> OPEData:
     )
 
 
-def test_bootstrap_interval_contains_the_estimate_and_narrows_with_data(rng):
+def test_bootstrap_interval_contains_the_estimate_and_narrows_with_data():
     config = OPEConfig(horizon=40, n_bootstrap=200, seed=3)
-    widths = []
-    for n_trajectories in (8, 96):
-        for estimate in (step_wis, behavior_value):
-            result = estimate(synthetic(rng, n_trajectories), config)
-            assert result.ci_low <= result.value <= result.ci_high, (estimate, n_trajectories)
-            if estimate is step_wis:
-                widths.append(result.ci_high - result.ci_low)
-    assert widths[1] < 0.6 * widths[0]  # 12x the data: about sqrt(12) = 3.5x narrower
+    ratios = []
+    for seed in range(5):  # one interval from 8 trajectories is itself noisy: compare medians over seeds
+        rng = np.random.default_rng(seed)
+        widths = []
+        for n_trajectories in (8, 96):
+            for estimate in (step_wis, behavior_value):
+                result = estimate(synthetic(rng, n_trajectories), config)
+                assert result.ci_low <= result.value <= result.ci_high, (estimate, n_trajectories)
+                if estimate is step_wis:
+                    widths.append(result.ci_high - result.ci_low)
+        ratios.append(widths[1] / widths[0])
+    assert np.median(ratios) < 0.6, ratios  # 12x the data: about sqrt(12) = 3.5x narrower
     again = step_wis(synthetic(np.random.default_rng(1), 8), config)
     assert again == step_wis(synthetic(np.random.default_rng(1), 8), config)  # seeded
 
