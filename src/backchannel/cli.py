@@ -502,7 +502,7 @@ def reproduce_command(corpus: str, quick: bool, out: Path) -> None:
     config = ReproduceConfig.quick() if quick else ReproduceConfig.full()
     if quick and corpus != "sim":
         config = ReproduceConfig(folds=config.folds, samples=config.samples, eval_every=config.eval_every)
-    index = reproduce(out, corpus=corpus, config=config, log=lambda m: click.echo(m, err=True), progress=False)
+    index = reproduce(out, corpus=corpus, config=config, log=lambda m: click.echo(m, err=True), progress=True)
     click.echo(f"wrote {index} and {out / 'report.md'}", err=True)
 
 

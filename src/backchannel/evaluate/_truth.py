@@ -6,7 +6,6 @@ can be *replayed*: :func:`backchannel.sim.branch_values` copies the world at a w
 lets the target policy act (hearing the user's audio through the streaming extractor, the network
 stepping its recurrent state) for H steps, and sums the discounted pace that follows. The mean over
 a sample of start points estimates the mean over all windows, which is what step-wise WIS claims.
-``deployed_values`` adds the policy's value when it acts for whole fresh dialogs.
 """
 
 from __future__ import annotations
@@ -23,7 +22,7 @@ from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import DataError
 from backchannel.evaluate._targets import NetworkPolicy, TargetPolicy
 from backchannel.learn import QNetwork
-from backchannel.sim import SimConfig, branch_values_many, deployed_values
+from backchannel.sim import SimConfig, branch_values_many
 from backchannel.sim._corpus import dialog_ids, speaker_ids
 
 __all__ = ["SimulatedOrigin", "TruthPoints", "simulated_origin", "truth_points", "true_window_values"]
@@ -136,16 +135,3 @@ def true_window_values(
                 v[order] = result.values.mean(axis=1)
                 values[k, mask] = v
     return values
-
-
-def true_deployed_value(
-    policy: tuple[QNetwork, TargetPolicy] | None, origin: SimulatedOrigin, *, dialogs: int, horizon: int = 200
-) -> np.ndarray:
-    """Per fresh dialog, the mean window value when the policy acts for the whole dialog."""
-    return deployed_values(
-        None if policy is None else NetworkPolicy(*policy),
-        config=origin.config,
-        dialogs=dialogs,
-        seed=origin.seed + 1_000_003,
-        horizon=horizon,
-    )

@@ -360,8 +360,10 @@ def train(
             q, q_next_online = q_all[:, :-1], q_all[:, 1:].detach()
             with torch.no_grad():
                 q_next_target = target(batch.states)[0][:, 1:]
-                bn = None if bc is None else bc(batch.states)[0][:, 1:]
-            b = None if bc is None else bc(batch.states)[0][:, :-1]
+            # one pass of the imitation net over the window gives both s (with gradient) and s' (without)
+            b_all = None if bc is None else bc(batch.states)[0]
+            b = None if b_all is None else b_all[:, :-1]
+            bn = None if b_all is None else b_all[:, 1:].detach()
         else:
             s0, s1 = batch.states[:, 0], batch.states[:, 1]
             q, _ = net(s0)
