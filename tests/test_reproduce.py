@@ -23,18 +23,34 @@ def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.Ca
         lr=1e-3,
         target_sync_samples=2000,
         truth_per_trajectory=1,
+        deployed_dialogs=1,
         models=tuple(m for m in MODELS if m.name in ("mlp", "fc-lstm-80", "supervised", "mlp-cql")),
     )
     index = reproduce(tmp_path / "r", config=config)
     page = index.read_text()
-    for needle in ("Off-policy values beside the paper", "Ground truth", "figures/ope.png", "30.7", "21.47"):
+    for needle in (
+        "Off-policy values beside the paper",
+        "Ground truth",
+        "figures/ope.png",
+        "30.7",
+        "21.47",
+        "true, deployed",
+    ):
         assert needle in page, needle
     report = (tmp_path / "r" / "report.md").read_text()
     assert "| batch data |" in report and "Recompute:" in report
-    for png in ("ope.png", "bellman_residual.png", "mean_q.png", "ope_conservative.png", "calibration.png"):
+    for png in (
+        "ope.png",
+        "bellman_residual.png",
+        "mean_q.png",
+        "ope_conservative.png",
+        "calibration.png",
+        "truth.png",
+    ):
         assert (tmp_path / "r" / "figures" / png).stat().st_size > 0, png
     results = json.loads((tmp_path / "r" / "work" / "eval" / "fold0" / "results.json").read_text())
     assert set(results["runs"]) == {"mlp", "fc-lstm-80", "supervised", "mlp-cql"}
+    assert results["runs"]["mlp"]["policies"]["greedy"]["deployed"]["dialogs"] == 2  # one session, both roles
 
     # a rerun finds everything finished: the same report, nothing retrained
     stamp = (tmp_path / "r" / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns

@@ -410,7 +410,18 @@ def train_command(
 @click.option("--fold", type=int, default=0, show_default=True, help="Its test split is evaluated.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="EVAL folder.")
 @click.option(
-    "--truth", is_flag=True, help="Also the true values (simulated corpus): branch rollouts of the same windows."
+    "--truth",
+    is_flag=True,
+    help="Also the true values (simulated corpus): branch rollouts of the same windows, and the greedy "
+    "policies deployed over whole new dialogs.",
+)
+@click.option(
+    "--deployed",
+    "deployed_dialogs",
+    type=int,
+    default=4,
+    show_default=True,
+    help="With --truth: new dialogs per test session and role for each deployed greedy policy (0: none).",
 )
 @click.option("--horizon", type=int, default=200, show_default=True, help="H, steps per window.")
 @click.option(
@@ -427,6 +438,7 @@ def evaluate_command(
     fold: int,
     out: Path,
     truth: bool,
+    deployed_dialogs: int,
     horizon: int,
     neighbours: int | None,
     fractions: str | None,
@@ -448,6 +460,7 @@ def evaluate_command(
     kwargs: dict[str, Any] = {
         "ope": OPEConfig(horizon=horizon, n_bootstrap=bootstrap),
         "behavior": behavior,
+        "deployed_dialogs": deployed_dialogs,
     }
     if fqe_updates > 0:
         kwargs["fqe"] = FQEConfig(updates=fqe_updates)
@@ -463,9 +476,13 @@ def evaluate_command(
     click.echo(f"wrote {out}/results.json, results.csv, steps.csv.gz, ope.png, calibration.png", err=True)
 
 
+def _value(record: dict[str, Any], key: str) -> str:
+    return f"{record[key]['value']:.2f}" if key in record else ""
+
+
 def format_evaluation(results: dict[str, Any]) -> str:
     """The headline table: each run's best rate policy and greedy policy by step-wise WIS, and the batch data."""
-    lines = ["| run | policy | laughs | step-WIS [95 % CI] | true value |", "|---|---|---|---|---|"]
+    lines = ["| run | policy | laughs | step-WIS [95 % CI] | true value | deployed |", "|---|---|---|---|---|---|"]
     for name, entry in results["runs"].items():
         policies = entry["policies"]
         best = max(
@@ -475,16 +492,14 @@ def format_evaluation(results: dict[str, Any]) -> str:
         for pname in ("greedy", best):
             r = policies[pname]
             e = r["estimates"]["step_wis"]
-            t = r.get("truth", {}).get("value")
             lines.append(
                 f"| {name} | {pname} | {100 * r['fraction']:.1f} % | {e['value']:.2f} [{e['ci_low']:.2f}, "
-                f"{e['ci_high']:.2f}] | {'' if t is None else f'{t:.2f}'} |"
+                f"{e['ci_high']:.2f}] | {_value(r, 'truth')} | {_value(r, 'deployed')} |"
             )
     b = results["behavior"]
-    t = b.get("truth", {}).get("value")
     lines.append(
         f"| batch data | recorded | {100 * results['data_laugh_fraction']:.1f} % | {b['value']['value']:.2f} | "
-        f"{'' if t is None else f'{t:.2f}'} |"
+        f"{_value(b, 'truth')} | {_value(b, 'deployed')} |"
     )
     return "\n".join(lines)
 

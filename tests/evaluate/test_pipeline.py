@@ -53,6 +53,7 @@ def small_config() -> EvaluateConfig:
         truth_fractions=(0.2,),
         truth_per_trajectory=1,
         truth_rollouts=1,
+        deployed_dialogs=1,
     )
 
 
@@ -68,6 +69,10 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert "truth" in policies["greedy"] and "truth" in policies["rate-0.2"] and "truth" not in policies["rate-0.02"]
     assert np.isfinite(results["behavior"]["truth"]["value"])
     assert set(results["truth_table"]) >= {"step_wis", "trajectory_wis"}
+    # deployed: the greedy policies only, over 1 new dialog per test session and role
+    assert "deployed" in policies["greedy"] and "deployed" not in policies["rate-0.2"]
+    assert policies["greedy"]["deployed"]["dialogs"] == 2 and np.isfinite(results["behavior"]["deployed"]["value"])
+    assert results["deployed_table"]["step_wis"]["policies"] == 2
 
     # every estimate is recomputable from the per-step table alone
     with gzip.open(tmp_path / "eval" / "steps.csv.gz", "rt") as f:

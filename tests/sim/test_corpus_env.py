@@ -23,6 +23,7 @@ from backchannel.sim import (
     AlwaysNever,
     BackchannelEnv,
     BackchannelVectorEnv,
+    CallablePolicy,
     Estimate,
     OraclePolicy,
     SimConfig,
@@ -197,3 +198,21 @@ def test_env_observation_is_the_extractors_state_of_the_user_microphone() -> Non
         mic.append(dialogs.last_mic[0])
     batch = extract_states(np.concatenate(mic))
     np.testing.assert_array_equal(np.array(observations), batch[: len(observations)])
+
+
+def test_several_deployed_policies_in_one_world_get_what_each_gets_alone() -> None:
+    """Rows of one world, but each policy its own dialogs' randomness and its own action draws."""
+    from backchannel.sim import deployed_values, deployed_values_many
+
+    c = SimConfig(dialogs=4, minutes=0.75)
+
+    def listening() -> CallablePolicy:  # hears the user's microphone: laughs while MFCC 1's mean is high
+        return CallablePolicy(lambda obs: np.where(obs[:, 11] > np.median(obs[:, 11]), 0.3, 0.01))
+
+    makers = [listening, lambda: None, AlwaysNever, lambda: OraclePolicy(c)]
+    kw = {"config": c, "dialogs": 3, "seed": 4, "sessions": [2], "agent": 0}
+    together = deployed_values_many([m() for m in makers], **kw)
+    assert together.shape == (4, 3)
+    for make, row in zip(makers, together, strict=True):
+        np.testing.assert_array_equal(deployed_values(make(), **kw), row)
+    assert not np.array_equal(together[0], together[2])  # the listening policy acts

@@ -3,8 +3,9 @@
 Reads top to bottom: the behaviour policy (k nearest neighbours over the training states, cached in
 EVAL) -> per run, the laugh scores of the test steps -> the target policies (greedy, the laugh-rate
 sweep) -> every estimator over the windows -> optionally the ground truth of the same policies on
-the same windows -> ``EVAL/results.json``, ``results.csv``, ``steps.csv.gz`` (every step's pi, pi_b,
-action, reward and trajectory, so anyone can recompute each estimate) and the figures.
+the same windows, and of the greedy policies deployed over whole new dialogs -> ``EVAL/results.json``,
+``results.csv``, ``steps.csv.gz`` (every step's pi, pi_b, action, reward and trajectory, so anyone
+can recompute each estimate) and the figures.
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ class EvaluateConfig:
     truth_rollouts: int = 2
     truth_fractions: tuple[float, ...] = (0.015, 0.05, 0.2)
     """ground truth for the greedy policy and these rate policies of every run (each costs a replay)"""
+    deployed_dialogs: int = 4
+    """ground truth deployed: new dialogs per test session and role for each greedy policy (0: none)"""
 
     def __post_init__(self) -> None:
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
@@ -224,14 +227,34 @@ def evaluate_runs(
             gamma=c.ope.gamma,
         )
 
-        def summary(values: np.ndarray) -> dict[str, float]:
+        def summary(values: np.ndarray, unit: str = "windows") -> dict[str, float]:
             sem = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
-            return {"value": float(values.mean()), "sem": sem, "windows": len(values)}
+            return {"value": float(values.mean()), "sem": sem, unit: len(values)}
 
         results["behavior"]["truth"] = summary(v[0])
         for (run_name, policy_name, _), values in zip(wanted, v[1:], strict=True):
             results["runs"][run_name]["policies"][policy_name]["truth"] = summary(values)
         results["truth_table"] = truth_table(results)
+        if c.deployed_dialogs > 0:
+            from backchannel.evaluate._truth import true_deployed_values
+
+            greedy = [w for w in wanted if w[1] == "greedy"]
+            log(
+                f"ground truth deployed: {len(greedy)} greedy policies and the batch data over "
+                f"{2 * c.deployed_dialogs} new dialogs per test session"
+            )
+            d = true_deployed_values(
+                [None] + [w[2] for w in greedy],
+                test,
+                origin,
+                dialogs=c.deployed_dialogs,
+                horizon=c.ope.horizon,
+                gamma=c.ope.gamma,
+            )
+            results["behavior"]["deployed"] = summary(d[0], "dialogs")
+            for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
+                results["runs"][run_name]["policies"][policy_name]["deployed"] = summary(values, "dialogs")
+            results["deployed_table"] = truth_table(results, "deployed")
     _atomic_write(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
     _write_results_csv(root / "results.csv", results)
     _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, behavior_laugh, columns)
@@ -241,15 +264,18 @@ def evaluate_runs(
     return results
 
 
-def truth_table(results: dict[str, Any]) -> dict[str, Any]:
-    """Per estimator: bias, RMSE and rank correlation of estimates against the truth over all policies."""
+def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]:
+    """Per estimator: bias, RMSE and rank correlation of estimates against the truth over all policies.
+
+    ``truth`` names the true value: ``truth`` (the same windows, replayed) or ``deployed`` (whole
+    new dialogs)."""
     pairs: dict[str, list[tuple[float, float]]] = {}
     for entry in results["runs"].values():
         for record in entry["policies"].values():
-            if "truth" not in record:
+            if truth not in record:
                 continue
             for estimator, estimate in record["estimates"].items():
-                pairs.setdefault(estimator, []).append((estimate["value"], record["truth"]["value"]))
+                pairs.setdefault(estimator, []).append((estimate["value"], record[truth]["value"]))
     table = {}
     for estimator, values in pairs.items():
         est, tru = np.array(values).T
@@ -268,20 +294,22 @@ def truth_table(results: dict[str, Any]) -> dict[str, Any]:
 
 def _write_results_csv(path: Path, results: dict[str, Any]) -> None:
     header = ["run", "policy", "kind", "laugh_fraction", "estimator", "value", "ci_low", "ci_high", "ess_min"]
-    header += ["truth", "truth_sem"]
+    header += ["truth", "truth_sem", "deployed", "deployed_sem"]
     lines = []
     for run, entry in results["runs"].items():
         for name, record in entry["policies"].items():
-            t = record.get("truth", {})
+            t, d = record.get("truth", {}), record.get("deployed", {})
             for estimator, e in record["estimates"].items():
                 lines.append(
                     [run, name, record["kind"], record["fraction"], estimator, e["value"], e["ci_low"], e["ci_high"]]
-                    + [e["ess_min"], t.get("value", ""), t.get("sem", "")]
+                    + [e["ess_min"], t.get("value", ""), t.get("sem", ""), d.get("value", ""), d.get("sem", "")]
                 )
     b = results["behavior"]
+    t, d = b.get("truth", {}), b.get("deployed", {})
     lines.append(
         ["batch data", "behavior", "data", results["data_laugh_fraction"], "behavior_value", b["value"]["value"]]
-        + [b["value"]["ci_low"], b["value"]["ci_high"], "", b.get("truth", {}).get("value", ""), ""]
+        + [b["value"]["ci_low"], b["value"]["ci_high"], ""]
+        + [t.get("value", ""), t.get("sem", ""), d.get("value", ""), d.get("sem", "")]
     )
     fd, tmp = tempfile.mkstemp(prefix=".results.", suffix=".csv", dir=path.parent)
     with os.fdopen(fd, "w", newline="") as f:

@@ -6,6 +6,10 @@ can be *replayed*: :func:`backchannel.sim.branch_values` copies the world at a w
 lets the target policy act (hearing the user's audio through the streaming extractor, the network
 stepping its recurrent state) for H steps, and sums the discounted pace that follows. The mean over
 a sample of start points estimates the mean over all windows, which is what step-wise WIS claims.
+
+:func:`true_deployed_values` asks the other question, the one a deployment answers: the policy acts
+for whole new dialogs between the test session's persons (in both roles), so the user's engagement
+follows the policy from the first step, and the mean window value of those dialogs is its worth.
 """
 
 from __future__ import annotations
@@ -22,10 +26,17 @@ from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import DataError
 from backchannel.evaluate._targets import NetworkPolicy, TargetPolicy
 from backchannel.learn import QNetwork
-from backchannel.sim import SimConfig, branch_values_many
+from backchannel.sim import SimConfig, branch_values_many, deployed_values_many
 from backchannel.sim._corpus import dialog_ids, speaker_ids
 
-__all__ = ["SimulatedOrigin", "TruthPoints", "simulated_origin", "truth_points", "true_window_values"]
+__all__ = [
+    "SimulatedOrigin",
+    "TruthPoints",
+    "simulated_origin",
+    "true_deployed_values",
+    "true_window_values",
+    "truth_points",
+]
 
 
 @dataclass(frozen=True)
@@ -135,3 +146,49 @@ def true_window_values(
                 v[order] = result.values.mean(axis=1)
                 values[k, mask] = v
     return values
+
+
+def true_deployed_values(
+    policies: Sequence[tuple[QNetwork, TargetPolicy] | None],
+    trajectories: Sequence[Trajectory],
+    origin: SimulatedOrigin,
+    *,
+    dialogs: int = 4,
+    horizon: int = 200,
+    gamma: float = 0.99,
+) -> np.ndarray:
+    """(policies, 2 x sessions x dialogs): each policy deployed over whole new dialogs (None: the behaviour).
+
+    The dialogs are between the persons of the sessions that ``trajectories`` come from (a fold's
+    test sessions), ``dialogs`` per session with the policy as each person in turn; they are new
+    dialogs (randomness the corpus never used), the same ones for every policy, so differences
+    between policies are paired.
+    """
+    sessions = sorted({_session(t, origin.config) for t in trajectories})
+    if not sessions:
+        raise DataError("no trajectories to take the test sessions from")
+    n = dialogs * len(sessions)
+    parts = []
+    for agent in (0, 1):
+        sim_policies = [None if p is None else NetworkPolicy(*p) for p in policies]
+        parts.append(
+            deployed_values_many(
+                sim_policies,
+                config=origin.config,
+                dialogs=n,
+                seed=origin.seed,
+                horizon=horizon,
+                gamma=gamma,
+                sessions=sessions,
+                agent=agent,
+                first_dialog=agent * n,  # the two roles get independent dialogs
+            )
+        )
+    return np.concatenate(parts, axis=1)
+
+
+def _session(t: Trajectory, config: SimConfig) -> int:
+    ids = dict(dialog_ids(config))
+    if t.dialog not in ids:
+        raise DataError(f"trajectory {t.dialog!r} is not a dialog of this simulated corpus")
+    return ids[t.dialog]

@@ -88,6 +88,60 @@ def _best_rate(results: list[dict[str, Any]], name: str) -> tuple[float, float, 
     return float(means[best][0]), float(means[best][1]), float(values.std(ddof=1)) if len(values) > 1 else 0.0
 
 
+def plot_truth(results: list[dict[str, Any]], path: Path) -> None:
+    """Step-wise WIS (with its interval) against each policy's true value: same windows, and deployed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.4), sharey=True)
+    panels = (("truth", "the same windows, replayed"), ("deployed", "deployed, whole dialogs"))
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        xs: list[float] = []
+        for r in results:
+            b = r["behavior"]
+            if key in b:
+                ax.errorbar(b[key]["value"], b["value"]["value"], xerr=1.96 * b[key]["sem"], fmt="s", color="k")
+                ax.annotate(
+                    "batch",
+                    (b[key]["value"], b["value"]["value"]),
+                    fontsize=7,
+                    xytext=(3, -9),
+                    textcoords="offset points",
+                )
+                xs.append(b[key]["value"])
+            for i, (name, entry) in enumerate(r["runs"].items()):
+                for pname, record in entry["policies"].items():
+                    if key not in record:
+                        continue
+                    e, t = record["estimates"]["step_wis"], record[key]
+                    ax.errorbar(
+                        t["value"],
+                        e["value"],
+                        xerr=1.96 * t["sem"] if np.isfinite(t["sem"]) else None,
+                        yerr=[[e["value"] - e["ci_low"]], [e["ci_high"] - e["value"]]],
+                        fmt="o" if record["kind"] == "greedy" else ".",
+                        color=f"C{i % 10}",
+                        alpha=0.8,
+                        label=name if pname == "greedy" else None,
+                    )
+                    xs.append(t["value"])
+        if xs:
+            lo, hi = min(xs) - 2, max(xs) + 2
+            ax.plot([lo, hi], [lo, hi], color="0.5", lw=0.8, ls="--")
+        ax.set_xlabel(f"true value ({title})")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("step-wise WIS estimate [95 % CI]")
+    handles, labels = axes[0].get_legend_handles_labels()
+    if handles:
+        axes[1].legend(handles, labels, fontsize=7, loc="best")
+    fig.suptitle("Off-policy estimates against the simulated world's truth (large: greedy, small: laugh-rate)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _table_md(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -212,22 +266,28 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
     # ground truth
     truth_results = [r for r in results if "truth_table" in r]
     if truth_results:
-        header_t = ["estimator", "policies", "bias", "RMSE", "rank correlation (Spearman)"]
+        header_t = ["estimator", "against", "policies", "bias", "RMSE", "rank correlation (Spearman)"]
         rows_t = []
         for r in truth_results:
-            for estimator, t in r["truth_table"].items():
-                rows_t.append(
-                    [f"{estimator} (fold {r['fold']})", str(t["policies"]), f"{t['bias']:+.3g}", f"{t['rmse']:.3g}"]
-                    + [f"{t['spearman']:.2f}"]
-                )
-        header_p = ["run", "policy", "laughs", "step-WIS [95 % CI]", "true value ± sem", "inside the CI?"]
+            for key, label in (("truth_table", "same windows"), ("deployed_table", "deployed")):
+                for estimator, t in r.get(key, {}).items():
+                    rows_t.append(
+                        [f"{estimator} (fold {r['fold']})", label, str(t["policies"])]
+                        + [f"{t['bias']:+.3g}", f"{t['rmse']:.3g}", f"{t['spearman']:.2f}"]
+                    )
+        header_p = ["run", "policy", "laughs", "step-WIS [95 % CI]", "true, same windows", "inside the CI?"]
+        header_p.append("true, deployed")
         rows_p = []
         misleading = []
+
+        def pm(record: dict[str, Any], key: str) -> str:
+            return f"{record[key]['value']:.2f} ± {record[key]['sem']:.2f}" if key in record else ""
+
         for r in truth_results:
             b = r["behavior"]
             rows_p.append(
                 ["batch data", "recorded", f"{100 * r['data_laugh_fraction']:.1f} %", f"{b['value']['value']:.2f}"]
-                + [f"{b['truth']['value']:.2f} ± {b['truth']['sem']:.2f}", ""]
+                + [pm(b, "truth"), "", pm(b, "deployed")]
             )
             for name, entry in r["runs"].items():
                 for pname, record in entry["policies"].items():
@@ -239,10 +299,11 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                     rows_p.append(
                         [name, pname, f"{100 * record['fraction']:.1f} %"]
                         + [f"{e['value']:.2f} [{e['ci_low']:.2f}, {e['ci_high']:.2f}]"]
-                        + [f"{t['value']:.2f} ± {t['sem']:.2f}", "yes" if inside else "NO"]
+                        + [pm(record, "truth"), "yes" if inside else "NO", pm(record, "deployed")]
                     )
                     if not inside:
                         misleading.append(f"{name}/{pname} ({e['value']:.2f} estimated, {t['value']:.2f} true)")
+        plot_truth(truth_results, figures / "truth.png")
         verdict = (
             "Where OPE misleads: step-wise WIS's interval misses the true value for "
             + (", ".join(misleading) if misleading else "no policy evaluated against the truth")
@@ -252,8 +313,11 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
             (
                 "Ground truth: the estimates against the simulated world",
                 "The same policies replayed on the same windows (branch rollouts of the simulator, the network "
-                "hearing the user's audio), so each estimate can be checked. " + verdict,
+                "hearing the user's audio), so each estimate can be checked; and the greedy policies deployed "
+                "over whole new dialogs of the test session's persons, in both roles, which is what a deployment "
+                "would get. " + verdict,
                 [
+                    ("figure", "figures/truth.png"),
                     ("table", json.dumps([header_t, rows_t])),
                     ("table", json.dumps([header_p, rows_p])),
                     ("command", f"{eval_cmd.replace(' [--truth]', ' --truth')}\n{redraw}"),

@@ -70,6 +70,8 @@ class ReproduceConfig:
     truth_per_trajectory: int = 4
     truth_fractions: tuple[float, ...] = (0.015, 0.05, 0.2)
     """the rate policies (besides greedy) that get ground truth"""
+    deployed_dialogs: int = 4
+    """ground truth deployed: new dialogs per test session and role for each greedy policy"""
     fqe_updates: int = 3000
     """fitted-Q evaluation of each greedy policy, for the doubly robust estimator"""
     models: tuple[RunSpec, ...] = MODELS
@@ -90,6 +92,7 @@ class ReproduceConfig:
             eval_every=20_000,
             truth_per_trajectory=2,
             truth_fractions=(0.05,),
+            deployed_dialogs=2,
             fqe_updates=800,
         )
 
@@ -200,6 +203,7 @@ def reproduce(
                 ope=OPEConfig(),
                 truth_per_trajectory=c.truth_per_trajectory,
                 truth_fractions=c.truth_fractions,
+                deployed_dialogs=c.deployed_dialogs,
                 fqe=FQEConfig(updates=c.fqe_updates),
             ),
             truth=truth,

@@ -11,6 +11,7 @@ from backchannel.sim._env import ENV_ID, BackchannelEnv, BackchannelVectorEnv, r
 from backchannel.sim._truth import (
     AlwaysNever,
     BoutPolicy,
+    CallablePolicy,
     Estimate,
     OraclePolicy,
     PolicyView,
@@ -22,6 +23,7 @@ from backchannel.sim._truth import (
     branch_values_many,
     deployed_value,
     deployed_values,
+    deployed_values_many,
     window_values,
 )
 from backchannel.sim._world import EventLog, PersonParams, StepOut, World
@@ -35,6 +37,7 @@ __all__ = [
     "BackchannelEnv",
     "BackchannelVectorEnv",
     "BoutPolicy",
+    "CallablePolicy",
     "Estimate",
     "EventLog",
     "OraclePolicy",
@@ -51,6 +54,7 @@ __all__ = [
     "branch_values_many",
     "deployed_value",
     "deployed_values",
+    "deployed_values_many",
     "dialog_ids",
     "register_envs",
     "simulate_corpus",

@@ -45,6 +45,7 @@ __all__ = [
     "branch_values_many",
     "deployed_value",
     "deployed_values",
+    "deployed_values_many",
     "window_values",
 ]
 
@@ -244,57 +245,112 @@ def deployed_values(
     seed: int = 0,
     horizon: int = 200,
     gamma: float = 0.99,
+    sessions: Sequence[int] | None = None,
+    agent: int = 1,
+    first_dialog: int = 0,
 ) -> np.ndarray:
     """Per dialog, the mean window value of ``policy`` deployed (see :func:`deployed_value`).
 
     The same ``seed`` gives the same dialogs (persons and random numbers) for every policy, so
     differences between policies are paired: compare them with :meth:`Estimate.of` of the
     differences, whose intervals are far narrower than those of the values themselves."""
+    return deployed_values_many(
+        [policy],
+        config=config,
+        dialogs=dialogs,
+        seed=seed,
+        horizon=horizon,
+        gamma=gamma,
+        sessions=sessions,
+        agent=agent,
+        first_dialog=first_dialog,
+    )[0]
+
+
+def deployed_values_many(
+    policies: Sequence[SimPolicy | object | None],
+    *,
+    config: SimConfig | None = None,
+    dialogs: int = 40,
+    seed: int = 0,
+    horizon: int = 200,
+    gamma: float = 0.99,
+    sessions: Sequence[int] | None = None,
+    agent: int = 1,
+    first_dialog: int = 0,
+) -> np.ndarray:
+    """(policies, dialogs): :func:`deployed_values` of several policies, run as rows of one world.
+
+    Dialog ``i`` is between the persons of session ``sessions[i % len(sessions)]`` (by default
+    ``i % config.sessions``); person ``agent`` is controlled by the policy (``None``: the recorded
+    behaviour), the other is the user, whose microphone the policies hear. Dialog ``i`` draws the
+    randomness of dialog number ``first_dialog + i``, so disjoint ranges give independent dialogs.
+    Each policy gets exactly what it gets alone (the same dialogs, its own action draws); sharing
+    the world only saves time.
+    """
     c = config or SimConfig()
-    policy = as_policy(policy)
-    persons = _persons(c, dialogs, seed)
-    seeds: list[np.random.SeedSequence | int] = [np.random.SeedSequence([seed, 7, i]) for i in range(dialogs)]
-    controlled = np.zeros((dialogs, 2), bool)
-    if policy is not None:
-        controlled[:, 1] = True
-        policy.reset(dialogs)
+    if agent not in (0, 1):
+        raise ValueError(f"agent must be 0 or 1, found {agent!r}")
+    chosen = [as_policy(p) for p in policies]
+    user = 1 - agent
+    n_pol = len(chosen)
+    rows = n_pol * dialogs
+    of_session = list(sessions) if sessions is not None else list(range(c.sessions))
+    from backchannel.sim._people import session_persons
+
+    pair_of = [session_persons(c, seed, of_session[i % len(of_session)]) for i in range(dialogs)]
+    persons = pair_of * n_pol
+    seeds: list[np.random.SeedSequence | int] = [
+        np.random.SeedSequence([seed, 7, first_dialog + i]) for i in range(dialogs)
+    ] * n_pol
+    groups = [np.arange(i * dialogs, (i + 1) * dialogs) for i in range(n_pol)]
+    controlled = np.zeros((rows, 2), bool)
+    for i, p in enumerate(chosen):
+        if p is not None:
+            controlled[groups[i], agent] = True
+            p.reset(dialogs)
     world = World(c, persons, seeds, controlled=controlled)
-    sampler = np.random.default_rng([seed, 8])
-    user = np.zeros(dialogs, np.int64)
-    ce = np.zeros((c.n_steps, dialogs), np.int64)
-    watch = policy is not None and policy.needs_observation
-    if watch:  # the policy hears the user's microphone through the streaming extractor
+    samplers = [np.random.default_rng([seed, 8] + ([first_dialog] if first_dialog else [])) for _ in chosen]
+    users = np.full(rows, user, np.int64)
+    ce = np.zeros((c.n_steps, rows), np.int64)
+    listening = [i for i, p in enumerate(chosen) if p is not None and p.needs_observation]
+    heard = np.concatenate([groups[i] for i in listening]) if listening else np.zeros(0, np.int64)
+    if listening:  # the policies hear the user's microphone through the streaming extractor
         from backchannel.config import FeatureConfig
         from backchannel.features import StreamingExtractor
         from backchannel.sim._corpus import mix, render_steps
         from backchannel.sim._render import RenderState
 
-        voices = np.array([[[p.f0, *p.formants] for p in pair] for pair in persons])
-        audio = RenderState(
-            voices,
-            np.stack([np.random.SeedSequence([seed, 9, i]).generate_state(2, np.uint64) for i in range(dialogs)]),
+        voices = np.array([[[p.f0, *p.formants] for p in pair] for pair in pair_of])
+        render_seeds = np.stack(
+            [np.random.SeedSequence([seed, 9, first_dialog + i]).generate_state(2, np.uint64) for i in range(dialogs)]
         )
-        extractors = [StreamingExtractor(FeatureConfig()) for _ in range(dialogs)]
-    obs = np.zeros((dialogs, 209), np.float32)
-    hidden = world.step(None if policy is None else np.zeros(dialogs))
+        audio = RenderState(np.tile(voices, (len(listening), 1, 1)), np.tile(render_seeds, (len(listening), 1)))
+        extractors = [StreamingExtractor(FeatureConfig()) for _ in heard]
+    obs = np.zeros((rows, 209), np.float32)
+    hidden = world.step(np.zeros(rows, np.int64))
     ce[0] = hidden.ce
     for k in range(1, c.n_steps):
-        if watch:
-            mic = mix(render_steps(audio, [hidden], c), c.crosstalk)[:, 0]
-            for i, ex in enumerate(extractors):
-                states = ex.push(mic[i])
+        if listening:
+            mic = mix(render_steps(audio, [_rows(hidden, heard)], c), c.crosstalk)[:, user]
+            for j, ex in enumerate(extractors):
+                states = ex.push(mic[j])
                 if len(states):
-                    obs[i] = states[-1]
-        actions = None
-        if policy is not None:
-            view = PolicyView(obs if watch else None, hidden, user, world.t.copy())
-            actions = (sampler.random(dialogs) < policy(view)).astype(np.int64)
+                    obs[heard[j]] = states[-1]
+        actions = np.zeros(rows, np.int64)
+        t = world.t.copy()
+        for i, p in enumerate(chosen):
+            if p is None:
+                continue
+            g = groups[i]
+            view = PolicyView(obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], t[g])  # type: ignore[arg-type]
+            actions[g] = (samplers[i].random(dialogs) < p(view)).astype(np.int64)
         hidden = world.step(actions)
         ce[k] = hidden.ce
-    return np.array(
-        [window_values(ce[:, i], config=c, horizon=horizon, gamma=gamma).mean() for i in range(dialogs)],
-        dtype=np.float64,
+    values = np.array(
+        [window_values(ce[:, r], config=c, horizon=horizon, gamma=gamma).mean() for r in range(rows)], np.float64
     )
+    return values.reshape(n_pol, dialogs)
 
 
 @dataclass(frozen=True)
