@@ -7,6 +7,9 @@
    environment steps per second on one core (goal: >= 5,000), against the single environment.
 3. Ground truth (b) for one policy over 2,000 branch points (goal: <= 5 minutes): the oracle
    (no observations needed) and an observation-driven policy (the streaming states).
+4. Ground truth (a), deployed: 10 observation-driven policies over the same new dialogs of 4.5
+   minutes, as rows of one world (``deployed_values_many``, what ``evaluate --truth`` does) against
+   one policy alone (``deployed_values``), per dialog-step.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from backchannel.sim import (
     PolicyView,
     SimConfig,
     branch_values,
+    deployed_values,
+    deployed_values_many,
     simulate_corpus,
 )
 
@@ -37,19 +42,23 @@ class LoudnessPolicy:
 
     needs_observation = True
 
+    def __init__(self, threshold: float = 260.0) -> None:
+        self.threshold = threshold
+
     def reset(self, n: int) -> None:
         self.n = n
 
     def __call__(self, view: PolicyView) -> np.ndarray:
         assert view.observation is not None
         f0_mean = view.observation[:, 14 * 11]  # f0.mean
-        return (f0_mean > 260).astype(np.float64) * 0.5
+        return (f0_mean > self.threshold).astype(np.float64) * 0.5
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dialogs", type=int, default=151, help="dialogs to generate (scaled to 151)")
     parser.add_argument("--branches", type=int, default=2000)
+    parser.add_argument("--deployed-dialogs", type=int, default=2, help="new dialogs per deployed policy")
     args = parser.parse_args()
 
     config = dataclasses.replace(SimConfig(), dialogs=args.dialogs)
@@ -93,6 +102,18 @@ def main() -> None:
         seconds = time.perf_counter() - start
         n = sum(r.values.shape[0] for r in results)
         print(f"ground truth (b), {name}: {n} branch points x {rollouts} rollouts in {seconds:.0f} s (goal <= 300 s)")
+
+    n, default = args.deployed_dialogs, SimConfig()
+    start = time.perf_counter()
+    deployed_values(LoudnessPolicy(), config=default, dialogs=n, seed=1)
+    alone = (time.perf_counter() - start) / (n * default.n_steps)
+    start = time.perf_counter()
+    deployed_values_many([LoudnessPolicy(200 + 10 * i) for i in range(10)], config=default, dialogs=n, seed=1)
+    together = (time.perf_counter() - start) / (10 * n * default.n_steps)
+    print(
+        f"ground truth (a), deployed: {1e3 * alone:.2f} ms per dialog-step alone, {1e3 * together:.2f} ms for "
+        f"10 policies x {n} dialogs as one world ({alone / together:.1f}x)"
+    )
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from typing import Protocol
 import numpy as np
 
 from backchannel.sim._config import SimConfig
-from backchannel.sim._world import PersonParams, StepOut, World
+from backchannel.sim._world import StepOut, World
 
 __all__ = [
     "AlwaysNever",
@@ -214,12 +214,6 @@ def window_values(ce: np.ndarray, *, config: SimConfig, horizon: int = 200, gamm
     reward = (c[ends] - c[:n]) / config.reward_window_s
     kernel = gamma ** np.arange(horizon)
     return np.asarray(np.convolve(reward, kernel[::-1], mode="valid"), dtype=np.float64)
-
-
-def _persons(config: SimConfig, n: int, seed: int) -> list[tuple[PersonParams, PersonParams]]:
-    from backchannel.sim._people import session_persons
-
-    return [session_persons(config, seed, i % config.sessions) for i in range(n)]
 
 
 def deployed_value(
