@@ -482,7 +482,10 @@ def _value(record: dict[str, Any], key: str) -> str:
 
 def format_evaluation(results: dict[str, Any]) -> str:
     """The headline table: each run's best rate policy and greedy policy by step-wise WIS, and the batch data."""
-    lines = ["| run | policy | laughs | step-WIS [95 % CI] | true value | deployed |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| run | policy | laughs | step-WIS [95 % CI] | true value | deployed | deployed, acting |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, entry in results["runs"].items():
         policies = entry["policies"]
         best = max(
@@ -494,12 +497,13 @@ def format_evaluation(results: dict[str, Any]) -> str:
             e = r["estimates"]["step_wis"]
             lines.append(
                 f"| {name} | {pname} | {100 * r['fraction']:.1f} % | {e['value']:.2f} [{e['ci_low']:.2f}, "
-                f"{e['ci_high']:.2f}] | {_value(r, 'truth')} | {_value(r, 'deployed')} |"
+                f"{e['ci_high']:.2f}] | {_value(r, 'truth')} | {_value(r, 'deployed')} | "
+                f"{_value(r, 'deployed_acting')} |"
             )
     b = results["behavior"]
     lines.append(
         f"| batch data | recorded | {100 * results['data_laugh_fraction']:.1f} % | {b['value']['value']:.2f} | "
-        f"{_value(b, 'truth')} | {_value(b, 'deployed')} |"
+        f"{_value(b, 'truth')} | {_value(b, 'deployed')} | |"
     )
     return "\n".join(lines)
 

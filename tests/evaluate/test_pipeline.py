@@ -71,6 +71,7 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert set(results["truth_table"]) >= {"step_wis", "trajectory_wis"}
     # deployed: the greedy policies only, over 1 new dialog per test session and role
     assert "deployed" in policies["greedy"] and "deployed" not in policies["rate-0.2"]
+    assert policies["greedy"]["deployed_acting"]["dialogs"] == 2  # and acting on its choice alone
     assert policies["greedy"]["deployed"]["dialogs"] == 2 and np.isfinite(results["behavior"]["deployed"]["value"])
     assert results["deployed_table"]["step_wis"]["policies"] == 2
 

@@ -56,6 +56,11 @@ def test_a_recurrent_policy_in_the_simulator_sees_what_it_sees_offline() -> None
         view.observation = x[:, t]
         stepped.append(sim(view))
     assert np.array_equal(np.stack(stepped, axis=1), policy.laugh_probability(whole))
+    acting = NetworkPolicy(net, policy, deterministic=True)  # as deployed: the choice, not 0.95 / 0.05
+    acting.reset(3)
+    view = View()
+    view.observation = x[:, 0]
+    assert np.array_equal(acting(view), policy.chooses_laugh(whole[:, 0]).astype(float))
 
 
 def chain(rng: np.random.Generator, n: int, p_laugh: float) -> ArrayTrajectory:

@@ -56,7 +56,8 @@ class EvaluateConfig:
     truth_fractions: tuple[float, ...] = (0.015, 0.05, 0.2)
     """ground truth for the greedy policy and these rate policies of every run (each costs a replay)"""
     deployed_dialogs: int = 4
-    """ground truth deployed: new dialogs per test session and role for each greedy policy (0: none)"""
+    """ground truth deployed: new dialogs per test session and role for each greedy policy (0: none),
+    both as evaluated (``deployed``: 0.95 on the choice) and acting on its choice alone (``deployed_acting``)"""
 
     def __post_init__(self) -> None:
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
@@ -243,17 +244,22 @@ def evaluate_runs(
                 f"ground truth deployed: {len(greedy)} greedy policies and the batch data over "
                 f"{2 * c.deployed_dialogs} new dialogs per test session"
             )
-            d = true_deployed_values(
-                [None] + [w[2] for w in greedy],
-                test,
-                origin,
-                dialogs=c.deployed_dialogs,
-                horizon=c.ope.horizon,
-                gamma=c.ope.gamma,
-            )
-            results["behavior"]["deployed"] = summary(d[0], "dialogs")
-            for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
-                results["runs"][run_name]["policies"][policy_name]["deployed"] = summary(values, "dialogs")
+            for key, deterministic in (("deployed", False), ("deployed_acting", True)):
+                # the behaviour once (None); every policy meets the same dialogs both times
+                first: list[Any] = [] if deterministic else [None]
+                d = true_deployed_values(
+                    first + [w[2] for w in greedy],
+                    test,
+                    origin,
+                    dialogs=c.deployed_dialogs,
+                    horizon=c.ope.horizon,
+                    gamma=c.ope.gamma,
+                    deterministic=deterministic,
+                )
+                if not deterministic:
+                    results["behavior"]["deployed"] = summary(d[0], "dialogs")
+                for (run_name, policy_name, _), values in zip(greedy, d[len(first) :], strict=True):
+                    results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
             results["deployed_table"] = truth_table(results, "deployed")
     _atomic_write(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
     _write_results_csv(root / "results.csv", results)
@@ -294,22 +300,23 @@ def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]
 
 def _write_results_csv(path: Path, results: dict[str, Any]) -> None:
     header = ["run", "policy", "kind", "laugh_fraction", "estimator", "value", "ci_low", "ci_high", "ess_min"]
-    header += ["truth", "truth_sem", "deployed", "deployed_sem"]
+    header += ["truth", "truth_sem", "deployed", "deployed_sem", "deployed_acting", "deployed_acting_sem"]
     lines = []
     for run, entry in results["runs"].items():
         for name, record in entry["policies"].items():
-            t, d = record.get("truth", {}), record.get("deployed", {})
+            t, d, g = record.get("truth", {}), record.get("deployed", {}), record.get("deployed_acting", {})
             for estimator, e in record["estimates"].items():
                 lines.append(
                     [run, name, record["kind"], record["fraction"], estimator, e["value"], e["ci_low"], e["ci_high"]]
                     + [e["ess_min"], t.get("value", ""), t.get("sem", ""), d.get("value", ""), d.get("sem", "")]
+                    + [g.get("value", ""), g.get("sem", "")]
                 )
     b = results["behavior"]
     t, d = b.get("truth", {}), b.get("deployed", {})
     lines.append(
         ["batch data", "behavior", "data", results["data_laugh_fraction"], "behavior_value", b["value"]["value"]]
         + [b["value"]["ci_low"], b["value"]["ci_high"], ""]
-        + [t.get("value", ""), t.get("sem", ""), d.get("value", ""), d.get("sem", "")]
+        + [t.get("value", ""), t.get("sem", ""), d.get("value", ""), d.get("sem", ""), "", ""]
     )
     fd, tmp = tempfile.mkstemp(prefix=".results.", suffix=".csv", dir=path.parent)
     with os.fdopen(fd, "w", newline="") as f:

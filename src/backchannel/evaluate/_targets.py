@@ -110,13 +110,14 @@ class NetworkPolicy:
     """A target policy as the simulator runs it: the network hears each row's states step by step.
 
     A :class:`backchannel.sim.SimPolicy`: ``reset(n)`` gives every row a zero recurrent state, each
-    call advances them one step and returns pi(laugh | history).
+    call advances them one step and returns pi(laugh | history). ``deterministic`` returns the
+    choice itself (1 or 0), as a deployed agent acts, instead of the evaluated 0.95 / 0.05 policy.
     """
 
     needs_observation = True
 
-    def __init__(self, net: QNetwork, policy: TargetPolicy) -> None:
-        self.net, self.policy = net, policy
+    def __init__(self, net: QNetwork, policy: TargetPolicy, *, deterministic: bool = False) -> None:
+        self.net, self.policy, self.deterministic = net, policy, deterministic
         self.state: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def reset(self, n: int) -> None:
@@ -130,4 +131,7 @@ class NetworkPolicy:
             q = q[:, 0]
         else:
             q = self.net(obs)[0]
-        return np.asarray(self.policy.laugh_probability(laugh_scores(q.cpu().numpy().astype(np.float64))))
+        scores = laugh_scores(q.cpu().numpy().astype(np.float64))
+        if self.deterministic:
+            return np.asarray(self.policy.chooses_laugh(scores), np.float64)
+        return np.asarray(self.policy.laugh_probability(scores))

@@ -156,8 +156,13 @@ def true_deployed_values(
     dialogs: int = 4,
     horizon: int = 200,
     gamma: float = 0.99,
+    deterministic: bool = False,
 ) -> np.ndarray:
     """(policies, 2 x sessions x dialogs): each policy deployed over whole new dialogs (None: the behaviour).
+
+    ``deterministic`` deploys each policy's choice itself, as an agent would act, instead of the
+    evaluated policy with 0.05 on the other action (which laughs in 25 ms flickers at 5 % of the
+    steps where it chose silence).
 
     The dialogs are between the persons of the sessions that ``trajectories`` come from (a fold's
     test sessions), ``dialogs`` per session with the policy as each person in turn; they are new
@@ -170,7 +175,7 @@ def true_deployed_values(
     n = dialogs * len(sessions)
     parts = []
     for agent in (0, 1):
-        sim_policies = [None if p is None else NetworkPolicy(*p) for p in policies]
+        sim_policies = [None if p is None else NetworkPolicy(*p, deterministic=deterministic) for p in policies]
         parts.append(
             deployed_values_many(
                 sim_policies,

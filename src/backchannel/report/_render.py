@@ -127,6 +127,18 @@ def plot_truth(results: list[dict[str, Any]], path: Path) -> None:
                         label=name if pname == "greedy" else None,
                     )
                     xs.append(t["value"])
+                    if key == "deployed" and "deployed_acting" in record:
+                        a = record["deployed_acting"]
+                        ax.errorbar(
+                            a["value"],
+                            e["value"],
+                            xerr=1.96 * a["sem"] if np.isfinite(a["sem"]) else None,
+                            fmt="o",
+                            mfc="none",
+                            color=f"C{i % 10}",
+                            alpha=0.8,
+                        )
+                        xs.append(a["value"])
         if xs:
             lo, hi = min(xs) - 2, max(xs) + 2
             ax.plot([lo, hi], [lo, hi], color="0.5", lw=0.8, ls="--")
@@ -136,7 +148,11 @@ def plot_truth(results: list[dict[str, Any]], path: Path) -> None:
     handles, labels = axes[0].get_legend_handles_labels()
     if handles:
         axes[1].legend(handles, labels, fontsize=7, loc="best")
-    fig.suptitle("Off-policy estimates against the simulated world's truth (large: greedy, small: laugh-rate)")
+    fig.suptitle(
+        "Off-policy estimates against the simulated world's truth\n"
+        "(filled: greedy as evaluated, small: laugh-rate, open: greedy acting on its choice alone)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -276,7 +292,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                         + [f"{t['bias']:+.3g}", f"{t['rmse']:.3g}", f"{t['spearman']:.2f}"]
                     )
         header_p = ["run", "policy", "laughs", "step-WIS [95 % CI]", "true, same windows", "inside the CI?"]
-        header_p.append("true, deployed")
+        header_p += ["true, deployed", "deployed, acting on its choice"]
         rows_p = []
         misleading = []
 
@@ -287,7 +303,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
             b = r["behavior"]
             rows_p.append(
                 ["batch data", "recorded", f"{100 * r['data_laugh_fraction']:.1f} %", f"{b['value']['value']:.2f}"]
-                + [pm(b, "truth"), "", pm(b, "deployed")]
+                + [pm(b, "truth"), "", pm(b, "deployed"), ""]
             )
             for name, entry in r["runs"].items():
                 for pname, record in entry["policies"].items():
@@ -300,6 +316,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                         [name, pname, f"{100 * record['fraction']:.1f} %"]
                         + [f"{e['value']:.2f} [{e['ci_low']:.2f}, {e['ci_high']:.2f}]"]
                         + [pm(record, "truth"), "yes" if inside else "NO", pm(record, "deployed")]
+                        + [pm(record, "deployed_acting")]
                     )
                     if not inside:
                         misleading.append(f"{name}/{pname} ({e['value']:.2f} estimated, {t['value']:.2f} true)")
@@ -314,8 +331,9 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                 "Ground truth: the estimates against the simulated world",
                 "The same policies replayed on the same windows (branch rollouts of the simulator, the network "
                 "hearing the user's audio), so each estimate can be checked; and the greedy policies deployed "
-                "over whole new dialogs of the test session's persons, in both roles, which is what a deployment "
-                "would get. " + verdict,
+                "over whole new dialogs of the test session's persons, in both roles: as evaluated (0.95 on the "
+                "choice, so 5 % of the silent steps laugh in 25 ms flickers) and acting on the choice alone, "
+                "which is what a deployed agent would get. " + verdict,
                 [
                     ("figure", "figures/truth.png"),
                     ("table", json.dumps([header_t, rows_t])),

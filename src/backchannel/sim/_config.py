@@ -130,7 +130,8 @@ class SimConfig:
     """median laugh length (log-normal, sigma 0.35)"""
     laugh_merge_s: float = 0.75
     """a laugh resumed within this of the person's last one continues it: no new connection event,
-    but half a unit of the partner's annoyance (so flickering laughter cannot buy reward)"""
+    but half a unit of the partner's annoyance (flickering earns nothing while it lasts; short laughs
+    spaced wider than this still count, see docs/simulator.md)"""
 
     # audio
     noise_floor_db: float = -62.0
