@@ -54,8 +54,13 @@ def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.Ca
 
     # a rerun finds everything finished: the same report, nothing retrained
     stamp = (tmp_path / "r" / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns
+    trained = json.loads((tmp_path / "r" / "work" / "timings.json").read_text())["stages"]["training"]
     reproduce(tmp_path / "r", config=config)
     assert (tmp_path / "r" / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns == stamp
+    timings = json.loads((tmp_path / "r" / "work" / "timings.json").read_text())
+    assert timings["invocations"] == 2 and timings["stages"]["training"] == trained > 0  # none added by the rerun
+    assert set(timings["stages"]) == {"corpus", "dataset", "training", "evaluation (with ground truth)"}
+    assert "summed over 2 invocations" in (tmp_path / "r" / "report.md").read_text()
     with pytest.raises(Exception, match="another experiment"):
         reproduce(tmp_path / "r", config=ReproduceConfig.quick())
 

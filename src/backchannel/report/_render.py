@@ -360,8 +360,14 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
         f"{experiment['config']['samples']:,} training samples per run). "
         "Redraw with `backchannel report REPORT`."
     )
-    if timings:
-        intro += " Time of the last invocation: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()) + "."
+    stages = timings.get("stages", {})
+    if stages:
+        n = timings.get("invocations", 0)
+        intro += (
+            f" Compute time, summed over {n} invocation{'s' if n != 1 else ''}: "
+            + ", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items())
+            + f"; in all {sum(stages.values()) / 60:.1f} min."
+        )
     _write(root, intro, sections)
     return root / "index.html"
 

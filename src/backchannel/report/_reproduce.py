@@ -10,11 +10,12 @@ run from its checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -131,34 +132,30 @@ def reproduce(
             raise CheckpointError(f"{root}: holds another experiment (other corpus or config); choose another REPORT")
     else:
         _marker(stamp, identity)
-    started = time.perf_counter()
-    timings: dict[str, float] = {}
+    clock = _Clock(work / "timings.json")
 
     # 1. corpus and dataset
     simulated = corpus == "sim"
     corpus_path = work / "corpus" if simulated else Path(corpus)
     if simulated:
-        t0 = time.perf_counter()
         sim = SimConfig(dialogs=c.dialogs, minutes=c.minutes)
         if not (work / "corpus.done").exists():
             log(f"simulating {c.dialogs} dialogs x {c.minutes} min")
-            simulate_corpus(corpus_path, config=sim, seed=c.seed, progress=progress)
+            with clock("corpus"):
+                simulate_corpus(corpus_path, config=sim, seed=c.seed, progress=progress)
             _marker(work / "corpus.done", {"dialogs": c.dialogs})
-        timings["corpus"] = time.perf_counter() - t0
     elif not corpus_path.exists():
         raise ParameterError(f"{corpus_path}: no such corpus")
-    t0 = time.perf_counter()
     dataset_path = work / "dataset"
     log("building the dataset")
-    build_dataset(corpus_path, dataset_path, progress=progress, warn=log)
+    with clock("dataset"):  # a finished dataset is only checked (well under a second)
+        build_dataset(corpus_path, dataset_path, progress=progress, warn=log)
     ds = Dataset(dataset_path)
-    timings["dataset"] = time.perf_counter() - t0
     folds = [k for k in c.folds if k < len(ds.folds)]
     if not folds:
         raise ParameterError(f"{dataset_path}: none of folds {c.folds} exists (it has {len(ds.folds)})")
 
     # 2. training
-    t0 = time.perf_counter()
     for k in folds:
         for spec in c.models:
             run = work / "runs" / f"fold{k}" / spec.name
@@ -179,13 +176,12 @@ def reproduce(
                 seed=c.seed,
             )
             log(f"fold {k}: training {spec.name} ({c.samples:,} samples)")
-            train(dataset_path, run, run_config, resume=run.exists(), progress=progress, device="auto")
-    timings["training"] = time.perf_counter() - t0
+            with clock("training"):
+                train(dataset_path, run, run_config, resume=run.exists(), progress=progress, device="auto")
 
     # 3. evaluation
     from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
 
-    t0 = time.perf_counter()
     for k in folds:
         target = work / "eval" / f"fold{k}"
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
@@ -194,26 +190,50 @@ def reproduce(
             continue
         truth = simulated and k in c.truth_folds
         log(f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}")
-        evaluate_runs(
-            runs,
-            dataset_path,
-            k,
-            target,
-            EvaluateConfig(
-                ope=OPEConfig(),
-                truth_per_trajectory=c.truth_per_trajectory,
-                truth_fractions=c.truth_fractions,
-                deployed_dialogs=c.deployed_dialogs,
-                fqe=FQEConfig(updates=c.fqe_updates),
-            ),
-            truth=truth,
-            log=log,
-        )
-    timings["evaluation"] = time.perf_counter() - t0
-    timings["total (this invocation)"] = time.perf_counter() - started
-    _marker(work / "timings.json", timings)
+        with clock("evaluation (with ground truth)" if truth else "evaluation"):
+            evaluate_runs(
+                runs,
+                dataset_path,
+                k,
+                target,
+                EvaluateConfig(
+                    ope=OPEConfig(),
+                    truth_per_trajectory=c.truth_per_trajectory,
+                    truth_fractions=c.truth_fractions,
+                    deployed_dialogs=c.deployed_dialogs,
+                    fqe=FQEConfig(updates=c.fqe_updates),
+                ),
+                truth=truth,
+                log=log,
+            )
+    clock.invocation_done()
     log("writing the report")
     return render_report(root, command=_command(corpus, c))
+
+
+class _Clock:
+    """Compute time per stage, summed over every invocation, kept in ``timings.json`` as each piece finishes.
+
+    A resumed experiment reports what its finished work cost in all; the part of a piece that an
+    interruption cut short is not counted (it is redone, and that is counted).
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        data = json.loads(path.read_text()) if path.exists() else {}
+        self.data: dict[str, Any] = data if "stages" in data else {"stages": {}, "invocations": 0}
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        stages = self.data["stages"]
+        stages[stage] = stages.get(stage, 0.0) + time.perf_counter() - t0
+        _marker(self.path, self.data)
+
+    def invocation_done(self) -> None:
+        self.data["invocations"] += 1
+        _marker(self.path, self.data)
 
 
 def _command(corpus: str, c: ReproduceConfig) -> str:
