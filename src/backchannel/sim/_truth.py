@@ -248,7 +248,7 @@ def deployed_values(
     The same ``seed`` gives the same dialogs (persons and random numbers) for every policy, so
     differences between policies are paired: compare them with :meth:`Estimate.of` of the
     differences, whose intervals are far narrower than those of the values themselves."""
-    return deployed_values_many(
+    values: np.ndarray = deployed_values_many(
         [policy],
         config=config,
         dialogs=dialogs,
@@ -259,6 +259,7 @@ def deployed_values(
         agent=agent,
         first_dialog=first_dialog,
     )[0]
+    return values
 
 
 def deployed_values_many(
@@ -294,9 +295,10 @@ def deployed_values_many(
 
     pair_of = [session_persons(c, seed, of_session[i % len(of_session)]) for i in range(dialogs)]
     persons = pair_of * n_pol
-    seeds: list[np.random.SeedSequence | int] = [
+    one: list[np.random.SeedSequence | int] = [
         np.random.SeedSequence([seed, 7, first_dialog + i]) for i in range(dialogs)
-    ] * n_pol
+    ]
+    seeds = one * n_pol
     groups = [np.arange(i * dialogs, (i + 1) * dialogs) for i in range(n_pol)]
     controlled = np.zeros((rows, 2), bool)
     for i, p in enumerate(chosen):
@@ -337,7 +339,7 @@ def deployed_values_many(
             if p is None:
                 continue
             g = groups[i]
-            view = PolicyView(obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], t[g])  # type: ignore[arg-type]
+            view = PolicyView(obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], t[g])
             actions[g] = (samplers[i].random(dialogs) < p(view)).astype(np.int64)
         hidden = world.step(actions)
         ce[k] = hidden.ce
