@@ -245,10 +245,9 @@ def evaluate_runs(
                 f"{2 * c.deployed_dialogs} new dialogs per test session"
             )
             for key, deterministic in (("deployed", False), ("deployed_acting", True)):
-                # the behaviour once (None); every policy meets the same dialogs both times
-                first: list[Any] = [] if deterministic else [None]
+                # every policy meets the same dialogs both times; the behaviour (None) is the same too
                 d = true_deployed_values(
-                    first + [w[2] for w in greedy],
+                    [None] + [w[2] for w in greedy],
                     test,
                     origin,
                     dialogs=c.deployed_dialogs,
@@ -258,7 +257,7 @@ def evaluate_runs(
                 )
                 if not deterministic:
                     results["behavior"]["deployed"] = summary(d[0], "dialogs")
-                for (run_name, policy_name, _), values in zip(greedy, d[len(first) :], strict=True):
+                for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
                     results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
             results["deployed_table"] = truth_table(results, "deployed")
     _atomic_write(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")

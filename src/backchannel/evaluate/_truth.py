@@ -93,15 +93,28 @@ def truth_points(
     return TruthPoints(np.concatenate(tj), np.concatenate(rows), np.concatenate(steps))
 
 
-def _dialog_and_agent(t: Trajectory, config: SimConfig) -> tuple[int, int]:
+@dataclass(frozen=True)
+class _Place:
+    """Where a trajectory sits in the simulated corpus."""
+
+    dialog: int  # index into dialog_ids(config)
+    session: int
+    agent: int  # which of the session's two persons plays the agent
+
+
+def _places(trajectories: Sequence[Trajectory], config: SimConfig) -> list[_Place]:
+    """Each trajectory's dialog, session and agent role; a clear error for one the corpus lacks."""
     ids = {name: (i, session) for i, (name, session) in enumerate(dialog_ids(config))}
-    if t.dialog not in ids:
-        raise DataError(f"trajectory {t.dialog!r} is not a dialog of this simulated corpus")
-    index, session = ids[t.dialog]
-    speakers = speaker_ids(session)
-    if t.agent not in speakers:
-        raise DataError(f"trajectory {t.dialog!r}: agent {t.agent!r} is not one of {speakers}")
-    return index, speakers.index(t.agent)
+    places = []
+    for t in trajectories:
+        if t.dialog not in ids:
+            raise DataError(f"trajectory {t.dialog!r} is not a dialog of this simulated corpus")
+        index, session = ids[t.dialog]
+        speakers = speaker_ids(session)
+        if t.agent not in speakers:
+            raise DataError(f"trajectory {t.dialog!r}: agent {t.agent!r} is not one of {speakers}")
+        places.append(_Place(index, session, speakers.index(t.agent)))
+    return places
 
 
 def true_window_values(
@@ -120,12 +133,12 @@ def true_window_values(
     """
     sim_policies = [None if p is None else NetworkPolicy(*p) for p in policies]
     values = np.full((len(policies), len(points.step)), np.nan)
+    places = _places(trajectories, origin.config)
     by_agent: dict[int, list[int]] = {}
     for i in np.unique(points.trajectory):
-        _, agent = _dialog_and_agent(trajectories[int(i)], origin.config)
-        by_agent.setdefault(agent, []).append(int(i))
+        by_agent.setdefault(places[int(i)].agent, []).append(int(i))
     for agent, members in by_agent.items():
-        dialogs = [_dialog_and_agent(trajectories[i], origin.config)[0] for i in members]
+        dialogs = [places[i].dialog for i in members]
         starts = [points.step[points.trajectory == i] for i in members]
         per_policy = branch_values_many(
             sim_policies,
@@ -169,7 +182,7 @@ def true_deployed_values(
     dialogs (randomness the corpus never used), the same ones for every policy, so differences
     between policies are paired.
     """
-    sessions = sorted({_session(t, origin.config) for t in trajectories})
+    sessions = sorted({place.session for place in _places(trajectories, origin.config)})
     if not sessions:
         raise DataError("no trajectories to take the test sessions from")
     n = dialogs * len(sessions)
@@ -190,10 +203,3 @@ def true_deployed_values(
             )
         )
     return np.concatenate(parts, axis=1)
-
-
-def _session(t: Trajectory, config: SimConfig) -> int:
-    ids = dict(dialog_ids(config))
-    if t.dialog not in ids:
-        raise DataError(f"trajectory {t.dialog!r} is not a dialog of this simulated corpus")
-    return ids[t.dialog]

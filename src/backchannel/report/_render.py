@@ -88,7 +88,7 @@ def _best_rate(results: list[dict[str, Any]], name: str) -> tuple[float, float, 
     return float(means[best][0]), float(means[best][1]), float(values.std(ddof=1)) if len(values) > 1 else 0.0
 
 
-def plot_truth(results: list[dict[str, Any]], path: Path) -> None:
+def _plot_truth(results: list[dict[str, Any]], path: Path) -> None:
     """Step-wise WIS (with its interval) against each policy's true value: same windows, and deployed."""
     import matplotlib
 
@@ -115,30 +115,23 @@ def plot_truth(results: list[dict[str, Any]], path: Path) -> None:
                 for pname, record in entry["policies"].items():
                     if key not in record:
                         continue
-                    e, t = record["estimates"]["step_wis"], record[key]
-                    ax.errorbar(
-                        t["value"],
-                        e["value"],
-                        xerr=1.96 * t["sem"] if np.isfinite(t["sem"]) else None,
-                        yerr=[[e["value"] - e["ci_low"]], [e["ci_high"] - e["value"]]],
-                        fmt="o" if record["kind"] == "greedy" else ".",
-                        color=f"C{i % 10}",
-                        alpha=0.8,
-                        label=name if pname == "greedy" else None,
-                    )
-                    xs.append(t["value"])
-                    if key == "deployed" and "deployed_acting" in record:
-                        a = record["deployed_acting"]
+                    e = record["estimates"]["step_wis"]
+                    acting = record.get("deployed_acting") if key == "deployed" else None
+                    for truth, filled in ((record[key], True), (acting, False)):
+                        if truth is None:
+                            continue
                         ax.errorbar(
-                            a["value"],
+                            truth["value"],
                             e["value"],
-                            xerr=1.96 * a["sem"] if np.isfinite(a["sem"]) else None,
-                            fmt="o",
-                            mfc="none",
+                            xerr=1.96 * truth["sem"] if np.isfinite(truth["sem"]) else None,
+                            yerr=[[e["value"] - e["ci_low"]], [e["ci_high"] - e["value"]]] if filled else None,
+                            fmt="o" if record["kind"] == "greedy" else ".",
+                            mfc=None if filled else "none",
                             color=f"C{i % 10}",
                             alpha=0.8,
+                            label=name if pname == "greedy" and filled else None,
                         )
-                        xs.append(a["value"])
+                        xs.append(truth["value"])
         if xs:
             lo, hi = min(xs) - 2, max(xs) + 2
             ax.plot([lo, hi], [lo, hi], color="0.5", lw=0.8, ls="--")
@@ -320,7 +313,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                     )
                     if not inside:
                         misleading.append(f"{name}/{pname} ({e['value']:.2f} estimated, {t['value']:.2f} true)")
-        plot_truth(truth_results, figures / "truth.png")
+        _plot_truth(truth_results, figures / "truth.png")
         verdict = (
             "Where OPE misleads: step-wise WIS's interval misses the true value for "
             + (", ".join(misleading) if misleading else "no policy evaluated against the truth")

@@ -306,6 +306,7 @@ def deployed_values_many(
             controlled[groups[i], agent] = True
             p.reset(dialogs)
     world = World(c, persons, seeds, controlled=controlled)
+    # each policy its own action draws, the same as alone; first_dialog 0 keeps the earlier seeds' values
     samplers = [np.random.default_rng([seed, 8] + ([first_dialog] if first_dialog else [])) for _ in chosen]
     users = np.full(rows, user, np.int64)
     ce = np.zeros((c.n_steps, rows), np.int64)
