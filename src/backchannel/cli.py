@@ -418,7 +418,7 @@ def train_command(
 @click.option(
     "--deployed",
     "deployed_dialogs",
-    type=int,
+    type=click.IntRange(min=0),
     default=4,
     show_default=True,
     help="With --truth: new dialogs per test session and role for each deployed greedy policy (0: none).",

@@ -130,3 +130,10 @@ def test_evaluate_cli(trained, tmp_path: Path, capsys: pytest.CaptureFixture[str
         capsys, "evaluate", str(runs[0]), "--dataset", str(dataset), "--out", str(tmp_path / "x"), "--fractions", "a,b"
     )
     assert code == 2 and "expected numbers" in err
+
+
+def test_a_negative_number_of_deployed_dialogs_is_refused() -> None:
+    from backchannel import ParameterError
+
+    with pytest.raises(ParameterError, match="deployed_dialogs=-1 must be >= 0"):
+        EvaluateConfig(deployed_dialogs=-1)

@@ -59,7 +59,12 @@ class EvaluateConfig:
     """ground truth deployed: new dialogs per test session and role for each greedy policy (0: none),
     both as evaluated (``deployed``: 0.95 on the choice) and acting on its choice alone (``deployed_acting``)"""
 
+    progress: bool = True
+    """progress bars over the ground truth's replays"""
+
     def __post_init__(self) -> None:
+        if self.deployed_dialogs < 0:
+            raise ParameterError(f"EvaluateConfig.deployed_dialogs={self.deployed_dialogs!r} must be >= 0")
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
         if unknown:
             raise ParameterError(f"unknown estimator(s) {unknown}; known: {', '.join(ESTIMATORS)}")
@@ -226,6 +231,7 @@ def evaluate_runs(
             rollouts=c.truth_rollouts,
             horizon=c.ope.horizon,
             gamma=c.ope.gamma,
+            progress=c.progress,
         )
 
         def summary(values: np.ndarray, unit: str = "windows") -> dict[str, float]:
@@ -254,6 +260,7 @@ def evaluate_runs(
                     horizon=c.ope.horizon,
                     gamma=c.ope.gamma,
                     deterministic=deterministic,
+                    progress=c.progress,
                 )
                 if not deterministic:
                     results["behavior"]["deployed"] = summary(d[0], "dialogs")

@@ -126,6 +126,7 @@ def true_window_values(
     rollouts: int = 2,
     horizon: int = 200,
     gamma: float = 0.99,
+    progress: bool = False,
 ) -> np.ndarray:
     """(policies, P): the mean true value over ``rollouts`` of each point's window (None: the recorded behaviour).
 
@@ -150,6 +151,7 @@ def true_window_values(
             rollouts=rollouts,
             horizon=horizon,
             gamma=gamma,
+            progress=progress,
         )
         for k, results in enumerate(per_policy):
             for i, result in zip(members, results, strict=True):
@@ -170,6 +172,7 @@ def true_deployed_values(
     horizon: int = 200,
     gamma: float = 0.99,
     deterministic: bool = False,
+    progress: bool = False,
 ) -> np.ndarray:
     """(policies, 2 x sessions x dialogs): each policy deployed over whole new dialogs (None: the behaviour).
 
@@ -200,6 +203,7 @@ def true_deployed_values(
                 sessions=sessions,
                 agent=agent,
                 first_dialog=agent * n,  # the two roles get independent dialogs
+                progress=progress,
             )
         )
     return np.concatenate(parts, axis=1)

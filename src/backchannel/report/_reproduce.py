@@ -202,6 +202,7 @@ def reproduce(
                     truth_fractions=c.truth_fractions,
                     deployed_dialogs=c.deployed_dialogs,
                     fqe=FQEConfig(updates=c.fqe_updates),
+                    progress=progress,
                 ),
                 truth=truth,
                 log=log,

@@ -273,6 +273,7 @@ def deployed_values_many(
     sessions: Sequence[int] | None = None,
     agent: int = 1,
     first_dialog: int = 0,
+    progress: bool = False,
 ) -> np.ndarray:
     """(policies, dialogs): :func:`deployed_values` of several policies, run as rows of one world.
 
@@ -281,8 +282,10 @@ def deployed_values_many(
     behaviour), the other is the user, whose microphone the policies hear. Dialog ``i`` draws the
     randomness of dialog number ``first_dialog + i``, so disjoint ranges give independent dialogs.
     Each policy gets exactly what it gets alone (the same dialogs, its own action draws); sharing
-    the world only saves time.
+    the world only saves time. ``progress`` shows a bar over the dialogs' steps.
     """
+    from tqdm import tqdm
+
     c = config or SimConfig()
     if agent not in (0, 1):
         raise ValueError(f"agent must be 0 or 1, found {agent!r}")
@@ -327,7 +330,7 @@ def deployed_values_many(
     obs = np.zeros((rows, 209), np.float32)
     hidden = world.step(np.zeros(rows, np.int64))
     ce[0] = hidden.ce
-    for k in range(1, c.n_steps):
+    for k in tqdm(range(1, c.n_steps), desc="truth: deployed", unit="step", disable=not progress):
         if listening:
             mic = mix(render_steps(audio, [_rows(hidden, heard)], c), c.crosstalk)[:, user]
             for j, ex in enumerate(extractors):
@@ -445,14 +448,17 @@ def branch_values_many(
     horizon: int = 200,
     gamma: float = 0.99,
     warm_up: int = 40,
+    progress: bool = False,
 ) -> list[list[BranchResult]]:
     """:func:`branch_values` for several policies at once: one recording pass shared by all of them.
 
     Returns, per policy, one result per dialog. The rollouts of different policies are rows of one
     vectorised world; each policy sees (and is reset for) its own rows only, with the same fresh
-    randomness per (start, rollout) as when it runs alone.
+    randomness per (start, rollout) as when it runs alone. ``progress`` shows a bar per pass.
     """
     import copy
+
+    from tqdm import tqdm
 
     from backchannel.config import FeatureConfig
     from backchannel.features import StreamingExtractor
@@ -488,7 +494,7 @@ def branch_values_many(
     last = min(c.n_steps, max(int(st[-1]) for st in starts_sorted) + horizon + tail)
     ce = np.zeros((n_dialogs, c.n_steps), np.int64)
     laughing = np.zeros((n_dialogs, c.n_steps), bool)
-    for k in range(last):
+    for k in tqdm(range(last), desc="truth: recordings", unit="step", disable=not progress):
         for row in wanted.get(k, []):
             snapshots[(row, k)] = (
                 recorder.copy_rows([row]),
@@ -525,7 +531,7 @@ def branch_values_many(
     obs = np.zeros((len(order), 209), np.float32)
     hidden: StepOut | None = None
     users = np.full(len(order), user)
-    for j in range(warm_up + horizon + tail):
+    for j in tqdm(range(warm_up + horizon + tail), desc="truth: rollouts", unit="step", disable=not progress):
         step_index = world.t.copy()
         if j == warm_up:
             fresh: list[np.random.SeedSequence | int] = [
