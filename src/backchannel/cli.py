@@ -432,6 +432,21 @@ def train_command(
 @click.option(
     "--fqe-updates", type=int, default=3000, show_default=True, help="FQE updates for the DR estimator (0: no DR)."
 )
+@click.option(
+    "--action-model",
+    type=click.Choice(["bout", "step"]),
+    default="bout",
+    show_default=True,
+    help="bout: policies decide laugh onsets, laughs of human lengths; step: the paper's per-step 0.95 / 0.05.",
+)
+@click.option(
+    "--behavior",
+    "behavior_source",
+    type=click.Choice(["bout", "knn", "oracle"]),
+    default="bout",
+    show_default=True,
+    help="pi_b: kNN onset hazard + laugh continuation (bout), the paper's per-step kNN, or the simulator's truth.",
+)
 def evaluate_command(
     runs: tuple[Path, ...],
     dataset_path: Path,
@@ -444,10 +459,13 @@ def evaluate_command(
     fractions: str | None,
     bootstrap: int,
     fqe_updates: int,
+    action_model: str,
+    behavior_source: str,
 ) -> None:
     """Off-policy evaluation of trained RUNs on a fold's test split (and, with --truth, the true values)."""
     import dataclasses
 
+    from backchannel.actions import ActionModelConfig
     from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
 
     behavior = BehaviorConfig() if neighbours is None else dataclasses.replace(BehaviorConfig(), k=neighbours)
@@ -461,11 +479,16 @@ def evaluate_command(
         "ope": OPEConfig(horizon=horizon, n_bootstrap=bootstrap),
         "behavior": behavior,
         "deployed_dialogs": deployed_dialogs,
+        "action_model": ActionModelConfig(kind=action_model),  # type: ignore[arg-type]
+        "behavior_source": behavior_source,
     }
+    if bootstrap < 0:
+        raise click.BadParameter(f"{bootstrap}: expected a number of resamples >= 0", param_hint="--bootstrap")
     if fqe_updates > 0:
         kwargs["fqe"] = FQEConfig(updates=fqe_updates)
     else:
         kwargs["estimators"] = tuple(e for e in EvaluateConfig().estimators if not e.endswith("_dr"))
+        kwargs["headline"] = "causal_wis"
     if sweep is not None:
         kwargs["fractions"] = sweep
         kwargs["truth_fractions"] = tuple(f for f in EvaluateConfig().truth_fractions if f in sweep)
@@ -480,26 +503,39 @@ def _value(record: dict[str, Any], key: str) -> str:
     return f"{record[key]['value']:.2f}" if key in record else ""
 
 
+def _interval(e: dict[str, Any]) -> str:
+    if e.get("ci_low") is None or e.get("ci_high") is None:
+        return f"{e['value']:.2f}"
+    return f"{e['value']:.2f} [{e['ci_low']:.2f}, {e['ci_high']:.2f}]"
+
+
 def format_evaluation(results: dict[str, Any]) -> str:
-    """The headline table: each run's best rate policy and greedy policy by step-wise WIS, and the batch data."""
+    """The headline table: each run's greedy and best supported rate policy by the headline estimator, the
+    reference policies, and the batch data. An estimate with too little support is marked, not ranked."""
+    head = results.get("headline_estimator", "step_wis")
     lines = [
-        "| run | policy | laughs | step-WIS [95 % CI] | true value | deployed | deployed, acting |",
-        "|---|---|---|---|---|---|---|",
+        f"| run | policy | laughs | {head} [95 % CI] | support | true value | deployed | deployed, acting |",
+        "|---|---|---|---|---|---|---|---|",
     ]
+
+    def row(name: str, pname: str, r: dict[str, Any]) -> str:
+        e = r["estimates"][head]
+        laughs = "" if r["fraction"] != r["fraction"] else f"{100 * r['fraction']:.1f} %"
+        support = "ok" if e.get("supported", True) else f"low (ESS {e['ess_last']:.0f})"
+        return (
+            f"| {name} | {pname} | {laughs} | {_interval(e)} | {support} | {_value(r, 'truth')} | "
+            f"{_value(r, 'deployed')} | {_value(r, 'deployed_acting')} |"
+        )
+
     for name, entry in results["runs"].items():
         policies = entry["policies"]
-        best = max(
-            (p for p in policies if policies[p]["kind"] == "rate"),
-            key=lambda p: policies[p]["estimates"]["step_wis"]["value"],
-        )
-        for pname in ("greedy", best):
-            r = policies[pname]
-            e = r["estimates"]["step_wis"]
-            lines.append(
-                f"| {name} | {pname} | {100 * r['fraction']:.1f} % | {e['value']:.2f} [{e['ci_low']:.2f}, "
-                f"{e['ci_high']:.2f}] | {_value(r, 'truth')} | {_value(r, 'deployed')} | "
-                f"{_value(r, 'deployed_acting')} |"
-            )
+        if name == "reference":
+            lines += [row(name, pname, r) for pname, r in policies.items()]
+            continue
+        rates = [p for p in policies if policies[p]["kind"] == "rate"]
+        supported = [p for p in rates if policies[p]["estimates"][head].get("supported", True)] or rates
+        best = max(supported, key=lambda p: policies[p]["estimates"][head]["value"])
+        lines += [row(name, pname, policies[pname]) for pname in ("greedy", best)]
     b = results["behavior"]
     lines.append(
         f"| batch data | recorded | {100 * results['data_laugh_fraction']:.1f} % | {b['value']['value']:.2f} | "

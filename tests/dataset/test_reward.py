@@ -64,7 +64,8 @@ def test_connection_event_kinds() -> None:
         ("smile", 1.0, 2.0),
     )
     d = Dialog("d", "s", (a, b))
-    ev = connection_events(d, environment="A", agent="B")
+    assert RewardConfig().whose == "environment"  # the user's engagement is the default reward
+    ev = connection_events(d, environment="A", agent="B", config=RewardConfig(whose="both"))
     assert ev["adjacency_pair"] == [2.3]  # 5.0 is 1 s after B's turn: too late; 8.0 is 2 s after A's
     assert ev["mutual_gaze"] == [2.0, 2.8]
     assert ev["laugh"] == [3.0]  # 4.0 resumes within 0.75 s of 3.5: the same laugh
@@ -93,7 +94,9 @@ def test_connection_events_from_the_corpus_equal_the_simulators_own(tmp_path: Pa
         a, b = d.speakers
         for env, agent in ((a, b), (b, a)):
             mine = ce_per_step(
-                connection_events(d, environment=env.id, agent=agent.id), step_s=0.025, n_steps=len(truth)
+                connection_events(d, environment=env.id, agent=agent.id, config=RewardConfig(whose="both")),
+                step_s=0.025,
+                n_steps=len(truth),
             )
             np.testing.assert_array_equal(mine, truth)
         total += int(truth.sum())

@@ -146,6 +146,8 @@ def test_agrees_with_brute_force(rng, partial):
     config = OPEConfig(horizon=9, gamma=0.9, partial_windows=partial, n_bootstrap=0)
     expected = brute_force(data, 9, 0.9, partial)
     for name, estimate in ESTIMATORS.items():
+        if name.startswith("causal"):  # checked against their own brute force below
+            continue
         result = estimate(data, config)
         assert result.estimator == name
         assert result.value == pytest.approx(expected[name], rel=1e-11, abs=1e-12), name
@@ -379,3 +381,34 @@ def test_estimators_refuse_what_they_cannot_do(rng):
     with pytest.raises(ParameterError, match="no full window of horizon=200: the longest trajectory has 30 steps"):
         step_wis(data)
     assert step_wis(data, OPEConfig(partial_windows="truncate", n_bootstrap=0)).n_windows == 50
+
+
+def test_causal_wis_agrees_with_brute_force(rng):
+    """Each event k steps into a window weighted by the window's rho up to min(k, H - 1), normalised per k."""
+    from backchannel.evaluate._ope import causal_wis
+    from backchannel.reward import event_kernel
+
+    lengths = [40, 31, 25]
+    data = random_data(rng, lengths)
+    events = rng.integers(0, 3, data.n_steps).astype(float)
+    data = dataclasses.replace(data, events=events)
+    h, w, gamma, window_s = 6, 8, 0.9, 0.2
+    config = OPEConfig(horizon=h, gamma=gamma, window=w, window_s=window_s, n_bootstrap=0)
+    c = event_kernel(h, w, gamma)
+    lr = data.log_ratios
+    numerator = np.zeros(h + w - 1)
+    denominator = np.zeros(h + w - 1)
+    offset = 0
+    for n in lengths:
+        for s in range(n - h + 1):
+            rho = np.exp(np.cumsum(lr[offset + s : offset + s + h]))
+            for k in range(h + w - 1):
+                if s + k >= n:
+                    continue  # the pace is truncated at the trajectory's end
+                weight = rho[min(k, h - 1)]
+                numerator[k] += weight * events[offset + s + k]
+            for k in range(h + w - 1):
+                denominator[k] += rho[min(k, h - 1)]
+        offset += n
+    expected = float((c * numerator / denominator).sum() / window_s)
+    assert causal_wis(data, config).value == pytest.approx(expected, rel=1e-10)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import gzip
 import json
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 
 from backchannel.dataset import build_dataset
 from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
-from backchannel.evaluate._ope import OPEData, step_wis
+from backchannel.evaluate._ope import OPEData, causal_wis, step_wis
 from backchannel.evaluate._truth import simulated_origin
 from backchannel.learn import LearnerConfig, TrainConfig, train
 from backchannel.sim import SimConfig, simulate_corpus
@@ -73,7 +74,15 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert "deployed" in policies["greedy"] and "deployed" not in policies["rate-0.2"]
     assert policies["greedy"]["deployed_acting"]["dialogs"] == 2  # and acting on its choice alone
     assert policies["greedy"]["deployed"]["dialogs"] == 2 and np.isfinite(results["behavior"]["deployed"]["value"])
-    assert results["deployed_table"]["step_wis"]["policies"] == 2
+    # the deployed values answer another question (whole dialogs): no table compares them with window estimates
+    assert "deployed_table" not in results
+    assert results["headline_estimator"] == "causal_wis"
+    assert set(results["runs"]["reference"]["policies"]) == {"never", "random-bouts", "oracle"}
+    assert "truth" in results["runs"]["reference"]["policies"]["oracle"]
+    saved = np.load(tmp_path / "eval" / "truth_windows.npz")
+    assert saved["values"].shape[0] == len(saved["names"]) and saved["values"].shape[2] == 1  # per window, rollout
+    assert results["truth_quality"]["windows"] == saved["values"].shape[1]
+    assert {"spearman_supported", "relative_bias"} <= set(results["truth_table"]["causal_wis"])
 
     # every estimate is recomputable from the per-step table alone
     with gzip.open(tmp_path / "eval" / "steps.csv.gz", "rt") as f:
@@ -91,6 +100,10 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     again = step_wis(data, OPEConfig(n_bootstrap=0)).value
     reported = results["runs"]["fc-lstm"]["policies"]["rate-0.2"]["estimates"]["step_wis"]["value"]
     assert again == pytest.approx(reported, rel=1e-5)
+    events = np.array([float(r["events"]) for r in rows])
+    causal = causal_wis(dataclasses.replace(data, events=events), OPEConfig(n_bootstrap=0)).value
+    reported = results["runs"]["fc-lstm"]["policies"]["rate-0.2"]["estimates"]["causal_wis"]["value"]
+    assert causal == pytest.approx(reported, rel=1e-5)
 
 
 def test_the_truth_needs_the_simulated_corpus(trained, tmp_path: Path) -> None:

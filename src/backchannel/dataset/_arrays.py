@@ -32,6 +32,8 @@ class ArrayTrajectory:
     rewards: np.ndarray
     session: str
     dialog: str = ""
+    events: np.ndarray | None = None
+    """(T, 6, 2) per-step connection events by kind and person (optional; the causal estimators need them)"""
 
 
 def dataset_from_arrays(
@@ -60,6 +62,10 @@ def dataset_from_arrays(
             raise DataError(f"trajectory {i}: actions must be 0 or 1")
         if not (np.isfinite(t.states).all() and np.isfinite(t.rewards).all()):
             raise DataError(f"trajectory {i}: states or rewards are not finite")
+    with_events = all(t.events is not None for t in trajectories)
+    for i, t in enumerate(trajectories):
+        if t.events is not None and np.shape(t.events) != (len(t.states), 6, 2):
+            raise DataError(f"trajectory {i}: events of shape {np.shape(t.events)}, expected ({len(t.states)}, 6, 2)")
     if root.exists():
         shutil.rmtree(root)
     root.mkdir(parents=True)
@@ -94,6 +100,8 @@ def dataset_from_arrays(
     os.replace(root / ".states.tmp.npy", root / "states.npy")
     np.save(root / "actions.npy", actions)
     np.save(root / "rewards.npy", rewards)
+    if with_events:
+        np.save(root / "events.npy", np.concatenate([np.asarray(t.events, np.uint8) for t in trajectories]))
     folds = _folds("session", plan)
     mapped = np.load(root / "states.npy", mmap_mode="r")
     stats = {}

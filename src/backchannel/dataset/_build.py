@@ -29,10 +29,11 @@ from backchannel._io import publish
 from backchannel._version import __version__
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.corpus import Corpus, Dialog, Problem, read_corpus
-from backchannel.dataset._reward import RewardConfig, actions_of, ce_per_step, connection_events, pace
+from backchannel.dataset._reward import RewardConfig, actions_of, ce_per_step, connection_events, events_per_step, pace
 from backchannel.dataset._store import FORMAT, VERSION
 from backchannel.errors import BackchannelError, DataError, ParameterError
 from backchannel.features import extract_states
+from backchannel.reward import CE_KINDS
 
 __all__ = ["DatasetConfig", "build_dataset", "corpus_fingerprint", "missing_kinds"]
 
@@ -154,12 +155,16 @@ def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, 
     ce = ce_per_step(events, step_s=f.step_seconds, n_steps=n_steps)
     rewards = pace(ce, step_s=f.step_seconds, config=config.reward)[first:]
     actions = actions_of(dialog.speaker(agent), n_steps=n_steps, step_s=f.step_seconds)[first:]
+    kinds = events_per_step(
+        dialog, environment=environment, agent=agent, step_s=f.step_seconds, n_steps=n_steps, config=config.reward
+    )[first:]
     s64 = states.astype(np.float64)
     _atomic_npz(
         Path(shard),
         states=states,
         actions=actions,
         rewards=rewards,
+        events=kinds,
         sum=s64.sum(axis=0),
         sumsq=(s64 * s64).sum(axis=0),
         ce=np.array([len(v) for v in events.values()]),
@@ -284,6 +289,9 @@ def build_dataset(
         "states": np.lib.format.open_memmap(root / ".states.npy.tmp", mode="w+", dtype=np.float32, shape=(total, dim)),
         "actions": np.lib.format.open_memmap(root / ".actions.npy.tmp", mode="w+", dtype=np.uint8, shape=(total,)),
         "rewards": np.lib.format.open_memmap(root / ".rewards.npy.tmp", mode="w+", dtype=np.float32, shape=(total,)),
+        "events": np.lib.format.open_memmap(
+            root / ".events.npy.tmp", mode="w+", dtype=np.uint8, shape=(total, len(CE_KINDS), 2)
+        ),
     }
     trajectories = []
     sums = {}

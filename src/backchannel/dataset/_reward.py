@@ -10,70 +10,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, Literal
 
 import numpy as np
 
-from backchannel.config import config_from_dict, config_to_dict
 from backchannel.corpus import Dialog, Event, Speaker
-from backchannel.errors import ParameterError
+from backchannel.reward import CE_KINDS, MUTUAL_KINDS, RewardConfig, pace
 
-__all__ = ["CE_KINDS", "RewardConfig", "actions_of", "connection_events", "pace"]
-
-CE_KINDS = ("mutual_gaze", "adjacency_pair", "laugh", "smile", "nod", "head_shake")
-
-
-@dataclass(frozen=True)
-class RewardConfig:
-    r"""Which connection events count and how they become the reward.
-
-    .. math:: r_t = \frac{|\{\text{CE} \in [t, t + T)\}|}{T} \quad (\text{pace} = 1 / \text{MTBCE})
-
-    References:
-        C. Rich et al., "Recognizing engagement in human-robot interaction", HRI 2010.
-        N. Hussain et al., ACII 2019 (T = 15 s, both participants' events).
-    """
-
-    kinds: tuple[str, ...] = CE_KINDS
-    """connection-event kinds that count (any of mutual_gaze, adjacency_pair, laugh, smile, nod, head_shake)"""
-    whose: Literal["both", "environment", "agent"] = "both"
-    """whose backchannels count (mutual gaze and adjacency pairs belong to both)"""
-    adjacency_gap_s: float = 0.5
-    """a turn starting at most this long after the partner's turn ends is an adjacency pair"""
-    window_s: float = 15.0
-    """T, the pace window"""
-    alignment: Literal["future", "past", "centered"] = "future"
-    """where the window lies: [t, t + T), (t - T, t], or [t - T / 2, t + T / 2)"""
-    laugh_merge_s: float = 0.75
-    """a laugh starting within this of the same person's previous laugh continues it (one event)"""
-
-    def __post_init__(self) -> None:
-        unknown = sorted(set(self.kinds) - set(CE_KINDS))
-        if unknown or not self.kinds:
-            raise ParameterError(f"RewardConfig.kinds={self.kinds!r}: expected a non-empty subset of {CE_KINDS}")
-        if self.whose not in ("both", "environment", "agent"):
-            raise ParameterError(f"RewardConfig.whose={self.whose!r} must be both|environment|agent")
-        if self.alignment not in ("future", "past", "centered"):
-            raise ParameterError(f"RewardConfig.alignment={self.alignment!r} must be future|past|centered")
-        if not self.window_s > 0:
-            raise ParameterError(f"RewardConfig.window_s={self.window_s!r} must be > 0")
-        if self.adjacency_gap_s < 0 or self.laugh_merge_s < 0:
-            raise ParameterError("RewardConfig.adjacency_gap_s and laugh_merge_s must be >= 0")
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict."""
-        d = config_to_dict(self)
-        d["kinds"] = list(self.kinds)
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> RewardConfig:
-        """Inverse of :meth:`to_dict`."""
-        data = dict(data)
-        if "kinds" in data:
-            data["kinds"] = tuple(data["kinds"])
-        return config_from_dict(cls, data)
+__all__ = ["CE_KINDS", "RewardConfig", "actions_of", "connection_events", "events_per_step", "pace"]
 
 
 def _merged_onsets(events: Sequence[Event], merge_s: float) -> list[float]:
@@ -108,23 +51,57 @@ def _adjacency_pairs(a: Speaker, b: Speaker, gap: float) -> list[float]:
     return out
 
 
+def _person_events(
+    dialog: Dialog, *, environment: str, agent: str, config: RewardConfig
+) -> dict[str, tuple[list[float], list[float]]]:
+    """Per CE kind: the times of the user's and of the agent's events (a mutual kind's in both)."""
+    env, ag = dialog.speaker(environment), dialog.speaker(agent)
+    out: dict[str, tuple[list[float], list[float]]] = {}
+    for kind in CE_KINDS:
+        if kind == "mutual_gaze":
+            both = _mutual_gaze_onsets(env, ag)
+            out[kind] = (both, both)
+        elif kind == "adjacency_pair":
+            both = _adjacency_pairs(env, ag, config.adjacency_gap_s)
+            out[kind] = (both, both)
+        elif kind == "laugh":
+            out[kind] = tuple(_merged_onsets(s.of("laugh"), config.laugh_merge_s) for s in (env, ag))  # type: ignore[assignment]
+        else:
+            out[kind] = tuple(sorted(e.start for e in s.of(kind)) for s in (env, ag))  # type: ignore[assignment,arg-type]
+    return out
+
+
 def connection_events(
     dialog: Dialog, *, environment: str, agent: str, config: RewardConfig | None = None
 ) -> dict[str, list[float]]:
     """Times (seconds) of the connection events of each counted kind in ``dialog``."""
     c = config or RewardConfig()
-    env, ag = dialog.speaker(environment), dialog.speaker(agent)
-    whose = {"both": (env, ag), "environment": (env,), "agent": (ag,)}[c.whose]
     out: dict[str, list[float]] = {}
-    for kind in c.kinds:
-        if kind == "mutual_gaze":
-            out[kind] = _mutual_gaze_onsets(env, ag)
-        elif kind == "adjacency_pair":
-            out[kind] = _adjacency_pairs(env, ag, c.adjacency_gap_s)
-        elif kind == "laugh":
-            out[kind] = sorted(t for s in whose for t in _merged_onsets(s.of("laugh"), c.laugh_merge_s))
+    for kind, (user, partner) in _person_events(dialog, environment=environment, agent=agent, config=c).items():
+        if kind not in c.kinds:
+            continue
+        if kind in MUTUAL_KINDS or c.whose == "environment":
+            out[kind] = list(user)
+        elif c.whose == "agent":
+            out[kind] = list(partner)
         else:
-            out[kind] = sorted(e.start for s in whose for e in s.of(kind))  # type: ignore[arg-type]
+            out[kind] = sorted(user + partner)
+    return out
+
+
+def events_per_step(
+    dialog: Dialog, *, environment: str, agent: str, step_s: float, n_steps: int, config: RewardConfig | None = None
+) -> np.ndarray:
+    """(n_steps, len(CE_KINDS), 2) uint8: every CE kind's count per step, of the user (0) and the agent (1).
+
+    A mutual kind stands in both columns; :func:`backchannel.reward.counted_events` turns this into
+    what a :class:`RewardConfig` counts. Stored in the dataset so that estimators can weight each event.
+    """
+    c = config or RewardConfig()
+    out = np.zeros((n_steps, len(CE_KINDS), 2), np.uint8)
+    for k, kind in enumerate(CE_KINDS):
+        for p, times in enumerate(_person_events(dialog, environment=environment, agent=agent, config=c)[kind]):
+            out[:, k, p] = np.minimum(_steps(times, step_s, n_steps), 255)
     return out
 
 
@@ -133,27 +110,6 @@ def _steps(times: Sequence[float], step_s: float, n_steps: int) -> np.ndarray:
     idx = np.floor(np.asarray(times, np.float64) / step_s + 1e-6).astype(np.int64)
     idx = idx[(idx >= 0) & (idx < n_steps)]
     return np.bincount(idx, minlength=n_steps)
-
-
-def pace(ce_per_step: np.ndarray, *, step_s: float, config: RewardConfig | None = None) -> np.ndarray:
-    """The reward at every step from CE counts per step: CEs in the window / its length in seconds.
-
-    Windows are truncated at the ends of the dialog (the count is of what exists; the divisor stays T).
-    """
-    c = config or RewardConfig()
-    n = len(ce_per_step)
-    w = max(1, int(round(c.window_s / step_s)))
-    cum = np.concatenate([[0], np.cumsum(ce_per_step)])
-    t = np.arange(n)
-    if c.alignment == "future":
-        lo, hi = t, t + w
-    elif c.alignment == "past":
-        lo, hi = t - w + 1, t + 1
-    else:
-        lo, hi = t - w // 2, t - w // 2 + w
-    lo, hi = np.clip(lo, 0, n), np.clip(hi, 0, n)
-    out: np.ndarray = ((cum[hi] - cum[lo]) / c.window_s).astype(np.float32)
-    return out
 
 
 def actions_of(speaker: Speaker, *, n_steps: int, step_s: float) -> np.ndarray:

@@ -7,6 +7,8 @@ Layout of ``DATASET/`` (plain ``.npy`` plus JSON; why in ``docs/dataset.md``)::
     states.npy           (N, 209) float32, every trajectory's states back to back
     actions.npy          (N,) uint8, the agent's laugh at each step
     rewards.npy          (N,) float32, the pace at each step
+    events.npy           (N, 6, 2) uint8, each connection-event kind (CE_KINDS order) at each step, of the
+                         user (0) and the agent (1), a mutual kind in both: what causal estimators weight
     folds.json           the folds: held-out sessions (or speakers), train / test trajectories
     normalization.npz    per fold, mean and std of the states over its training split (float64 sums)
 
@@ -26,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from backchannel.errors import CheckpointError
+from backchannel.reward import CE_KINDS, RewardConfig, counted_events
 
 __all__ = ["FORMAT", "VERSION", "Dataset", "Trajectory"]
 
@@ -82,6 +85,9 @@ class Dataset:
         self.states = self._open("states.npy", (n, self.manifest["counts"]["state_dim"]), np.float32)
         self.actions = self._open("actions.npy", (n,), np.uint8)
         self.rewards = self._open("rewards.npy", (n,), np.float32)
+        self.events: np.ndarray | None = None
+        if (self.path / "events.npy").exists():  # datasets made from bare arrays may have none
+            self.events = self._open("events.npy", (n, len(CE_KINDS), 2), np.uint8)
         self.folds: list[dict[str, Any]] = json.loads((self.path / "folds.json").read_text())
         self._normalization = np.load(self.path / "normalization.npz")
 
@@ -97,6 +103,20 @@ class Dataset:
                 "the dataset is corrupt or incomplete"
             )
         return array
+
+    @property
+    def reward_config(self) -> RewardConfig:
+        """The reward the dataset was built with (the default for one made from bare arrays)."""
+        config = self.manifest.get("config") or {}
+        return RewardConfig.from_dict(config["reward"]) if "reward" in config else RewardConfig()
+
+    def connection_events(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows),) the CEs that the dataset's reward counts at each row; a clear error without events.npy."""
+        if self.events is None:
+            raise CheckpointError(
+                f"{self.path}: no events.npy (per-step connection events); rebuild the dataset with this version"
+            )
+        return counted_events(np.asarray(self.events[rows]), self.reward_config)
 
     def __len__(self) -> int:
         return int(self.states.shape[0])

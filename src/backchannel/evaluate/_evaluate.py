@@ -25,12 +25,20 @@ from typing import Any
 import numpy as np
 
 from backchannel._io import publish
+from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
 from backchannel.dataset import Dataset
-from backchannel.errors import CheckpointError, ParameterError
+from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_behavior, plot_calibration
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe
 from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData
-from backchannel.evaluate._targets import DEFAULT_FRACTIONS, TargetPolicy, laugh_scores, q_values, target_policies
+from backchannel.evaluate._targets import (
+    DEFAULT_FRACTIONS,
+    GatedPolicy,
+    NetworkPolicy,
+    laugh_scores,
+    q_values,
+    target_policies,
+)
 from backchannel.learn import load_policy
 
 __all__ = ["EvaluateConfig", "evaluate_runs", "spearman"]
@@ -46,7 +54,24 @@ class EvaluateConfig:
     """the laugh-rate sweep"""
     confidence: float = 0.95
     """probability of the chosen action (the paper's 0.95)"""
-    estimators: tuple[str, ...] = ("step_wis", "trajectory_wis", "per_decision_is", "weighted_dr")
+    estimators: tuple[str, ...] = (
+        "causal_wis",
+        "causal_wdr",
+        "step_wis",
+        "trajectory_wis",
+        "per_decision_is",
+        "weighted_dr",
+    )
+    headline: str = "causal_wis"
+    """the estimator the report leads with (results.json ``headline_estimator``)"""
+    action_model: ActionModelConfig = field(default_factory=ActionModelConfig)
+    """how the target policies act: ``bout`` (onsets, human lengths; the default) or ``step`` (the paper's)"""
+    behavior_source: str = "bout"
+    """pi_b: ``bout`` (kNN onset hazard at ready steps, the laughs' continuation), ``knn`` (the paper's
+    per-step kNN), or ``oracle`` (the simulator's true propensity; simulated corpus only)"""
+    references: bool = True
+    """also evaluate reference policies: never laughing, random bouts at the data's rate, and (simulated
+    corpus) the oracle that sees the user's opportunities"""
     fqe: FQEConfig = field(default_factory=FQEConfig)
     dr_policies: str = "greedy"
     """which policies get an FQE model for the doubly robust estimator: greedy | all"""
@@ -63,6 +88,10 @@ class EvaluateConfig:
     """progress bars over the ground truth's replays"""
 
     def __post_init__(self) -> None:
+        if self.behavior_source not in ("bout", "knn", "oracle"):
+            raise ParameterError(f"EvaluateConfig.behavior_source={self.behavior_source!r} must be bout|knn|oracle")
+        if self.headline not in self.estimators:
+            raise ParameterError(f"EvaluateConfig.headline={self.headline!r} is not among the estimators")
         if self.deployed_dialogs < 0:
             raise ParameterError(f"EvaluateConfig.deployed_dialogs={self.deployed_dialogs!r} must be >= 0")
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
@@ -108,13 +137,22 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def _behavior(
-    ds: Dataset, fold: int, config: BehaviorConfig, out: Path, log: Callable[[str], None]
+    ds: Dataset,
+    fold: int,
+    config: BehaviorConfig,
+    out: Path,
+    log: Callable[[str], None],
+    *,
+    onsets_at: float | None = None,
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """pi_b(laugh | s) at the test rows (cached in EVAL keyed by dataset, fold and config) and its calibration."""
+    """pi_b(laugh | s) at the test rows (cached in EVAL keyed by dataset, fold and config) and its calibration.
+
+    ``onsets_at`` (the bout model's gap in steps) fits the onset hazard instead: the neighbours are the
+    training rows where the agent was ready (not laughing, the gap passed) and the label is an onset.
+    """
+    identity = [ds.manifest.get("config_hash"), ds.manifest.get("corpus_fingerprint"), len(ds)]
     key = hashlib.sha1(
-        json.dumps(
-            [str(ds.path.resolve()), ds.manifest.get("identity", len(ds)), fold, dataclasses.asdict(config)]
-        ).encode()
+        json.dumps([str(ds.path.resolve()), identity, fold, dataclasses.asdict(config), onsets_at]).encode()
     ).hexdigest()[:16]
     cache = out / f"behavior-fold{fold}-{key}.npz"
     test = ds.split(fold, "test")
@@ -127,9 +165,14 @@ def _behavior(
         train = ds.split(fold, "train")
         train_rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train])
         mean, std = ds.normalization(fold)
-        log(f"behavior policy: {config.k} nearest neighbours over {len(train_rows):,} training states")
-        # rows= reads the memory map in chunks instead of copying the training split first
         actions = np.asarray(ds.actions[train_rows])
+        if onsets_at is not None:
+            elapsed, silent = gate_trace(actions, np.array([t.length for t in train]))
+            ready = (elapsed == 0) & (silent >= onsets_at)
+            train_rows, actions = train_rows[ready], actions[ready]
+        what = "onsets at ready" if onsets_at is not None else "training"
+        log(f"behavior policy: {config.k} nearest neighbours over {len(train_rows):,} {what} states")
+        # rows= reads the memory map in chunks instead of copying the training split first
         model = fit_behavior(ds.states, actions, mean=mean, std=std, config=config, rows=train_rows)
         p = np.asarray(model.laugh_probability(ds.states, rows=rows), np.float64)
         fd, tmp = tempfile.mkstemp(prefix=".behavior.", suffix=".npz", dir=out)
@@ -137,9 +180,19 @@ def _behavior(
             np.savez(f, laugh=p)
         publish(tmp)
         os.replace(tmp, cache)
+    if onsets_at is not None:
+        return p, {}
     cal = calibration(p, np.asarray(ds.actions[rows]))
     plot_calibration(cal, out / "calibration.png")
     return p, cal.to_dict()
+
+
+def _split_half(values: np.ndarray) -> float:
+    """Spearman between the policies' true values from the first and the second half of the rollouts."""
+    if values.shape[-1] < 2:
+        return float("nan")
+    half = values.shape[-1] // 2
+    return spearman(values[..., :half].mean(axis=(1, 2)), values[..., half:].mean(axis=(1, 2)))
 
 
 def evaluate_runs(
@@ -158,36 +211,93 @@ def evaluate_runs(
     root.mkdir(parents=True, exist_ok=True)
     ds = Dataset(dataset_path)
     test = ds.split(fold, "test")
+    train = ds.split(fold, "train")
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
     lengths = np.array([t.length for t in test])
     actions = np.asarray(ds.actions[rows], np.int64)
     rewards = np.asarray(ds.rewards[rows], np.float64)
-    behavior_laugh, cal = _behavior(ds, fold, c.behavior, root, log)
-    base = OPEData(rewards, actions, behavior_laugh, behavior_laugh, lengths)
+    causal = [e for e in c.estimators if e.startswith("causal")]
+    events = ds.connection_events(rows).astype(np.float64) if (causal or ds.events is not None) else None
+    step_s = test[0].step_s if test else 0.025
 
-    origin = points = None
+    # the action model: the agent speakers' laugh lengths and onset rate in the training split
+    train_rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train]) if train else rows
+    train_lengths = np.array([t.length for t in train]) if train else lengths
+    model = ActionModel.fit(np.asarray(ds.actions[train_rows]), train_lengths, config=c.action_model, step_s=step_s)
+    bout = c.action_model.kind == "bout"
+    elapsed, silent = gate_trace(actions, lengths)
+    ready = (elapsed == 0) & (silent >= model.gap)
+
+    origin = None
+    if truth or c.behavior_source == "oracle" or c.references:
+        from backchannel.evaluate._truth import simulated_origin
+
+        try:
+            origin = simulated_origin(ds)
+        except BackchannelError:
+            if truth or c.behavior_source == "oracle":
+                raise
+    if c.behavior_source == "oracle":
+        from backchannel.evaluate._truth import oracle_behavior
+
+        assert origin is not None
+        log("behavior policy: the simulator's true propensity (oracle)")
+        behavior_laugh = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
+        fitted = calibration(behavior_laugh, actions)
+        plot_calibration(fitted, root / "calibration.png")
+        cal = fitted.to_dict()
+    elif c.behavior_source == "bout":
+        hazard, _ = _behavior(ds, fold, c.behavior, root, log, onsets_at=model.gap)
+        # inside a laugh the data's own length hazard; elsewhere (the gap too) the onset hazard
+        cont = model.continuation[np.minimum(elapsed, model.max_steps)]
+        behavior_laugh = np.clip(np.where(elapsed > 0, cont, hazard), 1e-9, 1 - 1e-9)
+        fitted = calibration(behavior_laugh, actions)
+        plot_calibration(fitted, root / "calibration.png")
+        cal = fitted.to_dict()
+    else:
+        behavior_laugh, cal = _behavior(ds, fold, c.behavior, root, log)
+    base = OPEData(rewards, actions, behavior_laugh, behavior_laugh, lengths, events=events)
+    opc = dataclasses.replace(c.ope, window=ds.reward_config.window_steps(step_s), window_s=ds.reward_config.window_s)
+
+    points = None
     if truth:
-        from backchannel.evaluate._truth import simulated_origin, true_window_values, truth_points
+        from backchannel.evaluate._truth import truth_points
 
-        origin = simulated_origin(ds)
-        points = truth_points(
-            test, origin, per_trajectory=c.truth_per_trajectory, horizon=c.ope.horizon, seed=c.ope.seed
-        )
+        assert origin is not None
+        points = truth_points(test, origin, per_trajectory=c.truth_per_trajectory, horizon=opc.horizon, seed=opc.seed)
         log(f"ground truth: {len(points.step)} windows x {c.truth_rollouts} rollouts per policy")
 
-    behavior = ESTIMATORS["behavior_value"](base, c.ope).to_dict()
+    behavior = ESTIMATORS["behavior_value"](base, opc).to_dict()
     results: dict[str, Any] = {
         "dataset": str(dataset_path),
         "fold": fold,
         "test_steps": int(len(rows)),
         "test_trajectories": len(test),
         "data_laugh_fraction": float(actions.mean()),
+        "headline_estimator": c.headline,
+        "action_model": model.to_dict(),
         "config": c.to_dict(),
-        "behavior": {"calibration": cal, "value": behavior},
+        "behavior": {"source": c.behavior_source, "calibration": cal, "value": behavior},
         "runs": {},
     }
-    wanted: list[tuple[str, str, tuple[Any, TargetPolicy]]] = []  # (run, policy name, (net, policy))
+    wanted: list[tuple[str, str, Callable[[bool], Any]]] = []  # (run, policy name, make its sim policy)
     columns: dict[str, np.ndarray] = {}
+
+    def estimate(pi: np.ndarray, dr: bool, label: str) -> dict[str, Any]:
+        data = dataclasses.replace(base, target_laugh=pi)
+        estimates: dict[str, Any] = {}
+        for estimator in c.estimators:
+            if estimator in ("weighted_dr", "per_decision_dr", "causal_wdr"):
+                if not dr:
+                    continue
+                if data.q_hat is None:
+                    log(f"{label}: fitted-Q evaluation")
+                    data = dataclasses.replace(data, q_hat=fit_fqe(ds, test, pi, c.fqe))
+            if estimator.startswith("causal") and data.events is None:
+                continue
+            estimates[estimator] = ESTIMATORS[estimator](data, opc).to_dict()
+        return estimates
+
     for run in runs:
         name = Path(run).name
         if name in results["runs"]:
@@ -196,51 +306,99 @@ def evaluate_runs(
         net = load_policy(run)
         scores = laugh_scores(q_values(net, ds, test))
         entry: dict[str, Any] = {"path": str(run), "model": net.config.kind, "policies": {}}
-        for policy in target_policies(scores, fractions=c.fractions, confidence=c.confidence):
-            pi = policy.laugh_probability(scores)
-            data = dataclasses.replace(base, target_laugh=pi)
-            estimates: dict[str, Any] = {}
+        confidence = 1 - c.action_model.explore
+        for policy in target_policies(scores, fractions=c.fractions, confidence=confidence, model=model, ready=ready):
+            choose = policy.chooses_laugh(scores)
+            pi = model.target_laugh(choose, actions, lengths)
             want_dr = c.dr_policies == "all" or policy.kind == "greedy"
-            for estimator in c.estimators:
-                if estimator in ("weighted_dr", "per_decision_dr"):
-                    if not want_dr:
-                        continue
-                    if data.q_hat is None:
-                        log(f"{name} {policy.name}: fitted-Q evaluation")
-                        data = dataclasses.replace(data, q_hat=fit_fqe(ds, test, pi, c.fqe))
-                estimates[estimator] = ESTIMATORS[estimator](data, c.ope).to_dict()
             record: dict[str, Any] = {
                 "kind": policy.kind,
-                "fraction": float(np.mean(policy.chooses_laugh(scores))),
+                "fraction": float(np.mean(choose)),
+                "requested_fraction": policy.fraction,
+                "onsets_per_ready_step": float(np.mean(choose[ready])) if ready.any() else float("nan"),
                 "threshold": policy.threshold,
-                "estimates": estimates,
+                "estimates": estimate(pi, want_dr, f"{name} {policy.name}"),
             }
             if truth and (policy.kind == "greedy" or policy.fraction in c.truth_fractions):
-                wanted.append((name, policy.name, (net, policy)))
+                wanted.append(
+                    (
+                        name,
+                        policy.name,
+                        lambda det, net=net, policy=policy: NetworkPolicy(  # type: ignore[misc]
+                            net, policy, deterministic=det, model=model
+                        ),
+                    )
+                )
             entry["policies"][policy.name] = record
             columns[f"{name}:{policy.name}"] = pi
         results["runs"][name] = entry
+
+    if c.references and bout:
+        refs: dict[str, tuple[np.ndarray, Callable[[Any], np.ndarray]]] = {
+            "never": (np.zeros(len(rows)), lambda v: model.target_onset(np.zeros(len(v.user)))),
+            "random-bouts": (np.full(len(rows), np.nan), lambda v: np.full(len(v.user), model.base_onset)),
+        }
+        if origin is not None:
+            from backchannel.evaluate._truth import opportunity_open
+
+            refs["oracle"] = (
+                opportunity_open(test, origin).astype(np.float64),
+                lambda v: model.target_onset(v.hidden.opportunity[np.arange(len(v.user)), v.user]),
+            )
+        entry = {"path": None, "model": "reference", "policies": {}}
+        for ref, (choice, onset_fn) in refs.items():
+            if ref == "random-bouts":
+                pi = model.laugh_probability(np.full(len(rows), model.base_onset), elapsed, silent)
+            else:
+                pi = model.target_laugh(choice, actions, lengths)
+            entry["policies"][ref] = {
+                "kind": "reference",
+                "fraction": float("nan") if ref == "random-bouts" else float(np.mean(choice)),
+                "threshold": float("nan"),
+                "estimates": estimate(pi, False, ref),
+            }
+            columns[f"reference:{ref}"] = pi
+            if truth:
+                wanted.append(("reference", ref, lambda det, fn=onset_fn: GatedPolicy(model, fn)))  # type: ignore[misc]
+        results["runs"]["reference"] = entry
+
     if truth:
+        from backchannel.evaluate._truth import true_window_values
+
         assert origin is not None and points is not None
         log(f"ground truth: {len(wanted)} policies and the batch data, replayed together")
         v = true_window_values(
-            [None] + [w[2] for w in wanted],
+            [None] + [w[2](False) for w in wanted],
             test,
             points,
             origin,
             rollouts=c.truth_rollouts,
-            horizon=c.ope.horizon,
-            gamma=c.ope.gamma,
+            horizon=opc.horizon,
+            gamma=opc.gamma,
             progress=c.progress,
+            reward=ds.reward_config,
         )
+        _save_truth(root / "truth_windows.npz", v, ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted], points)
 
         def summary(values: np.ndarray, unit: str = "windows") -> dict[str, float]:
-            sem = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
-            return {"value": float(values.mean()), "sem": sem, unit: len(values)}
+            per = values.mean(axis=-1) if values.ndim > 1 else values
+            sem = float(per.std(ddof=1) / np.sqrt(len(per))) if len(per) > 1 else float("nan")
+            return {"value": float(per.mean()), "sem": sem, unit: len(per)}
 
         results["behavior"]["truth"] = summary(v[0])
         for (run_name, policy_name, _), values in zip(wanted, v[1:], strict=True):
             results["runs"][run_name]["policies"][policy_name]["truth"] = summary(values)
+        means = v.mean(axis=(1, 2))
+        sems = np.array([summary(x)["sem"] for x in v])
+        results["truth_quality"] = {
+            "windows": int(v.shape[1]),
+            "rollouts": int(v.shape[2]),
+            "policies": int(v.shape[0]),
+            "spread": float(means.std(ddof=1)) if len(means) > 1 else float("nan"),
+            "median_sem": float(np.median(sems)),
+            "sem_over_spread": float(np.median(sems) / means.std(ddof=1)) if len(means) > 1 else float("nan"),
+            "split_half_spearman": _split_half(v),
+        }
         results["truth_table"] = truth_table(results)
         if c.deployed_dialogs > 0:
             from backchannel.evaluate._truth import true_deployed_values
@@ -253,27 +411,43 @@ def evaluate_runs(
             for key, deterministic in (("deployed", False), ("deployed_acting", True)):
                 # every policy meets the same dialogs both times; the behaviour (None) is the same too
                 d = true_deployed_values(
-                    [None] + [w[2] for w in greedy],
+                    lambda det=deterministic: [None] + [w[2](det) for w in greedy],  # type: ignore[misc]
                     test,
                     origin,
                     dialogs=c.deployed_dialogs,
-                    horizon=c.ope.horizon,
-                    gamma=c.ope.gamma,
-                    deterministic=deterministic,
+                    horizon=opc.horizon,
+                    gamma=opc.gamma,
                     progress=c.progress,
+                    reward=ds.reward_config,
                 )
                 if not deterministic:
                     results["behavior"]["deployed"] = summary(d[0], "dialogs")
                 for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
                     results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
-            results["deployed_table"] = truth_table(results, "deployed")
     _atomic_write(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
     _write_results_csv(root / "results.csv", results)
-    _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, behavior_laugh, columns)
+    counted = events if events is not None else np.full(len(rows), np.nan)
+    _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, counted, behavior_laugh, columns)
     from backchannel.evaluate._figures import plot_ope_sweep
 
-    plot_ope_sweep(results, root / "ope.png")
+    plot_ope_sweep(results, root / "ope.png", estimator=c.headline)
     return results
+
+
+def _save_truth(path: Path, values: np.ndarray, names: list[str], points: Any) -> None:
+    """Every window's and rollout's true value, with the windows' places, so the truth can be re-analysed."""
+    fd, tmp = tempfile.mkstemp(prefix=".truth.", suffix=".npz", dir=path.parent)
+    with os.fdopen(fd, "wb") as f:
+        np.savez(
+            f,
+            values=values,
+            names=np.array(names),
+            trajectory=points.trajectory,
+            row=points.row,
+            step=points.step,
+        )
+    publish(tmp)
+    os.replace(tmp, path)
 
 
 def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]:
@@ -281,25 +455,31 @@ def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]
 
     ``truth`` names the true value: ``truth`` (the same windows, replayed) or ``deployed`` (whole
     new dialogs)."""
-    pairs: dict[str, list[tuple[float, float]]] = {}
+    pairs: dict[str, list[tuple[float, float, bool]]] = {}
     for entry in results["runs"].values():
         for record in entry["policies"].values():
             if truth not in record:
                 continue
             for estimator, estimate in record["estimates"].items():
-                pairs.setdefault(estimator, []).append((estimate["value"], record[truth]["value"]))
+                supported = bool(estimate.get("supported", True))
+                pairs.setdefault(estimator, []).append((estimate["value"], record[truth]["value"], supported))
     table = {}
     for estimator, values in pairs.items():
-        est, tru = np.array(values).T
+        est, tru, ok = (np.array(x) for x in zip(*values, strict=True))
+        ok = ok.astype(bool)
         finite = np.isfinite(est)
         err = est[finite] - tru[finite]
         with np.errstate(over="ignore"):  # importance sampling without normalisation can be astronomically off
             rmse = float(np.sqrt(np.mean(err**2))) if len(err) else float("nan")
+        keep = finite & ok
         table[estimator] = {
             "policies": int(len(est)),
             "bias": float(err.mean()) if len(err) else float("nan"),
+            "relative_bias": float(err.mean() / np.mean(tru[finite])) if len(err) else float("nan"),
             "rmse": rmse,
             "spearman": spearman(est[finite], tru[finite]),
+            "supported": int(keep.sum()),
+            "spearman_supported": spearman(est[keep], tru[keep]),
         }
     return table
 
@@ -339,10 +519,11 @@ def _write_steps(
     rows: np.ndarray,
     actions: np.ndarray,
     rewards: np.ndarray,
+    events: np.ndarray,
     behavior: np.ndarray,
     columns: dict[str, np.ndarray],
 ) -> None:
-    """Every test step: trajectory, row, action, reward, pi_b(laugh) and each policy's pi(laugh)."""
+    """Every test step: trajectory, row, action, reward, counted CEs, pi_b(laugh) and each policy's pi(laugh)."""
     trajectory = np.concatenate([np.full(t.length, t.index) for t in test])
     step = np.concatenate([np.arange(t.length) for t in test])
 
@@ -365,7 +546,9 @@ def _write_steps(
     newline = np.full((1, 1), ord("\n"), np.uint8)
     with gzip.open(tmp, "wb", compresslevel=3) as f:
         f.write(
-            (",".join(["trajectory", "step", "row", "action", "reward", "behavior_laugh", *columns]) + "\n").encode()
+            (
+                ",".join(["trajectory", "step", "row", "action", "reward", "events", "behavior_laugh", *columns]) + "\n"
+            ).encode()
         )
         for lo in range(0, len(rows), 100_000):
             hi = min(len(rows), lo + 100_000)
@@ -375,8 +558,9 @@ def _write_steps(
                 field(rows[lo:hi], "%d"),
                 field(actions[lo:hi], "%d"),
                 field(rewards[lo:hi], "%.7g"),
+                field(events[lo:hi], "%g"),
                 field(behavior[lo:hi], "%.7g"),
-                *(field(v[lo:hi], "%.4g") for v in columns.values()),
+                *(field(v[lo:hi], "%.7g") for v in columns.values()),
             ]
             pieces: list[np.ndarray] = []
             for part in parts:

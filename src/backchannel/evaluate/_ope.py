@@ -75,6 +75,8 @@ from backchannel.errors import ParameterError
 
 __all__ = [
     "ESTIMATORS",
+    "causal_wdr",
+    "causal_wis",
     "OPEConfig",
     "OPEData",
     "OPEEstimator",
@@ -114,6 +116,14 @@ class OPEConfig:
     """coverage of the percentile interval, in (0, 1)"""
     seed: int = 0
     """seed of the bootstrap's resampling"""
+    window: int = 600
+    """W, the reward's pace window in steps (15 s); the causal estimators spread each event over it"""
+    window_s: float = 15.0
+    """T, the pace window in seconds (the pace divides by it)"""
+    min_ess: float = 30.0
+    """an estimate whose effective sample size at the window's last step is below this is flagged (unsupported)"""
+    max_top10_share: float = 0.5
+    """... as is one whose ten largest window weights carry more than this share"""
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
@@ -128,6 +138,11 @@ class OPEConfig:
             raise ParameterError(f"OPEConfig.confidence={self.confidence!r} must be in (0, 1)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ParameterError(f"OPEConfig.seed={self.seed!r} must be an integer >= 0")
+
+        if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
+            raise ParameterError(f"OPEConfig.window={self.window!r} must be an integer >= 1")
+        if not self.window_s > 0:
+            raise ParameterError(f"OPEConfig.window_s={self.window_s!r} must be > 0")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -173,6 +188,9 @@ class OPEData:
     q_hat : np.ndarray [shape=(N, 2)] or None
         Q^pi(s_t, a) for a = 0, 1 from a fitted-Q evaluation of the target policy; needed by the
         doubly robust estimators only.
+    events : np.ndarray [shape=(N,)] or None
+        the connection events counted at each step (whose pace the rewards are); needed by the causal
+        estimators only.
     """
 
     rewards: np.ndarray  # (N,) float64
@@ -181,6 +199,7 @@ class OPEData:
     behavior_laugh: np.ndarray  # (N,) float64 in (0, 1)
     lengths: np.ndarray  # (n_trajectories,) int64
     q_hat: np.ndarray | None = None  # (N, 2) float64
+    events: np.ndarray | None = None  # (N,) float64, counted CEs per step
 
     def __post_init__(self) -> None:
         rewards = _vector("rewards", self.rewards, None, np.float64)
@@ -218,7 +237,12 @@ class OPEData:
             if bad.any():
                 row = int(np.argmax(bad)) // 2
                 raise ParameterError(f"OPEData.q_hat must be finite; found {q_hat[row].tolist()!r} at row {row}")
+        events = None
+        if self.events is not None:
+            events = _vector("events", self.events, n, np.float64)
+            _first_bad("events", ~((events >= 0) & np.isfinite(events)), events, "finite counts >= 0")
         for name, value in (
+            ("events", events),
             ("rewards", rewards),
             ("actions", raw_actions.astype(np.int8)),
             ("target_laugh", target),
@@ -249,6 +273,11 @@ class OPEData:
         behavior = np.where(laugh, self.behavior_laugh, 1.0 - self.behavior_laugh)
         with np.errstate(divide="ignore"):
             return np.log(target) - np.log(behavior)
+
+    def _require_events(self, estimator: str) -> np.ndarray:
+        if self.events is None:
+            raise ParameterError(f"{estimator} needs OPEData.events (connection events per step); it is None")
+        return self.events
 
     def _require_q_hat(self, estimator: str) -> np.ndarray:
         if self.q_hat is None:
@@ -293,6 +322,12 @@ class OPEResult:
     """discount per step"""
     partial_windows: str
     """how windows at a trajectory's end were treated (OPEConfig.partial_windows)"""
+    max_log_weight: float = math.nan
+    """the largest log whole-window weight log rho_{H-1} less the log of the mean weight (0 = uniform)"""
+    top10_share: float = math.nan
+    """the share of all whole-window weight that the ten largest windows carry"""
+    supported: bool = True
+    """False when ess_last < OPEConfig.min_ess or top10_share > OPEConfig.max_top10_share: flag, do not rank"""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready values; a nan (no interval) becomes None."""
@@ -499,20 +534,47 @@ def _plain_mean(c: _Combined, index: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Plan:
-    """An estimator as sum_t gamma^t sum_terms mean_t(term): each term a log-weight kind and its values."""
+    """An estimator as sum_terms sum_t d_t mean_t(term): each term a log-weight kind, its values and
+    its per-step coefficients d (None: gamma^t)."""
 
     name: str
     terms: tuple[tuple[int, np.ndarray], ...]
     weighted: bool
     log_ratio: np.ndarray
+    discounts: tuple[np.ndarray | None, ...] | None = None
 
 
 def _values(combined: list[_Combined], plan: _Plan, gamma: float, horizon: int) -> np.ndarray:
     mean = _weighted_mean if plan.weighted else _plain_mean
-    per_step = sum(mean(c, 0) for c in combined)
-    discount = gamma ** np.arange(horizon)
+    plain = gamma ** np.arange(horizon)
+    discounts = plan.discounts or (None,) * len(combined)
     with np.errstate(invalid="ignore", over="ignore"):
-        return np.asarray(per_step @ discount)
+        return np.asarray(
+            sum(mean(c, 0) @ (plain if d is None else d) for c, d in zip(combined, discounts, strict=True))
+        )
+
+
+def _window_weight_diagnostics(data: OPEData, config: OPEConfig, log_ratio: np.ndarray) -> tuple[float, float]:
+    """(largest log whole-window weight less the log mean weight, share of the ten largest) over all windows."""
+    h = config.horizon
+    logs = []
+    for offset, length in zip(data.offsets, data.lengths, strict=True):
+        if length < h:
+            continue
+        cum = np.concatenate([[0.0], np.cumsum(log_ratio[offset : offset + length])])
+        with np.errstate(invalid="ignore"):
+            logs.append(cum[h:] - cum[:-h])
+    if not logs:
+        return math.nan, math.nan
+    lw = np.concatenate(logs)
+    lw = np.where(np.isnan(lw), -np.inf, lw)
+    top = float(lw.max())
+    if not np.isfinite(top):
+        return math.nan, math.nan
+    w = np.exp(lw - top)
+    total = float(w.sum())
+    top10 = float(np.sort(w)[-10:].sum())
+    return float(top - (np.log(total) - np.log(len(w)))), top10 / total
 
 
 def _run(data: OPEData, config: OPEConfig | None, plan: _Plan) -> OPEResult:
@@ -549,6 +611,9 @@ def _run(data: OPEData, config: OPEConfig | None, plan: _Plan) -> OPEResult:
         )
         alpha = 1.0 - config.confidence
         low, high = (float(x) for x in np.quantile(boot, [alpha / 2, 1 - alpha / 2]))
+    largest, share = _window_weight_diagnostics(data, config, plan.log_ratio)
+    ess_last = float(ess[~np.isnan(ess)][-1])
+    supported = bool(ess_last >= config.min_ess and not share > config.max_top10_share)
     return OPEResult(
         estimator=plan.name,
         value=value,
@@ -556,13 +621,16 @@ def _run(data: OPEData, config: OPEConfig | None, plan: _Plan) -> OPEResult:
         ci_high=high,
         confidence=config.confidence,
         n_bootstrap=config.n_bootstrap,
-        ess_last=float(ess[~np.isnan(ess)][-1]),
+        ess_last=ess_last,
         ess_min=float(np.nanmin(ess)),
         n_windows=n_windows,
         n_trajectories=int(bearing.size),
         horizon=config.horizon,
         gamma=float(config.gamma),
         partial_windows=config.partial_windows,
+        max_log_weight=largest,
+        top10_share=share,
+        supported=supported,
     )
 
 
@@ -679,7 +747,74 @@ def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     return _run(data, config, _Plan("behavior_value", ((_STEP, data.rewards),), True, np.zeros(data.n_steps)))
 
 
+def _causal_terms(
+    data: OPEData, config: OPEConfig, estimator: str
+) -> tuple[list[tuple[int, np.ndarray]], list[np.ndarray]]:
+    r"""The causal decomposition of a window's return into its events (``backchannel.reward``).
+
+    Term 1: the events at window steps t < H - 1, each weighted by :math:`c_t / T` and by
+    :math:`\rho_{0:t}`; term 2: at t = H - 1, :math:`X_u / T` with :math:`X_u = \sum_{j<W} c_{H-1+j} n_{u+j}`,
+    the events from the window's last step to the end of its reward's look-ahead (all weighted by
+    the whole window's :math:`\rho_{0:H-1}`: after the window the behaviour acts again).
+    """
+    from backchannel.reward import event_kernel
+
+    events = data._require_events(estimator)
+    h, w = config.horizon, config.window
+    c = event_kernel(h, w, config.gamma)
+    tail_kernel = c[h - 1 :]
+    tail = np.empty_like(events)
+    for offset, length in zip(data.offsets, data.lengths, strict=True):
+        seg = events[offset : offset + length]
+        full = np.convolve(seg, tail_kernel[::-1], mode="full")  # X_u = sum_j k_j n_{u+j}, cut at the end
+        tail[offset : offset + length] = full[len(tail_kernel) - 1 : len(tail_kernel) - 1 + length]
+    inside = np.where(np.arange(h) < h - 1, c[:h], 0.0) / config.window_s
+    last = np.where(np.arange(h) == h - 1, 1.0 / config.window_s, 0.0)
+    return [(_STEP, events), (_STEP, tail)], [inside, last]
+
+
+def causal_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
+    r"""Causal per-event weighted importance sampling: each connection event weighted by the actions before it.
+
+    A future-aligned pace makes :math:`r_t` depend on the actions of the next W steps, so paper
+    eq. 6's :math:`\rho_{0:t} r_t` estimates "pi until t, the behaviour after" rather than the
+    window's value. Written over events (``backchannel.reward``), the window's return is
+    :math:`\frac1T \sum_k c_k n_{s+k}`; an event k steps in depends on the actions up to
+    :math:`\min(k, H - 1)` of the window (after it, the behaviour acts, as in the truth), so
+
+    .. math:: \hat V = \frac1T \sum_{k=0}^{H+W-2} c_k \sum_i w^{(i)}_{\min(k, H-1)} n^{(i)}_{s+k},
+
+    with :math:`w_t` normalised over the windows at t. ``data.events`` must be set. Consistent for
+    the value that the simulator's window truth measures; interval as in :func:`step_wis`.
+    """
+    c = config or OPEConfig()
+    terms, discounts = _causal_terms(data, c, "causal_wis")
+    return _run(data, c, _Plan("causal_wis", tuple(terms), True, data.log_ratios, tuple(discounts)))
+
+
+def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
+    r""":func:`causal_wis` with the doubly robust control variate of :func:`weighted_dr`.
+
+    .. math:: \hat V = \hat V_{\text{causal-WIS}} + \sum_t \gamma^t \sum_i \big(w_{t-1}^{(i)} \hat v(s_t^{(i)})
+        - w_t^{(i)} \hat q(s_t^{(i)}, a_t^{(i)})\big)
+
+    Each added term has mean zero under the behaviour whatever :math:`\hat q` (a fitted-Q
+    evaluation of the target), so the estimator stays consistent; a good :math:`\hat q` lowers the
+    variance. ``data.events`` and ``data.q_hat`` must be set.
+    """
+    c = config or OPEConfig()
+    terms, discounts = _causal_terms(data, c, "causal_wdr")
+    q_hat = data._require_q_hat("causal_wdr")
+    taken = np.where(data.actions == 1, q_hat[:, 1], q_hat[:, 0])
+    v_hat = (1.0 - data.target_laugh) * q_hat[:, 0] + data.target_laugh * q_hat[:, 1]
+    terms += [(_STEP, -taken), (_PREVIOUS, v_hat)]
+    discounts += [None, None]  # type: ignore[list-item]
+    return _run(data, c, _Plan("causal_wdr", tuple(terms), True, data.log_ratios, tuple(discounts)))
+
+
 ESTIMATORS: dict[str, OPEEstimator] = {
+    "causal_wis": causal_wis,
+    "causal_wdr": causal_wdr,
     "step_wis": step_wis,
     "trajectory_wis": trajectory_wis,
     "per_decision_is": per_decision_is,

@@ -11,6 +11,12 @@ rate is controlled).
 Recurrent networks run **statefully over each whole dialog** from a zero state, one step at a time
 in effect: the way the real-time agent runs them (``docs/learning.md`` gives the experiment that
 chose this over windows of L).
+
+Under the default ``bout`` action model (:mod:`backchannel.actions`) the same choice decides laugh
+*onsets* at ready steps only, mixed with random bouts at the data's rate; a rate policy's threshold
+then makes the onset rate at ready steps the one that laughs ``fraction`` of the time with the
+data's laugh lengths and the gap. :class:`NetworkPolicy` and :class:`GatedPolicy` are those policies
+as the simulator runs them, through the same gate.
 """
 
 from __future__ import annotations
@@ -21,13 +27,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from backchannel.actions import ActionModel, BoutGate
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
 from backchannel.learn import QNetwork
 
 __all__ = [
     "DEFAULT_FRACTIONS",
+    "GatedPolicy",
     "NetworkPolicy",
+    "onset_fraction",
     "TargetPolicy",
     "laugh_scores",
     "q_values",
@@ -88,19 +97,41 @@ class TargetPolicy:
         return np.where(self.chooses_laugh(scores), self.confidence, 1.0 - self.confidence)
 
 
+def onset_fraction(fraction: float, model: ActionModel) -> float:
+    """The share of ready steps that must start a laugh for ``fraction`` of all steps to laugh (bout model).
+
+    A cycle is a laugh (mean length L), the gap G and a wait of mean 1 / h: f = L / (L + G + 1 / h).
+    """
+    mean = model.laugh_lengths.mean
+    wait = mean * (1 - fraction) / fraction - model.gap
+    return float(min(1.0, 1.0 / max(wait, 1.0)))
+
+
 def target_policies(
-    scores: np.ndarray, *, fractions: Sequence[float] = DEFAULT_FRACTIONS, confidence: float = 0.95
+    scores: np.ndarray,
+    *,
+    fractions: Sequence[float] = DEFAULT_FRACTIONS,
+    confidence: float = 0.95,
+    model: ActionModel | None = None,
+    ready: np.ndarray | None = None,
 ) -> list[TargetPolicy]:
-    """The greedy policy and one rate policy per fraction, thresholds set on these evaluation ``scores``."""
+    """The greedy policy and one rate policy per fraction, thresholds set on these evaluation ``scores``.
+
+    With a ``bout`` ``model`` and the ``ready`` mask of the logged rows, a rate policy's threshold is set
+    on the ready rows' scores so that :func:`onset_fraction` of them are chosen.
+    """
     if len(scores) == 0:
         raise ParameterError("no evaluation steps to set the laugh-rate thresholds on")
     for f in fractions:
         if not 0 < f < 1:
             raise ParameterError(f"laugh fraction {f!r} must be in (0, 1)")
     policies = [TargetPolicy("greedy", "greedy", 0.5, float(np.mean(scores > 0.5)), confidence)]
-    ordered = np.sort(scores)[::-1]
+    bout = model is not None and model.config.kind == "bout" and ready is not None and bool(np.any(ready))
+    pool = scores[np.asarray(ready, bool)] if bout else scores
+    ordered = np.sort(pool)[::-1]
     for f in fractions:
-        k = max(1, int(round(f * len(scores))))
+        share = onset_fraction(f, model) if bout and model is not None else f
+        k = max(1, int(round(share * len(pool))))
         threshold = float(ordered[k - 1])
         policies.append(TargetPolicy(f"rate-{f:g}", "rate", threshold, float(f), confidence))
     return policies
@@ -110,18 +141,26 @@ class NetworkPolicy:
     """A target policy as the simulator runs it: the network hears each row's states step by step.
 
     A :class:`backchannel.sim.SimPolicy`: ``reset(n)`` gives every row a zero recurrent state, each
-    call advances them one step and returns pi(laugh | history). ``deterministic`` returns the
-    choice itself (1 or 0), as a deployed agent acts, instead of the evaluated 0.95 / 0.05 policy.
+    call advances them one step and returns pi(laugh | history). With a ``bout`` ``model`` the choice
+    decides onsets through the gate (mixed with random bouts at the data's rate, as evaluated);
+    ``deterministic`` acts on the choice itself, as a deployed agent does, instead of the evaluated
+    mixture (or, under the ``step`` model, instead of 0.95 / 0.05 at every step).
     """
 
     needs_observation = True
 
-    def __init__(self, net: QNetwork, policy: TargetPolicy, *, deterministic: bool = False) -> None:
+    def __init__(
+        self, net: QNetwork, policy: TargetPolicy, *, deterministic: bool = False, model: ActionModel | None = None
+    ) -> None:
         self.net, self.policy, self.deterministic = net, policy, deterministic
+        self.model = model if model is not None and model.config.kind == "bout" else None
+        self.gate = BoutGate(self.model) if self.model is not None else None
         self.state: tuple[torch.Tensor, torch.Tensor] | None = None
 
     def reset(self, n: int) -> None:
         self.state = None
+        if self.gate is not None:
+            self.gate.reset(n)
 
     @torch.no_grad()
     def __call__(self, view: object) -> np.ndarray:
@@ -132,6 +171,32 @@ class NetworkPolicy:
         else:
             q = self.net(obs)[0]
         scores = laugh_scores(q.cpu().numpy().astype(np.float64))
+        choose = self.policy.chooses_laugh(scores)
+        if self.gate is not None and self.model is not None:
+            self.gate.observe(view.agent_laughing)  # type: ignore[attr-defined]
+            onset = np.asarray(choose, np.float64) if self.deterministic else self.model.target_onset(choose)
+            return self.gate.laugh_probability(onset)
         if self.deterministic:
-            return np.asarray(self.policy.chooses_laugh(scores), np.float64)
+            return np.asarray(choose, np.float64)
         return np.asarray(self.policy.laugh_probability(scores))
+
+
+class GatedPolicy:
+    """A reference policy under the bout model: ``onset(view) -> P(onset)`` at ready steps, through the gate.
+
+    The oracle (``onset`` = the target mixture on the user's open opportunities), random bouts and
+    never laughing are these, so that they act in the simulator exactly as they are evaluated.
+    """
+
+    needs_observation = False
+
+    def __init__(self, model: ActionModel, onset: object) -> None:
+        self.model, self.onset = model, onset
+        self.gate = BoutGate(model)
+
+    def reset(self, n: int) -> None:
+        self.gate.reset(n)
+
+    def __call__(self, view: object) -> np.ndarray:
+        self.gate.observe(view.agent_laughing)  # type: ignore[attr-defined]
+        return self.gate.laugh_probability(np.asarray(self.onset(view), np.float64))  # type: ignore[operator]

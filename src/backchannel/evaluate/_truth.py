@@ -15,7 +15,7 @@ follows the policy from the first step, and the mean window value of those dialo
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,13 +24,15 @@ import numpy as np
 
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import DataError
-from backchannel.evaluate._targets import NetworkPolicy, TargetPolicy
-from backchannel.learn import QNetwork
-from backchannel.sim import SimConfig, branch_values_many, deployed_values_many
+from backchannel.reward import RewardConfig
+from backchannel.sim import SimConfig, SimPolicy, branch_values_many, deployed_values_many
 from backchannel.sim._corpus import dialog_ids, speaker_ids
 
 __all__ = [
     "SimulatedOrigin",
+    "hidden_opportunities",
+    "opportunity_open",
+    "oracle_behavior",
     "TruthPoints",
     "simulated_origin",
     "true_deployed_values",
@@ -118,7 +120,7 @@ def _places(trajectories: Sequence[Trajectory], config: SimConfig) -> list[_Plac
 
 
 def true_window_values(
-    policies: Sequence[tuple[QNetwork, TargetPolicy] | None],
+    policies: Sequence[SimPolicy | None],
     trajectories: Sequence[Trajectory],
     points: TruthPoints,
     origin: SimulatedOrigin,
@@ -127,13 +129,15 @@ def true_window_values(
     horizon: int = 200,
     gamma: float = 0.99,
     progress: bool = False,
+    reward: RewardConfig | None = None,
 ) -> np.ndarray:
-    """(policies, P): the mean true value over ``rollouts`` of each point's window (None: the recorded behaviour).
+    """(policies, P, rollouts): the true value of each rollout of each point's window (None: the recorded behaviour).
 
-    All policies share one replay of the recordings (``branch_values_many``).
+    All policies share one replay of the recordings (``branch_values_many``); ``reward`` is the
+    dataset's reward config, so the truth counts the events the estimators see.
     """
-    sim_policies = [None if p is None else NetworkPolicy(*p) for p in policies]
-    values = np.full((len(policies), len(points.step)), np.nan)
+    sim_policies = list(policies)
+    values = np.full((len(policies), len(points.step), rollouts), np.nan)
     places = _places(trajectories, origin.config)
     by_agent: dict[int, list[int]] = {}
     for i in np.unique(points.trajectory):
@@ -152,33 +156,33 @@ def true_window_values(
             horizon=horizon,
             gamma=gamma,
             progress=progress,
+            reward=reward,
         )
         for k, results in enumerate(per_policy):
             for i, result in zip(members, results, strict=True):
                 mask = points.trajectory == i
                 order = np.argsort(points.step[mask], kind="stable")
-                v = np.empty(mask.sum())
-                v[order] = result.values.mean(axis=1)
+                v = np.empty((mask.sum(), rollouts))
+                v[order] = result.values
                 values[k, mask] = v
     return values
 
 
 def true_deployed_values(
-    policies: Sequence[tuple[QNetwork, TargetPolicy] | None],
+    make_policies: Callable[[], Sequence[SimPolicy | None]],
     trajectories: Sequence[Trajectory],
     origin: SimulatedOrigin,
     *,
     dialogs: int = 4,
     horizon: int = 200,
     gamma: float = 0.99,
-    deterministic: bool = False,
     progress: bool = False,
+    reward: RewardConfig | None = None,
 ) -> np.ndarray:
     """(policies, 2 x sessions x dialogs): each policy deployed over whole new dialogs (None: the behaviour).
 
-    ``deterministic`` deploys each policy's choice itself, as an agent would act, instead of the
-    evaluated policy with 0.05 on the other action (which laughs in 25 ms flickers at 5 % of the
-    steps where it chose silence).
+    ``make_policies`` makes fresh policies for each role (the simulator policies as evaluated, or
+    acting on their choice alone).
 
     The dialogs are between the persons of the sessions that ``trajectories`` come from (a fold's
     test sessions), ``dialogs`` per session with the policy as each person in turn; they are new
@@ -191,7 +195,7 @@ def true_deployed_values(
     n = dialogs * len(sessions)
     parts = []
     for agent in (0, 1):
-        sim_policies = [None if p is None else NetworkPolicy(*p, deterministic=deterministic) for p in policies]
+        sim_policies = list(make_policies())
         parts.append(
             deployed_values_many(
                 sim_policies,
@@ -204,6 +208,46 @@ def true_deployed_values(
                 agent=agent,
                 first_dialog=agent * n,  # the two roles get independent dialogs
                 progress=progress,
+                reward=reward,
             )
         )
     return np.concatenate(parts, axis=1)
+
+
+def hidden_opportunities(trajectory: Trajectory, origin: SimulatedOrigin) -> np.ndarray:
+    """(M, 2) [start, end) steps of the user's opportunities in the trajectory's dialog (the corpus's hidden truth)."""
+    place = _places([trajectory], origin.config)[0]
+    path = origin.corpus / "_hidden" / f"{trajectory.dialog}.npz"
+    if not path.is_file():
+        raise DataError(f"{path}: not found; the oracle needs the simulated corpus's hidden truth")
+    with np.load(path) as data:
+        opportunities = np.asarray(data["opportunities"]).reshape(-1, 4)
+    user = 1 - place.agent
+    mine = opportunities[opportunities[:, 0] == user]
+    return np.asarray(mine[:, 1:3], np.int64)
+
+
+def oracle_behavior(trajectories: Sequence[Trajectory], actions: np.ndarray, origin: SimulatedOrigin) -> np.ndarray:
+    """The recorded behaviour's true pi_b(laugh | history) at every row of ``trajectories`` (concatenated)."""
+    from backchannel.sim import behavior_laugh_propensity
+
+    out = []
+    offset = 0
+    for t in trajectories:
+        opp = hidden_opportunities(t, origin)
+        a = actions[offset : offset + t.length]
+        out.append(behavior_laugh_propensity(origin.config, opp[:, 0], a, first_step=t.first_step))
+        offset += t.length
+    return np.concatenate(out)
+
+
+def opportunity_open(trajectories: Sequence[Trajectory], origin: SimulatedOrigin) -> np.ndarray:
+    """(rows,) bool: the user's opportunity is open at the row's step (what the oracle policy sees)."""
+    out = []
+    for t in trajectories:
+        steps = t.first_step + np.arange(t.length)
+        is_open = np.zeros(t.length, bool)
+        for start, end in hidden_opportunities(t, origin):
+            is_open |= (steps >= start) & (steps < end)
+        out.append(is_open)
+    return np.concatenate(out)

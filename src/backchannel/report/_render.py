@@ -70,6 +70,11 @@ def _line_figure(
     plt.close(fig)
 
 
+def _head(results: dict[str, Any]) -> str:
+    """The estimator an evaluation leads with (the paper's step-WIS for evaluations that name none)."""
+    return str(results.get("headline_estimator", "step_wis"))
+
+
 def _best_rate(results: list[dict[str, Any]], name: str) -> tuple[float, float, float]:
     """The best mean (over folds) step-WIS value over the swept laugh rates, its laugh fraction, and the spread."""
     per_policy: dict[str, list[tuple[float, float]]] = {}
@@ -79,7 +84,7 @@ def _best_rate(results: list[dict[str, Any]], name: str) -> tuple[float, float, 
             continue
         for pname, record in entry["policies"].items():
             if record["kind"] == "rate":
-                per_policy.setdefault(pname, []).append((record["estimates"]["step_wis"]["value"], record["fraction"]))
+                per_policy.setdefault(pname, []).append((record["estimates"][_head(r)]["value"], record["fraction"]))
     if not per_policy:
         return float("nan"), float("nan"), float("nan")
     means = {p: np.mean(np.array(v), axis=0) for p, v in per_policy.items()}
@@ -115,7 +120,7 @@ def _plot_truth(results: list[dict[str, Any]], path: Path) -> None:
                 for pname, record in entry["policies"].items():
                     if key not in record:
                         continue
-                    e = record["estimates"]["step_wis"]
+                    e = record["estimates"][_head(r)]
                     acting = record.get("deployed_acting") if key == "deployed" else None
                     for truth, filled in ((record[key], True), (acting, False)):
                         if truth is None:
@@ -202,14 +207,16 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
     plot_ope_sweep(
         [{**r, "runs": {n: r["runs"][n] for n in paper_names if n in r["runs"]}} for r in results],
         figures / "ope.png",
-        title=f"Step-wise WIS against the fraction of laughs ({len(folds)} folds)",
+        estimator=_head(results[0]),
+        title=f"{_head(results[0])} against the fraction of laughs ({len(folds)} folds)",
     )
     if conservative:
         keep = ["mlp", "fc-lstm-80", *conservative]
         plot_ope_sweep(
             [{**r, "runs": {n: r["runs"][n] for n in keep if n in r["runs"]}} for r in results],
             figures / "ope_conservative.png",
-            title="Conservative learners against DQN: step-wise WIS",
+            estimator=_head(results[0]),
+            title=f"Conservative learners against DQN: {_head(results[0])}",
         )
     calibration = work / "eval" / f"fold{folds[0]}" / "calibration.png"
     if calibration.exists():
@@ -230,7 +237,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
     redraw = "backchannel report REPORT"
 
     # the headline table beside the paper
-    header = ["", "best step-WIS value (mean over folds)", "at laughs", "fold spread (sd)", "paper"]
+    header = ["", f"best {_head(results[0])} value (mean over folds)", "at laughs", "fold spread (sd)", "paper"]
     rows = []
     for name in paper_names + conservative:
         v, f, sd = _best_rate(results, name)
@@ -275,7 +282,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
     # ground truth
     truth_results = [r for r in results if "truth_table" in r]
     if truth_results:
-        header_t = ["estimator", "against", "policies", "bias", "RMSE", "rank correlation (Spearman)"]
+        header_t = ["estimator", "against", "policies", "bias", "RMSE", "Spearman", "supported", "Spearman, supported"]
         rows_t = []
         for r in truth_results:
             for key, label in (("truth_table", "same windows"), ("deployed_table", "deployed")):
@@ -283,8 +290,9 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                     rows_t.append(
                         [f"{estimator} (fold {r['fold']})", label, str(t["policies"])]
                         + [f"{t['bias']:+.3g}", f"{t['rmse']:.3g}", f"{t['spearman']:.2f}"]
+                        + [str(t.get("supported", "")), f"{t.get('spearman_supported', float('nan')):.2f}"]
                     )
-        header_p = ["run", "policy", "laughs", "step-WIS [95 % CI]", "true, same windows", "inside the CI?"]
+        header_p = ["run", "policy", "laughs", "headline [95 % CI]", "true, same windows", "inside the CI?"]
         header_p += ["true, deployed", "deployed, acting on its choice"]
         rows_p = []
         misleading = []
@@ -302,7 +310,7 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                 for pname, record in entry["policies"].items():
                     if "truth" not in record:
                         continue
-                    e = record["estimates"]["step_wis"]
+                    e = record["estimates"][_head(r)]
                     t = record["truth"]
                     inside = e["ci_low"] <= t["value"] <= e["ci_high"]
                     rows_p.append(

@@ -66,7 +66,7 @@ class ReproduceConfig:
     lr: float = 3e-4
     target_sync_samples: int = 25_600
     """training samples between hard target syncs (MLP: every 100 updates of 256; FC-LSTM: every 10 of 32 x 80)"""
-    truth_folds: tuple[int, ...] = (0,)
+    truth_folds: tuple[int, ...] = (0, 1, 2, 3, 4)
     """folds whose policies get ground truth (simulated corpus only; each policy costs a replay)"""
     truth_per_trajectory: int = 4
     truth_fractions: tuple[float, ...] = (0.015, 0.05, 0.2)
@@ -91,8 +91,9 @@ class ReproduceConfig:
             folds=(0, 1),
             samples=200_000,
             eval_every=20_000,
-            truth_per_trajectory=2,
-            truth_fractions=(0.05,),
+            truth_per_trajectory=4,
+            truth_fractions=(0.015, 0.05, 0.2),
+            truth_folds=(0, 1),
             deployed_dialogs=2,
             fqe_updates=800,
         )
@@ -238,5 +239,5 @@ class _Clock:
 
 
 def _command(corpus: str, c: ReproduceConfig) -> str:
-    quick = c == ReproduceConfig.quick()
+    quick = c.to_dict() == ReproduceConfig.quick().to_dict()
     return f"backchannel reproduce --corpus {corpus}{' --quick' if quick else ''} --out REPORT"

@@ -24,9 +24,11 @@ from backchannel.sim._truth import (
     deployed_value,
     deployed_values,
     deployed_values_many,
+    reward_of,
+    user_events,
     window_values,
 )
-from backchannel.sim._world import EventLog, PersonParams, StepOut, World
+from backchannel.sim._world import EventLog, PersonParams, StepOut, World, behavior_laugh_propensity, response_hazard
 
 register_envs()
 
@@ -49,6 +51,10 @@ __all__ = [
     "SimPolicy",
     "StepOut",
     "World",
+    "behavior_laugh_propensity",
+    "response_hazard",
+    "reward_of",
+    "user_events",
     "branch_value",
     "branch_values",
     "branch_values_many",

@@ -17,8 +17,10 @@ class SimConfig:
     """The simulated world: who talks when, what invites a laugh, how engagement moves, what is recorded.
 
     Rates are per second, durations in seconds, engagement in [0, 1]. ``docs/simulator.md`` explains
-    the model; the defaults are tuned so that the recorded corpus has the paper's statistics (about
-    1.5 % of steps laugh, a mean pace of about 0.25 connection events per second).
+    the model. The defaults keep the paper's statistics (about 1.5 % of steps laugh) and were set by
+    measurement (``scripts/tune_world.py``) so that, with the user's events as the reward, timing
+    decides: deployed over 40 dialogs, the oracle is worth 1.47x the recorded behaviour, never
+    laughing 0.90x and random bouts at the data's rate 0.86x.
     """
 
     # size
@@ -56,7 +58,7 @@ class SimConfig:
     """verbal backchannels ("mm-hmm") per second of listening, at engagement 1"""
 
     # humour and laughter opportunities
-    humor_prob: float = 0.13
+    humor_prob: float = 0.25
     """probability that a turn invites a laugh, at engagement 0.5"""
     cue_s: float = 1.1
     """the prosodic cue fills the first part of a humorous turn"""
@@ -80,13 +82,13 @@ class SimConfig:
     """persons' baseline engagement is uniform in [low, high]"""
     engagement_high: float = 0.65
     """see engagement_low"""
-    drift_tau_s: float = 60.0
+    drift_tau_s: float = 120.0
     """engagement relaxes to the baseline with this time constant"""
-    hit_gain: float = 0.35
+    hit_gain: float = 0.5
     """a partner's laugh inside my opportunity moves my engagement this far towards 1"""
-    out_of_place_loss: float = 0.2
+    out_of_place_loss: float = 0.25
     """a partner's laugh outside any opportunity moves my engagement this far towards 0"""
-    ignored_loss: float = 0.08
+    ignored_loss: float = 0.15
     """an opportunity that closes without a laugh moves my engagement this far towards 0"""
     annoyance_tau_s: float = 25.0
     """each laugh of the partner adds 1 to my annoyance, which decays with this time constant"""
@@ -98,11 +100,11 @@ class SimConfig:
     # connection events (rates per second, made of engagement e)
     nod_base: float = 0.005
     """nods per second of listening: base + gain * e^2"""
-    nod_gain: float = 0.3
+    nod_gain: float = 0.6
     """see nod_base"""
     smile_base: float = 0.003
     """smiles per second: base + gain * e"""
-    smile_gain: float = 0.04
+    smile_gain: float = 0.1
     """see smile_base"""
     shake_rate: float = 0.006
     """head shakes per second of listening, times (1.5 - e)"""
@@ -120,7 +122,7 @@ class SimConfig:
     """pace = connection events in [t, t + window) / window"""
 
     # the recorded (human, imperfect) laugh behaviour
-    hit_prob: float = 0.45
+    hit_prob: float = 0.3
     """probability of laughing at an opportunity ..."""
     late_prob: float = 0.35
     """... of which this fraction comes late (after the window: out of place)"""

@@ -3,7 +3,8 @@
 One person of a simulated dialog is controlled by the agent's actions (``1`` = laughing during this
 step), the other is the user. The observation is the 209-dim state that the toolkit's streaming
 extractor computes from the user's microphone (their voice and a little of the agent's); the
-reward is the pace of connection events of both persons. The future-aligned pace of DESIGN.md needs
+reward is the pace of the connection events that the reward counts (by default the user's and the
+mutual ones; ``RewardConfig``). The future-aligned pace of DESIGN.md needs
 15 s of the future, which an online environment does not have, so the environment pays the
 *past*-aligned pace (events in the last 15 s / 15 s) and reports every step's events in
 ``info["ce"]``; the ground-truth values (``branch_value``, ``deployed_value``) use the future
@@ -79,7 +80,9 @@ class _Dialogs:
                 obs[i] = states[-1]
                 have[i] = True
         self.ce_history = np.roll(self.ce_history, -1, axis=1)
-        self.ce_history[:, -1] = out.ce
+        from backchannel.sim._truth import reward_of, user_events
+
+        self.ce_history[:, -1] = user_events(out, 0, reward_of(self.c, None))
         self.steps += 1
         return obs, have, out
 

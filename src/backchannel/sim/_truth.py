@@ -25,6 +25,8 @@ from typing import Protocol
 
 import numpy as np
 
+from backchannel.actions import ActionModel, ActionModelConfig, BoutGate
+from backchannel.reward import RewardConfig, counted_events
 from backchannel.sim._config import SimConfig
 from backchannel.sim._world import StepOut, World
 
@@ -46,6 +48,8 @@ __all__ = [
     "deployed_value",
     "deployed_values",
     "deployed_values_many",
+    "reward_of",
+    "user_events",
     "window_values",
 ]
 
@@ -58,6 +62,23 @@ class PolicyView:
     hidden: StepOut  # the world's last step (oracles only)
     user: np.ndarray  # (N,) int: which person is the user in each row
     t: np.ndarray  # (N,) int: step of each row
+
+    @property
+    def agent_laughing(self) -> np.ndarray:
+        """(N,) bool: whether the agent laughed at the last step (the action it took)."""
+        return np.asarray(self.hidden.laughing[np.arange(len(self.user)), 1 - self.user], bool)
+
+
+def reward_of(config: SimConfig, reward: RewardConfig | None) -> RewardConfig:
+    """The reward config the truth counts with: the dataset's, or the default with the world's window."""
+    return reward if reward is not None else RewardConfig(window_s=config.reward_window_s)
+
+
+def user_events(out: StepOut, user: np.ndarray | int, reward: RewardConfig) -> np.ndarray:
+    """(N,) the CEs of one step that ``reward`` counts, with ``user`` the user's person in each row."""
+    users = np.broadcast_to(np.asarray(user), (out.events.shape[0],))
+    ordered = np.where((users == 0)[:, None, None], out.events, out.events[:, :, ::-1])
+    return counted_events(ordered, reward)
 
 
 class SimPolicy(Protocol):
@@ -106,50 +127,58 @@ class AlwaysNever:
         return np.zeros(len(view.user))
 
 
-class BoutPolicy:
-    """Turns "start a laugh now" decisions into laughs of a human length (then a short pause).
+def _default_model(config: SimConfig) -> ActionModel:
+    """Laughs as the world's recorded persons laugh: its log-normal lengths, its merge gap."""
+    c = ActionModelConfig(lengths="lognormal", median_s=config.laugh_median_s, min_gap_s=config.laugh_merge_s)
+    return ActionModel(c, config.step_s)
 
-    Subclasses say when to start (:meth:`start`); the bout lasts ``bout_s`` seconds.
+
+class BoutPolicy:
+    """Laughs as a person performs them (:mod:`backchannel.actions`): onsets decided, human lengths, a gap.
+
+    Subclasses say the onset probability at ready steps (:meth:`start`); each call first observes the
+    agent's last action, so the gate knows whether it is laughing and for how long.
     """
 
     needs_observation = False
 
-    def __init__(self, config: SimConfig, *, bout_s: float | None = None) -> None:
+    def __init__(self, config: SimConfig, *, model: ActionModel | None = None) -> None:
         self.c = config
-        self.bout = config.steps(bout_s if bout_s is not None else config.laugh_median_s)
+        self.model = model or _default_model(config)
+        self.gate = BoutGate(self.model)
 
     def reset(self, n: int) -> None:
-        self.until = np.zeros(n, np.int64)
-        self.ready = np.zeros(n, np.int64)
+        self.gate.reset(n)
 
     def start(self, view: PolicyView) -> np.ndarray:
         raise NotImplementedError
 
     def __call__(self, view: PolicyView) -> np.ndarray:
-        laughing = view.t < self.until
-        go = ~laughing & (view.t >= self.ready) & self.start(view)
-        self.until = np.where(go, view.t + self.bout, self.until)
-        self.ready = np.where(go, view.t + self.bout + self.c.steps(1.0), self.ready)
-        return (view.t < self.until).astype(np.float64)
+        self.gate.observe(view.agent_laughing)
+        return self.gate.laugh_probability(np.asarray(self.start(view), np.float64))
 
 
 class RandomBouts(BoutPolicy):
-    """Laughs at random times, as long as humans do, so that ``fraction`` of steps laugh."""
+    """Laughs at random times, as long as humans do, so that about ``fraction`` of steps laugh."""
 
-    def __init__(self, config: SimConfig, *, fraction: float = 0.015, seed: int = 0) -> None:
-        super().__init__(config)
-        self.rate = fraction / (self.bout * (1 - fraction))
-        self.rng = np.random.default_rng(seed)
+    def __init__(
+        self, config: SimConfig, *, fraction: float = 0.015, seed: int = 0, model: ActionModel | None = None
+    ) -> None:
+        super().__init__(config, model=model)
+        mean = self.model.laugh_lengths.mean
+        # a cycle is a laugh (mean L), the gap G, and a geometric wait of mean 1 / h: f = L / (L + G + 1 / h)
+        wait = max(1.0, mean * (1 - fraction) / fraction - self.model.gap)
+        self.rate = 1.0 / wait
 
     def start(self, view: PolicyView) -> np.ndarray:
-        return np.asarray(self.rng.random(len(view.user)) < self.rate)
+        return np.full(len(view.user), self.rate)
 
 
 class OraclePolicy(BoutPolicy):
-    """Sees the hidden opportunities: laughs at the start of every one of the user's."""
+    """Sees the hidden opportunities: starts a laugh whenever one of the user's is open."""
 
     def start(self, view: PolicyView) -> np.ndarray:
-        return np.asarray(view.hidden.opportunity[np.arange(len(view.user)), view.user])
+        return np.asarray(view.hidden.opportunity[np.arange(len(view.user)), view.user], np.float64)
 
 
 class RestrictedOracle(BoutPolicy):
@@ -169,6 +198,7 @@ class RestrictedOracle(BoutPolicy):
         super().reset(n)
         self.history = np.zeros((n, self.window))
         self.was_speaking = np.zeros(n, bool)
+        self.pending = np.zeros(n, bool)
 
     def start(self, view: PolicyView) -> np.ndarray:
         rows = np.arange(len(view.user))
@@ -178,7 +208,11 @@ class RestrictedOracle(BoutPolicy):
         self.history[:, -1] = cue
         turn_ended = self.was_speaking & ~speaking
         self.was_speaking = speaking
-        return np.asarray(turn_ended & (self.history.max(axis=1) >= self.threshold))
+        # the decision waits for a ready step: keep it until taken or the user speaks again
+        self.pending = (self.pending | (turn_ended & (self.history.max(axis=1) >= self.threshold))) & ~speaking
+        go = self.pending & self.gate.ready
+        self.pending &= ~go
+        return np.asarray(go, np.float64)
 
 
 @dataclass(frozen=True)
@@ -201,19 +235,22 @@ class Estimate:
         return f"{self.mean:.3f} [{self.low:.3f}, {self.high:.3f}]"
 
 
-def window_values(ce: np.ndarray, *, config: SimConfig, horizon: int = 200, gamma: float = 0.99) -> np.ndarray:
+def window_values(
+    ce: np.ndarray,
+    *,
+    config: SimConfig,
+    horizon: int = 200,
+    gamma: float = 0.99,
+    reward: RewardConfig | None = None,
+) -> np.ndarray:
     """Discounted returns over ``horizon`` steps from every start of one dialog's CE counts.
 
     ``ce`` is (n_steps,) connection events per step; the reward at t is the pace over
     ``[t, t + window)``, truncated at the end. Returns (n_steps - horizon + 1,) values.
     """
-    window = config.steps(config.reward_window_s)
-    c = np.concatenate([[0], np.cumsum(ce)])
-    n = len(ce)
-    ends = np.minimum(np.arange(n) + window, n)
-    reward = (c[ends] - c[:n]) / config.reward_window_s
-    kernel = gamma ** np.arange(horizon)
-    return np.asarray(np.convolve(reward, kernel[::-1], mode="valid"), dtype=np.float64)
+    from backchannel.reward import window_returns
+
+    return window_returns(ce, step_s=config.step_s, config=reward_of(config, reward), horizon=horizon, gamma=gamma)
 
 
 def deployed_value(
@@ -242,6 +279,7 @@ def deployed_values(
     sessions: Sequence[int] | None = None,
     agent: int = 1,
     first_dialog: int = 0,
+    reward: RewardConfig | None = None,
 ) -> np.ndarray:
     """Per dialog, the mean window value of ``policy`` deployed (see :func:`deployed_value`).
 
@@ -258,6 +296,7 @@ def deployed_values(
         sessions=sessions,
         agent=agent,
         first_dialog=first_dialog,
+        reward=reward,
     )[0]
     return values
 
@@ -274,6 +313,7 @@ def deployed_values_many(
     agent: int = 1,
     first_dialog: int = 0,
     progress: bool = False,
+    reward: RewardConfig | None = None,
 ) -> np.ndarray:
     """(policies, dialogs): :func:`deployed_values` of several policies, run as rows of one world.
 
@@ -282,11 +322,13 @@ def deployed_values_many(
     behaviour), the other is the user, whose microphone the policies hear. Dialog ``i`` draws the
     randomness of dialog number ``first_dialog + i``, so disjoint ranges give independent dialogs.
     Each policy gets exactly what it gets alone (the same dialogs, its own action draws); sharing
-    the world only saves time. ``progress`` shows a bar over the dialogs' steps.
+    the world only saves time. ``progress`` shows a bar over the dialogs' steps. ``reward`` says which
+    events count (the dataset's ``RewardConfig``; default: the user's and the mutual ones).
     """
     from tqdm import tqdm
 
     c = config or SimConfig()
+    rw = reward_of(c, reward)
     if agent not in (0, 1):
         raise ValueError(f"agent must be 0 or 1, found {agent!r}")
     chosen = [as_policy(p) for p in policies]
@@ -329,7 +371,7 @@ def deployed_values_many(
         extractors = [StreamingExtractor(FeatureConfig()) for _ in heard]
     obs = np.zeros((rows, 209), np.float32)
     hidden = world.step(np.zeros(rows, np.int64))
-    ce[0] = hidden.ce
+    ce[0] = user_events(hidden, users, rw)
     for k in tqdm(range(1, c.n_steps), desc="truth: deployed", unit="step", disable=not progress):
         if listening:
             mic = mix(render_steps(audio, [_rows(hidden, heard)], c), c.crosstalk)[:, user]
@@ -346,9 +388,10 @@ def deployed_values_many(
             view = PolicyView(obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], t[g])
             actions[g] = (samplers[i].random(dialogs) < p(view)).astype(np.int64)
         hidden = world.step(actions)
-        ce[k] = hidden.ce
+        ce[k] = user_events(hidden, users, rw)
     values = np.array(
-        [window_values(ce[:, r], config=c, horizon=horizon, gamma=gamma).mean() for r in range(rows)], np.float64
+        [window_values(ce[:, r], config=c, horizon=horizon, gamma=gamma, reward=rw).mean() for r in range(rows)],
+        np.float64,
     )
     return values.reshape(n_pol, dialogs)
 
@@ -449,6 +492,7 @@ def branch_values_many(
     gamma: float = 0.99,
     warm_up: int = 40,
     progress: bool = False,
+    reward: RewardConfig | None = None,
 ) -> list[list[BranchResult]]:
     """:func:`branch_values` for several policies at once: one recording pass shared by all of them.
 
@@ -467,6 +511,7 @@ def branch_values_many(
     from backchannel.sim._render import RenderState
 
     c = config or SimConfig()
+    rw = reward_of(c, reward)
     chosen = [as_policy(p) for p in policies]
     user = 1 - agent
     ids = dialog_ids(c)
@@ -477,7 +522,7 @@ def branch_values_many(
     n_dialogs = len(dialogs)
     pairs = [session_persons(c, seed, ids[d][1]) for d in dialogs]
     watch = any(p is not None and p.needs_observation for p in chosen)
-    tail = c.steps(c.reward_window_s)
+    tail = rw.window_steps(c.step_s)
 
     # 1. the recordings (all dialogs together), with snapshots where the branches begin
     recorder = World(c, pairs, [world_seed(seed, d) for d in dialogs])
@@ -502,7 +547,7 @@ def branch_values_many(
                 copy.deepcopy(extractors_rec[row]) if watch else None,
             )
         out = recorder.step()
-        ce[:, k] = out.ce
+        ce[:, k] = user_events(out, user, rw)
         laughing[:, k] = out.laughing[:, agent]
         if watch:
             mic = mix(render_steps(render, [out], c), c.crosstalk)[:, user]
@@ -541,10 +586,14 @@ def branch_values_many(
         if j < warm_up:
             actions = laughing[dialog_of, np.minimum(step_index, c.n_steps - 1)].astype(np.int64)
             if hidden is not None:
-                for i, p in enumerate(chosen):  # recurrent policies watch the prefix
-                    if p is not None and p.needs_observation:
+                for i, p in enumerate(chosen):  # policies watch the prefix (recurrent memory, the laugh gate)
+                    if p is not None:
                         g = groups[i]
-                        p(PolicyView(obs[g], _rows(hidden, g), users[g], step_index[g]))
+                        p(
+                            PolicyView(
+                                obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], step_index[g]
+                            )
+                        )
         elif j < warm_up + horizon:
             u = np.empty(len(order))
             for row, rng in enumerate(samplers):  # the same draws for every policy's copy of a rollout
@@ -564,7 +613,7 @@ def branch_values_many(
             actions = np.zeros(len(order), np.int64)
         out = world.step(actions)
         hidden = out
-        row_ce[:, j] = np.where(step_index < c.n_steps, out.ce, 0)
+        row_ce[:, j] = np.where(step_index < c.n_steps, user_events(out, user, rw), 0)
         if watch and j < warm_up + horizon:
             mic = mix(render_steps(audio, [out], c), c.crosstalk)[:, user]
             for i, ex in enumerate(extractors):
@@ -574,10 +623,10 @@ def branch_values_many(
 
     # 3. returns from each start; before the branch the rollouts retrace the recording exactly
     values = np.array(
-        [_truncated_return(row_ce[r, warm_up:], s, c, horizon, gamma) for r, (_, s, _) in enumerate(order)]
+        [_truncated_return(row_ce[r, warm_up:], s, c, horizon, gamma, rw) for r, (_, s, _) in enumerate(order)]
     )
     recorded = [
-        np.array([_truncated_return(ce[row, t:], int(t), c, horizon, gamma) for t in st])
+        np.array([_truncated_return(ce[row, t:], int(t), c, horizon, gamma, rw) for t in st])
         for row, st in enumerate(starts_sorted)
     ]
     everything = []
@@ -597,11 +646,13 @@ def branch_values_many(
     return everything
 
 
-def _truncated_return(future_ce: np.ndarray, t: int, c: SimConfig, horizon: int, gamma: float) -> float:
+def _truncated_return(
+    future_ce: np.ndarray, t: int, c: SimConfig, horizon: int, gamma: float, reward: RewardConfig
+) -> float:
     """sum_k gamma^k pace(t + k) from the CE counts from step t on, truncated at the dialog end."""
     left = max(0, c.n_steps - t)
     counts = np.concatenate([[0], np.cumsum(future_ce[:left])])
     m = min(horizon, left)
-    ends = np.minimum(np.arange(m) + c.steps(c.reward_window_s), len(counts) - 1)
-    pace = (counts[ends] - counts[:m]) / c.reward_window_s
+    ends = np.minimum(np.arange(m) + reward.window_steps(c.step_s), len(counts) - 1)
+    pace = (counts[ends] - counts[:m]) / reward.window_s
     return float(np.dot(gamma ** np.arange(m), pace))

@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from backchannel.reward import CE_KINDS
 from backchannel.sim._config import SimConfig
 
-__all__ = ["EventLog", "PersonParams", "StepOut", "World"]
+__all__ = ["EventLog", "PersonParams", "StepOut", "World", "behavior_laugh_propensity", "response_hazard"]
 
 _BLOCK = 256  # steps of random numbers drawn at a time per row
 _K = 24  # uniforms per row per step
@@ -27,6 +28,27 @@ _K = 24  # uniforms per row per step
 # columns of the per-step uniforms
 (U_TURN, U_LEN, U_HUMOR, U_RESIDUE, U_SWITCH, U_GAP, U_PLAN, U_LATE, U_WHEN, U_LLEN) = range(10)
 U_NOD, U_SHAKE, U_SMILE, U_BC, U_GAZE, U_SPONT = 11, 13, 15, 17, 19, 21  # two columns each (persons 0 and 1)
+_KIND = {kind: k for k, kind in enumerate(CE_KINDS)}
+
+
+def response_hazard(config: SimConfig) -> np.ndarray:
+    """P(a person starts laughing k steps after the partner's opportunity opened | not yet since), k = 0..K-1.
+
+    The recorded behaviour answers an opportunity with probability ``hit_prob``: in time (uniformly in
+    the first 70 % of the window) or, with probability ``late_prob``, late (0.2 to 2 s after the window
+    closes, out of place). As a per-step hazard :math:`h_k = p f_k / (1 - p F_{k-1})` with :math:`f` the
+    pmf of the answer's offset, so a person's onset propensity at every step is known exactly (the
+    oracle behaviour propensity of ``evaluate``).
+    """
+    c = config
+    window = c.steps(c.opportunity_s)
+    early = max(1, int(0.7 * window))
+    late_lo, late_hi = window + c.steps(0.2), window + c.steps(2.0)
+    f = np.zeros(late_hi + 1)
+    f[:early] += (1 - c.late_prob) / early
+    f[late_lo : late_hi + 1] += c.late_prob / (late_hi - late_lo + 1)
+    before = np.concatenate([[0.0], np.cumsum(f)[:-1]])
+    return np.asarray(np.clip(c.hit_prob * f / np.maximum(1 - c.hit_prob * before, 1e-12), 0.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -63,7 +85,8 @@ class EventLog:
 class StepOut:
     """What one step produced, per row."""
 
-    ce: np.ndarray  # (N,) int: connection events at this step (both persons)
+    ce: np.ndarray  # (N,) int: connection events at this step (both persons' backchannels, mutual ones once)
+    events: np.ndarray  # (N, len(CE_KINDS), 2) int: each kind's events of each person (a mutual kind in both)
     speaking: np.ndarray  # (N, 2) bool
     laughing: np.ndarray  # (N, 2) bool
     backchannel: np.ndarray  # (N, 2) bool, a verbal "mm-hmm"
@@ -120,8 +143,9 @@ class World:
         self.opp_start = np.full((n, 2), -1, np.int64)
         self.opp_end = np.full((n, 2), -1, np.int64)
         self.opp_hit = np.zeros((n, 2), bool)
-        self.plan_start = np.full((n, 2), -1, np.int64)
-        self.plan_len = np.zeros((n, 2), np.int64)
+        self.opp_open = np.full((n, 2), -(10**9), np.int64)  # step each person's latest opportunity opened
+        self.responded = np.ones((n, 2), bool)  # the person laughed since the partner's latest opportunity
+        self._hazard = response_hazard(config)
         self.laugh_until = np.zeros((n, 2), np.int64)
         self.laughing = np.zeros((n, 2), bool)
         self.laugh_end = np.full((n, 2), -(10**9), np.int64)  # step the person's last laugh ended
@@ -184,6 +208,7 @@ class World:
         for name, value in vars(first).items():
             if isinstance(value, np.ndarray) and value.shape[:1] == (first.n,):
                 setattr(new, name, np.concatenate([getattr(w, name)[r] for w, r in zip(worlds, rows, strict=True)]))
+        new._hazard = first._hazard  # shared by every row
         new.log = None
         new._open = {}
         return new
@@ -218,6 +243,7 @@ class World:
         rows = np.arange(n)
         u = self._uniforms()
         ce = np.zeros(n, np.int64)
+        events = np.zeros((n, len(CE_KINDS), 2), np.int64)
 
         # turns that end now
         ending = self.speaking & (t[:, None] >= self.turn_end)
@@ -228,13 +254,15 @@ class World:
                 self.opp_start[i, p] = t[i]
                 self.opp_end[i, p] = t[i] + c.steps(c.opportunity_s)
                 self.opp_hit[i, p] = False
-                self._plan_laugh(int(i), int(1 - p), u[i])
+                self.opp_open[i, p] = t[i]
+                self.responded[i, 1 - p] = False
 
         # turns that start now
         self._ce_pending[:] = 0
         for i in np.flatnonzero(t >= self.next_start):
             self._start_turn(int(i), int(self.next_speaker[i]), u[i])
         ce += self._ce_pending
+        events[:, _KIND["adjacency_pair"], :] += self._ce_pending[:, None]
 
         # opportunities that close unanswered
         closing = (self.opp_end >= 0) & (t[:, None] >= self.opp_end)
@@ -247,22 +275,25 @@ class World:
                 )
             self.opp_start[i, p] = self.opp_end[i, p] = -1
 
-        # laughs: controlled persons follow the actions, the others their plans
+        # laughs: controlled persons follow the actions, the others the behaviour's hazard
+        merge = c.steps(c.laugh_merge_s)
+        spont = c.spontaneous_rate * dt
         for p in (0, 1):
-            free = ~self.controlled[:, p] & (self.plan_start[:, p] < 0) & (t >= self.laugh_until[:, p])
-            spont = u[:, U_SPONT + p] < c.spontaneous_rate * dt
-            for i in np.flatnonzero(free & spont):
-                self.plan_start[i, p] = t[i]
-                self.plan_len[i, p] = self._lognormal_steps(np.array(c.laugh_median_s), 0.35, np.array(u[i, U_LLEN]))
-        begin = (self.plan_start >= 0) & (t[:, None] >= self.plan_start)
-        self.laugh_until = np.where(begin, t[:, None] + self.plan_len, self.laugh_until)
-        self.plan_start = np.where(begin, -1, self.plan_start)
+            k = t - self.opp_open[:, 1 - p]
+            pending = ~self.responded[:, p] & (k >= 0) & (k < len(self._hazard))
+            h = np.where(pending, self._hazard[np.clip(k, 0, len(self._hazard) - 1)], 0.0)
+            h = 1.0 - (1.0 - h) * (1.0 - spont)
+            free = ~self.controlled[:, p] & (t >= self.laugh_until[:, p]) & (t - self.laugh_end[:, p] >= merge)
+            go = free & (u[:, U_SPONT + p] < h)
+            if go.any():
+                drawn = self._lognormal_steps(np.array(c.laugh_median_s), 0.35, u[:, U_LLEN if p == 0 else U_WHEN])
+                self.laugh_until[:, p] = np.where(go, t + drawn, self.laugh_until[:, p])
         laughing = t[:, None] < self.laugh_until
         if actions is not None:
             a = np.asarray(actions).reshape(n) > 0
             laughing = np.where(self.controlled, a[:, None], laughing)
         onset = laughing & ~self.laughing
-        merge = c.steps(c.laugh_merge_s)
+        self.responded |= onset
         for i, p in zip(*np.nonzero(onset), strict=True):
             q = 1 - p
             if t[i] - self.laugh_end[i, p] < merge:
@@ -271,6 +302,7 @@ class World:
                 self._reopen_laugh(int(i), int(p))
                 continue
             ce[i] += 1
+            events[i, _KIND["laugh"], p] += 1
             if (
                 self.opp_start[i, q] >= 0
                 and self.opp_start[i, q] <= t[i] < self.opp_end[i, q]
@@ -318,6 +350,7 @@ class World:
                 until[mask, p] = t[mask] + steps
                 if kind != "backchannel":
                     ce += mask
+                    events[:, _KIND[kind], p] += mask
                 for i in np.flatnonzero(mask):
                     self._emit(i, p, kind, t[i], t[i] + steps)
         # gaze toggles; a mutual-gaze onset is the moment both look at each other
@@ -331,7 +364,9 @@ class World:
             for i in np.flatnonzero(flip & ~self.gaze[:, p]):
                 self._open[(int(i), p, "gaze")] = int(t[i])
             self.gaze[:, p] ^= flip
-        ce += (self.gaze[:, 0] & self.gaze[:, 1]) & ~mutual_before
+        mutual = (self.gaze[:, 0] & self.gaze[:, 1]) & ~mutual_before
+        ce += mutual
+        events[:, _KIND["mutual_gaze"], :] += mutual[:, None]
 
         cue = np.zeros((n, 2))
         for p in (0, 1):
@@ -340,6 +375,7 @@ class World:
         opportunity = (self.opp_start >= 0) & (t[:, None] >= self.opp_start) & (t[:, None] < self.opp_end)
         out = StepOut(
             ce=ce,
+            events=events,
             speaking=self.speaking.copy(),
             laughing=laughing.copy(),
             backchannel=t[:, None] < self.bc_until,
@@ -366,6 +402,10 @@ class World:
         for (i, p, kind), start in list(self._open.items()):
             self._emit(i, p, kind, start, self.t[i])
         self._open.clear()
+        for i, p in zip(*np.nonzero(self.opp_start >= 0), strict=True):  # still open at the end
+            self.log.opportunities[i].append(
+                (int(p), int(self.opp_start[i, p]), int(self.opp_end[i, p]), bool(self.opp_hit[i, p]))
+            )
 
     # -------------------------------------------------------------------------------- helpers
 
@@ -402,32 +442,9 @@ class World:
         self.next_start[i] = max(self.next_start[i], t + 1)
 
     def release(self, person: int) -> None:
-        """Hand ``person`` back to the behaviour model in every row; opportunities of the partner
-        that opened while the person was controlled get the plan the model would have made."""
+        """Hand ``person`` back to the behaviour model in every row (its hazard knows what is pending:
+        the partner's latest opportunity and whether the person laughed since)."""
         self.controlled[:, person] = False
-        q = 1 - person
-        u = self._uniforms()
-        for i in np.flatnonzero((self.opp_start[:, q] >= 0) & ~self.opp_hit[:, q] & (self.plan_start[:, person] < 0)):
-            now = self.t[i]
-            self.t[i] = self.opp_start[i, q]
-            self._plan_laugh(int(i), person, u[i])
-            self.t[i] = now
-            if 0 <= self.plan_start[i, person] < now:
-                self.plan_start[i, person] = now
-
-    def _plan_laugh(self, i: int, p: int, u: np.ndarray) -> None:
-        """The recorded behaviour of person p at an opportunity the partner just opened."""
-        c = self.c
-        if self.controlled[i, p] or u[U_PLAN] >= c.hit_prob:
-            return
-        t = int(self.t[i])
-        window = c.steps(c.opportunity_s)
-        if u[U_LATE] < c.late_prob:
-            start = t + window + c.steps(0.2 + 1.8 * u[U_WHEN])
-        else:
-            start = t + int(u[U_WHEN] * 0.7 * window)
-        self.plan_start[i, p] = start
-        self.plan_len[i, p] = self._lognormal_steps(np.array(c.laugh_median_s), 0.35, np.array(u[U_LLEN]))
 
 
 def _erfinv(y: np.ndarray | float) -> np.ndarray:
@@ -435,3 +452,42 @@ def _erfinv(y: np.ndarray | float) -> np.ndarray:
     import scipy.special
 
     return np.asarray(scipy.special.erfinv(y))
+
+
+def behavior_laugh_propensity(
+    config: SimConfig, opportunity_starts: np.ndarray, actions: np.ndarray, *, first_step: int = 0
+) -> np.ndarray:
+    """The recorded behaviour's true P(laughing at step t | its history), for one agent over one dialog.
+
+    ``opportunity_starts`` are the steps at which the *user's* opportunities opened (the hidden
+    truth of the corpus), ``actions`` the agent's logged laughing (rows from ``first_step`` on).
+    Inside a laugh: the continuation hazard of the world's log-normal lengths; within the merge gap
+    after a laugh: 0; otherwise the response hazard to the latest opportunity (:func:`response_hazard`,
+    0 once the agent laughed since it) combined with the spontaneous rate. This is exactly the rule
+    the world draws the behaviour's laughs with (the oracle of ``evaluate --behavior oracle``).
+    """
+    from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
+
+    c = config
+    model = ActionModel(
+        ActionModelConfig(lengths="lognormal", median_s=c.laugh_median_s, sigma=0.35, min_gap_s=c.laugh_merge_s),
+        c.step_s,
+    )
+    a = np.asarray(actions, np.uint8)
+    n = len(a)
+    elapsed, silent = gate_trace(a, np.array([n]))
+    t = first_step + np.arange(n)
+    starts = np.sort(np.asarray(opportunity_starts, np.int64))
+    idx = np.searchsorted(starts, t, side="right") - 1
+    t0 = np.where(idx >= 0, starts[np.maximum(idx, 0)], -(10**9))
+    onset_steps = t[(a > 0) & (elapsed == 0)]
+    # responded: an onset at a step in [t0, t)
+    before = np.searchsorted(onset_steps, t, side="left")
+    since = np.searchsorted(onset_steps, t0, side="left")
+    responded = before > since
+    hazard = response_hazard(c)
+    k = t - t0
+    pending = ~responded & (k >= 0) & (k < len(hazard))
+    h = np.where(pending, hazard[np.clip(k, 0, len(hazard) - 1)], 0.0)
+    h = 1.0 - (1.0 - h) * (1.0 - c.spontaneous_rate * c.step_s)
+    return model.laugh_probability(h, elapsed, silent)
