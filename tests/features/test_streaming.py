@@ -85,6 +85,22 @@ def test_reset_starts_a_new_recording(speech: np.ndarray) -> None:
     np.testing.assert_array_equal(ex.push(y), extract_states(y))
 
 
+@pytest.mark.parametrize("rate", [8000, 16000])
+def test_a_reset_extractor_equals_a_fresh_one(speech: np.ndarray, rate: int) -> None:
+    """reset() forgets the resampler's history too: a reset stream gives exactly a fresh one's states."""
+    import soxr
+
+    y = soxr.resample(speech[: 16000 * 4], 16000, rate).astype(np.float32) if rate != 16000 else speech[: 16000 * 4]
+    chunks = [y[i : i + 333] for i in range(0, len(y), 333)]
+    ex = StreamingExtractor(input_rate=rate)
+    fresh = np.concatenate([ex.push(c) for c in chunks])
+    ex.push(speech[16000 * 5 : 16000 * 6][: len(y) // 4])
+    ex.reset()
+    again = np.concatenate([ex.push(c) for c in chunks])
+    assert again.shape == fresh.shape
+    np.testing.assert_array_equal(again, fresh)
+
+
 def test_resampling_stream_tracks_resampled_batch(speech: np.ndarray) -> None:
     """At another input rate the stream goes through libsoxr's streaming resampler: equal up to its
     edge behaviour, so compared away from the start and end."""

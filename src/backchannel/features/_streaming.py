@@ -55,8 +55,14 @@ class StreamingExtractor:
         self.reset()
 
     def reset(self) -> None:
-        """Forget everything: the next sample is the start of a new recording."""
+        """Forget everything: the next sample is the start of a new recording.
+
+        The resampler is cleared too: its filter holds the tail of the last recording, which would
+        otherwise leak into the first steps of the next one (and change how many steps it gives).
+        """
         c = self.config
+        if self._resampler is not None:
+            self._resampler.clear()
         self._buffer = np.zeros(c.context, np.float32)
         self._carry = FrameCarry()
         self._history = np.empty((0, c.n_frame_features), np.float32)
