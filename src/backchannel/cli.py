@@ -188,7 +188,7 @@ def simulate() -> None:
 @click.option(
     "--workers", type=int, default=None, help="Processes (default: all cores); the output does not depend on it."
 )
-@click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+@click.option("--overwrite", is_flag=True, help="Replace OUT if it is a simulated corpus (nothing else is deleted).")
 def simulate_corpus_command(
     out: Path,
     dialogs: int | None,
@@ -249,7 +249,11 @@ def _dataset_config(path: Path | None) -> Any:
     "--workers", type=int, default=None, help="Processes (default: all cores); the output does not depend on it."
 )
 @click.option("--strict", is_flag=True, help="Corpus problems and missing connection-event kinds are errors.")
-@click.option("--force", is_flag=True, help="Rebuild even if DATASET was built from another config or corpus.")
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Rebuild even if DATASET was built from another config or corpus (only a dataset folder is replaced).",
+)
 def dataset_build(
     corpus_path: Path, out: Path, config_path: Path | None, workers: int | None, strict: bool, force: bool
 ) -> None:

@@ -273,3 +273,52 @@ def test_leave_one_speaker_out_folds(corpus: Path, tmp_path: Path) -> None:
     for k, fold in enumerate(ds.folds):
         assert {t.environment for t in ds.split(k, "test")} == {fold["held_out"]}
         assert fold["held_out"] not in {t.environment for t in ds.split(k, "train")}
+
+
+def _one_line_error(err: str, where: Path) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {where}: "), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_force_refuses_an_unrelated_folder_and_deletes_nothing(capsys, corpus: Path, tmp_path: Path) -> None:
+    from tree import snapshot
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work\n")
+    (mine / "manifest.json").write_text('{"format": "someone-else"}\n')
+    before = snapshot(tmp_path)
+    for force in (["--force"], []):
+        code, _, err = run(capsys, "dataset", "build", str(corpus), "--out", str(mine), "--workers", "1", *force)
+        assert code == 2 and "is not a dataset" in _one_line_error(err, mine)
+    assert snapshot(tmp_path) == before
+
+
+def test_force_refuses_the_corpus_itself(capsys, corpus: Path) -> None:
+    from tree import snapshot
+
+    before = snapshot(corpus)
+    code, _, err = run(capsys, "dataset", "build", str(corpus), "--out", str(corpus), "--force")
+    assert code == 2 and "corpus.toml" in _one_line_error(err, corpus)
+    assert snapshot(corpus) == before
+
+
+def test_force_refuses_a_file(capsys, corpus: Path, tmp_path: Path) -> None:
+    target = tmp_path / "notes.txt"
+    target.write_text("keep me\n")
+    code, _, err = run(capsys, "dataset", "build", str(corpus), "--out", str(target), "--force")
+    assert code == 2 and "must be a folder" in _one_line_error(err, target)
+    assert target.read_text() == "keep me\n"
+
+
+def test_force_replaces_a_dataset_and_keeps_what_others_put_in_it(corpus: Path, built: Path, tmp_path: Path) -> None:
+    import shutil
+
+    out = tmp_path / "ds"
+    shutil.copytree(built, out)
+    (out / "README.txt").write_text("my notes on this dataset\n")
+    build_dataset(corpus, out, config=DatasetConfig(reward=RewardConfig(window_s=10)), force=True, warn=lambda m: None)
+    assert Dataset(out).manifest["config"]["reward"]["window_s"] == 10
+    assert (out / "README.txt").read_text() == "my notes on this dataset\n"

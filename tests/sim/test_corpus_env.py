@@ -80,6 +80,53 @@ def test_existing_output_is_refused(corpus_dir: Path, tmp_path: Path) -> None:
         simulate_corpus(tmp_path / "junk", config=SMALL)
 
 
+def test_overwrite_replaces_only_a_simulated_corpus(capsys, corpus_dir: Path, tmp_path: Path) -> None:
+    """--overwrite deletes a simulated corpus and nothing else: an unrelated folder, a corpus the
+    simulator did not write, a simulated corpus with someone's files in it are refused, unchanged."""
+    import shutil
+
+    from backchannel.corpus import FolderCorpusWriter
+
+    from cli_runner import run
+    from tree import snapshot
+
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "thesis.tex").write_text("years of work\n")
+    other = tmp_path / "recorded"
+    FolderCorpusWriter(other, name="recorded")
+    mixed = tmp_path / "mixed"
+    shutil.copytree(corpus_dir, mixed)
+    (mixed / "notes.txt").write_text("mine\n")
+    for target, message in ((junk, "is not a corpus"), (other, "written by backchannel.sim"), (mixed, "notes.txt")):
+        before = snapshot(tmp_path)
+        code, _, err = run(
+            capsys, "simulate", "corpus", str(target), "--dialogs", "2", "--minutes", "0.2", "--overwrite"
+        )
+        assert code == 2 and "Traceback" not in err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and str(target) in lines[0] and message in lines[0]
+        assert snapshot(tmp_path) == before
+    replaced = tmp_path / "replaced"
+    shutil.copytree(corpus_dir, replaced)
+    code, _, _ = run(
+        capsys,
+        "simulate",
+        "corpus",
+        str(replaced),
+        "--dialogs",
+        "2",
+        "--sessions",
+        "1",
+        "--minutes",
+        "0.2",
+        "--overwrite",
+        "--workers",
+        "1",
+    )
+    assert code == 0 and len(read_corpus(replaced)) == 2
+
+
 def test_killed_generation_resumes_to_the_same_corpus(corpus_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
     code = (

@@ -8,7 +8,6 @@ evaluation, export) takes it unchanged.
 from __future__ import annotations
 
 import os
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 
 from backchannel._version import __version__
 from backchannel.dataset._build import _atomic_json, _atomic_npz, _folds
-from backchannel.dataset._store import FORMAT, VERSION
+from backchannel.dataset._store import FORMAT, VERSION, remove_store
 from backchannel.errors import CheckpointError, DataError
 
 __all__ = ["ArrayTrajectory", "dataset_from_arrays"]
@@ -60,9 +59,8 @@ def dataset_from_arrays(
             raise DataError(f"trajectory {i}: actions must be 0 or 1")
         if not (np.isfinite(t.states).all() and np.isfinite(t.rewards).all()):
             raise DataError(f"trajectory {i}: states or rewards are not finite")
-    if root.exists():
-        shutil.rmtree(root)
-    root.mkdir(parents=True)
+    remove_store(root)  # only a dataset's own files; any other non-empty folder is refused
+    root.mkdir(parents=True, exist_ok=True)
     total = sum(len(t.states) for t in trajectories)
     states = np.lib.format.open_memmap(root / ".states.tmp.npy", mode="w+", dtype=np.float32, shape=(total, dim))
     actions = np.empty(total, np.uint8)

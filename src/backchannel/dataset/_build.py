@@ -30,13 +30,11 @@ from backchannel._version import __version__
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.corpus import Corpus, Dialog, Problem, read_corpus
 from backchannel.dataset._reward import RewardConfig, actions_of, ce_per_step, connection_events, pace
-from backchannel.dataset._store import FORMAT, VERSION
+from backchannel.dataset._store import FORMAT, SHARDS, VERSION, check_store_folder, read_marker, remove_store
 from backchannel.errors import BackchannelError, DataError, ParameterError
 from backchannel.features import extract_states
 
 __all__ = ["DatasetConfig", "build_dataset", "corpus_fingerprint", "missing_kinds"]
-
-SHARDS = ".shards"
 
 
 @dataclass(frozen=True)
@@ -206,6 +204,7 @@ def build_dataset(
     config = config or DatasetConfig()
     warn = warn or (lambda message: print(message, file=sys.stderr))
     root = Path(out)
+    check_store_folder(root)  # before any work: a dataset is only ever written into a folder of its own
     source = read_corpus(Path(corpus), strict=strict)
     problems: list[Problem] = source.all_problems()
     lacking = missing_kinds(source, config.reward)
@@ -223,7 +222,7 @@ def build_dataset(
 
     for marker in (root / "manifest.json", root / SHARDS / "build.json"):
         if marker.exists() and not force:
-            old = json.loads(marker.read_text())
+            old = read_marker(marker)
             changed = [k for k in identity if old.get(k) != identity[k]]
             if changed:
                 what = " and ".join("the config" if k == "config_hash" else "the corpus" for k in changed)
@@ -233,8 +232,8 @@ def build_dataset(
             if marker.name == "manifest.json":
                 shutil.rmtree(root / SHARDS, ignore_errors=True)  # a build killed after its manifest
                 return root  # already built from the same inputs
-    if force and root.exists():
-        shutil.rmtree(root)
+    if force:
+        remove_store(root)  # only a dataset's own files; a folder that is not a dataset was refused above
     (root / SHARDS).mkdir(parents=True, exist_ok=True)
     _atomic_json(root / SHARDS / "build.json", identity)
 

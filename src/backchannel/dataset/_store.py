@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,12 +26,87 @@ from typing import Any
 
 import numpy as np
 
-from backchannel.errors import CheckpointError
+from backchannel.errors import CheckpointError, DataError, ParameterError
 
-__all__ = ["FORMAT", "VERSION", "Dataset", "Trajectory"]
+__all__ = ["FORMAT", "SHARDS", "STORE_FILES", "VERSION", "Dataset", "Trajectory", "read_marker", "remove_store"]
 
 FORMAT = "backchannel-dataset"
 VERSION = 1
+SHARDS = ".shards"
+"""folder of an unfinished build: one shard per trajectory and ``build.json`` (its identity)"""
+STORE_FILES = ("manifest.json", "states.npy", "actions.npy", "rewards.npy", "folds.json", "normalization.npz")
+"""every file a finished dataset consists of (the writers' temporaries start with a dot and end in tmp)"""
+
+
+def read_marker(path: Path) -> dict[str, Any]:
+    """The JSON object of a dataset's ``manifest.json`` or a build's ``build.json``, or a CheckpointError."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{path}: expected a JSON object, found an unreadable file ({exc})") from None
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path}: expected a JSON object, found {type(data).__name__}")
+    return data
+
+
+def _is_store(root: Path) -> bool:
+    """Whether ``root`` holds a dataset (a manifest of our format) or an unfinished build (its build.json)."""
+    manifest, build = root / "manifest.json", root / SHARDS / "build.json"
+    if manifest.is_file():
+        try:
+            return read_marker(manifest).get("format") == FORMAT
+        except CheckpointError:
+            return False
+    if build.is_file():
+        try:
+            return "config_hash" in read_marker(build)
+        except CheckpointError:
+            return False
+    return False
+
+
+def _own(name: str) -> bool:
+    """Whether an entry of a dataset folder is one the store's writers make."""
+    return name in STORE_FILES or name == SHARDS or (name.startswith(".") and "tmp" in name)
+
+
+def check_store_folder(root: Path, *, flag: str = "--out") -> bool:
+    """Whether ``root`` is a dataset or an unfinished build (True), or absent or empty (False).
+
+    Anything else (a file, a corpus, an unrelated folder) is a DataError: a dataset is only ever
+    written into a folder of its own, so that replacing it can never touch anyone else's files.
+    """
+    if not root.exists():
+        return False
+    if not root.is_dir():
+        raise ParameterError(f"{root}: {flag} must be a folder, found a file")
+    if _is_store(root):
+        return True
+    entries = sorted(p.name for p in root.iterdir())
+    if not entries:
+        return False
+    shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+    raise DataError(
+        f"{root}: expected a dataset folder (its manifest.json) or a new or empty folder, found a folder that "
+        f"is not a dataset ({shown}); nothing was changed, choose another {flag}"
+    )
+
+
+def remove_store(root: Path) -> None:
+    """Delete the dataset (or unfinished build) at ``root``: only the files the store writes.
+
+    Refuses (DataError, deleting nothing) a folder that is not a dataset; files someone else put
+    into a dataset folder are kept.
+    """
+    if not check_store_folder(root):
+        return
+    for entry in sorted(root.iterdir()):
+        if not _own(entry.name):
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import tempfile
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -24,7 +26,7 @@ import numpy as np
 from backchannel._io import publish
 from backchannel.corpus import DialogRecord, EventRecord, FolderCorpusWriter
 from backchannel.corpus._folder import CORPUS_FILE, write_dialog_folder
-from backchannel.errors import DataError
+from backchannel.errors import DataError, ParameterError
 from backchannel.sim._config import SimConfig
 from backchannel.sim._people import session_persons
 from backchannel.sim._render import RenderState, render_block
@@ -176,6 +178,56 @@ def _write_batch(out: str, config_json: str, seed: int, indices: list[int]) -> l
     return entries
 
 
+def _simulated_toml(root: Path) -> dict[str, Any]:
+    """The corpus.toml of the simulated corpus at ``root``; a DataError for any other non-empty folder."""
+    import tomllib
+
+    path = root / CORPUS_FILE
+    entries = sorted(p.name for p in root.iterdir())
+    shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+    if not path.is_file():
+        raise DataError(
+            f"{root}: expected a simulated corpus (its {CORPUS_FILE}) or a new or empty folder, found a folder "
+            f"that is not a corpus ({shown}); nothing was changed, choose another folder"
+        )
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise DataError(f"{path}: expected the TOML of a simulated corpus, found an unreadable file ({exc})") from None
+    metadata = data.get("metadata")
+    if not isinstance(metadata, dict) or metadata.get("generator") != "backchannel.sim":
+        raise DataError(
+            f"{path}: expected a corpus written by backchannel.sim (metadata.generator), found another corpus; "
+            "nothing was changed, choose another folder"
+        )
+    return data
+
+
+def _remove_simulated(root: Path, corpus_toml: dict[str, Any]) -> None:
+    """Delete a simulated corpus: its corpus.toml, dialog folders, hidden truth and temporaries only.
+
+    A file the simulator did not write is refused first (DataError), so nothing is deleted then.
+    """
+    listed = corpus_toml.get("dialogs", {})
+    own = {CORPUS_FILE, HIDDEN} | {str(e.get("folder", d)) if isinstance(e, dict) else d for d, e in listed.items()}
+    foreign = sorted(
+        p.name
+        for p in root.iterdir()
+        if p.name not in own and not p.name.startswith(".") and not re.fullmatch(r"sim\d+_\d+", p.name)
+    )
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise DataError(
+            f"{root}: expected only what the simulator writes, found other files ({shown}); nothing was deleted, "
+            "move them or choose another folder"
+        )
+    for entry in sorted(root.iterdir()):
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+
+
 def simulate_corpus(
     out: str | os.PathLike[str],
     *,
@@ -190,25 +242,29 @@ def simulate_corpus(
 
     A folder that exists is refused unless ``overwrite``, except an unfinished simulated corpus of
     the same config and seed, which is resumed: the dialogs it lists are kept, the rest simulated.
+    ``overwrite`` replaces only a simulated corpus (what the simulator wrote, nothing else in it);
+    any other non-empty folder is refused, deleting nothing.
     """
     config = config or SimConfig()
     root = Path(out)
     identity = {"generator": "backchannel.sim", "seed": seed, "config": config.to_dict()}
     resume = False
-    if root.exists() and any(root.iterdir()) and not overwrite:
-        existing = root / CORPUS_FILE
-        if not existing.exists():
-            raise DataError(f"{root}: exists and is not a corpus; pass --overwrite to replace it")
-        import tomllib
-
-        meta = tomllib.loads(existing.read_text()).get("metadata", {})
-        if meta != json.loads(json.dumps(identity)):
-            raise DataError(f"{root}: holds another corpus (other config or seed); pass --overwrite to replace it")
-        listed = tomllib.loads(existing.read_text()).get("dialogs", {})
-        if len(listed) >= config.dialogs:
-            raise DataError(f"{root}: exists and is complete ({len(listed)} dialogs); pass --overwrite to regenerate")
-        resume = True
-    writer = FolderCorpusWriter(root, name="simulated", metadata=identity, overwrite=overwrite, resume=resume)
+    if root.exists() and not root.is_dir():
+        raise ParameterError(f"{root}: expected a folder for the corpus, found a file")
+    if root.exists() and any(root.iterdir()):
+        existing = _simulated_toml(root)
+        if overwrite:
+            _remove_simulated(root, existing)
+        else:
+            if existing.get("metadata", {}) != json.loads(json.dumps(identity)):
+                raise DataError(f"{root}: holds another corpus (other config or seed); pass --overwrite to replace it")
+            listed = existing.get("dialogs", {})
+            if len(listed) >= config.dialogs:
+                raise DataError(
+                    f"{root}: exists and is complete ({len(listed)} dialogs); pass --overwrite to regenerate"
+                )
+            resume = True
+    writer = FolderCorpusWriter(root, name="simulated", metadata=identity, resume=resume)
     (root / HIDDEN).mkdir(exist_ok=True)
     todo = [i for i, (dialog_id, _) in enumerate(dialog_ids(config)) if dialog_id not in writer.written]
     batches = [todo[k : k + batch] for k in range(0, len(todo), batch)]
