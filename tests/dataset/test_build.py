@@ -322,3 +322,26 @@ def test_force_replaces_a_dataset_and_keeps_what_others_put_in_it(corpus: Path, 
     build_dataset(corpus, out, config=DatasetConfig(reward=RewardConfig(window_s=10)), force=True, warn=lambda m: None)
     assert Dataset(out).manifest["config"]["reward"]["window_s"] == 10
     assert (out / "README.txt").read_text() == "my notes on this dataset\n"
+
+
+def test_an_array_built_dataset_exports_and_summarises(capsys, tmp_path: Path, monkeypatch) -> None:
+    """dataset_from_arrays writes no config or corpus: info and the Minari export say so, not KeyError."""
+    import minari
+
+    from backchannel.dataset import ArrayTrajectory, dataset_from_arrays
+
+    rng = np.random.default_rng(0)
+    trajectories = [
+        ArrayTrajectory(
+            rng.standard_normal((30, 3)).astype(np.float32), np.zeros(30, np.uint8), np.ones(30, np.float32), f"s{i}"
+        )
+        for i in range(2)
+    ]
+    root = dataset_from_arrays(tmp_path / "arrays", trajectories)
+    code, out, err = run(capsys, "dataset", "info", str(root), "--json")
+    assert code == 0 and json.loads(out)["config_hash"] is None, err
+    code, _, err = run(capsys, "dataset", "export", str(root), "--to", "minari", "--out", str(tmp_path / "m"))
+    assert code == 0, err
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "m"))
+    loaded = minari.load_dataset("backchannel/laughs-v0")
+    assert loaded.total_episodes == 2 and "built from arrays" in loaded.storage.metadata["description"]

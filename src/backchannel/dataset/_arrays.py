@@ -108,6 +108,8 @@ def dataset_from_arrays(
         "format": FORMAT,
         "version": VERSION,
         "config": None,
+        "config_hash": None,  # no feature or reward config made these arrays, and no corpus
+        "corpus_fingerprint": None,
         "corpus": {"path": None, "name": "arrays", "format": "arrays", "dialogs": len(trajectories)},
         "versions": {"backchannel": __version__},
         "counts": {
@@ -116,7 +118,7 @@ def dataset_from_arrays(
             "state_dim": dim,
             "sessions": sorted({t.session for t in trajectories}),
         },
-        "missing_ce_kinds": [],
+        "missing_ce_kinds": {},
         "problems": [],
         "trajectories": plan,
     }

@@ -25,6 +25,15 @@ from backchannel.errors import DataError
 __all__ = ["export_d3rlpy", "export_minari"]
 
 
+def _description(dataset: Dataset) -> str:
+    """What the dataset was made from: its config hash and corpus, or that it was built from arrays."""
+    m = dataset.manifest
+    corpus = m.get("corpus") or {}
+    if m.get("config_hash") is None:
+        return f"backchannel dataset built from arrays ({corpus.get('name', 'arrays')})"
+    return f"backchannel dataset {m['config_hash']} of corpus {corpus.get('name')} ({m.get('corpus_fingerprint')})"
+
+
 def export_minari(dataset: Dataset, out: str | os.PathLike[str], *, dataset_id: str = "backchannel/laughs-v0") -> Path:
     """Write ``dataset`` as the Minari dataset ``dataset_id`` under ``out`` (its MINARI_DATASETS_PATH)."""
     try:
@@ -64,8 +73,7 @@ def export_minari(dataset: Dataset, out: str | os.PathLike[str], *, dataset_id: 
                 action_space=gym.spaces.Discrete(2),
                 algorithm_name="recorded human behaviour",
                 author="backchannel",
-                description=f"backchannel dataset {dataset.manifest['config_hash']} of corpus "
-                f"{dataset.manifest['corpus']['name']} ({dataset.manifest['corpus_fingerprint']})",
+                description=_description(dataset),
             )
     finally:
         if previous is None:

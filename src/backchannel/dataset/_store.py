@@ -53,10 +53,9 @@ def _is_store(root: Path) -> bool:
     """Whether ``root`` holds a dataset (a manifest of our format) or an unfinished build (its build.json)."""
     manifest, build = root / "manifest.json", root / SHARDS / "build.json"
     if manifest.is_file():
-        try:
-            return read_marker(manifest).get("format") == FORMAT
-        except CheckpointError:
-            return False
+        # an unreadable manifest is named (CheckpointError): it cannot be told from a foreign file, so
+        # nothing is replaced, but the user learns which file to look at
+        return read_marker(manifest).get("format") == FORMAT
     if build.is_file():
         try:
             return "config_hash" in read_marker(build)
@@ -143,23 +142,76 @@ class Dataset:
         manifest_path = self.path / "manifest.json"
         if not manifest_path.is_file():
             raise CheckpointError(f"{manifest_path}: no manifest; not a dataset, or its build did not finish")
-        try:
-            self.manifest: dict[str, Any] = json.loads(manifest_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(f"{manifest_path}: corrupt manifest ({exc})") from None
+        self.manifest: dict[str, Any] = read_marker(manifest_path)
         if self.manifest.get("format") != FORMAT:
             raise CheckpointError(f"{manifest_path}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
         if self.manifest.get("version") != VERSION:
             raise CheckpointError(
                 f"{manifest_path}: version {self.manifest.get('version')!r}; this toolkit reads version {VERSION}"
             )
-        self.trajectories = [Trajectory(**t) for t in self.manifest["trajectories"]]
-        n = self.manifest["counts"]["tuples"]
-        self.states = self._open("states.npy", (n, self.manifest["counts"]["state_dim"]), np.float32)
+        try:
+            self.trajectories = [Trajectory(**t) for t in self.manifest["trajectories"]]
+            n = int(self.manifest["counts"]["tuples"])
+            dim = int(self.manifest["counts"]["state_dim"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(
+                f"{manifest_path}: expected trajectories and counts (tuples, state_dim) in the manifest, "
+                f"found {type(exc).__name__}: {exc}"
+            ) from None
+        self.states = self._open("states.npy", (n, dim), np.float32)
         self.actions = self._open("actions.npy", (n,), np.uint8)
         self.rewards = self._open("rewards.npy", (n,), np.float32)
-        self.folds: list[dict[str, Any]] = json.loads((self.path / "folds.json").read_text())
-        self._normalization = np.load(self.path / "normalization.npz")
+        self.folds: list[dict[str, Any]] = self._read_folds()
+        self._normalization = self._read_normalization(dim)
+
+    def _read_folds(self) -> list[dict[str, Any]]:
+        """folds.json, checked: a list of folds whose train and test parts index real trajectories."""
+        path = self.path / "folds.json"
+        if not path.is_file():
+            raise CheckpointError(f"{path}: expected the folds of the dataset, found no file; rebuild the dataset")
+        try:
+            folds = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CheckpointError(f"{path}: expected the folds as JSON, found an unreadable file ({exc})") from None
+        n = len(self.trajectories)
+        if not isinstance(folds, list) or not folds:
+            raise CheckpointError(f"{path}: expected a non-empty list of folds, found {type(folds).__name__}")
+        for k, fold in enumerate(folds):
+            parts = [fold.get(p) for p in ("train", "test")] if isinstance(fold, dict) else [None]
+            if not all(
+                isinstance(part, list) and all(isinstance(i, int) and 0 <= i < n for i in part) for part in parts
+            ):
+                raise CheckpointError(
+                    f"{path}: fold {k}: expected train and test lists of trajectory indices in 0..{n - 1}, "
+                    f"found {json.dumps(fold)[:80]}"
+                )
+        return folds
+
+    def _read_normalization(self, dim: int) -> dict[str, np.ndarray]:
+        """normalization.npz, read whole and checked: a finite mean and a positive std (dim,) per fold."""
+        path = self.path / "normalization.npz"
+        if not path.is_file():
+            raise CheckpointError(
+                f"{path}: expected the folds' normalisation statistics, found no file; rebuild the dataset"
+            )
+        try:
+            with path.open("rb") as f, np.load(f) as data:  # the file is closed even when np.load fails
+                stats = {name: np.asarray(data[name]) for name in data.files}
+        except Exception as exc:  # zipfile, pickle and format errors of a damaged file come in many kinds
+            raise CheckpointError(
+                f"{path}: expected an .npz of float arrays, found an unreadable file ({exc})"
+            ) from None
+        for k in range(len(self.folds)):
+            for key in (f"mean_{k}", f"std_{k}"):
+                array = stats.get(key)
+                if array is None or array.shape != (dim,) or not np.isfinite(array).all():
+                    found = (
+                        "no such array" if array is None else f"shape {array.shape}, finite: {np.isfinite(array).all()}"
+                    )
+                    raise CheckpointError(f"{path}: expected {key}, finite, of shape ({dim},), found {found}")
+            if not (stats[f"std_{k}"] > 0).all():
+                raise CheckpointError(f"{path}: std_{k} has entries <= 0; expected standard deviations > 0")
+        return stats
 
     def _open(self, name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         path = self.path / name
@@ -189,6 +241,8 @@ class Dataset:
 
     def normalization(self, fold: int) -> tuple[np.ndarray, np.ndarray]:
         """Mean and standard deviation (209,) of the states over fold ``fold``'s training split."""
+        if not 0 <= fold < len(self.folds):
+            raise CheckpointError(f"{self.path}: no fold {fold} (there are {len(self.folds)})")
         return self._normalization[f"mean_{fold}"], self._normalization[f"std_{fold}"]
 
     def split(self, fold: int, part: str) -> list[Trajectory]:
