@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import signal
 import subprocess
 import sys
@@ -149,3 +150,61 @@ def test_train_cli(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[
     assert "finished after" in err and len(metrics(tmp_path / "run")) == 2
     code, _, err = run(capsys, *args, "--device", "tpu", "--out", str(tmp_path / "other"))
     assert code == 2 and "expected auto, cpu or cuda" in err
+
+
+def test_non_finite_weights_are_refused_on_load(dataset: Path, tmp_path: Path) -> None:
+    """A model whose weights hold NaN (a diverged run, a damaged file) is no policy: refused, naming the file."""
+    from safetensors.torch import load_file, save_file
+
+    run = tmp_path / "run"
+    train(dataset, run, small("mlp", samples=256, eval_every=128, checkpoint_every=128), tensorboard=False)
+    weights = run / "model" / "model.safetensors"
+    assert all(p.isfinite().all() for p in load_policy(run).parameters())
+    tensors = load_file(str(weights))
+    name = next(k for k, v in tensors.items() if v.is_floating_point() and v.numel() > 1)
+    tensors[name] = tensors[name].clone()
+    tensors[name].view(-1)[0] = float("nan")
+    save_file(tensors, str(weights))
+    with pytest.raises(CheckpointError, match=f"{weights}: expected finite weights, found NaN .* in {name}"):
+        load_policy(run)
+
+
+def test_a_rejected_run_leaves_nothing_that_blocks_the_corrected_rerun(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from cli_runner import run
+
+    args = ["train", str(dataset), "--samples", "256", "--batch", "64", "--eval-every", "128", "--no-tensorboard"]
+    out = tmp_path / "run"
+    code, _, err = run(capsys, *args, "--model", "fc-lstm", "--seq-len", "5000", "--out", str(out))
+    assert code == 2 and "choose a shorter --seq-len" in err and not out.exists()  # refused before any folder
+    import backchannel.learn._train as loop
+
+    def broken(*a: object, **k: object) -> None:
+        raise RuntimeError("the metric failed mid-run")
+
+    monkeypatch.setattr(loop, "bellman_residual", broken)
+    with pytest.raises(RuntimeError, match="mid-run"):
+        train(dataset, out, small("mlp", samples=256, eval_every=128, checkpoint_every=256), tensorboard=False)
+    assert not out.exists()  # failed before its first checkpoint: its config.json went with it
+    monkeypatch.undo()
+    code, _, err = run(capsys, *args, "--out", str(out))
+    assert code == 0, err
+
+
+def test_resume_needs_a_checkpoint(dataset: Path, tmp_path: Path) -> None:
+    """--resume of nothing is an error (most often a mistyped RUN), not a silent fresh start; a run
+    killed before its first checkpoint (its config.json only) starts again from the beginning."""
+    config = small("mlp", samples=256, eval_every=128, checkpoint_every=128)
+    with pytest.raises(CheckpointError, match="expected a checkpoint to resume, found none"):
+        train(dataset, tmp_path / "typo", config, resume=True)
+    assert not (tmp_path / "typo").exists()
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    (killed / "config.json").write_text(json.dumps(config.to_dict()))
+    assert train(dataset, killed, config, resume=True, tensorboard=False)["status"] == "finished"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps(small("mlp", lr=0.5).to_dict()))
+    with pytest.raises(CheckpointError, match="expected a checkpoint to resume"):
+        train(dataset, other, config, resume=True)

@@ -46,12 +46,25 @@ def load_network(folder: str | os.PathLike[str]) -> QNetwork:
         meta = json.loads((root / "model.json").read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"{root / 'model.json'}: unreadable model config ({exc})") from None
-    if meta.get("format") != FORMAT or meta.get("version") != 1:
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("version") != 1:
         raise CheckpointError(f"{root / 'model.json'}: not a version-1 {FORMAT} file")
-    network = QNetwork(NetworkConfig(**meta["network"]))
     try:
-        state = load_file(str(root / "model.safetensors"))
+        network = QNetwork(NetworkConfig(**meta["network"]))
+    except Exception as exc:  # a missing, foreign or impossible network config
+        raise CheckpointError(
+            f"{root / 'model.json'}: expected the network's config, found {type(exc).__name__}: {exc}"
+        ) from None
+    weights = root / "model.safetensors"
+    try:
+        state = load_file(str(weights))
         network.load_state_dict(state)
     except Exception as exc:  # safetensors raises several kinds for damaged files
-        raise CheckpointError(f"{root / 'model.safetensors'}: unreadable or mismatched weights ({exc})") from None
+        raise CheckpointError(f"{weights}: unreadable or mismatched weights ({exc})") from None
+    # a run that diverged, or a file damaged in a way that still parses, must not be evaluated as a policy
+    bad = [name for name, tensor in state.items() if tensor.is_floating_point() and not tensor.isfinite().all()]
+    if bad:
+        raise CheckpointError(
+            f"{weights}: expected finite weights, found NaN or infinite values in {', '.join(sorted(bad)[:3])}"
+            + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+        )
     return network

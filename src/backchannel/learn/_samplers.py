@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from backchannel.dataset import Dataset, Trajectory
+from backchannel.errors import ParameterError
 
 __all__ = ["Batch", "SequenceSampler", "TupleSampler"]
 
@@ -64,7 +65,11 @@ class SequenceSampler:
         self.dataset = dataset
         self.trajectories = [t for t in trajectories if t.length > length + 1]
         if not self.trajectories:
-            raise ValueError(f"no trajectory is longer than {length + 1} steps")
+            longest = max((t.length for t in trajectories), default=0)
+            raise ParameterError(
+                f"{dataset.path}: seq_len={length}: expected a training trajectory longer than {length + 1} steps, "
+                f"found the longest of {longest}; choose a shorter --seq-len"
+            )
         self.batch, self.length, self.burn_in = batch, length, burn_in
 
     def sample(self, rng: np.random.Generator) -> Batch:

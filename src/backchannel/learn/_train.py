@@ -95,6 +95,12 @@ class TrainConfig:
             raise ParameterError(f"TrainConfig.burn_in={self.burn_in!r} must be in [0, seq_len)")
         if not 0 <= self.polyak <= 1:
             raise ParameterError(f"TrainConfig.polyak={self.polyak!r} must be in [0, 1]")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ParameterError(f"TrainConfig.lr={self.lr!r} must be a finite number > 0")
+        if not (math.isfinite(self.laugh_weight) and self.laugh_weight > 0):
+            raise ParameterError(f"TrainConfig.laugh_weight={self.laugh_weight!r} must be a finite number > 0")
+        if self.fold < 0:
+            raise ParameterError(f"TrainConfig.fold={self.fold!r} must be >= 0")
 
     @property
     def recurrent(self) -> bool:
@@ -205,6 +211,80 @@ def _save_state(root: Path, state: dict[str, Any], tensors: dict[str, torch.Tens
     shutil.rmtree(old, ignore_errors=True)
 
 
+def _resumable(root: Path, config: TrainConfig) -> dict[str, Any] | None:
+    """The checkpoint state of the RUN at ``root`` to resume (``--resume``), checked; None for a restart.
+
+    A RUN with no checkpoint is an error (nothing to resume: most often a mistyped path), except one
+    that holds only the ``config.json`` of this very config (a run killed before its first
+    checkpoint), which starts again from the beginning, as an uninterrupted run would.
+    """
+    where = root / "checkpoint" / "state.json"
+    if not (root / "checkpoint").is_dir():
+        config_path = root / "config.json"
+        if config_path.is_file():
+            try:
+                same = json.loads(config_path.read_text()) == json.loads(json.dumps(config.to_dict()))
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                same = False
+            if same:
+                return None
+        raise CheckpointError(
+            f"{where}: expected a checkpoint to resume, found none; run without --resume to start afresh"
+        )
+    try:
+        state: dict[str, Any] = json.loads(where.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(
+            f"{where}: expected the checkpoint's JSON state, found an unreadable file ({exc})"
+        ) from None
+    kinds = {"config": dict, "samples": int, "updates": int, "status": str, "optimizer": dict, "numpy_rng": dict}
+    wrong = [k for k, kind in kinds.items() if not isinstance(state, dict) or not isinstance(state.get(k), kind)]
+    if not wrong and not isinstance(state["optimizer"].get("lr"), (int, float)):
+        wrong = ["optimizer.lr"]
+    if wrong:
+        raise CheckpointError(
+            f"{where}: expected the keys {', '.join(kinds)} with their types, found {', '.join(wrong)} missing or wrong"
+        )
+    wanted = json.loads(json.dumps(config.to_dict()))
+    if state["config"] != wanted:
+        changed = sorted(k for k in set(wanted) | set(state["config"]) if wanted.get(k) != state["config"].get(k))
+        shown = ", ".join(f"{k} {state['config'].get(k)!r} -> {wanted.get(k)!r}" for k in changed[:3])
+        raise CheckpointError(
+            f"{root}: was trained with another config ({shown}); resume with its settings, or start a new RUN"
+        )
+    return state
+
+
+def _read_metrics(path: Path, samples: int) -> list[dict[str, Any]]:
+    """The metric rows of a resumed run up to its checkpoint, or a CheckpointError naming the file."""
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames != METRICS:
+                raise CheckpointError(f"{path}: expected the columns {','.join(METRICS)}, found {reader.fieldnames}")
+            rows = []
+            for line, row in enumerate(reader, start=2):
+                try:
+                    if int(row["samples"]) <= samples:
+                        rows.append(row)
+                except (TypeError, ValueError):
+                    raise CheckpointError(
+                        f"{path}:{line}: expected a whole number of samples, found {row['samples']!r}"
+                    ) from None
+            return rows
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: expected the run's metrics, found an unreadable file ({exc})") from None
+
+
+def _remove_unstarted(root: Path, fresh: bool) -> None:
+    """Remove what a run that failed before its first checkpoint wrote (the folder too, if it made it)."""
+    for name in ("config.json", "metrics.csv", "status.json"):
+        (root / name).unlink(missing_ok=True)
+    shutil.rmtree(root / "tensorboard", ignore_errors=True)
+    if fresh and root.is_dir() and not any(root.iterdir()):
+        root.rmdir()
+
+
 def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
     fd, tmp = tempfile.mkstemp(prefix=".metrics.", suffix=".csv", dir=path.parent)
     with os.fdopen(fd, "w", newline="") as f:
@@ -240,15 +320,20 @@ def train(
     if threads is not None:
         torch.set_num_threads(threads)
     root = Path(run)
-    if root.exists() and any(root.iterdir()) and not resume:
+    checkpoint_state = _resumable(root, config) if resume else None
+    if not resume and root.exists() and (not root.is_dir() or any(root.iterdir())):
         raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")
-    root.mkdir(parents=True, exist_ok=True)
 
-    # seeding, data, networks
+    # seeding, data, networks: everything checked before the RUN folder is made
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     ds = Dataset(dataset_path)
     train_split, test_split = ds.split(config.fold, "train"), ds.split(config.fold, "test")
+    for part, split in (("train", train_split), ("test", test_split)):
+        if not split:
+            raise ParameterError(
+                f"{ds.path / 'folds.json'}: fold {config.fold}: expected trajectories in its {part} split, found none"
+            )
     dim = int(ds.states.shape[1])
     net = _network(config, dim)
     mean, std = ds.normalization(config.fold)
@@ -274,183 +359,196 @@ def train(
     samples = updates = 0
     rows: list[dict[str, Any]] = []
     status = "running"
-    if resume and (root / "checkpoint").exists():
-        state = json.loads((root / "checkpoint" / "state.json").read_text())
-        if state["config"] != json.loads(json.dumps(config.to_dict())):
-            raise CheckpointError(f"{root}: was trained with another config; start a new RUN")
-        tensors = load_file(str(root / "checkpoint" / "state.safetensors"), device=str(dev))
-        net.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("online.")})
-        target.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("target.")})
-        if bc is not None:
-            bc.load_state_dict({k[3:]: v for k, v in tensors.items() if k.startswith("bc.")})
-        opt_state = state["optimizer"]
-        for i, p in enumerate(params):
-            if f"opt.{i}.exp_avg" in tensors:
-                opt.state[p] = {
-                    "step": tensors[f"opt.{i}.step"].float(),
-                    "exp_avg": tensors[f"opt.{i}.exp_avg"],
-                    "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"],
-                }
-        opt.param_groups[0]["lr"] = opt_state["lr"]
-        torch.set_rng_state(tensors["torch_rng"].cpu())
+    if checkpoint_state is not None:
+        state = checkpoint_state
+        where = root / "checkpoint" / "state.safetensors"
+        try:
+            tensors = load_file(str(where), device=str(dev))
+            net.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("online.")})
+            target.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("target.")})
+            if bc is not None:
+                bc.load_state_dict({k[3:]: v for k, v in tensors.items() if k.startswith("bc.")})
+            for i, p in enumerate(params):
+                if f"opt.{i}.exp_avg" in tensors:
+                    opt.state[p] = {
+                        "step": tensors[f"opt.{i}.step"].float(),
+                        "exp_avg": tensors[f"opt.{i}.exp_avg"],
+                        "exp_avg_sq": tensors[f"opt.{i}.exp_avg_sq"],
+                    }
+            torch.set_rng_state(tensors["torch_rng"].cpu())
+        except Exception as exc:  # safetensors and load_state_dict raise several kinds for damaged files
+            raise CheckpointError(
+                f"{where}: expected the weights of this run's networks, found an unreadable or mismatched file "
+                f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+            ) from None
+        opt.param_groups[0]["lr"] = state["optimizer"]["lr"]
         rng.bit_generator.state = state["numpy_rng"]
         samples, updates = state["samples"], state["updates"]
-        with (root / "metrics.csv").open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["samples"]) <= samples]
+        rows = _read_metrics(root / "metrics.csv", samples)
         status = state["status"]
-    (root / "config.json").write_text(json.dumps(config.to_dict(), indent=1, sort_keys=True) + "\n")
-    started = time.perf_counter()
-    from tqdm import tqdm
+    fresh = not root.exists()
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        (root / "config.json").write_text(json.dumps(config.to_dict(), indent=1, sort_keys=True) + "\n")
+        started = time.perf_counter()
+        from tqdm import tqdm
 
-    bar = tqdm(total=config.samples, initial=samples, unit="sample", unit_scale=True, disable=not progress)
-    next_eval = (samples // config.eval_every + 1) * config.eval_every
-    next_checkpoint = (samples // config.checkpoint_every + 1) * config.checkpoint_every
-    loss_value = float("nan")
-    board = _Board(root, tensorboard, samples)
+        bar = tqdm(total=config.samples, initial=samples, unit="sample", unit_scale=True, disable=not progress)
+        next_eval = (samples // config.eval_every + 1) * config.eval_every
+        next_checkpoint = (samples // config.checkpoint_every + 1) * config.checkpoint_every
+        loss_value = float("nan")
+        board = _Board(root, tensorboard, samples)
 
-    def metrics() -> dict[str, Any]:
-        net.eval()
-        gamma = config.learner.gamma
-        tr, trq = bellman_residual(net, ds, train_split, gamma=gamma, limit=config.eval_rows)
-        te, teq = bellman_residual(net, ds, test_split, gamma=gamma, limit=config.eval_rows)
-        net.train()
-        return {
-            "samples": samples,
-            "updates": updates,
-            "loss": f"{loss_value:.6g}",
-            "train_bellman_residual": f"{tr:.6g}",
-            "test_bellman_residual": f"{te:.6g}",
-            "train_mean_q": f"{trq:.6g}",
-            "test_mean_q": f"{teq:.6g}",
-            "seconds": f"{time.perf_counter() - started:.1f}",
-            "status": "ok",
-        }
+        def metrics() -> dict[str, Any]:
+            net.eval()
+            gamma = config.learner.gamma
+            tr, trq = bellman_residual(net, ds, train_split, gamma=gamma, limit=config.eval_rows)
+            te, teq = bellman_residual(net, ds, test_split, gamma=gamma, limit=config.eval_rows)
+            net.train()
+            return {
+                "samples": samples,
+                "updates": updates,
+                "loss": f"{loss_value:.6g}",
+                "train_bellman_residual": f"{tr:.6g}",
+                "test_bellman_residual": f"{te:.6g}",
+                "train_mean_q": f"{trq:.6g}",
+                "test_mean_q": f"{teq:.6g}",
+                "seconds": f"{time.perf_counter() - started:.1f}",
+                "status": "ok",
+            }
 
-    def checkpoint() -> None:
-        tensors = {f"online.{k}": v for k, v in net.state_dict().items()}
-        tensors |= {f"target.{k}": v for k, v in target.state_dict().items()}
-        if bc is not None:
-            tensors |= {f"bc.{k}": v for k, v in bc.state_dict().items()}
-        for i, p in enumerate(params):
-            st = opt.state.get(p)
-            if st:
-                tensors |= {
-                    f"opt.{i}.step": st["step"],
-                    f"opt.{i}.exp_avg": st["exp_avg"],
-                    f"opt.{i}.exp_avg_sq": st["exp_avg_sq"],
-                }
-        tensors["torch_rng"] = torch.get_rng_state()
-        state = {
-            "config": config.to_dict(),
-            "samples": samples,
-            "updates": updates,
-            "status": status,
-            "optimizer": {"lr": opt.param_groups[0]["lr"]},
-            "numpy_rng": rng.bit_generator.state,
-        }
-        _save_state(root, state, tensors)
-        _write_metrics(root / "metrics.csv", rows)
+        def checkpoint() -> None:
+            tensors = {f"online.{k}": v for k, v in net.state_dict().items()}
+            tensors |= {f"target.{k}": v for k, v in target.state_dict().items()}
+            if bc is not None:
+                tensors |= {f"bc.{k}": v for k, v in bc.state_dict().items()}
+            for i, p in enumerate(params):
+                st = opt.state.get(p)
+                if st:
+                    tensors |= {
+                        f"opt.{i}.step": st["step"],
+                        f"opt.{i}.exp_avg": st["exp_avg"],
+                        f"opt.{i}.exp_avg_sq": st["exp_avg_sq"],
+                    }
+            tensors["torch_rng"] = torch.get_rng_state()
+            state = {
+                "config": config.to_dict(),
+                "samples": samples,
+                "updates": updates,
+                "status": status,
+                "optimizer": {"lr": opt.param_groups[0]["lr"]},
+                "numpy_rng": rng.bit_generator.state,
+            }
+            # metrics first: a run killed between the two resumes from the older checkpoint and drops the
+            # newer rows (it keeps rows up to its samples); the other order would lose rows it needs
+            _write_metrics(root / "metrics.csv", rows)
+            _save_state(root, state, tensors)
 
-    # the loop
-    while status == "running" and samples < config.samples:
-        batch = sampler.sample(rng).to(dev)
-        # gradients flow only through Q(s, .): s' goes through the online and target nets without them
-        if config.recurrent:
-            q_all, _ = net(batch.states)
-            q, q_next_online = q_all[:, :-1], q_all[:, 1:].detach()
-            with torch.no_grad():
-                q_next_target = target(batch.states)[0][:, 1:]
-            # one pass of the imitation net over the window gives both s (with gradient) and s' (without)
-            b_all = None if bc is None else bc(batch.states)[0]
-            b = None if b_all is None else b_all[:, :-1]
-            bn = None if b_all is None else b_all[:, 1:].detach()
-        else:
-            s0, s1 = batch.states[:, 0], batch.states[:, 1]
-            q, _ = net(s0)
-            with torch.no_grad():
-                if config.model == "supervised":  # cross-entropy at s only
-                    q_next_online = q_next_target = q
-                else:
-                    q_next_online = net(s1)[0] if config.learner.kind != "dqn" else q
-                    q_next_target = target(s1)[0]
-                bn = None if bc is None else bc(s1)[0]
-            b = None if bc is None else bc(s0)[0]
-        if config.model == "supervised":
-            loss = supervised_loss(q, batch.actions, laugh_weight=config.laugh_weight)
-        else:
-            loss, _ = q_loss(
-                config.learner,
-                q,
-                batch.actions,
-                batch.rewards,
-                q_next_online,
-                q_next_target,
-                batch.mask,
-                bc_logits=b,
-                bc_logits_next=bn,
-            )
-        opt.zero_grad()
-        loss.backward()  # type: ignore[no-untyped-call]
-        opt.step()
-        updates += 1
-        samples += per_update
-        bar.update(per_update)
-        loss_value = float(loss.detach())
-        mean_q = float(q.detach().mean())
-        if progress and updates % 50 == 0:
-            bar.set_postfix(loss=f"{loss_value:.4g}", q=f"{mean_q:.3g}", refresh=False)
-        if (
-            not (math.isfinite(loss_value) and math.isfinite(mean_q))
-            or max(abs(loss_value), abs(mean_q)) > config.diverge_at
-        ):
-            status = f"diverged at sample {samples}"
-            rows.append(
-                {
-                    "samples": samples,
-                    "updates": updates,
-                    "loss": f"{loss_value:.6g}",
-                    "train_bellman_residual": "",
-                    "test_bellman_residual": "",
-                    "train_mean_q": f"{mean_q:.6g}",
-                    "test_mean_q": "",
-                    "seconds": f"{time.perf_counter() - started:.1f}",
-                    "status": status,
-                }
-            )
-            board.row(rows[-1])
-            break
-        if config.polyak > 0:
-            with torch.no_grad():
-                for pt, po in zip(target.parameters(), net.parameters(), strict=True):
-                    pt.mul_(1 - config.polyak).add_(config.polyak * po)
-        elif updates % config.target_update == 0:
-            target.load_state_dict(net.state_dict())
-        if samples >= next_eval:
-            rows.append(metrics())
-            board.row(rows[-1])
-            next_eval += config.eval_every
-        if samples >= next_checkpoint:
-            checkpoint()
-            next_checkpoint += config.checkpoint_every
-    bar.close()
-    board.close()
-    if status == "running":
-        status = "finished"
-    checkpoint()
-    save_network(
-        net,
-        root / "model",
-        extra={
-            "status": status,
-            "samples": samples,
-            "fold": config.fold,
-            "dataset": str(dataset_path),
-            "train_config": config.to_dict(),
-        },
-    )
-    result = {"status": status, "samples": samples, "updates": updates}
-    (root / "status.json").write_text(json.dumps(result, indent=1) + "\n")
-    return result
+        # the loop
+        while status == "running" and samples < config.samples:
+            batch = sampler.sample(rng).to(dev)
+            # gradients flow only through Q(s, .): s' goes through the online and target nets without them
+            if config.recurrent:
+                q_all, _ = net(batch.states)
+                q, q_next_online = q_all[:, :-1], q_all[:, 1:].detach()
+                with torch.no_grad():
+                    q_next_target = target(batch.states)[0][:, 1:]
+                # one pass of the imitation net over the window gives both s (with gradient) and s' (without)
+                b_all = None if bc is None else bc(batch.states)[0]
+                b = None if b_all is None else b_all[:, :-1]
+                bn = None if b_all is None else b_all[:, 1:].detach()
+            else:
+                s0, s1 = batch.states[:, 0], batch.states[:, 1]
+                q, _ = net(s0)
+                with torch.no_grad():
+                    if config.model == "supervised":  # cross-entropy at s only
+                        q_next_online = q_next_target = q
+                    else:
+                        q_next_online = net(s1)[0] if config.learner.kind != "dqn" else q
+                        q_next_target = target(s1)[0]
+                    bn = None if bc is None else bc(s1)[0]
+                b = None if bc is None else bc(s0)[0]
+            if config.model == "supervised":
+                loss = supervised_loss(q, batch.actions, laugh_weight=config.laugh_weight)
+            else:
+                loss, _ = q_loss(
+                    config.learner,
+                    q,
+                    batch.actions,
+                    batch.rewards,
+                    q_next_online,
+                    q_next_target,
+                    batch.mask,
+                    bc_logits=b,
+                    bc_logits_next=bn,
+                )
+            opt.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            updates += 1
+            samples += per_update
+            bar.update(per_update)
+            loss_value = float(loss.detach())
+            mean_q = float(q.detach().mean())
+            if progress and updates % 50 == 0:
+                bar.set_postfix(loss=f"{loss_value:.4g}", q=f"{mean_q:.3g}", refresh=False)
+            if (
+                not (math.isfinite(loss_value) and math.isfinite(mean_q))
+                or max(abs(loss_value), abs(mean_q)) > config.diverge_at
+            ):
+                status = f"diverged at sample {samples}"
+                rows.append(
+                    {
+                        "samples": samples,
+                        "updates": updates,
+                        "loss": f"{loss_value:.6g}",
+                        "train_bellman_residual": "",
+                        "test_bellman_residual": "",
+                        "train_mean_q": f"{mean_q:.6g}",
+                        "test_mean_q": "",
+                        "seconds": f"{time.perf_counter() - started:.1f}",
+                        "status": status,
+                    }
+                )
+                board.row(rows[-1])
+                break
+            if config.polyak > 0:
+                with torch.no_grad():
+                    for pt, po in zip(target.parameters(), net.parameters(), strict=True):
+                        pt.mul_(1 - config.polyak).add_(config.polyak * po)
+            elif updates % config.target_update == 0:
+                target.load_state_dict(net.state_dict())
+            if samples >= next_eval:
+                rows.append(metrics())
+                board.row(rows[-1])
+                next_eval += config.eval_every
+            if samples >= next_checkpoint:
+                checkpoint()
+                next_checkpoint += config.checkpoint_every
+        bar.close()
+        board.close()
+        if status == "running":
+            status = "finished"
+        checkpoint()
+        save_network(
+            net,
+            root / "model",
+            extra={
+                "status": status,
+                "samples": samples,
+                "fold": config.fold,
+                "dataset": str(dataset_path),
+                "train_config": config.to_dict(),
+            },
+        )
+        result = {"status": status, "samples": samples, "updates": updates}
+        (root / "status.json").write_text(json.dumps(result, indent=1) + "\n")
+        return result
+
+    except BaseException:
+        if checkpoint_state is None and not (root / "checkpoint").exists():
+            _remove_unstarted(root, fresh)  # a run that failed before its first checkpoint leaves nothing behind
+        raise
 
 
 def load_policy(run: str | os.PathLike[str]) -> QNetwork:
