@@ -109,6 +109,10 @@ def _audio_sources(
                 f"{where}: audio of {s}: channel {src.channel} of {src.path.name} does not exist "
                 f"(it has {info.channels})"
             )
+        try:
+            src.check()  # a truncated WAV or NaN samples: found here, not as a short or poisoned trajectory
+        except DataError as exc:
+            raise DataError(f"{where}: audio of {s}: {exc}") from None
     return sources
 
 
@@ -116,10 +120,10 @@ def _check_span(
     start: float, end: float, duration: float, tolerance: float, where: str
 ) -> tuple[float, float, Problem | None]:
     """Events must lie inside the audio, within a tolerance: clip a little over, drop far out."""
-    if start > duration + tolerance:
-        raise DataError(f"{where}: event at {start:.3f} s starts after the audio ends ({duration:.3f} s)")
+    if start > duration + tolerance:  # the caller reports it at ``where``
+        raise DataError(f"event at {start:.3f} s starts after the audio ends ({duration:.3f} s)")
     if start < -tolerance:
-        raise DataError(f"{where}: event starts at {start:.3f} s, before the audio")
+        raise DataError(f"event starts at {start:.3f} s, before the audio")
     if end > duration:
         problem = None
         if end > duration + tolerance:

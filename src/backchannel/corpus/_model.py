@@ -16,8 +16,9 @@ from typing import Any, Literal, get_args
 import numpy as np
 import soundfile as sf
 
+from backchannel._io import check_wav_complete
 from backchannel.errors import DataError
-from backchannel.features import resample
+from backchannel.features import check_finite, resample
 
 __all__ = [
     "EVENT_KINDS",
@@ -113,11 +114,29 @@ class AudioSource:
         info = self.info()
         return float(info.frames / info.samplerate)
 
+    def check(self) -> None:
+        """A DataError naming the file if its samples cannot be used: a truncated WAV, or NaN/Inf samples.
+
+        Cheap where the format allows: the truncation is read from the header; only files of float
+        samples (which alone can hold NaN or Inf) are scanned, block by block, so a corpus of 16-bit
+        recordings costs no sample reads.
+        """
+        check_wav_complete(self.path)
+        info = self.info()
+        if info.subtype not in ("FLOAT", "DOUBLE"):
+            return
+        start = 0
+        for block in sf.blocks(str(self.path), blocksize=1 << 16, dtype="float32", always_2d=True):
+            check_finite(block[:, self.channel], sample_rate=int(info.samplerate), where=str(self.path), offset=start)
+            start += block.shape[0]
+
     def read(self, *, start: float = 0.0, stop: float | None = None, sample_rate: int | None = 16000) -> np.ndarray:
         """Samples of this channel between ``start`` and ``stop`` seconds, float32, resampled.
 
-        Seeks, so a short segment of a long file costs only that segment.
+        Seeks, so a short segment of a long file costs only that segment. A truncated WAV or a NaN
+        or infinite sample is a DataError naming the file (never a silently short or poisoned dialog).
         """
+        check_wav_complete(self.path)
         info = self.info()
         if self.channel >= info.channels:
             raise DataError(f"{self.path}: channel {self.channel} does not exist; the file has {info.channels}")
@@ -125,6 +144,7 @@ class AudioSource:
         last = info.frames if stop is None else min(info.frames, int(round(stop * info.samplerate)))
         data, rate = sf.read(str(self.path), start=first, stop=max(first, last), dtype="float32", always_2d=True)
         samples = np.ascontiguousarray(data[:, self.channel])
+        check_finite(samples, sample_rate=int(rate), where=str(self.path), offset=first)
         if sample_rate is None or sample_rate == rate:
             return samples
         return resample(samples, source_rate=int(rate), target_rate=sample_rate)

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
@@ -35,6 +35,8 @@ from backchannel.errors import BackchannelError, DataError, ParameterError
 from backchannel.features import extract_states
 
 __all__ = ["DatasetConfig", "build_dataset", "corpus_fingerprint", "missing_kinds"]
+
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -55,15 +57,39 @@ class DatasetConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DatasetConfig:
-        return cls(
-            features=FeatureConfig.from_dict(data.get("features", {})),
-            reward=RewardConfig.from_dict(data.get("reward", {})),
-            folds=data.get("folds", "session"),
-        )
+        """Rebuild from :meth:`to_dict` output (or a TOML file); unknown keys and wrong types are refused.
+
+        Errors name the table and key, e.g. ``[reward]: RewardConfig.window_s='ten': expected a number``.
+        """
+        unknown = sorted(set(data) - {"features", "reward", "folds"})
+        if unknown:
+            raise ParameterError(f"unknown key(s) {', '.join(unknown)}; expected [features], [reward], folds")
+        kinds = data.get("reward", {}).get("kinds", []) if isinstance(data.get("reward"), dict) else []
+        if not isinstance(kinds, list | tuple):  # RewardConfig.from_dict would take a string for its letters
+            raise ParameterError(
+                f"[reward]: RewardConfig.kinds={kinds!r}: expected a list of str, found {type(kinds).__name__}"
+            )
+        features = _table(data, "features", FeatureConfig.from_dict)
+        reward = _table(data, "reward", RewardConfig.from_dict)
+        folds = data.get("folds", "session")
+        if folds not in ("session", "speaker"):
+            raise ParameterError(f"folds={folds!r}: expected session|speaker")
+        return cls(features=features, reward=reward, folds=folds)
 
     def hash(self) -> str:
         """Hash of the content (16 hex digits)."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _table(data: dict[str, Any], name: str, build: Callable[[dict[str, Any]], _T]) -> _T:
+    """The config of table ``[name]`` of ``data`` (defaults when absent); errors name the table."""
+    table = data.get(name, {})
+    if not isinstance(table, dict):
+        raise ParameterError(f"[{name}] must be a table, found {type(table).__name__} {table!r}")
+    try:
+        return build(table)
+    except (TypeError, ParameterError) as exc:
+        raise ParameterError(f"[{name}]: {exc}") from None
 
 
 def corpus_fingerprint(corpus: Corpus) -> str:
@@ -136,10 +162,11 @@ def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, 
     """Worker: one dialog from one role, written as a shard. Returns its summary (or its problem)."""
     config = DatasetConfig.from_dict(json.loads(config_json))
     f = config.features
+    source = dialog.speaker(environment).audio
     try:
-        audio = dialog.speaker(environment).audio.read(sample_rate=f.sample_rate)
+        audio = source.read(sample_rate=f.sample_rate)
     except BackchannelError as exc:
-        return {"problem": f"{dialog.id} ({environment} as user): {exc}; trajectory skipped"}
+        return {"where": str(source.path), "problem": f"{dialog.id} ({environment} as user): {exc}; trajectory skipped"}
     n_steps = audio.shape[0] // f.hop_length
     first = f.window_frames - 1
     if n_steps <= first + 1:
@@ -273,7 +300,7 @@ def build_dataset(
     kept = [i for i in range(len(plan)) if "length" in summaries[i]]
     for i in range(len(plan)):
         if "problem" in summaries[i]:
-            problems.append(Problem(plan[i]["dialog"], summaries[i]["problem"], "error"))
+            problems.append(Problem(summaries[i].get("where", plan[i]["dialog"]), summaries[i]["problem"], "error"))
             warn(f"warning: {summaries[i]['problem']}")
     if not kept:
         raise DataError(f"{corpus}: every trajectory failed; nothing to build")
@@ -317,9 +344,12 @@ def build_dataset(
     folds = _folds(config.folds, trajectories)
     stats = {}
     for k, fold in enumerate(folds):
-        s = sum(sums[i][0] for i in fold["train"])
-        ss = sum(sums[i][1] for i in fold["train"])
-        count = sum(sums[i][2] for i in fold["train"])
+        # one session only: no training split, so the statistics of everything (nothing to leak into), as
+        # dataset_from_arrays does; a sum over nothing would store a scalar where (209,) belongs
+        members = fold["train"] or range(len(trajectories))
+        s = sum(sums[i][0] for i in members)
+        ss = sum(sums[i][1] for i in members)
+        count = sum(sums[i][2] for i in members)
         mean = s / max(count, 1)
         var = np.maximum(ss / max(count, 1) - mean * mean, 0.0)
         stats[f"mean_{k}"] = mean

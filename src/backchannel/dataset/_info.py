@@ -62,15 +62,19 @@ def dataset_summary(dataset: Dataset, *, horizon: int = 200, gamma: float = 0.99
             "gamma": gamma,
         },
         "folds": folds,
-        "config_hash": m["config_hash"],
-        "corpus_fingerprint": m["corpus_fingerprint"],
-        "missing_ce_kinds": m["missing_ce_kinds"],
-        "problems": len(m["problems"]),
+        "config_hash": m.get("config_hash"),
+        "corpus_fingerprint": m.get("corpus_fingerprint"),
+        "missing_ce_kinds": dict(m.get("missing_ce_kinds") or {}),
+        "problems": len(m.get("problems", [])),
+        "problem_list": [
+            {"where": p.get("where"), "message": p.get("message"), "severity": p.get("severity", "error")}
+            for p in m.get("problems", [])
+        ],
     }
 
 
-def format_dataset_summary(s: dict[str, Any]) -> str:
-    """The summary as text."""
+def format_dataset_summary(s: dict[str, Any], *, max_problems: int = 20) -> str:
+    """The summary as text; what the build dropped or caveated is listed (file and reason), as inspect does."""
     lines = [
         f"{s['path']}: {s['tuples']:,} tuples in {s['trajectories']} trajectories ({s['dialogs']} dialogs x 2 roles)",
         f"laugh steps: {100 * s['laugh_fraction']:.2f} %; reward (pace, CE/s): mean {s['reward']['mean']:.3f}, "
@@ -87,7 +91,16 @@ def format_dataset_summary(s: dict[str, Any]) -> str:
         lines.append(
             "connection events missing: " + ", ".join(f"{k} in {v} dialogs" for k, v in s["missing_ce_kinds"].items())
         )
-    lines.append(f"problems met while building: {s['problems']} (listed in manifest.json)")
+    listed = s.get("problem_list", [])
+    errors = sum(p["severity"] == "error" for p in listed)
+    lines.append(
+        f"problems met while building: {s['problems']} ({errors} dropped data, {len(listed) - errors} warnings; "
+        "all in manifest.json)"
+    )
+    for p in listed[:max_problems]:
+        lines.append(f"  {p['severity']}: {p['where']}: {p['message']}")
+    if len(listed) > max_problems:
+        lines.append(f"  ... {len(listed) - max_problems} more (dataset info --json lists all)")
     return "\n".join(lines)
 
 
@@ -101,7 +114,12 @@ def plot_trajectory(dataset: Dataset, index: int, out: str | os.PathLike[str]) -
     from backchannel.features import state_names
 
     if not 0 <= index < len(dataset.trajectories):
-        raise ParameterError(f"trajectory {index} does not exist; the dataset has {len(dataset.trajectories)} (0..)")
+        raise ParameterError(
+            f"{dataset.path}: trajectory {index} does not exist; the dataset has {len(dataset.trajectories)} (0..)"
+        )
+    target = Path(out)
+    if not target.parent.is_dir():
+        raise ParameterError(f"{target}: the folder {target.parent} does not exist")
     t = dataset.trajectories[index]
     names = state_names()
     seconds = (t.first_step + np.arange(t.length) + 1) * t.step_s
@@ -116,7 +134,6 @@ def plot_trajectory(dataset: Dataset, index: int, out: str | os.PathLike[str]) -
     axes[4].set_xlabel("seconds")
     fig.suptitle(f"trajectory {index}: {t.dialog}, user {t.environment}, agent {t.agent}", fontsize=10)
     fig.tight_layout()
-    target = Path(out)
     fig.savefig(target, dpi=100)
     plt.close(fig)
     return target

@@ -5,7 +5,7 @@ A pure functional core (:func:`frame_features`, :func:`window_functionals`) with
 (:class:`StreamingExtractor`) that computes the same numbers chunk by chunk.
 """
 
-from backchannel.features._audio import Audio, read_audio, resample
+from backchannel.features._audio import Audio, check_finite, read_audio, resample
 from backchannel.features._extract import (
     FeatureTable,
     check_output,
@@ -26,6 +26,7 @@ __all__ = [
     "FeatureTable",
     "FrameCarry",
     "StreamingExtractor",
+    "check_finite",
     "check_output",
     "extract_file",
     "extract_frames",

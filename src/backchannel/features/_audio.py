@@ -7,7 +7,6 @@ file and the problem, before any feature is computed.
 from __future__ import annotations
 
 import os
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import numpy as np
 import soundfile as sf
 import soxr
 
+from backchannel._io import check_wav_complete
 from backchannel.errors import DataError, ParameterError
 
 __all__ = ["Audio", "check_finite", "read_audio", "resample"]
@@ -63,45 +63,24 @@ def resample(samples: np.ndarray, *, source_rate: int, target_rate: int) -> np.n
     return np.asarray(soxr.resample(x, source_rate, target_rate, quality="HQ"), dtype=np.float32)
 
 
-def check_finite(samples: np.ndarray, *, sample_rate: int, where: str, channel: int | None = None) -> None:
-    """Raise a :class:`DataError` naming the first NaN or infinite sample and its time."""
+def check_finite(
+    samples: np.ndarray, *, sample_rate: int, where: str, channel: int | None = None, offset: int = 0
+) -> None:
+    """Raise a :class:`DataError` naming the first NaN or infinite sample and its time.
+
+    ``offset`` is the file's sample number of ``samples[0]`` (for a block read from the middle).
+    """
     if np.isfinite(samples).all():
         return
     bad = ~np.isfinite(samples)
     if bad.any():
         index = np.argwhere(bad)[0]
-        sample = int(index[0])
+        sample = int(index[0]) + offset
         value = samples[tuple(index)]
         which = f"channel {channel}, " if channel is not None else ""
         raise DataError(
             f"{where}: {which}sample {sample} (t={sample / sample_rate:.4f} s) is {value}; audio must be finite"
         )
-
-
-def _check_wav_not_truncated(path: Path) -> None:
-    """A WAV whose data chunk declares more bytes than the file holds is truncated.
-
-    libsndfile reads such a file without complaint and returns fewer samples, which would silently
-    shorten a dialog; here it is an error. Streamed WAVs (declared size 0 or 0xFFFFFFFF) pass.
-    """
-    size = path.stat().st_size
-    with path.open("rb") as f:
-        head = f.read(12)
-        if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] != b"WAVE":
-            return
-        offset = 12
-        while offset + 8 <= size:
-            f.seek(offset)
-            chunk_id, chunk_size = struct.unpack("<4sI", f.read(8))
-            if chunk_id == b"data":
-                available = size - offset - 8
-                if chunk_size not in (0, 0xFFFFFFFF) and chunk_size > available:
-                    raise DataError(
-                        f"{path}: truncated WAV: the header declares {chunk_size} bytes of samples, "
-                        f"the file holds {available}"
-                    )
-                return
-            offset += 8 + chunk_size + (chunk_size & 1)
 
 
 def read_audio(path: str | os.PathLike[str], *, channel: int | None = None, sample_rate: int = 16000) -> Audio:
@@ -127,7 +106,7 @@ def read_audio(path: str | os.PathLike[str], *, channel: int | None = None, samp
         raise DataError(f"{p}: no such file")
     if not p.is_file():
         raise DataError(f"{p}: expected an audio file, found a directory or special file")
-    _check_wav_not_truncated(p)
+    check_wav_complete(p)
     try:
         data, source_rate = sf.read(str(p), dtype="float32", always_2d=True)
     except (sf.SoundFileError, RuntimeError) as exc:
