@@ -7,6 +7,7 @@ is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 import tomllib
@@ -15,6 +16,7 @@ from typing import Any
 
 import click
 import numpy as np
+from click.core import ParameterSource
 
 from backchannel._version import __version__
 from backchannel.config import FeatureConfig
@@ -31,11 +33,34 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ParameterError(f"{path}: expected a TOML config file ({exc})") from None
 
 
+def _option_error(exc: ParameterError) -> ParameterError:
+    """A config field's error as the option the user set it with: ``--seq-len 5000: TrainConfig.seq_len=...``.
+
+    The library names the field (``TrainConfig.samples=0 must be >= 1``); the user typed an option, so
+    the line starts with that option and its value where one of the fields named was given on the line.
+    """
+    ctx = click.get_current_context()
+    params = {p.name: p for p in ctx.command.params if isinstance(p, click.Option)}
+    for name in re.findall(r"\b(\w+)=", str(exc)):
+        if name in params and ctx.get_parameter_source(name) is ParameterSource.COMMANDLINE:
+            return ParameterError(f"{params[name].opts[0]} {ctx.params[name]}: {exc}")
+    return exc
+
+
+def _check_workers(workers: int | None) -> None:
+    if workers is not None and workers < 1:
+        raise ParameterError(f"--workers {workers}: expected a number of processes >= 1 (or none: all cores)")
+
+
 def _load_feature_config(path: Path | None) -> FeatureConfig:
     """A FeatureConfig from the ``[features]`` table of a TOML file (defaults for what it omits)."""
     if path is None:
         return FeatureConfig()
-    table = _read_toml(path).get("features", {})
+    data = _read_toml(path)
+    unknown = sorted(set(data) - {"features", "reward", "folds"})  # a dataset's TOML serves here too
+    if unknown:
+        raise ParameterError(f"{path}: unknown key(s) {', '.join(unknown)}; expected a [features] table")
+    table = data.get("features", {})
     if not isinstance(table, dict):
         raise ParameterError(f"{path}: [features] must be a table, found {type(table).__name__}")
     try:
@@ -207,8 +232,12 @@ def simulate_corpus_command(
 
     from backchannel.sim import SimConfig, simulate_corpus
 
+    _check_workers(workers)
     changes = {k: v for k, v in {"dialogs": dialogs, "minutes": minutes, "sessions": sessions}.items() if v is not None}
-    config = dataclasses.replace(SimConfig(), **changes)  # type: ignore[arg-type]
+    try:
+        config = dataclasses.replace(SimConfig(), **changes)  # type: ignore[arg-type]
+    except ParameterError as exc:
+        raise _option_error(exc) from None
     started = time.perf_counter()
     simulate_corpus(out, config=config, seed=seed, workers=workers, overwrite=overwrite, progress=True)
     hours = config.dialogs * config.minutes / 60
@@ -257,22 +286,31 @@ def _dataset_config(path: Path | None) -> Any:
 def dataset_build(
     corpus_path: Path, out: Path, config_path: Path | None, workers: int | None, strict: bool, force: bool
 ) -> None:
-    """Build the dataset of CORPUS (resumes an interrupted build; refuses a changed config or corpus)."""
+    """Build the dataset of CORPUS (resumes an interrupted build; refuses a changed config or corpus).
+
+    Exit status: 0 when nothing was dropped or caveated, 1 when the build met problems (a dialog whose
+    audio is missing or broken, an events line that cannot be used; each listed), 2 on error.
+    """
     from backchannel.dataset import Dataset, build_dataset, dataset_summary, format_dataset_summary
 
+    _check_workers(workers)
     started = time.perf_counter()
+    config = _dataset_config(config_path)
     build_dataset(
         corpus_path,
         out,
-        config=_dataset_config(config_path),
+        config=config,
         workers=workers,
         strict=strict,
         force=force,
         progress=True,
         warn=lambda m: click.echo(m, err=True),
     )
-    click.echo(format_dataset_summary(dataset_summary(Dataset(out))))
+    summary = dataset_summary(Dataset(out))
+    click.echo(format_dataset_summary(summary))
     click.echo(f"built in {time.perf_counter() - started:.0f} s", err=True)
+    if summary["problems"]:
+        sys.exit(1)
 
 
 @dataset.command("info")
@@ -377,29 +415,32 @@ def train_command(
     """Learn a Q-function (or the supervised baseline) on one fold of DATASET; curves in RUN/metrics.csv."""
     from backchannel.learn import LearnerConfig, TrainConfig, train
 
-    config = TrainConfig(
-        model=model,  # type: ignore[arg-type]
-        learner=LearnerConfig(
-            kind=learner,  # type: ignore[arg-type]
-            gamma=gamma,
-            td_loss=td_loss,  # type: ignore[arg-type]
-            cql_alpha=cql_alpha,
-            bcq_threshold=bcq_threshold,
-        ),
-        fold=fold,
-        batch=batch,
-        sequences=sequences,
-        target_update=target_update,
-        polyak=polyak,
-        laugh_weight=laugh_weight,
-        samples=samples,
-        seq_len=seq_len,
-        burn_in=burn_in,
-        lr=lr,
-        eval_every=eval_every,
-        seed=seed,
-        checkpoint_every=max(eval_every, samples // 10),
-    )
+    try:
+        config = TrainConfig(
+            model=model,  # type: ignore[arg-type]
+            learner=LearnerConfig(
+                kind=learner,  # type: ignore[arg-type]
+                gamma=gamma,
+                td_loss=td_loss,  # type: ignore[arg-type]
+                cql_alpha=cql_alpha,
+                bcq_threshold=bcq_threshold,
+            ),
+            fold=fold,
+            batch=batch,
+            sequences=sequences,
+            target_update=target_update,
+            polyak=polyak,
+            laugh_weight=laugh_weight,
+            samples=samples,
+            seq_len=seq_len,
+            burn_in=burn_in,
+            lr=lr,
+            eval_every=eval_every,
+            seed=seed,
+            checkpoint_every=max(eval_every, samples // 10),
+        )
+    except ParameterError as exc:
+        raise _option_error(exc) from None
     result = train(
         dataset_path, out, config, resume=resume, progress=True, device=device, tensorboard=tensorboard, threads=threads
     )

@@ -13,6 +13,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import typing
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
@@ -42,7 +43,47 @@ def config_from_dict(cls: type[_C], data: dict[str, Any]) -> _C:
     unknown = sorted(set(data) - names)
     if unknown:
         raise ParameterError(f"{cls.__name__} has no field(s) {', '.join(unknown)}")
+    hints = typing.get_type_hints(cls)
+    for name, value in data.items():
+        data[name] = _typed(value, hints[name], f"{cls.__name__}.{name}")
     return cls(**data)
+
+
+def _typed(value: Any, hint: Any, where: str) -> Any:
+    """``value`` as the field type ``hint`` wants (an int is a float; a list is a tuple), or a ParameterError.
+
+    A config file is typed text: ``n_mels = "40"`` or ``window_s = true`` must be refused where it is
+    read, naming the field, not fail (or worse, pass) somewhere deep in the pipeline.
+    """
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        if value in typing.get_args(hint) and not isinstance(value, bool):
+            return value
+        expected = "|".join(map(str, typing.get_args(hint)))
+    elif origin is tuple:
+        item = typing.get_args(hint)[0]
+        if isinstance(value, list | tuple):
+            return tuple(_typed(v, item, f"{where}[{i}]") for i, v in enumerate(value))
+        expected = f"a list of {getattr(item, '__name__', item)}"
+    elif hint is bool:
+        if isinstance(value, bool):
+            return value
+        expected = "true or false"
+    elif hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        expected = "a whole number"
+    elif hint is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        expected = "a number"
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+        expected = "a string"
+    else:  # a type this checker does not know: left to the dataclass's own validation
+        return value
+    raise ParameterError(f"{where}={value!r}: expected {expected}, found {type(value).__name__}")
 
 
 def config_hash(config: Any) -> str:
