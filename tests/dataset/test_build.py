@@ -91,14 +91,22 @@ def test_identical_whatever_the_worker_count(corpus: Path, built: Path, tmp_path
     _same(built, other)
 
 
-@pytest.mark.parametrize("delay", [0.3, 1.2, 2.5])
-def test_killed_build_resumes_to_the_same_bytes(corpus: Path, built: Path, tmp_path: Path, delay: float) -> None:
+@pytest.mark.parametrize("committed", [1, 4, 9])
+def test_killed_build_resumes_to_the_same_bytes(corpus: Path, built: Path, tmp_path: Path, committed: int) -> None:
+    """kill -9 once ``committed`` of the 12 trajectories are on disk (their shard summaries, written
+    after each shard), then resume: the same bytes as an uninterrupted build."""
     out = tmp_path / "killed"
     code = f"from backchannel.dataset import build_dataset\nbuild_dataset({str(corpus)!r}, {str(out)!r}, workers=1)\n"
     proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.DEVNULL)
-    time.sleep(delay)
+    deadline = time.monotonic() + 300
+    while len(list((out / ".shards").glob("[0-9]*.json"))) < committed and proc.poll() is None:
+        assert time.monotonic() < deadline, "the build wrote no shard in 300 s"
+        time.sleep(0.01)  # polling, not waiting for a guess: the kill follows what is on disk
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    assert proc.returncode == -signal.SIGKILL  # killed mid-build, not finished before the signal
+    assert not (out / "manifest.json").exists()
+    assert len(list((out / ".shards").glob("[0-9]*.json"))) >= committed
     build_dataset(corpus, out, workers=2, warn=lambda m: None)
     _same(built, out)
 
@@ -121,8 +129,7 @@ def test_missing_connection_event_kinds_warn_or_fail(corpus: Path, tmp_path: Pat
     config = DatasetConfig(reward=RewardConfig(kinds=("laugh", "nod")))
     build_dataset(corpus, tmp_path / "w", config=config, warn=messages.append)
     lacking = Dataset(tmp_path / "w").manifest["missing_ce_kinds"]
-    if lacking:
-        assert any("lack" in m for m in messages)
+    assert bool(lacking) == any("lack" in m for m in messages)  # a warning exactly when kinds are missing
     from backchannel.corpus import FolderCorpusWriter
     from backchannel.corpus._folder import DialogRecord, EventRecord
 
@@ -134,6 +141,10 @@ def test_missing_connection_event_kinds_warn_or_fail(corpus: Path, tmp_path: Pat
     )
     with pytest.raises(DataError, match="mutual_gaze .*missing in 1 of 1 dialogs"):
         build_dataset(bare, tmp_path / "strict", strict=True)
+    messages.clear()
+    build_dataset(bare, tmp_path / "lenient", warn=messages.append)
+    assert Dataset(tmp_path / "lenient").manifest["missing_ce_kinds"]["mutual_gaze"] == 1
+    assert any("mutual_gaze (missing in 1 of 1 dialogs)" in m for m in messages)
 
 
 def test_short_dialogs_are_skipped_and_reported(tmp_path: Path) -> None:

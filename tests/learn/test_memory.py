@@ -61,15 +61,15 @@ def balanced_accuracy(run: Path, trajectories: list[ArrayTrajectory], truth: lis
 
 
 @pytest.mark.parametrize(
-    "model,updates,seed,learns",
-    [
-        ("fc-lstm", 300, 0, True),
-        pytest.param("fc-lstm", 300, 1, True, marks=pytest.mark.slow),
-        pytest.param("lstm2", 800, 1, True, marks=pytest.mark.slow),
-        ("mlp", 400, 0, False),
+    "model,updates,seed,low,high",
+    [  # a recurrent net learns the cue (balanced accuracy > 0.85); the MLP cannot see it (< 0.6)
+        ("fc-lstm", 300, 0, 0.85, 1.0),
+        pytest.param("fc-lstm", 300, 1, 0.85, 1.0, marks=pytest.mark.slow),
+        pytest.param("lstm2", 800, 1, 0.85, 1.0, marks=pytest.mark.slow),
+        ("mlp", 400, 0, 0.0, 0.6),
     ],
 )
-def test_only_a_recurrent_network_learns_a_cue_older_than_its_state(task, tmp_path, model, updates, seed, learns):
+def test_only_a_recurrent_network_learns_a_cue_older_than_its_state(task, tmp_path, model, updates, seed, low, high):
     root, trajectories, truth = task
     per_update = 16 * 80 if model != "mlp" else 256
     config = TrainConfig(
@@ -86,7 +86,7 @@ def test_only_a_recurrent_network_learns_a_cue_older_than_its_state(task, tmp_pa
     )
     train(root, tmp_path / "run", config, tensorboard=False)
     score = balanced_accuracy(tmp_path / "run", trajectories, truth)
-    if learns:
-        assert score > 0.85, f"{model} did not learn the delayed cue (balanced accuracy {score:.2f})"
-    else:
-        assert score < 0.6, f"the MLP cannot see the cue, yet scored {score:.2f}: the task leaks"
+    assert low < score <= high, (
+        f"{model}: balanced accuracy {score:.2f}, expected in ({low}, {high}] (recurrent: learns the delayed cue; "
+        "MLP: cannot see it, else the task leaks)"
+    )

@@ -136,9 +136,15 @@ def test_device_choice() -> None:
     assert resolve_device("cpu") == torch.device("cpu")
     with pytest.raises(ParameterError, match="expected auto, cpu or cuda"):
         resolve_device("tpu")
-    if not torch.cuda.is_available():
-        with pytest.raises(ParameterError, match="no CUDA GPU"):
-            resolve_device("cuda")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present: cuda is a valid device here")
+def test_cuda_without_a_gpu_is_refused() -> None:
+    from backchannel import ParameterError
+    from backchannel.learn import resolve_device
+
+    with pytest.raises(ParameterError, match="no CUDA GPU"):
+        resolve_device("cuda")
 
 
 def test_train_cli(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
