@@ -1093,32 +1093,52 @@ def run_cli(args: list[str]) -> tuple[int, str, str]:
     return int(code or 0), out.getvalue(), err.getvalue()
 
 
-def check(c: Case, m: Materials, tmp: Path) -> str:
-    """Run case ``c`` in ``tmp``; assert what the catalogue promises; return the line the user sees."""
+def outside(tree: dict[str, str], out: str | None) -> dict[str, str]:
+    """A snapshot without the command's own output (``out``, relative to the snapshot's root)."""
+    if out is None:
+        return tree
+    return {k: v for k, v in tree.items() if k != out and not k.startswith(out + "/")}
+
+
+def run_case(c: Case, m: Materials, tmp: Path) -> tuple[int, str, str, Setup]:
+    """Run case ``c`` in ``tmp``: (status, stdout, stderr, setup), asserting that nothing outside its
+    output changed (in its folder or among the shared materials) and that no traceback was printed."""
     setup = c.make(m, tmp)
     roots = [tmp, m.corpus.parent]
     before = [snapshot(r) for r in roots]
     code, out, err = run_cli(setup.args)
     assert "Traceback" not in out + err, err
-    assert code == c.status, (code, out, err)
-    if c.status == 2:
-        errors = [line for line in err.splitlines() if line.startswith("error:")]
-        assert len(errors) == 1 and err.rstrip().endswith(errors[0]), err
-        shown = errors[0]
-        assert shown.startswith(f"error: {setup.where}"), shown
-    else:
-        listed = [line for line in out.splitlines() if str(setup.where) in line]
-        assert listed, out
-        shown = listed[0].strip()
-    assert c.message in shown, shown
-    after = [snapshot(r) for r in roots]
-    for old, new in zip(before, after, strict=True):
-        if setup.out is not None:
-            rel = str(setup.out.relative_to(tmp))
-            new = {k: v for k, v in new.items() if k != rel and not k.startswith(rel + "/")}
-            old = {k: v for k, v in old.items() if k != rel and not k.startswith(rel + "/")}
-        assert new == old, sorted(set(new.items()) ^ set(old.items()))[:5]
-    return shown
+    rel = str(setup.out.relative_to(tmp)) if setup.out is not None else None
+    for root, old in zip(roots, before, strict=True):
+        new = snapshot(root)
+        changed = set(outside(new, rel).items()) ^ set(outside(old, rel).items())
+        assert not changed, sorted(changed)[:5]
+    return code, out, err, setup
+
+
+def check_error(c: Case, m: Materials, tmp: Path) -> str:
+    """A status-2 case: one line ``error: WHERE: ...`` on stderr, the last one, holding the message."""
+    code, out, err, setup = run_case(c, m, tmp)
+    assert code == 2, (code, out, err)
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and err.rstrip().endswith(errors[0]), err
+    assert errors[0].startswith(f"error: {setup.where}") and c.message in errors[0], errors[0]
+    return errors[0]
+
+
+def check_problem(c: Case, m: Materials, tmp: Path) -> str:
+    """A status-1 case: the work finished and its summary lists the file with the reason; no error line."""
+    code, out, err, setup = run_case(c, m, tmp)
+    assert code == 1, (code, out, err)
+    assert not [line for line in err.splitlines() if line.startswith("error:")], err
+    listed = [line.strip() for line in out.splitlines() if str(setup.where) in line and c.message in line]
+    assert listed, out
+    return listed[0]
+
+
+def check(c: Case, m: Materials, tmp: Path) -> str:
+    """The line the user sees for case ``c``, checked as its status says."""
+    return (check_error if c.status == 2 else check_problem)(c, m, tmp)
 
 
 @pytest.fixture(scope="module")
@@ -1126,9 +1146,18 @@ def materials(tmp_path_factory: pytest.TempPathFactory) -> Materials:
     return make_materials(tmp_path_factory.mktemp("materials"))
 
 
-@pytest.mark.parametrize("c", CASES, ids=[c.id for c in CASES])
-def test_bad_input(c: Case, materials: Materials, tmp_path: Path) -> None:
-    check(c, materials, tmp_path)
+ERRORS = [c for c in CASES if c.status == 2]
+PROBLEMS = [c for c in CASES if c.status == 1]
+
+
+@pytest.mark.parametrize("c", ERRORS, ids=[c.id for c in ERRORS])
+def test_bad_input_is_one_error_line(c: Case, materials: Materials, tmp_path: Path) -> None:
+    check_error(c, materials, tmp_path)
+
+
+@pytest.mark.parametrize("c", PROBLEMS, ids=[c.id for c in PROBLEMS])
+def test_dropped_data_is_listed_with_status_1(c: Case, materials: Materials, tmp_path: Path) -> None:
+    check_problem(c, materials, tmp_path)
 
 
 def test_the_catalogue_lists_every_case_once() -> None:
