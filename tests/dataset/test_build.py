@@ -91,14 +91,22 @@ def test_identical_whatever_the_worker_count(corpus: Path, built: Path, tmp_path
     _same(built, other)
 
 
-@pytest.mark.parametrize("delay", [0.3, 1.2, 2.5])
-def test_killed_build_resumes_to_the_same_bytes(corpus: Path, built: Path, tmp_path: Path, delay: float) -> None:
+@pytest.mark.parametrize("committed", [1, 4, 9])
+def test_killed_build_resumes_to_the_same_bytes(corpus: Path, built: Path, tmp_path: Path, committed: int) -> None:
+    """kill -9 once ``committed`` of the 12 trajectories are on disk (their shard summaries, written
+    after each shard), then resume: the same bytes as an uninterrupted build."""
     out = tmp_path / "killed"
     code = f"from backchannel.dataset import build_dataset\nbuild_dataset({str(corpus)!r}, {str(out)!r}, workers=1)\n"
     proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.DEVNULL)
-    time.sleep(delay)
+    deadline = time.monotonic() + 300
+    while len(list((out / ".shards").glob("[0-9]*.json"))) < committed and proc.poll() is None:
+        assert time.monotonic() < deadline, "the build wrote no shard in 300 s"
+        time.sleep(0.01)  # polling, not waiting for a guess: the kill follows what is on disk
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    assert proc.returncode == -signal.SIGKILL  # killed mid-build, not finished before the signal
+    assert not (out / "manifest.json").exists()
+    assert len(list((out / ".shards").glob("[0-9]*.json"))) >= committed
     build_dataset(corpus, out, workers=2, warn=lambda m: None)
     _same(built, out)
 
@@ -121,8 +129,7 @@ def test_missing_connection_event_kinds_warn_or_fail(corpus: Path, tmp_path: Pat
     config = DatasetConfig(reward=RewardConfig(kinds=("laugh", "nod")))
     build_dataset(corpus, tmp_path / "w", config=config, warn=messages.append)
     lacking = Dataset(tmp_path / "w").manifest["missing_ce_kinds"]
-    if lacking:
-        assert any("lack" in m for m in messages)
+    assert bool(lacking) == any("lack" in m for m in messages)  # a warning exactly when kinds are missing
     from backchannel.corpus import FolderCorpusWriter
     from backchannel.corpus._folder import DialogRecord, EventRecord
 
@@ -134,6 +141,10 @@ def test_missing_connection_event_kinds_warn_or_fail(corpus: Path, tmp_path: Pat
     )
     with pytest.raises(DataError, match="mutual_gaze .*missing in 1 of 1 dialogs"):
         build_dataset(bare, tmp_path / "strict", strict=True)
+    messages.clear()
+    build_dataset(bare, tmp_path / "lenient", warn=messages.append)
+    assert Dataset(tmp_path / "lenient").manifest["missing_ce_kinds"]["mutual_gaze"] == 1
+    assert any("mutual_gaze (missing in 1 of 1 dialogs)" in m for m in messages)
 
 
 def test_short_dialogs_are_skipped_and_reported(tmp_path: Path) -> None:
@@ -273,3 +284,75 @@ def test_leave_one_speaker_out_folds(corpus: Path, tmp_path: Path) -> None:
     for k, fold in enumerate(ds.folds):
         assert {t.environment for t in ds.split(k, "test")} == {fold["held_out"]}
         assert fold["held_out"] not in {t.environment for t in ds.split(k, "train")}
+
+
+def _one_line_error(err: str, where: Path) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {where}: "), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_force_refuses_an_unrelated_folder_and_deletes_nothing(capsys, corpus: Path, tmp_path: Path) -> None:
+    from tree import snapshot
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("years of work\n")
+    (mine / "manifest.json").write_text('{"format": "someone-else"}\n')
+    before = snapshot(tmp_path)
+    for force in (["--force"], []):
+        code, _, err = run(capsys, "dataset", "build", str(corpus), "--out", str(mine), "--workers", "1", *force)
+        assert code == 2 and "is not a dataset" in _one_line_error(err, mine)
+    assert snapshot(tmp_path) == before
+
+
+def test_force_refuses_the_corpus_itself(capsys, corpus: Path) -> None:
+    from tree import snapshot
+
+    before = snapshot(corpus)
+    code, _, err = run(capsys, "dataset", "build", str(corpus), "--out", str(corpus), "--force")
+    assert code == 2 and "corpus.toml" in _one_line_error(err, corpus)
+    assert snapshot(corpus) == before
+
+
+def test_force_refuses_a_file(capsys, corpus: Path, tmp_path: Path) -> None:
+    target = tmp_path / "notes.txt"
+    target.write_text("keep me\n")
+    code, _, err = run(capsys, "dataset", "build", str(corpus), "--out", str(target), "--force")
+    assert code == 2 and "must be a folder" in _one_line_error(err, target)
+    assert target.read_text() == "keep me\n"
+
+
+def test_force_replaces_a_dataset_and_keeps_what_others_put_in_it(corpus: Path, built: Path, tmp_path: Path) -> None:
+    import shutil
+
+    out = tmp_path / "ds"
+    shutil.copytree(built, out)
+    (out / "README.txt").write_text("my notes on this dataset\n")
+    build_dataset(corpus, out, config=DatasetConfig(reward=RewardConfig(window_s=10)), force=True, warn=lambda m: None)
+    assert Dataset(out).manifest["config"]["reward"]["window_s"] == 10
+    assert (out / "README.txt").read_text() == "my notes on this dataset\n"
+
+
+def test_an_array_built_dataset_exports_and_summarises(capsys, tmp_path: Path, monkeypatch) -> None:
+    """dataset_from_arrays writes no config or corpus: info and the Minari export say so, not KeyError."""
+    import minari
+
+    from backchannel.dataset import ArrayTrajectory, dataset_from_arrays
+
+    rng = np.random.default_rng(0)
+    trajectories = [
+        ArrayTrajectory(
+            rng.standard_normal((30, 3)).astype(np.float32), np.zeros(30, np.uint8), np.ones(30, np.float32), f"s{i}"
+        )
+        for i in range(2)
+    ]
+    root = dataset_from_arrays(tmp_path / "arrays", trajectories)
+    code, out, err = run(capsys, "dataset", "info", str(root), "--json")
+    assert code == 0 and json.loads(out)["config_hash"] is None, err
+    code, _, err = run(capsys, "dataset", "export", str(root), "--to", "minari", "--out", str(tmp_path / "m"))
+    assert code == 0, err
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "m"))
+    loaded = minari.load_dataset("backchannel/laughs-v0")
+    assert loaded.total_episodes == 2 and "built from arrays" in loaded.storage.metadata["description"]

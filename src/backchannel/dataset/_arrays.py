@@ -8,7 +8,6 @@ evaluation, export) takes it unchanged.
 from __future__ import annotations
 
 import os
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 
 from backchannel._version import __version__
 from backchannel.dataset._build import _atomic_json, _atomic_npz, _folds
-from backchannel.dataset._store import FORMAT, VERSION
+from backchannel.dataset._store import FORMAT, VERSION, remove_store
 from backchannel.errors import CheckpointError, DataError
 
 __all__ = ["ArrayTrajectory", "dataset_from_arrays"]
@@ -66,9 +65,8 @@ def dataset_from_arrays(
     for i, t in enumerate(trajectories):
         if t.events is not None and np.shape(t.events) != (len(t.states), 6, 2):
             raise DataError(f"trajectory {i}: events of shape {np.shape(t.events)}, expected ({len(t.states)}, 6, 2)")
-    if root.exists():
-        shutil.rmtree(root)
-    root.mkdir(parents=True)
+    remove_store(root)  # only a dataset's own files; any other non-empty folder is refused
+    root.mkdir(parents=True, exist_ok=True)
     total = sum(len(t.states) for t in trajectories)
     states = np.lib.format.open_memmap(root / ".states.tmp.npy", mode="w+", dtype=np.float32, shape=(total, dim))
     actions = np.empty(total, np.uint8)
@@ -118,6 +116,8 @@ def dataset_from_arrays(
         "format": FORMAT,
         "version": VERSION,
         "config": None,
+        "config_hash": None,  # no feature or reward config made these arrays, and no corpus
+        "corpus_fingerprint": None,
         "corpus": {"path": None, "name": "arrays", "format": "arrays", "dialogs": len(trajectories)},
         "versions": {"backchannel": __version__},
         "counts": {
@@ -126,7 +126,7 @@ def dataset_from_arrays(
             "state_dim": dim,
             "sessions": sorted({t.session for t in trajectories}),
         },
-        "missing_ce_kinds": [],
+        "missing_ce_kinds": {},
         "problems": [],
         "trajectories": plan,
     }
