@@ -49,7 +49,7 @@ def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.Ca
     ):
         assert (tmp_path / "r" / "figures" / png).stat().st_size > 0, png
     results = json.loads((tmp_path / "r" / "work" / "eval" / "fold0" / "results.json").read_text())
-    assert set(results["runs"]) == {"mlp", "fc-lstm-80", "supervised", "mlp-cql"}
+    assert set(results["runs"]) == {"mlp", "fc-lstm-80", "supervised", "mlp-cql", "reference"}
     assert results["runs"]["mlp"]["policies"]["greedy"]["deployed"]["dialogs"] == 2  # one session, both roles
 
     # a rerun finds everything finished: the same report, nothing retrained

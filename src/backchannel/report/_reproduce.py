@@ -187,7 +187,8 @@ def reproduce(
         target = work / "eval" / f"fold{k}"
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
         done = target / "results.json"
-        if done.exists() and sorted(json.loads(done.read_text())["runs"]) == sorted(r.name for r in runs):
+        evaluated = set(json.loads(done.read_text())["runs"]) - {"reference"} if done.exists() else set()
+        if done.exists() and sorted(evaluated) == sorted(r.name for r in runs):
             continue
         truth = simulated and k in c.truth_folds
         log(f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}")
