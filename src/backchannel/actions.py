@@ -185,6 +185,37 @@ def _trace(
             row += 1
 
 
+@numba.njit(cache=True)
+def _act(
+    onset: np.ndarray,
+    u: np.ndarray,
+    lengths: np.ndarray,
+    cont: np.ndarray,
+    gap: int,
+    max_steps: int,
+    out: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    row = 0
+    for n in lengths:
+        e, s = 0, _NEVER
+        for _ in range(n):
+            if e > 0:
+                p = cont[min(e, max_steps)]
+            elif s >= gap:
+                p = onset[row]
+            else:
+                p = 0.0
+            a = u[row] < p
+            out[row] = a
+            if a:
+                e += 1
+                s = 0
+            else:
+                e = 0
+                s = min(s + 1, _NEVER)
+            row += 1
+
+
 def gate_trace(actions: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The gate's state before each logged action: (elapsed, silent) per row of concatenated trajectories.
 
@@ -281,6 +312,22 @@ class ActionModel:
             return np.where(np.asarray(choose, bool), 1 - eps, eps).astype(np.float64)
         elapsed, silent = gate_trace(actions, lengths)
         return self.laugh_probability(self.target_onset(choose), elapsed, silent)
+
+    def realised_laughing(self, onset: np.ndarray, lengths: np.ndarray, *, seed: int = 0) -> np.ndarray:
+        """The laughs (bool per row) of a policy with onset probability ``onset`` at every row, acting
+        through the gate over concatenated trajectories ``lengths``: how often it would really laugh."""
+        u = np.random.default_rng(seed).random(len(onset))
+        out = np.zeros(len(onset), np.uint8)
+        _act(
+            np.ascontiguousarray(onset, np.float64),
+            u,
+            np.ascontiguousarray(lengths, np.int64),
+            self.continuation,
+            self.gap,
+            self.max_steps,
+            out,
+        )
+        return out.astype(bool)
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -72,6 +72,11 @@ class EvaluateConfig:
     references: bool = True
     """also evaluate reference policies: never laughing, random bouts at the data's rate, and (simulated
     corpus) the oracle that sees the user's opportunities"""
+    compare_oracle: bool = True
+    """simulated corpus, bout model: also the headline estimate with the simulator's true pi_b, so that the
+    error of estimating pi_b and the error of the estimator can be told apart"""
+    threads: int = 1
+    """PyTorch threads (one: several OpenMP pools on 2 cores are many times slower)"""
     fqe: FQEConfig = field(default_factory=FQEConfig)
     dr_policies: str = "greedy"
     """which policies get an FQE model for the doubly robust estimator: greedy | all"""
@@ -187,6 +192,13 @@ def _behavior(
     return p, cal.to_dict()
 
 
+def _laughing(model: ActionModel, choose: np.ndarray, lengths: np.ndarray, bout: bool) -> float:
+    """The share of steps a policy would laugh, acting with its choices through the gate (bout), or chosen (step)."""
+    if not bout:
+        return float(np.mean(choose))
+    return float(np.mean(model.realised_laughing(model.target_onset(choose), lengths)))
+
+
 def _split_half(values: np.ndarray) -> float:
     """Spearman between the policies' true values from the first and the second half of the rollouts."""
     if values.shape[-1] < 2:
@@ -207,6 +219,26 @@ def evaluate_runs(
 ) -> dict[str, Any]:
     """Evaluate ``runs`` on fold ``fold``'s test split of the dataset; write EVAL; return results.json's content."""
     c = config or EvaluateConfig()
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, c.threads))
+    try:
+        return _evaluate(runs, dataset_path, fold, out, c, truth=truth, log=log)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _evaluate(
+    runs: Sequence[str | os.PathLike[str]],
+    dataset_path: str | os.PathLike[str],
+    fold: int,
+    out: str | os.PathLike[str],
+    c: EvaluateConfig,
+    *,
+    truth: bool,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     ds = Dataset(dataset_path)
@@ -257,6 +289,12 @@ def evaluate_runs(
     else:
         behavior_laugh, cal = _behavior(ds, fold, c.behavior, root, log)
     base = OPEData(rewards, actions, behavior_laugh, behavior_laugh, lengths, events=events)
+    oracle_base = None
+    if c.compare_oracle and bout and origin is not None and c.behavior_source != "oracle" and events is not None:
+        from backchannel.evaluate._truth import oracle_behavior
+
+        true_pb = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
+        oracle_base = OPEData(rewards, actions, true_pb, true_pb, lengths, events=events)
     opc = dataclasses.replace(c.ope, window=ds.reward_config.window_steps(step_s), window_s=ds.reward_config.window_s)
 
     points = None
@@ -296,6 +334,9 @@ def evaluate_runs(
             if estimator.startswith("causal") and data.events is None:
                 continue
             estimates[estimator] = ESTIMATORS[estimator](data, opc).to_dict()
+        if oracle_base is not None and c.headline in ESTIMATORS and not c.headline.endswith("_dr"):
+            with_truth = dataclasses.replace(oracle_base, target_laugh=pi)
+            estimates[f"{c.headline}@oracle_pi_b"] = ESTIMATORS[c.headline](with_truth, opc).to_dict()
         return estimates
 
     for run in runs:
@@ -313,7 +354,8 @@ def evaluate_runs(
             want_dr = c.dr_policies == "all" or policy.kind == "greedy"
             record: dict[str, Any] = {
                 "kind": policy.kind,
-                "fraction": float(np.mean(choose)),
+                "fraction": _laughing(model, choose, lengths, bout),
+                "chosen_fraction": float(np.mean(choose)),
                 "requested_fraction": policy.fraction,
                 "onsets_per_ready_step": float(np.mean(choose[ready])) if ready.any() else float("nan"),
                 "threshold": policy.threshold,
@@ -351,9 +393,10 @@ def evaluate_runs(
                 pi = model.laugh_probability(np.full(len(rows), model.base_onset), elapsed, silent)
             else:
                 pi = model.target_laugh(choice, actions, lengths)
+            onset = np.full(len(rows), model.base_onset) if ref == "random-bouts" else model.target_onset(choice)
             entry["policies"][ref] = {
                 "kind": "reference",
-                "fraction": float("nan") if ref == "random-bouts" else float(np.mean(choice)),
+                "fraction": float(np.mean(model.realised_laughing(onset, lengths))),
                 "threshold": float("nan"),
                 "estimates": estimate(pi, False, ref),
             }
@@ -380,10 +423,23 @@ def evaluate_runs(
         )
         _save_truth(root / "truth_windows.npz", v, ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted], points)
 
+        # the recorded return of each replayed window, known over *all* windows: a control variate that
+        # turns the truth on a sample of windows into the truth over every window (what the estimates claim)
+        discount = opc.gamma ** np.arange(opc.horizon)
+        starts = np.array([test[int(i)].offset for i in points.trajectory]) + points.row
+        recorded = np.array([float(np.dot(discount, ds.rewards[s : s + opc.horizon])) for s in starts])
+        everywhere = behavior["value"]
+
         def summary(values: np.ndarray, unit: str = "windows") -> dict[str, float]:
             per = values.mean(axis=-1) if values.ndim > 1 else values
             sem = float(per.std(ddof=1) / np.sqrt(len(per))) if len(per) > 1 else float("nan")
-            return {"value": float(per.mean()), "sem": sem, unit: len(per)}
+            out = {"value": float(per.mean()), "sem": sem, unit: len(per)}
+            if unit == "windows":
+                gain = per - recorded
+                out["sampled_windows_value"] = out["value"]
+                out["value"] = float(everywhere + gain.mean())
+                out["sem"] = float(gain.std(ddof=1) / np.sqrt(len(gain))) if len(gain) > 1 else float("nan")
+            return out
 
         results["behavior"]["truth"] = summary(v[0])
         for (run_name, policy_name, _), values in zip(wanted, v[1:], strict=True):

@@ -7,7 +7,60 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-__all__ = ["plot_ope_sweep"]
+__all__ = ["plot_ope_protocols", "plot_ope_sweep"]
+
+
+def _draw_sweep(ax: Any, many: list[dict[str, Any]], estimator: str) -> None:
+    """Each run's rate policies against their laugh fraction on ``ax`` (mean over folds), truths as open marks."""
+    import numpy as np
+
+    names = list(dict.fromkeys(name for r in many for name in r["runs"] if name != "reference"))
+    for i, name in enumerate(names):
+        curves: dict[str, list[tuple[float, float, float, float, float]]] = {}
+        for r in many:
+            entry = r["runs"].get(name)
+            if entry is None:
+                continue
+            for pname, record in entry["policies"].items():
+                if record["kind"] != "rate" or estimator not in record["estimates"]:
+                    continue
+                e = record["estimates"][estimator]
+                low = e["ci_low"] if e["ci_low"] is not None else float("nan")
+                high = e["ci_high"] if e["ci_high"] is not None else float("nan")
+                truth = record.get("truth", {}).get("value", float("nan"))
+                curves.setdefault(pname, []).append((record["fraction"], e["value"], low, high, truth))
+        if not curves:
+            continue
+        with warnings.catch_warnings():  # folds without ground truth leave nan in the truth column
+            warnings.simplefilter("ignore", RuntimeWarning)
+            rows = np.array(
+                sorted((np.nanmean(np.array(v, float), axis=0) for v in curves.values()), key=lambda r: r[0])
+            )
+        color = f"C{i % 10}"
+        x = np.maximum(rows[:, 0] * 100, 1e-3)
+        ax.plot(x, rows[:, 1], "o-", color=color, label=name, linewidth=1.2, ms=4)
+        # thin whiskers rather than bands: eleven overlapping bands bury the curves
+        ax.errorbar(
+            x,
+            rows[:, 1],
+            yerr=[rows[:, 1] - rows[:, 2], rows[:, 3] - rows[:, 1]],
+            fmt="none",
+            ecolor=color,
+            elinewidth=0.6,
+            alpha=0.5,
+            capsize=0,
+        )
+        if np.isfinite(rows[:, 4]).any():
+            ax.plot(x, rows[:, 4], "o", mfc="none", color=color, ms=8, label=f"{name} (true)")
+    batch = float(np.mean([r["behavior"]["value"]["value"] for r in many]))
+    ax.axhline(batch, color="k", linestyle="--", linewidth=1, label=f"batch data ({batch:.2f})")
+    truths = [r["behavior"]["truth"]["value"] for r in many if "truth" in r["behavior"]]
+    if truths:
+        ax.axhline(float(np.mean(truths)), color="k", linestyle=":", linewidth=1, label="batch data (true)")
+    ax.set_xscale("log")
+    ax.set_xlabel("laughs (% of evaluation steps)")
+    ax.set_ylabel(f"value, {estimator.replace('_', '-')} (H = {many[0]['config']['ope']['horizon']})")
+    ax.grid(alpha=0.3)
 
 
 def plot_ope_sweep(
@@ -22,52 +75,24 @@ def plot_ope_sweep(
     ``results`` is one evaluation's results.json, or several (folds): then each run's curve is the
     mean over folds at each swept fraction. Ground-truth values, when present, are open markers.
     """
+    return plot_ope_protocols([(title or "", results if isinstance(results, list) else [results], estimator)], path)
+
+
+def plot_ope_protocols(panels: list[tuple[str, list[dict[str, Any]], str]], path: str | os.PathLike[str]) -> Path:
+    """One panel per protocol, ``(title, evaluations, estimator)`` each, with one legend outside the axes."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
-    many = results if isinstance(results, list) else [results]
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    names = list(dict.fromkeys(name for r in many for name in r["runs"]))
-    for i, name in enumerate(names):
-        curves: dict[str, list[tuple[float, float, float, float, float]]] = {}
-        for r in many:
-            entry = r["runs"].get(name)
-            if entry is None:
-                continue
-            for pname, record in entry["policies"].items():
-                if record["kind"] != "rate" or estimator not in record["estimates"]:
-                    continue
-                e = record["estimates"][estimator]
-                truth = record.get("truth", {}).get("value", float("nan"))
-                curves.setdefault(pname, []).append((record["fraction"], e["value"], e["ci_low"], e["ci_high"], truth))
-        if not curves:
-            continue
-        with warnings.catch_warnings():  # folds without ground truth leave nan in the truth column
-            warnings.simplefilter("ignore", RuntimeWarning)
-            rows = np.array(
-                sorted((np.nanmean(np.array(v, float), axis=0) for v in curves.values()), key=lambda r: r[0])
-            )
-        color = f"C{i % 10}"
-        ax.plot(rows[:, 0] * 100, rows[:, 1], "o-", color=color, label=name)
-        ax.fill_between(rows[:, 0] * 100, rows[:, 2], rows[:, 3], color=color, alpha=0.15, linewidth=0)
-        if np.isfinite(rows[:, 4]).any():
-            ax.plot(rows[:, 0] * 100, rows[:, 4], "o", mfc="none", color=color, ms=9, label=f"{name} (true)")
-    batch = float(np.mean([r["behavior"]["value"]["value"] for r in many]))
-    ax.axhline(batch, color="k", linestyle="--", linewidth=1, label=f"batch data ({batch:.2f})")
-    truths = [r["behavior"]["truth"]["value"] for r in many if "truth" in r["behavior"]]
-    if truths:
-        ax.axhline(float(np.mean(truths)), color="k", linestyle=":", linewidth=1, label="batch data (true)")
-    ax.set_xscale("log")
-    ax.set_xlabel("laughs (% of evaluation steps)")
-    ax.set_ylabel(f"value, {estimator.replace('_', '-')} (H = {many[0]['config']['ope']['horizon']})")
-    ax.set_title(title or f"Off-policy evaluation, {len(many)} fold(s)")
-    ax.legend(fontsize=7, ncol=2)
-    ax.grid(alpha=0.3)
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.2 * len(panels) + 2.6, 4.6), squeeze=False)
+    for ax, (title, many, estimator) in zip(axes[0], panels, strict=True):
+        _draw_sweep(ax, many, estimator)
+        ax.set_title(title or f"Off-policy evaluation, {len(many)} fold(s)", fontsize=10)
+    handles, labels = axes[0][-1].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="center left", bbox_to_anchor=(0.995, 0.5), fontsize=7, frameon=False)
     fig.tight_layout()
     target = Path(path)
-    fig.savefig(target, dpi=120)
+    fig.savefig(target, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return target

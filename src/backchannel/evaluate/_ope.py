@@ -122,6 +122,9 @@ class OPEConfig:
     """T, the pace window in seconds (the pace divides by it)"""
     min_ess: float = 30.0
     """an estimate whose effective sample size at the window's last step is below this is flagged (unsupported)"""
+    min_ess_share: float = 0.05
+    """... or below this share of the windows: windows overlap by H - 1 steps, so an ESS of a few hundred
+    windows out of tens of thousands is a handful of independent stretches of dialog"""
     max_top10_share: float = 0.5
     """... as is one whose ten largest window weights carry more than this share"""
 
@@ -327,7 +330,8 @@ class OPEResult:
     top10_share: float = math.nan
     """the share of all whole-window weight that the ten largest windows carry"""
     supported: bool = True
-    """False when ess_last < OPEConfig.min_ess or top10_share > OPEConfig.max_top10_share: flag, do not rank"""
+    """False when ess_last < OPEConfig.min_ess (or < min_ess_share of the windows) or top10_share >
+    OPEConfig.max_top10_share: flag, do not rank"""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready values; a nan (no interval) becomes None."""
@@ -613,7 +617,8 @@ def _run(data: OPEData, config: OPEConfig | None, plan: _Plan) -> OPEResult:
         low, high = (float(x) for x in np.quantile(boot, [alpha / 2, 1 - alpha / 2]))
     largest, share = _window_weight_diagnostics(data, config, plan.log_ratio)
     ess_last = float(ess[~np.isnan(ess)][-1])
-    supported = bool(ess_last >= config.min_ess and not share > config.max_top10_share)
+    enough = ess_last >= max(config.min_ess, config.min_ess_share * n_windows)
+    supported = bool(enough and not share > config.max_top10_share)
     return OPEResult(
         estimator=plan.name,
         value=value,

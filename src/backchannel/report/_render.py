@@ -170,7 +170,7 @@ def _table_html(header: list[str], rows: list[list[str]]) -> str:
 
 def render_report(out: str | os.PathLike[str], *, command: str = "backchannel reproduce --out REPORT") -> Path:
     """Write ``report.md``, ``index.html`` and the PNGs of the experiment in ``out/work``; returns index.html."""
-    from backchannel.evaluate._figures import plot_ope_sweep
+    from backchannel.evaluate._figures import plot_ope_protocols, plot_ope_sweep
 
     root = Path(out)
     work = root / "work"
@@ -204,12 +204,16 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
         figures / "mean_q.png",
         log=False,
     )
-    plot_ope_sweep(
-        [{**r, "runs": {n: r["runs"][n] for n in paper_names if n in r["runs"]}} for r in results],
-        figures / "ope.png",
-        estimator=_head(results[0]),
-        title=f"{_head(results[0])} against the fraction of laughs ({len(folds)} folds)",
-    )
+    paper_models = [{**r, "runs": {n: r["runs"][n] for n in paper_names if n in r["runs"]}} for r in results]
+    protocol = [work / "eval-paper" / f"fold{k}" / "results.json" for k in folds]
+    panels = [
+        (f"laugh bouts, {_head(results[0])}, truth as open marks ({len(folds)} folds)", paper_models, _head(results[0]))
+    ]
+    if all(p.exists() for p in protocol):
+        paper = [json.loads(p.read_text()) for p in protocol]
+        paper = [{**r, "runs": {n: r["runs"][n] for n in paper_names if n in r["runs"]}} for r in paper]
+        panels.insert(0, ("the paper's protocol: per-step 0.95 / 0.05, kNN, step-wise WIS", paper, "step_wis"))
+    plot_ope_protocols(panels, figures / "ope.png")
     if conservative:
         keep = ["mlp", "fc-lstm-80", *conservative]
         plot_ope_sweep(

@@ -209,6 +209,36 @@ def reproduce(
                 truth=truth,
                 log=log,
             )
+    # 4. the paper's protocol beside it: per-step 0.95 / 0.05 policies, per-step kNN, step-wise WIS (no truth)
+    from backchannel.actions import ActionModelConfig
+
+    for k in folds:
+        target = work / "eval-paper" / f"fold{k}"
+        runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
+        done = target / "results.json"
+        if done.exists() and sorted(json.loads(done.read_text())["runs"]) == sorted(r.name for r in runs):
+            continue
+        log(f"fold {k}: the paper's protocol (per-step policies, per-step kNN, step-wise WIS)")
+        with clock("evaluation, paper's protocol"):
+            evaluate_runs(
+                runs,
+                dataset_path,
+                k,
+                target,
+                EvaluateConfig(
+                    ope=OPEConfig(),
+                    estimators=("step_wis", "trajectory_wis"),
+                    headline="step_wis",
+                    action_model=ActionModelConfig(kind="step"),
+                    behavior_source="knn",
+                    references=False,
+                    compare_oracle=False,
+                    deployed_dialogs=0,
+                    progress=progress,
+                ),
+                truth=False,
+                log=log,
+            )
     clock.invocation_done()
     log("writing the report")
     return render_report(root, command=_command(corpus, c))

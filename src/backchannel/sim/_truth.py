@@ -21,7 +21,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -359,7 +359,7 @@ def deployed_values_many(
     heard = np.concatenate([groups[i] for i in listening]) if listening else np.zeros(0, np.int64)
     if listening:  # the policies hear the user's microphone through the streaming extractor
         from backchannel.config import FeatureConfig
-        from backchannel.features import StreamingExtractor
+        from backchannel.features._batch import BatchStreamingExtractor
         from backchannel.sim._corpus import mix, render_steps
         from backchannel.sim._render import RenderState
 
@@ -368,17 +368,15 @@ def deployed_values_many(
             [np.random.SeedSequence([seed, 9, first_dialog + i]).generate_state(2, np.uint64) for i in range(dialogs)]
         )
         audio = RenderState(np.tile(voices, (len(listening), 1, 1)), np.tile(render_seeds, (len(listening), 1)))
-        extractors = [StreamingExtractor(FeatureConfig()) for _ in heard]
+        batch = BatchStreamingExtractor(FeatureConfig(), len(heard))
     obs = np.zeros((rows, 209), np.float32)
     hidden = world.step(np.zeros(rows, np.int64))
     ce[0] = user_events(hidden, users, rw)
     for k in tqdm(range(1, c.n_steps), desc="truth: deployed", unit="step", disable=not progress):
         if listening:
             mic = mix(render_steps(audio, [_rows(hidden, heard)], c), c.crosstalk)[:, user]
-            for j, ex in enumerate(extractors):
-                states = ex.push(mic[j])
-                if len(states):
-                    obs[heard[j]] = states[-1]
+            states, ready = batch.push(mic)
+            obs[heard[ready]] = states[ready]
         actions = np.zeros(rows, np.int64)
         t = world.t.copy()
         for i, p in enumerate(chosen):
@@ -500,12 +498,11 @@ def branch_values_many(
     vectorised world; each policy sees (and is reset for) its own rows only, with the same fresh
     randomness per (start, rollout) as when it runs alone. ``progress`` shows a bar per pass.
     """
-    import copy
 
     from tqdm import tqdm
 
     from backchannel.config import FeatureConfig
-    from backchannel.features import StreamingExtractor
+    from backchannel.features._batch import BatchStreamingExtractor
     from backchannel.sim._corpus import dialog_ids, mix, render_seeds, render_steps, world_seed
     from backchannel.sim._people import session_persons
     from backchannel.sim._render import RenderState
@@ -530,12 +527,12 @@ def branch_values_many(
         np.array([[[p.f0, *p.formants] for p in pair] for pair in pairs]),
         np.stack([render_seeds(seed, d) for d in dialogs]),
     )
-    extractors_rec = [StreamingExtractor(FeatureConfig()) for _ in dialogs] if watch else []
+    listening = BatchStreamingExtractor(FeatureConfig(), len(dialogs)) if watch else None
     wanted: dict[int, list[int]] = {}
     for row, st in enumerate(starts_sorted):
         for s in set((st - warm_up).tolist()):
             wanted.setdefault(s, []).append(row)
-    snapshots: dict[tuple[int, int], tuple[World, RenderState, StreamingExtractor | None]] = {}
+    snapshots: dict[tuple[int, int], tuple[World, RenderState, Any]] = {}
     last = min(c.n_steps, max(int(st[-1]) for st in starts_sorted) + horizon + tail)
     ce = np.zeros((n_dialogs, c.n_steps), np.int64)
     laughing = np.zeros((n_dialogs, c.n_steps), bool)
@@ -544,15 +541,13 @@ def branch_values_many(
             snapshots[(row, k)] = (
                 recorder.copy_rows([row]),
                 RenderState.concat([render], [np.array([row])]),
-                copy.deepcopy(extractors_rec[row]) if watch else None,
+                listening.to_extractor(row) if listening is not None else None,
             )
         out = recorder.step()
         ce[:, k] = user_events(out, user, rw)
         laughing[:, k] = out.laughing[:, agent]
-        if watch:
-            mic = mix(render_steps(render, [out], c), c.crosstalk)[:, user]
-            for row, ex in enumerate(extractors_rec):
-                ex.push(mic[row])
+        if listening is not None:
+            listening.push(mix(render_steps(render, [out], c), c.crosstalk)[:, user])
 
     # 2. all rollouts of all branches of all dialogs at once
     one_policy = [(row, int(s), k) for row, st in enumerate(starts_sorted) for s in st for k in range(rollouts)]
@@ -566,7 +561,8 @@ def branch_values_many(
     # rows of the behaviour (policy None) stay with the behaviour model, which alone retraces the recording
     world.controlled[:, agent] = np.array([chosen[i] is not None for i in policy_of], bool)
     audio = RenderState.concat([snapshots[key][1] for key in keys], one)
-    extractors: list[StreamingExtractor] = [copy.deepcopy(snapshots[key][2]) for key in keys] if watch else []  # type: ignore[misc]
+    # one batched extractor continues every rollout's copy of its recording's extractor
+    batch = BatchStreamingExtractor.from_extractors([snapshots[key][2] for key in keys]) if watch else None
     for i, p in enumerate(chosen):
         if p is not None:
             p.reset(len(groups[i]))
@@ -614,12 +610,10 @@ def branch_values_many(
         out = world.step(actions)
         hidden = out
         row_ce[:, j] = np.where(step_index < c.n_steps, user_events(out, user, rw), 0)
-        if watch and j < warm_up + horizon:
+        if batch is not None and j < warm_up + horizon:
             mic = mix(render_steps(audio, [out], c), c.crosstalk)[:, user]
-            for i, ex in enumerate(extractors):
-                states = ex.push(mic[i])
-                if len(states):
-                    obs[i] = states[-1]
+            states, ready = batch.push(mic)
+            obs[ready] = states[ready]
 
     # 3. returns from each start; before the branch the rollouts retrace the recording exactly
     values = np.array(

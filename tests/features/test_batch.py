@@ -1,0 +1,69 @@
+"""Many streams in lock step give each stream's own streaming numbers, bit for bit."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from backchannel import ParameterError
+from backchannel.features import StreamingExtractor
+from backchannel.features._batch import BatchStreamingExtractor
+
+HOP = 400
+
+
+@pytest.fixture(scope="module")
+def audio() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    rows, steps = 5, 110
+    t = np.arange(steps * HOP) / 16000
+    x = rng.standard_normal((rows, steps * HOP)) * np.linspace(0.005, 0.3, rows)[:, None]
+    x[1] += 0.3 * np.sin(2 * np.pi * 180 * t) * (t % 1.0 < 0.6)  # voiced bursts: pitch and its running peak
+    x[3, : 30 * HOP] = 0.0  # silence first
+    return x.astype(np.float32)
+
+
+def test_fresh_rows_equal_their_own_streaming_extractors(audio: np.ndarray) -> None:
+    rows, steps = audio.shape[0], audio.shape[1] // HOP
+    batch = BatchStreamingExtractor(rows=rows)
+    singles = [StreamingExtractor() for _ in range(rows)]
+    seen = 0
+    for k in range(steps):
+        states, ready = batch.push(audio[:, k * HOP : (k + 1) * HOP])
+        for r, ex in enumerate(singles):
+            own = ex.push(audio[r, k * HOP : (k + 1) * HOP])
+            assert bool(ready[r]) == (len(own) == 1)
+            if len(own):
+                np.testing.assert_array_equal(states[r], own[0])
+                seen += 1
+    assert seen == rows * (steps - 39)
+
+
+def test_rows_continue_extractors_and_hand_back_to_them(audio: np.ndarray) -> None:
+    rows = audio.shape[0]
+    singles = [StreamingExtractor() for _ in range(rows)]
+    for k in range(50):
+        for r, ex in enumerate(singles):
+            ex.push(audio[r, k * HOP : (k + 1) * HOP])
+    batch = BatchStreamingExtractor.from_extractors([copy.deepcopy(e) for e in singles])
+    for k in range(50, 80):
+        states, ready = batch.push(audio[:, k * HOP : (k + 1) * HOP])
+        assert ready.all()
+        for r, ex in enumerate(singles):
+            np.testing.assert_array_equal(states[r], ex.push(audio[r, k * HOP : (k + 1) * HOP])[0])
+    back = batch.to_extractor(2)
+    for k in range(80, 110):
+        np.testing.assert_array_equal(
+            back.push(audio[2, k * HOP : (k + 1) * HOP]), singles[2].push(audio[2, k * HOP : (k + 1) * HOP])
+        )
+
+
+def test_a_partial_step_or_a_wrong_shape_is_refused() -> None:
+    ex = StreamingExtractor()
+    ex.push(np.zeros(100, np.float32))
+    with pytest.raises(ParameterError, match="no partial step"):
+        BatchStreamingExtractor.from_extractors([ex])
+    with pytest.raises(ParameterError, match="samples must be"):
+        BatchStreamingExtractor(rows=2).push(np.zeros((2, 10), np.float32))
