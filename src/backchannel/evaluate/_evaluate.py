@@ -35,6 +35,7 @@ from backchannel.evaluate._targets import (
     DEFAULT_FRACTIONS,
     GatedPolicy,
     NetworkPolicy,
+    ReferenceOnset,
     laugh_scores,
     q_values,
     target_policies,
@@ -77,6 +78,8 @@ class EvaluateConfig:
     error of estimating pi_b and the error of the estimator can be told apart"""
     threads: int = 1
     """PyTorch threads (one: several OpenMP pools on 2 cores are many times slower)"""
+    truth_workers: int = 2
+    """processes for the ground truth's replays (the two roles replay independently; same values whatever)"""
     fqe: FQEConfig = field(default_factory=FQEConfig)
     dr_policies: str = "greedy"
     """which policies get an FQE model for the doubly robust estimator: greedy | all"""
@@ -377,16 +380,13 @@ def _evaluate(
 
     if c.references and bout:
         refs: dict[str, tuple[np.ndarray, Callable[[Any], np.ndarray]]] = {
-            "never": (np.zeros(len(rows)), lambda v: model.target_onset(np.zeros(len(v.user)))),
-            "random-bouts": (np.full(len(rows), np.nan), lambda v: np.full(len(v.user), model.base_onset)),
+            "never": (np.zeros(len(rows)), ReferenceOnset(model, "never")),
+            "random-bouts": (np.full(len(rows), np.nan), ReferenceOnset(model, "random")),
         }
         if origin is not None:
             from backchannel.evaluate._truth import opportunity_open
 
-            refs["oracle"] = (
-                opportunity_open(test, origin).astype(np.float64),
-                lambda v: model.target_onset(v.hidden.opportunity[np.arange(len(v.user)), v.user]),
-            )
+            refs["oracle"] = (opportunity_open(test, origin).astype(np.float64), ReferenceOnset(model, "oracle"))
         entry = {"path": None, "model": "reference", "policies": {}}
         for ref, (choice, onset_fn) in refs.items():
             if ref == "random-bouts":
@@ -420,23 +420,27 @@ def _evaluate(
             gamma=opc.gamma,
             progress=c.progress,
             reward=ds.reward_config,
+            workers=c.truth_workers,
         )
         _save_truth(root / "truth_windows.npz", v, ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted], points)
 
-        # the recorded return of each replayed window, known over *all* windows: a control variate that
-        # turns the truth on a sample of windows into the truth over every window (what the estimates claim)
-        discount = opc.gamma ** np.arange(opc.horizon)
-        starts = np.array([test[int(i)].offset for i in points.trajectory]) + points.row
-        recorded = np.array([float(np.dot(discount, ds.rewards[s : s + opc.horizon])) for s in starts])
+        # The behaviour's value over *every* window is known (the data's mean window return), and each
+        # policy's rollouts share the behaviour replay's windows and fresh random numbers: so a policy's
+        # truth over every window is that value plus its mean paired gain over the replayed windows, whose
+        # noise is far below that of the replayed values themselves (the windows' and rollouts' own noise
+        # is common to all rows and cancels).
         everywhere = behavior["value"]
+        replayed_behavior = v[0].mean(axis=-1)
 
         def summary(values: np.ndarray, unit: str = "windows") -> dict[str, float]:
             per = values.mean(axis=-1) if values.ndim > 1 else values
             sem = float(per.std(ddof=1) / np.sqrt(len(per))) if len(per) > 1 else float("nan")
             out = {"value": float(per.mean()), "sem": sem, unit: len(per)}
             if unit == "windows":
-                gain = per - recorded
+                gain = per - replayed_behavior
                 out["sampled_windows_value"] = out["value"]
+                out["sampled_windows_sem"] = sem
+                out["gain"] = float(gain.mean())
                 out["value"] = float(everywhere + gain.mean())
                 out["sem"] = float(gain.std(ddof=1) / np.sqrt(len(gain))) if len(gain) > 1 else float("nan")
             return out
@@ -445,7 +449,7 @@ def _evaluate(
         for (run_name, policy_name, _), values in zip(wanted, v[1:], strict=True):
             results["runs"][run_name]["policies"][policy_name]["truth"] = summary(values)
         means = v.mean(axis=(1, 2))
-        sems = np.array([summary(x)["sem"] for x in v])
+        sems = np.array([summary(x)["sem"] for x in v[1:]]) if len(v) > 1 else np.array([np.nan])
         results["truth_quality"] = {
             "windows": int(v.shape[1]),
             "rollouts": int(v.shape[2]),
@@ -475,6 +479,7 @@ def _evaluate(
                     gamma=opc.gamma,
                     progress=c.progress,
                     reward=ds.reward_config,
+                    workers=c.truth_workers,
                 )
                 if not deterministic:
                     results["behavior"]["deployed"] = summary(d[0], "dialogs")

@@ -36,6 +36,7 @@ __all__ = [
     "DEFAULT_FRACTIONS",
     "GatedPolicy",
     "NetworkPolicy",
+    "ReferenceOnset",
     "onset_fraction",
     "TargetPolicy",
     "laugh_scores",
@@ -179,6 +180,27 @@ class NetworkPolicy:
         if self.deterministic:
             return np.asarray(choose, np.float64)
         return np.asarray(self.policy.laugh_probability(scores))
+
+
+class ReferenceOnset:
+    """The onset probability of a reference policy at ready steps (picklable, for the truth's processes).
+
+    ``never``: exploration alone; ``random``: the data's onset rate; ``oracle``: the target mixture on
+    the user's open opportunities (which only the simulator's hidden state shows).
+    """
+
+    def __init__(self, model: ActionModel, kind: str) -> None:
+        if kind not in ("never", "random", "oracle"):
+            raise ParameterError(f"ReferenceOnset kind={kind!r} must be never|random|oracle")
+        self.model, self.kind = model, kind
+
+    def __call__(self, view: object) -> np.ndarray:
+        user = view.user  # type: ignore[attr-defined]
+        if self.kind == "never":
+            return self.model.target_onset(np.zeros(len(user)))
+        if self.kind == "random":
+            return np.full(len(user), self.model.base_onset)
+        return self.model.target_onset(view.hidden.opportunity[np.arange(len(user)), user])  # type: ignore[attr-defined]
 
 
 class GatedPolicy:

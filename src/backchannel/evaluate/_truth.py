@@ -130,11 +130,14 @@ def true_window_values(
     gamma: float = 0.99,
     progress: bool = False,
     reward: RewardConfig | None = None,
+    workers: int = 1,
 ) -> np.ndarray:
     """(policies, P, rollouts): the true value of each rollout of each point's window (None: the recorded behaviour).
 
     All policies share one replay of the recordings (``branch_values_many``); ``reward`` is the
-    dataset's reward config, so the truth counts the events the estimators see.
+    dataset's reward config, so the truth counts the events the estimators see. The two roles (which
+    person is the agent) replay independently, on up to ``workers`` processes; the values do not
+    depend on the worker count.
     """
     sim_policies = list(policies)
     values = np.full((len(policies), len(points.step), rollouts), np.nan)
@@ -142,22 +145,23 @@ def true_window_values(
     by_agent: dict[int, list[int]] = {}
     for i in np.unique(points.trajectory):
         by_agent.setdefault(places[int(i)].agent, []).append(int(i))
+    jobs = []
     for agent, members in by_agent.items():
-        dialogs = [places[i].dialog for i in members]
-        starts = [points.step[points.trajectory == i] for i in members]
-        per_policy = branch_values_many(
-            sim_policies,
-            config=origin.config,
-            seed=origin.seed,
-            dialogs=dialogs,
-            agent=agent,
-            starts=starts,
-            rollouts=rollouts,
-            horizon=horizon,
-            gamma=gamma,
-            progress=progress,
-            reward=reward,
-        )
+        kwargs = {
+            "config": origin.config,
+            "seed": origin.seed,
+            "dialogs": [places[i].dialog for i in members],
+            "agent": agent,
+            "starts": [points.step[points.trajectory == i] for i in members],
+            "rollouts": rollouts,
+            "horizon": horizon,
+            "gamma": gamma,
+            "progress": progress,
+            "reward": reward,
+        }
+        jobs.append((members, kwargs))
+    outputs = _run_jobs(branch_values_many, sim_policies, [kw for _, kw in jobs], workers)
+    for (members, _), per_policy in zip(jobs, outputs, strict=True):
         for k, results in enumerate(per_policy):
             for i, result in zip(members, results, strict=True):
                 mask = points.trajectory == i
@@ -166,6 +170,31 @@ def true_window_values(
                 v[order] = result.values
                 values[k, mask] = v
     return values
+
+
+def _job(function: Callable[..., Any], policies: Sequence[SimPolicy | None], kwargs: dict[str, Any]) -> Any:
+    import torch
+
+    torch.set_num_threads(1)
+    return function(policies, **kwargs)
+
+
+def _run_jobs(
+    function: Callable[..., Any],
+    policies: Sequence[SimPolicy | None],
+    jobs: list[dict[str, Any]],
+    workers: int,
+) -> list[Any]:
+    """``function(policies, **job)`` for every job: in this process, or on up to ``workers`` spawned ones."""
+    n = max(1, min(workers, len(jobs)))
+    if n == 1:
+        return [function(policies, **job) for job in jobs]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_job, function, policies, {**job, "progress": False}) for job in jobs]
+        return [f.result() for f in futures]
 
 
 def true_deployed_values(
@@ -178,6 +207,7 @@ def true_deployed_values(
     gamma: float = 0.99,
     progress: bool = False,
     reward: RewardConfig | None = None,
+    workers: int = 1,
 ) -> np.ndarray:
     """(policies, 2 x sessions x dialogs): each policy deployed over whole new dialogs (None: the behaviour).
 
@@ -193,24 +223,22 @@ def true_deployed_values(
     if not sessions:
         raise DataError("no trajectories to take the test sessions from")
     n = dialogs * len(sessions)
-    parts = []
-    for agent in (0, 1):
-        sim_policies = list(make_policies())
-        parts.append(
-            deployed_values_many(
-                sim_policies,
-                config=origin.config,
-                dialogs=n,
-                seed=origin.seed,
-                horizon=horizon,
-                gamma=gamma,
-                sessions=sessions,
-                agent=agent,
-                first_dialog=agent * n,  # the two roles get independent dialogs
-                progress=progress,
-                reward=reward,
-            )
-        )
+    jobs = [
+        {
+            "config": origin.config,
+            "dialogs": n,
+            "seed": origin.seed,
+            "horizon": horizon,
+            "gamma": gamma,
+            "sessions": sessions,
+            "agent": agent,
+            "first_dialog": agent * n,  # the two roles get independent dialogs
+            "progress": progress,
+            "reward": reward,
+        }
+        for agent in (0, 1)
+    ]
+    parts = _run_jobs(deployed_values_many, list(make_policies()), jobs, workers)
     return np.concatenate(parts, axis=1)
 
 

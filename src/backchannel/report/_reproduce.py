@@ -69,8 +69,8 @@ class ReproduceConfig:
     truth_folds: tuple[int, ...] = (0, 1, 2, 3, 4)
     """folds whose policies get ground truth (simulated corpus only; each policy costs a replay)"""
     truth_per_trajectory: int = 4
-    truth_fractions: tuple[float, ...] = (0.015, 0.05, 0.2)
-    """the rate policies (besides greedy) that get ground truth"""
+    truth_fractions: tuple[float, ...] = (0.05,)
+    """the rate policies (besides greedy and the references) that get ground truth (each costs a replay)"""
     deployed_dialogs: int = 4
     """ground truth deployed: new dialogs per test session and role for each greedy policy"""
     fqe_updates: int = 3000
@@ -92,7 +92,7 @@ class ReproduceConfig:
             samples=200_000,
             eval_every=20_000,
             truth_per_trajectory=4,
-            truth_fractions=(0.015, 0.05, 0.2),
+            truth_fractions=(0.05, 0.2),
             truth_folds=(0, 1),
             deployed_dialogs=2,
             fqe_updates=800,

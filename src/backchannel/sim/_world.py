@@ -479,7 +479,7 @@ def behavior_laugh_propensity(
     t = first_step + np.arange(n)
     starts = np.sort(np.asarray(opportunity_starts, np.int64))
     idx = np.searchsorted(starts, t, side="right") - 1
-    t0 = np.where(idx >= 0, starts[np.maximum(idx, 0)], -(10**9))
+    t0 = np.where(idx >= 0, starts[np.maximum(idx, 0)], -(10**9)) if len(starts) else np.full(n, -(10**9))
     onset_steps = t[(a > 0) & (elapsed == 0)]
     # responded: an onset at a step in [t0, t)
     before = np.searchsorted(onset_steps, t, side="left")
