@@ -63,3 +63,16 @@ def test_the_oracle_propensity_is_calibrated_against_the_worlds_own_draws() -> N
         m = (prob >= lo) & (prob < hi)
         expected, seen = prob[m].sum(), laughed[m].sum()
         assert abs(seen - expected) <= 4 * np.sqrt(expected) + 2, (lo, hi, seen, expected)
+
+
+def test_without_opportunities_only_the_spontaneous_rate_and_the_laughs_own_length() -> None:
+    config = SimConfig()
+    actions = np.zeros(400, np.uint8)
+    actions[100:148] = 1
+    p = behavior_laugh_propensity(config, np.array([], np.int64), actions)
+    assert p[:100] == pytest.approx(config.spontaneous_rate * config.step_s)
+    assert (p[101:149] > 0.5).all()  # inside the laugh (and at its end, which its length decided): continuation
+    gap = config.steps(config.laugh_merge_s)
+    # the laugh ends at row 148 (its probability there was the continuation's); rows 148 .. 148 + gap - 1 are
+    # the merge gap, where the behaviour never starts a laugh; then the spontaneous rate again
+    assert (p[149 : 148 + gap] == 0).all() and p[148 + gap] > 0

@@ -286,16 +286,35 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
     # ground truth
     truth_results = [r for r in results if "truth_table" in r]
     if truth_results:
-        header_t = ["estimator", "against", "policies", "bias", "RMSE", "Spearman", "supported", "Spearman, supported"]
+        header_t = ["estimator", "fold", "policies", "bias", "bias / mean truth", "RMSE", "Spearman"]
+        header_t += ["supported", "Spearman, supported"]
         rows_t = []
         for r in truth_results:
-            for key, label in (("truth_table", "same windows"), ("deployed_table", "deployed")):
-                for estimator, t in r.get(key, {}).items():
-                    rows_t.append(
-                        [f"{estimator} (fold {r['fold']})", label, str(t["policies"])]
-                        + [f"{t['bias']:+.3g}", f"{t['rmse']:.3g}", f"{t['spearman']:.2f}"]
-                        + [str(t.get("supported", "")), f"{t.get('spearman_supported', float('nan')):.2f}"]
-                    )
+            for estimator, t in r.get("truth_table", {}).items():
+                rows_t.append(
+                    [estimator, str(r["fold"]), str(t["policies"])]
+                    + [f"{t['bias']:+.3g}", f"{t.get('relative_bias', float('nan')):+.1%}", f"{t['rmse']:.3g}"]
+                    + [
+                        f"{t['spearman']:.2f}",
+                        str(t.get("supported", "")),
+                        f"{t.get('spearman_supported', float('nan')):.2f}",
+                    ]
+                )
+        header_q = ["fold", "windows", "rollouts", "policies", "spread of true values", "median SE", "SE / spread"]
+        header_q += ["split-half Spearman (the ceiling)"]
+        rows_q = [
+            [str(r["fold"])]
+            + [
+                str(q["windows"]),
+                str(q["rollouts"]),
+                str(q["policies"]),
+                f"{q['spread']:.3g}",
+                f"{q['median_sem']:.3g}",
+            ]
+            + [f"{q['sem_over_spread']:.2f}", f"{q['split_half_spearman']:.2f}"]
+            for r in truth_results
+            if (q := r.get("truth_quality"))
+        ]
         header_p = ["run", "policy", "laughs", "headline [95 % CI]", "true, same windows", "inside the CI?"]
         header_p += ["true, deployed", "deployed, acting on its choice"]
         rows_p = []
@@ -316,10 +335,11 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                         continue
                     e = record["estimates"][_head(r)]
                     t = record["truth"]
-                    inside = e["ci_low"] <= t["value"] <= e["ci_high"]
+                    inside = e["ci_low"] is not None and e["ci_low"] <= t["value"] <= e["ci_high"]
+                    flag = "" if e.get("supported", True) else " (unsupported)"
                     rows_p.append(
-                        [name, pname, f"{100 * record['fraction']:.1f} %"]
-                        + [f"{e['value']:.2f} [{e['ci_low']:.2f}, {e['ci_high']:.2f}]"]
+                        [name, pname + flag, f"{100 * record['fraction']:.1f} %"]
+                        + [f"{e['value']:.2f} [{e['ci_low'] or float('nan'):.2f}, {e['ci_high'] or float('nan'):.2f}]"]
                         + [pm(record, "truth"), "yes" if inside else "NO", pm(record, "deployed")]
                         + [pm(record, "deployed_acting")]
                     )
@@ -327,20 +347,26 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
                         misleading.append(f"{name}/{pname} ({e['value']:.2f} estimated, {t['value']:.2f} true)")
         _plot_truth(truth_results, figures / "truth.png")
         verdict = (
-            "Where OPE misleads: step-wise WIS's interval misses the true value for "
-            + (", ".join(misleading) if misleading else "no policy evaluated against the truth")
-            + ". A rank correlation near or below 0 means the estimates would pick the wrong policy."
+            f"Where OPE misleads: the headline estimator's interval misses the true value for {len(misleading)} "
+            f"of the policies with a truth ({', '.join(misleading[:8]) + (' ...' if len(misleading) > 8 else '')}). "
+            "A rank correlation near or below 0 means the estimates would pick the wrong policy; the truth "
+            "quality table says how far the truth itself can rank (its split-half Spearman is the ceiling)."
         )
         sections.append(
             (
                 "Ground truth: the estimates against the simulated world",
-                "The same policies replayed on the same windows (branch rollouts of the simulator, the network "
-                "hearing the user's audio), so each estimate can be checked; and the greedy policies deployed "
-                "over whole new dialogs of the test session's persons, in both roles: as evaluated (0.95 on the "
-                "choice, so 5 % of the silent steps laugh in 25 ms flickers) and acting on the choice alone, "
-                "which is what a deployed agent would get. " + verdict,
+                "The same policies, and the reference policies (never, random bouts at the data's rate, the "
+                "oracle that sees the user's opportunities), replayed on a sample of the same windows (branch "
+                "rollouts of the simulator, the network hearing the user's audio): a policy's truth over every "
+                "window is the batch data's value plus its mean paired gain over the replayed behaviour (same "
+                "windows, same random numbers). Estimates flagged unsupported (ESS below 30 or 5 % of the "
+                "windows, or ten windows carrying half the weight) are listed but not ranked. Beside it, the "
+                "greedy policies deployed over whole new dialogs of the test session's persons (as evaluated "
+                "and acting on their choice alone): another question, not compared with the window estimates. "
+                + verdict,
                 [
                     ("figure", "figures/truth.png"),
+                    ("table", json.dumps([header_q, rows_q])),
                     ("table", json.dumps([header_t, rows_t])),
                     ("table", json.dumps([header_p, rows_p])),
                     ("command", f"{eval_cmd.replace(' [--truth]', ' --truth')}\n{redraw}"),
