@@ -27,7 +27,7 @@ def dataset_summary(dataset: Dataset, *, horizon: int = 200, gamma: float = 0.99
     returns = np.concatenate(
         [behavior_return(np.asarray(dataset.rewards[t.rows]), horizon=horizon, gamma=gamma) for t in dataset]
     )
-    rewards = np.asarray(dataset.rewards)
+    rewards = np.asarray(dataset.rewards, np.float64)  # float32 squares of a large reward overflow
     folds = []
     for k, fold in enumerate(dataset.folds):
         train = sum(dataset.trajectories[i].length for i in fold["train"])
@@ -122,6 +122,11 @@ def plot_trajectory(dataset: Dataset, index: int, out: str | os.PathLike[str]) -
         raise ParameterError(f"{target}: the folder {target.parent} does not exist")
     t = dataset.trajectories[index]
     names = state_names()
+    if dataset.states.shape[1] != len(names):
+        raise ParameterError(
+            f"{dataset.path}: expected the {len(names)} named states to plot, found {dataset.states.shape[1]} "
+            "columns (a dataset built from arrays)"
+        )
     seconds = (t.first_step + np.arange(t.length) + 1) * t.step_s
     fig, axes = plt.subplots(5, 1, figsize=(13, 8), sharex=True)
     for ax, name in zip(axes[:3], ("intensity.mean", "f0.mean", "confidence.mean"), strict=True):

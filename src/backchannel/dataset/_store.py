@@ -134,6 +134,40 @@ class Trajectory:
         return (self.first_step + row + 1) * self.step_s
 
 
+def _check_fields(path: Path, manifest: dict[str, Any]) -> None:
+    """The manifest's descriptive fields have the types their readers (info, export) expect."""
+    kinds = manifest.get("missing_ce_kinds", {})
+    problems = manifest.get("problems", [])
+    checks = {
+        "config_hash": manifest.get("config_hash") is None or isinstance(manifest.get("config_hash"), str),
+        "corpus_fingerprint": manifest.get("corpus_fingerprint") is None
+        or isinstance(manifest.get("corpus_fingerprint"), str),
+        "corpus": isinstance(manifest.get("corpus", {}), dict),
+        "missing_ce_kinds": isinstance(kinds, dict) and all(isinstance(v, int) for v in kinds.values()),
+        "problems": isinstance(problems, list)
+        and all(isinstance(p, dict) and isinstance(p.get("where"), str) for p in problems),
+    }
+    wrong = [k for k, ok in checks.items() if not ok]
+    if wrong:
+        raise CheckpointError(f"{path}: expected {', '.join(wrong)} of the manifest's types, found other values")
+
+
+def _check_trajectories(path: Path, trajectories: list[Trajectory], rows: int) -> None:
+    """Each manifest entry typed as :class:`Trajectory` says, its rows inside the ``rows`` of the arrays."""
+    for k, t in enumerate(trajectories):
+        ints = (t.index, t.offset, t.length, t.first_step)
+        typed = all(isinstance(v, int) and not isinstance(v, bool) for v in ints) and all(
+            isinstance(v, str) for v in (t.dialog, t.session, t.environment, t.agent)
+        )
+        if not (typed and isinstance(t.step_s, int | float) and not isinstance(t.step_s, bool) and t.step_s > 0):
+            raise CheckpointError(f"{path}: trajectory {k}: expected the types of a Trajectory, found {t}")
+        if t.index != k or t.offset < 0 or t.length < 2 or t.first_step < 0 or t.offset + t.length > rows:
+            raise CheckpointError(
+                f"{path}: trajectory {k}: expected index {k}, offset >= 0, length >= 2 and rows inside the "
+                f"{rows} of the arrays, found index {t.index}, offset {t.offset}, length {t.length}"
+            )
+
+
 class Dataset:
     """A built dataset, opened read-only and memory-mapped (never loaded whole)."""
 
@@ -151,16 +185,32 @@ class Dataset:
             )
         try:
             self.trajectories = [Trajectory(**t) for t in self.manifest["trajectories"]]
-            n = int(self.manifest["counts"]["tuples"])
-            dim = int(self.manifest["counts"]["state_dim"])
+            n = self.manifest["counts"]["tuples"]
+            dim = self.manifest["counts"]["state_dim"]
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(
                 f"{manifest_path}: expected trajectories and counts (tuples, state_dim) in the manifest, "
                 f"found {type(exc).__name__}: {exc}"
             ) from None
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (n, dim)):
+            raise CheckpointError(f"{manifest_path}: expected counts.tuples and state_dim >= 0, found {n!r}, {dim!r}")
+        _check_trajectories(manifest_path, self.trajectories, n)
+        _check_fields(manifest_path, self.manifest)
         self.states = self._open("states.npy", (n, dim), np.float32)
         self.actions = self._open("actions.npy", (n,), np.uint8)
         self.rewards = self._open("rewards.npy", (n,), np.float32)
+        # cheap to read whole (a byte and a float per row), and a wrong value would index past Q's two
+        # actions or poison every return; the states (209 floats per row) are left to the training loop
+        if n and int(np.max(self.actions)) > 1:
+            row = int(np.argmax(np.asarray(self.actions) > 1))
+            raise CheckpointError(
+                f"{self.path / 'actions.npy'}: expected actions 0 or 1, found {int(self.actions[row])} at row {row}"
+            )
+        if not np.isfinite(self.rewards).all():
+            row = int(np.argmax(~np.isfinite(self.rewards)))
+            raise CheckpointError(
+                f"{self.path / 'rewards.npy'}: expected finite rewards, found {self.rewards[row]} at row {row}"
+            )
         self.folds: list[dict[str, Any]] = self._read_folds()
         self._normalization = self._read_normalization(dim)
 
@@ -185,6 +235,8 @@ class Dataset:
                     f"{path}: fold {k}: expected train and test lists of trajectory indices in 0..{n - 1}, "
                     f"found {json.dumps(fold)[:80]}"
                 )
+        if not all(isinstance(f.get("held_out"), str) for f in folds):
+            raise CheckpointError(f"{path}: expected each fold's held_out session or speaker as a string")
         return folds
 
     def _read_normalization(self, dim: int) -> dict[str, np.ndarray]:
@@ -217,8 +269,8 @@ class Dataset:
         path = self.path / name
         try:
             array: np.ndarray = np.load(path, mmap_mode="r")
-        except (OSError, ValueError) as exc:
-            raise CheckpointError(f"{path}: unreadable ({exc})") from None
+        except (OSError, ValueError, EOFError) as exc:  # an empty file is an EOFError (click's "aborted")
+            raise CheckpointError(f"{path}: unreadable ({exc or type(exc).__name__})") from None
         if array.shape != shape or array.dtype != dtype:
             raise CheckpointError(
                 f"{path}: expected {np.dtype(dtype).name} {shape}, found {array.dtype.name} {array.shape}; "

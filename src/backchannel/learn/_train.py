@@ -88,9 +88,11 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.model not in ("linear", "mlp", "fc-lstm", "lstm2", "supervised"):
             raise ParameterError(f"TrainConfig.model={self.model!r} must be linear|mlp|fc-lstm|lstm2|supervised")
-        for name in ("samples", "batch", "sequences", "seq_len", "eval_every", "checkpoint_every"):
+        for name in ("samples", "batch", "sequences", "seq_len", "target_update", "eval_every", "eval_rows"):
             if getattr(self, name) < 1:
                 raise ParameterError(f"TrainConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if self.checkpoint_every < 1:
+            raise ParameterError(f"TrainConfig.checkpoint_every={self.checkpoint_every!r} must be >= 1")
         if not 0 <= self.burn_in < self.seq_len:
             raise ParameterError(f"TrainConfig.burn_in={self.burn_in!r} must be in [0, seq_len)")
         if not 0 <= self.polyak <= 1:
@@ -193,9 +195,10 @@ def bellman_residual(
 ) -> tuple[float, float]:
     """Paper eq. 5 over a split, ``mean (Q(s, a) - [r + gamma max_a' Q(s', a')])^2``, and the mean Q(s, a)."""
     q, qn, a, r = _q_over(net, dataset, trajectories, limit)
-    taken = q[np.arange(len(a)), a.astype(np.int64)]
-    residual = taken - (r + gamma * qn.max(axis=1))
-    return float(np.mean(residual**2)), float(np.mean(taken))
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverged net's residual is inf: a result, not noise
+        taken = q[np.arange(len(a)), a.astype(np.int64)].astype(np.float64)
+        residual = taken - (r + gamma * qn.max(axis=1))
+        return float(np.mean(residual**2)), float(np.mean(taken))
 
 
 def _save_state(root: Path, state: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
@@ -317,6 +320,8 @@ def train(
     """
     config = config or TrainConfig()
     dev = resolve_device(device)
+    if threads is not None and threads < 1:
+        raise ParameterError(f"threads={threads}: expected a number of CPU threads >= 1 (or None: PyTorch's choice)")
     if threads is not None:
         torch.set_num_threads(threads)
     root = Path(run)
