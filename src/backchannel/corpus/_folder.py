@@ -84,6 +84,12 @@ def _audio_sources(
     audio = entry.get("audio")
     channels = entry.get("channels", {})
     sources: dict[str, AudioSource] = {}
+    given = [*(channels.values() if isinstance(channels, Mapping) else [])]
+    if isinstance(audio, Mapping):
+        given += [spec["channel"] for spec in audio.values() if isinstance(spec, Mapping) and "channel" in spec]
+    for channel in given:
+        if isinstance(channel, bool) or not isinstance(channel, int):
+            raise DataError(f"{where}: channel = {channel!r}; expected a channel number (0, 1, ...)")
     if isinstance(audio, str):
         if not isinstance(channels, Mapping) or set(channels) != set(speakers):
             raise DataError(f"{where}: audio = {audio!r} is one file; give channels = {{speaker = N}} for {speakers}")
@@ -206,8 +212,8 @@ def _read_dialog(
         path = folder / str(name)
         try:
             mapped, found = map_annotations(read_annotation_file(path), rules, speakers, path)
-        except DataError as exc:
-            problems.append(Problem(str(path), f"{exc}; file skipped", "error"))
+        except DataError as exc:  # the message starts with the file, which is already the problem's place
+            problems.append(Problem(str(path), f"{str(exc).removeprefix(f'{path}: ')}; file skipped", "error"))
             continue
         problems += found
         for s, kind, a in mapped:
@@ -243,7 +249,9 @@ def read_folder_corpus(root: str | os.PathLike[str]) -> Corpus:
     if version != FORMAT_VERSION:
         raise DataError(f"{where}: version = {version!r}; this toolkit reads version {FORMAT_VERSION}")
     rules = _tier_rules(config.get("tiers", {}), where)
-    tolerance = float(config.get("tolerance_s", DEFAULT_TOLERANCE_S))
+    tolerance = config.get("tolerance_s", DEFAULT_TOLERANCE_S)
+    if isinstance(tolerance, bool) or not isinstance(tolerance, int | float) or not tolerance >= 0:
+        raise DataError(f"{where}: tolerance_s = {tolerance!r}; expected seconds >= 0")
     dialogs_table = config.get("dialogs", {})
     if not isinstance(dialogs_table, Mapping):
         raise DataError(f"{where}: [dialogs] must be a table of dialog id -> entry")

@@ -261,6 +261,7 @@ def build_dataset(
                 return root  # already built from the same inputs
     if force:
         remove_store(root)  # only a dataset's own files; a folder that is not a dataset was refused above
+    created = not root.exists()
     (root / SHARDS).mkdir(parents=True, exist_ok=True)
     _atomic_json(root / SHARDS / "build.json", identity)
 
@@ -302,8 +303,12 @@ def build_dataset(
         if "problem" in summaries[i]:
             problems.append(Problem(summaries[i].get("where", plan[i]["dialog"]), summaries[i]["problem"], "error"))
             warn(f"warning: {summaries[i]['problem']}")
-    if not kept:
-        raise DataError(f"{corpus}: every trajectory failed; nothing to build")
+    if not kept:  # nothing to resume either: leave no partial output behind
+        remove_store(root)
+        if created and not any(root.iterdir()):
+            root.rmdir()
+        first = next(summaries[i]["problem"] for i in range(len(plan)))
+        raise DataError(f"{corpus}: every trajectory failed ({len(plan)}); nothing to build. The first: {first}")
     total = sum(summaries[i]["length"] for i in kept)
     dim = config.features.n_state_features
     arrays = {

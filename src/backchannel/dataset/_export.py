@@ -43,6 +43,8 @@ def export_minari(dataset: Dataset, out: str | os.PathLike[str], *, dataset_id: 
     except ImportError as exc:
         raise DataError(f"the Minari export needs minari[hdf5] ({exc}); pip install 'minari[hdf5]'") from None
     root = Path(out)
+    if root.exists() and not root.is_dir():
+        raise DataError(f"{root}: the Minari export is a folder (its MINARI_DATASETS_PATH), found a file")
     root.mkdir(parents=True, exist_ok=True)
     previous = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(root.resolve())

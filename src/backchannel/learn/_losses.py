@@ -60,8 +60,10 @@ class LearnerConfig:
             raise ParameterError(f"LearnerConfig.gamma={self.gamma!r} must be in [0, 1)")
         if self.td_loss not in ("mse", "huber"):
             raise ParameterError(f"LearnerConfig.td_loss={self.td_loss!r} must be mse|huber")
-        if self.cql_alpha < 0 or not 0 <= self.bcq_threshold <= 1:
-            raise ParameterError("LearnerConfig.cql_alpha must be >= 0 and bcq_threshold in [0, 1]")
+        if not self.cql_alpha >= 0:
+            raise ParameterError(f"LearnerConfig.cql_alpha={self.cql_alpha!r} must be >= 0")
+        if not 0 <= self.bcq_threshold <= 1:
+            raise ParameterError(f"LearnerConfig.bcq_threshold={self.bcq_threshold!r} must be in [0, 1]")
 
 
 @dataclass(frozen=True)
