@@ -221,6 +221,23 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(["features", "extract", str(path), "--channel", "3", "--out", str(tmp / "o.npy")], path)
 
 
+@case("extract-negative-channel", "features extract", "--channel -1", "channel -1 does not exist")
+def _(m: Materials, tmp: Path) -> Setup:
+    path = wav(tmp)
+    return Setup(["features", "extract", str(path), "--channel", "-1", "--out", str(tmp / "o.npy")], path)
+
+
+@case("extract-audio-is-folder", "features extract", "AUDIO is a folder", "expected an audio file, found a directory")
+def _(m: Materials, tmp: Path) -> Setup:
+    (tmp / "d").mkdir()
+    return Setup(["features", "extract", str(tmp / "d"), "--out", str(tmp / "o.npy")], tmp / "d")
+
+
+@case("extract-out-is-folder", "features extract", "--out is a folder", "output must end in .npy or .csv")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(["features", "extract", str(wav(tmp)), "--out", str(tmp)], tmp)
+
+
 @case("extract-bad-suffix", "features extract", "--out not ending in .npy or .csv", "must end in .npy or .csv")
 def _(m: Materials, tmp: Path) -> Setup:
     return Setup(["features", "extract", str(wav(tmp)), "--out", str(tmp / "o.txt")], tmp / "o.txt")
@@ -460,6 +477,75 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(inspect(c), events(c))
 
 
+@problem("inspect-channel-not-a-number", 'channel = "x" in corpus.toml', "expected a channel number")
+def _(m: Materials, tmp: Path) -> Setup:
+    c = copy(m.corpus, tmp)
+    text = corpus_toml(c).replace('S1_A = "S1_A.wav"', 'S1_A = { file = "S1_A.wav", channel = "x" }', 1)
+    (c / "corpus.toml").write_text(text)
+    return Setup(inspect(c), c / "corpus.toml")
+
+
+def annotated(m: Materials, tmp: Path, name: str, text: str | None) -> Path:
+    """A copy of the corpus whose first dialog lists the annotation file ``name`` (written unless None)."""
+    c = copy(m.corpus, tmp)
+    if text is not None:
+        (c / "sim1_000" / name).write_text(text)
+    (c / "corpus.toml").write_text(
+        corpus_toml(c).replace('session = "S1"', f'session = "S1"\nannotations = ["{name}"]', 1)
+    )
+    return c
+
+
+@problem("inspect-annotation-missing", "an annotation file listed but absent", "no such annotation file; file skipped")
+def _(m: Materials, tmp: Path) -> Setup:
+    c = annotated(m, tmp, "gaze.eaf", None)
+    return Setup(inspect(c), c / "sim1_000" / "gaze.eaf")
+
+
+@problem("inspect-textgrid-broken", "a TextGrid that is not one", "expected a Praat TextGrid")
+def _(m: Materials, tmp: Path) -> Setup:
+    c = annotated(m, tmp, "x.TextGrid", "File type = garbage\n")
+    return Setup(inspect(c), c / "sim1_000" / "x.TextGrid")
+
+
+@problem("inspect-eaf-broken", "an ELAN file that does not parse", "expected an ELAN .eaf file")
+def _(m: Materials, tmp: Path) -> Setup:
+    c = annotated(m, tmp, "x.eaf", "<ANNOTATION_DOCUMENT><broken")
+    return Setup(inspect(c), c / "sim1_000" / "x.eaf")
+
+
+@problem("inspect-overlay-header", "an overlay CSV with the wrong header", "expected the header")
+def _(m: Materials, tmp: Path) -> Setup:
+    (tmp / "ov").mkdir()
+    (tmp / "ov" / "sim1_000.csv").write_text("garbage,,\n1,2\n")
+    return Setup(inspect(m.corpus, "--overlay", str(tmp / "ov")), tmp / "ov" / "sim1_000.csv")
+
+
+@problem("inspect-overlay-unknown-dialog", "an overlay file naming no dialog", "names no dialog of the corpus")
+def _(m: Materials, tmp: Path) -> Setup:
+    (tmp / "ov").mkdir()
+    (tmp / "ov" / "sim9_999.csv").write_text("speaker,kind,start,end\n")
+    return Setup(inspect(m.corpus, "--overlay", str(tmp / "ov")), tmp / "ov" / "sim9_999.csv")
+
+
+@case("inspect-overlay-missing", "corpus inspect --overlay", "an overlay folder that does not exist", "no such overlay")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(inspect(m.corpus, "--overlay", str(tmp / "nope")), tmp / "nope")
+
+
+@case("inspect-tolerance-type", "corpus inspect", 'tolerance_s = "abc" in corpus.toml', "expected seconds >= 0")
+def _(m: Materials, tmp: Path) -> Setup:
+    c = copy(m.corpus, tmp)
+    (c / "corpus.toml").write_text(corpus_toml(c).replace("tolerance_s = 0.5", 'tolerance_s = "abc"'))
+    return Setup(inspect(c), c / "corpus.toml")
+
+
+@case("inspect-a-file", "corpus inspect", "PATH is a file, not a corpus folder", "found neither")
+def _(m: Materials, tmp: Path) -> Setup:
+    path = copy(m.corpus / "corpus.toml", tmp)
+    return Setup(inspect(path), path)
+
+
 # ------------------------------------------------------------------------------------- corpus plot
 
 
@@ -472,6 +558,18 @@ def _(m: Materials, tmp: Path) -> Setup:
 def _(m: Materials, tmp: Path) -> Setup:
     out = tmp / "no" / "p.png"
     return Setup(["corpus", "plot", str(m.corpus), "sim1_000", "--out", str(out)], out)
+
+
+@case("plot-window-reversed", "corpus plot", "--start after --end", "must satisfy 0 <= start < end")
+def _(m: Materials, tmp: Path) -> Setup:
+    args = ["corpus", "plot", str(m.corpus), "sim1_000", "--start", "10", "--end", "2", "--out", str(tmp / "p.png")]
+    return Setup(args, "--start 10.0 / --end 2.0")
+
+
+@case("plot-window-outside", "corpus plot", "--start beyond the dialog's end", "must satisfy 0 <= start < end")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(["corpus", "plot", str(m.corpus), "sim1_000", "--start", "500", "--out", str(tmp / "p.png")],
+                 "--start 500.0")  # fmt: skip
 
 
 # --------------------------------------------------------------------------------- simulate corpus
@@ -547,6 +645,16 @@ def _(m: Materials, tmp: Path) -> Setup:
 @case("simulate-negative-minutes", "simulate corpus", "--minutes -1", "must be >= 0")
 def _(m: Materials, tmp: Path) -> Setup:
     return Setup(["simulate", "corpus", str(tmp / "c"), "--minutes", "-1"], "--minutes -1.0")
+
+
+@case("simulate-too-short", "simulate corpus", "--minutes too short for a dialog", "too short for a dialog")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(["simulate", "corpus", str(tmp / "c"), "--minutes", "0.001"], "--minutes 0.001")
+
+
+@case("simulate-workers-zero", "simulate corpus", "--workers 0", "expected a number of processes >= 1")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(simulate(tmp / "c", "--workers", "0"), "--workers 0")
 
 
 # ----------------------------------------------------------------------------------- dataset build
@@ -692,6 +800,21 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(["dataset", "build", str(m.corpus), "--out", str(tmp / "ds"), "--workers", "0"], "--workers 0")
 
 
+@case(
+    "build-every-trajectory-fails",
+    "dataset build",
+    "every dialog shorter than a state's 1 s",
+    "every trajectory failed",
+)
+def _(m: Materials, tmp: Path) -> Setup:
+    from backchannel.corpus import DialogRecord, FolderCorpusWriter
+
+    c = tmp / "short"
+    y = (0.05 * np.random.default_rng(1).standard_normal(8000)).astype(np.float32)
+    FolderCorpusWriter(c, name="short").write(DialogRecord("d1", "s1", ("A", "B"), {"A": y, "B": y}, 16000))
+    return Setup(build(m, tmp, corpus=c), c)
+
+
 def dropped(id: str, bad: str, message: str) -> Callable[..., Callable[..., Setup]]:
     """Data dropped by a build: it finishes (status 1) and its summary lists the file and the reason."""
     return case(id, "dataset build", bad, message, status=1)
@@ -730,6 +853,12 @@ def _(m: Materials, tmp: Path) -> Setup:
     c = copy(m.corpus, tmp)
     append_line(events(c), "S1_A,giggle,1.0,2.0,")
     return Setup(build(m, tmp, corpus=c), events(c), out=tmp / "ds")
+
+
+@case("build-corpus-is-file", "dataset build", "CORPUS is a file", "found neither")
+def _(m: Materials, tmp: Path) -> Setup:
+    path = copy(m.corpus / "corpus.toml", tmp)
+    return Setup(build(m, tmp, corpus=path), path)
 
 
 # ------------------------------------------------------------------------------------ dataset info
@@ -818,6 +947,85 @@ def _(m: Materials, tmp: Path) -> Setup:
     ds = copy(m.dataset, tmp)
     np.save(ds / "rewards.npy", np.load(ds / "rewards.npy")[:-3])
     return Setup(info(ds), ds / "rewards.npy")
+
+
+@case("info-states-empty", "dataset info", "states.npy of zero bytes", "unreadable")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    (ds / "states.npy").write_bytes(b"")
+    return Setup(info(ds), ds / "states.npy")
+
+
+@case("info-actions-value", "dataset info", "an action other than 0 or 1 in actions.npy", "expected actions 0 or 1")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    actions = np.load(ds / "actions.npy")
+    actions[7] = 2
+    np.save(ds / "actions.npy", actions)
+    return Setup(info(ds), ds / "actions.npy")
+
+
+@case("info-rewards-nan", "dataset info", "a NaN reward in rewards.npy", "expected finite rewards, found nan at row 5")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    rewards = np.load(ds / "rewards.npy")
+    rewards[5] = np.nan
+    np.save(ds / "rewards.npy", rewards)
+    return Setup(info(ds), ds / "rewards.npy")
+
+
+@case("info-manifest-offset-type", "dataset info", "a trajectory offset that is not a number", "trajectory 1: expected")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    data = json.loads((ds / "manifest.json").read_text())
+    data["trajectories"][1]["offset"] = None
+    (ds / "manifest.json").write_text(json.dumps(data))
+    return Setup(info(ds), ds / "manifest.json")
+
+
+@case("info-manifest-rows-outside", "dataset info", "a trajectory reaching past the arrays", "rows inside the")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    data = json.loads((ds / "manifest.json").read_text())
+    data["trajectories"][-1]["length"] += 10
+    (ds / "manifest.json").write_text(json.dumps(data))
+    return Setup(info(ds), ds / "manifest.json")
+
+
+@case("info-manifest-counts", "dataset info", "a negative tuple count", "expected counts.tuples and state_dim >= 0")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    data = json.loads((ds / "manifest.json").read_text())
+    data["counts"]["tuples"] = -1
+    (ds / "manifest.json").write_text(json.dumps(data))
+    return Setup(info(ds), ds / "manifest.json")
+
+
+@case("info-manifest-problems-type", "dataset info", "problems that are not a list of records", "problems")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    data = json.loads((ds / "manifest.json").read_text())
+    data["problems"] = "none"
+    (ds / "manifest.json").write_text(json.dumps(data))
+    return Setup(info(ds), ds / "manifest.json")
+
+
+@case("info-manifest-kinds-type", "dataset info", "missing_ce_kinds that is not a table", "missing_ce_kinds")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    data = json.loads((ds / "manifest.json").read_text())
+    data["missing_ce_kinds"] = True
+    (ds / "manifest.json").write_text(json.dumps(data))
+    return Setup(info(ds), ds / "manifest.json")
+
+
+@case("info-folds-held-out", "dataset info", "a fold whose held_out is not a name", "held_out")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    folds = json.loads((ds / "folds.json").read_text())
+    folds[1]["held_out"] = 7
+    (ds / "folds.json").write_text(json.dumps(folds))
+    return Setup(info(ds), ds / "folds.json")
 
 
 @case("info-folds-missing", "dataset info", "folds.json is missing", "found no file")
@@ -935,6 +1143,17 @@ def _(m: Materials, tmp: Path) -> Setup:
                  tmp / "m" / "backchannel" / "laughs-v0", out=tmp / "m")  # fmt: skip
 
 
+@case("dataset-plot-arrays", "dataset plot", "a dataset of other states than the 209 named", "named states to plot")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(["dataset", "plot", str(m.arrays), "1", "--out", str(tmp / "t.png")], m.arrays)
+
+
+@case("export-minari-out-file", "dataset export", "--to minari with --out a file", "is a folder")
+def _(m: Materials, tmp: Path) -> Setup:
+    (tmp / "f").write_text("keep\n")
+    return Setup(["dataset", "export", str(m.dataset), "--to", "minari", "--out", str(tmp / "f")], tmp / "f")
+
+
 @case("export-not-a-dataset", "dataset export", "DATASET is no dataset", "no manifest")
 def _(m: Materials, tmp: Path) -> Setup:
     return Setup(["dataset", "export", str(tmp), "--to", "d3rlpy", "--out", str(tmp / "d.h5")], tmp / "manifest.json")
@@ -986,6 +1205,51 @@ def _(m: Materials, tmp: Path) -> Setup:
 @case("train-gamma", "train", "--gamma 1", "LearnerConfig.gamma=1.0 must be in [0, 1)")
 def _(m: Materials, tmp: Path) -> Setup:
     return Setup(train_args(m.dataset, tmp / "run", "--gamma", "1"), "--gamma 1.0")
+
+
+@case("train-target-update", "train", "--target-update 0", "TrainConfig.target_update=0 must be >= 1")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "run", "--target-update", "0"), "--target-update 0")
+
+
+@case("train-eval-every", "train", "--eval-every 0", "TrainConfig.eval_every=0 must be >= 1")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "run", "--eval-every", "0"), "--eval-every 0")
+
+
+@case("train-batch", "train", "--batch 0", "TrainConfig.batch=0 must be >= 1")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "run", "--batch", "0"), "--batch 0")
+
+
+@case("train-sequences", "train", "--sequences 0", "TrainConfig.sequences=0 must be >= 1")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "run", "--sequences", "0"), "--sequences 0")
+
+
+@case("train-laugh-weight", "train", "--laugh-weight 0", "TrainConfig.laugh_weight=0.0 must be a finite number > 0")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "run", "--laugh-weight", "0"), "--laugh-weight 0.0")
+
+
+@case("train-cql-alpha", "train", "--cql-alpha -1", "LearnerConfig.cql_alpha=-1.0 must be >= 0")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "run", "--learner", "cql", "--cql-alpha", "-1"), "--cql-alpha -1.0")
+
+
+@case("train-bcq-threshold", "train", "--bcq-threshold 2", "LearnerConfig.bcq_threshold=2.0 must be in [0, 1]")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "run", "--learner", "bcq", "--bcq-threshold", "2"), "--bcq-threshold 2.0")
+
+
+@case("train-threads", "train", "--threads 0", "expected a number of CPU threads >= 1")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "run", "--threads", "0"), "threads=0")
+
+
+@case("train-dataset-is-corpus", "train", "DATASET is a corpus", "no manifest; not a dataset")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.corpus, tmp / "run"), m.corpus / "manifest.json")
 
 
 @case("train-device", "train", "--device tpu", "expected auto, cpu or cuda")
