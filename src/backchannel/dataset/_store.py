@@ -7,6 +7,8 @@ Layout of ``DATASET/`` (plain ``.npy`` plus JSON; why in ``docs/dataset.md``)::
     states.npy           (N, 209) float32, every trajectory's states back to back
     actions.npy          (N,) uint8, the agent's laugh at each step
     rewards.npy          (N,) float32, the pace at each step
+    events.npy           (N, 6, 2) uint8, each connection-event kind (CE_KINDS order) at each step, of the
+                         user (0) and the agent (1), a mutual kind in both: what causal estimators weight
     folds.json           the folds: held-out sessions (or speakers), train / test trajectories
     normalization.npz    per fold, mean and std of the states over its training split (float64 sums)
 
@@ -27,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from backchannel.errors import CheckpointError, DataError, ParameterError
+from backchannel.reward import CE_KINDS, RewardConfig, counted_events
 
 __all__ = ["FORMAT", "SHARDS", "STORE_FILES", "VERSION", "Dataset", "Trajectory", "read_marker", "remove_store"]
 
@@ -34,7 +37,15 @@ FORMAT = "backchannel-dataset"
 VERSION = 1
 SHARDS = ".shards"
 """folder of an unfinished build: one shard per trajectory and ``build.json`` (its identity)"""
-STORE_FILES = ("manifest.json", "states.npy", "actions.npy", "rewards.npy", "folds.json", "normalization.npz")
+STORE_FILES = (
+    "manifest.json",
+    "states.npy",
+    "actions.npy",
+    "rewards.npy",
+    "events.npy",
+    "folds.json",
+    "normalization.npz",
+)
 """every file a finished dataset consists of (the writers' temporaries start with a dot and end in tmp)"""
 
 
@@ -211,6 +222,9 @@ class Dataset:
             raise CheckpointError(
                 f"{self.path / 'rewards.npy'}: expected finite rewards, found {self.rewards[row]} at row {row}"
             )
+        self.events: np.ndarray | None = None
+        if (self.path / "events.npy").exists():  # datasets made from bare arrays may have none
+            self.events = self._open("events.npy", (n, len(CE_KINDS), 2), np.uint8)
         self.folds: list[dict[str, Any]] = self._read_folds()
         self._normalization = self._read_normalization(dim)
 
@@ -277,6 +291,20 @@ class Dataset:
                 "the dataset is corrupt or incomplete"
             )
         return array
+
+    @property
+    def reward_config(self) -> RewardConfig:
+        """The reward the dataset was built with (the default for one made from bare arrays)."""
+        config = self.manifest.get("config") or {}
+        return RewardConfig.from_dict(config["reward"]) if "reward" in config else RewardConfig()
+
+    def connection_events(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows),) the CEs that the dataset's reward counts at each row; a clear error without events.npy."""
+        if self.events is None:
+            raise CheckpointError(
+                f"{self.path}: no events.npy (per-step connection events); rebuild the dataset with this version"
+            )
+        return counted_events(np.asarray(self.events[rows]), self.reward_config)
 
     def __len__(self) -> int:
         return int(self.states.shape[0])
