@@ -1028,6 +1028,13 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(info(ds), ds / "folds.json")
 
 
+@case("info-events-shape", "dataset info", "events.npy of another shape", "expected uint8")
+def _(m: Materials, tmp: Path) -> Setup:
+    ds = copy(m.dataset, tmp)
+    np.save(ds / "events.npy", np.load(ds / "events.npy")[:, :3])
+    return Setup(info(ds), ds / "events.npy")
+
+
 @case("info-folds-missing", "dataset info", "folds.json is missing", "found no file")
 def _(m: Materials, tmp: Path) -> Setup:
     ds = copy(m.dataset, tmp)
