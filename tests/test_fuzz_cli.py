@@ -2,7 +2,9 @@
 
 Whatever the damage (a file truncated, bytes overwritten, a file deleted, a JSON or TOML value
 replaced by one of another type), a command answers with a status of 0, 1 or 2, never a traceback;
-an error is exactly one ``error:`` line; and nothing outside the command's output changes. Some
+an error is exactly one ``error:`` line and changes nothing at all (no partial output, nothing
+deleted: ``simulate corpus --overwrite`` of a damaged corpus replaces it or leaves it as it was);
+work that runs changes nothing outside its own output. Some
 damage is harmless (a flipped byte inside the samples of a WAV is still audio), so status 0 is allowed.
 """
 
@@ -119,21 +121,22 @@ def commands(m: Materials, work: Path) -> dict[str, tuple[list[str], Path | None
             ["corpus", "plot", str(corpus), "sim1_000", "--out", str(work / "out" / "p.png")],
             work / "out",
         ),
-        "simulate corpus (resume)": (
+        "simulate corpus --overwrite": (
             [
                 "simulate",
                 "corpus",
                 str(corpus),
                 "--dialogs",
-                "3",
+                "2",
                 "--sessions",
                 "2",
                 "--minutes",
                 "0.25",
                 "--seed",
-                "1",
+                "2",
                 "--workers",
                 "1",
+                "--overwrite",
             ],
             corpus,
         ),  # fmt: skip
@@ -158,7 +161,8 @@ def fuzz_once(m: Materials, command: str, target: str, how: str, detail: object)
         assert code in (0, 1, 2), (code, stderr)
         errors = [line for line in stderr.splitlines() if line.startswith("error:")]
         assert len(errors) == (1 if code == 2 else 0), stderr
-        kept = str(out.relative_to(work)) if out is not None else None
+        # a refusal (status 2) changes nothing at all; work that ran may change its own output only
+        kept = str(out.relative_to(work)) if out is not None and code != 2 else None
         after = snapshot(work)
         changed = {k for k in set(before) | set(after) if before.get(k) != after.get(k)}
         assert {k for k in changed if kept is None or not (k == kept or k.startswith(kept + "/"))} == set()
@@ -195,7 +199,7 @@ def test_fuzzed_corpus_and_training_commands(materials: Materials, data: st.Data
                 "dataset build",
                 "dataset build again",
                 "train",
-                "simulate corpus (resume)",
+                "simulate corpus --overwrite",
             ]
         )  # fmt: skip
     )
