@@ -1,8 +1,10 @@
 """The ``backchannel`` command: a thin layer that parses, calls the library, and reports.
 
 Every user-facing failure is a :class:`~backchannel.errors.BackchannelError`; it is printed as one
-line, ``error: <file>: <what was expected, what was found>``, and the exit status is 2. Anything else
-is a bug and keeps its traceback.
+line, ``error: <file>: <what was expected, what was found>``, and the exit status is 2. Where work
+finishes but data had to be dropped (``corpus inspect``, ``dataset build``) the status is 1 and the
+summary lists each problem. Anything else is a bug and keeps its traceback. ``docs/errors.md`` is the
+catalogue of every bad input and its message.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ def _option_error(exc: ParameterError) -> ParameterError:
 
 
 def _check_workers(workers: int | None) -> None:
+    """``--workers`` must name at least one process (None: all cores)."""
     if workers is not None and workers < 1:
         raise ParameterError(f"--workers {workers}: expected a number of processes >= 1 (or none: all cores)")
 
