@@ -87,6 +87,14 @@ def test_q_values_grow_towards_the_return_scale(dataset: Path, tmp_path: Path) -
     assert 0 < first < last < 1.5 * reward / (1 - 0.99)
 
 
+def _checkpointed(run: Path) -> int:
+    """Samples of the run's last checkpoint on disk (0 while there is none or it is being replaced)."""
+    try:
+        return int(json.loads((run / "checkpoint" / "state.json").read_text())["samples"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
 def test_resume_continues_to_the_same_metrics(dataset: Path, tmp_path: Path) -> None:
     config = small("mlp", samples=12000, eval_every=1000, checkpoint_every=2000)
     train(dataset, tmp_path / "whole", config)
@@ -98,11 +106,11 @@ def test_resume_continues_to_the_same_metrics(dataset: Path, tmp_path: Path) -> 
     )
     proc = subprocess.Popen([sys.executable, "-c", code])
     deadline = time.time() + 120
-    while time.time() < deadline and not (run / "checkpoint" / "state.json").exists():
-        time.sleep(0.02)
-    time.sleep(0.3)
+    while time.time() < deadline and _checkpointed(run) < 4000 and proc.poll() is None:
+        time.sleep(0.02)  # polling: the kill follows the second checkpoint on disk, mid-run
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    assert proc.returncode == -signal.SIGKILL and 4000 <= _checkpointed(run) < 12000  # killed mid-run
     train(dataset, run, config, resume=True)
     strip = [{k: v for k, v in r.items() if k != "seconds"} for r in metrics(run)]
     assert strip == [{k: v for k, v in r.items() if k != "seconds"} for r in metrics(tmp_path / "whole")]
