@@ -83,6 +83,25 @@ def streaming_latency(y: np.ndarray) -> tuple[float, float]:
     return float(np.median(us)), float(np.percentile(us, 99))
 
 
+def many_streams(y: np.ndarray, rows: int = 1000, steps: int = 200) -> tuple[float, float]:
+    """Microseconds per row-step: ``rows`` streams through their own extractors, and through one batch."""
+    from backchannel.features._batch import BatchStreamingExtractor
+
+    chunks = np.stack([np.roll(y, 977 * r)[: steps * 400] for r in range(rows)]).astype(np.float32)
+    singles = [StreamingExtractor() for _ in range(rows)]
+    start = time.perf_counter()
+    for k in range(steps):
+        for r, ex in enumerate(singles):
+            ex.push(chunks[r, k * 400 : (k + 1) * 400])
+    own = (time.perf_counter() - start) / (rows * steps) * 1e6
+    batch = BatchStreamingExtractor(rows=rows)
+    start = time.perf_counter()
+    for k in range(steps):
+        batch.push(chunks[:, k * 400 : (k + 1) * 400])
+    together = (time.perf_counter() - start) / (rows * steps) * 1e6
+    return own, together
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0)
@@ -94,6 +113,7 @@ def main() -> None:
     ours = timed(extract_states, y)
     peer = timed(peer_states, y)
     median_us, p99_us = streaming_latency(y[: 16000 * 60])
+    own_us, batch_us = many_streams(y[: 16000 * 60])
     figures = {
         "audio_s": seconds,
         "ours_s": ours,
@@ -103,6 +123,8 @@ def main() -> None:
         "speedup_vs_peer": peer / ours,
         "stream_median_us": median_us,
         "stream_p99_us": p99_us,
+        "many_streams_own_us": own_us,
+        "many_streams_batch_us": batch_us,
     }
     print(f"features on {seconds / 60:.0f} min of espeak-ng speech, 1 thread (median of 3 runs)")
     print(f"{'pipeline':<58} {'time s':>8} {'x real time':>12}")
@@ -110,6 +132,10 @@ def main() -> None:
     print(f"{'peer: librosa MFCC + Praat pitch/intensity + pandas rolling':<58} {peer:>8.3f} {seconds / peer:>12.0f}")
     print(f"speed-up over the peer pipeline: {peer / ours:.1f}x   (goals: >= 1000x real time, >= 5x the peer)")
     print(f"StreamingExtractor per 25 ms step: median {median_us:.0f} us, p99 {p99_us:.0f} us   (goal: p99 <= 200 us)")
+    print(
+        f"1,000 streams in lock step (the truth's rollouts), per row-step: own extractors {own_us:.0f} us, "
+        f"one BatchStreamingExtractor {batch_us:.0f} us ({own_us / batch_us:.1f}x)"
+    )
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2) + "\n")
 
