@@ -488,6 +488,11 @@ def train_command(
     help="bout: policies decide laugh onsets, laughs of human lengths; step: the paper's per-step 0.95 / 0.05.",
 )
 @click.option(
+    "--allow-other-fold",
+    is_flag=True,
+    help="Evaluate runs trained on another fold or dataset (their training data scored as test data; marked).",
+)
+@click.option(
     "--behavior",
     "behavior_source",
     type=click.Choice(["bout", "knn", "oracle"]),
@@ -509,6 +514,7 @@ def evaluate_command(
     fqe_updates: int,
     action_model: str,
     behavior_source: str,
+    allow_other_fold: bool,
 ) -> None:
     """Off-policy evaluation of trained RUNs on a fold's test split (and, with --truth, the true values)."""
     import dataclasses
@@ -529,6 +535,7 @@ def evaluate_command(
         "deployed_dialogs": deployed_dialogs,
         "action_model": ActionModelConfig(kind=action_model),  # type: ignore[arg-type]
         "behavior_source": behavior_source,
+        "allow_other_fold": allow_other_fold,
     }
     if bootstrap < 0:
         raise click.BadParameter(f"{bootstrap}: expected a number of resamples >= 0", param_hint="--bootstrap")

@@ -136,6 +136,7 @@ def test_evaluate_cli(trained, tmp_path: Path, capsys: pytest.CaptureFixture[str
         "10",
         "--fqe-updates",
         "0",
+        "--allow-other-fold",  # the runs were trained on fold 0
     )
     assert code == 0, err
     assert "| batch data | recorded |" in out and "| mlp | greedy |" in out
@@ -143,6 +144,10 @@ def test_evaluate_cli(trained, tmp_path: Path, capsys: pytest.CaptureFixture[str
         capsys, "evaluate", str(runs[0]), "--dataset", str(dataset), "--out", str(tmp_path / "x"), "--fractions", "a,b"
     )
     assert code == 2 and "expected numbers" in err
+    code, _, err = run(
+        capsys, "evaluate", str(runs[0]), "--dataset", str(dataset), "--fold", "1", "--out", str(tmp_path / "y")
+    )
+    assert code == 2 and "trained on fold 0, evaluated on fold 1" in err and "--allow-other-fold" in err
 
 
 def test_a_negative_number_of_deployed_dialogs_is_refused() -> None:

@@ -78,6 +78,9 @@ class EvaluateConfig:
     error of estimating pi_b and the error of the estimator can be told apart"""
     threads: int = 1
     """PyTorch threads (one: several OpenMP pools on 2 cores are many times slower)"""
+    allow_other_fold: bool = False
+    """evaluate a run on a fold or dataset other than the one it was trained on (its training data would be
+    scored as test data); marked in results.json"""
     truth_workers: int = 2
     """processes for the ground truth's replays (the two roles replay independently; same values whatever)"""
     fqe: FQEConfig = field(default_factory=FQEConfig)
@@ -195,6 +198,23 @@ def _behavior(
     return p, cal.to_dict()
 
 
+def _foreign(run: str | os.PathLike[str], ds: Dataset, fold: int) -> str:
+    """Why ``run`` was not trained on this dataset's fold ``fold`` ('' when it was, or when it cannot tell)."""
+    path = Path(run) / "model" / "model.json"
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return ""  # load_policy names the problem
+    if isinstance(meta.get("fold"), int) and meta["fold"] != fold:
+        return f"trained on fold {meta['fold']}, evaluated on fold {fold} (its training data would be test data)"
+    identity = meta.get("dataset_identity")
+    if isinstance(identity, dict):
+        for key, value in identity.items():
+            if value is not None and ds.manifest.get(key) not in (None, value):
+                return f"trained on another dataset ({key} {value}, this one {ds.manifest.get(key)})"
+    return ""
+
+
 def _laughing(model: ActionModel, choose: np.ndarray, lengths: np.ndarray, bout: bool) -> float:
     """The share of steps a policy would laugh, acting with its choices through the gate (bout), or chosen (step)."""
     if not bout:
@@ -243,10 +263,17 @@ def _evaluate(
     log: Callable[[str], None],
 ) -> dict[str, Any]:
     root = Path(out)
-    root.mkdir(parents=True, exist_ok=True)
     ds = Dataset(dataset_path)
     test = ds.split(fold, "test")
     train = ds.split(fold, "train")
+    # every run checked before any work or any folder: its own fold and dataset, unless allowed
+    foreign_of = {str(run): _foreign(run, ds, fold) for run in runs}
+    for where, foreign in foreign_of.items():
+        if foreign and not c.allow_other_fold:
+            raise ParameterError(
+                f"{Path(where) / 'model' / 'model.json'}: {foreign}; pass --allow-other-fold to evaluate it"
+            )
+    root.mkdir(parents=True, exist_ok=True)
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
     lengths = np.array([t.length for t in test])
     actions = np.asarray(ds.actions[rows], np.int64)
@@ -346,10 +373,13 @@ def _evaluate(
         name = Path(run).name
         if name in results["runs"]:
             raise ParameterError(f"two runs are named {name!r}; give each RUN a distinct folder name")
+        foreign = foreign_of[str(run)]
         log(f"{name}: scoring {len(rows):,} test steps")
         net = load_policy(run)
         scores = laugh_scores(q_values(net, ds, test))
         entry: dict[str, Any] = {"path": str(run), "model": net.config.kind, "policies": {}}
+        if foreign:
+            entry["other_fold"] = foreign
         confidence = 1 - c.action_model.explore
         for policy in target_policies(scores, fractions=c.fractions, confidence=confidence, model=model, ready=ready):
             choose = policy.chooses_laugh(scores)

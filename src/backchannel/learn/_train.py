@@ -543,6 +543,7 @@ def train(
                 "samples": samples,
                 "fold": config.fold,
                 "dataset": str(dataset_path),
+                "dataset_identity": {k: ds.manifest.get(k) for k in ("config_hash", "corpus_fingerprint")},
                 "train_config": config.to_dict(),
             },
         )
