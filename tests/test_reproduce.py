@@ -51,6 +51,10 @@ def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.Ca
     results = json.loads((tmp_path / "r" / "work" / "eval" / "fold0" / "results.json").read_text())
     assert set(results["runs"]) == {"mlp", "fc-lstm-80", "supervised", "mlp-cql", "reference"}
     assert results["runs"]["mlp"]["policies"]["greedy"]["deployed"]["dialogs"] == 2  # one session, both roles
+    assert results["headline_estimator"] == "causal_wis" and "truth_quality" in results
+    paper = json.loads((tmp_path / "r" / "work" / "eval-paper" / "fold0" / "results.json").read_text())
+    assert paper["headline_estimator"] == "step_wis" and paper["action_model"]["config"]["kind"] == "step"
+    assert "reference" not in paper["runs"] and "truth_table" not in paper  # the paper's protocol, estimates only
 
     # a rerun finds everything finished: the same report, nothing retrained
     stamp = (tmp_path / "r" / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns
@@ -59,7 +63,13 @@ def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.Ca
     assert (tmp_path / "r" / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns == stamp
     timings = json.loads((tmp_path / "r" / "work" / "timings.json").read_text())
     assert timings["invocations"] == 2 and timings["stages"]["training"] == trained > 0  # none added by the rerun
-    assert set(timings["stages"]) == {"corpus", "dataset", "training", "evaluation (with ground truth)"}
+    assert set(timings["stages"]) == {
+        "corpus",
+        "dataset",
+        "training",
+        "evaluation (with ground truth)",
+        "evaluation, paper's protocol",
+    }
     assert "summed over 2 invocations" in (tmp_path / "r" / "report.md").read_text()
     with pytest.raises(Exception, match="another experiment"):
         reproduce(tmp_path / "r", config=ReproduceConfig.quick())

@@ -168,8 +168,12 @@ def _table_html(header: list[str], rows: list[list[str]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
-def render_report(out: str | os.PathLike[str], *, command: str = "backchannel reproduce --out REPORT") -> Path:
-    """Write ``report.md``, ``index.html`` and the PNGs of the experiment in ``out/work``; returns index.html."""
+def render_report(out: str | os.PathLike[str], *, command: str | None = None) -> Path:
+    """Write ``report.md``, ``index.html`` and the PNGs of the experiment in ``out/work``; returns index.html.
+
+    ``command`` is the command the report says recomputes it; by default the one that made the
+    experiment (``--quick`` when its config is the quick one), read from ``work/experiment.json``.
+    """
     from backchannel.evaluate._figures import plot_ope_protocols, plot_ope_sweep
 
     root = Path(out)
@@ -177,6 +181,12 @@ def render_report(out: str | os.PathLike[str], *, command: str = "backchannel re
     if not (work / "experiment.json").exists():
         raise CheckpointError(f"{root}: no experiment here (work/experiment.json is missing)")
     experiment = json.loads((work / "experiment.json").read_text())
+    if command is None:
+        from backchannel.report._reproduce import ReproduceConfig
+
+        quick = experiment.get("config") == json.loads(json.dumps(ReproduceConfig.quick().to_dict()))
+        corpus = experiment.get("corpus", "sim")
+        command = f"backchannel reproduce --corpus {corpus}{' --quick' if quick else ''} --out REPORT"
     specs = experiment["config"]["models"]
     folds = sorted(int(p.name[4:]) for p in (work / "eval").glob("fold*") if (p / "results.json").exists())
     if not folds:

@@ -270,5 +270,5 @@ class _Clock:
 
 
 def _command(corpus: str, c: ReproduceConfig) -> str:
-    quick = c.to_dict() == ReproduceConfig.quick().to_dict()
+    quick = c.to_dict() == ReproduceConfig.quick().to_dict()  # the report redrawn later reads the same rule
     return f"backchannel reproduce --corpus {corpus}{' --quick' if quick else ''} --out REPORT"
