@@ -17,8 +17,10 @@ known exactly:
 
 When the target policy and the behaviour propensity use the same length distribution (the agent
 speakers' laugh lengths in the training split), their ratio inside a laugh is exactly 1 and the
-importance weights come from the onset decisions alone. Target policies explore by mixing: at a
-ready step :math:`p_{\text{onset}} = (1 - \varepsilon)\, \mathbb 1[\text{choose}] + \varepsilon\, h_0`,
+importance weights come from the onset decisions alone. A policy that chooses to laugh starts with
+the hazard :math:`\lambda` per ready step (``onset_rate``: a person's laugh comes a few hundred
+milliseconds after the moment invites it, not at one exact 25 ms step), and targets explore by
+mixing: :math:`p_{\text{onset}} = (1 - \varepsilon)\, \lambda\, \mathbb 1[\text{choose}] + \varepsilon\, h_0`,
 with :math:`h_0` the data's onset rate per ready step (random bouts at the data's rate), so the policy
 is the same, exactly known object in off-policy evaluation, in the simulator's truth and in the
 live agent. The paper's per-step policies (0.95 on the choice at every step) are the ``step`` model.
@@ -71,9 +73,13 @@ class ActionModelConfig:
     """pseudo-laughs of the log-normal added to the data's length histogram (no length gets probability 0)"""
     max_s: float = 10.0
     """longest laugh length modelled; longer laughs continue with the last modelled hazard"""
+    onset_rate: float = 0.1
+    """lambda: P(start now) at a ready step where the policy chooses to laugh (0.1: within 0.25 s on average).
+    A choice that held at 0.95 for many steps would leave only windows where the data laughed at its very
+    first step with any weight; the gentler hazard is also how a person times a laugh"""
     explore: float = 0.05
-    """epsilon: at a ready step the target onsets with (1 - eps) on its choice + eps x the data's onset rate;
-    the step model's policies put 1 - eps on the choice at every step (the paper's 0.95)"""
+    """epsilon: at a ready step the target onsets with (1 - eps) x lambda x its choice + eps x the data's onset
+    rate; the step model's policies put 1 - eps on the choice at every step (the paper's 0.95)"""
 
     def __post_init__(self) -> None:
         if self.kind not in ("bout", "step"):
@@ -86,6 +92,8 @@ class ActionModelConfig:
         for name in ("median_s", "sigma", "max_s"):
             if not getattr(self, name) > 0:
                 raise ParameterError(f"ActionModelConfig.{name}={getattr(self, name)!r} must be > 0")
+        if not 0 < self.onset_rate <= 1:
+            raise ParameterError(f"ActionModelConfig.onset_rate={self.onset_rate!r} must be in (0, 1]")
         if not 0 < self.explore <= 0.5:
             raise ParameterError(f"ActionModelConfig.explore={self.explore!r} must be in (0, 0.5]")
 
@@ -297,10 +305,14 @@ class ActionModel:
         ready_p = np.where(np.asarray(silent) >= self.gap, onset, 0.0)
         return np.asarray(np.where(d > 0, cont, ready_p), np.float64)
 
+    def chosen_onset(self, choose: np.ndarray) -> np.ndarray:
+        """A policy's own onset probability at ready steps, without exploration: lambda where it chooses."""
+        return np.asarray(self.config.onset_rate * np.asarray(choose, np.float64))
+
     def target_onset(self, choose: np.ndarray) -> np.ndarray:
-        """A target's onset probability at ready steps: (1 - eps) on its choice + eps x the data's rate."""
+        """A target's onset probability at ready steps: (1 - eps) x lambda on its choice + eps x the data's rate."""
         eps = self.config.explore
-        return np.asarray((1 - eps) * np.asarray(choose, np.float64) + eps * self.base_onset)
+        return np.asarray((1 - eps) * self.chosen_onset(choose) + eps * self.base_onset)
 
     def target_laugh(self, choose: np.ndarray, actions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
         """pi(laugh | h_t) of a target policy at every logged row, given its choice there.

@@ -131,7 +131,8 @@ def target_policies(
     pool = scores[np.asarray(ready, bool)] if bout else scores
     ordered = np.sort(pool)[::-1]
     for f in fractions:
-        share = onset_fraction(f, model) if bout and model is not None else f
+        # chosen ready steps start a laugh with probability lambda
+        share = min(1.0, onset_fraction(f, model) / model.config.onset_rate) if bout and model is not None else f
         k = max(1, int(round(share * len(pool))))
         threshold = float(ordered[k - 1])
         policies.append(TargetPolicy(f"rate-{f:g}", "rate", threshold, float(f), confidence))
@@ -175,7 +176,7 @@ class NetworkPolicy:
         choose = self.policy.chooses_laugh(scores)
         if self.gate is not None and self.model is not None:
             self.gate.observe(view.agent_laughing)  # type: ignore[attr-defined]
-            onset = np.asarray(choose, np.float64) if self.deterministic else self.model.target_onset(choose)
+            onset = self.model.chosen_onset(choose) if self.deterministic else self.model.target_onset(choose)
             return self.gate.laugh_probability(onset)
         if self.deterministic:
             return np.asarray(choose, np.float64)
