@@ -240,7 +240,11 @@ def evaluate_runs(
     truth: bool = False,
     log: Callable[[str], None] = lambda message: None,
 ) -> dict[str, Any]:
-    """Evaluate ``runs`` on fold ``fold``'s test split of the dataset; write EVAL; return results.json's content."""
+    """Evaluate ``runs`` on fold ``fold``'s test split of the dataset; write EVAL; return results.json's content.
+
+    With ``truth`` and ``truth_workers > 1`` the replays run in spawned processes, so a script that calls
+    this needs the usual ``if __name__ == "__main__":`` guard (the CLI has it).
+    """
     c = config or EvaluateConfig()
     import torch
 

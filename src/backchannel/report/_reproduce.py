@@ -91,10 +91,10 @@ class ReproduceConfig:
             folds=(0, 1),
             samples=200_000,
             eval_every=20_000,
-            truth_per_trajectory=4,
+            truth_per_trajectory=8,
             truth_fractions=(0.05, 0.2),
-            truth_folds=(0, 1),
-            deployed_dialogs=2,
+            truth_folds=(0,),
+            deployed_dialogs=1,
             fqe_updates=800,
         )
 
