@@ -1342,6 +1342,28 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(train_args(ds, tmp / "run"), ds / "folds.json")
 
 
+# ---------------------------------------------------------------------------------------- evaluate
+
+
+@case(
+    "evaluate-other-fold",
+    "evaluate",
+    "a run evaluated on a fold it was not trained on (its training data would be test data)",
+    "trained on fold 0, evaluated on fold 1",
+)
+def _(m: Materials, tmp: Path) -> Setup:
+    out = tmp / "eval"
+    args = ["evaluate", str(m.run), "--dataset", str(m.dataset), "--fold", "1", "--out", str(out)]
+    return Setup(args, m.run / "model" / "model.json", out)
+
+
+@case("evaluate-negative-bootstrap", "evaluate", "a negative number of bootstrap resamples", "--bootstrap")
+def _(m: Materials, tmp: Path) -> Setup:
+    out = tmp / "eval"
+    args = ["evaluate", str(m.run), "--dataset", str(m.dataset), "--bootstrap", "-1", "--out", str(out)]
+    return Setup(args, "--bootstrap", out)
+
+
 # ------------------------------------------------------------------------------------------- report
 
 

@@ -522,6 +522,8 @@ def evaluate_command(
     from backchannel.actions import ActionModelConfig
     from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
 
+    if bootstrap < 0:
+        raise ParameterError(f"--bootstrap {bootstrap}: expected a number of resamples >= 0")
     behavior = BehaviorConfig() if neighbours is None else dataclasses.replace(BehaviorConfig(), k=neighbours)
     try:
         sweep = tuple(float(f) for f in fractions.split(",")) if fractions else None
@@ -537,8 +539,7 @@ def evaluate_command(
         "behavior_source": behavior_source,
         "allow_other_fold": allow_other_fold,
     }
-    if bootstrap < 0:
-        raise click.BadParameter(f"{bootstrap}: expected a number of resamples >= 0", param_hint="--bootstrap")
+
     if fqe_updates > 0:
         kwargs["fqe"] = FQEConfig(updates=fqe_updates)
     else:
