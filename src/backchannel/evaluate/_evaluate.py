@@ -303,6 +303,7 @@ def _evaluate(
         except BackchannelError:
             if truth or c.behavior_source == "oracle":
                 raise
+    onset_calibration: dict[str, Any] | None = None
     if c.behavior_source == "oracle":
         from backchannel.evaluate._truth import oracle_behavior
 
@@ -314,6 +315,7 @@ def _evaluate(
         cal = fitted.to_dict()
     elif c.behavior_source == "bout":
         hazard, _ = _behavior(ds, fold, c.behavior, root, log, onsets_at=model.gap)
+        onset_calibration = calibration(hazard[ready], actions[ready]).to_dict()  # where the weights come from
         # inside a laugh the data's own length hazard; elsewhere (the gap too) the onset hazard
         cont = model.continuation[np.minimum(elapsed, model.max_steps)]
         behavior_laugh = np.clip(np.where(elapsed > 0, cont, hazard), 1e-9, 1 - 1e-9)
@@ -349,7 +351,12 @@ def _evaluate(
         "headline_estimator": c.headline,
         "action_model": model.to_dict(),
         "config": c.to_dict(),
-        "behavior": {"source": c.behavior_source, "calibration": cal, "value": behavior},
+        "behavior": {
+            "source": c.behavior_source,
+            "calibration": cal,
+            "onset_calibration": onset_calibration,
+            "value": behavior,
+        },
         "runs": {},
     }
     wanted: list[tuple[str, str, Callable[[bool], Any]]] = []  # (run, policy name, make its sim policy)
