@@ -60,6 +60,19 @@ def test_summary_schema_and_figures(iemocap) -> None:
     assert f["laugh_steps"] == 64 + 33 and f["steps"] == int(truth["Ses01F_impro01"].duration / 0.025)
     assert summary["connection_events"]["missing"] == ["mutual_gaze", "smile"]
     assert summary["problem_counts"]["error"] == 1
+    # per dialog: each speaker's audio file and channel, the channel map IEMOCAP decided and how sure it was
+    dialogs = {d["id"]: d for d in summary["per_dialog"]}
+    assert set(dialogs) == set(truth)
+    first = dialogs["Ses01F_impro01"]
+    assert first["duration_s"] == pytest.approx(truth["Ses01F_impro01"].duration, abs=1e-3)
+    by_id = {s["id"]: s for s in first["speakers"]}
+    assert set(by_id) == {"Ses01_F", "Ses01_M"} and by_id["Ses01_F"]["events"]["laugh"] == 2
+    assert by_id["Ses01_F"]["audio"].endswith(".wav") and {s["channel"] for s in first["speakers"]} == {0, 1}
+    assert set(first["channel_map"]) == {"Ses01_F", "Ses01_M"}
+    assert {"how", "score", "probed_s"} <= set(first["channel_decision"])
+    # every problem belongs to a dialog read, but the broken, skipped dialog's, which is the corpus's
+    assert sum(len(d["problems"]) for d in dialogs.values()) == len(summary["problems"]) - 1
+    assert summary["problems"][0]["where"] == "Ses05F_impro01" and "Ses05F_impro01" not in dialogs
     json.dumps(summary)
 
 

@@ -46,6 +46,31 @@ def _ce_present(corpus: Corpus) -> dict[str, int]:
     return counts
 
 
+def _dialog_entry(d: Dialog) -> dict[str, Any]:
+    """One dialog as ``inspect --json`` lists it: where each speaker's audio is, the channel map, counts, problems."""
+    entry: dict[str, Any] = {
+        "id": d.id,
+        "session": d.session,
+        "duration_s": round(d.duration, 3),
+        "speakers": [
+            {
+                "id": s.id,
+                "audio": str(s.audio.path),
+                "channel": s.audio.channel,
+                "events": {k: n for k in EVENT_KINDS if (n := len(s.of(k)))},  # type: ignore[arg-type]
+            }
+            for s in d.speakers
+        ],
+        "problems": [{"where": p.where, "message": p.message, "severity": p.severity} for p in d.problems],
+    }
+    # IEMOCAP decides which channel of the stereo wav is which speaker from the audio: say how sure it was
+    if "channels" in d.metadata:
+        entry["channel_map"] = d.metadata["channels"]
+    if "channel_decision" in d.metadata:
+        entry["channel_decision"] = d.metadata["channel_decision"]
+    return entry
+
+
 def summarize(corpus: Corpus) -> dict[str, Any]:
     """The inspect summary as a JSON-ready dict (schema :data:`SCHEMA`)."""
     per_speaker: dict[str, dict[str, Any]] = {}
@@ -109,6 +134,7 @@ def summarize(corpus: Corpus) -> dict[str, Any]:
             "missing": [k for k, v in ce.items() if not v],
         },
         "problems": [{"where": p.where, "message": p.message, "severity": p.severity} for p in problems],
+        "per_dialog": [_dialog_entry(d) for d in corpus.dialogs],
         "problem_counts": {
             "error": sum(p.severity == "error" for p in problems),
             "warning": sum(p.severity == "warning" for p in problems),
