@@ -94,65 +94,76 @@ def _best_rate(results: list[dict[str, Any]], name: str) -> tuple[float, float, 
 
 
 def _plot_truth(results: list[dict[str, Any]], path: Path) -> None:
-    """Step-wise WIS (with its interval) against each policy's true value: same windows, and deployed."""
+    """The headline estimate (with its interval) against each policy's true value on the same windows.
+
+    One panel per fold. Open markers: estimates flagged unsupported; squares: the reference policies
+    and the batch data. The deployed values answer another question and are not drawn against these.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.4), sharey=True)
-    panels = (("truth", "the same windows, replayed"), ("deployed", "deployed, whole dialogs"))
-    for ax, (key, title) in zip(axes, panels, strict=True):
+    fig, axes = plt.subplots(1, len(results), figsize=(5.2 * len(results) + 2.4, 4.6), squeeze=False, sharey=True)
+    seen: dict[str, Any] = {}
+    for ax, r in zip(axes[0], results, strict=True):
+        head = _head(r)
         xs: list[float] = []
-        for r in results:
-            b = r["behavior"]
-            if key in b:
-                ax.errorbar(b[key]["value"], b["value"]["value"], xerr=1.96 * b[key]["sem"], fmt="s", color="k")
-                ax.annotate(
-                    "batch",
-                    (b[key]["value"], b["value"]["value"]),
-                    fontsize=7,
-                    xytext=(3, -9),
-                    textcoords="offset points",
+        b = r["behavior"]
+        if "truth" in b:
+            ax.plot(b["truth"]["value"], b["value"]["value"], "s", color="k", ms=7)
+            ax.annotate(
+                "batch",
+                (b["truth"]["value"], b["value"]["value"]),
+                fontsize=7,
+                xytext=(4, -9),
+                textcoords="offset points",
+            )
+            xs.append(b["truth"]["value"])
+        names = [n for n in r["runs"] if n != "reference"]
+        for name, entry in r["runs"].items():
+            color = "k" if name == "reference" else f"C{names.index(name) % 10}"
+            for pname, record in entry["policies"].items():
+                if "truth" not in record or head not in record["estimates"]:
+                    continue
+                e, t = record["estimates"][head], record["truth"]
+                low = e["ci_low"] if e["ci_low"] is not None else e["value"]
+                high = e["ci_high"] if e["ci_high"] is not None else e["value"]
+                marker = "s" if name == "reference" else ("o" if record["kind"] == "greedy" else ".")
+                handle = ax.errorbar(
+                    t["value"],
+                    e["value"],
+                    xerr=1.96 * t["sem"] if np.isfinite(t["sem"]) else None,
+                    yerr=[[e["value"] - low], [high - e["value"]]],
+                    fmt=marker,
+                    mfc=None if e.get("supported", True) else "none",
+                    color=color,
+                    alpha=0.8,
+                    elinewidth=0.7,
                 )
-                xs.append(b[key]["value"])
-            for i, (name, entry) in enumerate(r["runs"].items()):
-                for pname, record in entry["policies"].items():
-                    if key not in record:
-                        continue
-                    e = record["estimates"][_head(r)]
-                    acting = record.get("deployed_acting") if key == "deployed" else None
-                    for truth, filled in ((record[key], True), (acting, False)):
-                        if truth is None:
-                            continue
-                        ax.errorbar(
-                            truth["value"],
-                            e["value"],
-                            xerr=1.96 * truth["sem"] if np.isfinite(truth["sem"]) else None,
-                            yerr=[[e["value"] - e["ci_low"]], [e["ci_high"] - e["value"]]] if filled else None,
-                            fmt="o" if record["kind"] == "greedy" else ".",
-                            mfc=None if filled else "none",
-                            color=f"C{i % 10}",
-                            alpha=0.8,
-                            label=name if pname == "greedy" and filled else None,
-                        )
-                        xs.append(truth["value"])
+                if name == "reference":
+                    ax.annotate(pname, (t["value"], e["value"]), fontsize=7, xytext=(4, 3), textcoords="offset points")
+                else:
+                    seen.setdefault(name, handle)
+                xs.append(t["value"])
         if xs:
-            lo, hi = min(xs) - 2, max(xs) + 2
+            lo, hi = min(xs) - 1, max(xs) + 1
             ax.plot([lo, hi], [lo, hi], color="0.5", lw=0.8, ls="--")
-        ax.set_xlabel(f"true value ({title})")
+        ax.set_xlabel("true value on the same windows")
+        ax.set_title(f"fold {r['fold']}", fontsize=9)
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("step-wise WIS estimate [95 % CI]")
-    handles, labels = axes[0].get_legend_handles_labels()
-    if handles:
-        axes[1].legend(handles, labels, fontsize=7, loc="best")
+    axes[0][0].set_ylabel(f"{_head(results[0])} estimate [95 % CI]")
+    if seen:
+        fig.legend(
+            list(seen.values()), list(seen), loc="center left", bbox_to_anchor=(0.995, 0.5), fontsize=7, frameon=False
+        )
     fig.suptitle(
-        "Off-policy estimates against the simulated world's truth\n"
-        "(filled: greedy as evaluated, small: laugh-rate, open: greedy acting on its choice alone)",
+        "Off-policy estimates against the simulated world's truth "
+        "(large: greedy, small: laugh-rate, open: unsupported, squares: references)",
         fontsize=10,
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
