@@ -186,9 +186,7 @@ def reproduce(
     for k in folds:
         target = work / "eval" / f"fold{k}"
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
-        done = target / "results.json"
-        evaluated = set(json.loads(done.read_text())["runs"]) - {"reference"} if done.exists() else set()
-        if done.exists() and sorted(evaluated) == sorted(r.name for r in runs):
+        if _evaluated(target / "results.json", runs):
             continue
         truth = simulated and k in c.truth_folds
         log(f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}")
@@ -215,8 +213,7 @@ def reproduce(
     for k in folds:
         target = work / "eval-paper" / f"fold{k}"
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
-        done = target / "results.json"
-        if done.exists() and sorted(json.loads(done.read_text())["runs"]) == sorted(r.name for r in runs):
+        if _evaluated(target / "results.json", runs):
             continue
         log(f"fold {k}: the paper's protocol (per-step policies, per-step kNN, step-wise WIS)")
         with clock("evaluation, paper's protocol"):
@@ -242,6 +239,13 @@ def reproduce(
     clock.invocation_done()
     log("writing the report")
     return render_report(root, command=_command(corpus, c))
+
+
+def _evaluated(results: Path, runs: list[Path]) -> bool:
+    """Whether ``results`` (an evaluation's results.json) holds exactly these runs (its reference policies aside)."""
+    if not results.exists():
+        return False
+    return sorted(set(json.loads(results.read_text())["runs"]) - {"reference"}) == sorted(r.name for r in runs)
 
 
 class _Clock:
