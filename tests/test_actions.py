@@ -72,3 +72,14 @@ def test_fitted_lengths_and_onset_rate_follow_the_data() -> None:
 def test_bad_config_fields_are_named(field: str, value: object) -> None:
     with pytest.raises(ParameterError, match=f"ActionModelConfig.{field}"):
         ActionModelConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def test_realised_laughs_follow_the_gate() -> None:
+    """The compiled act loop (how often a policy would laugh offline) obeys the same gate as BoutGate."""
+    model = ActionModel(ActionModelConfig(lengths="lognormal", median_s=1.2, sigma=0.35, min_gap_s=0.75))
+    laughing = model.realised_laughing(np.ones(200 * 2000), np.full(200, 2000), seed=1)
+    runs = bouts(laughing, np.full(200, 2000))
+    assert np.mean(runs) == pytest.approx(model.laugh_lengths.mean, rel=0.05)
+    elapsed, silent = gate_trace(laughing, np.full(200, 2000))
+    starts = laughing & (elapsed == 0)
+    assert (silent[starts] >= model.gap).all() and (silent[starts][silent[starts] < 10**6] == model.gap).all()

@@ -175,6 +175,14 @@ def bouts(actions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def _advance(elapsed: int, silent: int, laughed: bool) -> tuple[int, int]:  # pragma: no cover - compiled
+    """The gate's state after one step (the rule :meth:`BoutGate.observe` applies to arrays)."""
+    if laughed:
+        return elapsed + 1, 0
+    return 0, min(silent + 1, _NEVER)
+
+
+@numba.njit(cache=True)
 def _trace(
     actions: np.ndarray, lengths: np.ndarray, elapsed: np.ndarray, silent: np.ndarray
 ) -> None:  # pragma: no cover - compiled
@@ -184,12 +192,7 @@ def _trace(
         for _ in range(n):
             elapsed[row] = e
             silent[row] = s
-            if actions[row]:
-                e += 1
-                s = 0
-            else:
-                e = 0
-                s = min(s + 1, _NEVER)
+            e, s = _advance(e, s, actions[row] != 0)
             row += 1
 
 
@@ -215,12 +218,7 @@ def _act(
                 p = 0.0
             a = u[row] < p
             out[row] = a
-            if a:
-                e += 1
-                s = 0
-            else:
-                e = 0
-                s = min(s + 1, _NEVER)
+            e, s = _advance(e, s, a)
             row += 1
 
 
