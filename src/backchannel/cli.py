@@ -500,6 +500,13 @@ def train_command(
     show_default=True,
     help="pi_b: kNN onset hazard + laugh continuation (bout), the paper's per-step kNN, or the simulator's truth.",
 )
+@click.option(
+    "--onset-model",
+    type=click.Choice(["auto", "logistic", "mlp", "constant", "knn"]),
+    default="auto",
+    show_default=True,
+    help="--behavior bout: the onset hazard; auto picks the lowest held-out log-loss of constant, logistic, mlp.",
+)
 def evaluate_command(
     runs: tuple[Path, ...],
     dataset_path: Path,
@@ -515,12 +522,13 @@ def evaluate_command(
     action_model: str,
     behavior_source: str,
     allow_other_fold: bool,
+    onset_model: str,
 ) -> None:
     """Off-policy evaluation of trained RUNs on a fold's test split (and, with --truth, the true values)."""
     import dataclasses
 
     from backchannel.actions import ActionModelConfig
-    from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
+    from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OnsetConfig, OPEConfig, evaluate_runs
 
     if bootstrap < 0:
         raise ParameterError(f"--bootstrap {bootstrap}: expected a number of resamples >= 0")
@@ -537,6 +545,7 @@ def evaluate_command(
         "deployed_dialogs": deployed_dialogs,
         "action_model": ActionModelConfig(kind=action_model),  # type: ignore[arg-type]
         "behavior_source": behavior_source,
+        "onset": OnsetConfig(model=onset_model),  # type: ignore[arg-type]
         "allow_other_fold": allow_other_fold,
     }
 

@@ -412,3 +412,40 @@ def test_causal_wis_agrees_with_brute_force(rng):
         offset += n
     expected = float((c * numerator / denominator).sum() / window_s)
     assert causal_wis(data, config).value == pytest.approx(expected, rel=1e-10)
+
+
+def test_resolved_concordance_scores_only_the_pairs_the_truth_tells_apart() -> None:
+    from backchannel.evaluate import resolved_concordance
+
+    truths = np.array([10.0, 10.1, 12.0, 14.0])
+    sems = np.full(4, 0.2)
+    # 0 and 1 are within the truth's noise: their order does not count; 2 > 0, 1; 3 > all
+    resolved, share = resolved_concordance(np.array([11.0, 9.0, 12.5, 13.9]), truths, sems)
+    assert resolved == 5 and share == 1.0
+    # swapping 2 and 3 gets one of the five resolved pairs wrong; a tie counts half
+    assert resolved_concordance(np.array([11.0, 9.0, 14.0, 12.5]), truths, sems) == (5, 0.8)
+    assert resolved_concordance(np.array([11.0, 9.0, 13.0, 13.0]), truths, sems) == (5, 0.9)
+    assert resolved_concordance(np.array([1.0, 2.0]), np.array([1.0, 1.1]), np.array([1.0, 1.0])) == (
+        0,
+        pytest.approx(np.nan, nan_ok=True),
+    )
+
+
+def test_the_spearman_ceiling_and_the_data_needed() -> None:
+    from backchannel.evaluate import spearman_ceiling, truth_table
+
+    # Spearman-Brown: a split-half r gives a reliability 2r / (1 + r); the ceiling is its root
+    assert spearman_ceiling(1.0) == 1.0 and spearman_ceiling(-0.3) == 0.0
+    assert spearman_ceiling(0.5) == pytest.approx(math.sqrt(2 / 3))
+
+    # two supported policies with bootstrap SE 1.0 (a 95 % interval of +-1.96) and true values 1 apart
+    def record(value: float, truth: float) -> dict[str, object]:
+        estimate = {"value": value, "ci_low": value - 1.959964, "ci_high": value + 1.959964, "confidence": 0.95}
+        return {"estimates": {"causal_wis": estimate}, "truth": {"value": truth, "sem": 0.1}}
+
+    results = {"runs": {"r": {"policies": {"a": record(1.0, 1.0), "b": record(2.5, 2.0)}}}}
+    t = truth_table(results)["causal_wis"]
+    spread = np.std([1.0, 2.0], ddof=1)
+    assert t["se_over_spread"] == pytest.approx(1.0 / spread, rel=1e-5)
+    assert t["data_needed"] == pytest.approx((1.0 / spread / 0.25) ** 2, rel=1e-4)
+    assert t["resolved_pairs"] == 1 and t["resolved_concordance"] == 1.0

@@ -106,6 +106,31 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert causal == pytest.approx(reported, rel=1e-5)
 
 
+def test_the_truth_is_reused_when_only_the_estimation_changes(
+    trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import backchannel.evaluate._truth as truth_module
+
+    dataset, runs = trained
+    config = dataclasses.replace(small_config(), deployed_dialogs=0, estimators=("causal_wis",))
+    first = evaluate_runs(runs, dataset, 0, tmp_path / "eval", config, truth=True)
+
+    def replay(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the world was replayed")
+
+    monkeypatch.setattr(truth_module, "true_window_values", replay)
+    # another behaviour policy: the same policies, windows and world, so the saved truth is reused
+    logged: list[str] = []
+    oracle = dataclasses.replace(config, behavior_source="oracle")
+    again = evaluate_runs(runs, dataset, 0, tmp_path / "eval", oracle, truth=True, log=logged.append)
+    assert any("cached in truth_windows.npz" in line for line in logged)
+    truth = again["runs"]["mlp"]["policies"]["greedy"]["truth"]
+    assert truth == first["runs"]["mlp"]["policies"]["greedy"]["truth"]
+    # more rollouts (or other weights, windows, world) change the truth: it is replayed
+    with pytest.raises(AssertionError, match="the world was replayed"):
+        evaluate_runs(runs, dataset, 0, tmp_path / "eval", dataclasses.replace(config, truth_rollouts=2), truth=True)
+
+
 def test_the_truth_needs_the_simulated_corpus(trained, tmp_path: Path) -> None:
     from backchannel import DataError
     from backchannel.dataset import Dataset

@@ -16,8 +16,17 @@ from backchannel.evaluate._behavior import (
     recall_at_k,
     smoothed_probability,
 )
-from backchannel.evaluate._evaluate import EvaluateConfig, evaluate_runs, load_results, spearman, truth_table
+from backchannel.evaluate._evaluate import (
+    EvaluateConfig,
+    evaluate_runs,
+    load_results,
+    resolved_concordance,
+    spearman,
+    spearman_ceiling,
+    truth_table,
+)
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe
+from backchannel.evaluate._onset import OnsetConfig, OnsetHazard, fit_onset_hazard
 from backchannel.evaluate._ope import (
     ESTIMATORS,
     OPEConfig,
@@ -50,6 +59,8 @@ __all__ = [
     "FoldBehavior",
     "NetworkPolicy",
     "OPEConfig",
+    "OnsetConfig",
+    "OnsetHazard",
     "OPEData",
     "OPEResult",
     "TargetPolicy",
@@ -60,6 +71,7 @@ __all__ = [
     "exact_neighbours",
     "fit_behavior",
     "fit_fqe",
+    "fit_onset_hazard",
     "laugh_scores",
     "load_results",
     "per_decision_dr",
@@ -67,8 +79,10 @@ __all__ = [
     "plot_calibration",
     "q_values",
     "recall_at_k",
+    "resolved_concordance",
     "smoothed_probability",
     "spearman",
+    "spearman_ceiling",
     "step_wis",
     "target_policies",
     "trajectory_wis",

@@ -30,6 +30,7 @@ from backchannel.dataset import Dataset
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_behavior, plot_calibration
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe
+from backchannel.evaluate._onset import OnsetConfig, fit_onset_hazard, onset_features
 from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData
 from backchannel.evaluate._targets import (
     DEFAULT_FRACTIONS,
@@ -42,7 +43,7 @@ from backchannel.evaluate._targets import (
 )
 from backchannel.learn import load_policy
 
-__all__ = ["EvaluateConfig", "evaluate_runs", "spearman"]
+__all__ = ["EvaluateConfig", "evaluate_runs", "resolved_concordance", "spearman", "spearman_ceiling"]
 
 
 @dataclass(frozen=True)
@@ -68,8 +69,10 @@ class EvaluateConfig:
     action_model: ActionModelConfig = field(default_factory=ActionModelConfig)
     """how the target policies act: ``bout`` (onsets, human lengths; the default) or ``step`` (the paper's)"""
     behavior_source: str = "bout"
-    """pi_b: ``bout`` (kNN onset hazard at ready steps, the laughs' continuation), ``knn`` (the paper's
+    """pi_b: ``bout`` (an onset hazard at ready steps, the laughs' continuation), ``knn`` (the paper's
     per-step kNN), or ``oracle`` (the simulator's true propensity; simulated corpus only)"""
+    onset: OnsetConfig = field(default_factory=OnsetConfig)
+    """``bout``: the onset hazard's model (default: chosen by held-out log-loss; ``knn``: neighbours)"""
     references: bool = True
     """also evaluate reference policies: never laughing, random bouts at the data's rate, and (simulated
     corpus) the oracle that sees the user's opportunities"""
@@ -155,23 +158,35 @@ def _behavior(
     log: Callable[[str], None],
     *,
     onsets_at: float | None = None,
+    onset: OnsetConfig | None = None,
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """pi_b(laugh | s) at the test rows (cached in EVAL keyed by dataset, fold and config) and its calibration.
 
-    ``onsets_at`` (the bout model's gap in steps) fits the onset hazard instead: the neighbours are the
-    training rows where the agent was ready (not laughing, the gap passed) and the label is an onset.
+    ``onsets_at`` (the bout model's gap in steps) fits the onset hazard instead, on the training rows where
+    the agent was ready (not laughing, the gap passed) with an onset as the label: by ``onset`` (a
+    classifier chosen by held-out log-loss, ``_onset``) or, with ``onset.model == "knn"``, the neighbours.
     """
     identity = [ds.manifest.get("config_hash"), ds.manifest.get("corpus_fingerprint"), len(ds)]
-    key = hashlib.sha1(
-        json.dumps([str(ds.path.resolve()), identity, fold, dataclasses.asdict(config), onsets_at]).encode()
-    ).hexdigest()[:16]
+    onset = onset or OnsetConfig()
+    classifier = onsets_at is not None and onset.model != "knn"
+    spec: list[Any] = [str(ds.path.resolve()), identity, fold, dataclasses.asdict(config), onsets_at]
+    if classifier:
+        spec = [str(ds.path.resolve()), identity, fold, onset.to_dict(), onsets_at]
+    key = hashlib.sha1(json.dumps(spec).encode()).hexdigest()[:16]
     cache = out / f"behavior-fold{fold}-{key}.npz"
     test = ds.split(fold, "test")
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
+    report: dict[str, Any] = {}
     if cache.exists():
         with np.load(cache) as data:
             p = data["laugh"]
+            if "report" in data.files:
+                report = json.loads(str(data["report"]))
         log(f"behavior policy: cached {cache.name}")
+    elif classifier:
+        assert onsets_at is not None
+        p, report = _onset_hazard(ds, fold, onset, onsets_at, log)
+        _save_behavior(cache, out, p, report)
     else:
         train = ds.split(fold, "train")
         train_rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train])
@@ -186,16 +201,49 @@ def _behavior(
         # rows= reads the memory map in chunks instead of copying the training split first
         model = fit_behavior(ds.states, actions, mean=mean, std=std, config=config, rows=train_rows)
         p = np.asarray(model.laugh_probability(ds.states, rows=rows), np.float64)
-        fd, tmp = tempfile.mkstemp(prefix=".behavior.", suffix=".npz", dir=out)
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, laugh=p)
-        publish(tmp)
-        os.replace(tmp, cache)
+        report = {"kind": "knn"} if onsets_at is not None else {}
+        _save_behavior(cache, out, p, report)
     if onsets_at is not None:
-        return p, {}
+        return p, report
     cal = calibration(p, np.asarray(ds.actions[rows]))
     plot_calibration(cal, out / "calibration.png")
     return p, cal.to_dict()
+
+
+def _save_behavior(cache: Path, out: Path, p: np.ndarray, report: dict[str, Any]) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".behavior.", suffix=".npz", dir=out)
+    with os.fdopen(fd, "wb") as f:
+        np.savez(f, laugh=p, report=np.array(json.dumps(report)))
+    publish(tmp)
+    os.replace(tmp, cache)
+
+
+def _onset_hazard(
+    ds: Dataset, fold: int, config: OnsetConfig, gap: float, log: Callable[[str], None]
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The onset hazard (``_onset``) fitted on the training split's ready steps, at every test row."""
+    train, test = ds.split(fold, "train"), ds.split(fold, "test")
+    mean, std = ds.normalization(fold)
+
+    def ready_rows(trajectories: Sequence[Any]) -> tuple[np.ndarray, ...]:
+        """Rows, logged actions, steps since the last laugh, ready steps, trajectory index."""
+        rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
+        actions = np.asarray(ds.actions[rows])
+        elapsed, silent = gate_trace(actions, np.array([t.length for t in trajectories]))
+        which = np.repeat(np.arange(len(trajectories)), [t.length for t in trajectories])
+        return rows, actions, silent, (elapsed == 0) & (silent >= gap), which
+
+    rows, actions, silent, ready, which = ready_rows(train)
+    held = which[ready] >= len(train) - max(1, round(config.validation_share * len(train)))
+    onsets = int(actions[ready].sum())
+    log(f"behavior policy: onset hazard over {int(ready.sum()):,} ready training steps ({onsets} onsets)")
+    features = onset_features(np.asarray(ds.states[rows[ready]]), silent[ready], mean, std)
+    hazard = fit_onset_hazard(features, actions[ready], held, config, log=log)
+    del features
+    test_rows, _, test_silent, _, _ = ready_rows(test)
+    p = hazard.predict(onset_features(np.asarray(ds.states[test_rows]), test_silent, mean, std))
+    log(f"behavior policy: onset hazard {hazard.kind} (lowest held-out log-loss)")
+    return np.clip(p, 1e-9, 1 - 1e-9), hazard.report()
 
 
 def _foreign(run: str | os.PathLike[str], ds: Dataset, fold: int) -> str:
@@ -220,6 +268,20 @@ def _laughing(model: ActionModel, choose: np.ndarray, lengths: np.ndarray, bout:
     if not bout:
         return float(np.mean(choose))
     return float(np.mean(model.realised_laughing(model.target_onset(choose), lengths)))
+
+
+def spearman_ceiling(split_half: float) -> float:
+    """The Spearman a perfect estimator would expect against this truth: the root of its reliability.
+
+    The split-half correlation r is that of two half truths; the whole truth's reliability follows by
+    Spearman-Brown, 2r / (1 + r), and an error-free value correlates with a noisy measure of itself
+    by the square root of the measure's reliability (0 when r <= 0).
+    """
+    if not np.isfinite(split_half):
+        return float("nan")
+    if split_half <= 0:
+        return 0.0
+    return float(np.sqrt(2 * split_half / (1 + split_half)))
 
 
 def _split_half(values: np.ndarray) -> float:
@@ -304,6 +366,7 @@ def _evaluate(
             if truth or c.behavior_source == "oracle":
                 raise
     onset_calibration: dict[str, Any] | None = None
+    onset_model: dict[str, Any] | None = None
     if c.behavior_source == "oracle":
         from backchannel.evaluate._truth import oracle_behavior
 
@@ -314,7 +377,7 @@ def _evaluate(
         plot_calibration(fitted, root / "calibration.png")
         cal = fitted.to_dict()
     elif c.behavior_source == "bout":
-        hazard, _ = _behavior(ds, fold, c.behavior, root, log, onsets_at=model.gap)
+        hazard, onset_model = _behavior(ds, fold, c.behavior, root, log, onsets_at=model.gap, onset=c.onset)
         onset_calibration = calibration(hazard[ready], actions[ready]).to_dict()  # where the weights come from
         # inside a laugh the data's own length hazard; elsewhere (the gap too) the onset hazard
         cont = model.continuation[np.minimum(elapsed, model.max_steps)]
@@ -355,11 +418,13 @@ def _evaluate(
             "source": c.behavior_source,
             "calibration": cal,
             "onset_calibration": onset_calibration,
+            "onset_model": onset_model,
             "value": behavior,
         },
         "runs": {},
     }
     wanted: list[tuple[str, str, Callable[[bool], Any]]] = []  # (run, policy name, make its sim policy)
+    identities: list[Any] = []  # what each wanted policy's truth depends on (the truth cache's key)
     columns: dict[str, np.ndarray] = {}
 
     def estimate(pi: np.ndarray, dr: bool, label: str) -> dict[str, Any]:
@@ -406,6 +471,7 @@ def _evaluate(
                 "estimates": estimate(pi, want_dr, f"{name} {policy.name}"),
             }
             if truth and (policy.kind == "greedy" or policy.fraction in c.truth_fractions):
+                identities.append([name, policy.name, _model_digest(run), float(policy.threshold)])
                 wanted.append(
                     (
                         name,
@@ -443,6 +509,7 @@ def _evaluate(
             }
             columns[f"reference:{ref}"] = pi
             if truth:
+                identities.append(["reference", ref])
                 wanted.append(("reference", ref, lambda det, fn=onset_fn: GatedPolicy(model, fn)))  # type: ignore[misc]
         results["runs"]["reference"] = entry
 
@@ -450,20 +517,26 @@ def _evaluate(
         from backchannel.evaluate._truth import true_window_values
 
         assert origin is not None and points is not None
-        log(f"ground truth: {len(wanted)} policies and the batch data, replayed together")
-        v = true_window_values(
-            [None] + [w[2](False) for w in wanted],
-            test,
-            points,
-            origin,
-            rollouts=c.truth_rollouts,
-            horizon=opc.horizon,
-            gamma=opc.gamma,
-            progress=c.progress,
-            reward=ds.reward_config,
-            workers=c.truth_workers,
-        )
-        _save_truth(root / "truth_windows.npz", v, ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted], points)
+        names = ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted]
+        key = _truth_key(ds, origin, points, identities, model, c, opc)
+        v = _cached_truth(root / "truth_windows.npz", key, names)
+        if v is not None:
+            log(f"ground truth: {len(wanted)} policies, cached in truth_windows.npz (same policies, windows and world)")
+        else:
+            log(f"ground truth: {len(wanted)} policies and the batch data, replayed together")
+            v = true_window_values(
+                [None] + [w[2](False) for w in wanted],
+                test,
+                points,
+                origin,
+                rollouts=c.truth_rollouts,
+                horizon=opc.horizon,
+                gamma=opc.gamma,
+                progress=c.progress,
+                reward=ds.reward_config,
+                workers=c.truth_workers,
+            )
+            _save_truth(root / "truth_windows.npz", v, names, points, key)
 
         # The behaviour's value over *every* window is known (the data's mean window return), and each
         # policy's rollouts share the behaviour replay's windows and fresh random numbers: so a policy's
@@ -499,6 +572,7 @@ def _evaluate(
             "median_sem": float(np.median(sems)),
             "sem_over_spread": float(np.median(sems) / means.std(ddof=1)) if len(means) > 1 else float("nan"),
             "split_half_spearman": _split_half(v),
+            "spearman_ceiling": spearman_ceiling(_split_half(v)),
         }
         results["truth_table"] = truth_table(results)
         if c.deployed_dialogs > 0:
@@ -536,7 +610,61 @@ def _evaluate(
     return results
 
 
-def _save_truth(path: Path, values: np.ndarray, names: list[str], points: Any) -> None:
+# Bump when the simulator's truth changes what it computes for the same policies and windows.
+TRUTH_VERSION = 1
+
+
+def _model_digest(run: str | os.PathLike[str]) -> str:
+    """A content hash of a run's model folder (weights and model.json): the policy a truth replays."""
+    h = hashlib.sha1()
+    folder = Path(run) / "model"
+    for path in sorted(folder.iterdir()) if folder.is_dir() else []:
+        if path.is_file():
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _truth_key(
+    ds: Dataset, origin: Any, points: Any, identities: list[Any], model: ActionModel, c: Any, opc: OPEConfig
+) -> str:
+    """What a window truth depends on: the world, the windows, the policies, the action model, the reward.
+
+    The behaviour policy estimate and the estimators are not in it: re-evaluating a fold with another
+    ``--behavior`` or estimator reuses the truth instead of replaying the world again.
+    """
+    h = hashlib.sha1()
+    h.update(points.row.tobytes())
+    h.update(points.trajectory.tobytes())
+    spec = [
+        TRUTH_VERSION,
+        ds.manifest.get("config_hash"),
+        ds.manifest.get("corpus_fingerprint"),
+        origin.config.to_dict(),
+        origin.seed,
+        identities,
+        model.to_dict(),
+        dataclasses.asdict(ds.reward_config),
+        c.truth_rollouts,
+        opc.horizon,
+        opc.gamma,
+    ]
+    h.update(json.dumps(spec, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def _cached_truth(path: Path, key: str, names: list[str]) -> np.ndarray | None:
+    """The saved window truth when it was computed for exactly this key (else None: replay)."""
+    try:
+        with np.load(path) as data:
+            if "key" not in data.files or str(data["key"]) != key or list(data["names"]) != names:
+                return None
+            return np.asarray(data["values"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _save_truth(path: Path, values: np.ndarray, names: list[str], points: Any, key: str = "") -> None:
     """Every window's and rollout's true value, with the windows' places, so the truth can be re-analysed."""
     fd, tmp = tempfile.mkstemp(prefix=".truth.", suffix=".npz", dir=path.parent)
     with os.fdopen(fd, "wb") as f:
@@ -547,6 +675,7 @@ def _save_truth(path: Path, values: np.ndarray, names: list[str], points: Any) -
             trajectory=points.trajectory,
             row=points.row,
             step=points.step,
+            key=np.array(key),
         )
     publish(tmp)
     os.replace(tmp, path)
@@ -556,19 +685,31 @@ def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]
     """Per estimator: bias, RMSE and rank correlation of estimates against the truth over all policies.
 
     ``truth`` names the true value: ``truth`` (the same windows, replayed) or ``deployed`` (whole
-    new dialogs)."""
-    pairs: dict[str, list[tuple[float, float, bool]]] = {}
+    new dialogs). Also what ranking can be asked of it: the pairs the truth resolves and the share
+    ordered right (:func:`resolved_concordance`); the estimator's median bootstrap standard error over
+    the supported policies divided by the spread (standard deviation) of their true values
+    (``se_over_spread``); and ``data_needed``, the factor of more test data at which that ratio would
+    fall to 1/4 (standard errors shrink as one over the square root of the data), the ratio at which
+    the truth itself is asked to rank."""
+    pairs: dict[str, list[tuple[float, float, bool, float, float]]] = {}
     for entry in results["runs"].values():
         for record in entry["policies"].values():
             if truth not in record:
                 continue
             for estimator, estimate in record["estimates"].items():
                 supported = bool(estimate.get("supported", True))
-                pairs.setdefault(estimator, []).append((estimate["value"], record[truth]["value"], supported))
+                se = float(record[truth].get("sem", float("nan")))
+                pairs.setdefault(estimator, []).append(
+                    (estimate["value"], record[truth]["value"], supported, se, _bootstrap_se(estimate))
+                )
     table = {}
     for estimator, values in pairs.items():
-        est, tru, ok = (np.array(x) for x in zip(*values, strict=True))
+        est, tru, ok, sem, est_se = (np.array(x) for x in zip(*values, strict=True))
         ok = ok.astype(bool)
+        resolved, concordant = resolved_concordance(est, tru, sem)
+        spread = float(np.std(tru, ddof=1)) if len(tru) > 1 else float("nan")
+        finite_se = est_se[ok & np.isfinite(est_se)]
+        se_over_spread = float(np.median(finite_se) / spread) if len(finite_se) and spread > 0 else float("nan")
         finite = np.isfinite(est)
         err = est[finite] - tru[finite]
         with np.errstate(over="ignore"):  # importance sampling without normalisation can be astronomically off
@@ -582,8 +723,42 @@ def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]
             "spearman": spearman(est[finite], tru[finite]),
             "supported": int(keep.sum()),
             "spearman_supported": spearman(est[keep], tru[keep]),
+            "resolved_pairs": resolved,
+            "resolved_concordance": concordant,
+            "se_over_spread": se_over_spread,
+            "data_needed": float(max(1.0, (se_over_spread / 0.25) ** 2))
+            if np.isfinite(se_over_spread)
+            else float("nan"),
         }
     return table
+
+
+def _bootstrap_se(estimate: dict[str, Any]) -> float:
+    """The standard error implied by an estimate's percentile bootstrap interval (nan without one)."""
+    from statistics import NormalDist
+
+    low, high = estimate.get("ci_low", float("nan")), estimate.get("ci_high", float("nan"))
+    z = NormalDist().inv_cdf(0.5 + float(estimate.get("confidence", 0.95)) / 2)
+    return float((high - low) / (2 * z)) if np.isfinite(low) and np.isfinite(high) else float("nan")
+
+
+def resolved_concordance(estimates: np.ndarray, truths: np.ndarray, sems: np.ndarray) -> tuple[int, float]:
+    r"""The pairs of policies the truth tells apart, and the share of them the estimates order the same way.
+
+    A pair is resolved when its true values differ by more than twice the standard error of their
+    difference, :math:`|v_i - v_j| > 2 \sqrt{se_i^2 + se_j^2}`. Spearman over all policies also scores
+    the order of policies whose true values are within the truth's own noise (the split-half Spearman
+    of ``truth_quality`` is its ceiling); this score does not. Ties in the estimates count half.
+    """
+    est, tru, se = (np.asarray(x, np.float64) for x in (estimates, truths, sems))
+    keep = np.isfinite(est) & np.isfinite(tru) & np.isfinite(se)
+    est, tru, se = est[keep], tru[keep], se[keep]
+    i, j = np.triu_indices(len(tru), k=1)
+    apart = np.abs(tru[i] - tru[j]) > 2 * np.sqrt(se[i] ** 2 + se[j] ** 2)
+    if not apart.any():
+        return 0, float("nan")
+    sign = np.sign(tru[i] - tru[j])[apart] * np.sign(est[i] - est[j])[apart]
+    return int(apart.sum()), float(np.mean(np.where(sign == 0, 0.5, sign > 0)))
 
 
 def _write_results_csv(path: Path, results: dict[str, Any]) -> None:

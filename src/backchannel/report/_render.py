@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from backchannel.errors import CheckpointError
+from backchannel.evaluate import spearman_ceiling, truth_table
 
 __all__ = ["PAPER", "render_report"]
 
@@ -308,10 +309,11 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
     truth_results = [r for r in results if "truth_table" in r]
     if truth_results:
         header_t = ["estimator", "fold", "policies", "bias", "bias / mean truth", "RMSE", "Spearman"]
-        header_t += ["supported", "Spearman, supported"]
+        header_t += ["supported", "Spearman, supported", "pairs the truth resolves", "ordered right"]
+        header_t += ["estimator SE / spread", "test data needed"]
         rows_t = []
         for r in truth_results:
-            for estimator, t in r.get("truth_table", {}).items():
+            for estimator, t in truth_table(r).items():  # recomputed: older results lack the newer columns
                 rows_t.append(
                     [estimator, str(r["fold"]), str(t["policies"])]
                     + [f"{t['bias']:+.3g}", f"{t.get('relative_bias', float('nan')):+.1%}", f"{t['rmse']:.3g}"]
@@ -319,10 +321,14 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
                         f"{t['spearman']:.2f}",
                         str(t.get("supported", "")),
                         f"{t.get('spearman_supported', float('nan')):.2f}",
+                        str(t.get("resolved_pairs", "")),
+                        f"{t.get('resolved_concordance', float('nan')):.0%}",
+                        f"{t.get('se_over_spread', float('nan')):.2f}",
+                        f"{t.get('data_needed', float('nan')):.0f}×",
                     ]
                 )
         header_q = ["fold", "windows", "rollouts", "policies", "spread of true values", "median SE", "SE / spread"]
-        header_q += ["split-half Spearman (the ceiling)"]
+        header_q += ["split-half Spearman", "Spearman ceiling"]
         rows_q = [
             [str(r["fold"])]
             + [
@@ -333,6 +339,7 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
                 f"{q['median_sem']:.3g}",
             ]
             + [f"{q['sem_over_spread']:.2f}", f"{q['split_half_spearman']:.2f}"]
+            + [f"{spearman_ceiling(q['split_half_spearman']):.2f}"]
             for r in truth_results
             if (q := r.get("truth_quality"))
         ]
@@ -370,8 +377,13 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
         verdict = (
             f"Where OPE misleads: the headline estimator's interval misses the true value for {len(misleading)} "
             f"of the policies with a truth ({', '.join(misleading[:8]) + (' ...' if len(misleading) > 8 else '')}). "
-            "A rank correlation near or below 0 means the estimates would pick the wrong policy; the truth "
-            "quality table says how far the truth itself can rank (its split-half Spearman is the ceiling)."
+            "A rank correlation near or below 0 means the estimates would pick the wrong policy. The truth "
+            "quality table says how far the truth itself can rank: its Spearman ceiling (from the split-half "
+            "Spearman by Spearman-Brown) is what a perfect estimator would expect. Pairs the truth resolves "
+            "(true values more than two standard errors of their difference apart) and the share ordered "
+            "right score only the order the truth can referee; the estimator's bootstrap SE over the spread "
+            "of true values, and the factor of test data at which it would fall to 1/4, say what ranking "
+            "the data can support."
         )
         sections.append(
             (
