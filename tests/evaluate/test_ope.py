@@ -447,5 +447,7 @@ def test_the_spearman_ceiling_and_the_data_needed() -> None:
     t = truth_table(results)["causal_wis"]
     spread = np.std([1.0, 2.0], ddof=1)
     assert t["se_over_spread"] == pytest.approx(1.0 / spread, rel=1e-5)
-    assert t["data_needed"] == pytest.approx((1.0 / spread / 0.25) ** 2, rel=1e-4)
+    rmse = np.sqrt((0.0**2 + 0.5**2) / 2)
+    assert t["rmse_over_spread"] == pytest.approx(rmse / spread)
+    assert t["data_needed"] == pytest.approx((rmse / spread / 0.25) ** 2)
     assert t["resolved_pairs"] == 1 and t["resolved_concordance"] == 1.0

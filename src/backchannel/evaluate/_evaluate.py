@@ -687,10 +687,12 @@ def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]
     ``truth`` names the true value: ``truth`` (the same windows, replayed) or ``deployed`` (whole
     new dialogs). Also what ranking can be asked of it: the pairs the truth resolves and the share
     ordered right (:func:`resolved_concordance`); the estimator's median bootstrap standard error over
-    the supported policies divided by the spread (standard deviation) of their true values
-    (``se_over_spread``); and ``data_needed``, the factor of more test data at which that ratio would
-    fall to 1/4 (standard errors shrink as one over the square root of the data), the ratio at which
-    the truth itself is asked to rank."""
+    the supported policies divided by the spread (standard deviation) of the true values
+    (``se_over_spread``: what the estimator's own interval claims) and its RMSE against the truth over
+    that spread (``rmse_over_spread``: what it achieves); and ``data_needed``, the factor of more test
+    data at which the RMSE would fall to a quarter of the spread (the ratio at which the truth itself is
+    asked to rank), if the error shrinks as one over the square root of the data, as a consistent
+    estimator's does."""
     pairs: dict[str, list[tuple[float, float, bool, float, float]]] = {}
     for entry in results["runs"].values():
         for record in entry["policies"].values():
@@ -726,9 +728,8 @@ def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]
             "resolved_pairs": resolved,
             "resolved_concordance": concordant,
             "se_over_spread": se_over_spread,
-            "data_needed": float(max(1.0, (se_over_spread / 0.25) ** 2))
-            if np.isfinite(se_over_spread)
-            else float("nan"),
+            "rmse_over_spread": rmse / spread if spread > 0 else float("nan"),
+            "data_needed": float(max(1.0, (rmse / spread / 0.25) ** 2)) if spread > 0 else float("nan"),
         }
     return table
 

@@ -310,7 +310,7 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
     if truth_results:
         header_t = ["estimator", "fold", "policies", "bias", "bias / mean truth", "RMSE", "Spearman"]
         header_t += ["supported", "Spearman, supported", "pairs the truth resolves", "ordered right"]
-        header_t += ["estimator SE / spread", "test data needed"]
+        header_t += ["bootstrap SE / spread", "RMSE / spread", "test data needed"]
         rows_t = []
         for r in truth_results:
             for estimator, t in truth_table(r).items():  # recomputed: older results lack the newer columns
@@ -324,6 +324,7 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
                         str(t.get("resolved_pairs", "")),
                         f"{t.get('resolved_concordance', float('nan')):.0%}",
                         f"{t.get('se_over_spread', float('nan')):.2f}",
+                        f"{t.get('rmse_over_spread', float('nan')):.2f}",
                         f"{t.get('data_needed', float('nan')):.0f}×",
                     ]
                 )
@@ -381,9 +382,9 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
             "quality table says how far the truth itself can rank: its Spearman ceiling (from the split-half "
             "Spearman by Spearman-Brown) is what a perfect estimator would expect. Pairs the truth resolves "
             "(true values more than two standard errors of their difference apart) and the share ordered "
-            "right score only the order the truth can referee; the estimator's bootstrap SE over the spread "
-            "of true values, and the factor of test data at which it would fall to 1/4, say what ranking "
-            "the data can support."
+            "right score only the order the truth can referee. The estimator's bootstrap SE over the spread "
+            "of true values is what its interval claims, its RMSE over the spread what it achieves, and the "
+            "test data needed the factor at which that RMSE would fall to a quarter of the spread."
         )
         sections.append(
             (
