@@ -12,7 +12,6 @@ import csv
 import math
 import os
 import shutil
-import tempfile
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ import numpy as np
 import soundfile as sf
 import tomli_w
 
-from backchannel._io import publish
+from backchannel._io import atomic_binary, atomic_folder, remove_temporaries
 from backchannel.corpus._annotations import TierRule, map_annotations, read_annotation_file
 from backchannel.corpus._model import (
     EVENT_KINDS,
@@ -337,7 +336,8 @@ class FolderCorpusWriter:
         }
         if resume and (self.root / CORPUS_FILE).exists():
             self._config["dialogs"] = dict(_load_toml(self.root / CORPUS_FILE).get("dialogs", {}))
-            for leftover in self.root.glob(".*.*"):  # temporaries of a write that was killed
+            remove_temporaries(self.root)  # of a write that was killed (a dialog folder, corpus.toml)
+            for leftover in self.root.glob(".*.*"):  # and those of older versions (no .tmp suffix)
                 if leftover.is_dir() and leftover.name[1:].split(".")[0] not in self._config["dialogs"]:
                     shutil.rmtree(leftover, ignore_errors=True)
         self._save()
@@ -348,11 +348,8 @@ class FolderCorpusWriter:
         return set(self._config["dialogs"])
 
     def _save(self) -> None:
-        fd, tmp = tempfile.mkstemp(prefix=".corpus.", suffix=".toml", dir=self.root)
-        with os.fdopen(fd, "wb") as f:
+        with atomic_binary(self.root / CORPUS_FILE) as f:
             tomli_w.dump(self._config, f)
-        publish(tmp)
-        os.replace(tmp, self.root / CORPUS_FILE)
 
     def write(self, record: DialogRecord) -> None:
         """Write one dialog's folder (atomically) and list it in corpus.toml."""
@@ -370,9 +367,8 @@ def write_dialog_folder(root: Path, record: DialogRecord) -> dict[str, Any]:
 
     Safe to call from worker processes: it touches nothing but its own folder.
     """
-    tmp = Path(tempfile.mkdtemp(prefix=f".{record.id}.", dir=root))
-    try:
-        entry: dict[str, Any] = {"session": record.session, "speakers": list(record.speakers)}
+    entry: dict[str, Any] = {"session": record.session, "speakers": list(record.speakers)}
+    with atomic_folder(root / record.id) as tmp:
         if record.stereo:
             data = np.stack([record.audio[s] for s in record.speakers], axis=1)
             sf.write(tmp / "dialog.wav", data, record.sample_rate, subtype="PCM_16")
@@ -390,12 +386,4 @@ def write_dialog_folder(root: Path, record: DialogRecord) -> dict[str, Any]:
                 out.writerow([e.speaker, e.kind, f"{e.start:.6f}", f"{e.end:.6f}", e.text])
         if record.metadata:
             entry["metadata"] = dict(record.metadata)
-        publish(tmp)
-        final = root / record.id
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return entry

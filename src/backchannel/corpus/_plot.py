@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from backchannel._io import atomic_savefig
 from backchannel.corpus._model import Dialog
 from backchannel.errors import ParameterError
 
@@ -59,7 +60,6 @@ def plot_dialog(dialog: Dialog, out: str | os.PathLike[str], *, start: float = 0
     axes[-1].set_xlabel("seconds")
     fig.suptitle(f"{dialog.id} (session {dialog.session})", fontsize=11)
     fig.tight_layout()
-    target = Path(out)
-    fig.savefig(target, dpi=110)
+    target = atomic_savefig(fig, out, dpi=110)
     plt.close(fig)
     return target

@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from backchannel._io import atomic_binary, atomic_path
 from backchannel._version import __version__
-from backchannel.dataset._build import _atomic_json, _atomic_npz, _folds
+from backchannel.dataset._build import _folds, _write_json, _write_npz
 from backchannel.dataset._store import FORMAT, VERSION, remove_store
 from backchannel.errors import CheckpointError, DataError
 
@@ -68,38 +69,40 @@ def dataset_from_arrays(
     remove_store(root)  # only a dataset's own files; any other non-empty folder is refused
     root.mkdir(parents=True, exist_ok=True)
     total = sum(len(t.states) for t in trajectories)
-    states = np.lib.format.open_memmap(root / ".states.tmp.npy", mode="w+", dtype=np.float32, shape=(total, dim))
     actions = np.empty(total, np.uint8)
     rewards = np.empty(total, np.float32)
     plan = []
     offset = 0
-    for i, t in enumerate(trajectories):
-        n = len(t.states)
-        states[offset : offset + n] = t.states
-        actions[offset : offset + n] = t.actions
-        rewards[offset : offset + n] = t.rewards
-        name = t.dialog or f"trajectory{i:04d}"
-        plan.append(
-            {
-                "index": i,
-                "dialog": name,
-                "session": t.session,
-                "environment": f"{name}.user",
-                "agent": f"{name}.agent",
-                "offset": offset,
-                "length": n,
-                "first_step": 0,
-                "step_s": step_s,
-            }
-        )
-        offset += n
-    states.flush()
-    del states
-    os.replace(root / ".states.tmp.npy", root / "states.npy")
-    np.save(root / "actions.npy", actions)
-    np.save(root / "rewards.npy", rewards)
+    with atomic_path(root / "states.npy") as tmp:  # filled in place, a memory map: it may exceed memory
+        states = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(total, dim))
+        for i, t in enumerate(trajectories):
+            n = len(t.states)
+            states[offset : offset + n] = t.states
+            actions[offset : offset + n] = t.actions
+            rewards[offset : offset + n] = t.rewards
+            name = t.dialog or f"trajectory{i:04d}"
+            plan.append(
+                {
+                    "index": i,
+                    "dialog": name,
+                    "session": t.session,
+                    "environment": f"{name}.user",
+                    "agent": f"{name}.agent",
+                    "offset": offset,
+                    "length": n,
+                    "first_step": 0,
+                    "step_s": step_s,
+                }
+            )
+            offset += n
+        states.flush()
+        del states
+    columns: dict[str, np.ndarray] = {"actions": actions, "rewards": rewards}
     if with_events:
-        np.save(root / "events.npy", np.concatenate([np.asarray(t.events, np.uint8) for t in trajectories]))
+        columns["events"] = np.concatenate([np.asarray(t.events, np.uint8) for t in trajectories])
+    for column, values in columns.items():
+        with atomic_binary(root / f"{column}.npy") as f:
+            np.save(f, values)
     folds = _folds("session", plan)
     mapped = np.load(root / "states.npy", mmap_mode="r")
     stats = {}
@@ -110,8 +113,8 @@ def dataset_from_arrays(
         x = np.asarray(mapped[rows], np.float64)
         stats[f"mean_{k}"] = x.mean(axis=0)
         stats[f"std_{k}"] = np.maximum(x.std(axis=0), 1e-6)
-    _atomic_json(root / "folds.json", folds)
-    _atomic_npz(root / "normalization.npz", **stats)
+    _write_json(root / "folds.json", folds)
+    _write_npz(root / "normalization.npz", **stats)
     manifest = {
         "format": FORMAT,
         "version": VERSION,
@@ -130,5 +133,5 @@ def dataset_from_arrays(
         "problems": [],
         "trajectories": plan,
     }
-    _atomic_json(root / "manifest.json", manifest)
+    _write_json(root / "manifest.json", manifest)
     return root

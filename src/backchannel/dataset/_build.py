@@ -10,13 +10,13 @@ ends byte-identical to an uninterrupted one; the output does not depend on the w
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import os
 import shutil
 import sys
-import tempfile
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -25,7 +25,7 @@ from typing import Any, Literal, TypeVar
 
 import numpy as np
 
-from backchannel._io import publish
+from backchannel._io import atomic_binary, atomic_path, atomic_write_text, remove_temporaries
 from backchannel._version import __version__
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.corpus import Corpus, Dialog, Problem, read_corpus
@@ -134,29 +134,15 @@ def missing_kinds(corpus: Corpus, reward: RewardConfig) -> dict[str, int]:
     return {k: v for k, v in counts.items() if v}
 
 
-def _atomic_npz(path: Path, **arrays: np.ndarray) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)  # type: ignore[arg-type]
-        publish(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def _write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """``arrays`` as an uncompressed ``.npz`` at ``path``, atomically."""
+    with atomic_binary(path) as f:
+        np.savez(f, **arrays)  # type: ignore[arg-type]
 
 
-def _atomic_json(path: Path, data: Any) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1, sort_keys=True)
-            f.write("\n")
-        publish(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def _write_json(path: Path, data: Any) -> None:
+    """``data`` as the store's JSON (indented, keys sorted) at ``path``, atomically."""
+    atomic_write_text(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
 
 
 def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, shard: str) -> dict[str, Any]:
@@ -184,7 +170,7 @@ def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, 
         dialog, environment=environment, agent=agent, step_s=f.step_seconds, n_steps=n_steps, config=config.reward
     )[first:]
     s64 = states.astype(np.float64)
-    _atomic_npz(
+    _write_npz(
         Path(shard),
         states=states,
         actions=actions,
@@ -268,7 +254,9 @@ def build_dataset(
         remove_store(root)  # only a dataset's own files; a folder that is not a dataset was refused above
     created = not root.exists()
     (root / SHARDS).mkdir(parents=True, exist_ok=True)
-    _atomic_json(root / SHARDS / "build.json", identity)
+    for folder in (root, root / SHARDS):  # what a killed build left half-written (it is the store's only writer)
+        remove_temporaries(folder)
+    _write_json(root / SHARDS / "build.json", identity)
 
     dialogs = {d.id: d for d in source.dialogs}
     config_json = json.dumps(config.to_dict())
@@ -287,7 +275,7 @@ def build_dataset(
 
     def finish(i: int, summary: dict[str, Any]) -> None:
         summaries[i] = summary
-        _atomic_json(root / SHARDS / f"{i:05d}.json", summary)  # the shard is committed before this
+        _write_json(root / SHARDS / f"{i:05d}.json", summary)  # the shard is committed before this
         bar.update(1)
 
     n_workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
@@ -316,43 +304,48 @@ def build_dataset(
         raise DataError(f"{corpus}: every trajectory failed ({len(plan)}); nothing to build. The first: {first}")
     total = sum(summaries[i]["length"] for i in kept)
     dim = config.features.n_state_features
-    arrays = {
-        "states": np.lib.format.open_memmap(root / ".states.npy.tmp", mode="w+", dtype=np.float32, shape=(total, dim)),
-        "actions": np.lib.format.open_memmap(root / ".actions.npy.tmp", mode="w+", dtype=np.uint8, shape=(total,)),
-        "rewards": np.lib.format.open_memmap(root / ".rewards.npy.tmp", mode="w+", dtype=np.float32, shape=(total,)),
-        "events": np.lib.format.open_memmap(
-            root / ".events.npy.tmp", mode="w+", dtype=np.uint8, shape=(total, len(CE_KINDS), 2)
-        ),
+    shapes = {
+        "states": (np.float32, (total, dim)),
+        "actions": (np.uint8, (total,)),
+        "rewards": (np.float32, (total,)),
+        "events": (np.uint8, (total, len(CE_KINDS), 2)),
     }
     trajectories = []
     sums = {}
     offset = 0
-    for new_index, i in enumerate(kept):
-        with np.load(shard[i]) as data:
-            n = int(summaries[i]["length"])
-            for name, array in arrays.items():
-                array[offset : offset + n] = data[name]
-            sums[new_index] = (data["sum"].copy(), data["sumsq"].copy(), n)
-        p = plan[i]
-        trajectories.append(
-            {
-                "index": new_index,
-                "dialog": p["dialog"],
-                "session": p["session"],
-                "environment": p["environment"],
-                "agent": p["agent"],
-                "offset": offset,
-                "length": n,
-                "first_step": int(summaries[i]["first_step"]),
-                "step_s": config.features.step_seconds,
-            }
-        )
-        offset += n
-    for name, array in arrays.items():
-        array.flush()
-        del array
-        os.replace(root / f".{name}.npy.tmp", root / f"{name}.npy")
-    arrays.clear()
+    # each array filled in place as a memory map of a temporary, all four renamed in once complete (a
+    # killed join is redone from the shards; the manifest, written last, says the store is finished)
+    with contextlib.ExitStack() as stack:
+        arrays = {
+            name: np.lib.format.open_memmap(
+                stack.enter_context(atomic_path(root / f"{name}.npy")), mode="w+", dtype=dtype, shape=shape
+            )
+            for name, (dtype, shape) in shapes.items()
+        }
+        for new_index, i in enumerate(kept):
+            with np.load(shard[i]) as data:
+                n = int(summaries[i]["length"])
+                for name in arrays:
+                    arrays[name][offset : offset + n] = data[name]
+                sums[new_index] = (data["sum"].copy(), data["sumsq"].copy(), n)
+            p = plan[i]
+            trajectories.append(
+                {
+                    "index": new_index,
+                    "dialog": p["dialog"],
+                    "session": p["session"],
+                    "environment": p["environment"],
+                    "agent": p["agent"],
+                    "offset": offset,
+                    "length": n,
+                    "first_step": int(summaries[i]["first_step"]),
+                    "step_s": config.features.step_seconds,
+                }
+            )
+            offset += n
+        for name in arrays:
+            arrays[name].flush()
+        arrays.clear()  # the maps closed before their files are renamed
 
     folds = _folds(config.folds, trajectories)
     stats = {}
@@ -367,8 +360,8 @@ def build_dataset(
         var = np.maximum(ss / max(count, 1) - mean * mean, 0.0)
         stats[f"mean_{k}"] = mean
         stats[f"std_{k}"] = np.maximum(np.sqrt(var), 1e-6)
-    _atomic_json(root / "folds.json", folds)
-    _atomic_npz(root / "normalization.npz", **stats)
+    _write_json(root / "folds.json", folds)
+    _write_npz(root / "normalization.npz", **stats)
 
     import importlib.metadata as md
 
@@ -396,6 +389,6 @@ def build_dataset(
         "problems": [dataclasses.asdict(p) for p in problems],
         "trajectories": trajectories,
     }
-    _atomic_json(root / "manifest.json", manifest)
+    _write_json(root / "manifest.json", manifest)
     shutil.rmtree(root / SHARDS, ignore_errors=True)
     return root

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backchannel._io import publish
+from backchannel._io import atomic_path
 from backchannel.dataset._store import Dataset
 from backchannel.errors import DataError
 
@@ -90,8 +90,6 @@ D3RLPY_DATASET_VERSION = "2.1"
 
 def export_d3rlpy(dataset: Dataset, out: str | os.PathLike[str]) -> Path:
     """Write ``dataset`` as a d3rlpy MDPDataset file (``ReplayBuffer.load`` reads it), atomically."""
-    import tempfile
-
     try:
         import h5py
     except ImportError as exc:
@@ -101,21 +99,13 @@ def export_d3rlpy(dataset: Dataset, out: str | os.PathLike[str]) -> Path:
         raise DataError(f"{target}: the d3rlpy export is an HDF5 file; name it FILE.h5")
     if not target.parent.is_dir():
         raise DataError(f"{target}: the folder {target.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as h5:
-            h5.create_dataset("columns", data=["observations", "actions", "rewards", "terminated"])
-            h5.create_dataset("num_episodes", data=len(dataset.trajectories))
-            for i, t in enumerate(dataset):
-                h5.create_dataset(f"observations_{i}", data=np.asarray(dataset.states[t.rows], np.float32))
-                h5.create_dataset(f"actions_{i}", data=np.asarray(dataset.actions[t.rows], np.int64)[:, None])
-                h5.create_dataset(f"rewards_{i}", data=np.asarray(dataset.rewards[t.rows], np.float32)[:, None])
-                h5.create_dataset(f"terminated_{i}", data=False)
-            h5.create_dataset("version", data=D3RLPY_DATASET_VERSION)
-        publish(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(target) as tmp, h5py.File(tmp, "w") as h5:
+        h5.create_dataset("columns", data=["observations", "actions", "rewards", "terminated"])
+        h5.create_dataset("num_episodes", data=len(dataset.trajectories))
+        for i, t in enumerate(dataset):
+            h5.create_dataset(f"observations_{i}", data=np.asarray(dataset.states[t.rows], np.float32))
+            h5.create_dataset(f"actions_{i}", data=np.asarray(dataset.actions[t.rows], np.int64)[:, None])
+            h5.create_dataset(f"rewards_{i}", data=np.asarray(dataset.rewards[t.rows], np.float32)[:, None])
+            h5.create_dataset(f"terminated_{i}", data=False)
+        h5.create_dataset("version", data=D3RLPY_DATASET_VERSION)
     return target

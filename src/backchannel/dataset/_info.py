@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from backchannel._io import atomic_savefig
 from backchannel.dataset._store import Dataset
 from backchannel.errors import ParameterError
 
@@ -139,6 +140,6 @@ def plot_trajectory(dataset: Dataset, index: int, out: str | os.PathLike[str]) -
     axes[4].set_xlabel("seconds")
     fig.suptitle(f"trajectory {index}: {t.dialog}, user {t.environment}, agent {t.agent}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(target, dpi=100)
+    atomic_savefig(fig, target, dpi=100)
     plt.close(fig)
     return target

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from backchannel._io import atomic_savefig
 from backchannel.errors import ParameterError
 
 if TYPE_CHECKING:
@@ -626,11 +627,8 @@ def plot_calibration(cal: Calibration, path: str | os.PathLike[str], *, title: s
     hist.bar(np.arange(len(cal.counts)), cal.counts, color="0.5")
     hist.set(yscale="log", xlabel="bin", ylabel="states")
     fig.tight_layout()
-    target = Path(path)
-    tmp = target.with_name(f".{target.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
+    target = atomic_savefig(fig, path, dpi=100)
     plt.close(fig)
-    os.replace(tmp, target)
     return target
 
 

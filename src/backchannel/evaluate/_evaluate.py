@@ -16,7 +16,6 @@ import gzip
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from backchannel._io import publish
+from backchannel._io import atomic_binary, atomic_text, atomic_write_text
 from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
 from backchannel.dataset import Dataset
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
@@ -142,14 +141,6 @@ def spearman(x: Sequence[float], y: Sequence[float]) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    publish(tmp)
-    os.replace(tmp, path)
-
-
 def _behavior(
     ds: Dataset,
     fold: int,
@@ -186,7 +177,7 @@ def _behavior(
     elif classifier:
         assert onsets_at is not None
         p, report = _onset_hazard(ds, fold, onset, onsets_at, log)
-        _save_behavior(cache, out, p, report)
+        _save_behavior(cache, p, report)
     else:
         train = ds.split(fold, "train")
         train_rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train])
@@ -202,7 +193,7 @@ def _behavior(
         model = fit_behavior(ds.states, actions, mean=mean, std=std, config=config, rows=train_rows)
         p = np.asarray(model.laugh_probability(ds.states, rows=rows), np.float64)
         report = {"kind": "knn"} if onsets_at is not None else {}
-        _save_behavior(cache, out, p, report)
+        _save_behavior(cache, p, report)
     if onsets_at is not None:
         return p, report
     cal = calibration(p, np.asarray(ds.actions[rows]))
@@ -210,12 +201,9 @@ def _behavior(
     return p, cal.to_dict()
 
 
-def _save_behavior(cache: Path, out: Path, p: np.ndarray, report: dict[str, Any]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".behavior.", suffix=".npz", dir=out)
-    with os.fdopen(fd, "wb") as f:
+def _save_behavior(cache: Path, p: np.ndarray, report: dict[str, Any]) -> None:
+    with atomic_binary(cache) as f:
         np.savez(f, laugh=p, report=np.array(json.dumps(report)))
-    publish(tmp)
-    os.replace(tmp, cache)
 
 
 def _onset_hazard(
@@ -600,7 +588,7 @@ def _evaluate(
                     results["behavior"]["deployed"] = summary(d[0], "dialogs")
                 for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
                     results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
-    _atomic_write(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
+    atomic_write_text(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
     _write_results_csv(root / "results.csv", results)
     counted = events if events is not None else np.full(len(rows), np.nan)
     _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, counted, behavior_laugh, columns)
@@ -666,8 +654,7 @@ def _cached_truth(path: Path, key: str, names: list[str]) -> np.ndarray | None:
 
 def _save_truth(path: Path, values: np.ndarray, names: list[str], points: Any, key: str = "") -> None:
     """Every window's and rollout's true value, with the windows' places, so the truth can be re-analysed."""
-    fd, tmp = tempfile.mkstemp(prefix=".truth.", suffix=".npz", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
+    with atomic_binary(path) as f:
         np.savez(
             f,
             values=values,
@@ -677,8 +664,6 @@ def _save_truth(path: Path, values: np.ndarray, names: list[str], points: Any, k
             step=points.step,
             key=np.array(key),
         )
-    publish(tmp)
-    os.replace(tmp, path)
 
 
 def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]:
@@ -781,13 +766,10 @@ def _write_results_csv(path: Path, results: dict[str, Any]) -> None:
         + [b["value"]["ci_low"], b["value"]["ci_high"], ""]
         + [t.get("value", ""), t.get("sem", ""), d.get("value", ""), d.get("sem", ""), "", ""]
     )
-    fd, tmp = tempfile.mkstemp(prefix=".results.", suffix=".csv", dir=path.parent)
-    with os.fdopen(fd, "w", newline="") as f:
+    with atomic_text(path) as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(header)
         w.writerows(lines)
-    publish(tmp)
-    os.replace(tmp, path)
 
 
 def _write_steps(
@@ -817,11 +799,11 @@ def _write_steps(
         raw[raw == 0] = ord(" ")
         return raw if inverse is None else raw[inverse]
 
-    fd, tmp = tempfile.mkstemp(prefix=".steps.", suffix=".csv.gz", dir=path.parent)
-    os.close(fd)
     comma = np.full((1, 1), ord(","), np.uint8)
     newline = np.full((1, 1), ord("\n"), np.uint8)
-    with gzip.open(tmp, "wb", compresslevel=3) as f:
+    # no file name and no time in the gzip header: the same steps give the same bytes (a resumed or
+    # repeated evaluation is byte-identical; gzip.open(path) would store the temporary's name and the clock)
+    with atomic_binary(path) as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, compresslevel=3, mtime=0) as f:
         f.write(
             (
                 ",".join(["trajectory", "step", "row", "action", "reward", "events", "behavior_laugh", *columns]) + "\n"
@@ -844,8 +826,6 @@ def _write_steps(
                 pieces += [part, np.repeat(comma, hi - lo, axis=0)]
             pieces[-1] = np.repeat(newline, hi - lo, axis=0)
             f.write(np.concatenate(pieces, axis=1).tobytes())
-    publish(tmp)
-    os.replace(tmp, path)
 
 
 def load_results(path: str | os.PathLike[str]) -> dict[str, Any]:

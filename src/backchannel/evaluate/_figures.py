@@ -7,6 +7,8 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from backchannel._io import atomic_savefig
+
 __all__ = ["plot_ope_protocols", "plot_ope_sweep"]
 
 
@@ -92,7 +94,6 @@ def plot_ope_protocols(panels: list[tuple[str, list[dict[str, Any]], str]], path
     handles, labels = axes[0][-1].get_legend_handles_labels()
     fig.legend(handles, labels, loc="center left", bbox_to_anchor=(0.995, 0.5), fontsize=7, frameon=False)
     fig.tight_layout()
-    target = Path(path)
-    fig.savefig(target, dpi=120, bbox_inches="tight")
+    target = atomic_savefig(fig, path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return target

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from backchannel._io import publish
+from backchannel._io import atomic_write, atomic_write_text
 from backchannel._version import __version__
 from backchannel.config import FeatureConfig
 from backchannel.errors import DataError, ParameterError
@@ -152,19 +151,6 @@ def extract_file(
     )
 
 
-def _atomic_write(target: Path, write: Any) -> None:
-    """Write through a temporary file in the same folder, then rename: no partial file ever shows."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        publish(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def check_output(out: str | os.PathLike[str]) -> Path:
     """Check, before any work, that ``out`` is a ``.npy``/``.csv`` path in an existing folder."""
     target = Path(out)
@@ -194,9 +180,6 @@ def write_table(table: FeatureTable, out: str | os.PathLike[str]) -> Path:
             header = ",".join(["time_s", *table.names])
             np.savetxt(tmp, data, delimiter=",", header=header, comments="", fmt="%.7g")
 
-    def write_meta(tmp: Path) -> None:
-        tmp.write_text(json.dumps(table.metadata(), indent=2) + "\n")
-
-    _atomic_write(target, write_values)
-    _atomic_write(target.with_name(target.name + ".json"), write_meta)
+    atomic_write(target, write_values)
+    atomic_write_text(target.with_name(target.name + ".json"), json.dumps(table.metadata(), indent=2) + "\n")
     return target

@@ -5,13 +5,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from safetensors.torch import load_file, save_file
 
-from backchannel._io import publish
+from backchannel._io import atomic_write, atomic_write_text
 from backchannel.errors import CheckpointError
 from backchannel.learn._networks import NetworkConfig, QNetwork
 
@@ -25,17 +24,9 @@ def save_network(network: QNetwork, folder: str | os.PathLike[str], *, extra: di
     root = Path(folder)
     root.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
-    fd, tmp = tempfile.mkstemp(prefix=".model.", suffix=".safetensors", dir=root)
-    os.close(fd)
-    save_file(tensors, tmp)
-    publish(tmp)
-    os.replace(tmp, root / "model.safetensors")
+    atomic_write(root / "model.safetensors", lambda tmp: save_file(tensors, str(tmp)))
     meta = {"format": FORMAT, "version": 1, "network": dataclasses.asdict(network.config), **(extra or {})}
-    fd, tmp = tempfile.mkstemp(prefix=".model.", suffix=".json", dir=root)
-    with os.fdopen(fd, "w") as f:
-        json.dump(meta, f, indent=1, sort_keys=True)
-    publish(tmp)
-    os.replace(tmp, root / "model.json")
+    atomic_write_text(root / "model.json", json.dumps(meta, indent=1, sort_keys=True))
     return root
 
 

@@ -16,7 +16,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from backchannel._io import publish
+from backchannel._io import atomic_folder, atomic_text, atomic_write_text, previous_folder, remove_temporaries
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import CheckpointError, ParameterError
 from backchannel.learn._checkpoint import load_network, save_network
@@ -202,16 +201,10 @@ def bellman_residual(
 
 
 def _save_state(root: Path, state: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
-    tmp = Path(tempfile.mkdtemp(prefix=".checkpoint.", dir=root))
-    save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
-    (tmp / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True, default=int))
-    publish(tmp)
-    final = root / "checkpoint"
-    old = root / ".checkpoint.old"
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
+    """Replace ``root/checkpoint`` (weights and state) as a whole: a kill leaves the old one or the new one."""
+    with atomic_folder(root / "checkpoint") as tmp:
+        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
+        (tmp / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True, default=int))
 
 
 def _resumable(root: Path, config: TrainConfig) -> dict[str, Any] | None:
@@ -222,6 +215,9 @@ def _resumable(root: Path, config: TrainConfig) -> dict[str, Any] | None:
     checkpoint), which starts again from the beginning, as an uninterrupted run would.
     """
     where = root / "checkpoint" / "state.json"
+    aside = previous_folder(root / "checkpoint")
+    if not (root / "checkpoint").is_dir() and aside.is_dir():
+        os.replace(aside, root / "checkpoint")  # killed while replacing it: the older checkpoint, complete
     if not (root / "checkpoint").is_dir():
         config_path = root / "config.json"
         if config_path.is_file():
@@ -289,14 +285,11 @@ def _remove_unstarted(root: Path, fresh: bool) -> None:
 
 
 def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".metrics.", suffix=".csv", dir=path.parent)
-    with os.fdopen(fd, "w", newline="") as f:
+    with atomic_text(path) as f:
         w = csv.DictWriter(f, fieldnames=METRICS, lineterminator="\n")
         w.writeheader()
         for row in rows:
             w.writerow(row)
-    publish(tmp)
-    os.replace(tmp, path)
 
 
 def train(
@@ -326,6 +319,8 @@ def train(
         torch.set_num_threads(threads)
     root = Path(run)
     checkpoint_state = _resumable(root, config) if resume else None
+    if resume:
+        remove_temporaries(root)  # a checked run of ours: what its killed writes left behind
     if not resume and root.exists() and (not root.is_dir() or any(root.iterdir())):
         raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")
 
@@ -394,7 +389,7 @@ def train(
     fresh = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
     try:
-        (root / "config.json").write_text(json.dumps(config.to_dict(), indent=1, sort_keys=True) + "\n")
+        atomic_write_text(root / "config.json", json.dumps(config.to_dict(), indent=1, sort_keys=True) + "\n")
         started = time.perf_counter()
         from tqdm import tqdm
 
@@ -548,7 +543,8 @@ def train(
             },
         )
         result = {"status": status, "samples": samples, "updates": updates}
-        (root / "status.json").write_text(json.dumps(result, indent=1) + "\n")
+        # whole or absent: reproduce skips a run whose status.json exists
+        atomic_write_text(root / "status.json", json.dumps(result, indent=1) + "\n")
         return result
 
     except BaseException:

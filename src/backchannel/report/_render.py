@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from backchannel._io import atomic_savefig, atomic_write, atomic_write_text
 from backchannel.errors import CheckpointError
 from backchannel.evaluate import spearman_ceiling, truth_table
 
@@ -67,7 +68,7 @@ def _line_figure(
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_savefig(fig, path, dpi=120)
     plt.close(fig)
 
 
@@ -164,7 +165,7 @@ def _plot_truth(results: list[dict[str, Any]], path: Path) -> None:
         fontsize=10,
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    atomic_savefig(fig, path, dpi=120, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -246,7 +247,7 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
         )
     calibration = work / "eval" / f"fold{folds[0]}" / "calibration.png"
     if calibration.exists():
-        shutil.copyfile(calibration, figures / "calibration.png")
+        atomic_write(figures / "calibration.png", lambda tmp: shutil.copyfile(calibration, tmp))
 
     fold_list = ",".join(str(k) for k in folds)
     train_cmd = (
@@ -453,7 +454,7 @@ def _write(root: Path, intro: str, sections: list[tuple[str, str, list[tuple[str
             else:
                 md += ["Recompute:", "", "```", payload, "```", ""]
                 body.append(f"<p>Recompute:</p><pre>{html.escape(payload)}</pre>")
-    (root / "report.md").write_text("\n".join(md))
+    atomic_write_text(root / "report.md", "\n".join(md))
     style = (
         "body{font-family:sans-serif;max-width:60em;margin:2em auto;line-height:1.4}"
         "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}"
@@ -461,4 +462,4 @@ def _write(root: Path, intro: str, sections: list[tuple[str, str, list[tuple[str
     )
     page = "<!doctype html><html><head><meta charset='utf-8'><title>backchannel reproduction</title>"
     page += f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n"
-    (root / "index.html").write_text(page)
+    atomic_write_text(root / "index.html", page)

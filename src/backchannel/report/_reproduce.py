@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from backchannel._io import atomic_write_text
 from backchannel.errors import CheckpointError, ParameterError
 
 __all__ = ["MODELS", "ReproduceConfig", "RunSpec", "reproduce"]
@@ -103,9 +104,7 @@ class ReproduceConfig:
 
 
 def _marker(path: Path, content: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(content, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(content, indent=1, sort_keys=True) + "\n")
 
 
 def reproduce(

@@ -14,7 +14,6 @@ import json
 import os
 import re
 import shutil
-import tempfile
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from backchannel._io import publish
+from backchannel._io import atomic_binary, remove_temporaries
 from backchannel.corpus import DialogRecord, EventRecord, FolderCorpusWriter
 from backchannel.corpus._folder import CORPUS_FILE, write_dialog_folder
 from backchannel.errors import DataError, ParameterError
@@ -169,11 +168,8 @@ def _write_batch(out: str, config_json: str, seed: int, indices: list[int]) -> l
             metadata={"simulated": True, "seed": seed},
         )
         entry = write_dialog_folder(root, record)
-        fd, tmp = tempfile.mkstemp(prefix=f".{d.id}.", suffix=".npz", dir=root / HIDDEN)
-        with os.fdopen(fd, "wb") as f:
+        with atomic_binary(root / HIDDEN / f"{d.id}.npz") as f:
             np.savez_compressed(f, **d.hidden)  # type: ignore[arg-type]
-        publish(tmp)
-        os.replace(tmp, root / HIDDEN / f"{d.id}.npz")
         entries.append((d.id, entry))
     return entries
 
@@ -266,6 +262,8 @@ def simulate_corpus(
             resume = True
     writer = FolderCorpusWriter(root, name="simulated", metadata=identity, resume=resume)
     (root / HIDDEN).mkdir(exist_ok=True)
+    if resume:
+        remove_temporaries(root / HIDDEN)  # of a hidden-truth write that was killed
     todo = [i for i, (dialog_id, _) in enumerate(dialog_ids(config)) if dialog_id not in writer.written]
     batches = [todo[k : k + batch] for k in range(0, len(todo), batch)]
     config_json = json.dumps(config.to_dict())
