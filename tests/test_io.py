@@ -84,7 +84,6 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path, how
 
             matplotlib.use("Agg")
             import matplotlib.pyplot as plt
-
             from matplotlib.artist import Artist
 
             class Failing(Artist):

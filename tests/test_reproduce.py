@@ -1,8 +1,13 @@
-"""``reproduce`` end to end on a tiny simulated corpus: every stage, the report, and resuming."""
+"""``reproduce`` end to end on a tiny simulated corpus: every stage, the report, resuming, and
+resuming after kill -9 to the same bytes."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -10,23 +15,72 @@ import pytest
 from backchannel.report import MODELS, ReproduceConfig, reproduce
 
 from cli_runner import run
+from tree import kill_when, python, snapshot
+
+CONFIG = ReproduceConfig(
+    dialogs=5,
+    minutes=0.6,
+    folds=(0,),
+    samples=1500,
+    eval_every=500,
+    lr=1e-3,
+    target_sync_samples=2000,
+    truth_per_trajectory=1,
+    deployed_dialogs=1,
+    models=tuple(m for m in MODELS if m.name in ("mlp", "fc-lstm-80", "supervised", "mlp-cql")),
+)
+
+_COMPUTE_TIME = re.compile(r" Compute time, summed over .*? in all [0-9.]+ min\.")
+
+
+def _outputs(root: Path) -> dict[str, str]:
+    """Every file and folder of a REPORT, byte for byte, except what records the clock.
+
+    Left out: ``work/timings.json`` (compute time per stage), each run's ``tensorboard/`` (its events
+    carry wall times and the host name); the ``seconds`` column of each run's metrics.csv and the
+    report's sentence that quotes timings.json are cut out before comparing.
+    """
+    found = {}
+    for rel, digest in snapshot(root).items():
+        parts = rel.split("/")
+        if rel == "work/timings.json" or "tensorboard" in parts:
+            continue
+        if parts[-1] == "metrics.csv":
+            lines = [line.split(",") for line in (root / rel).read_text().splitlines()]
+            at = lines[0].index("seconds")
+            digest = json.dumps([line[:at] + line[at + 1 :] for line in lines])
+        found[rel] = digest
+    for rel in ("report.md", "index.html"):
+        text, cut = _COMPUTE_TIME.subn("", (root / rel).read_text())
+        assert cut == 1, rel  # the sentence cut, not a changed one kept
+        found[rel] = hashlib.sha256(text.encode()).hexdigest()
+    return found
+
+
+@dataclass(frozen=True)
+class Finished:
+    whole: Path
+    """the uninterrupted run of CONFIG (made at ``base``, then moved here)"""
+    base: Path
+    """where it ran: a run there has the same absolute paths inside (the dataset's, the runs')"""
+    outputs: dict[str, str]
+    """its :func:`_outputs`, taken at ``base``"""
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory: pytest.TempPathFactory) -> Finished:
+    folder = tmp_path_factory.mktemp("reproduce")
+    reproduce(folder / "r", config=CONFIG)
+    outputs = _outputs(folder / "r")
+    os.replace(folder / "r", folder / "whole")
+    return Finished(folder / "whole", folder / "r", outputs)
 
 
 @pytest.mark.slow
-def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    config = ReproduceConfig(
-        dialogs=5,
-        minutes=0.6,
-        folds=(0,),
-        samples=1500,
-        eval_every=500,
-        lr=1e-3,
-        target_sync_samples=2000,
-        truth_per_trajectory=1,
-        deployed_dialogs=1,
-        models=tuple(m for m in MODELS if m.name in ("mlp", "fc-lstm-80", "supervised", "mlp-cql")),
-    )
-    index = reproduce(tmp_path / "r", config=config)
+def test_reproduce_runs_end_to_end_and_resumes(finished: Finished, capsys: pytest.CaptureFixture[str]) -> None:
+    config = CONFIG
+    root = finished.whole
+    index = root / "index.html"
     page = index.read_text()
     for needle in (
         "Off-policy values beside the paper",
@@ -37,7 +91,7 @@ def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.Ca
         "true, deployed",
     ):
         assert needle in page, needle
-    report = (tmp_path / "r" / "report.md").read_text()
+    report = (root / "report.md").read_text()
     assert "| batch data |" in report and "Recompute:" in report
     for png in (
         "ope.png",
@@ -47,21 +101,21 @@ def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.Ca
         "calibration.png",
         "truth.png",
     ):
-        assert (tmp_path / "r" / "figures" / png).stat().st_size > 0, png
-    results = json.loads((tmp_path / "r" / "work" / "eval" / "fold0" / "results.json").read_text())
+        assert (root / "figures" / png).stat().st_size > 0, png
+    results = json.loads((root / "work" / "eval" / "fold0" / "results.json").read_text())
     assert set(results["runs"]) == {"mlp", "fc-lstm-80", "supervised", "mlp-cql", "reference"}
     assert results["runs"]["mlp"]["policies"]["greedy"]["deployed"]["dialogs"] == 2  # one session, both roles
     assert results["headline_estimator"] == "causal_wis" and "truth_quality" in results
-    paper = json.loads((tmp_path / "r" / "work" / "eval-paper" / "fold0" / "results.json").read_text())
+    paper = json.loads((root / "work" / "eval-paper" / "fold0" / "results.json").read_text())
     assert paper["headline_estimator"] == "step_wis" and paper["action_model"]["config"]["kind"] == "step"
     assert "reference" not in paper["runs"] and "truth_table" not in paper  # the paper's protocol, estimates only
 
     # a rerun finds everything finished: the same report, nothing retrained
-    stamp = (tmp_path / "r" / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns
-    trained = json.loads((tmp_path / "r" / "work" / "timings.json").read_text())["stages"]["training"]
-    reproduce(tmp_path / "r", config=config)
-    assert (tmp_path / "r" / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns == stamp
-    timings = json.loads((tmp_path / "r" / "work" / "timings.json").read_text())
+    stamp = (root / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns
+    trained = json.loads((root / "work" / "timings.json").read_text())["stages"]["training"]
+    reproduce(root, config=config)
+    assert (root / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns == stamp
+    timings = json.loads((root / "work" / "timings.json").read_text())
     assert timings["invocations"] == 2 and timings["stages"]["training"] == trained > 0  # none added by the rerun
     assert set(timings["stages"]) == {
         "corpus",
@@ -70,9 +124,37 @@ def test_reproduce_runs_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.Ca
         "evaluation (with ground truth)",
         "evaluation, paper's protocol",
     }
-    assert "summed over 2 invocations" in (tmp_path / "r" / "report.md").read_text()
+    assert "summed over 2 invocations" in (root / "report.md").read_text()
     with pytest.raises(Exception, match="another experiment"):
-        reproduce(tmp_path / "r", config=ReproduceConfig.quick())
+        reproduce(root, config=ReproduceConfig.quick())
 
-    code, _, err = run(capsys, "report", str(tmp_path / "r"))
+    code, _, err = run(capsys, "report", str(root))
     assert code == 0 and "index.html" in err
+
+
+@pytest.mark.slow
+def test_killed_reproduce_resumes_to_the_same_bytes(finished: Finished) -> None:
+    """kill -9 three times, each once new work is on disk: the corpus marker (the kill lands in the
+    dataset build), a training checkpoint (in training), the first file of the evaluation (in it);
+    then run to the end: every output the same bytes as the uninterrupted run's (:func:`_outputs`).
+
+    Between the kills the folder is also given what kills at other moments leave: the corpus finished
+    but its marker not written; the temporaries of a marker, of the report and of an evaluation file.
+    """
+    root = finished.base
+    work = root / "work"
+    argv = python(
+        "from backchannel.report import ReproduceConfig, RunSpec, reproduce\n"
+        f"reproduce({str(root)!r}, config={CONFIG!r})\n"
+    )
+    kill_when(argv, lambda: (work / "corpus.done").exists())
+    (work / "corpus.done").unlink()  # killed after simulating, before the marker
+    (work / ".timings.json.k1ll3d.tmp").write_text("{")
+    (root / ".report.md.k1ll3d.tmp").write_text("#")
+    kill_when(argv, lambda: any(work.glob("runs/fold0/*/checkpoint/state.json")))
+    assert not (work / "eval").exists()
+    kill_when(argv, lambda: (work / "eval" / "fold0").is_dir() and any((work / "eval" / "fold0").iterdir()))
+    assert not (work / "eval" / "fold0" / "results.json").exists()
+    (work / "eval" / "fold0" / ".results.csv.k1ll3d.tmp").write_text("run")
+    reproduce(root, config=CONFIG)
+    assert _outputs(root) == finished.outputs

@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-import filecmp
 import json
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +23,7 @@ from backchannel.dataset import (
 from backchannel.sim import SimConfig, simulate_corpus
 
 from cli_runner import run
+from tree import kill_when, python, snapshot
 
 CONFIG = SimConfig(dialogs=6, sessions=3, minutes=1.0)
 
@@ -47,10 +43,8 @@ def built(corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _same(a: Path, b: Path) -> None:
-    names = sorted(p.name for p in a.iterdir())
-    assert names == sorted(p.name for p in b.iterdir())
-    for n in names:
-        assert filecmp.cmp(a / n, b / n, shallow=False), n
+    """Every entry, hidden ones and folders too, the same, byte for byte."""
+    assert snapshot(a) == snapshot(b)
 
 
 def test_rows_follow_the_definitions(corpus: Path, built: Path) -> None:
@@ -94,19 +88,18 @@ def test_identical_whatever_the_worker_count(corpus: Path, built: Path, tmp_path
 @pytest.mark.parametrize("committed", [1, 4, 9])
 def test_killed_build_resumes_to_the_same_bytes(corpus: Path, built: Path, tmp_path: Path, committed: int) -> None:
     """kill -9 once ``committed`` of the 12 trajectories are on disk (their shard summaries, written
-    after each shard), then resume: the same bytes as an uninterrupted build."""
+    after each shard), then resume: the same bytes as an uninterrupted build.
+
+    Also left in the folder, as a kill inside a write would leave them: the temporaries of a joined
+    array and of the manifest. The resumed build removes them.
+    """
     out = tmp_path / "killed"
     code = f"from backchannel.dataset import build_dataset\nbuild_dataset({str(corpus)!r}, {str(out)!r}, workers=1)\n"
-    proc = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 300
-    while len(list((out / ".shards").glob("[0-9]*.json"))) < committed and proc.poll() is None:
-        assert time.monotonic() < deadline, "the build wrote no shard in 300 s"
-        time.sleep(0.01)  # polling, not waiting for a guess: the kill follows what is on disk
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL  # killed mid-build, not finished before the signal
+    kill_when(python(code), lambda: len(list((out / ".shards").glob("[0-9]*.json"))) >= committed)
     assert not (out / "manifest.json").exists()
     assert len(list((out / ".shards").glob("[0-9]*.json"))) >= committed
+    for leftover in (".states.npy.k1ll3d.tmp", ".manifest.json.k1ll3d.tmp"):
+        (out / leftover).write_bytes(b"half")
     build_dataset(corpus, out, workers=2, warn=lambda m: None)
     _same(built, out)
 

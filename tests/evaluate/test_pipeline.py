@@ -175,6 +175,25 @@ def test_evaluate_cli(trained, tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert code == 2 and "trained on fold 0, evaluated on fold 1" in err and "--allow-other-fold" in err
 
 
+def test_results_json_is_written_last(trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """results.json says an evaluation is finished (``reproduce`` skips one that has it), so it comes
+    after every other file: an evaluation that fails (or is killed) before its end has none."""
+    import backchannel.evaluate._figures as figures
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(figures, "plot_ope_sweep", fail)
+    dataset, runs = trained
+    no_dr = tuple(e for e in EvaluateConfig().estimators if not e.endswith("_dr"))
+    config = dataclasses.replace(small_config(), ope=OPEConfig(n_bootstrap=5), estimators=no_dr, headline="causal_wis")
+    with pytest.raises(OSError, match="disk full"):
+        evaluate_runs(runs, dataset, 0, tmp_path / "eval", config)
+    assert (tmp_path / "eval" / "steps.csv.gz").is_file() and (tmp_path / "eval" / "results.csv").is_file()
+    assert not (tmp_path / "eval" / "results.json").exists()
+    assert not [p.name for p in (tmp_path / "eval").iterdir() if p.name.startswith(".")]  # no temporary left
+
+
 def test_a_negative_number_of_deployed_dialogs_is_refused() -> None:
     from backchannel import ParameterError
 

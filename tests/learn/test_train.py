@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
-import signal
-import subprocess
-import sys
-import time
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +14,10 @@ import torch
 from backchannel import CheckpointError
 from backchannel.dataset import Dataset, build_dataset
 from backchannel.learn import METRICS, LearnerConfig, TrainConfig, bellman_residual, load_policy, train
+from backchannel.learn._train import _resumable
 from backchannel.sim import SimConfig, simulate_corpus
+
+from tree import kill_when, python, snapshot
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +95,22 @@ def _checkpointed(run: Path) -> int:
         return 0
 
 
-def test_resume_continues_to_the_same_metrics(dataset: Path, tmp_path: Path) -> None:
+def _run_files(run: Path) -> dict[str, str]:
+    """Every file of a RUN byte for byte, but what records the clock: the metrics' ``seconds`` column
+    (wall time of each row) and ``tensorboard/`` (its events carry wall times and the host name)."""
+    files = {k: v for k, v in snapshot(run).items() if k != "tensorboard" and not k.startswith("tensorboard/")}
+    files["metrics.csv"] = json.dumps([{k: v for k, v in r.items() if k != "seconds"} for r in metrics(run)])
+    return files
+
+
+def test_resume_continues_to_the_same_bytes(dataset: Path, tmp_path: Path) -> None:
+    """kill -9 after the second checkpoint, mid-run, then ``--resume``: every file as an uninterrupted run's.
+
+    Left in the RUN as kills at other moments would leave them: the temporaries of metrics.csv and of
+    a checkpoint folder, and the previous checkpoint moved aside (a kill between the two renames that
+    replace it, then one before its clean-up). The resumed run takes the older checkpoint back and
+    removes what is left.
+    """
     config = small("mlp", samples=12000, eval_every=1000, checkpoint_every=2000)
     train(dataset, tmp_path / "whole", config)
     run = tmp_path / "killed"
@@ -104,16 +119,18 @@ def test_resume_continues_to_the_same_metrics(dataset: Path, tmp_path: Path) -> 
         f"config = TrainConfig.from_dict({config.to_dict()!r})\n"
         f"train({str(dataset)!r}, {str(run)!r}, config)\n"
     )
-    proc = subprocess.Popen([sys.executable, "-c", code])
-    deadline = time.time() + 120
-    while time.time() < deadline and _checkpointed(run) < 4000 and proc.poll() is None:
-        time.sleep(0.02)  # polling: the kill follows the second checkpoint on disk, mid-run
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL and 4000 <= _checkpointed(run) < 12000  # killed mid-run
+    kill_when(python(code), lambda: _checkpointed(run) >= 4000, timeout=120)
+    checkpointed = _checkpointed(run)
+    assert 4000 <= checkpointed < 12000 and not (run / "status.json").exists()  # killed mid-run
+    aside = run / ".checkpoint.old"
+    shutil.rmtree(aside, ignore_errors=True)  # the kill itself may have come before this clean-up: one state
+    (run / "checkpoint").rename(aside)  # killed between the two renames
+    assert _resumable(run, config) is not None and _checkpointed(run) == checkpointed  # the older one, back
+    shutil.copytree(run / "checkpoint", aside)  # killed after both renames, before the clean-up
+    (run / ".metrics.csv.k1ll3d.tmp").write_text("samples\n")
+    (run / ".checkpoint.k1ll3d.tmp").mkdir()
     train(dataset, run, config, resume=True)
-    strip = [{k: v for k, v in r.items() if k != "seconds"} for r in metrics(run)]
-    assert strip == [{k: v for k, v in r.items() if k != "seconds"} for r in metrics(tmp_path / "whole")]
+    assert _run_files(run) == _run_files(tmp_path / "whole")
     with pytest.raises(CheckpointError, match="exists; pass --resume"):
         train(dataset, run, config)
 

@@ -4,10 +4,8 @@ ground truth (b)."""
 from __future__ import annotations
 
 import filecmp
-import signal
 import subprocess
-import sys
-import time
+import tomllib
 from pathlib import Path
 
 import gymnasium as gym
@@ -33,13 +31,15 @@ from backchannel.sim import (
     simulate_corpus,
 )
 
+from tree import cli, kill_when, python
+
 SMALL = SimConfig(dialogs=4, sessions=2, minutes=0.75)
 
 
 def _same_tree(a: Path, b: Path) -> None:
+    """Every file and folder (hidden ones too) the same, byte for byte."""
+    assert sorted(p.relative_to(a) for p in a.rglob("*")) == sorted(p.relative_to(b) for p in b.rglob("*"))
     files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
-    files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
-    assert files_a == files_b
     for rel in files_a:
         assert filecmp.cmp(a / rel, b / rel, shallow=False), rel
 
@@ -134,15 +134,32 @@ def test_killed_generation_resumes_to_the_same_corpus(corpus_dir: Path, tmp_path
         f"simulate_corpus({str(out)!r}, config=SimConfig(dialogs=4, sessions=2, minutes=0.75),"
         " seed=5, workers=1, batch=1)\n"
     )
-    proc = subprocess.Popen([sys.executable, "-c", code])
-    deadline = time.time() + 120
-    while time.time() < deadline and not (out / "sim1_001").exists():
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    kill_when(python(code), lambda: (out / "sim1_001").exists())
     done = sorted(p.name for p in out.iterdir() if p.name.startswith("sim"))
     assert 1 <= len(done) < 4, done
     simulate_corpus(out, config=SMALL, seed=5, workers=2)
+    _same_tree(corpus_dir, out)
+
+
+@pytest.mark.parametrize("written", [1, 3])
+def test_killed_cli_generation_resumes_to_the_same_bytes(corpus_dir: Path, tmp_path: Path, written: int) -> None:
+    """``backchannel simulate corpus`` killed -9 once ``written`` dialog folders are on disk (all four
+    dialogs are one batch, listed in corpus.toml together: the rerun writes over the folders), then
+    run again: every file, the hidden truth included, the same bytes as an uninterrupted run.
+
+    Also left in the folder, as a kill inside a write would leave them: the temporaries of corpus.toml,
+    of a dialog folder, of a folder being replaced and of a hidden truth file. The rerun removes them.
+    """
+    out = tmp_path / "killed"
+    argv = cli("simulate", "corpus", str(out), "--dialogs", "4", "--sessions", "2", "--minutes", "0.75", "--seed", "5")
+    kill_when([*argv, "--workers", "1"], lambda: len([p for p in out.glob("sim*") if p.is_dir()]) >= written)
+    assert tomllib.loads((out / "corpus.toml").read_text()).get("dialogs", {}) == {}  # killed before it listed any
+    (out / ".corpus.toml.k1ll3d.tmp").write_text("[dialogs]\n")
+    (out / ".sim2_000.k1ll3d.tmp").mkdir()
+    (out / ".sim2_000.k1ll3d.tmp" / "S2_A.wav").write_bytes(b"RIFF")
+    (out / ".sim1_000.old").mkdir()
+    (out / HIDDEN / ".sim1_000.npz.k1ll3d.tmp").write_bytes(b"PK")
+    subprocess.run([*argv, "--workers", "2"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _same_tree(corpus_dir, out)
 
 

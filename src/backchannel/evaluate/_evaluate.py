@@ -588,13 +588,14 @@ def _evaluate(
                     results["behavior"]["deployed"] = summary(d[0], "dialogs")
                 for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
                     results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
-    atomic_write_text(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
     _write_results_csv(root / "results.csv", results)
     counted = events if events is not None else np.full(len(rows), np.nan)
     _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, counted, behavior_laugh, columns)
     from backchannel.evaluate._figures import plot_ope_sweep
 
     plot_ope_sweep(results, root / "ope.png", estimator=c.headline)
+    # last: an evaluation with its results.json is finished (reproduce skips it), every other file written
+    atomic_write_text(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
     return results
 
 

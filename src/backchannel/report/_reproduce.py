@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from backchannel._io import atomic_write_text
+from backchannel._io import atomic_write_text, remove_temporaries
 from backchannel.errors import CheckpointError, ParameterError
 
 __all__ = ["MODELS", "ReproduceConfig", "RunSpec", "reproduce"]
@@ -120,6 +120,7 @@ def reproduce(
     from backchannel.learn import LearnerConfig, TrainConfig, train
     from backchannel.report._render import render_report
     from backchannel.sim import SimConfig, simulate_corpus
+    from backchannel.sim._corpus import _complete
 
     c = config or ReproduceConfig.full()
     root = Path(out)
@@ -130,6 +131,10 @@ def reproduce(
     if stamp.exists():
         if json.loads(stamp.read_text()) != json.loads(json.dumps(identity)):
             raise CheckpointError(f"{root}: holds another experiment (other corpus or config); choose another REPORT")
+        # our experiment, resumed: what its killed writes left half-written in the folders only it writes
+        # (the corpus, the dataset and every run clean their own when they resume)
+        for folder in (root, root / "figures", work, *work.glob("eval*/fold*")):
+            remove_temporaries(folder)
     else:
         _marker(stamp, identity)
     clock = _Clock(work / "timings.json")
@@ -140,9 +145,10 @@ def reproduce(
     if simulated:
         sim = SimConfig(dialogs=c.dialogs, minutes=c.minutes)
         if not (work / "corpus.done").exists():
-            log(f"simulating {c.dialogs} dialogs x {c.minutes} min")
-            with clock("corpus"):
-                simulate_corpus(corpus_path, config=sim, seed=c.seed, progress=progress)
+            if not _complete(corpus_path, sim, c.seed):  # else killed after simulating, before the marker
+                log(f"simulating {c.dialogs} dialogs x {c.minutes} min")
+                with clock("corpus"):
+                    simulate_corpus(corpus_path, config=sim, seed=c.seed, progress=progress)
             _marker(work / "corpus.done", {"dialogs": c.dialogs})
     elif not corpus_path.exists():
         raise ParameterError(f"{corpus_path}: no such corpus")

@@ -199,6 +199,23 @@ def _simulated_toml(root: Path) -> dict[str, Any]:
     return data
 
 
+def _complete(root: Path, config: SimConfig, seed: int) -> bool:
+    """Whether ``root`` holds the finished simulated corpus of ``config`` and ``seed`` (nothing left to simulate).
+
+    ``reproduce`` asks before simulating: a run killed after the corpus was finished, before its own
+    marker, would otherwise meet simulate_corpus's refusal of a complete corpus.
+    """
+    if not (root / CORPUS_FILE).is_file():
+        return False
+    try:
+        data = _simulated_toml(root)
+    except DataError:
+        return False
+    identity = {"generator": "backchannel.sim", "seed": seed, "config": config.to_dict()}
+    listed = data.get("dialogs", {})
+    return data.get("metadata") == json.loads(json.dumps(identity)) and len(listed) >= config.dialogs
+
+
 def _remove_simulated(root: Path, corpus_toml: dict[str, Any]) -> None:
     """Delete a simulated corpus: its corpus.toml, dialog folders, hidden truth and temporaries only.
 
