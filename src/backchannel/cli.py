@@ -609,6 +609,66 @@ def format_evaluation(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+@cli.group()
+def agent() -> None:
+    """The live agent: a learned policy listening to the user's audio, a decision every 25 ms."""
+
+
+@agent.command("run")
+@click.argument("model", metavar="RUN|MODEL.onnx", type=click.Path(path_type=Path))
+@click.option("--audio", required=True, type=click.Path(path_type=Path), help="WAV/FLAC of the user.")
+@click.option("--channel", type=int, default=None, help="The user's channel (needed for a stereo file).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="DECISIONS.csv to write.")
+@click.option("--mix", type=click.Path(path_type=Path), default=None, help="Also a stereo WAV: user | agent laughs.")
+@click.option("--realtime", is_flag=True, help="Pace the recording at 1x, as a live microphone would.")
+@click.option("--threshold", type=float, default=0.5, show_default=True, help="Laugh score to choose a laugh.")
+@click.option("--min-gap", "min_gap_s", type=float, default=None, help="Seconds after a laugh (default: model's).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the onset and length draws.")
+@click.option(
+    "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True, help="Run-time."
+)
+def agent_run_command(
+    model: Path,
+    audio: Path,
+    channel: int | None,
+    out: Path,
+    mix: Path | None,
+    realtime: bool,
+    threshold: float,
+    min_gap_s: float | None,
+    seed: int,
+    backend: str,
+) -> None:
+    """Process a recording as if live: one decision per 25 ms step, written to --out (CSV)."""
+    from backchannel.agent import Agent
+    from backchannel.agent._run import run_recording
+
+    live = Agent(model, threshold=threshold, min_gap_s=min_gap_s, seed=seed, backend=backend)
+    summary = run_recording(live, audio, out, channel=channel, realtime=realtime, mix=mix)
+    click.echo(
+        f"{out}: {summary['steps']:,} decisions over {summary['seconds']:.1f} s, laughing "
+        f"{100 * summary['laughing_fraction']:.1f} % of the steps in {summary['onsets']} laughs; "
+        f"p99 compute per 10 ms chunk {summary['compute_per_chunk_ms_p99']:.2f} ms",
+        err=True,
+    )
+
+
+@cli.command("export")
+@click.argument("run", metavar="RUN", type=click.Path(path_type=Path))
+@click.option("--to", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True, help="Format.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="MODEL.onnx to write.")
+def export_command(run: Path, fmt: str, out: Path) -> None:
+    """Export RUN's network for a run-time: ONNX with explicit state, normalisation and the agent spec inside."""
+    from backchannel.agent import export_onnx
+
+    report = export_onnx(run, out)
+    click.echo(
+        f"wrote {out} ({'recurrent, state in / state out' if report['recurrent'] else 'feed-forward'}); "
+        f"equal to PyTorch within {report['max_abs_difference']:.1e} over {report['checked_steps']:,} steps",
+        err=True,
+    )
+
+
 @cli.command("reproduce")
 @click.option(
     "--corpus", default="sim", show_default=True, help="sim (the built-in simulated corpus) or a corpus PATH."

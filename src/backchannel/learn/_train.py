@@ -18,6 +18,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -545,6 +546,7 @@ def train(
                 "dataset": str(dataset_path),
                 "dataset_identity": {k: ds.manifest.get(k) for k in ("config_hash", "corpus_fingerprint")},
                 "train_config": config.to_dict(),
+                "agent": agent_spec(ds, train_split),
             },
         )
         result = {"status": status, "samples": samples, "updates": updates}
@@ -555,6 +557,28 @@ def train(
         if checkpoint_state is None and not (root / "checkpoint").exists():
             _remove_unstarted(root, fresh)  # a run that failed before its first checkpoint leaves nothing behind
         raise
+
+
+def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any]:
+    """What a live agent needs besides the weights, so that a model folder does without the dataset.
+
+    The feature config (and its hash) that made the states, the step length, and the action model
+    fitted on the training split (its agent speakers' laugh lengths and onset rate).
+    """
+    from backchannel.actions import ActionModel
+
+    step_s = trajectories[0].step_s if trajectories else 0.025
+    if trajectories:
+        rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
+        model = ActionModel.fit(np.asarray(ds.actions[rows]), np.array([t.length for t in trajectories]), step_s=step_s)
+    else:
+        model = ActionModel(step_s=step_s)
+    return {
+        "features": ds.manifest.get("config", {}).get("features"),
+        "feature_config_hash": ds.manifest.get("feature_config_hash"),
+        "step_s": step_s,
+        "action_model": model.to_dict(),
+    }
 
 
 def load_policy(run: str | os.PathLike[str]) -> QNetwork:

@@ -1,0 +1,21 @@
+"""The real-time agent: the user's audio in, a backchannel decision every 25 ms out; export to ONNX.
+
+DESIGN.md box ``agent/``: it imports ``features``, ``learn``, the action model and ``config``, never
+``evaluate`` or ``sim``. ``Agent`` runs one stream; ``load_agent_model`` reads a RUN folder or an
+exported ONNX file (both self-sufficient); ``export_onnx`` writes the graph with explicit state.
+"""
+
+from backchannel.agent._agent import Agent, Decision
+from backchannel.agent._export import export_onnx
+from backchannel.agent._model import METADATA_KEY, AgentModel, OnnxBackend, TorchBackend, load_agent_model
+
+__all__ = [
+    "METADATA_KEY",
+    "Agent",
+    "AgentModel",
+    "Decision",
+    "OnnxBackend",
+    "TorchBackend",
+    "export_onnx",
+    "load_agent_model",
+]

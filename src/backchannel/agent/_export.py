@@ -1,0 +1,121 @@
+"""Export a trained network to ONNX: one graph, state in / state out, normalisation inside, the spec inside.
+
+Recurrent graphs take ``x`` (batch, time, 209) raw states and ``h0``, ``c0`` (1, batch, hidden) and
+give ``q`` (batch, time, 2) and ``h1``, ``c1``; feed-forward graphs take ``x`` and give ``q``. Batch
+and time are dynamic, so a server can step every session as one batch of time 1. The metadata entry
+``backchannel.agent`` holds the feature config and its hash, the step, the action model, the network
+config, the state names and the source run: the ONNX file is all a run-time needs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from backchannel._io import publish
+from backchannel.agent._model import METADATA_KEY, TorchBackend, load_agent_model
+from backchannel.errors import CheckpointError, ParameterError
+
+__all__ = ["export_onnx"]
+
+OPSET = 17
+
+
+class _Graph(torch.nn.Module):
+    def __init__(self, net: torch.nn.Module, recurrent: bool) -> None:
+        super().__init__()
+        self.net, self.recurrent = net, recurrent
+
+    def forward(self, x: torch.Tensor, h0: torch.Tensor | None = None, c0: torch.Tensor | None = None) -> Any:
+        if not self.recurrent:
+            q, _ = self.net(x)
+            return q
+        q, (h1, c1) = self.net(x, (h0, c0))
+        return q, h1, c1
+
+
+def export_onnx(run: str | os.PathLike[str], out: str | os.PathLike[str], *, check_steps: int = 2000) -> dict[str, Any]:
+    """Write RUN's network as ONNX at ``out`` and check it against PyTorch over a stream carrying state.
+
+    The check feeds ``check_steps`` random raw states one step at a time to both (ONNX Runtime, when
+    installed) and returns the largest absolute difference of Q; over 1e-5 is an error.
+    """
+    target = Path(out)
+    if target.suffix != ".onnx":
+        raise ParameterError(f"{target}: the ONNX file's name must end in .onnx")
+    model = load_agent_model(run, backend="torch")
+    backend = model.backend
+    assert isinstance(backend, TorchBackend)
+    net = backend.net
+    recurrent = backend.recurrent
+    graph = _Graph(net, recurrent).eval()
+    x = torch.zeros(1, 2, net.config.inputs)
+    if recurrent:
+        h = torch.zeros(1, 1, backend.hidden)
+        args: tuple[torch.Tensor, ...] = (x, h, h.clone())
+        names_in, names_out = ["x", "h0", "c0"], ["q", "h1", "c1"]
+        axes = {
+            "x": {0: "batch", 1: "time"},
+            "q": {0: "batch", 1: "time"},
+            **{k: {1: "batch"} for k in ("h0", "c0", "h1", "c1")},
+        }
+    else:
+        args, names_in, names_out = (x,), ["x"], ["q"]
+        axes = {"x": {0: "batch", 1: "time"}, "q": {0: "batch", 1: "time"}}
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and LSTM notices
+            torch.onnx.export(
+                graph,
+                args,
+                tmp,
+                input_names=names_in,
+                output_names=names_out,
+                dynamic_axes=axes,
+                opset_version=OPSET,
+                dynamo=False,
+            )
+        import onnx
+
+        proto = onnx.load(tmp)
+        spec = dict(model.spec)
+        spec.update({"inputs": names_in, "outputs": names_out, "source": str(run), "opset": OPSET})
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = METADATA_KEY, json.dumps(spec, sort_keys=True)
+        onnx.checker.check_model(proto)
+        onnx.save(proto, tmp)
+        difference = _check(tmp, net, recurrent, check_steps)
+        if difference > 1e-5:
+            raise CheckpointError(f"{target}: the exported graph differs from PyTorch by {difference:.2e} (> 1e-5)")
+        publish(tmp)
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return {"path": str(target), "recurrent": recurrent, "checked_steps": check_steps, "max_abs_difference": difference}
+
+
+def _check(path: str, net: torch.nn.Module, recurrent: bool, steps: int) -> float:
+    """max |Q_onnx - Q_torch| over ``steps`` random states fed one at a time to two streams, state carried."""
+    from backchannel.agent._model import OnnxBackend
+
+    rng = np.random.default_rng(0)
+    mean, std = net.mean.numpy(), net.std.numpy()  # type: ignore[operator]
+    states = (mean + std * rng.standard_normal((steps, 2, len(mean)))).astype(np.float32)
+    torch_side, onnx_side = TorchBackend(net), OnnxBackend(path)  # type: ignore[arg-type]
+    torch_side.reset(2)
+    onnx_side.reset(2)
+    worst = 0.0
+    for t in range(steps):
+        worst = max(worst, float(np.abs(torch_side.step(states[t]) - onnx_side.step(states[t])).max()))
+    return worst

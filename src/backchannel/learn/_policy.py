@@ -1,0 +1,106 @@
+"""A trained network as a policy: laugh scores, the greedy or thresholded choice, and acting step by step.
+
+A network's *laugh score* is softmax(Q)[laugh] = sigmoid(Q(s, laugh) - Q(s, silent)) (for the
+supervised baseline the same formula gives its predicted probability). A :class:`TargetPolicy`
+turns scores into a deterministic choice (greedy: score > 0.5; rate: score >= a threshold) and, for
+off-policy evaluation, into probabilities. :class:`NetworkPolicy` runs the network step by step over
+N rows (recurrent state carried), through the bout gate of :mod:`backchannel.actions`: the one
+policy object that the simulator's truth, the Gymnasium environment and the live agent act with.
+These live in ``learn`` (not ``evaluate``) so that the agent can use them without importing
+evaluation code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from backchannel.actions import ActionModel, BoutGate
+from backchannel.errors import ParameterError
+from backchannel.learn._networks import QNetwork
+
+__all__ = ["NetworkPolicy", "TargetPolicy", "laugh_scores"]
+
+
+def laugh_scores(q: np.ndarray) -> np.ndarray:
+    """softmax(Q)[laugh] of Q (N, 2), computed stably as a sigmoid of the difference."""
+    d = np.asarray(q[:, 1] - q[:, 0], np.float64)
+    return np.asarray(0.5 * (1.0 + np.tanh(0.5 * d)))
+
+
+@dataclass(frozen=True)
+class TargetPolicy:
+    """A deterministic choice made stochastic: ``confidence`` on the chosen action.
+
+    ``kind`` is ``greedy`` (laugh where the score exceeds 0.5) or ``rate`` (laugh where the score is
+    at least ``threshold``, set so that ``fraction`` of the evaluation steps laugh).
+    """
+
+    name: str
+    kind: str
+    threshold: float
+    fraction: float
+    """the laugh fraction asked for (rate), or the one the greedy choice gives"""
+    confidence: float = 0.95
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("greedy", "rate"):
+            raise ParameterError(f"TargetPolicy.kind={self.kind!r} must be greedy|rate")
+        if not 0.5 <= self.confidence < 1:
+            raise ParameterError(f"TargetPolicy.confidence={self.confidence!r} must be in [0.5, 1)")
+
+    def chooses_laugh(self, scores: np.ndarray) -> np.ndarray:
+        """The deterministic choice per step."""
+        if self.kind == "greedy":
+            return np.asarray(scores > self.threshold)
+        return np.asarray(scores >= self.threshold)
+
+    def laugh_probability(self, scores: np.ndarray) -> np.ndarray:
+        """pi(laugh | s) per step: ``confidence`` where it chooses to laugh, ``1 - confidence`` elsewhere."""
+        return np.where(self.chooses_laugh(scores), self.confidence, 1.0 - self.confidence)
+
+
+class NetworkPolicy:
+    """A target policy as the simulator runs it: the network hears each row's states step by step.
+
+    A :class:`backchannel.sim.SimPolicy`: ``reset(n)`` gives every row a zero recurrent state, each
+    call advances them one step and returns pi(laugh | history). With a ``bout`` ``model`` the choice
+    decides onsets through the gate (mixed with random bouts at the data's rate, as evaluated);
+    ``deterministic`` acts on the choice itself, as a deployed agent does, instead of the evaluated
+    mixture (or, under the ``step`` model, instead of 0.95 / 0.05 at every step).
+    """
+
+    needs_observation = True
+
+    def __init__(
+        self, net: QNetwork, policy: TargetPolicy, *, deterministic: bool = False, model: ActionModel | None = None
+    ) -> None:
+        self.net, self.policy, self.deterministic = net, policy, deterministic
+        self.model = model if model is not None and model.config.kind == "bout" else None
+        self.gate = BoutGate(self.model) if self.model is not None else None
+        self.state: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def reset(self, n: int) -> None:
+        self.state = None
+        if self.gate is not None:
+            self.gate.reset(n)
+
+    @torch.no_grad()
+    def __call__(self, view: object) -> np.ndarray:
+        obs = torch.from_numpy(np.asarray(view.observation, np.float32)).to(self.net.mean.device)  # type: ignore[attr-defined]
+        if self.net.recurrent:
+            q, self.state = self.net(obs[:, None], self.state)
+            q = q[:, 0]
+        else:
+            q = self.net(obs)[0]
+        scores = laugh_scores(q.cpu().numpy().astype(np.float64))
+        choose = self.policy.chooses_laugh(scores)
+        if self.gate is not None and self.model is not None:
+            self.gate.observe(view.agent_laughing)  # type: ignore[attr-defined]
+            onset = self.model.chosen_onset(choose) if self.deterministic else self.model.target_onset(choose)
+            return self.gate.laugh_probability(onset)
+        if self.deterministic:
+            return np.asarray(choose, np.float64)
+        return np.asarray(self.policy.laugh_probability(scores))
