@@ -11,45 +11,11 @@ import pytest
 import soundfile as sf
 import torch
 
+from agent_fixtures import user_audio
 from backchannel import CheckpointError
 from backchannel.agent import Agent, export_onnx, load_agent_model
-from backchannel.dataset import build_dataset
 from backchannel.features import extract_states
-from backchannel.learn import LearnerConfig, TrainConfig, load_policy, train
-from backchannel.sim import SimConfig, simulate_corpus
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("agent")
-    simulate_corpus(root / "c", config=SimConfig(dialogs=2, sessions=2, minutes=0.5), seed=5, workers=1)
-    build_dataset(root / "c", root / "d", warn=lambda m: None)
-    out = {}
-    for model in ("mlp", "fc-lstm"):
-        config = TrainConfig(
-            model=model,  # type: ignore[arg-type]
-            learner=LearnerConfig(kind="dqn"),
-            samples=2000,
-            batch=64,
-            sequences=4,
-            seq_len=20,
-            eval_every=1000,
-            eval_rows=1000,
-            target_update=20,
-            lr=1e-3,
-            fold=0,
-        )
-        train(root / "d", root / model, config, tensorboard=False)
-        out[model] = root / model
-    out["wav"] = next((root / "c").glob("*/*.wav"))
-    out["dataset"] = root / "d"
-    return out
-
-
-def user_audio(path: Path, seconds: float = 12.0) -> np.ndarray:
-    audio, rate = sf.read(path, dtype="float32", always_2d=True)
-    assert rate == 16000
-    return audio[: int(seconds * rate), 0]
+from backchannel.learn import load_policy
 
 
 def stream(agent: Agent, audio: np.ndarray, seed: int) -> list:

@@ -5,15 +5,25 @@ DESIGN.md box ``agent/``: it imports ``features``, ``learn``, the action model a
 exported ONNX file (both self-sufficient); ``export_onnx`` writes the graph with explicit state.
 """
 
-from backchannel.agent._agent import Agent, Decision
+from backchannel.agent._agent import Agent, Decision, Stream
+from backchannel.agent._client import AsyncClient, Client, ServerError
 from backchannel.agent._export import export_onnx
 from backchannel.agent._model import METADATA_KEY, AgentModel, OnnxBackend, TorchBackend, load_agent_model
+from backchannel.agent._server import PROTOCOL, ServerConfig, create_app, serve
 
 __all__ = [
     "METADATA_KEY",
+    "PROTOCOL",
     "Agent",
     "AgentModel",
+    "AsyncClient",
+    "Client",
     "Decision",
+    "ServerConfig",
+    "ServerError",
+    "Stream",
+    "create_app",
+    "serve",
     "OnnxBackend",
     "TorchBackend",
     "export_onnx",

@@ -24,7 +24,7 @@ from backchannel.errors import ParameterError
 from backchannel.features import StreamingExtractor
 from backchannel.learn import laugh_scores
 
-__all__ = ["Agent", "Decision"]
+__all__ = ["Agent", "Decision", "Stream"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,78 @@ class Decision:
 
     def to_dict(self) -> dict[str, object]:
         return dataclasses.asdict(self)
+
+
+class Stream:
+    """One listener's state: its extractor, its gate, its draws, its row of the shared network backend.
+
+    The network itself is stepped by whoever owns the backend (:class:`Agent` for one stream, the
+    server for many at once): :meth:`hear` turns audio into the states of the steps it completed,
+    :meth:`act` turns one step's Q-values (or None before the first state) into a decision.
+    """
+
+    def __init__(
+        self, model: AgentModel, actions: ActionModel, *, threshold: float, seed: int, input_rate: int | None, row: int
+    ) -> None:
+        self.model, self.actions, self.threshold, self.seed, self.row = model, actions, threshold, seed, row
+        self.extractor = StreamingExtractor(model.features, input_rate=input_rate)
+        self.step_s = model.features.hop_length / model.features.sample_rate
+        self.speaking = False
+        """the agent itself is speaking (told by the client): no laugh starts meanwhile"""
+        self.reset()
+
+    def reset(self) -> None:
+        self.extractor.reset()
+        self.gate = BoutGate(self.actions)
+        self.gate.reset(1)
+        self._rng = np.random.default_rng(self.seed)
+        self._laughing = False
+        self.steps = 0
+
+    def hear(self, samples: np.ndarray) -> tuple[int, np.ndarray]:
+        """Push audio (float in [-1, 1] or int16 PCM); (steps completed without a state, states of the others)."""
+        x = np.asarray(samples)
+        if x.dtype == np.int16:
+            x = x.astype(np.float32) / 32768.0
+        before = self.extractor.steps
+        states = self.extractor.push(x)
+        return self.extractor.steps - before - len(states), states
+
+    def act(self, q: np.ndarray | None) -> Decision:
+        """The decision of the next step, given its Q-values (None: no state yet)."""
+        chosen = q is not None and not self.speaking and bool(laugh_scores(np.asarray(q)[None])[0] > self.threshold)
+        self.gate.observe(np.array([self._laughing]))
+        onset = self.actions.chosen_onset(np.array([chosen]))
+        p = float(self.gate.laugh_probability(onset)[0])
+        laughing = bool(self._rng.random() < p)
+        decision = Decision(
+            step=self.steps,
+            time_s=(self.steps + 1) * self.step_s,
+            laughing=laughing,
+            onset=laughing and not self._laughing,
+            q_silent=float(q[0]) if q is not None else float("nan"),
+            q_laugh=float(q[1]) if q is not None else float("nan"),
+            chosen=chosen,
+        )
+        self._laughing = laughing
+        self.steps += 1
+        return decision
+
+
+def _actions(model: AgentModel, min_gap_s: float | None) -> ActionModel:
+    actions = model.action_model
+    if min_gap_s is None:
+        return actions
+    if not min_gap_s >= 0:
+        raise ParameterError(f"min_gap_s={min_gap_s!r} must be >= 0")
+    config = dataclasses.replace(actions.config, min_gap_s=float(min_gap_s))
+    return ActionModel(config, actions.step_s, actions.laugh_lengths, actions.base_onset)
+
+
+def _threshold(threshold: float) -> float:
+    if not 0 <= threshold <= 1:
+        raise ParameterError(f"threshold={threshold!r} must be in [0, 1] (a laugh score)")
+    return float(threshold)
 
 
 class Agent:
@@ -81,65 +153,34 @@ class Agent:
         backend: str = "auto",
     ) -> None:
         self.model = model if isinstance(model, AgentModel) else load_agent_model(model, backend=backend)
-        if not 0 <= threshold <= 1:
-            raise ParameterError(f"threshold={threshold!r} must be in [0, 1] (a laugh score)")
-        self.threshold = float(threshold)
-        actions = self.model.action_model
-        if min_gap_s is not None:
-            if min_gap_s < 0:
-                raise ParameterError(f"min_gap_s={min_gap_s!r} must be >= 0")
-            config = dataclasses.replace(actions.config, min_gap_s=float(min_gap_s))
-            actions = ActionModel(config, actions.step_s, actions.laugh_lengths, actions.base_onset)
-        self.actions = actions
-        self.extractor = StreamingExtractor(self.model.features, input_rate=input_rate)
-        self.step_s = self.model.features.hop_length / self.model.features.sample_rate
-        self.seed = seed
+        self.stream = Stream(
+            self.model,
+            _actions(self.model, min_gap_s),
+            threshold=_threshold(threshold),
+            seed=seed,
+            input_rate=input_rate,
+            row=0,
+        )
+        self.actions = self.stream.actions
+        self.step_s = self.stream.step_s
         self.reset()
 
     def reset(self) -> None:
         """A new stream: features, network state, gate and random draws start again."""
-        self.extractor.reset()
         self.model.backend.reset(1)
-        self.gate = BoutGate(self.actions)
-        self.gate.reset(1)
-        self._rng = np.random.default_rng(self.seed)
-        self._laughing = False
-        self.steps = 0
+        self.stream.reset()
+
+    @property
+    def steps(self) -> int:
+        return self.stream.steps
 
     def push(self, samples: np.ndarray) -> list[Decision]:
         """Feed audio of any length; the decisions of the steps it completed, in order.
 
         ``samples``: mono float audio in [-1, 1] or 16-bit PCM (``int16``) at ``input_rate``.
         """
-        x = np.asarray(samples)
-        if x.dtype == np.int16:
-            x = x.astype(np.float32) / 32768.0
-        before = self.extractor.steps
-        states = self.extractor.push(x)
-        new = self.extractor.steps - before
-        out = []
-        stateless = new - len(states)
-        for _ in range(stateless):
-            out.append(self._act(None, False))
+        stateless, states = self.stream.hear(samples)
+        out = [self.stream.act(None) for _ in range(stateless)]
         for i in range(len(states)):  # consecutive steps of this one stream: the state carries from each to the next
-            q = self.model.backend.step(states[i : i + 1])[0]
-            out.append(self._act(q, bool(laugh_scores(q[None])[0] > self.threshold)))
+            out.append(self.stream.act(self.model.backend.step(states[i : i + 1])[0]))
         return out
-
-    def _act(self, q: np.ndarray | None, chosen: bool) -> Decision:
-        self.gate.observe(np.array([self._laughing]))
-        onset = self.actions.chosen_onset(np.array([chosen]))
-        p = float(self.gate.laugh_probability(onset)[0])
-        laughing = bool(self._rng.random() < p)
-        decision = Decision(
-            step=self.steps,
-            time_s=(self.steps + 1) * self.step_s,
-            laughing=laughing,
-            onset=laughing and not self._laughing,
-            q_silent=float(q[0]) if q is not None else float("nan"),
-            q_laugh=float(q[1]) if q is not None else float("nan"),
-            chosen=chosen,
-        )
-        self._laughing = laughing
-        self.steps += 1
-        return decision

@@ -44,6 +44,12 @@ class Backend(Protocol):
     def step(self, states: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """Q (k, 2) of raw states (k, 209) for ``rows`` (default: all N); advances their state."""
 
+    def ensure(self, n: int) -> None:
+        """At least N rows, the existing rows' states kept (new rows from a zero state)."""
+
+    def clear(self, row: int) -> None:
+        """Row ``row`` starts again from a zero state (a new stream in it)."""
+
 
 class TorchBackend:
     """The PyTorch network stepping N rows; rows not stepped keep their state."""
@@ -57,6 +63,15 @@ class TorchBackend:
     def reset(self, n: int) -> None:
         self.h = torch.zeros(1, n, self.hidden)
         self.c = torch.zeros(1, n, self.hidden)
+
+    def ensure(self, n: int) -> None:
+        if n > self.h.shape[1]:
+            grow = torch.zeros(1, n - self.h.shape[1], self.hidden)
+            self.h, self.c = torch.cat([self.h, grow], 1), torch.cat([self.c, grow.clone()], 1)
+
+    def clear(self, row: int) -> None:
+        self.h[:, row] = 0
+        self.c[:, row] = 0
 
     @torch.no_grad()
     def step(self, states: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
@@ -88,9 +103,22 @@ class OnnxBackend:
         self.reset(1)
 
     def reset(self, n: int) -> None:
+        self.rows = n
         if self.recurrent:
             self.h = np.zeros((1, n, self.hidden), np.float32)
             self.c = np.zeros((1, n, self.hidden), np.float32)
+
+    def ensure(self, n: int) -> None:
+        if n > self.rows:
+            if self.recurrent:
+                grow = np.zeros((1, n - self.rows, self.hidden), np.float32)
+                self.h, self.c = np.concatenate([self.h, grow], 1), np.concatenate([self.c, grow], 1)
+            self.rows = n
+
+    def clear(self, row: int) -> None:
+        if self.recurrent:
+            self.h[:, row] = 0
+            self.c[:, row] = 0
 
     def step(self, states: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         x = np.ascontiguousarray(states, np.float32)[:, None]
