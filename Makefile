@@ -73,6 +73,7 @@ bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps
 	$(BIN)/python benchmarks/learn_peer.py
 	$(BIN)/python benchmarks/behavior.py
 	$(BIN)/python benchmarks/ope.py
+	$(BIN)/python benchmarks/agent.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -653,6 +653,37 @@ def agent_run_command(
     )
 
 
+@agent.command("serve")
+@click.argument("model", metavar="RUN|MODEL.onnx", type=click.Path(path_type=Path))
+@click.option("--host", default="127.0.0.1", show_default=True, help="Interface (beyond loopback needs --token).")
+@click.option("--port", type=click.IntRange(0, 65535), default=8765, show_default=True, help="TCP port (0: any free).")
+@click.option("--token", default=None, help="Secret every client must present (?token= or Authorization: Bearer).")
+@click.option("--max-sessions", type=click.IntRange(min=1), default=1000, show_default=True, help="Sessions at once.")
+@click.option("--lifetime", "lifetime_s", type=float, default=None, help="Stop after this many seconds.")
+@click.option(
+    "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True, help="Run-time."
+)
+def agent_serve_command(
+    model: Path, host: str, port: int, token: str | None, max_sessions: int, lifetime_s: float | None, backend: str
+) -> None:
+    """Serve the agent over WebSocket, protocol bc/1 (docs/agent.md): /ws, /health, /metrics."""
+    from backchannel.agent import ServerConfig, load_agent_model, serve
+
+    loaded = load_agent_model(model, backend=backend)
+
+    def ready(bound: int, stop: object) -> None:
+        click.echo(f"serving {model} on ws://{host}:{bound}/ws (bc/1); /health, /metrics", err=True)
+
+    serve(
+        loaded,
+        host=host,
+        port=port,
+        config=ServerConfig(token=token, max_sessions=max_sessions),
+        lifetime_s=lifetime_s,
+        ready=ready,
+    )
+
+
 @cli.command("export")
 @click.argument("run", metavar="RUN", type=click.Path(path_type=Path))
 @click.option("--to", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True, help="Format.")
