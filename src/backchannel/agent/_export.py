@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from backchannel._io import publish
+from backchannel._io import atomic_path
 from backchannel.agent._model import METADATA_KEY, TorchBackend, load_agent_model
 from backchannel.errors import CheckpointError, ParameterError
 
@@ -70,9 +69,8 @@ def export_onnx(run: str | os.PathLike[str], out: str | os.PathLike[str], *, che
         args, names_in, names_out = (x,), ["x"], ["q"]
         axes = {"x": {0: "batch", 1: "time"}, "q": {0: "batch", 1: "time"}}
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
+    with atomic_path(target) as tmp_path:
+        tmp = str(tmp_path)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and LSTM notices
             torch.onnx.export(
@@ -97,11 +95,6 @@ def export_onnx(run: str | os.PathLike[str], out: str | os.PathLike[str], *, che
         difference = _check(tmp, net, recurrent, check_steps)
         if difference > 1e-5:
             raise CheckpointError(f"{target}: the exported graph differs from PyTorch by {difference:.2e} (> 1e-5)")
-        publish(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return {"path": str(target), "recurrent": recurrent, "checked_steps": check_steps, "max_abs_difference": difference}
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ from typing import Any
 import numpy as np
 import soundfile as sf
 
-from backchannel._io import publish
+from backchannel._io import atomic_path, atomic_text
 from backchannel.agent._agent import Agent, Decision
 from backchannel.features import read_audio
 
@@ -93,19 +92,12 @@ def run_recording(
 
 def _write_csv(path: Path, decisions: list[Decision]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["step", "time_s", "laughing", "onset", "chosen", "q_silent", "q_laugh"])
-            for d in decisions:
-                q = ("", "") if math.isnan(d.q_silent) else (f"{d.q_silent:.6g}", f"{d.q_laugh:.6g}")
-                w.writerow([d.step, f"{d.time_s:.3f}", int(d.laughing), int(d.onset), int(d.chosen), *q])
-        publish(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_text(path) as f:
+        w = csv.writer(f)
+        w.writerow(["step", "time_s", "laughing", "onset", "chosen", "q_silent", "q_laugh"])
+        for d in decisions:
+            q = ("", "") if math.isnan(d.q_silent) else (f"{d.q_silent:.6g}", f"{d.q_laugh:.6g}")
+            w.writerow([d.step, f"{d.time_s:.3f}", int(d.laughing), int(d.onset), int(d.chosen), *q])
 
 
 def _write_mix(path: Path, user: np.ndarray, decisions: list[Decision], rate: int, step_s: float) -> None:
@@ -118,12 +110,5 @@ def _write_mix(path: Path, user: np.ndarray, decisions: list[Decision], rate: in
         if hi > lo:
             agent[lo:hi] = laugh_sound(hi - lo, rate, seed=k)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".wav", dir=path.parent)
-    os.close(fd)
-    try:
-        sf.write(tmp, np.stack([user, agent], axis=1), rate, subtype="PCM_16")
-        publish(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:  # the temporary's suffix is .tmp: the format is named
+        sf.write(tmp, np.stack([user, agent], axis=1), rate, subtype="PCM_16", format="WAV")
