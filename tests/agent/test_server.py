@@ -112,27 +112,28 @@ def test_a_token_is_required_when_set(runs: dict[str, Path]) -> None:
 
 
 @pytest.fixture
-def server(runs: dict[str, Path]) -> Any:
-    """A real uvicorn server on a free loopback port, in a thread, stopped at the end (and after 120 s anyway)."""
-    listening = threading.Event()
-    handle: dict[str, Any] = {}
+def server(runs: dict[str, Path], tmp_path: Path) -> Any:
+    """``agent serve`` in its own process on a free loopback port (its port written to a file once it
+    listens), stopped at the end and, whatever happens, after 180 s."""
+    import subprocess
+    import sys
+    import time
 
-    def ready(port: int, stop: Any) -> None:
-        handle.update(port=port, stop=stop)
-        listening.set()
-
-    thread = threading.Thread(
-        target=serve,
-        args=(load_agent_model(runs["fc-lstm"]),),
-        kwargs={"port": 0, "lifetime_s": 120, "ready": ready},
-        daemon=True,
+    port_file = tmp_path / "port"
+    code = (
+        "import sys; from pathlib import Path; from backchannel.agent import load_agent_model, serve; "
+        "serve(load_agent_model(sys.argv[1]), port=0, lifetime_s=180, "
+        "ready=lambda port, stop: Path(sys.argv[2]).write_text(str(port)))"
     )
-    thread.start()
-    assert listening.wait(60), "the server did not start listening"
-    yield handle
-    handle["stop"]()
-    thread.join(30)
-    assert not thread.is_alive()
+    process = subprocess.Popen([sys.executable, "-c", code, str(runs["fc-lstm"]), str(port_file)])
+    deadline = time.monotonic() + 120
+    while not (port_file.exists() and port_file.read_text()):
+        assert process.poll() is None, "the server exited before it listened"
+        assert time.monotonic() < deadline, "the server did not start listening"
+        time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
+    yield {"port": int(port_file.read_text())}
+    process.terminate()
+    assert process.wait(30) is not None
 
 
 def test_clients_over_a_real_server_and_a_stalled_one_delays_nobody(runs: dict[str, Path], server: Any) -> None:
@@ -148,7 +149,15 @@ def test_clients_over_a_real_server_and_a_stalled_one_delays_nobody(runs: dict[s
             stalled.send(a[:16000].tobytes())
         results: dict[str, list[tuple[int, str, bool]]] = {}
 
+        failures: list[BaseException] = []
+
         def sync_client(name: str, samples: np.ndarray) -> None:
+            try:
+                streamed(name, samples)
+            except BaseException as exc:  # re-raised in the test's own thread below
+                failures.append(exc)
+
+        def streamed(name: str, samples: np.ndarray) -> None:
             got = []
             with Client(url, pace="free") as c:
                 for at in range(0, len(samples), 1000):  # chunks that are not whole frames: the client frames them
@@ -171,7 +180,9 @@ def test_clients_over_a_real_server_and_a_stalled_one_delays_nobody(runs: dict[s
             t.start()
         results["async"] = asyncio.run(async_client(a))
         for t in threads:
-            t.join(60)
+            t.join(120)
+        for failure in failures:
+            raise failure
     reference = offline(runs["fc-lstm"], a.astype(np.float32) / 32768)
     assert results["a"] == reference and results["async"] == reference
     assert results["b"] == offline(runs["fc-lstm"], b.astype(np.float32) / 32768)
