@@ -570,7 +570,7 @@ def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any
     else:
         model = ActionModel(step_s=step_s)
     return {
-        "features": ds.manifest.get("config", {}).get("features"),
+        "features": (ds.manifest.get("config") or {}).get("features"),  # None for an array-built dataset
         "feature_config_hash": ds.manifest.get("feature_config_hash"),
         "step_s": step_s,
         "action_model": model.to_dict(),
