@@ -349,3 +349,18 @@ def test_an_array_built_dataset_exports_and_summarises(capsys, tmp_path: Path, m
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "m"))
     loaded = minari.load_dataset("backchannel/laughs-v0")
     assert loaded.total_episodes == 2 and "built from arrays" in loaded.storage.metadata["description"]
+
+
+def test_a_build_killed_before_its_build_marker_resumes(corpus: Path, built: Path, tmp_path: Path) -> None:
+    """Killed between making its shard folder and writing build.json: only its own entries are there."""
+    out = tmp_path / "d"
+    (out / ".shards").mkdir(parents=True)
+    (out / ".shards" / ".build.json.abc123.tmp").write_text("{")  # the marker's temporary, half written
+    build_dataset(corpus, out, workers=1, warn=lambda m: None)
+    _same(out, built)
+    # the same folder with a shard of someone else's in it is not ours to resume or replace
+    foreign = tmp_path / "f"
+    (foreign / ".shards").mkdir(parents=True)
+    (foreign / ".shards" / "notes.txt").write_text("mine\n")
+    with pytest.raises(DataError, match="is not a dataset"):
+        build_dataset(corpus, foreign, workers=1, warn=lambda m: None)

@@ -72,6 +72,11 @@ def _is_store(root: Path) -> bool:
             return "config_hash" in read_marker(build)
         except CheckpointError:
             return False
+    # a build killed between making its shard folder and writing build.json into it: nothing but the
+    # store's own entries, and a shard folder that holds no shard yet
+    shards = root / SHARDS
+    if shards.is_dir() and all(_own(p.name) for p in root.iterdir()):
+        return all(p.name.startswith(".") and "tmp" in p.name for p in shards.iterdir())
     return False
 
 
