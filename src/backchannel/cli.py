@@ -644,7 +644,7 @@ def agent_run_command(
     from backchannel.agent._run import run_recording
 
     live = Agent(model, threshold=threshold, min_gap_s=min_gap_s, seed=seed, backend=backend)
-    summary = run_recording(live, audio, out, channel=channel, realtime=realtime, mix=mix)
+    summary = run_recording(live, audio, out, channel=channel, realtime=realtime, mix=mix, progress=True)
     click.echo(
         f"{out}: {summary['steps']:,} decisions over {summary['seconds']:.1f} s, laughing "
         f"{100 * summary['laughing_fraction']:.1f} % of the steps in {summary['onsets']} laughs; "

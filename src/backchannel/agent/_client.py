@@ -74,8 +74,8 @@ def _decode(raw: str | bytes) -> dict[str, Any]:
     return message
 
 
-class Client:
-    """The synchronous client (``websockets.sync``): ``send`` returns the decisions that have arrived."""
+class _Session:
+    """What both clients hold: where to connect, the session.start message, the framer."""
 
     def __init__(
         self,
@@ -93,11 +93,18 @@ class Client:
         self.framer = _Framer(sample_rate)
         self.started: dict[str, Any] = {}
 
+    @property
+    def headers(self) -> dict[str, str] | None:
+        return {"Authorization": f"Bearer {self.token}"} if self.token else None
+
+
+class Client(_Session):
+    """The synchronous client (``websockets.sync``): ``send`` returns the decisions that have arrived."""
+
     def __enter__(self) -> Client:
         from websockets.sync.client import connect
 
-        headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
-        self._connection = connect(self.url, additional_headers=headers, compression=None, max_size=2**20)
+        self._connection = connect(self.url, additional_headers=self.headers, compression=None, max_size=2**20)
         self.ws = self._connection.__enter__()
         try:
             self.ws.send(self.hello)
@@ -143,32 +150,15 @@ class Client:
                 out.append(message)
 
 
-class AsyncClient:
+class AsyncClient(_Session):
     """The asyncio client (``websockets``): ``await send(...)`` returns the decisions that have arrived."""
-
-    def __init__(
-        self,
-        url: str = "ws://127.0.0.1:8765/ws",
-        *,
-        sample_rate: int = 16000,
-        token: str | None = None,
-        emit: str = "all",
-        policy: dict[str, Any] | None = None,
-        pace: str = "realtime",
-        session_id: str = "",
-    ) -> None:
-        self.url, self.token = url, token
-        self.hello = _start(sample_rate, emit, policy, pace, session_id)
-        self.framer = _Framer(sample_rate)
-        self.started: dict[str, Any] = {}
 
     async def __aenter__(self) -> AsyncClient:
         import asyncio
 
         from websockets.asyncio.client import connect
 
-        headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
-        self._connection = connect(self.url, additional_headers=headers, compression=None, max_size=2**20)
+        self._connection = connect(self.url, additional_headers=self.headers, compression=None, max_size=2**20)
         self.ws = await self._connection.__aenter__()
         try:
             await self.ws.send(self.hello)

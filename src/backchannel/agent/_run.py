@@ -59,8 +59,14 @@ def run_recording(
     channel: int | None = None,
     realtime: bool = False,
     mix: str | os.PathLike[str] | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
-    """Stream one channel of ``audio_path`` through ``agent``; write the decisions to ``out_csv``."""
+    """Stream one channel of ``audio_path`` through ``agent``; write the decisions to ``out_csv``.
+
+    ``progress`` shows a bar over the recording's seconds (stderr).
+    """
+    from tqdm import tqdm
+
     rate = agent.model.features.sample_rate
     audio = read_audio(audio_path, channel=channel, sample_rate=rate)
     x = audio.samples
@@ -69,6 +75,7 @@ def run_recording(
     decisions: list[Decision] = []
     compute = []
     start = time.perf_counter()
+    bar = tqdm(total=round(len(x) / rate, 1), unit="s", desc="agent", disable=not progress, leave=False)
     for at in range(0, len(x), chunk):
         if realtime:  # the chunk is "captured" once its last sample's time has passed
             wait = (at + chunk) / rate - (time.perf_counter() - start)
@@ -77,6 +84,8 @@ def run_recording(
         t0 = time.perf_counter()
         decisions += agent.push(x[at : at + chunk])
         compute.append(time.perf_counter() - t0)
+        bar.update(CHUNK_S)
+    bar.close()
     _write_csv(Path(out_csv), decisions)
     if mix is not None:
         _write_mix(Path(mix), x, decisions, rate, agent.step_s)
