@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml Makefile | sha1sum | cut -c1-12)
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test test-fast bench lint format typecheck system-deps peers clean
+.PHONY: demo test test-fast bench lint format typecheck system-deps browser-deps peers clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -16,7 +16,7 @@ $(BIN)/python:
 # torch is pinned to the CPU build that this machine keeps on disk, so no multi-GB CUDA build is pulled.
 $(STAMP): pyproject.toml Makefile | $(BIN)/python
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e ".[dev]"
+	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 $(BIN)/pip install --quiet -e ".[dev]"
 	rm -f $(VENV)/.installed-*
 	touch $(STAMP)
 
@@ -51,17 +51,24 @@ system-deps:
 		echo "installing espeak-ng (apt)"; \
 		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq espeak-ng >/dev/null; }
 
+# Debian's chromium: the real browser that the browser demo's test drives through Playwright (which
+# is installed without downloading browsers of its own; the test launches this one by its path).
+browser-deps:
+	@command -v chromium >/dev/null 2>&1 || { \
+		echo "installing chromium (apt)"; \
+		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq chromium >/dev/null; }
+
 # the main job: the paper's experiment on a small simulated corpus, every figure (demo-output/index.html)
 demo: $(STAMP) system-deps
 	$(BIN)/backchannel reproduce --quick --out demo-output
 
-test: $(STAMP) $(PEERS_STAMP) system-deps
+test: $(STAMP) $(PEERS_STAMP) system-deps browser-deps
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 	$(BIN)/pytest
 
-test-fast: $(STAMP) system-deps
+test-fast: $(STAMP) system-deps browser-deps
 	$(BIN)/pytest -m "not slow" -x -q
 
 bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps

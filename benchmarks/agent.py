@@ -4,14 +4,16 @@
    stepping statefully + the action model), on the ONNX Runtime path and on the PyTorch path, and the
    streaming extractor alone: median and p99 per step.
 2. **The server** (``agent serve`` in its own process, loopback): N streams sent at real-time pace in
-   20 ms frames by one load process (uvloop), N ramped up; per N the decision latency measured by the
-   client (the frame that completes a step sent → its decision received) p50 / p99, steps dropped
-   (decisions missing at the end), and the server's resident memory per session. The largest N with
-   p99 <= 10 ms and nothing dropped is the figure of the issue.
+   20 ms frames by one load process (uvloop), N ramped up. Per N: the decision latency as the issue
+   defines it, measured by the server (the frame holding a step's last sample received → its decision
+   sent; from the histogram of ``/metrics``, one worker) and as the client sees it (that frame sent →
+   the decision received: it includes the load generator's own scheduling on the shared cores); the
+   steps dropped (decisions missing at the end); how far the client fell behind real-time pace (if
+   it did, the load was lighter than N streams); the server's resident memory per session. The
+   largest N with p99 <= 10 ms and nothing dropped is the figure of the issue.
 
 The network is an untrained FC-LSTM of the paper's size (the cost does not depend on the weights).
-Client and server share this machine's cores, so the latency includes the load generator's own
-scheduling. Prints a table; ``--json PATH`` also writes the figures; ``--plot PATH`` the ramp figure.
+Prints a table; ``--json PATH`` also writes the figures; ``--plot PATH`` the ramp figure.
 """
 
 from __future__ import annotations
@@ -86,9 +88,8 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
-async def load(url: str, n: int, seconds: float, audio: np.ndarray) -> dict[str, float]:
-    """N streams at real-time pace for ``seconds``; latency from the step-completing frame to its decision."""
-    import uvloop  # noqa: F401  (the caller runs this on uvloop)
+async def load(url: str, n: int, seconds: float, audio: np.ndarray, emit: str = "all") -> dict[str, float]:
+    """N streams at real-time pace for ``seconds``; latency from the step-completing frame sent to its decision."""
     from websockets.asyncio.client import connect
 
     pcm = (np.clip(audio, -1, 1) * 32767).astype("<i2")
@@ -96,14 +97,16 @@ async def load(url: str, n: int, seconds: float, audio: np.ndarray) -> dict[str,
     frames = int(seconds * 50)
     latencies: list[float] = []
     missing = 0
+    behind = 0.0
 
     async def stream(k: int) -> None:
-        nonlocal missing
+        nonlocal missing, behind
         sent: dict[int, float] = {}
         got = 0
         offset = (k * 7919) % (len(pcm) - frames * frame - 1)
         async with connect(url, compression=None, max_size=2**20) as ws:
-            await ws.send(json.dumps({"type": "session.start", "protocol": "bc/1", "pace": "realtime"}))
+            start_message = {"type": "session.start", "protocol": "bc/1", "pace": "realtime", "emit": emit}
+            await ws.send(json.dumps(start_message))
             await ws.recv()
 
             async def reader() -> None:
@@ -111,11 +114,12 @@ async def load(url: str, n: int, seconds: float, audio: np.ndarray) -> dict[str,
                 async for raw in ws:
                     m = json.loads(raw)
                     if m["type"] == "decision":
-                        got += 1
+                        got += emit == "all"
                         t = sent.pop(m["step"], None)
                         if t is not None:
                             latencies.append(time.perf_counter() - t)
                     elif m["type"] == "session.ended":
+                        got += m["steps"] if emit == "changes" else 0  # every step decided, changes sent
                         return
 
             task = asyncio.create_task(reader())
@@ -125,6 +129,8 @@ async def load(url: str, n: int, seconds: float, audio: np.ndarray) -> dict[str,
                 wait = start + i * 0.02 - time.perf_counter()
                 if wait > 0:
                     await asyncio.sleep(wait)
+                else:
+                    behind = max(behind, -wait)
                 samples += frame
                 now = time.perf_counter()
                 done_steps = samples // 400
@@ -132,44 +138,98 @@ async def load(url: str, n: int, seconds: float, audio: np.ndarray) -> dict[str,
                     sent[done_steps - 1] = now  # this frame completes step done_steps - 1
                 await ws.send(pcm[offset + i * frame : offset + (i + 1) * frame].tobytes())
             await ws.send(json.dumps({"type": "session.end"}))
-            await asyncio.wait_for(task, 30)
+            await asyncio.wait_for(task, 60)
             missing += samples // 400 - got
 
     await asyncio.gather(*(stream(k) for k in range(n)))
     lat = np.array(latencies) * 1e3 if latencies else np.array([np.nan])
-    return {"p50_ms": float(np.median(lat)), "p99_ms": float(np.percentile(lat, 99)), "dropped": missing}
+    return {
+        "client_p50_ms": float(np.median(lat)),
+        "client_p99_ms": float(np.percentile(lat, 99)),
+        "dropped": missing,
+        "client_behind_ms": 1000 * behind,
+    }
 
 
-def ramp(run: Path, audio: np.ndarray, counts: list[int], seconds: float) -> list[dict[str, float]]:
+def histogram(port: int) -> np.ndarray:
+    """The server's cumulative decision-latency histogram (received -> sent), from /metrics."""
+    import urllib.request
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=30).read().decode()
+    return np.array(
+        [
+            float(line.rsplit(" ", 1)[1])
+            for line in text.splitlines()
+            if line.startswith("backchannel_decision_latency_hist_ms_bucket")
+        ]
+    )
+
+
+def quantile(cumulative: np.ndarray, q: float) -> float:
+    """A quantile from a Prometheus-style histogram, linear within its bucket (as histogram_quantile does)."""
+    from backchannel.agent._server import LATENCY_BUCKETS_MS
+
+    edges = np.array([0.0, *LATENCY_BUCKETS_MS])
+    total = cumulative[-1]
+    if total == 0:
+        return float("nan")
+    rank = q * total
+    i = int(np.searchsorted(cumulative, rank))
+    if i >= len(edges) - 1:
+        return float(edges[-1])  # beyond the last bound: at least this
+    below = cumulative[i - 1] if i else 0.0
+    inside = cumulative[i] - below
+    return float(edges[i] + (edges[i + 1] - edges[i]) * (rank - below) / max(inside, 1))
+
+
+def ramp(
+    run: Path, audio: np.ndarray, counts: list[int], seconds: float, workers: int, emit: str
+) -> list[dict[str, float]]:
     import uvloop
+
+    from backchannel.agent._server import LATENCY_BUCKETS_MS
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         ready = Path(tmp) / "port"
-        code = (
-            "import sys; from pathlib import Path; from backchannel.agent import load_agent_model, serve;"
-            f"serve(load_agent_model(sys.argv[1]), port=0, lifetime_s={60 + len(counts) * (seconds + 10)},"
-            " ready=lambda p, s: Path(sys.argv[2]).write_text(str(p)))"
+        lifetime = 120 + len(counts) * (seconds + 30)
+        server = subprocess.Popen(
+            [sys.executable, "-m", "backchannel", "agent", "serve", str(run), "--port", "0", "--port-file", str(ready)]
+            + ["--lifetime", str(lifetime), "--workers", str(workers)]
         )
-        server = subprocess.Popen([sys.executable, "-c", code, str(run), str(ready)])
         try:
             deadline = time.time() + 60
             while not (ready.exists() and ready.read_text()):  # the server writes its port once it listens
                 if server.poll() is not None or time.time() > deadline:
                     raise RuntimeError("the server did not start")
                 time.sleep(0.05)
-            url = f"ws://127.0.0.1:{ready.read_text()}/ws"
-            uvloop.run(load(url, 2, 3.0, audio))  # warm-up: the first session compiles the extractor's kernels
+            port = int(ready.read_text())
+            url = f"ws://127.0.0.1:{port}/ws"
+            uvloop.run(load(url, 4, 3.0, audio))  # warm-up: the first sessions compile the extractor's kernels
             base = rss_kib(server.pid)
+            within = LATENCY_BUCKETS_MS.index(10.0)
             for n in counts:
-                result = uvloop.run(load(url, n, seconds, audio))
+                before = histogram(port) if workers == 1 else None
+                result = uvloop.run(load(url, n, seconds, audio, emit))
                 result["streams"] = n
+                if before is not None:  # one worker: its /metrics are the server's
+                    h = histogram(port) - before
+                    result["server_p50_ms"] = quantile(h, 0.5)
+                    result["server_p99_ms"] = quantile(h, 0.99)
+                    result["server_within_10ms"] = float(h[within] / max(h[-1], 1))
                 result["server_rss_mib"] = rss_kib(server.pid) / 1024
                 result["kib_per_session"] = (rss_kib(server.pid) - base) / n
                 rows.append(result)
+                server_part = (
+                    f"server p50 {result['server_p50_ms']:.2f} ms, p99 {result['server_p99_ms']:.2f} ms; "
+                    if before is not None
+                    else ""
+                )
                 print(
-                    f"  {n:4d} streams: p50 {result['p50_ms']:.2f} ms, p99 {result['p99_ms']:.2f} ms, "
-                    f"dropped {result['dropped']}",
+                    f"  {n:4d} streams: {server_part}client p50 {result['client_p50_ms']:.2f} ms, "
+                    f"p99 {result['client_p99_ms']:.2f} ms; dropped {result['dropped']}; "
+                    f"client behind its pace by up to {result['client_behind_ms']:.0f} ms; "
+                    f"{result['kib_per_session']:.0f} KiB per session",
                     flush=True,
                 )
         finally:
@@ -184,6 +244,9 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds of audio per stream per step of the ramp")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--plot", type=Path, default=None)
+    parser.add_argument("--workers", type=int, default=1, help="agent serve --workers")
+    parser.add_argument("--emit", choices=["all", "changes"], default="all", help="what the sessions ask to be sent")
+    parser.add_argument("--skip-single", action="store_true", help="only the server's ramp")
     args = parser.parse_args()
     from backchannel.agent import export_onnx
 
@@ -192,16 +255,19 @@ def main() -> None:
         run = model_folder(Path(tmp))
         onnx = Path(tmp) / "m.onnx"
         export_onnx(run, onnx, check_steps=200)
-        print("one stream, features + policy per 25 ms step (1 thread):")
-        single = one_stream(run, onnx, audio)
-        for name, r in single.items():
-            print(f"  {name:22s} p50 {r['p50_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  ({r['steps']} steps)")
-        ratio = single["agent, PyTorch"]["p99_ms"] / single["agent, ONNX Runtime"]["p99_ms"]
-        print(f"  PyTorch p99 / ONNX Runtime p99: {ratio:.1f}x")
-        print("the server, streams at real-time pace (decision latency at the client):")
-        rows = ramp(onnx, audio, [int(x) for x in args.streams.split(",")], args.seconds)
-    held = [r["streams"] for r in rows if r["p99_ms"] <= 10 and r["dropped"] == 0]
-    print(f"most streams with p99 <= 10 ms and nothing dropped: {max(held) if held else 0}")
+        single: dict[str, dict[str, float]] = {}
+        if not args.skip_single:
+            print("one stream, features + policy per 25 ms step (1 thread):")
+            single = one_stream(run, onnx, audio)
+            for name, r in single.items():
+                print(f"  {name:22s} p50 {r['p50_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  ({r['steps']} steps)")
+            ratio = single["agent, PyTorch"]["p99_ms"] / single["agent, ONNX Runtime"]["p99_ms"]
+            print(f"  PyTorch p99 / ONNX Runtime p99: {ratio:.1f}x")
+        print(f"the server ({args.workers} worker(s), emit {args.emit}), streams at real-time pace, decision latency:")
+        rows = ramp(onnx, audio, [int(x) for x in args.streams.split(",")], args.seconds, args.workers, args.emit)
+    key = "server_p99_ms" if args.workers == 1 else "client_p99_ms"
+    held = [r["streams"] for r in rows if r[key] <= 10 and r["dropped"] == 0]
+    print(f"most streams with {key.replace('_', ' ')} <= 10 ms and nothing dropped: {max(held) if held else 0}")
     if args.json:
         args.json.write_text(json.dumps({"one_stream": single, "ramp": rows}, indent=1) + "\n")
     if args.plot:
@@ -211,8 +277,11 @@ def main() -> None:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(6, 3.5))
-        ax.plot([r["streams"] for r in rows], [r["p99_ms"] for r in rows], "o-", label="p99")
-        ax.plot([r["streams"] for r in rows], [r["p50_ms"] for r in rows], "s-", label="p50")
+        for field, style in (("server_p99_ms", "o-"), ("server_p50_ms", "s-"), ("client_p99_ms", "^--")):
+            if field in rows[0]:
+                ax.plot(
+                    [r["streams"] for r in rows], [r[field] for r in rows], style, label=field[:-3].replace("_", " ")
+                )
         ax.axhline(10, color="grey", lw=0.8, ls="--")
         ax.set(xlabel="concurrent streams (real-time pace)", ylabel="decision latency (ms)", yscale="log")
         ax.legend()

@@ -663,24 +663,54 @@ def agent_run_command(
 @click.option(
     "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True, help="Run-time."
 )
+@click.option("--demo", is_flag=True, help="Also serve the browser demo at / (microphone in, laughs out).")
+@click.option(
+    "--port-file",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Write the bound port here once listening (for scripts that start it on --port 0).",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Server processes on one socket (each with its own sessions and metrics).",
+)
 def agent_serve_command(
-    model: Path, host: str, port: int, token: str | None, max_sessions: int, lifetime_s: float | None, backend: str
+    model: Path,
+    host: str,
+    port: int,
+    token: str | None,
+    max_sessions: int,
+    lifetime_s: float | None,
+    backend: str,
+    demo: bool,
+    port_file: Path | None,
+    workers: int,
 ) -> None:
-    """Serve the agent over WebSocket, protocol bc/1 (docs/agent.md): /ws, /health, /metrics."""
+    """Serve the agent over WebSocket, protocol bc/1 (docs/agent.md): /ws, /health, /metrics (and, --demo, /)."""
     from backchannel.agent import ServerConfig, load_agent_model, serve
 
     loaded = load_agent_model(model, backend=backend)
 
     def ready(bound: int, stop: object) -> None:
         click.echo(f"serving {model} on ws://{host}:{bound}/ws (bc/1); /health, /metrics", err=True)
+        if demo:
+            click.echo(f"the browser demo: http://{host}:{bound}/", err=True)
+        if port_file is not None:
+            from backchannel._io import atomic_write_text
+
+            atomic_write_text(port_file, str(bound))
 
     serve(
         loaded,
         host=host,
         port=port,
-        config=ServerConfig(token=token, max_sessions=max_sessions),
+        config=ServerConfig(token=token, max_sessions=max_sessions, demo=demo),
         lifetime_s=lifetime_s,
         ready=ready,
+        workers=workers,
     )
 
 

@@ -131,7 +131,7 @@ def server(runs: dict[str, Path], tmp_path: Path) -> Any:
         assert process.poll() is None, "the server exited before it listened"
         assert time.monotonic() < deadline, "the server did not start listening"
         time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
-    yield {"port": int(port_file.read_text())}
+    yield {"port": int(port_file.read_text()), "pid": process.pid}
     process.terminate()
     assert process.wait(30) is not None
 
@@ -190,3 +190,83 @@ def test_clients_over_a_real_server_and_a_stalled_one_delays_nobody(runs: dict[s
     assert "backchannel_sessions_total 4" in metrics
     with pytest.raises(ServerError, match="bad_format"), Client(url, sample_rate=1234):
         pass
+
+
+def rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for process {pid}")
+
+
+def test_thousands_of_sessions_leave_memory_flat(runs: dict[str, Path], server: Any) -> None:
+    """A soak: 1,800 sessions open, stream past the first state and close (one in three abruptly, mid-stream);
+    the server's memory after the last 1,500 is where it was after the first 300, and no session is left."""
+    from websockets.asyncio.client import connect
+
+    url = f"ws://127.0.0.1:{server['port']}/ws"
+    audio = pcm(user_audio(runs["wav"], 1.2)).tobytes()  # 48 steps: the network steps for 8 of them
+
+    async def one(k: int) -> None:
+        async with connect(url, compression=None) as ws:
+            await ws.send(start())
+            assert json.loads(await ws.recv())["type"] == "session.started"
+            await ws.send(audio[: len(audio) // 2])
+            if k % 3 == 0:
+                return  # gone without session.end, its second half never sent
+            await ws.send(audio[len(audio) // 2 :])
+            await ws.send(json.dumps({"type": "session.end"}))
+            async for raw in ws:
+                if json.loads(raw)["type"] == "session.ended":
+                    return
+
+    async def sessions(count: int, at_once: int = 16) -> None:
+        for first in range(0, count, at_once):
+            await asyncio.gather(*(one(k) for k in range(first, min(count, first + at_once))))
+
+    asyncio.run(sessions(300))
+    before = rss_mib(server["pid"])
+    asyncio.run(sessions(1500))
+    after = rss_mib(server["pid"])
+    health = httpx.get(f"http://127.0.0.1:{server['port']}/health").json()
+    metrics = httpx.get(f"http://127.0.0.1:{server['port']}/metrics").text
+    assert "backchannel_sessions_total 1800" in metrics
+    assert health["sessions"] == 0
+    assert after - before < 16, f"memory grew {after - before:.1f} MiB over 1,500 sessions ({before:.0f} MiB before)"
+
+
+def test_workers_share_one_port_and_decide_as_the_agent_does(runs: dict[str, Path], tmp_path: Path) -> None:
+    """``agent serve --workers 2``: two server processes behind one socket, each session decided as offline."""
+    import subprocess
+    import sys
+    import time
+
+    port_file = tmp_path / "port"
+    argv = [sys.executable, "-m", "backchannel", "agent", "serve", str(runs["mlp"]), "--port", "0"]
+    process = subprocess.Popen([*argv, "--workers", "2", "--lifetime", "120", "--port-file", str(port_file)])
+    try:
+        deadline = time.monotonic() + 120
+        while not (port_file.exists() and port_file.read_text()):
+            assert process.poll() is None, "the server exited before it listened"
+            assert time.monotonic() < deadline, "the server did not start listening"
+            time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
+        url = f"ws://127.0.0.1:{port_file.read_text()}/ws"
+        samples = pcm(user_audio(runs["wav"], 2.0))
+        reference = offline(runs["mlp"], samples.astype(np.float32) / 32768)
+
+        async def one() -> list[tuple[int, str, bool]]:
+            async with AsyncClient(url, pace="free") as c:
+                got = await c.send(samples)
+                rest, _ = await c.end()
+            return [(m["step"], m["action"], m["onset"]) for m in got + rest]
+
+        async def many() -> list[list[tuple[int, str, bool]]]:
+            return list(await asyncio.gather(*(one() for _ in range(6))))
+
+        assert all(result == reference for result in asyncio.run(many()))
+        children = Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()
+        workers = [c for c in children if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+        assert len(workers) == 2, f"expected two worker processes, found {children}"
+    finally:
+        process.terminate()
+        assert process.wait(30) is not None

@@ -22,6 +22,7 @@ def audio() -> np.ndarray:
     x = rng.standard_normal((rows, steps * HOP)) * np.linspace(0.005, 0.3, rows)[:, None]
     x[1] += 0.3 * np.sin(2 * np.pi * 180 * t) * (t % 1.0 < 0.6)  # voiced bursts: pitch and its running peak
     x[3, : 30 * HOP] = 0.0  # silence first
+    x[0] += np.where(t < 1.0, 0.9, 0.02) * np.sin(2 * np.pi * 140 * t)  # loud, then quiet: the running peak
     return x.astype(np.float32)
 
 
@@ -58,6 +59,35 @@ def test_rows_continue_extractors_and_hand_back_to_them(audio: np.ndarray) -> No
         np.testing.assert_array_equal(
             back.push(audio[2, k * HOP : (k + 1) * HOP]), singles[2].push(audio[2, k * HOP : (k + 1) * HOP])
         )
+
+
+def test_rows_stepped_at_their_own_times_equal_their_own_streaming_extractors(audio: np.ndarray) -> None:
+    """The live server's use: each call steps a random subset of rows; a row that is cleared starts afresh."""
+    rows, steps = audio.shape[0], audio.shape[1] // HOP
+    rng = np.random.default_rng(1)
+    batch = BatchStreamingExtractor(rows=2)
+    batch.ensure(rows)
+    singles = [StreamingExtractor() for _ in range(rows)]
+    at = np.zeros(rows, np.int64)
+    compared = 0
+    while (at < steps).any():
+        live = np.flatnonzero((at < steps) & (rng.random(rows) < 0.6))
+        if not len(live):
+            continue
+        if at[4] == 60 and 4 in live:  # row 4's stream ends; a new one starts on its row
+            batch.clear(4)
+            singles[4] = StreamingExtractor()
+        x = np.stack([audio[r, at[r] * HOP : (at[r] + 1) * HOP] for r in live])
+        states, ready = batch.push_rows(live, x)
+        for j, r in enumerate(live):
+            own = singles[r].push(x[j])
+            np.testing.assert_array_equal(batch.last_frames[j], singles[r].last_frames[0])
+            assert bool(ready[j]) == (len(own) == 1)
+            if len(own):
+                np.testing.assert_array_equal(states[j], own[0])
+                compared += 1
+            at[r] += 1
+    assert compared == rows * (steps - 39) - 39  # row 4 waited a second time for its first second
 
 
 def test_a_partial_step_or_a_wrong_shape_is_refused() -> None:

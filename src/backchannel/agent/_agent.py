@@ -13,16 +13,18 @@ The first steps of a stream (before 1 s of history) have no state: their decisio
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
+import soxr
 
-from backchannel.actions import ActionModel, BoutGate
+from backchannel.actions import _NEVER, ActionModel
 from backchannel.agent._model import AgentModel, load_agent_model
 from backchannel.errors import ParameterError
-from backchannel.features import StreamingExtractor
-from backchannel.learn import laugh_scores
+from backchannel.features._audio import check_finite
+from backchannel.features._batch import BatchStreamingExtractor
 
 __all__ = ["Agent", "Decision", "Stream"]
 
@@ -51,54 +53,101 @@ class Decision:
 
 
 class Stream:
-    """One listener's state: its extractor, its gate, its draws, its row of the shared network backend.
+    """One listener's state: its audio buffer (and resampler), its gate, its draws, its row of the shared state.
 
-    The network itself is stepped by whoever owns the backend (:class:`Agent` for one stream, the
-    server for many at once): :meth:`hear` turns audio into the states of the steps it completed,
-    :meth:`act` turns one step's Q-values (or None before the first state) into a decision.
+    Extraction and the network are stepped by whoever owns them (:class:`Agent` for one stream, the
+    server's batcher for many at once, as rows of one :class:`BatchStreamingExtractor` and one network
+    backend): :meth:`hear` turns audio into the whole 25 ms steps it completed, :meth:`act` turns one
+    step's Q-values (or None before the first state) into a decision.
     """
 
     def __init__(
         self, model: AgentModel, actions: ActionModel, *, threshold: float, seed: int, input_rate: int | None, row: int
     ) -> None:
         self.model, self.actions, self.threshold, self.seed, self.row = model, actions, threshold, seed, row
-        self.extractor = StreamingExtractor(model.features, input_rate=input_rate)
-        self.step_s = model.features.hop_length / model.features.sample_rate
+        c = model.features
+        rate = input_rate or c.sample_rate
+        if rate <= 0:
+            raise ParameterError(f"input_rate={input_rate} must be > 0")
+        self.input_rate = rate
+        self._resampler = (
+            None
+            if rate == c.sample_rate
+            else soxr.ResampleStream(rate, c.sample_rate, 1, dtype="float32", quality="HQ")
+        )
+        self.hop = c.hop_length
+        self.step_s = c.hop_length / c.sample_rate
+        self._gap = actions.gap
+        self._max_steps = actions.max_steps
+        self._continuation = [float(p) for p in actions.continuation]
+        self._onset = float(actions.config.onset_rate)
         self.speaking = False
         """the agent itself is speaking (told by the client): no laugh starts meanwhile"""
         self.reset()
 
     def reset(self) -> None:
-        self.extractor.reset()
-        self.gate = BoutGate(self.actions)
-        self.gate.reset(1)
+        """A new stream (the owner clears this stream's extractor row and network state)."""
+        if self._resampler is not None:
+            self._resampler.clear()
+        self._pending = np.zeros(0, np.float32)
         self._rng = np.random.default_rng(self.seed)
         self._laughing = False
+        self._elapsed = 0  # steps laughed so far in the current laugh (0: not laughing)
+        self._silent = _NEVER  # steps since the last laugh ended
         self.steps = 0
 
-    def hear(self, samples: np.ndarray) -> tuple[int, np.ndarray]:
-        """Push audio (float in [-1, 1] or int16 PCM); (steps completed without a state, states of the others)."""
+    def hear(self, samples: np.ndarray) -> np.ndarray:
+        """Push audio (float in [-1, 1] or int16 PCM, at ``input_rate``); the whole steps it completed.
+
+        Returns (k, hop_length) float32 samples at the features' rate, one row per completed step;
+        the remainder waits for the next call.
+        """
         x = np.asarray(samples)
-        if x.dtype == np.int16:
-            x = x.astype(np.float32) / 32768.0
-        before = self.extractor.steps
-        states = self.extractor.push(x)
-        return self.extractor.steps - before - len(states), states
+        if x.ndim != 1:
+            raise ParameterError(f"samples must be 1-D mono, found shape {x.shape}")
+        if x.dtype == np.int16:  # PCM: finite by construction
+            x = x.astype(np.float32) / np.float32(32768.0)
+        else:
+            x = x.astype(np.float32, copy=False)
+            check_finite(x, sample_rate=self.input_rate, where="stream")
+        if self._resampler is not None:
+            x = self._resampler.resample_chunk(x)
+        buf = np.concatenate([self._pending, x]) if self._pending.size else x
+        k = len(buf) // self.hop
+        self._pending = buf[k * self.hop :].copy()
+        return buf[: k * self.hop].reshape(k, self.hop)
 
     def act(self, q: np.ndarray | None) -> Decision:
-        """The decision of the next step, given its Q-values (None: no state yet)."""
-        chosen = q is not None and not self.speaking and bool(laugh_scores(np.asarray(q)[None])[0] > self.threshold)
-        self.gate.observe(np.array([self._laughing]))
-        onset = self.actions.chosen_onset(np.array([chosen]))
-        p = float(self.gate.laugh_probability(onset)[0])
+        """The decision of the next step, given its Q-values (None: no state yet).
+
+        The bout model of :class:`~backchannel.actions.BoutGate`, stepped as scalars for one stream: a
+        laugh continues with the lengths' continuation probability, and starts only at a ready step
+        (not laughing, the minimum gap passed) with the onset rate where the policy chooses to laugh.
+        """
+        if q is None:
+            chosen, q_silent, q_laugh = False, math.nan, math.nan
+        else:
+            q_silent, q_laugh = float(q[0]), float(q[1])
+            score = 0.5 * (1.0 + math.tanh(0.5 * (q_laugh - q_silent)))  # softmax(Q)[laugh], as laugh_scores
+            chosen = not self.speaking and score > self.threshold
+        if self._laughing:
+            self._elapsed, self._silent = self._elapsed + 1, 0
+        else:
+            self._elapsed, self._silent = 0, min(self._silent + 1, _NEVER)
+        if self._elapsed > 0:
+            p = self._continuation[min(self._elapsed, self._max_steps)]
+        elif self._silent >= self._gap:
+            p = self._onset if chosen else 0.0
+        else:
+            p = 0.0
         laughing = bool(self._rng.random() < p)
         decision = Decision(
             step=self.steps,
             time_s=(self.steps + 1) * self.step_s,
             laughing=laughing,
             onset=laughing and not self._laughing,
-            q_silent=float(q[0]) if q is not None else float("nan"),
-            q_laugh=float(q[1]) if q is not None else float("nan"),
+            q_silent=q_silent,
+            q_laugh=q_laugh,
             chosen=chosen,
         )
         self._laughing = laughing
@@ -168,6 +217,7 @@ class Agent:
     def reset(self) -> None:
         """A new stream: features, network state, gate and random draws start again."""
         self.model.backend.reset(1)
+        self.extractor = BatchStreamingExtractor(self.model.features, 1)
         self.stream.reset()
 
     @property
@@ -179,8 +229,8 @@ class Agent:
 
         ``samples``: mono float audio in [-1, 1] or 16-bit PCM (``int16``) at ``input_rate``.
         """
-        stateless, states = self.stream.hear(samples)
-        out = [self.stream.act(None) for _ in range(stateless)]
-        for i in range(len(states)):  # consecutive steps of this one stream: the state carries from each to the next
-            out.append(self.stream.act(self.model.backend.step(states[i : i + 1])[0]))
+        out = []
+        for step in self.stream.hear(samples):  # one step at a time: the network's state carries through them
+            states, ready = self.extractor.push(step[None])
+            out.append(self.stream.act(self.model.backend.step(states)[0] if ready[0] else None))
         return out

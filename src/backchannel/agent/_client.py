@@ -51,20 +51,23 @@ def _start(sample_rate: int, emit: str, policy: dict[str, Any] | None, pace: str
 
 
 class _Framer:
-    """Turns samples of any length into whole 10 ms frames of 16-bit PCM."""
+    """Turns samples of any length into messages of whole 10 ms frames of 16-bit PCM, at most 0.5 s each
+    (the server refuses a message longer than its ``max_frame_s``, 1 s by default)."""
 
-    def __init__(self, sample_rate: int) -> None:
+    def __init__(self, sample_rate: int, longest_s: float = 0.5) -> None:
         self.frame = sample_rate // 100
+        self.longest = self.frame * max(1, int(longest_s * 100))
         self.rest = np.zeros(0, np.int16)
 
-    def frames(self, samples: np.ndarray) -> bytes:
+    def frames(self, samples: np.ndarray) -> list[bytes]:
         x = np.asarray(samples)
         if x.dtype != np.int16:
             x = (np.clip(np.asarray(x, np.float32), -1, 1) * 32767).astype(np.int16)
         x = np.concatenate([self.rest, x])
         whole = len(x) // self.frame * self.frame
         self.rest = x[whole:]
-        return x[:whole].astype("<i2").tobytes()
+        data = x[:whole].astype("<i2")
+        return [data[at : at + self.longest].tobytes() for at in range(0, whole, self.longest)]
 
 
 def _decode(raw: str | bytes) -> dict[str, Any]:
@@ -119,8 +122,7 @@ class Client(_Session):
 
     def send(self, samples: np.ndarray) -> list[dict[str, Any]]:
         """Send audio; the decisions received so far (never waits for more)."""
-        data = self.framer.frames(samples)
-        if data:
+        for data in self.framer.frames(samples):
             self.ws.send(data)
         return self._drain(0)
 
@@ -199,8 +201,7 @@ class AsyncClient(_Session):
 
     async def send(self, samples: np.ndarray) -> list[dict[str, Any]]:
         """Send audio; the decisions received so far (never waits for more)."""
-        data = self.framer.frames(samples)
-        if data:
+        for data in self.framer.frames(samples):
             await self.ws.send(data)
         return self._take()
 

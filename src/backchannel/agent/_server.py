@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import dataclasses
 import hmac
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,12 +37,16 @@ import numpy as np
 from backchannel.agent._agent import Decision, Stream, _actions, _threshold
 from backchannel.agent._model import AgentModel
 from backchannel.errors import BackchannelError, ParameterError
+from backchannel.features import frame_feature_names
+from backchannel.features._batch import BatchStreamingExtractor
 
 __all__ = ["PROTOCOL", "ServerConfig", "create_app", "serve"]
 
 PROTOCOL = "bc/1"
 ENCODINGS = ("pcm_s16le",)
 RECOVERABLE = ("bad_json", "unknown_type", "bad_message")
+LATENCY_BUCKETS_MS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 250.0, 1000.0)
+"""upper bounds of the decision latency histogram of ``/metrics`` (Prometheus ``le``), in ms"""
 
 
 @dataclass(frozen=True)
@@ -63,14 +69,21 @@ class ServerConfig:
 
 
 class Batcher:
-    """Steps the network for every session with pending states, as one batch each round."""
+    """Steps features and network for every session with pending audio, as one batch each round.
+
+    Each session is a row of one :class:`BatchStreamingExtractor` and of the network backend. A round
+    takes whatever steps are pending at that moment (it never waits for more): the t-th pending step
+    of every session is stepped as one batch through the extractor, and the rows that have a state
+    through the network. Sessions share the cost of each call without waiting on each other.
+    """
 
     def __init__(self, model: AgentModel) -> None:
         self.backend = model.backend
         self.backend.reset(0)
+        self.extractor = BatchStreamingExtractor(model.features, 0)
         self.free: list[int] = []
         self.rows = 0
-        self.pending: list[tuple[int, np.ndarray, asyncio.Future[np.ndarray]]] = []
+        self.pending: list[tuple[int, np.ndarray, asyncio.Future[tuple[list[np.ndarray | None], np.ndarray]]]] = []
         self.wake = asyncio.Event()
         self.batches = 0
         self.batched_rows = 0
@@ -82,16 +95,19 @@ class Batcher:
             row = self.rows
             self.rows += 1
             self.backend.ensure(self.rows)
+            self.extractor.ensure(self.rows)
         self.backend.clear(row)
+        self.extractor.clear(row)
         return row
 
     def give_back(self, row: int) -> None:
         self.free.append(row)
 
-    async def q(self, row: int, states: np.ndarray) -> np.ndarray:
-        """Q (k, 2) of one session's k consecutive states (its row's state carried through them)."""
-        future: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
-        self.pending.append((row, states, future))
+    async def steps(self, row: int, samples: np.ndarray) -> tuple[list[np.ndarray | None], np.ndarray]:
+        """One session's k consecutive steps of audio (k, hop): each step's Q (None before the first
+        state) and frame features (k, 19), its row's state carried through them."""
+        future: asyncio.Future[tuple[list[np.ndarray | None], np.ndarray]] = asyncio.get_running_loop().create_future()
+        self.pending.append((row, samples, future))
         self.wake.set()
         return await future
 
@@ -102,28 +118,34 @@ class Batcher:
             batch, self.pending = self.pending, []
             try:
                 out = self._step(batch)
-            except Exception as exc:  # the network failed: every waiting session hears it
+            except Exception as exc:  # features or network failed: every waiting session hears it
                 for _, _, future in batch:
                     if not future.done():
                         future.set_exception(exc)
                 continue
-            for (_, _, future), q in zip(batch, out, strict=True):
+            for (_, _, future), result in zip(batch, out, strict=True):
                 if not future.done():
-                    future.set_result(q)
+                    future.set_result(result)
 
-    def _step(self, batch: list[tuple[int, np.ndarray, Any]]) -> list[np.ndarray]:
-        out = [np.zeros((len(states), 2)) for _, states, _ in batch]
-        depth = max((len(states) for _, states, _ in batch), default=0)
-        for t in range(depth):  # round t: the t-th state of every session that has one, as one batch
-            live = [i for i, (_, states, _) in enumerate(batch) if len(states) > t]
+    def _step(self, batch: list[tuple[int, np.ndarray, Any]]) -> list[tuple[list[np.ndarray | None], np.ndarray]]:
+        width = self.extractor.config.n_frame_features
+        qs: list[list[np.ndarray | None]] = [[None] * len(samples) for _, samples, _ in batch]
+        frames = [np.empty((len(samples), width), np.float32) for _, samples, _ in batch]
+        depth = max((len(samples) for _, samples, _ in batch), default=0)
+        for t in range(depth):  # round t: the t-th step of every session that has one, as one batch
+            live = [i for i, (_, samples, _) in enumerate(batch) if len(samples) > t]
             rows = np.array([batch[i][0] for i in live], np.int64)
-            x = np.stack([batch[i][1][t] for i in live])
-            q = self.backend.step(x, rows)
+            states, ready = self.extractor.push_rows(rows, np.stack([batch[i][1][t] for i in live]))
             for j, i in enumerate(live):
-                out[i][t] = q[j]
-            self.batches += 1
-            self.batched_rows += len(live)
-        return out
+                frames[i][t] = self.extractor.last_frames[j]
+            stated = np.flatnonzero(ready)
+            if len(stated):
+                q = self.backend.step(states[stated], rows[stated])
+                for k, j in enumerate(stated.tolist()):
+                    qs[live[j]][t] = q[k]
+                self.batches += 1
+                self.batched_rows += len(stated)
+        return list(zip(qs, frames, strict=True))
 
 
 @dataclass
@@ -134,6 +156,15 @@ class Metrics:
     decisions: int = 0
     errors: collections.Counter[str] = field(default_factory=collections.Counter)
     latency_ms: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=20000))
+    """received -> sent of the last decisions (the quantiles' window)"""
+    histogram: np.ndarray = field(default_factory=lambda: np.zeros(len(LATENCY_BUCKETS_MS) + 1, np.int64))
+    """every decision's received -> sent, counted in LATENCY_BUCKETS_MS (the last: beyond them)"""
+    latency_sum_ms: float = 0.0
+
+    def decided(self, latency_ms: float) -> None:
+        self.latency_ms.append(latency_ms)
+        self.histogram[int(np.searchsorted(LATENCY_BUCKETS_MS, latency_ms))] += 1
+        self.latency_sum_ms += latency_ms
 
     def text(self, batcher: Batcher) -> str:
         lat = np.array(self.latency_ms) if self.latency_ms else np.zeros(1)
@@ -148,6 +179,11 @@ class Metrics:
         lines += [f'backchannel_errors_total{{code="{c}"}} {n}' for c, n in sorted(self.errors.items())]
         for q in (0.5, 0.9, 0.99):
             lines.append(f'backchannel_decision_latency_ms{{quantile="{q}"}} {float(np.quantile(lat, q)):.4f}')
+        counts = np.cumsum(self.histogram)
+        for le, n in zip([*map(str, LATENCY_BUCKETS_MS), "+Inf"], counts, strict=True):
+            lines.append(f'backchannel_decision_latency_hist_ms_bucket{{le="{le}"}} {int(n)}')
+        lines.append(f"backchannel_decision_latency_hist_ms_sum {self.latency_sum_ms:.3f}")
+        lines.append(f"backchannel_decision_latency_hist_ms_count {int(counts[-1])}")
         return "\n".join(lines) + "\n"
 
 
@@ -157,18 +193,18 @@ class _Close(Exception):
         self.code, self.message, self.close = code, message, close
 
 
-def _decision_message(d: Decision, compute_ms: float) -> dict[str, Any]:
-    q = None if math.isnan(d.q_silent) else {"none": round(d.q_silent, 6), "laugh": round(d.q_laugh, 6)}
-    return {
-        "type": "decision",
-        "step": d.step,
-        "t_ms": int(round(d.time_s * 1000)),
-        "action": "laugh" if d.laughing else "none",
-        "onset": d.onset,
-        "chosen": d.chosen,
-        "q": q,
-        "compute_ms": round(compute_ms, 4),
-    }
+def _decision_message(d: Decision, compute_ms: float, features: dict[str, float] | None) -> str:
+    """The ``decision`` message as JSON text, written directly (the server sends 40 a second per session)."""
+    finite = math.isfinite(d.q_silent) and math.isfinite(d.q_laugh)
+    q = "null" if not finite else f'{{"none": {round(d.q_silent, 6)!r}, "laugh": {round(d.q_laugh, 6)!r}}}'
+    text = (
+        f'{{"type": "decision", "step": {d.step}, "t_ms": {int(round(d.time_s * 1000))}, '
+        f'"action": "{"laugh" if d.laughing else "none"}", "onset": {"true" if d.onset else "false"}, '
+        f'"chosen": {"true" if d.chosen else "false"}, "q": {q}, "compute_ms": {round(compute_ms, 4)!r}'
+    )
+    if features is not None:
+        text += ', "features": ' + json.dumps(features)
+    return text + "}"
 
 
 class _Session:
@@ -203,6 +239,11 @@ class _Session:
             seed = int(policy.get("seed", 0))
         except (ParameterError, TypeError, ValueError, AttributeError) as exc:
             raise _Close("bad_format", f"policy: {exc}", 1003) from None
+        names = frame_feature_names(model.features)
+        wanted = start.get("features", [])
+        if not isinstance(wanted, list) or not all(isinstance(n, str) and n in names for n in wanted):
+            raise _Close("bad_format", f"features {wanted!r}: expected a list of frame features of {names}", 1003)
+        self.features = [(n, names.index(n)) for n in wanted]
         self.rate = rate
         self.frame_bytes = 2 * rate // 100  # 10 ms of 16-bit samples
         self.max_bytes = int(config.max_frame_s * 100) * self.frame_bytes
@@ -214,13 +255,15 @@ class _Session:
         self.frames = 0
         self.decisions = 0
         self.started = time.perf_counter()
+        self.received = self.started
+        """when the last frame arrived (its last sample completes the steps it decides)"""
         self.last_action = "none"
 
     def close(self) -> None:
         self.batcher.give_back(self.row)
 
-    async def frame(self, data: bytes) -> list[dict[str, Any]]:
-        received = time.perf_counter()
+    async def frame(self, data: bytes) -> list[str]:
+        self.received = received = time.perf_counter()
         if len(data) % self.frame_bytes:
             raise _Close(
                 "bad_frame",
@@ -233,17 +276,18 @@ class _Session:
         pcm = np.frombuffer(data, dtype="<i2")
         self.samples += len(pcm)
         self.frames += 1
-        stateless, states = self.stream.hear(pcm)
-        decisions = [self.stream.act(None) for _ in range(stateless)]
-        if len(states):
-            q = await self.batcher.q(self.row, states)
-            decisions += [self.stream.act(q[i]) for i in range(len(states))]
+        steps = self.stream.hear(pcm)
+        decisions: list[Decision] = []
+        if len(steps):
+            qs, frames = await self.batcher.steps(self.row, steps)
+            decisions = [self.stream.act(q) for q in qs]
         compute = (time.perf_counter() - received) * 1000
         out = []
-        for d in decisions:
+        for i, d in enumerate(decisions):
             action = "laugh" if d.laughing else "none"
             if self.emit == "all" or action != self.last_action:
-                out.append(_decision_message(d, compute))
+                shown = {n: round(float(frames[i, j]), 4) for n, j in self.features} if self.features else None
+                out.append(_decision_message(d, compute, shown))
             self.last_action = action
         self.decisions += len(decisions)
         return out
@@ -267,10 +311,25 @@ def _authorised(websocket: Any, token: str | None) -> bool:
     return hmac.compare_digest(given.encode(), token.encode())
 
 
+def _laugh_wav(rate: int, seconds: float = 0.9) -> bytes:
+    """The sound the demo page plays at each onset: :func:`laugh_sound` as a 16-bit WAV."""
+    import io
+
+    import soundfile as sf
+
+    from backchannel.agent._run import laugh_sound
+
+    n = int(seconds * rate)
+    fade = np.minimum(1.0, np.minimum(np.arange(n), n - 1 - np.arange(n)) / (0.02 * rate))
+    buffer = io.BytesIO()
+    sf.write(buffer, (laugh_sound(n, rate) * fade * 2.5).astype(np.float32), rate, subtype="PCM_16", format="WAV")
+    return buffer.getvalue()
+
+
 def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
     """The Starlette app: ``/ws`` (bc/1), ``/health``, ``/metrics`` and, with ``config.demo``, ``/``."""
     from starlette.applications import Starlette
-    from starlette.responses import FileResponse, JSONResponse, PlainTextResponse
+    from starlette.responses import FileResponse, JSONResponse, PlainTextResponse, Response
     from starlette.routing import Route, WebSocketRoute
     from starlette.websockets import WebSocket, WebSocketDisconnect
 
@@ -304,8 +363,8 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
                         raise _Close("no_session", "audio before session.start", 1008)
                     before = session.decisions
                     for reply in await session.frame(message["bytes"]):
-                        await ws.send_text(json.dumps(reply))
-                        metrics.latency_ms.append(reply["compute_ms"])
+                        await ws.send_text(reply)
+                        metrics.decided(1000 * (time.perf_counter() - session.received))
                     metrics.frames += 1
                     metrics.decisions += session.decisions - before
                     await session.hold()
@@ -395,9 +454,12 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
     ]
     if c.demo:
         static = Path(__file__).parent / "demo"
+        laugh = _laugh_wav(model.features.sample_rate)
 
         async def page(request: Any) -> Any:
             name = request.path_params.get("name", "index.html")
+            if name == "laugh.wav":
+                return Response(laugh, media_type="audio/wav")
             path = static / name
             if path.parent != static or not path.is_file():
                 return PlainTextResponse("not found", status_code=404)
@@ -409,6 +471,20 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
     return app
 
 
+_WORKER_ENV = "BACKCHANNEL_AGENT_WORKER"
+_UVICORN = {"loop": "uvloop", "ws": "websockets-sansio", "ws_per_message_deflate": False, "lifespan": "off"}
+
+
+def worker_app() -> Any:
+    """The app of one ``--workers`` process: the model and config named by the parent's environment."""
+    from backchannel.agent._model import load_agent_model
+
+    job = json.loads(os.environ[_WORKER_ENV])
+    config = job["config"]
+    config["sample_rates"] = tuple(config["sample_rates"])
+    return create_app(load_agent_model(job["source"], backend=job["backend"]), ServerConfig(**config))
+
+
 def serve(
     model: AgentModel,
     *,
@@ -417,31 +493,30 @@ def serve(
     config: ServerConfig | None = None,
     lifetime_s: float | None = None,
     ready: Any = None,
+    workers: int = 1,
 ) -> None:
     """Run the server (uvicorn, uvloop) until interrupted, or for ``lifetime_s`` seconds.
 
     A host other than loopback needs a token. ``ready``, if given, is called with the bound port and a
     ``stop()`` function once the server listens (for tests and benchmarks that start it on port 0 in a
     thread; ``stop`` may be called from any thread).
+
+    ``workers`` > 1 runs that many server processes on one listening socket (uvicorn's supervisor,
+    which restarts a worker that dies); the kernel spreads new connections over them. Each worker
+    loads the model itself and has its own sessions, batcher, ``/health`` and ``/metrics``.
     """
     import uvicorn
 
     c = config or ServerConfig()
     if host not in ("127.0.0.1", "localhost", "::1") and not c.token:
         raise ParameterError(f"--host {host}: serving beyond this machine needs --token")
+    if workers < 1:
+        raise ParameterError(f"--workers {workers}: expected at least 1")
+    if workers > 1:
+        _serve_workers(model, host, port, c, lifetime_s, ready, workers)
+        return
     app = create_app(model, c)
-    server = uvicorn.Server(
-        uvicorn.Config(
-            app,
-            host=host,
-            port=port,
-            loop="uvloop",
-            ws="websockets-sansio",
-            ws_per_message_deflate=False,
-            log_level="warning",
-            lifespan="off",
-        )
-    )
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", **_UVICORN))  # type: ignore[arg-type]
 
     async def main() -> None:
         task = asyncio.create_task(server.serve())
@@ -463,3 +538,42 @@ def serve(
     import uvloop
 
     uvloop.run(main())
+
+
+def _serve_workers(
+    model: AgentModel, host: str, port: int, c: ServerConfig, lifetime_s: float | None, ready: Any, workers: int
+) -> None:
+    import threading
+
+    import uvicorn
+    from uvicorn.supervisors import Multiprocess
+
+    from backchannel.agent._model import OnnxBackend
+
+    backend = "onnx" if isinstance(model.backend, OnnxBackend) else "torch"
+    job = {"source": str(model.source), "backend": backend, "config": dataclasses.asdict(c)}
+    os.environ[_WORKER_ENV] = json.dumps(job)  # the spawned workers inherit it
+    settings = uvicorn.Config(
+        "backchannel.agent._server:worker_app",
+        factory=True,
+        host=host,
+        port=port,
+        workers=workers,
+        log_level="warning",
+        **_UVICORN,  # type: ignore[arg-type]
+    )
+    sock = settings.bind_socket()
+    sock.listen(settings.backlog)  # at once: connections wait in the backlog until a worker accepts them
+    supervisor = Multiprocess(settings, sockets=[sock])
+    timer = threading.Timer(lifetime_s, supervisor.should_exit.set) if lifetime_s is not None else None
+    try:
+        if ready is not None:
+            ready(sock.getsockname()[1], supervisor.should_exit.set)
+        if timer is not None:
+            timer.daemon = True
+            timer.start()
+        supervisor.run()
+    finally:
+        if timer is not None:
+            timer.cancel()
+        sock.close()

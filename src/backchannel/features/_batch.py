@@ -34,6 +34,9 @@ from backchannel.features._streaming import StreamingExtractor
 
 __all__ = ["BatchStreamingExtractor"]
 
+_STATE = ("_buffer", "_peak", "_previous", "_has_previous", "_history", "_frames_seen")
+"""the per-row arrays that carry a stream from one step to the next"""
+
 
 @numba.njit(cache=True, nogil=True)
 def _pitch_rows(
@@ -94,6 +97,8 @@ class BatchStreamingExtractor:
         self._has_previous = np.zeros(rows, bool)
         self._history = np.zeros((rows, c.window_frames - 1, c.n_frame_features), np.float32)
         self._frames_seen = np.zeros(rows, np.int64)
+        self.last_frames = np.zeros((0, c.n_frame_features), np.float32)
+        """the frame features (R, 19) of the rows stepped by the last push"""
 
     @classmethod
     def from_extractors(cls, extractors: Sequence[StreamingExtractor]) -> BatchStreamingExtractor:
@@ -135,9 +140,40 @@ class BatchStreamingExtractor:
     def select(self, rows: np.ndarray) -> BatchStreamingExtractor:
         """A new batch of copies of ``rows`` of this one."""
         out = BatchStreamingExtractor(self.config, len(rows))
-        for name in ("_buffer", "_peak", "_previous", "_has_previous", "_history", "_frames_seen"):
+        for name in _STATE:
             setattr(out, name, getattr(self, name)[rows].copy())
         return out
+
+    def ensure(self, rows: int) -> None:
+        """Grow to at least ``rows`` rows; the new ones start fresh streams."""
+        if rows <= self.rows:
+            return
+        fresh = BatchStreamingExtractor(self.config, rows - self.rows)
+        for name in _STATE:
+            setattr(self, name, np.concatenate([getattr(self, name), getattr(fresh, name)]))
+        self.rows = rows
+
+    def clear(self, row: int) -> None:
+        """Row ``row`` starts a fresh stream (a new session reusing the row of one that ended)."""
+        fresh = BatchStreamingExtractor(self.config, 1)
+        for name in _STATE:
+            getattr(self, name)[row] = getattr(fresh, name)[0]
+
+    def push_rows(self, rows: np.ndarray, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step of the given rows only (distinct indices), the others untouched: as :meth:`push`.
+
+        The live server steps whichever sessions have a whole step of audio at that moment, so the
+        set of rows changes from one call to the next.
+        """
+        rows = np.asarray(rows, np.int64)
+        if len(rows) == self.rows and np.array_equal(rows, np.arange(self.rows)):
+            return self.push(samples)
+        part = self.select(rows)
+        states, ready = part.push(samples)
+        for name in _STATE:
+            getattr(self, name)[rows] = getattr(part, name)
+        self.last_frames = part.last_frames
+        return states, ready
 
     def push(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One step of every row: ``samples`` (R, hop_length) float32 -> (states (R, 209), ready (R,))."""
@@ -203,6 +239,7 @@ class BatchStreamingExtractor:
         frames[:, m + 3 :] = np.where(self._has_previous[:, None], prosody - self._previous, np.float32(0.0))
         self._previous = prosody.copy()
         self._has_previous[:] = True
+        self.last_frames = frames
         self._buffer = y[:, c.hop_length :].copy()
         # the functionals of the last second, for the rows that have one
         window = np.concatenate([self._history, frames[:, None, :]], axis=1)

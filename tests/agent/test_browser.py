@@ -1,0 +1,154 @@
+"""The browser demo in a real browser: Debian's Chromium, driven by Playwright, its microphone a WAV.
+
+The page streams a simulated user's channel through the microphone path (getUserMedia → AudioWorklet →
+PCM16 frames → WebSocket) to ``agent serve --demo``. The decisions it shows must be exactly those of
+the in-process :class:`Agent` on the PCM the page sent, and close to ``agent run`` on the WAV itself:
+the browser's capture path resamples, so the Q-values agree closely rather than bit for bit.
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import soundfile as sf
+import soxr
+from scipy.signal import correlate
+
+from agent_fixtures import user_audio
+from backchannel.agent import Agent
+
+CHROMIUM = os.environ.get("BACKCHANNEL_CHROMIUM", "/usr/bin/chromium")
+THRESHOLD = 0.0  # the policy chooses to laugh at every state: the onsets are the gate's and the draws'
+SECONDS = 6.0  # of decisions the test waits for (real time: the page streams at the microphone's pace)
+
+playwright_api = pytest.importorskip("playwright.sync_api", reason="Playwright is installed by `make test`")
+if shutil.which(CHROMIUM) is None:  # `make test` installs it (system-deps); elsewhere the test cannot run
+    pytest.skip(f"no Chromium at {CHROMIUM} (make system-deps installs it)", allow_module_level=True)
+
+
+@pytest.fixture
+def demo_server(runs: dict[str, Path], tmp_path: Path) -> Iterator[int]:
+    """``agent serve --demo`` in its own process on a free loopback port, stopped at the end (and after 180 s)."""
+    port_file = tmp_path / "port"
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "backchannel",
+            "agent",
+            "serve",
+            str(runs["fc-lstm"]),
+            "--port",
+            "0",
+            "--demo",
+            "--lifetime",
+            "180",
+            "--port-file",
+            str(port_file),
+        ]
+    )
+    deadline = time.monotonic() + 120
+    while not (port_file.exists() and port_file.read_text()):
+        assert process.poll() is None, "the server exited before it listened"
+        assert time.monotonic() < deadline, "the server did not start listening"
+        time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
+    yield int(port_file.read_text())
+    process.terminate()
+    assert process.wait(30) is not None
+
+
+def browse(port: int, wav: Path, screenshot: Path) -> dict[str, Any]:
+    """Open the demo with the WAV as the microphone, stream SECONDS of decisions, stop; what the page kept."""
+    args = [
+        "--use-fake-ui-for-media-stream",
+        "--use-fake-device-for-media-stream",
+        f"--use-file-for-fake-audio-capture={wav}",
+        "--autoplay-policy=no-user-gesture-required",
+    ]
+    with playwright_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=args)
+        try:
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{port}/?record=1&threshold={THRESHOLD}", timeout=60_000)
+            page.click("#start")
+            page.wait_for_function(
+                f"window.bcDemo.decisions.length >= {int(SECONDS * 40)}", timeout=120_000, polling=100
+            )
+            page.evaluate("window.bcDemo.stop()")
+            page.wait_for_function("window.bcDemo.state === 'ended'", timeout=30_000, polling=100)
+            page.screenshot(path=str(screenshot))
+            kept = page.evaluate(
+                """() => {
+                const d = window.bcDemo;
+                const n = d.sent.reduce((a, f) => a + f.length, 0);
+                const all = new Int16Array(n);
+                let at = 0;
+                for (const f of d.sent) { all.set(f, at); at += f.length; }
+                const bytes = new Uint8Array(all.buffer);
+                let text = "";
+                for (let i = 0; i < bytes.length; i += 0x8000)
+                    text += String.fromCharCode.apply(null, bytes.subarray(i, i + 0x8000));
+                return {rate: d.rate, decisions: d.decisions, errors: d.errors, ended: d.ended,
+                        pcm: btoa(text), shown: Number(document.getElementById("decisions").textContent),
+                        listed: Array.from(document.querySelectorAll("#onsets li")).map(li => Number(li.dataset.tms))};
+            }"""
+            )
+        finally:
+            browser.close()
+    kept["pcm"] = np.frombuffer(base64.b64decode(kept["pcm"]), dtype="<i2")
+    return kept
+
+
+def scores(decisions: list[Any]) -> np.ndarray:
+    """laugh score's logit, Q(laugh) - Q(none), of the steps with a state (NaN before)."""
+    return np.array([np.nan if d["q"] is None else d["q"]["laugh"] - d["q"]["none"] for d in decisions])
+
+
+def test_the_browser_demo_decides_as_agent_run(runs: dict[str, Path], demo_server: int, tmp_path: Path) -> None:
+    voice = user_audio(runs["wav"], 14.0)
+    wav = tmp_path / "user.wav"
+    sf.write(wav, voice, 16000, subtype="PCM_16")
+    page = browse(demo_server, wav, tmp_path / "demo.png")
+
+    assert page["errors"] == []
+    sent, rate = page["pcm"], page["rate"]
+    steps = len(page["decisions"])
+    assert steps >= SECONDS * 40 and page["ended"]["steps"] == steps and page["shown"] == steps
+    assert (tmp_path / "demo.png").stat().st_size > 0
+
+    # 1. what the page shows is exactly the agent on what the page sent (at the browser's rate)
+    agent = Agent(runs["fc-lstm"], input_rate=rate, seed=0, threshold=THRESHOLD)
+    expected = agent.push(sent.astype(np.float32) / 32768)
+    assert [(d["step"], d["action"], d["onset"]) for d in page["decisions"]] == [
+        (d.step, "laugh" if d.laughing else "none", d.onset) for d in expected
+    ]
+    got_q = np.array([[d["q"]["none"], d["q"]["laugh"]] if d["q"] else [np.nan] * 2 for d in page["decisions"]])
+    want_q = np.array([[d.q_silent, d.q_laugh] for d in expected])
+    np.testing.assert_allclose(got_q, want_q, atol=2e-6)  # the messages round Q to 6 decimals
+    onsets = [round(1000 * d.time_s) for d in expected if d.onset]
+    assert onsets and page["listed"][::-1] == onsets  # the page lists every laugh it started, newest first
+
+    # 2. and close to `agent run` on the WAV, from the moment the browser's capture began
+    heard = soxr.resample(sent.astype(np.float32) / 32768, rate, 16000)
+    looped = np.concatenate([voice, voice])  # the fake microphone loops its file
+    lag = int(np.argmax(correlate(looped[: len(voice) + len(heard)], heard, mode="valid", method="fft")))
+    reference = looped[lag : lag + len(heard)]
+    fidelity = np.corrcoef(heard[: len(reference)], reference[: len(heard)])[0, 1]
+    assert fidelity > 0.95, f"the capture path changed the audio (correlation {fidelity:.3f})"
+    offline = Agent(runs["fc-lstm"], seed=0).push(reference)
+    n = min(len(offline), steps)
+    live, want = scores(page["decisions"][:n]), np.array([d.q_laugh - d.q_silent for d in offline[:n]])
+    ready = ~np.isnan(live) & ~np.isnan(want)
+    assert ready.sum() > 150
+    agreement = np.corrcoef(live[ready], want[ready])[0, 1]
+    assert agreement > 0.9, f"the page's laugh scores follow agent run's with correlation {agreement:.3f}"
