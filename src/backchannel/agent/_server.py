@@ -330,7 +330,7 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
     """The Starlette app: ``/ws`` (bc/1), ``/health``, ``/metrics`` and, with ``config.demo``, ``/``."""
     from starlette.applications import Starlette
     from starlette.responses import FileResponse, JSONResponse, PlainTextResponse, Response
-    from starlette.routing import Route, WebSocketRoute
+    from starlette.routing import Route
     from starlette.websockets import WebSocket, WebSocketDisconnect
 
     c = config or ServerConfig()
@@ -448,7 +448,6 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
         return PlainTextResponse(metrics.text(batcher()))
 
     routes: list[Any] = [
-        WebSocketRoute("/ws", endpoint),
         Route("/health", health),
         Route("/metrics", metrics_endpoint),
     ]
@@ -466,9 +465,30 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
             return FileResponse(path)
 
         routes += [Route("/", page), Route("/demo/{name}", page)]
-    app = Starlette(routes=routes)
-    app.state.metrics = metrics
-    return app
+    return _App(Starlette(routes=routes), endpoint, metrics)
+
+
+class _App:
+    """``/ws`` straight to the protocol's endpoint, everything else to Starlette.
+
+    A session sends 40 decisions a second; Starlette's router and middleware stack would wrap every
+    one of those sends (about a fifth of the server's time at 200 streams, measured with py-spy).
+    The endpoint gets Starlette's own ``WebSocket`` over the raw ASGI channel instead.
+    """
+
+    def __init__(self, http: Any, endpoint: Any, metrics: Metrics) -> None:
+        self.http, self.endpoint, self.metrics = http, endpoint, metrics
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "websocket":
+            from starlette.websockets import WebSocket
+
+            if scope["path"] == "/ws":
+                await self.endpoint(WebSocket(scope, receive, send))
+            else:
+                await send({"type": "websocket.close", "code": 1008})
+            return
+        await self.http(scope, receive, send)
 
 
 _WORKER_ENV = "BACKCHANNEL_AGENT_WORKER"

@@ -29,12 +29,22 @@ from backchannel.features._compiled import (
     windowed_frames,
 )
 from backchannel.features._filters import kernels
-from backchannel.features._functionals import _kernel
+from backchannel.features._functionals import step_sorted
 from backchannel.features._streaming import StreamingExtractor
 
 __all__ = ["BatchStreamingExtractor"]
 
-_STATE = ("_buffer", "_peak", "_previous", "_has_previous", "_history", "_frames_seen")
+_STATE = (
+    "_buffer",
+    "_peak",
+    "_previous",
+    "_has_previous",
+    "_history",
+    "_frames_seen",
+    "_sorted",
+    "_sorted_valid",
+    "_leaving",
+)
 """the per-row arrays that carry a stream from one step to the next"""
 
 
@@ -74,12 +84,6 @@ def _pitch_rows(
         )
 
 
-@numba.njit(cache=True, nogil=True)
-def _functionals_rows(frames: np.ndarray, window: int, out: np.ndarray) -> None:  # pragma: no cover - compiled
-    for r in range(frames.shape[0]):
-        _kernel(frames[r], window, out[r : r + 1])
-
-
 class BatchStreamingExtractor:
     """R audio streams at ``config.sample_rate``, each pushed one step (``hop_length`` samples) at a time.
 
@@ -97,6 +101,11 @@ class BatchStreamingExtractor:
         self._has_previous = np.zeros(rows, bool)
         self._history = np.zeros((rows, c.window_frames - 1, c.n_frame_features), np.float32)
         self._frames_seen = np.zeros(rows, np.int64)
+        # each row's last window, sorted per feature, and the frame that leaves it at the next step:
+        # the next window's functionals then cost one swap per feature instead of a sort
+        self._sorted = np.zeros((rows, c.n_frame_features, c.window_frames), np.float64)
+        self._sorted_valid = np.zeros(rows, bool)
+        self._leaving = np.zeros((rows, c.n_frame_features), np.float32)
         self.last_frames = np.zeros((0, c.n_frame_features), np.float32)
         """the frame features (R, 19) of the rows stepped by the last push"""
 
@@ -249,7 +258,21 @@ class BatchStreamingExtractor:
         if ready.any():
             rows = np.flatnonzero(ready)
             out = np.empty((len(rows), c.n_state_features), np.float32)
-            _functionals_rows(np.ascontiguousarray(window[rows]), c.window_frames, out)
+            if len(rows) == n:
+                sorted_windows = self._sorted
+                step_sorted(sorted_windows, self._sorted_valid, window, self._leaving, out)
+            else:
+                sorted_windows = self._sorted[rows]
+                step_sorted(
+                    sorted_windows,
+                    self._sorted_valid[rows],
+                    np.ascontiguousarray(window[rows]),
+                    self._leaving[rows],
+                    out,
+                )
+                self._sorted[rows] = sorted_windows
             states[rows] = out
+            self._sorted_valid[rows] = True
+        self._leaving = window[:, 0].copy()
         self._history = window[:, 1:].copy()
         return states, ready

@@ -63,6 +63,56 @@ def _replace_sorted(buf: np.ndarray, old: float, new: float) -> None:  # pragma:
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def _window_stats(buf: np.ndarray, window: int, row: np.ndarray) -> None:  # pragma: no cover - compiled
+    """The 11 functionals of one feature's sorted window ``buf`` into ``row`` (11,).
+
+    Batch, streaming and the incremental batch of rows all call this one function on the same
+    sorted numbers, so they agree bit for bit.
+    """
+    i1, i2, i3 = (window - 1) // 4, (window - 1) // 2, 3 * (window - 1) // 4
+    f1, f2, f3 = 0.25 * (window - 1) - i1, 0.5 * (window - 1) - i2, 0.75 * (window - 1) - i3
+    total = 0.0
+    for m in range(window):
+        total += buf[m]
+    mean = total / window
+    m2 = 0.0
+    m3 = 0.0
+    m4 = 0.0
+    for m in range(window):
+        d = buf[m] - mean
+        d2 = d * d
+        m2 += d2
+        m3 += d2 * d
+        m4 += d2 * d2
+    m2 /= window
+    m3 /= window
+    m4 /= window
+    lo = buf[0]
+    hi = buf[window - 1]
+    spread = hi - lo
+    std = np.sqrt(m2)
+    if spread > _CONSTANT_TOLERANCE * max(abs(lo), abs(hi)) and m2 > 0.0:
+        skew = m3 / (m2 * std)
+        kurt = m4 / (m2 * m2) - 3.0
+    else:
+        skew = 0.0
+        kurt = 0.0
+    q1 = _quantile(buf, i1, f1)
+    q3 = _quantile(buf, i3, f3)
+    row[0] = mean
+    row[1] = std
+    row[2] = skew
+    row[3] = kurt
+    row[4] = spread
+    row[5] = lo
+    row[6] = hi
+    row[7] = q1
+    row[8] = q3
+    row[9] = _quantile(buf, i2, f2)
+    row[10] = q3 - q1
+
+
+@numba.njit(cache=True, nogil=True)
 def _kernel(frames: np.ndarray, window: int, out: np.ndarray) -> None:  # pragma: no cover - compiled
     n_frames, n_features = frames.shape
     n_out = n_frames - window + 1
@@ -71,53 +121,39 @@ def _kernel(frames: np.ndarray, window: int, out: np.ndarray) -> None:  # pragma
         for i in range(window):
             bufs[f, i] = frames[i, f]
         bufs[f].sort()
-    i1, i2, i3 = (window - 1) // 4, (window - 1) // 2, 3 * (window - 1) // 4
-    f1, f2, f3 = 0.25 * (window - 1) - i1, 0.5 * (window - 1) - i2, 0.75 * (window - 1) - i3
     for t in range(n_out):
         for f in range(n_features):
             buf = bufs[f]
             if t > 0:
                 _replace_sorted(buf, np.float64(frames[t - 1, f]), np.float64(frames[t + window - 1, f]))
-            total = 0.0
-            for m in range(window):
-                total += buf[m]
-            mean = total / window
-            m2 = 0.0
-            m3 = 0.0
-            m4 = 0.0
-            for m in range(window):
-                d = buf[m] - mean
-                d2 = d * d
-                m2 += d2
-                m3 += d2 * d
-                m4 += d2 * d2
-            m2 /= window
-            m3 /= window
-            m4 /= window
-            lo = buf[0]
-            hi = buf[window - 1]
-            spread = hi - lo
-            std = np.sqrt(m2)
-            if spread > _CONSTANT_TOLERANCE * max(abs(lo), abs(hi)) and m2 > 0.0:
-                skew = m3 / (m2 * std)
-                kurt = m4 / (m2 * m2) - 3.0
+            _window_stats(buf, window, out[t, f * 11 : f * 11 + 11])
+
+
+@numba.njit(cache=True, nogil=True)
+def step_sorted(
+    sorted_windows: np.ndarray,  # (R, F, window) float64: each row's last window, sorted; updated in place
+    valid: np.ndarray,  # (R,) bool: sorted_windows[r] holds row r's previous window
+    frames: np.ndarray,  # (R, window, F) float32: each row's current window, oldest first
+    leaving: np.ndarray,  # (R, F) float32: the frame that left each row's window at this step
+    out: np.ndarray,  # (R, 11 F) float32
+) -> None:  # pragma: no cover - compiled
+    """The functionals of R rows' current windows, each updated from its previous sorted window.
+
+    One swap per feature (the leaving frame's value for the arriving one) instead of a sort; a row
+    whose previous window is not at hand (``valid`` False) is sorted afresh. The sorted numbers are
+    the same either way, so are the functionals.
+    """
+    n_rows, window, n_features = frames.shape
+    for r in range(n_rows):
+        for f in range(n_features):
+            buf = sorted_windows[r, f]
+            if valid[r]:
+                _replace_sorted(buf, np.float64(leaving[r, f]), np.float64(frames[r, window - 1, f]))
             else:
-                skew = 0.0
-                kurt = 0.0
-            q1 = _quantile(buf, i1, f1)
-            q3 = _quantile(buf, i3, f3)
-            row = out[t, f * 11 : f * 11 + 11]
-            row[0] = mean
-            row[1] = std
-            row[2] = skew
-            row[3] = kurt
-            row[4] = spread
-            row[5] = lo
-            row[6] = hi
-            row[7] = q1
-            row[8] = q3
-            row[9] = _quantile(buf, i2, f2)
-            row[10] = q3 - q1
+                for i in range(window):
+                    buf[i] = frames[r, i, f]
+                buf.sort()
+            _window_stats(buf, window, out[r, f * 11 : f * 11 + 11])
 
 
 def window_functionals(*, frames: np.ndarray, window: int = 40) -> np.ndarray:

@@ -74,6 +74,9 @@ def render_block(
                 mm = backchannel[i, p, s] and not talk and not laugh
                 c = cue[i, p, s]
                 e = engagement[i, p, s]
+                # the speech level is constant over a step: its power of ten once, not per sample
+                level_db = -27.0 if mm else -16.0 + 8.0 * (e - 0.5) + cue_db * c
+                gain = 10.0 ** (level_db / 20.0)
                 for j in range(hop):
                     k = s * hop + j
                     index = np.uint64(first_sample[i] + k)
@@ -108,10 +111,7 @@ def render_block(
                         pos = 1.0 - st[SYL_LEFT] / st[SYL_LEN]
                         envelope = np.sin(np.pi * pos) ** 0.7
                         st[SYL_LEFT] -= 1.0
-                        level_db = -16.0 + 8.0 * (e - 0.5) + cue_db * c
-                        if mm:
-                            level_db = -27.0
-                        amp = 10.0 ** (level_db / 20.0) * envelope
+                        amp = gain * envelope
                         if st[SYL_VOICED] > 0.5:
                             f0 = f0_base * (1.0 + cue_raise * c) * st[SYL_ACCENT] * (1.0 - 0.08 * pos)
                             if mm:
