@@ -21,6 +21,7 @@ usable (``bad_json``, ``unknown_type``, ``bad_message``) keep the session open; 
 from __future__ import annotations
 
 import asyncio
+import bisect
 import collections
 import dataclasses
 import hmac
@@ -163,7 +164,7 @@ class Metrics:
 
     def decided(self, latency_ms: float) -> None:
         self.latency_ms.append(latency_ms)
-        self.histogram[int(np.searchsorted(LATENCY_BUCKETS_MS, latency_ms))] += 1
+        self.histogram[bisect.bisect_left(LATENCY_BUCKETS_MS, latency_ms)] += 1
         self.latency_sum_ms += latency_ms
 
     def text(self, batcher: Batcher) -> str:

@@ -172,29 +172,32 @@ class BatchStreamingExtractor:
         """One step of the given rows only (distinct indices), the others untouched: as :meth:`push`.
 
         The live server steps whichever sessions have a whole step of audio at that moment, so the
-        set of rows changes from one call to the next.
+        set of rows changes from one call to the next. Only these rows' state is read and written
+        (each row's sorted windows are updated where they lie).
         """
         rows = np.asarray(rows, np.int64)
         if len(rows) == self.rows and np.array_equal(rows, np.arange(self.rows)):
-            return self.push(samples)
-        part = self.select(rows)
-        states, ready = part.push(samples)
-        for name in _STATE:
-            getattr(self, name)[rows] = getattr(part, name)
-        self.last_frames = part.last_frames
-        return states, ready
+            return self._step(None, samples)
+        return self._step(rows, samples)
 
     def push(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One step of every row: ``samples`` (R, hop_length) float32 -> (states (R, 209), ready (R,))."""
+        return self._step(None, samples)
+
+    def _step(self, index: np.ndarray | None, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
         k = kernels(c)
+        n = self.rows if index is None else len(index)
         x = np.asarray(samples, np.float32)
-        if x.shape != (self.rows, c.hop_length):
-            raise ParameterError(f"samples must be (rows, hop) = ({self.rows}, {c.hop_length}), found {x.shape}")
-        y = np.ascontiguousarray(np.concatenate([self._buffer, x], axis=1))
+        if x.shape != (n, c.hop_length):
+            raise ParameterError(f"samples must be (rows, hop) = ({n}, {c.hop_length}), found {x.shape}")
+
+        def take(a: np.ndarray) -> np.ndarray:
+            return a if index is None else a[index]
+
+        y = np.ascontiguousarray(np.concatenate([take(self._buffer), x], axis=1))
         stride = y.shape[1]  # context + hop: row r's frame ends where row r ends
         flat = y.reshape(-1)
-        n = self.rows
         # MFCC and intensity, as frames of one block
         windowed = np.empty((n, c.n_fft), np.float32)
         dc = np.empty(n, np.float64)
@@ -222,6 +225,7 @@ class BatchStreamingExtractor:
         ac = scipy.fft.irfft(power, n=k.pitch_nfft, axis=1)
         f0 = np.empty(n, np.float32)
         confidence = np.empty(n, np.float32)
+        peak = self._peak if index is None else self._peak[index]  # stepped in place, row by row
         _pitch_rows(
             ac,
             k.window_ac,
@@ -234,7 +238,7 @@ class BatchStreamingExtractor:
             c.voicing_threshold,
             c.silence_threshold,
             local_peak,
-            self._peak,
+            peak,
             f0,
             confidence,
         )
@@ -245,34 +249,38 @@ class BatchStreamingExtractor:
         frames[:, m + 1] = f0
         frames[:, m + 2] = confidence
         prosody = frames[:, m : m + 3]
-        frames[:, m + 3 :] = np.where(self._has_previous[:, None], prosody - self._previous, np.float32(0.0))
-        self._previous = prosody.copy()
-        self._has_previous[:] = True
+        frames[:, m + 3 :] = np.where(
+            take(self._has_previous)[:, None], prosody - take(self._previous), np.float32(0.0)
+        )
         self.last_frames = frames
-        self._buffer = y[:, c.hop_length :].copy()
         # the functionals of the last second, for the rows that have one
-        window = np.concatenate([self._history, frames[:, None, :]], axis=1)
-        self._frames_seen += 1
-        ready = self._frames_seen >= c.window_frames
+        window = np.concatenate([take(self._history), frames[:, None, :]], axis=1)
+        seen = take(self._frames_seen) + 1
+        ready = seen >= c.window_frames
         states = np.zeros((n, c.n_state_features), np.float32)
         if ready.any():
-            rows = np.flatnonzero(ready)
-            out = np.empty((len(rows), c.n_state_features), np.float32)
-            if len(rows) == n:
-                sorted_windows = self._sorted
-                step_sorted(sorted_windows, self._sorted_valid, window, self._leaving, out)
+            local = np.flatnonzero(ready)
+            out = np.empty((len(local), c.n_state_features), np.float32)
+            where = local if index is None else index[local]
+            if len(local) == n:
+                step_sorted(self._sorted, self._sorted_valid, where, window, take(self._leaving), out)
             else:
-                sorted_windows = self._sorted[rows]
-                step_sorted(
-                    sorted_windows,
-                    self._sorted_valid[rows],
-                    np.ascontiguousarray(window[rows]),
-                    self._leaving[rows],
-                    out,
-                )
-                self._sorted[rows] = sorted_windows
-            states[rows] = out
-            self._sorted_valid[rows] = True
-        self._leaving = window[:, 0].copy()
-        self._history = window[:, 1:].copy()
+                leaving = take(self._leaving)[local]
+                step_sorted(self._sorted, self._sorted_valid, where, np.ascontiguousarray(window[local]), leaving, out)
+            states[local] = out
+        if index is None:
+            self._buffer = y[:, c.hop_length :].copy()
+            self._previous = prosody.copy()
+            self._has_previous[:] = True
+            self._leaving = window[:, 0].copy()
+            self._history = window[:, 1:].copy()
+            self._frames_seen = seen
+        else:
+            self._buffer[index] = y[:, c.hop_length :]
+            self._peak[index] = peak
+            self._previous[index] = prosody
+            self._has_previous[index] = True
+            self._leaving[index] = window[:, 0]
+            self._history[index] = window[:, 1:]
+            self._frames_seen[index] = seen
         return states, ready
