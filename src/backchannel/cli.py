@@ -358,17 +358,56 @@ def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
         click.echo(f"wrote {target} (d3rlpy.dataset.ReplayBuffer.load(open(..., 'rb'), InfiniteBuffer()))", err=True)
 
 
+_MODELS = ("mlp", "fc-lstm", "lstm2", "linear", "supervised")
+_LEARNERS = ("dqn", "double-dqn", "cql", "bcq")
+
+
+def _values(choices: tuple[str, ...] | None = None) -> Any:
+    """A click callback for an option that takes one value or a comma-separated list (kept as typed).
+
+    Each item must be one of ``choices`` (or, without choices, a whole number), and no item may repeat;
+    the option's value stays the string the user typed, so error messages quote it as typed.
+    """
+
+    def check(ctx: click.Context, param: click.Parameter, value: str) -> str:
+        items = [item.strip() for item in str(value).split(",")]
+        for item in items:
+            if choices is not None and item not in choices:
+                raise click.BadParameter(f"{item!r} is not one of {', '.join(map(repr, choices))}.")
+            if choices is None and not re.fullmatch(r"[+-]?\d+", item):
+                raise click.BadParameter(f"{item!r} is not a valid integer.")
+        if len(set(items)) != len(items):
+            raise click.BadParameter(f"{value!r} repeats a value.")
+        return ",".join(items)
+
+    return check
+
+
 @cli.command("train")
 @click.argument("dataset_path", metavar="DATASET", type=click.Path(path_type=Path))
 @click.option(
-    "--model", type=click.Choice(["mlp", "fc-lstm", "lstm2", "linear", "supervised"]), default="mlp", show_default=True
+    "--model",
+    default="mlp",
+    show_default=True,
+    callback=_values(_MODELS),
+    help=f"{'|'.join(_MODELS)}, or several, comma-separated.",
 )
 @click.option(
-    "--learner", type=click.Choice(["dqn", "double-dqn", "cql", "bcq"]), default="double-dqn", show_default=True
+    "--learner",
+    default="double-dqn",
+    show_default=True,
+    callback=_values(_LEARNERS),
+    help=f"{'|'.join(_LEARNERS)}, or several, comma-separated.",
 )
-@click.option("--fold", type=int, default=0, show_default=True)
+@click.option("--fold", default="0", show_default=True, callback=_values(), help="A fold, or several: 0,1,2.")
 @click.option("--samples", type=int, default=1_000_000, show_default=True, help="Training transitions.")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="RUN folder.")
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="RUN folder; with several models, learners, folds or seeds, the RUNS folder that holds one "
+    "MODEL-LEARNER-foldK-seedS RUN per combination.",
+)
 @click.option("--seq-len", type=int, default=80, show_default=True, help="L, steps per window (recurrent models).")
 @click.option("--burn-in", type=int, default=0, show_default=True)
 @click.option("--lr", type=float, default=3e-4, show_default=True)
@@ -382,7 +421,7 @@ def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
 @click.option("--cql-alpha", type=float, default=1.0, show_default=True)
 @click.option("--bcq-threshold", type=float, default=0.3, show_default=True)
 @click.option("--laugh-weight", type=float, default=1.0, show_default=True, help="Supervised: laugh-class weight.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", default="0", show_default=True, callback=_values(), help="A seed, or several: 0,1.")
 @click.option("--device", default="auto", show_default=True, help="auto (a GPU when present), cpu or cuda[:N].")
 @click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True, help="Mirror metrics to RUN/tensorboard."
@@ -393,7 +432,7 @@ def train_command(
     dataset_path: Path,
     model: str,
     learner: str,
-    fold: int,
+    fold: str,
     samples: int,
     out: Path,
     seq_len: int,
@@ -409,47 +448,67 @@ def train_command(
     cql_alpha: float,
     bcq_threshold: float,
     laugh_weight: float,
-    seed: int,
+    seed: str,
     device: str,
     tensorboard: bool,
     threads: int,
     resume: bool,
 ) -> None:
-    """Learn a Q-function (or the supervised baseline) on one fold of DATASET; curves in RUN/metrics.csv."""
-    from backchannel.learn import LearnerConfig, TrainConfig, train
+    """Learn a Q-function (or the supervised baseline) on one fold of DATASET; curves in RUN/metrics.csv.
 
-    try:
-        config = TrainConfig(
-            model=model,  # type: ignore[arg-type]
-            learner=LearnerConfig(
-                kind=learner,  # type: ignore[arg-type]
-                gamma=gamma,
-                td_loss=td_loss,  # type: ignore[arg-type]
-                cql_alpha=cql_alpha,
-                bcq_threshold=bcq_threshold,
-            ),
-            fold=fold,
-            batch=batch,
-            sequences=sequences,
-            target_update=target_update,
-            polyak=polyak,
-            laugh_weight=laugh_weight,
-            samples=samples,
-            seq_len=seq_len,
-            burn_in=burn_in,
-            lr=lr,
-            eval_every=eval_every,
-            seed=seed,
-            checkpoint_every=max(eval_every, samples // 10),
+    Several models, learners, folds or seeds (comma-separated) train every combination, one RUN each
+    under --out; the runs of one network shape train as one stacked model (docs/learning.md).
+    """
+    import itertools
+
+    from backchannel.learn import LearnerConfig, TrainConfig, run_name, train, train_many
+
+    combinations = list(
+        itertools.product(model.split(","), learner.split(","), map(int, fold.split(",")), map(int, seed.split(",")))
+    )
+    configs = []
+    for m, lk, k, sd in combinations:
+        try:
+            configs.append(
+                TrainConfig(
+                    model=m,  # type: ignore[arg-type]
+                    learner=LearnerConfig(
+                        kind=lk,  # type: ignore[arg-type]
+                        gamma=gamma,
+                        td_loss=td_loss,  # type: ignore[arg-type]
+                        cql_alpha=cql_alpha,
+                        bcq_threshold=bcq_threshold,
+                    ),
+                    fold=k,
+                    batch=batch,
+                    sequences=sequences,
+                    target_update=target_update,
+                    polyak=polyak,
+                    laugh_weight=laugh_weight,
+                    samples=samples,
+                    seq_len=seq_len,
+                    burn_in=burn_in,
+                    lr=lr,
+                    eval_every=eval_every,
+                    seed=sd,
+                    checkpoint_every=max(eval_every, samples // 10),
+                )
+            )
+        except ParameterError as exc:
+            raise _option_error(exc) from None
+    options: dict[str, Any] = {"progress": True, "device": device, "tensorboard": tensorboard, "threads": threads}
+    if len(configs) == 1:  # one run: --out is the RUN itself
+        result = train(dataset_path, out, configs[0], resume=resume, **options)
+        click.echo(
+            f"{out}: {result['status']} after {result['samples']:,} samples ({result['updates']:,} updates)", err=True
         )
-    except ParameterError as exc:
-        raise _option_error(exc) from None
-    result = train(
-        dataset_path, out, config, resume=resume, progress=True, device=device, tensorboard=tensorboard, threads=threads
-    )
-    click.echo(
-        f"{out}: {result['status']} after {result['samples']:,} samples ({result['updates']:,} updates)", err=True
-    )
+        return
+    runs = [(out / run_name(*combination), config) for combination, config in zip(combinations, configs, strict=True)]
+    results = train_many(dataset_path, runs, resume=resume, **options)
+    for (run, _), result in zip(runs, results, strict=True):
+        click.echo(
+            f"{run}: {result['status']} after {result['samples']:,} samples ({result['updates']:,} updates)", err=True
+        )
 
 
 @cli.command("evaluate")

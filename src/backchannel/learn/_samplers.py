@@ -41,8 +41,11 @@ class TupleSampler:
         self.rows = np.concatenate([np.arange(t.offset, t.offset + t.length - 1) for t in trajectories])
         self.batch = batch
 
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
+        return np.sort(self.rows[rng.integers(len(self.rows), size=self.batch)])
+
     def sample(self, rng: np.random.Generator) -> Batch:
-        rows = np.sort(self.rows[rng.integers(len(self.rows), size=self.batch)])
+        rows = self._draw(rng)
         both = np.stack([rows, rows + 1], axis=1)
         states = np.asarray(self.dataset.states[both.ravel()]).reshape(self.batch, 2, -1)
         return Batch(
@@ -51,6 +54,22 @@ class TupleSampler:
             torch.from_numpy(np.asarray(self.dataset.rewards[rows], np.float32)),
             torch.ones(self.batch, dtype=torch.bool),
         )
+
+    def sample_into(self, rng: np.random.Generator, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The batch :meth:`sample` would draw with ``rng``, its states written into ``states`` (2, B, 209):
+        s, then s' (one run's slice of a stack's buffer: no copy per run); returns the actions and rewards."""
+        rows = self._draw(rng)
+        store = _plain(self.dataset.states)
+        np.take(store, rows, axis=0, out=states[0])
+        np.take(store, rows + 1, axis=0, out=states[1])
+        return _plain(self.dataset.actions)[rows].astype(np.int64), _plain(self.dataset.rewards)[rows].astype(
+            np.float32
+        )
+
+
+def _plain(array: np.ndarray) -> np.ndarray:
+    """A memory map as a plain array view (the same pages, without np.memmap's per-index overhead)."""
+    return array.view(np.ndarray) if isinstance(array, np.memmap) else array
 
 
 class SequenceSampler:
@@ -72,12 +91,29 @@ class SequenceSampler:
             )
         self.batch, self.length, self.burn_in = batch, length, burn_in
 
-    def sample(self, rng: np.random.Generator) -> Batch:
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
         picks = rng.integers(len(self.trajectories), size=self.batch)
         starts = np.array(
             [self.trajectories[p].offset + rng.integers(self.trajectories[p].length - self.length) for p in picks]
         )
-        rows = starts[:, None] + np.arange(self.length + 1)[None, :]
+        rows: np.ndarray = starts[:, None] + np.arange(self.length + 1)[None, :]
+        return rows
+
+    def sample_into(self, rng: np.random.Generator, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The batch :meth:`sample` would draw with ``rng``, its states written into ``states``
+        (B, L + 1, 209; one run's slice of a stack's buffer, possibly a strided view); returns the
+        actions and rewards (B, L)."""
+        rows = self._draw(rng)
+        order = np.argsort(rows.ravel())
+        window, step = np.divmod(order, rows.shape[1])  # ``states`` may be a strided (time-major) view
+        states[window, step] = _plain(self.dataset.states)[rows.ravel()[order]]
+        return (
+            _plain(self.dataset.actions)[rows[:, :-1]].astype(np.int64),
+            _plain(self.dataset.rewards)[rows[:, :-1]].astype(np.float32),
+        )
+
+    def sample(self, rng: np.random.Generator) -> Batch:
+        rows = self._draw(rng)
         order = np.argsort(rows.ravel())
         flat = np.empty((rows.size, self.dataset.states.shape[1]), np.float32)
         flat[order] = np.asarray(self.dataset.states[rows.ravel()[order]])

@@ -293,6 +293,40 @@ def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
             w.writerow(row)
 
 
+def _checkpoint_state(
+    config: TrainConfig, samples: int, updates: int, status: str, lr: float, rng: np.random.Generator
+) -> dict[str, Any]:
+    """The JSON half of a run's checkpoint (its tensors are the other half)."""
+    return {
+        "config": config.to_dict(),
+        "samples": samples,
+        "updates": updates,
+        "status": status,
+        "optimizer": {"lr": lr},
+        "numpy_rng": rng.bit_generator.state,
+    }
+
+
+def _model_extra(
+    config: TrainConfig,
+    dataset_path: str | os.PathLike[str],
+    ds: Dataset,
+    train_split: list[Trajectory],
+    status: str,
+    samples: int,
+) -> dict[str, Any]:
+    """What ``RUN/model/model.json`` holds besides the network: the run's outcome, data and agent spec."""
+    return {
+        "status": status,
+        "samples": samples,
+        "fold": config.fold,
+        "dataset": str(dataset_path),
+        "dataset_identity": {k: ds.manifest.get(k) for k in ("config_hash", "corpus_fingerprint")},
+        "train_config": config.to_dict(),
+        "agent": agent_spec(ds, train_split),
+    }
+
+
 def train(
     dataset_path: str | os.PathLike[str],
     run: str | os.PathLike[str],
@@ -432,14 +466,7 @@ def train(
                         f"opt.{i}.exp_avg_sq": st["exp_avg_sq"],
                     }
             tensors["torch_rng"] = torch.get_rng_state()
-            state = {
-                "config": config.to_dict(),
-                "samples": samples,
-                "updates": updates,
-                "status": status,
-                "optimizer": {"lr": opt.param_groups[0]["lr"]},
-                "numpy_rng": rng.bit_generator.state,
-            }
+            state = _checkpoint_state(config, samples, updates, status, opt.param_groups[0]["lr"], rng)
             # metrics first: a run killed between the two resumes from the older checkpoint and drops the
             # newer rows (it keeps rows up to its samples); the other order would lose rows it needs
             _write_metrics(root / "metrics.csv", rows)
@@ -534,15 +561,7 @@ def train(
         save_network(
             net,
             root / "model",
-            extra={
-                "status": status,
-                "samples": samples,
-                "fold": config.fold,
-                "dataset": str(dataset_path),
-                "dataset_identity": {k: ds.manifest.get(k) for k in ("config_hash", "corpus_fingerprint")},
-                "train_config": config.to_dict(),
-                "agent": agent_spec(ds, train_split),
-            },
+            extra=_model_extra(config, dataset_path, ds, train_split, status, samples),
         )
         result = {"status": status, "samples": samples, "updates": updates}
         # whole or absent: reproduce skips a run whose status.json exists
