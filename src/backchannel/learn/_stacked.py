@@ -22,7 +22,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,9 +63,14 @@ class StackedQNetwork:
     """R Q-networks of one shape as one: each weight of :class:`QNetwork` with a leading run dimension.
 
     Built from R networks (their weights copied, in their order); :meth:`forward` maps normalised
-    states (R, B, inputs) to Q-values (R, B, actions) -- recurrent: time-major (R, L, B, inputs), from a
-    zero state, to (R, B, L, actions); :meth:`state_dict` gives run r's weights under :class:`QNetwork`'s names,
-    so a run's checkpoint and model are the same files as when it trains alone.
+    states (R, B, inputs) to Q-values (R, B, actions) -- recurrent: time-major (R, L, B, inputs), from
+    a zero state, to (R, B, L, actions); :meth:`state_dict` gives run r's weights under
+    :class:`QNetwork`'s names, so a run's checkpoint and model are the same files as when it trains alone.
+
+    A trained stack (``requires_grad``) keeps each run's weights in one flat tensor of its own, the
+    optimizer's parameters, and stacks them per forward pass (a copy of a few hundred kB): fused Adam
+    then treats every run alike whatever R is (its vectorised body and scalar tail would otherwise fall
+    on other elements for another R), so a run's numbers do not depend on which runs share its stack.
     """
 
     def __init__(self, networks: Sequence[QNetwork], *, requires_grad: bool) -> None:
@@ -73,17 +78,36 @@ class StackedQNetwork:
         if config.kind not in STACKED_NETWORKS or any(n.config != config for n in networks):
             raise ParameterError(f"a stack takes networks of one shape among {', '.join(STACKED_NETWORKS)}")
         self.config = config
-        self.names = [name for name, _ in networks[0].named_parameters()]
-        self.params = [
-            torch.stack([dict(n.named_parameters())[name].detach() for n in networks]).requires_grad_(requires_grad)
-            for name in self.names
-        ]
+        first = dict(networks[0].named_parameters())
+        self.names = list(first)
+        self.shapes = [tuple(first[name].shape) for name in self.names]
+        sizes = [first[name].numel() for name in self.names]
+        self.offsets = [sum(sizes[:i]) for i in range(len(sizes))]
+        self.sizes = sizes
+        self.flats: list[torch.Tensor] = []
+        self.stacked: list[torch.Tensor] = []
+        if requires_grad:
+            self.flats = [
+                torch.cat([p.detach().reshape(-1) for p in n.parameters()]).requires_grad_() for n in networks
+            ]
+        else:
+            self.stacked = [
+                torch.stack([dict(n.named_parameters())[name].detach() for n in networks]) for name in self.names
+            ]
         self.mean = torch.stack([n.mean for n in networks])  # (R, inputs)
         self.std = torch.stack([n.std for n in networks])
-        self._by_name = dict(zip(self.names, self.params, strict=True))
 
     def __len__(self) -> int:
         return len(self.mean)
+
+    def _view(self, flat: torch.Tensor, i: int) -> torch.Tensor:
+        return flat[self.offsets[i] : self.offsets[i] + self.sizes[i]].view(self.shapes[i])
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        """Every weight stacked, (R, *shape), by :class:`QNetwork`'s name (through the flat tensors' graph)."""
+        if not self.flats:
+            return dict(zip(self.names, self.stacked, strict=True))
+        return {name: torch.stack([self._view(f, i) for f in self.flats]) for i, name in enumerate(self.names)}
 
     def normalize_(self, x: torch.Tensor) -> torch.Tensor:
         """(x - mean) / std of each run's raw states x (R, ..., inputs), as :class:`QNetwork` computes it,
@@ -91,27 +115,28 @@ class StackedQNetwork:
         shape = (len(self),) + (1,) * (x.dim() - 2) + (x.shape[-1],)
         return x.sub_(self.mean.view(shape)).div_(self.std.view(shape))
 
-    def _linear(self, x: torch.Tensor, prefix: str) -> torch.Tensor:
-        w, b = self._by_name[f"{prefix}.weight"], self._by_name[f"{prefix}.bias"]
-        return torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+    def forward(self, z: torch.Tensor, weights: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """Q-values of normalised states z (see the class docstring for the shapes); ``weights`` as
+        :meth:`weights` gives them (stacked once per update when two passes share them)."""
+        p = self.weights() if weights is None else weights
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
-        """Q-values of normalised states z (see the class docstring for the shapes)."""
+        def linear(x: torch.Tensor, prefix: str) -> torch.Tensor:
+            return torch.baddbmm(p[f"{prefix}.bias"].unsqueeze(1), x, p[f"{prefix}.weight"].transpose(1, 2))
+
         kind = self.config.kind
         if kind == "linear":
-            return self._linear(z, "body")
+            return linear(z, "body")
         if kind == "mlp":
-            h = self._linear(z, "body.0").relu_()  # in place: a fresh (R, B, 100) costs page faults
-            h = self._linear(h, "body.2").relu_()
-            return self._linear(h, "body.4")
+            h = linear(z, "body.0").relu_()  # in place: a fresh (R, B, 100) costs page faults
+            h = linear(h, "body.2").relu_()
+            return linear(h, "body.4")
         r, steps, b, _ = z.shape
-        h_all = self._lstm(z.view(r, steps * b, -1), steps, b)
-        h = self._linear(h_all, "head.0").relu_()
-        return self._linear(h, "head.2").view(r, steps, b, -1).transpose(1, 2)
+        h_all = self._lstm(p, z.view(r, steps * b, -1), steps, b)
+        h = linear(h_all, "head.0").relu_()
+        return linear(h, "head.2").view(r, steps, b, -1).transpose(1, 2)
 
-    def _lstm(self, z: torch.Tensor, steps: int, batch: int) -> torch.Tensor:
+    def _lstm(self, p: dict[str, torch.Tensor], z: torch.Tensor, steps: int, batch: int) -> torch.Tensor:
         """nn.LSTM's recurrence (gates i, f, g, o) for every run at once, time-major: (R, L * B, H) out."""
-        p = self._by_name
         hidden = self.config.hidden1
         bias = (p["lstm.bias_ih_l0"] + p["lstm.bias_hh_l0"]).unsqueeze(1)
         gates_x = torch.baddbmm(bias, z, p["lstm.weight_ih_l0"].transpose(1, 2)).view(len(self), steps, batch, -1)
@@ -128,26 +153,27 @@ class StackedQNetwork:
             outs.append(h)
         return torch.stack(outs, dim=1).view(len(self), steps * batch, hidden)
 
+    def parameter(self, run: int, i: int) -> torch.Tensor:
+        """Run ``run``'s i-th weight (in :class:`QNetwork`'s parameter order), a view."""
+        return self._view(self.flats[run], i) if self.flats else self.stacked[i][run]
+
     def state_dict(self, run: int) -> dict[str, torch.Tensor]:
         """Run ``run``'s weights and normalisation under :class:`QNetwork`'s names (copies)."""
         out = {"mean": self.mean[run].clone(), "std": self.std[run].clone()}
-        return out | {name: p[run].detach().clone() for name, p in zip(self.names, self.params, strict=True)}
+        return out | {name: self.parameter(run, i).detach().clone() for i, name in enumerate(self.names)}
 
     @torch.no_grad()
-    def copy_from(self, other: StackedQNetwork, runs: Sequence[int] | None = None) -> None:
-        """A hard target sync: these runs' weights (all when None) become ``other``'s."""
-        for mine, theirs in zip(self.params, other.params, strict=True):
-            if runs is None:
-                mine.copy_(theirs)
-            else:
-                for r in runs:
-                    mine[r].copy_(theirs[r])
+    def copy_from(self, other: StackedQNetwork, runs: Sequence[int]) -> None:
+        """A hard target sync: these runs' weights become ``other``'s."""
+        for r in runs:
+            for i in range(len(self.names)):
+                self.parameter(r, i).copy_(other.parameter(r, i))
 
     @torch.no_grad()
     def soft_update(self, other: StackedQNetwork, run: int, tau: float) -> None:
         """Polyak averaging of one run, as :func:`train` does it."""
-        for mine, theirs in zip(self.params, other.params, strict=True):
-            mine[run].mul_(1 - tau).add_(tau * theirs[run])
+        for i in range(len(self.names)):
+            self.parameter(run, i).mul_(1 - tau).add_(tau * other.parameter(run, i))
 
 
 def run_name(model: str, learner: str, fold: int, seed: int) -> str:
@@ -233,6 +259,7 @@ def train_many(
     tensorboard: bool = True,
     threads: int | None = 1,
     stack: bool = True,
+    log: Callable[[str], None] = lambda message: None,
 ) -> list[dict[str, Any]]:
     """Train every (RUN, config) of ``runs`` on the dataset, the runs of one architecture stacked.
 
@@ -240,8 +267,8 @@ def train_many(
     With ``resume``, a RUN that exists continues from its checkpoint (:func:`train`'s rules) and one
     that does not starts afresh, so a killed product of runs is resumed by the same call; runs whose
     checkpoints stand at different points train in separate stacks. ``stack=False`` trains every run
-    alone (the reference the stacked runs are checked against). Returns each run's final status, in
-    the order of ``runs``.
+    alone (the reference the stacked runs are checked against); ``log`` hears which runs train
+    together. Returns each run's final status, in the order of ``runs``.
     """
     roots = [Path(r) for r, _ in runs]
     if len(set(map(os.path.abspath, roots))) != len(roots):
@@ -260,10 +287,16 @@ def train_many(
         for i in group:
             by_position.setdefault(_position(roots[i], configs[i], resumes[i]), []).append(i)
         for (samples, _, status), members in by_position.items():
-            if len(members) == 1 or status != "running" or samples >= configs[members[0]].samples:
+            names = ", ".join(str(roots[i]) for i in members)
+            # a stackable run trains stacked even when alone (R = 1): its numbers then do not depend on
+            # which runs share its stack, so a resumed product ends in the same bytes as an uninterrupted one
+            alone = not stack or _family(configs[members[0]]) is None
+            if alone or status != "running" or samples >= configs[members[0]].samples:
                 for i in members:
+                    log(f"training {roots[i]}")
                     results[i] = train(dataset_path, roots[i], configs[i], resume=resumes[i], **options)  # type: ignore[arg-type]
             else:
+                log(f"training {len(members)} run{'s' if len(members) > 1 else ''} stacked: {names}")
                 done = _train_stacked(
                     dataset_path,
                     [(roots[i], configs[i], resumes[i]) for i in members],
@@ -387,13 +420,13 @@ def _checkpoint(m: _Member, online: StackedQNetwork, target: StackedQNetwork, op
     """Run r's checkpoint, the same files as :func:`train` writes (metrics first, for the same reason)."""
     tensors = {f"online.{k}": v for k, v in online.state_dict(r).items()}
     tensors |= {f"target.{k}": v for k, v in target.state_dict(r).items()}
-    for i, p in enumerate(online.params):
-        st = opt.state.get(p)
-        if st:
+    st = opt.state.get(online.flats[r])
+    if st:
+        for i in range(len(online.names)):
             tensors |= {
                 f"opt.{i}.step": st["step"].clone(),
-                f"opt.{i}.exp_avg": st["exp_avg"][r].clone(),
-                f"opt.{i}.exp_avg_sq": st["exp_avg_sq"][r].clone(),
+                f"opt.{i}.exp_avg": online._view(st["exp_avg"], i).clone(),
+                f"opt.{i}.exp_avg_sq": online._view(st["exp_avg_sq"], i).clone(),
             }
     tensors["torch_rng"] = m.torch_rng
     state = _checkpoint_state(m.config, m.samples, m.updates, m.status, opt.param_groups[0]["lr"], m.rng)
@@ -467,14 +500,16 @@ def _train_stacked(
     family = "supervised" if first.model == "supervised" else "q"
     online = StackedQNetwork([m.net for m in members], requires_grad=True)
     target = StackedQNetwork([m.target for m in members], requires_grad=False)
-    opt = torch.optim.Adam(online.params, lr=first.lr, fused=True)
+    opt = torch.optim.Adam(online.flats, lr=first.lr, fused=True)
     if members[0].checkpoint_state is not None:
-        for i, p in enumerate(online.params):
-            if f"opt.{i}.exp_avg" in members[0].opt_tensors:
-                opt.state[p] = {
-                    "step": members[0].opt_tensors[f"opt.{i}.step"].float(),
-                    "exp_avg": torch.stack([m.opt_tensors[f"opt.{i}.exp_avg"] for m in members]),
-                    "exp_avg_sq": torch.stack([m.opt_tensors[f"opt.{i}.exp_avg_sq"] for m in members]),
+        count = len(online.names)
+        for m, flat in zip(members, online.flats, strict=True):
+            t = m.opt_tensors
+            if all(f"opt.{i}.exp_avg" in t for i in range(count)):
+                opt.state[flat] = {
+                    "step": t["opt.0.step"].float(),
+                    "exp_avg": torch.cat([t[f"opt.{i}.exp_avg"].reshape(-1) for i in range(count)]),
+                    "exp_avg_sq": torch.cat([t[f"opt.{i}.exp_avg_sq"].reshape(-1) for i in range(count)]),
                 }
         opt.param_groups[0]["lr"] = members[0].checkpoint_state["optimizer"]["lr"]
     per_update = first.sequences * (first.seq_len - first.burn_in) if first.recurrent else first.batch
@@ -526,19 +561,20 @@ def _train_stacked(
                 mask,
             ).to(dev)
             z = online.normalize_(batch.states)  # the target's normalisation is the same buffers
+            weights = online.weights()
             if first.recurrent:
-                q_all = online.forward(z)
+                q_all = online.forward(z, weights)
                 q, q_next_online = q_all[:, :, :-1], q_all[:, :, 1:].detach()
                 with torch.no_grad():
                     q_next_target = target.forward(z)[:, :, 1:]
             else:
                 s0, s1 = z[:, 0], z[:, 1]
-                q = online.forward(s0)
+                q = online.forward(s0, weights)
                 with torch.no_grad():
                     if family == "supervised":
                         q_next_online = q_next_target = q
                     else:
-                        q_next_online = online.forward(s1) if need_online_next else q
+                        q_next_online = online.forward(s1, weights) if need_online_next else q
                         q_next_target = target.forward(s1)
             loss = losses(q, q_next_online, q_next_target, batch)
             opt.zero_grad()
@@ -582,7 +618,7 @@ def _train_stacked(
                 elif updates % c.target_update == 0:
                     due.append(r)
             if due:
-                target.copy_from(online, None if len(due) == len(members) else due)
+                target.copy_from(online, due)
             for r, m in enumerate(members):
                 if not m.live:
                     continue

@@ -2,7 +2,8 @@
 
 Reads top to bottom: corpus (simulated, or a path) -> dataset -> per fold, every model of the paper
 (MLP, FC-LSTM L = 80, FC-LSTM L = 240, LSTM-2, linear, supervised) and the conservative learners
-(CQL, BCQ on the MLP and the FC-LSTM) -> per fold, ``evaluate`` of all of them (ground truth on the
+(CQL, BCQ on the MLP and the FC-LSTM), the runs of one architecture trained as one stacked model
+(:func:`~backchannel.learn.train_many`) -> per fold, ``evaluate`` of all of them (ground truth on the
 simulated corpus) -> the report (``report.md``, ``index.html``, PNGs). Every stage leaves a
 finished marker in ``REPORT/work``; a rerun skips what is finished and resumes a killed training
 run from its checkpoint.
@@ -117,7 +118,7 @@ def reproduce(
 ) -> Path:
     """Run (or resume) the experiment into ``out``; returns the path of ``out/index.html``."""
     from backchannel.dataset import Dataset, build_dataset
-    from backchannel.learn import LearnerConfig, TrainConfig, train
+    from backchannel.learn import LearnerConfig, TrainConfig, train_many
     from backchannel.report._render import render_report
     from backchannel.sim import SimConfig, simulate_corpus
     from backchannel.sim._corpus import _complete
@@ -161,7 +162,8 @@ def reproduce(
     if not folds:
         raise ParameterError(f"{dataset_path}: none of folds {c.folds} exists (it has {len(ds.folds)})")
 
-    # 2. training
+    # 2. training: every unfinished run, those of one architecture stacked as one model
+    pending = []
     for k in folds:
         for spec in c.models:
             run = work / "runs" / f"fold{k}" / spec.name
@@ -181,9 +183,11 @@ def reproduce(
                 checkpoint_every=max(c.eval_every, c.samples // 5),
                 seed=c.seed,
             )
-            log(f"fold {k}: training {spec.name} ({c.samples:,} samples)")
-            with clock("training"):
-                train(dataset_path, run, run_config, resume=run.exists(), progress=progress, device="auto")
+            pending.append((run, run_config))
+    if pending:
+        log(f"training {len(pending)} runs ({c.samples:,} samples each), those of one architecture stacked")
+        with clock("training"):
+            train_many(dataset_path, pending, resume=True, progress=progress, device="auto", log=log)
 
     # 3. evaluation
     from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
