@@ -70,6 +70,7 @@ bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps
 	$(BIN)/python benchmarks/sim.py
 	$(BIN)/python benchmarks/dataset.py
 	$(BIN)/python benchmarks/learn.py
+	$(BIN)/python benchmarks/learn_stacked.py
 	$(BIN)/python benchmarks/learn_peer.py
 	$(BIN)/python benchmarks/behavior.py
 	$(BIN)/python benchmarks/ope.py
