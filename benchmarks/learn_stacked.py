@@ -93,6 +93,7 @@ def d3rlpy_rate(dataset: Path, updates: int, peer: Path) -> float | None:
     """d3rlpy's `DQN.fit` transitions per second on the same data and network, or None without the peer."""
     if not peer.exists():
         return None
+    CACHE.mkdir(exist_ok=True)
     h5 = export_d3rlpy(Dataset(dataset), CACHE / "learn-stacked-bench.h5")
     try:
         done = subprocess.run(
