@@ -13,7 +13,7 @@ import torch
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
 
-__all__ = ["Batch", "SequenceSampler", "TupleSampler"]
+__all__ = ["Batch", "SequenceSampler", "TupleSampler", "gather_tuples"]
 
 
 @dataclass
@@ -55,16 +55,18 @@ class TupleSampler:
             torch.ones(self.batch, dtype=torch.bool),
         )
 
-    def sample_into(self, rng: np.random.Generator, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The batch :meth:`sample` would draw with ``rng``, its states written into ``states`` (2, B, 209):
-        s, then s' (one run's slice of a stack's buffer: no copy per run); returns the actions and rewards."""
-        rows = self._draw(rng)
-        store = _plain(self.dataset.states)
-        np.take(store, rows, axis=0, out=states[0])
-        np.take(store, rows + 1, axis=0, out=states[1])
-        return _plain(self.dataset.actions)[rows].astype(np.int64), _plain(self.dataset.rewards)[rows].astype(
-            np.float32
-        )
+    def draw(self, rng: np.random.Generator) -> np.ndarray:
+        """The rows (B,) of the tuples :meth:`sample` would draw with ``rng`` (s at a row, s' at the next);
+        a stack gathers the rows of all its runs at once (:func:`gather_tuples`)."""
+        return self._draw(rng)
+
+
+def gather_tuples(dataset: Dataset, rows: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tuples at ``rows`` (R, B) of several runs in one gather: states into ``states`` (R, 2, B, 209),
+    s then s'; returns the actions (R, B) and rewards (R, B)."""
+    both = np.stack([rows, rows + 1], axis=1)  # (R, 2, B)
+    np.take(_plain(dataset.states), both.reshape(-1), axis=0, out=states.reshape(both.size, -1))
+    return _plain(dataset.actions)[rows].astype(np.int64), _plain(dataset.rewards)[rows].astype(np.float32)
 
 
 def _plain(array: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import CheckpointError, ParameterError
 from backchannel.learn._checkpoint import save_network
 from backchannel.learn._networks import QNetwork
-from backchannel.learn._samplers import Batch, SequenceSampler, TupleSampler
+from backchannel.learn._samplers import Batch, SequenceSampler, TupleSampler, gather_tuples
 from backchannel.learn._train import (
     TrainConfig,
     _Board,
@@ -107,7 +107,11 @@ class StackedQNetwork:
         """Every weight stacked, (R, *shape), by :class:`QNetwork`'s name (through the flat tensors' graph)."""
         if not self.flats:
             return dict(zip(self.names, self.stacked, strict=True))
-        return {name: torch.stack([self._view(f, i) for f in self.flats]) for i, name in enumerate(self.names)}
+        # one stack and one split: their backward is one cat and views (a slice per run and weight
+        # would write a zero-filled flat tensor each)
+        pieces = torch.split(torch.stack(self.flats), self.sizes, dim=1)
+        r = len(self.flats)
+        return {name: piece.view(r, *shape) for name, piece, shape in zip(self.names, pieces, self.shapes, strict=True)}
 
     def normalize_(self, x: torch.Tensor) -> torch.Tensor:
         """(x - mean) / std of each run's raw states x (R, ..., inputs), as :class:`QNetwork` computes it,
@@ -553,13 +557,13 @@ def _train_stacked(
 
         # the loop: one update of every run
         while any(m.live for m in members) and samples < first.samples:
-            drawn = [m.sampler.sample_into(m.rng, slices[r]) for r, m in enumerate(members)]
-            batch = Batch(
-                buffer,
-                torch.from_numpy(np.stack([a for a, _ in drawn])),
-                torch.from_numpy(np.stack([w for _, w in drawn])),
-                mask,
-            ).to(dev)
+            if first.recurrent:
+                drawn = [m.sampler.sample_into(m.rng, slices[r]) for r, m in enumerate(members)]  # type: ignore[union-attr]
+                actions, rewards = np.stack([a for a, _ in drawn]), np.stack([w for _, w in drawn])
+            else:
+                rows = np.stack([m.sampler.draw(m.rng) for m in members])  # type: ignore[union-attr]
+                actions, rewards = gather_tuples(ds, rows, slices)
+            batch = Batch(buffer, torch.from_numpy(actions), torch.from_numpy(rewards), mask).to(dev)
             z = online.normalize_(batch.states)  # the target's normalisation is the same buffers
             weights = online.weights()
             if first.recurrent:
