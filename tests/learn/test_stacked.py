@@ -159,6 +159,10 @@ def test_cli_trains_the_product(dataset: Path, tmp_path: Path, capsys: pytest.Ca
     assert code == 2 and "'cnn' is not one of" in err and not (tmp_path / "x").exists()
     code, _, err = run(capsys, "train", str(dataset), "--seed", "0,0", *options, "--out", str(tmp_path / "x"))
     assert code == 2 and "repeats a value" in err
+    # a product whose FC-LSTM windows cannot fit: refused before its MLP runs train
+    bad = ["--model", "mlp,fc-lstm", "--seq-len", "5000", *options, "--out", str(tmp_path / "x")]
+    code, _, err = run(capsys, "train", str(dataset), *bad)
+    assert code == 2 and "choose a shorter --seq-len" in err and not (tmp_path / "x").exists()
 
 
 def test_cli_with_single_values_trains_one_run_as_before(

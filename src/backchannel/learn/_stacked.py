@@ -284,6 +284,11 @@ def train_many(
         elif root.exists() and (not root.is_dir() or any(root.iterdir())):
             raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")
     configs = [config for _, config in runs]
+    if runs:  # the data each run needs, checked before any trains (a product fails whole or not at all)
+        resolve_device(device)
+        ds = Dataset(dataset_path)
+        for config in configs:
+            _data(ds, config)
     results: list[dict[str, Any] | None] = [None] * len(runs)
     options = {"progress": progress, "device": device, "tensorboard": tensorboard, "threads": threads}
     for group in stack_groups(configs) if stack else [[i] for i in range(len(runs))]:
@@ -311,6 +316,25 @@ def train_many(
     return [r for r in results if r is not None]
 
 
+def _data(
+    ds: Dataset, config: TrainConfig
+) -> tuple[list[Trajectory], list[Trajectory], TupleSampler | SequenceSampler]:
+    """A run's training and test splits and its sampler, checked as :func:`train` checks them."""
+    train_split, test_split = ds.split(config.fold, "train"), ds.split(config.fold, "test")
+    for part, split in (("train", train_split), ("test", test_split)):
+        if not split:
+            raise ParameterError(
+                f"{ds.path / 'folds.json'}: fold {config.fold}: expected trajectories in its {part} split, found none"
+            )
+    if config.recurrent:
+        return (
+            train_split,
+            test_split,
+            SequenceSampler(ds, train_split, config.sequences, config.seq_len, config.burn_in),
+        )
+    return train_split, test_split, TupleSampler(ds, train_split, config.batch)
+
+
 def _member(
     ds: Dataset, root: Path, config: TrainConfig, resume: bool, dev: torch.device, dataset_path: Any
 ) -> _Member:
@@ -320,23 +344,13 @@ def _member(
         remove_temporaries(root)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    train_split, test_split = ds.split(config.fold, "train"), ds.split(config.fold, "test")
-    for part, split in (("train", train_split), ("test", test_split)):
-        if not split:
-            raise ParameterError(
-                f"{ds.path / 'folds.json'}: fold {config.fold}: expected trajectories in its {part} split, found none"
-            )
+    train_split, test_split, sampler = _data(ds, config)
     net = _network(config, int(ds.states.shape[1]))
     mean, std = ds.normalization(config.fold)
     net.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
     target = copy.deepcopy(net)
     net.to(dev)
     target.to(dev)
-    sampler: TupleSampler | SequenceSampler
-    if config.recurrent:
-        sampler = SequenceSampler(ds, train_split, config.sequences, config.seq_len, config.burn_in)
-    else:
-        sampler = TupleSampler(ds, train_split, config.batch)
     m = _Member(root, config, net, target, rng, sampler, train_split, test_split, torch.get_rng_state(), None)
     m.checkpoint_state = checkpoint_state
     if checkpoint_state is not None:
