@@ -1189,6 +1189,16 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(train_args(m.dataset, tmp / "run", "--model", "fc-lstm", "--seq-len", "5000"), m.dataset)
 
 
+@case(
+    "train-product-seq-len",
+    "train",
+    "several models, one whose --seq-len fits no trajectory: refused before any run trains",
+    "choose a shorter --seq-len",
+)
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup(train_args(m.dataset, tmp / "runs", "--model", "mlp,fc-lstm", "--seq-len", "5000"), m.dataset)
+
+
 @case("train-burn-in", "train", "--burn-in not below --seq-len", "TrainConfig.burn_in=80 must be in [0, seq_len)")
 def _(m: Materials, tmp: Path) -> Setup:
     return Setup(train_args(m.dataset, tmp / "run", "--burn-in", "80"), "--burn-in 80")
