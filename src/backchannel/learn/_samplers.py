@@ -13,7 +13,7 @@ import torch
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
 
-__all__ = ["Batch", "SequenceSampler", "TupleSampler"]
+__all__ = ["Batch", "SequenceSampler", "TupleSampler", "gather_tuples"]
 
 
 @dataclass
@@ -41,8 +41,11 @@ class TupleSampler:
         self.rows = np.concatenate([np.arange(t.offset, t.offset + t.length - 1) for t in trajectories])
         self.batch = batch
 
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
+        return np.sort(self.rows[rng.integers(len(self.rows), size=self.batch)])
+
     def sample(self, rng: np.random.Generator) -> Batch:
-        rows = np.sort(self.rows[rng.integers(len(self.rows), size=self.batch)])
+        rows = self._draw(rng)
         both = np.stack([rows, rows + 1], axis=1)
         states = np.asarray(self.dataset.states[both.ravel()]).reshape(self.batch, 2, -1)
         return Batch(
@@ -51,6 +54,24 @@ class TupleSampler:
             torch.from_numpy(np.asarray(self.dataset.rewards[rows], np.float32)),
             torch.ones(self.batch, dtype=torch.bool),
         )
+
+    def draw(self, rng: np.random.Generator) -> np.ndarray:
+        """The rows (B,) of the tuples :meth:`sample` would draw with ``rng`` (s at a row, s' at the next);
+        a stack gathers the rows of all its runs at once (:func:`gather_tuples`)."""
+        return self._draw(rng)
+
+
+def gather_tuples(dataset: Dataset, rows: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tuples at ``rows`` (R, B) of several runs in one gather: states into ``states`` (R, 2, B, 209),
+    s then s'; returns the actions (R, B) and rewards (R, B)."""
+    both = np.stack([rows, rows + 1], axis=1)  # (R, 2, B)
+    np.take(_plain(dataset.states), both.reshape(-1), axis=0, out=states.reshape(both.size, -1))
+    return _plain(dataset.actions)[rows].astype(np.int64), _plain(dataset.rewards)[rows].astype(np.float32)
+
+
+def _plain(array: np.ndarray) -> np.ndarray:
+    """A memory map as a plain array view (the same pages, without np.memmap's per-index overhead)."""
+    return array.view(np.ndarray) if isinstance(array, np.memmap) else array
 
 
 class SequenceSampler:
@@ -72,12 +93,29 @@ class SequenceSampler:
             )
         self.batch, self.length, self.burn_in = batch, length, burn_in
 
-    def sample(self, rng: np.random.Generator) -> Batch:
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
         picks = rng.integers(len(self.trajectories), size=self.batch)
         starts = np.array(
             [self.trajectories[p].offset + rng.integers(self.trajectories[p].length - self.length) for p in picks]
         )
-        rows = starts[:, None] + np.arange(self.length + 1)[None, :]
+        rows: np.ndarray = starts[:, None] + np.arange(self.length + 1)[None, :]
+        return rows
+
+    def sample_into(self, rng: np.random.Generator, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The batch :meth:`sample` would draw with ``rng``, its states written into ``states``
+        (B, L + 1, 209; one run's slice of a stack's buffer, possibly a strided view); returns the
+        actions and rewards (B, L)."""
+        rows = self._draw(rng)
+        order = np.argsort(rows.ravel())
+        window, step = np.divmod(order, rows.shape[1])  # ``states`` may be a strided (time-major) view
+        states[window, step] = _plain(self.dataset.states)[rows.ravel()[order]]
+        return (
+            _plain(self.dataset.actions)[rows[:, :-1]].astype(np.int64),
+            _plain(self.dataset.rewards)[rows[:, :-1]].astype(np.float32),
+        )
+
+    def sample(self, rng: np.random.Generator) -> Batch:
+        rows = self._draw(rng)
         order = np.argsort(rows.ravel())
         flat = np.empty((rows.size, self.dataset.states.shape[1]), np.float32)
         flat[order] = np.asarray(self.dataset.states[rows.ravel()[order]])
