@@ -426,7 +426,13 @@ def _values(choices: tuple[str, ...] | None = None) -> Any:
 @click.option(
     "--tensorboard/--no-tensorboard", default=True, show_default=True, help="Mirror metrics to RUN/tensorboard."
 )
-@click.option("--threads", type=int, default=1, show_default=True, help="PyTorch CPU threads.")
+@click.option("--threads", type=int, default=1, show_default=True, help="PyTorch CPU threads (per process).")
+@click.option(
+    "--workers",
+    type=int,
+    default=None,
+    help="Processes for a product of runs (default: all cores); the RUN folders do not depend on it.",
+)
 @click.option("--resume", is_flag=True, help="Continue RUN from its last checkpoint.")
 def train_command(
     dataset_path: Path,
@@ -452,6 +458,7 @@ def train_command(
     device: str,
     tensorboard: bool,
     threads: int,
+    workers: int | None,
     resume: bool,
 ) -> None:
     """Learn a Q-function (or the supervised baseline) on one fold of DATASET; curves in RUN/metrics.csv.
@@ -504,7 +511,8 @@ def train_command(
         )
         return
     runs = [(out / run_name(*combination), config) for combination, config in zip(combinations, configs, strict=True)]
-    results = train_many(dataset_path, runs, resume=resume, **options)
+    _check_workers(workers)
+    results = train_many(dataset_path, runs, resume=resume, workers=workers, **options)
     for (run, _), result in zip(runs, results, strict=True):
         click.echo(
             f"{run}: {result['status']} after {result['samples']:,} samples ({result['updates']:,} updates)", err=True
@@ -795,14 +803,20 @@ def export_command(run: Path, fmt: str, out: Path) -> None:
 )
 @click.option("--quick", is_flag=True, help="A small simulated corpus and short runs: every figure in minutes.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="REPORT folder (rerun to resume).")
-def reproduce_command(corpus: str, quick: bool, out: Path) -> None:
+@click.option(
+    "--workers", type=int, default=None, help="Processes (default: all cores); the report does not depend on it."
+)
+def reproduce_command(corpus: str, quick: bool, out: Path, workers: int | None) -> None:
     """The paper's whole experiment: dataset, 5 folds x every model, evaluation, ground truth, the report."""
     from backchannel.report import ReproduceConfig, reproduce
 
     config = ReproduceConfig.quick() if quick else ReproduceConfig.full()
     if quick and corpus != "sim":
         config = ReproduceConfig(folds=config.folds, samples=config.samples, eval_every=config.eval_every)
-    index = reproduce(out, corpus=corpus, config=config, log=lambda m: click.echo(m, err=True), progress=True)
+    _check_workers(workers)
+    index = reproduce(
+        out, corpus=corpus, config=config, log=lambda m: click.echo(m, err=True), progress=True, workers=workers
+    )
     click.echo(f"wrote {index} and {out / 'report.md'}", err=True)
 
 

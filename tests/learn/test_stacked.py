@@ -244,3 +244,18 @@ def test_divergence_in_a_stack_stops_that_run_only(dataset: Path, tmp_path: Path
     assert metrics(tmp_path / "s" / "0")[-1] == metrics(tmp_path / "a" / "0")[-1]
     assert_same_run(tmp_path / "a" / "1", tmp_path / "s" / "1")
     assert np.isfinite(float(metrics(tmp_path / "s" / "1")[-1]["test_bellman_residual"]))
+
+
+def test_the_runs_do_not_depend_on_the_number_of_processes(dataset: Path, tmp_path: Path) -> None:
+    """The pieces of a product (a stack of MLPs, an FC-LSTM, a supervised run) on two processes: the
+    same RUN folders, byte for byte, as on one."""
+    configs = [small("mlp", "dqn", fold=k) for k in (0, 1)] + [small("fc-lstm", "dqn"), small("supervised")]
+    one = [(tmp_path / "one" / str(i), c) for i, c in enumerate(configs)]
+    two = [(tmp_path / "two" / str(i), c) for i, c in enumerate(configs)]
+    logged: list[str] = []
+    train_many(dataset, one, workers=1)
+    results = train_many(dataset, two, workers=2, log=logged.append)
+    assert [r["status"] for r in results] == ["finished"] * len(configs)
+    assert any("3 pieces on 2 processes" in line for line in logged)
+    for (a, _), (b, _) in zip(one, two, strict=True):
+        assert run_files(b) == run_files(a), b

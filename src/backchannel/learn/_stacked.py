@@ -263,6 +263,7 @@ def train_many(
     tensorboard: bool = True,
     threads: int | None = 1,
     stack: bool = True,
+    workers: int | None = 1,
     log: Callable[[str], None] = lambda message: None,
 ) -> list[dict[str, Any]]:
     """Train every (RUN, config) of ``runs`` on the dataset, the runs of one architecture stacked.
@@ -272,7 +273,9 @@ def train_many(
     that does not starts afresh, so a killed product of runs is resumed by the same call; runs whose
     checkpoints stand at different points train in separate stacks. ``stack=False`` trains every run
     alone (the reference the stacked runs are checked against); ``log`` hears which runs train
-    together. Returns each run's final status, in the order of ``runs``.
+    together. ``workers`` > 1 (None: every core) trains the independent pieces (a stack, or a run
+    alone) on that many spawned processes of ``threads`` threads each; every RUN folder ends the same
+    whatever the number. Returns each run's final status, in the order of ``runs``.
     """
     roots = [Path(r) for r, _ in runs]
     if len(set(map(os.path.abspath, roots))) != len(roots):
@@ -291,29 +294,58 @@ def train_many(
             _data(ds, config)
     results: list[dict[str, Any] | None] = [None] * len(runs)
     options = {"progress": progress, "device": device, "tensorboard": tensorboard, "threads": threads}
+    units: list[tuple[bool, list[int]]] = []  # (stacked, members): independent pieces of work
     for group in stack_groups(configs) if stack else [[i] for i in range(len(runs))]:
         by_position: dict[tuple[int, int, str], list[int]] = {}
         for i in group:
             by_position.setdefault(_position(roots[i], configs[i], resumes[i]), []).append(i)
         for (samples, _, status), members in by_position.items():
-            names = ", ".join(str(roots[i]) for i in members)
             # a stackable run trains stacked even when alone (R = 1): its numbers then do not depend on
             # which runs share its stack, so a resumed product ends in the same bytes as an uninterrupted one
             alone = not stack or _family(configs[members[0]]) is None
             if alone or status != "running" or samples >= configs[members[0]].samples:
-                for i in members:
-                    log(f"training {roots[i]}")
-                    results[i] = train(dataset_path, roots[i], configs[i], resume=resumes[i], **options)  # type: ignore[arg-type]
+                units += [(False, [i]) for i in members]
             else:
-                log(f"training {len(members)} run{'s' if len(members) > 1 else ''} stacked: {names}")
-                done = _train_stacked(
-                    dataset_path,
-                    [(roots[i], configs[i], resumes[i]) for i in members],
-                    **options,  # type: ignore[arg-type]
-                )
-                for i, result in zip(members, done, strict=True):
+                units.append((True, members))
+    jobs = [
+        (str(dataset_path), [(str(roots[i]), configs[i], resumes[i]) for i in members], stacked)
+        for stacked, members in units
+    ]
+    n = max(1, min(workers or len(os.sched_getaffinity(0)), len(jobs)))
+    if n == 1:
+        for (stacked, members), job in zip(units, jobs, strict=True):
+            names = ", ".join(str(roots[i]) for i in members)
+            log(f"training {len(members)} runs stacked: {names}" if stacked else f"training {names}")
+            for i, result in zip(members, _train_unit(*job, options), strict=True):
+                results[i] = result
+    else:  # one thread each in `n` spawned processes, the costliest pieces first; the bytes do not depend on n
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        order = sorted(range(len(jobs)), key=lambda u: -sum(_cost(configs[i]) for i in units[u][1]))
+        quiet = {**options, "progress": False}
+        log(f"training {len(runs)} runs as {len(jobs)} pieces on {n} processes")
+        with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {u: pool.submit(_train_unit, *jobs[u], quiet) for u in order}
+            for u in order:
+                for i, result in zip(units[u][1], futures[u].result(), strict=True):
                     results[i] = result
     return [r for r in results if r is not None]
+
+
+def _cost(config: TrainConfig) -> float:
+    """A rough relative cost of a run, to start the longest pieces first: a recurrent net's transition
+    costs several feed-forward ones (measured: about 5x on this CPU), LSTM-2's twice that."""
+    return float(config.samples) * (5.0 if config.recurrent else 1.0) * (2.0 if config.model == "lstm2" else 1.0)
+
+
+def _train_unit(
+    dataset_path: str, members: list[tuple[str, TrainConfig, bool]], stacked: bool, options: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """One independent piece of :func:`train_many`: a stack of runs, or one run alone."""
+    if stacked:
+        return _train_stacked(dataset_path, [(Path(r), c, again) for r, c, again in members], **options)
+    return [train(dataset_path, Path(r), c, resume=again, **options) for r, c, again in members]
 
 
 def _data(

@@ -115,8 +115,14 @@ def reproduce(
     config: ReproduceConfig | None = None,
     log: Callable[[str], None] = lambda message: None,
     progress: bool = False,
+    workers: int | None = None,
 ) -> Path:
-    """Run (or resume) the experiment into ``out``; returns the path of ``out/index.html``."""
+    """Run (or resume) the experiment into ``out``; returns the path of ``out/index.html``.
+
+    ``workers`` processes (None: every core) share the independent work: the corpus's dialogs, the
+    training's stacks and lone runs, the truth's replays. The report does not depend on the number.
+    """
+    n_workers = workers or len(os.sched_getaffinity(0))
     from backchannel.dataset import Dataset, build_dataset
     from backchannel.learn import LearnerConfig, TrainConfig, train_many
     from backchannel.report._render import render_report
@@ -149,7 +155,7 @@ def reproduce(
             if not _complete(corpus_path, sim, c.seed):  # else killed after simulating, before the marker
                 log(f"simulating {c.dialogs} dialogs x {c.minutes} min")
                 with clock("corpus"):
-                    simulate_corpus(corpus_path, config=sim, seed=c.seed, progress=progress)
+                    simulate_corpus(corpus_path, config=sim, seed=c.seed, progress=progress, workers=n_workers)
             _marker(work / "corpus.done", {"dialogs": c.dialogs})
     elif not corpus_path.exists():
         raise ParameterError(f"{corpus_path}: no such corpus")
@@ -187,7 +193,7 @@ def reproduce(
     if pending:
         log(f"training {len(pending)} runs ({c.samples:,} samples each), those of one architecture stacked")
         with clock("training"):
-            train_many(dataset_path, pending, resume=True, progress=progress, device="auto", log=log)
+            train_many(dataset_path, pending, resume=True, progress=progress, device="auto", workers=n_workers, log=log)
 
     # 3. evaluation
     from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
@@ -212,6 +218,7 @@ def reproduce(
                     deployed_dialogs=c.deployed_dialogs,
                     fqe=FQEConfig(updates=c.fqe_updates),
                     progress=progress,
+                    truth_workers=n_workers,
                 ),
                 truth=truth,
                 log=log,
