@@ -30,7 +30,7 @@ CONFIG = ReproduceConfig(
     models=tuple(m for m in MODELS if m.name in ("mlp", "fc-lstm-80", "supervised", "mlp-cql")),
 )
 
-_COMPUTE_TIME = re.compile(r" Compute time, summed over .*? in all [0-9.]+ min\.")
+_COMPUTE_TIME = re.compile(r" Wall time per stage, summed over .*? in all [0-9.]+ min\.")
 
 
 def _outputs(root: Path) -> dict[str, str]:
@@ -117,13 +117,12 @@ def test_reproduce_runs_end_to_end_and_resumes(finished: Finished, capsys: pytes
     assert (root / "work" / "runs" / "fold0" / "mlp" / "status.json").stat().st_mtime_ns == stamp
     timings = json.loads((root / "work" / "timings.json").read_text())
     assert timings["invocations"] == 2 and timings["stages"]["training"] == trained > 0  # none added by the rerun
-    assert set(timings["stages"]) == {
-        "corpus",
-        "dataset",
-        "training",
-        "evaluation (with ground truth)",
-        "evaluation, paper's protocol",
-    }
+    stages = set(timings["stages"])
+    evaluations = stages - {"corpus", "dataset", "training"}
+    assert {"corpus", "dataset", "training"} <= stages
+    side_by_side = {"evaluation (folds side by side)"}  # on more than one core
+    assert evaluations in (side_by_side, {"evaluation (with ground truth)", "evaluation, paper's protocol"})
+    assert set(timings["cpu"]) == stages and timings["cpu"]["training"] > 0  # the cores kept busy, per stage
     assert "summed over 2 invocations" in (root / "report.md").read_text()
     with pytest.raises(Exception, match="another experiment"):
         reproduce(root, config=ReproduceConfig.quick())

@@ -429,9 +429,14 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
     stages = timings.get("stages", {})
     if stages:
         n = timings.get("invocations", 0)
+        cpu = timings.get("cpu", {})
+
+        def cores(stage: str, wall: float) -> str:
+            return f" ({cpu[stage] / wall:.1f} cores busy)" if stage in cpu and wall > 0 else ""
+
         intro += (
-            f" Compute time, summed over {n} invocation{'s' if n != 1 else ''}: "
-            + ", ".join(f"{k} {v / 60:.1f} min" for k, v in stages.items())
+            f" Wall time per stage, summed over {n} invocation{'s' if n != 1 else ''}: "
+            + ", ".join(f"{k} {v / 60:.1f} min{cores(k, v)}" for k, v in stages.items())
             + f"; in all {sum(stages.values()) / 60:.1f} min."
         )
     _write(root, intro, sections)

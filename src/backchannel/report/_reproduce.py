@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -195,66 +196,83 @@ def reproduce(
         with clock("training"):
             train_many(dataset_path, pending, resume=True, progress=progress, device="auto", workers=n_workers, log=log)
 
-    # 3. evaluation
-    from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
-
-    for k in folds:
-        target = work / "eval" / f"fold{k}"
-        runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
-        if _evaluated(target / "results.json", runs):
-            continue
-        truth = simulated and k in c.truth_folds
-        log(f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}")
-        with clock("evaluation (with ground truth)" if truth else "evaluation"):
-            evaluate_runs(
-                runs,
-                dataset_path,
-                k,
-                target,
-                EvaluateConfig(
-                    ope=OPEConfig(),
-                    truth_per_trajectory=c.truth_per_trajectory,
-                    truth_fractions=c.truth_fractions,
-                    deployed_dialogs=c.deployed_dialogs,
-                    fqe=FQEConfig(updates=c.fqe_updates),
-                    progress=progress,
-                    truth_workers=n_workers,
-                ),
-                truth=truth,
-                log=log,
-            )
-    # 4. the paper's protocol beside it: per-step 0.95 / 0.05 policies, per-step kNN, step-wise WIS (no truth)
+    # 3. evaluation of every fold, and 4. the paper's protocol beside it (per-step 0.95 / 0.05 policies,
+    # per-step kNN, step-wise WIS; no truth): independent jobs, the ones with ground truth first
     from backchannel.actions import ActionModelConfig
+    from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig
 
+    jobs: list[tuple[str, str, list[Path], int, Path, EvaluateConfig, bool]] = []
     for k in folds:
-        target = work / "eval-paper" / f"fold{k}"
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
-        if _evaluated(target / "results.json", runs):
-            continue
-        log(f"fold {k}: the paper's protocol (per-step policies, per-step kNN, step-wise WIS)")
-        with clock("evaluation, paper's protocol"):
-            evaluate_runs(
-                runs,
-                dataset_path,
-                k,
-                target,
-                EvaluateConfig(
-                    ope=OPEConfig(),
-                    estimators=("step_wis", "trajectory_wis"),
-                    headline="step_wis",
-                    action_model=ActionModelConfig(kind="step"),
-                    behavior_source="knn",
-                    references=False,
-                    compare_oracle=False,
-                    deployed_dialogs=0,
-                    progress=progress,
-                ),
-                truth=False,
-                log=log,
-            )
+        truth = simulated and k in c.truth_folds
+        config = EvaluateConfig(
+            ope=OPEConfig(),
+            truth_per_trajectory=c.truth_per_trajectory,
+            truth_fractions=c.truth_fractions,
+            deployed_dialogs=c.deployed_dialogs,
+            fqe=FQEConfig(updates=c.fqe_updates),
+            progress=progress,
+            truth_workers=n_workers,
+        )
+        stage = "evaluation (with ground truth)" if truth else "evaluation"
+        what = f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}"
+        jobs.append((stage, what, runs, k, work / "eval" / f"fold{k}", config, truth))
+    for k in folds:
+        runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
+        config = EvaluateConfig(
+            ope=OPEConfig(),
+            estimators=("step_wis", "trajectory_wis"),
+            headline="step_wis",
+            action_model=ActionModelConfig(kind="step"),
+            behavior_source="knn",
+            references=False,
+            compare_oracle=False,
+            deployed_dialogs=0,
+            progress=progress,
+        )
+        what = f"fold {k}: the paper's protocol (per-step policies, per-step kNN, step-wise WIS)"
+        jobs.append(("evaluation, paper's protocol", what, runs, k, work / "eval-paper" / f"fold{k}", config, False))
+    jobs = [job for job in jobs if not _evaluated(job[4] / "results.json", job[2])]
+    jobs.sort(key=lambda job: not job[6])  # the longest (with truth) start first
+    if n_workers == 1 or len(jobs) < 2:
+        for stage, what, runs, k, target, config, truth in jobs:
+            log(what)
+            with clock(stage):
+                _evaluate_job(runs, dataset_path, k, target, config, truth, log)
+    else:  # the folds' evaluations side by side; a truth's replays take their own processes as well
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        log(f"evaluating {len(jobs)} folds and protocols on {n_workers} processes")
+        with clock("evaluation (folds side by side)"):
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=n_workers, mp_context=context) as pool:
+                futures = []
+                for _, what, runs, k, target, config, truth in jobs:
+                    quiet = dataclasses.replace(config, progress=False)
+                    futures.append(pool.submit(_evaluate_job, runs, dataset_path, k, target, quiet, truth, _say))
+                    log(f"{what} (in a worker process)")
+                for future in futures:
+                    future.result()
     clock.invocation_done()
     log("writing the report")
-    return render_report(root, command=_command(corpus, c))
+    index = render_report(root, command=_command(corpus, c))
+    log(f"timings (work/timings.json): {clock.summary()}")
+    return index
+
+
+def _say(message: str) -> None:
+    """A worker process's log line, on the terminal it shares with the parent."""
+    print(message, file=sys.stderr, flush=True)
+
+
+def _evaluate_job(
+    runs: list[Path], dataset: Path, fold: int, target: Path, config: Any, truth: bool, log: Callable[[str], None]
+) -> None:
+    """One fold's evaluation (a top-level function: it runs in a worker process too)."""
+    from backchannel.evaluate import evaluate_runs
+
+    evaluate_runs(runs, dataset, fold, target, config, truth=truth, log=log)
 
 
 def _evaluated(results: Path, runs: list[Path]) -> bool:
@@ -265,7 +283,7 @@ def _evaluated(results: Path, runs: list[Path]) -> bool:
 
 
 class _Clock:
-    """Compute time per stage, summed over every invocation, kept in ``timings.json`` as each piece finishes.
+    """Wall and CPU time per stage, summed over every invocation, kept in ``timings.json`` as each piece finishes.
 
     A resumed experiment reports what its finished work cost in all; the part of a piece that an
     interruption cut short is not counted (it is redone, and that is counted).
@@ -275,14 +293,33 @@ class _Clock:
         self.path = path
         data = json.loads(path.read_text()) if path.exists() else {}
         self.data: dict[str, Any] = data if "stages" in data else {"stages": {}, "invocations": 0}
+        self.data.setdefault("cpu", {})
+        self.started = time.perf_counter()
+
+    @staticmethod
+    def _cpu() -> float:
+        """CPU seconds of this process and of its finished children (the worker processes, once joined)."""
+        import resource
+
+        own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
     @contextlib.contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), self._cpu()
         yield
-        stages = self.data["stages"]
+        stages, cpu = self.data["stages"], self.data["cpu"]
         stages[stage] = stages.get(stage, 0.0) + time.perf_counter() - t0
+        cpu[stage] = cpu.get(stage, 0.0) + self._cpu() - c0
         _marker(self.path, self.data)
+
+    def summary(self) -> str:
+        """Each stage's wall time and the cores it kept busy (CPU time over wall time), and this run's total."""
+        stages, cpu = self.data["stages"], self.data["cpu"]
+        parts = [
+            f"{k} {v:.0f} s" + (f" ({cpu[k] / v:.1f} cores)" if k in cpu and v > 0 else "") for k, v in stages.items()
+        ]
+        return f"{'; '.join(parts)}; this invocation {time.perf_counter() - self.started:.0f} s wall clock"
 
     def invocation_done(self) -> None:
         self.data["invocations"] += 1
