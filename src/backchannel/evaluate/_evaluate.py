@@ -120,6 +120,11 @@ class EvaluateConfig:
         return dataclasses.asdict(self)
 
 
+_HOW = ("threads", "truth_workers", "progress")
+"""how an evaluation runs, not what it computes: left out of results.json, which is then the same bytes
+however many processes made it"""
+
+
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
     """Spearman's rank correlation (average ranks for ties); nan with fewer than 3 pairs."""
     a, b = np.asarray(x, float), np.asarray(y, float)
@@ -401,7 +406,7 @@ def _evaluate(
         "data_laugh_fraction": float(actions.mean()),
         "headline_estimator": c.headline,
         "action_model": model.to_dict(),
-        "config": c.to_dict(),
+        "config": {k: v for k, v in c.to_dict().items() if k not in _HOW},
         "behavior": {
             "source": c.behavior_source,
             "calibration": cal,
