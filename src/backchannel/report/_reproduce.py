@@ -205,7 +205,7 @@ def reproduce(
     for k in folds:
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
         truth = simulated and k in c.truth_folds
-        config = EvaluateConfig(
+        settings = EvaluateConfig(
             ope=OPEConfig(),
             truth_per_trajectory=c.truth_per_trajectory,
             truth_fractions=c.truth_fractions,
@@ -216,10 +216,10 @@ def reproduce(
         )
         stage = "evaluation (with ground truth)" if truth else "evaluation"
         what = f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}"
-        jobs.append((stage, what, runs, k, work / "eval" / f"fold{k}", config, truth))
+        jobs.append((stage, what, runs, k, work / "eval" / f"fold{k}", settings, truth))
     for k in folds:
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
-        config = EvaluateConfig(
+        settings = EvaluateConfig(
             ope=OPEConfig(),
             estimators=("step_wis", "trajectory_wis"),
             headline="step_wis",
@@ -231,14 +231,14 @@ def reproduce(
             progress=progress,
         )
         what = f"fold {k}: the paper's protocol (per-step policies, per-step kNN, step-wise WIS)"
-        jobs.append(("evaluation, paper's protocol", what, runs, k, work / "eval-paper" / f"fold{k}", config, False))
+        jobs.append(("evaluation, paper's protocol", what, runs, k, work / "eval-paper" / f"fold{k}", settings, False))
     jobs = [job for job in jobs if not _evaluated(job[4] / "results.json", job[2])]
     jobs.sort(key=lambda job: not job[6])  # the longest (with truth) start first
     if n_workers == 1 or len(jobs) < 2:
-        for stage, what, runs, k, target, config, truth in jobs:
+        for stage, what, runs, k, target, settings, truth in jobs:
             log(what)
             with clock(stage):
-                _evaluate_job(runs, dataset_path, k, target, config, truth, log)
+                _evaluate_job(runs, dataset_path, k, target, settings, truth, log)
     else:  # the folds' evaluations side by side; a truth's replays take their own processes as well
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -248,8 +248,8 @@ def reproduce(
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=n_workers, mp_context=context) as pool:
                 futures = []
-                for _, what, runs, k, target, config, truth in jobs:
-                    quiet = dataclasses.replace(config, progress=False)
+                for _, what, runs, k, target, settings, truth in jobs:
+                    quiet = dataclasses.replace(settings, progress=False)
                     futures.append(pool.submit(_evaluate_job, runs, dataset_path, k, target, quiet, truth, _say))
                     log(f"{what} (in a worker process)")
                 for future in futures:
