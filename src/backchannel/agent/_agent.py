@@ -1,13 +1,13 @@
 """The live agent: the user's audio in, one decision per 25 ms step out, in stream time.
 
-``Agent`` = the streaming extractor (the same code as the batch features, so streaming equals batch)
-+ the network stepping statefully (:mod:`backchannel.agent._model`) + the bout action model
+``Agent`` = the streaming features (one row of a :class:`BatchStreamingExtractor`, the same numbers
+as the batch features, so streaming equals batch) + the network stepping statefully (:mod:`backchannel.agent._model`) + the bout action model
 (:mod:`backchannel.actions`): a laugh starts only at a ready step (not laughing, the minimum gap
 passed), with the hazard the policy's choice gives it, and lasts a human length. It is the policy
 the simulator's truth deploys (``NetworkPolicy`` acting on its choice), run on a microphone.
 
 The first steps of a stream (before 1 s of history) have no state: their decisions say so
-(``ready_state`` False, no Q-values) and never laugh.
+(no Q-values) and never laugh.
 """
 
 from __future__ import annotations

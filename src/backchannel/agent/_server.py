@@ -4,10 +4,11 @@ Starlette on uvicorn (uvloop, the sans-I/O websockets implementation, no per-mes
 measured recipe of ``agent-anchors.md``). One app serves ``/ws`` (the protocol), ``/health``,
 ``/metrics`` (Prometheus text) and, with ``demo``, the browser page.
 
-Each session has its own :class:`~backchannel.agent._agent.Stream` (extractor, gate, draws) and a row
-of one shared network backend. The networks of all sessions step together: a frame's new states go
-to a :class:`Batcher`, which steps whatever is pending at that moment as one batch (it never waits
-for more), so sessions share the network's cost without waiting on each other. A session's reader
+Each session has its own :class:`~backchannel.agent._agent.Stream` (audio buffer and resampler,
+gate, draws) and a row of one shared batch extractor and network backend. The features and networks
+of all sessions step together: a frame's whole steps go to a :class:`Batcher`, which steps whatever
+is pending at that moment as one batch (it never waits for more), so sessions share the cost without
+waiting on each other. A session's reader
 processes one frame before it reads the next, so a client that sends faster than real time is slowed
 by TCP back-pressure (and, with ``pace: realtime``, held to at most ``max_lead_s`` ahead of the wall
 clock), never by unbounded buffers.
@@ -15,7 +16,8 @@ clock), never by unbounded buffers.
 Errors are JSON ``{"type": "error", "code": ..., "message": ...}``. Codes that leave the stream
 usable (``bad_json``, ``unknown_type``, ``bad_message``) keep the session open; the others
 (``unauthorized``, ``no_session``, ``bad_protocol``, ``bad_format``, ``bad_frame``,
-``frame_too_large``, ``session_exists``) close it (1008 policy, 1003 data).
+``frame_too_large``, ``session_exists``, ``busy``, ``bad_audio``) close it (1008 policy, 1003 data,
+1013 busy). ``--workers`` runs several such servers on one socket (:func:`serve`).
 """
 
 from __future__ import annotations
