@@ -125,7 +125,10 @@ class OnnxBackend:
         if not self.recurrent:
             (q,) = self.session.run(["q"], {"x": x})
             return np.asarray(q[:, 0], np.float64)
-        index = np.arange(self.h.shape[1]) if rows is None else np.asarray(rows, np.int64)
+        if rows is None:  # every row, in order (one agent): the state goes in and comes back whole
+            q, self.h, self.c = self.session.run(["q", "h1", "c1"], {"x": x, "h0": self.h, "c0": self.c})
+            return np.asarray(q[:, 0], np.float64)
+        index = np.asarray(rows, np.int64)
         q, h, c = self.session.run(["q", "h1", "c1"], {"x": x, "h0": self.h[:, index], "c0": self.c[:, index]})
         self.h[:, index], self.c[:, index] = h, c
         return np.asarray(q[:, 0], np.float64)
