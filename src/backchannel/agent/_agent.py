@@ -1,10 +1,11 @@
 """The live agent: the user's audio in, one decision per 25 ms step out, in stream time.
 
 ``Agent`` = the streaming features (one row of a :class:`BatchStreamingExtractor`, the same numbers
-as the batch features, so streaming equals batch) + the network stepping statefully (:mod:`backchannel.agent._model`) + the bout action model
-(:mod:`backchannel.actions`): a laugh starts only at a ready step (not laughing, the minimum gap
-passed), with the hazard the policy's choice gives it, and lasts a human length. It is the policy
-the simulator's truth deploys (``NetworkPolicy`` acting on its choice), run on a microphone.
+as the batch features, so streaming equals batch) + the network stepping statefully
+(:mod:`backchannel.agent._model`) + the bout action model (:mod:`backchannel.actions`): a laugh
+starts only at a ready step (not laughing, the minimum gap passed), with the hazard the policy's
+choice gives it, and lasts a human length. It is the policy the simulator's truth deploys
+(``NetworkPolicy`` acting on its choice), run on a microphone.
 
 The first steps of a stream (before 1 s of history) have no state: their decisions say so
 (no Q-values) and never laugh.
