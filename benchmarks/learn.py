@@ -9,9 +9,8 @@ Both single-threaded. The issue's goal is >= 10x d3rlpy.
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -20,8 +19,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
-from backchannel.dataset import Dataset, export_d3rlpy  # noqa: E402
 from backchannel.learn import LearnerConfig, TrainConfig, train  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _d3rlpy import PEER, d3rlpy_rate  # noqa: E402
 
 CACHE = Path(__file__).parent / ".cache"
 
@@ -67,30 +68,10 @@ def main() -> None:
     mlp = ours(dataset, "mlp", 2000)
     lstm = ours(dataset, "fc-lstm", 100)
     print(f"ours, MLP DQN, batch 256: {mlp:,.0f} transitions/s; FC-LSTM, 32 x L=80: {lstm:,.0f} transitions/s")
-    peer = Path(__file__).resolve().parent.parent / ".venv-peers" / "bin" / "python"
-    if not peer.exists():
+    d3 = d3rlpy_rate(dataset, 2000, PEER)
+    if d3 is None:
         print("d3rlpy: the peer environment is missing (make peers)")
         return
-    h5 = export_d3rlpy(Dataset(dataset), CACHE / "learn-bench.h5")
-    code = f"""
-import json, time, d3rlpy, torch
-torch.set_num_threads(1)
-with open({str(h5)!r}, "rb") as f:
-    rb = d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())
-dqn = d3rlpy.algos.DQNConfig(batch_size=256, learning_rate=1e-4, target_update_interval=1000,
-    encoder_factory=d3rlpy.models.VectorEncoderFactory(hidden_units=[100, 25])).create(device="cpu:0")
-dqn.build_with_dataset(rb)
-dqn.fit(rb, n_steps=200, n_steps_per_epoch=200, show_progress=False, save_interval=10**9,
-        logger_adapter=d3rlpy.logging.NoopAdapterFactory())
-start = time.perf_counter()
-dqn.fit(rb, n_steps=2000, n_steps_per_epoch=2000, show_progress=False, save_interval=10**9,
-        logger_adapter=d3rlpy.logging.NoopAdapterFactory())
-print(json.dumps({{"rate": 2000 * 256 / (time.perf_counter() - start)}}))
-"""
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([str(peer), "-W", "ignore", "-c", code], capture_output=True, text=True, env=env, check=True)
-    h5.unlink()
-    d3 = json.loads(done.stdout.strip().splitlines()[-1])["rate"]
     print(
         f"d3rlpy 2.8.1 DQN.fit, same network and batch: {d3:,.0f} transitions/s; ours is {mlp / d3:.1f}x (goal >= 10x)"
     )

@@ -19,9 +19,8 @@ compare like with like on a shared machine:
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -30,28 +29,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
-from backchannel.dataset import Dataset, export_d3rlpy  # noqa: E402
+from backchannel.dataset import Dataset  # noqa: E402
 from backchannel.learn import LearnerConfig, TrainConfig, train, train_many  # noqa: E402
 
-CACHE = Path(__file__).parent / ".cache"
-PEER = Path(__file__).resolve().parent.parent / ".venv-peers" / "bin" / "python"
+sys.path.insert(0, str(Path(__file__).parent))
+from _d3rlpy import PEER, d3rlpy_rate  # noqa: E402
 
-PEER_CODE = """
-import json, sys, time, d3rlpy, torch
-torch.set_num_threads(1)
-h5, steps = sys.argv[1], int(sys.argv[2])
-with open(h5, "rb") as f:
-    rb = d3rlpy.dataset.ReplayBuffer.load(f, d3rlpy.dataset.InfiniteBuffer())
-dqn = d3rlpy.algos.DQNConfig(batch_size=256, learning_rate=1e-4, target_update_interval=1000,
-    encoder_factory=d3rlpy.models.VectorEncoderFactory(hidden_units=[100, 25])).create(device="cpu:0")
-dqn.build_with_dataset(rb)
-dqn.fit(rb, n_steps=200, n_steps_per_epoch=200, show_progress=False, save_interval=10**9,
-        logger_adapter=d3rlpy.logging.NoopAdapterFactory())
-start = time.perf_counter()
-dqn.fit(rb, n_steps=steps, n_steps_per_epoch=steps, show_progress=False, save_interval=10**9,
-        logger_adapter=d3rlpy.logging.NoopAdapterFactory())
-print(json.dumps({"rate": steps * 256 / (time.perf_counter() - start)}))
-"""
+CACHE = Path(__file__).parent / ".cache"
 
 
 def config(model: str, updates: int, fold: int = 0, seed: int = 0) -> TrainConfig:
@@ -87,26 +71,6 @@ def stacked(dataset: Path, model: str, updates: int, runs: int) -> float:
         start = time.perf_counter()
         train_many(dataset, [(Path(tmp) / str(i), c) for i, c in enumerate(configs)], tensorboard=False)
         return sum(c.samples for c in configs) / (time.perf_counter() - start)
-
-
-def d3rlpy_rate(dataset: Path, updates: int, peer: Path) -> float | None:
-    """d3rlpy's `DQN.fit` transitions per second on the same data and network, or None without the peer."""
-    if not peer.exists():
-        return None
-    CACHE.mkdir(exist_ok=True)
-    h5 = export_d3rlpy(Dataset(dataset), CACHE / "learn-stacked-bench.h5")
-    try:
-        done = subprocess.run(
-            [str(peer), "-W", "ignore", "-c", PEER_CODE, str(h5), str(updates)],
-            capture_output=True,
-            text=True,
-            env={**os.environ, "OMP_NUM_THREADS": "1"},
-            check=True,
-        )
-    finally:
-        h5.unlink(missing_ok=True)
-    rate: float = json.loads(done.stdout.strip().splitlines()[-1])["rate"]
-    return rate
 
 
 def main() -> None:

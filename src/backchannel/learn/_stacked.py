@@ -49,7 +49,7 @@ from backchannel.learn._train import (
     _resumable,
     _save_state,
     _write_metrics,
-    bellman_residual,
+    metrics_row,
     resolve_device,
     train,
 )
@@ -511,22 +511,7 @@ def _finish(
 
 def _metrics_row(m: _Member, online: StackedQNetwork, r: int, ds: Dataset, started: float) -> dict[str, Any]:
     m.net.load_state_dict(online.state_dict(r))
-    m.net.eval()
-    gamma, limit = m.config.learner.gamma, m.config.eval_rows
-    tr, trq = bellman_residual(m.net, ds, m.train_split, gamma=gamma, limit=limit)
-    te, teq = bellman_residual(m.net, ds, m.test_split, gamma=gamma, limit=limit)
-    m.net.train()
-    return {
-        "samples": m.samples,
-        "updates": m.updates,
-        "loss": f"{m.loss_value:.6g}",
-        "train_bellman_residual": f"{tr:.6g}",
-        "test_bellman_residual": f"{te:.6g}",
-        "train_mean_q": f"{trq:.6g}",
-        "test_mean_q": f"{teq:.6g}",
-        "seconds": f"{time.perf_counter() - started:.1f}",
-        "status": "ok",
-    }
+    return metrics_row(m.net, ds, m.train_split, m.test_split, m.config, m.samples, m.updates, m.loss_value, started)
 
 
 def _train_stacked(

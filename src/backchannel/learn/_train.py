@@ -201,6 +201,39 @@ def bellman_residual(
         return float(np.mean(residual**2)), float(np.mean(taken))
 
 
+def metrics_row(
+    net: QNetwork,
+    ds: Dataset,
+    train_split: list[Trajectory],
+    test_split: list[Trajectory],
+    config: TrainConfig,
+    samples: int,
+    updates: int,
+    loss_value: float,
+    started: float,
+) -> dict[str, Any]:
+    """One row of ``metrics.csv``: eq. 5's Bellman residual and the mean Q on both splits, as printed.
+
+    Shared by a run trained alone and a run of a stack, whose rows must be the same text.
+    """
+    net.eval()
+    gamma, limit = config.learner.gamma, config.eval_rows
+    tr, trq = bellman_residual(net, ds, train_split, gamma=gamma, limit=limit)
+    te, teq = bellman_residual(net, ds, test_split, gamma=gamma, limit=limit)
+    net.train()
+    return {
+        "samples": samples,
+        "updates": updates,
+        "loss": f"{loss_value:.6g}",
+        "train_bellman_residual": f"{tr:.6g}",
+        "test_bellman_residual": f"{te:.6g}",
+        "train_mean_q": f"{trq:.6g}",
+        "test_mean_q": f"{teq:.6g}",
+        "seconds": f"{time.perf_counter() - started:.1f}",
+        "status": "ok",
+    }
+
+
 def _save_state(root: Path, state: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
     """Replace ``root/checkpoint`` (weights and state) as a whole: a kill leaves the old one or the new one."""
     with atomic_folder(root / "checkpoint") as tmp:
@@ -435,22 +468,7 @@ def train(
         board = _Board(root, tensorboard, samples)
 
         def metrics() -> dict[str, Any]:
-            net.eval()
-            gamma = config.learner.gamma
-            tr, trq = bellman_residual(net, ds, train_split, gamma=gamma, limit=config.eval_rows)
-            te, teq = bellman_residual(net, ds, test_split, gamma=gamma, limit=config.eval_rows)
-            net.train()
-            return {
-                "samples": samples,
-                "updates": updates,
-                "loss": f"{loss_value:.6g}",
-                "train_bellman_residual": f"{tr:.6g}",
-                "test_bellman_residual": f"{te:.6g}",
-                "train_mean_q": f"{trq:.6g}",
-                "test_mean_q": f"{teq:.6g}",
-                "seconds": f"{time.perf_counter() - started:.1f}",
-                "status": "ok",
-            }
+            return metrics_row(net, ds, train_split, test_split, config, samples, updates, loss_value, started)
 
         def checkpoint() -> None:
             tensors = {f"online.{k}": v for k, v in net.state_dict().items()}
