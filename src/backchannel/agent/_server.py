@@ -468,7 +468,7 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
             return FileResponse(path)
 
         routes += [Route("/", page), Route("/demo/{name}", page)]
-    return _App(Starlette(routes=routes), endpoint, metrics)
+    return _App(Starlette(routes=routes), endpoint)
 
 
 class _App:
@@ -479,8 +479,8 @@ class _App:
     The endpoint gets Starlette's own ``WebSocket`` over the raw ASGI channel instead.
     """
 
-    def __init__(self, http: Any, endpoint: Any, metrics: Metrics) -> None:
-        self.http, self.endpoint, self.metrics = http, endpoint, metrics
+    def __init__(self, http: Any, endpoint: Any) -> None:
+        self.http, self.endpoint = http, endpoint
 
     async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
         if scope["type"] == "websocket":

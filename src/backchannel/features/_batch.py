@@ -146,13 +146,6 @@ class BatchStreamingExtractor:
         ex.steps = int(self._frames_seen[row])
         return ex
 
-    def select(self, rows: np.ndarray) -> BatchStreamingExtractor:
-        """A new batch of copies of ``rows`` of this one."""
-        out = BatchStreamingExtractor(self.config, len(rows))
-        for name in _STATE:
-            setattr(out, name, getattr(self, name)[rows].copy())
-        return out
-
     def ensure(self, rows: int) -> None:
         """Grow to at least ``rows`` rows; the new ones start fresh streams."""
         if rows <= self.rows:
