@@ -325,11 +325,20 @@ def train_many(
         order = sorted(range(len(jobs)), key=lambda u: -sum(_cost(configs[i]) for i in units[u][1]))
         quiet = {**options, "progress": False}
         log(f"training {len(runs)} runs as {len(jobs)} pieces on {n} processes")
-        with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {u: pool.submit(_train_unit, *jobs[u], quiet) for u in order}
-            for u in order:
-                for i, result in zip(units[u][1], futures[u].result(), strict=True):
+        from concurrent.futures import as_completed
+
+        from tqdm import tqdm
+
+        with (
+            ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool,
+            tqdm(total=len(runs), unit="run", disable=not progress, desc="runs finished") as bar,
+        ):  # the workers train without bars of their own: this one counts the runs they finish
+            futures = {pool.submit(_train_unit, *jobs[u], quiet): u for u in order}
+            for future in as_completed(futures):
+                members = units[futures[future]][1]
+                for i, result in zip(members, future.result(), strict=True):
                     results[i] = result
+                bar.update(len(members))
     return [r for r in results if r is not None]
 
 

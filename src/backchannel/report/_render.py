@@ -434,9 +434,14 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
         def cores(stage: str, wall: float) -> str:
             return f" ({cpu[stage] / wall:.1f} cores busy)" if stage in cpu and wall > 0 else ""
 
+        def took(seconds: float) -> str:
+            return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.1f} min"
+
+        first = ("corpus", "dataset", "training")  # the pipeline's order, then the evaluations
+        ordered = [k for k in first if k in stages] + sorted(k for k in stages if k not in first)
         intro += (
             f" Wall time per stage, summed over {n} invocation{'s' if n != 1 else ''}: "
-            + ", ".join(f"{k} {v / 60:.1f} min{cores(k, v)}" for k, v in stages.items())
+            + ", ".join(f"{k} {took(stages[k])}{cores(k, stages[k])}" for k in ordered)
             + f"; in all {sum(stages.values()) / 60:.1f} min."
         )
     _write(root, intro, sections)
