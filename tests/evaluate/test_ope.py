@@ -451,3 +451,30 @@ def test_the_spearman_ceiling_and_the_data_needed() -> None:
     assert t["rmse_over_spread"] == pytest.approx(rmse / spread)
     assert t["data_needed"] == pytest.approx((rmse / spread / 0.25) ** 2)
     assert t["resolved_pairs"] == 1 and t["resolved_concordance"] == 1.0
+
+
+@pytest.mark.parametrize("partial", ["drop", "truncate"])
+def test_estimating_many_at_once_gives_each_estimators_own_result(partial: str) -> None:
+    """estimate_many shares the weights' passes among the estimators; every result is the estimator's alone."""
+    from backchannel.evaluate._ope import ESTIMATORS, estimate_many
+
+    rng = np.random.default_rng(5)
+    n = 3000
+    data = OPEData(
+        rewards=rng.random(n),
+        actions=(rng.random(n) < 0.1).astype(np.int64),
+        target_laugh=np.clip(rng.random(n) * 0.3, 0.01, 0.99),
+        behavior_laugh=np.full(n, 0.1),
+        lengths=np.array([1500, 900, 600]),
+        events=rng.poisson(0.2, n).astype(np.float64),
+        q_hat=rng.random((n, 2)) * 5,
+    )
+    config = OPEConfig(horizon=50, n_bootstrap=20, window=80, window_s=2.0, partial_windows=partial)
+    names = list(ESTIMATORS)
+    together = estimate_many(data, config, names)
+    assert list(together) == names
+    for name in names:
+        alone = ESTIMATORS[name](data, config)
+        assert together[name] == alone, name
+    with pytest.raises(ParameterError, match="unknown estimator"):
+        estimate_many(data, config, ["step_wis", "magic"])

@@ -10,7 +10,7 @@ import torch
 
 from backchannel import ParameterError
 from backchannel.dataset import ArrayTrajectory, Dataset, dataset_from_arrays
-from backchannel.evaluate._fqe import FQEConfig, fit_fqe
+from backchannel.evaluate._fqe import FQEConfig, fit_fqe, fit_fqe_many
 from backchannel.evaluate._targets import NetworkPolicy, laugh_scores, q_values, target_policies
 from backchannel.learn import NetworkConfig, QNetwork
 
@@ -37,7 +37,12 @@ def test_rate_policies_laugh_the_fraction_asked_for() -> None:
 
 
 def test_a_recurrent_policy_in_the_simulator_sees_what_it_sees_offline() -> None:
-    """Stepping NetworkPolicy row by row gives the probabilities of running the whole sequence at once."""
+    """Stepping NetworkPolicy row by row gives the probabilities of running the whole sequence at once.
+
+    The policy steps the network in NumPy (equal to PyTorch's forward to float32 rounding), so only a
+    score within rounding of the threshold may be decided otherwise: a rate policy's threshold is one
+    of the offline scores themselves.
+    """
     torch.manual_seed(0)
     net = QNetwork(NetworkConfig(kind="fc-lstm", inputs=6)).eval()
     x = np.random.default_rng(1).normal(size=(3, 50, 6)).astype(np.float32)
@@ -55,7 +60,9 @@ def test_a_recurrent_policy_in_the_simulator_sees_what_it_sees_offline() -> None
         view = View()
         view.observation = x[:, t]
         stepped.append(sim(view))
-    assert np.array_equal(np.stack(stepped, axis=1), policy.laugh_probability(whole))
+    tie = np.abs(whole - policy.threshold) < 1e-6
+    assert tie.sum() <= 2
+    assert np.array_equal(np.stack(stepped, axis=1)[~tie], policy.laugh_probability(whole)[~tie])
     acting = NetworkPolicy(net, policy, deterministic=True)  # as deployed: the choice, not 0.95 / 0.05
     acting.reset(3)
     view = View()
@@ -91,6 +98,42 @@ def test_fqe_recovers_the_closed_form_q_of_the_target_policy(tmp_path: Path) -> 
     assert np.all(error < 0.05 * np.abs(q_true).max()), (error, q_true)
     with pytest.raises(ParameterError, match="expected"):
         fit_fqe(ds, ds.trajectories, pi[s][:-1])
+
+
+def test_stacked_fqe_is_each_policys_fqe_alone(tmp_path: Path) -> None:
+    """fit_fqe_many's fits equal fit_fqe of each policy in turn (over target syncs), and do not mix.
+
+    Longer fits drift apart by rounding (training amplifies it), so the comparison is over 30 updates.
+    """
+    rng = np.random.default_rng(3)
+    ds = Dataset(dataset_from_arrays(tmp_path / "ds", [chain(rng, 700, 0.5) for _ in range(3)]))
+    n = len(ds.states)
+    pis = np.stack([np.full(n, 0.1), rng.random(n), np.full(n, 0.9)])
+    config = FQEConfig(updates=30, target_update=10, batch=64, gamma=0.9)
+    many = fit_fqe_many(ds, ds.trajectories, pis, config)
+    assert many.shape == (3, n, 2)
+    for p in range(3):
+        alone = fit_fqe(ds, ds.trajectories, pis[p], config)
+        assert np.allclose(many[p], alone, rtol=1e-5, atol=1e-5), np.abs(many[p] - alone).max()
+    assert np.abs(many[0] - many[2]).max() > 1e-3  # the fits' targets really differ
+    with pytest.raises(ParameterError, match="expected \\(policies"):
+        fit_fqe_many(ds, ds.trajectories, pis[:, :-1], config)
+
+
+def test_stacked_fqe_recovers_each_closed_form_q(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    ds = Dataset(dataset_from_arrays(tmp_path / "ds", [chain(rng, 6000, 0.5) for _ in range(3)]))
+    P = np.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.2], [0.3, 0.0, 0.7]])
+    R = np.array([[0.1, 0.0], [0.2, 1.0], [0.0, -0.5]])
+    pis = np.array([[0.2, 0.9, 0.1], [0.0, 0.7, 0.3]])
+    gamma = 0.9
+    s = ds.states[:].argmax(axis=1)
+    q = fit_fqe_many(ds, ds.trajectories, pis[:, s], FQEConfig(updates=3000, gamma=gamma, lr=3e-3, target_update=100))
+    for pi, q_fit in zip(pis, q, strict=True):
+        v = np.linalg.solve(np.eye(3) - gamma * P, (1 - pi) * R[:, 0] + pi * R[:, 1])
+        q_true = R + gamma * (P @ v)[:, None]
+        error = np.abs(q_fit - q_true[s]).max(axis=0)
+        assert np.all(error < 0.05 * np.abs(q_true).max()), (error, q_true)
 
 
 def test_q_values_follow_the_split_order(tmp_path: Path) -> None:

@@ -24,6 +24,7 @@ from backchannel.sim import (
     CallablePolicy,
     Estimate,
     OraclePolicy,
+    RandomBouts,
     SimConfig,
     branch_value,
     branch_values,
@@ -239,6 +240,60 @@ def test_several_policies_sharing_one_recording_pass_get_what_each_gets_alone() 
             assert np.array_equal(a.values, b.values) and np.array_equal(a.recorded, b.recorded)
 
 
+def test_rollouts_sharing_streams_get_what_each_gets_in_its_own() -> None:
+    """The truth keeps rollouts with one history as one row of the world, voices and extractor and
+    forks them where their actions part: the values are those of every rollout on its own row, bit
+    for bit -- with policies that watch the user's audio, and more streams than the world's response
+    hazard has entries (an array whose length once passed for a per-row one)."""
+    from backchannel.sim._world import response_hazard
+
+    c = SimConfig(dialogs=3, minutes=1.0)
+    weights = np.random.default_rng(0).normal(size=209).astype(np.float32) * 0.02
+
+    def policies() -> list[object]:
+        return [
+            None,
+            AlwaysNever(),
+            RandomBouts(c, fraction=0.05, seed=1),
+            RandomBouts(c, fraction=0.4, seed=1),
+            OraclePolicy(c),
+            lambda obs: 1 / (1 + np.exp(-(obs @ weights) - 2)),  # watches the states
+        ]
+
+    starts = [np.arange(100, c.n_steps - 250, 150)] * 3
+    kw = {"config": c, "seed": 3, "dialogs": [0, 1, 2], "starts": starts, "rollouts": 3, "horizon": 120}
+    assert 6 * 3 * len(starts[0]) * 3 > len(response_hazard(c))
+    shared = branch_values_many(policies(), **kw)
+    alone = branch_values_many(policies(), share_streams=False, **kw)
+    for per_shared, per_alone in zip(shared, alone, strict=True):
+        for a, b in zip(per_shared, per_alone, strict=True):
+            assert np.array_equal(a.values, b.values) and np.array_equal(a.recorded, b.recorded)
+    spread = np.concatenate([r.values.ravel() for r in shared[3]]) - np.concatenate(
+        [r.values.ravel() for r in shared[1]]
+    )
+    assert np.abs(spread).max() > 0  # the policies' rollouts did part
+
+
+def test_a_forked_world_row_retraces_its_parent() -> None:
+    from backchannel.sim._people import session_persons
+    from backchannel.sim._world import World, response_hazard
+
+    c = SimConfig(dialogs=2, minutes=1.0)
+    n = len(response_hazard(c))  # a row count equal to a shared array's length
+    pairs = [session_persons(c, 0, i % 2) for i in range(n)]
+    world = World(c, pairs, list(range(n)))
+    reference = World(c, pairs + [pairs[7], pairs[n - 1]], list(range(n)) + [7, n - 1])
+    for _ in range(30):
+        world.step()
+        reference.step()
+    world.fork(np.array([7, n - 1]))
+    assert world.n == n + 2
+    for _ in range(400):
+        a, b = world.step(), reference.step()
+        assert np.array_equal(a.ce, b.ce) and np.array_equal(a.engagement, b.engagement)
+        assert np.array_equal(a.laughing[[7, n - 1]], a.laughing[[n, n + 1]])
+
+
 def test_env_observation_is_the_extractors_state_of_the_user_microphone() -> None:
     """The observation is exactly what the toolkit's extractor makes of the user's microphone."""
     from backchannel import extract_states
@@ -280,3 +335,20 @@ def test_several_deployed_policies_in_one_world_get_what_each_gets_alone() -> No
     for make, row in zip(makers, together, strict=True):
         np.testing.assert_array_equal(deployed_values(make(), **kw), row)
     assert not np.array_equal(together[0], together[2])  # the listening policy acts
+
+
+def test_both_roles_in_one_deployed_world_draw_what_one_world_per_role_draws() -> None:
+    """The truth deploys both roles in one call (agent per dialog): the values of one call per role."""
+    from backchannel.sim import RandomBouts, deployed_values_many
+
+    c = SimConfig(dialogs=4, minutes=0.5)
+
+    def policies() -> list[object]:
+        return [None, AlwaysNever(), RandomBouts(c, fraction=0.1), OraclePolicy(c)]
+
+    kw = {"config": c, "seed": 3, "sessions": [0, 1]}
+    first = deployed_values_many(policies(), dialogs=4, agent=0, **kw)
+    second = deployed_values_many(policies(), dialogs=4, agent=1, first_dialog=4, **kw)
+    both = deployed_values_many(policies(), dialogs=8, agent=[0] * 4 + [1] * 4, **kw)
+    np.testing.assert_array_equal(both, np.concatenate([first, second], axis=1))
+    assert not np.array_equal(first, second)  # the roles' dialogs are independent

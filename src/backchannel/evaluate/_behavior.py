@@ -171,7 +171,9 @@ def _faiss_threads(threads: int) -> Iterator[Any]:
     import faiss
 
     before = faiss.omp_get_max_threads()
-    faiss.omp_set_num_threads(threads or len(os.sched_getaffinity(0)))
+    # 0: every core, unless this process is one of a pool's workers (one thread each: OMP_NUM_THREADS)
+    pooled = os.environ.get("OMP_NUM_THREADS") == "1"
+    faiss.omp_set_num_threads(threads or (1 if pooled else len(os.sched_getaffinity(0))))
     try:
         yield faiss
     finally:

@@ -28,9 +28,9 @@ from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
 from backchannel.dataset import Dataset
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_behavior, plot_calibration
-from backchannel.evaluate._fqe import FQEConfig, fit_fqe
+from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._onset import OnsetConfig, fit_onset_hazard, onset_features
-from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData
+from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, estimate_many
 from backchannel.evaluate._targets import (
     DEFAULT_FRACTIONS,
     GatedPolicy,
@@ -420,24 +420,22 @@ def _evaluate(
     identities: list[Any] = []  # what each wanted policy's truth depends on (the truth cache's key)
     columns: dict[str, np.ndarray] = {}
 
-    def estimate(pi: np.ndarray, dr: bool, label: str) -> dict[str, Any]:
-        data = dataclasses.replace(base, target_laugh=pi)
-        estimates: dict[str, Any] = {}
-        for estimator in c.estimators:
-            if estimator in ("weighted_dr", "per_decision_dr", "causal_wdr"):
-                if not dr:
-                    continue
-                if data.q_hat is None:
-                    log(f"{label}: fitted-Q evaluation")
-                    data = dataclasses.replace(data, q_hat=fit_fqe(ds, test, pi, c.fqe))
-            if estimator.startswith("causal") and data.events is None:
-                continue
-            estimates[estimator] = ESTIMATORS[estimator](data, opc).to_dict()
+    dr_estimators = [e for e in c.estimators if e in ("weighted_dr", "per_decision_dr", "causal_wdr")]
+
+    def estimate(pi: np.ndarray, q_hat: np.ndarray | None) -> dict[str, Any]:
+        data = dataclasses.replace(base, target_laugh=pi, q_hat=q_hat)
+        names = [
+            e
+            for e in c.estimators
+            if not (e in dr_estimators and q_hat is None) and not (e.startswith("causal") and data.events is None)
+        ]
+        estimates: dict[str, Any] = {k: v.to_dict() for k, v in estimate_many(data, opc, names).items()}
         if oracle_base is not None and c.headline in ESTIMATORS and not c.headline.endswith("_dr"):
             with_truth = dataclasses.replace(oracle_base, target_laugh=pi)
             estimates[f"{c.headline}@oracle_pi_b"] = ESTIMATORS[c.headline](with_truth, opc).to_dict()
         return estimates
 
+    pending: list[tuple[dict[str, Any], np.ndarray, bool]] = []  # (record, pi, with FQE): estimated below
     for run in runs:
         name = Path(run).name
         if name in results["runs"]:
@@ -461,8 +459,8 @@ def _evaluate(
                 "requested_fraction": policy.fraction,
                 "onsets_per_ready_step": float(np.mean(choose[ready])) if ready.any() else float("nan"),
                 "threshold": policy.threshold,
-                "estimates": estimate(pi, want_dr, f"{name} {policy.name}"),
             }
+            pending.append((record, pi, want_dr and bool(dr_estimators)))
             if truth and (policy.kind == "greedy" or policy.fraction in c.truth_fractions):
                 identities.append([name, policy.name, _model_digest(run), float(policy.threshold)])
                 wanted.append(
@@ -477,6 +475,16 @@ def _evaluate(
             entry["policies"][policy.name] = record
             columns[f"{name}:{policy.name}"] = pi
         results["runs"][name] = entry
+    # the doubly robust estimators' models: every policy's fitted-Q evaluation at once, stacked
+    with_fqe = [i for i, (_, _, dr) in enumerate(pending) if dr]
+    q_hats: dict[int, np.ndarray] = {}
+    if with_fqe:
+        log(f"fitted-Q evaluation of {len(with_fqe)} policies, stacked")
+        q_fitted = fit_fqe_many(ds, test, np.stack([pending[i][1] for i in with_fqe]), c.fqe)
+        q_hats = dict(zip(with_fqe, q_fitted, strict=True))
+    for i, (record, pi, _) in enumerate(pending):
+        record["estimates"] = estimate(pi, q_hats.get(i))
+    del q_hats
 
     if c.references and bout:
         refs: dict[str, tuple[np.ndarray, Callable[[Any], np.ndarray]]] = {
@@ -498,7 +506,7 @@ def _evaluate(
                 "kind": "reference",
                 "fraction": float(np.mean(model.realised_laughing(onset, lengths))),
                 "threshold": float("nan"),
-                "estimates": estimate(pi, False, ref),
+                "estimates": estimate(pi, None),
             }
             columns[f"reference:{ref}"] = pi
             if truth:

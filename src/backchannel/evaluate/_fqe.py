@@ -14,6 +14,12 @@ row (recurrent target policies included: their probabilities are computed before
 
 The output bias starts at mean(r) / (1 - γ), the value of a constant reward, so the
 bootstrap does not have to climb from 0 over hundreds of target syncs.
+
+:func:`fit_fqe_many` fits the Q-functions of several target policies on the same trajectories as
+one stacked model (:class:`~backchannel.learn.StackedQNetwork`): every fit starts from the same
+seed, so they share the initial weights and the sampled rows, and only their targets differ; each
+equals :func:`fit_fqe` of its policy alone to floating-point rounding, at a fraction of the cost
+(one evaluation scores every run's greedy policy; issue 15).
 """
 
 from __future__ import annotations
@@ -27,9 +33,9 @@ import torch.nn.functional as F
 
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
-from backchannel.learn import NetworkConfig, QNetwork
+from backchannel.learn import NetworkConfig, QNetwork, StackedQNetwork
 
-__all__ = ["FQEConfig", "fit_fqe"]
+__all__ = ["FQEConfig", "fit_fqe", "fit_fqe_many"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +58,21 @@ class FQEConfig:
             raise ParameterError("FQEConfig.gamma must be in [0, 1) and lr > 0")
 
 
+def _rows(
+    dataset: Dataset, trajectories: Sequence[Trajectory]
+) -> tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor]:
+    """The rows a fit draws from (every row but a trajectory's last, local indices), and the
+    trajectories' states, actions and rewards, concatenated in order."""
+    lengths = np.array([t.length for t in trajectories])
+    local_offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    starts = np.concatenate([np.arange(o, o + ln - 1) for o, ln in zip(local_offsets, lengths, strict=True)])
+    global_of = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
+    states = np.asarray(dataset.states[global_of], np.float32)
+    actions = torch.from_numpy(np.asarray(dataset.actions[global_of], np.int64))
+    rewards = torch.from_numpy(np.asarray(dataset.rewards[global_of], np.float32))
+    return starts, states, actions, rewards
+
+
 def fit_fqe(
     dataset: Dataset,
     trajectories: Sequence[Trajectory],
@@ -72,13 +93,8 @@ def fit_fqe(
         raise ParameterError(f"target_laugh has shape {target_laugh.shape}, expected ({n},) for these trajectories")
     torch.manual_seed(c.seed)
     rng = np.random.default_rng(c.seed)
-    local_offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    starts = np.concatenate([np.arange(o, o + ln - 1) for o, ln in zip(local_offsets, lengths, strict=True)])
-    global_of = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
-    states = np.asarray(dataset.states[global_of], np.float32)
+    starts, states, actions, rewards = _rows(dataset, trajectories)
     x = torch.from_numpy(states)
-    actions = torch.from_numpy(np.asarray(dataset.actions[global_of], np.int64))
-    rewards = torch.from_numpy(np.asarray(dataset.rewards[global_of], np.float32))
     pi = torch.from_numpy(np.stack([1 - target_laugh, target_laugh], axis=1).astype(np.float32))
 
     net = QNetwork(NetworkConfig(kind="mlp", inputs=states.shape[1]))
@@ -108,3 +124,75 @@ def fit_fqe(
             progress(1)
     with torch.no_grad():
         return np.concatenate([net(x[i : i + 65536])[0].numpy() for i in range(0, n, 65536)]).astype(np.float64)
+
+
+def fit_fqe_many(
+    dataset: Dataset,
+    trajectories: Sequence[Trajectory],
+    target_laughs: np.ndarray,
+    config: FQEConfig | None = None,
+) -> np.ndarray:
+    """q̂(s, a) (P, N, 2) of P target policies, ``target_laughs`` (P, N), fitted together.
+
+    The same fits as :func:`fit_fqe` of each policy in turn (same seed, rows and initial weights),
+    stacked: one batched update for all P per step.
+    """
+    c = config or FQEConfig()
+    lengths = np.array([t.length for t in trajectories])
+    n = int(lengths.sum())
+    target_laughs = np.asarray(target_laughs)
+    if target_laughs.ndim != 2 or target_laughs.shape[1] != n:
+        raise ParameterError(
+            f"target_laughs has shape {target_laughs.shape}, expected (policies, {n}) for these trajectories"
+        )
+    p = len(target_laughs)
+    if p == 0:
+        return np.zeros((0, n, 2))
+    torch.manual_seed(c.seed)
+    rng = np.random.default_rng(c.seed)
+    starts, states, actions, rewards = _rows(dataset, trajectories)
+    laugh = torch.from_numpy(target_laughs.astype(np.float32))
+    pi = torch.stack([1 - laugh, laugh], dim=2)  # (P, N, 2)
+
+    net = QNetwork(NetworkConfig(kind="mlp", inputs=states.shape[1]))  # the seed's weights, as fit_fqe's
+    net.set_normalization(torch.from_numpy(states.mean(axis=0)), torch.from_numpy(states.std(axis=0)))
+    last = net.body[-1] if isinstance(net.body, torch.nn.Sequential) else None
+    if isinstance(last, torch.nn.Linear):
+        with torch.no_grad():
+            last.bias.fill_(float(rewards.mean()) / (1 - c.gamma))
+    # every row normalised once, as each QNetwork would normalise it (the fits share the statistics)
+    z_all = (torch.from_numpy(states) - net.mean) / net.std
+    online = StackedQNetwork([net] * p, requires_grad=True)
+    target = StackedQNetwork([net] * p, requires_grad=False)
+    opt = torch.optim.Adam(online.flats, lr=c.lr)
+    for update in range(c.updates):
+        rows = torch.from_numpy(starts[rng.integers(len(starts), size=c.batch)])
+        with torch.no_grad():
+            nxt = (_shared_forward(target, z_all[rows + 1]) * pi[:, rows + 1]).sum(dim=2)
+            y = rewards[rows] + c.gamma * nxt  # (P, B)
+        q = _shared_forward(online, z_all[rows])
+        q = q.gather(2, actions[rows].view(1, -1, 1).expand(p, -1, 1))[..., 0]
+        # the sum of the fits' own mean squared errors: each fit's gradient is its own loss's
+        loss = F.mse_loss(q, y, reduction="none").mean(dim=1).sum()
+        opt.zero_grad()
+        loss.backward()  # type: ignore[no-untyped-call]
+        opt.step()
+        if (update + 1) % c.target_update == 0:
+            target.copy_from(online, range(p))
+    with torch.no_grad():
+        weights = online.weights()
+        out = [_shared_forward(online, z_all[i : i + 65536], weights) for i in range(0, n, 65536)]
+        return torch.cat(out, dim=1).numpy().astype(np.float64)
+
+
+def _shared_forward(
+    stack: StackedQNetwork, z: torch.Tensor, weights: dict[str, torch.Tensor] | None = None
+) -> torch.Tensor:
+    """The stacked MLP's Q-values (P, B, 2) of states z (B, inputs) that every fit shares: the first
+    layer is one matrix product for all P (wider and faster than P small ones)."""
+    w = stack.weights() if weights is None else weights
+    p, hidden, inputs = w["body.0.weight"].shape
+    h = F.linear(z, w["body.0.weight"].reshape(p * hidden, inputs), w["body.0.bias"].reshape(-1))
+    h = h.relu_().view(len(z), p, hidden).transpose(0, 1)
+    h = torch.baddbmm(w["body.2.bias"].unsqueeze(1), h, w["body.2.weight"].transpose(1, 2)).relu_()
+    return torch.baddbmm(w["body.4.bias"].unsqueeze(1), h, w["body.4.weight"].transpose(1, 2))

@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Literal, Protocol
@@ -75,6 +76,7 @@ from backchannel.errors import ParameterError
 
 __all__ = [
     "ESTIMATORS",
+    "estimate_many",
     "causal_wdr",
     "causal_wis",
     "OPEConfig",
@@ -581,9 +583,16 @@ def _window_weight_diagnostics(data: OPEData, config: OPEConfig, log_ratio: np.n
     return float(top - (np.log(total) - np.log(len(w)))), top10 / total
 
 
-def _run(data: OPEData, config: OPEConfig | None, plan: _Plan) -> OPEResult:
+def _run(
+    data: OPEData,
+    config: OPEConfig | None,
+    plan: _Plan,
+    stats: list[_Stats] | None = None,
+    diagnostics: tuple[float, float] | None = None,
+) -> OPEResult:
     config = config or OPEConfig()
-    stats = [_stats(data, config, kind, values[None], plan.log_ratio) for kind, values in plan.terms]
+    if stats is None:
+        stats = [_stats(data, config, kind, values[None], plan.log_ratio) for kind, values in plan.terms]
     n_windows = int(stats[0].alive[:, 0].sum())
     if n_windows == 0:
         longest = int(data.lengths.max())
@@ -615,7 +624,7 @@ def _run(data: OPEData, config: OPEConfig | None, plan: _Plan) -> OPEResult:
         )
         alpha = 1.0 - config.confidence
         low, high = (float(x) for x in np.quantile(boot, [alpha / 2, 1 - alpha / 2]))
-    largest, share = _window_weight_diagnostics(data, config, plan.log_ratio)
+    largest, share = diagnostics or _window_weight_diagnostics(data, config, plan.log_ratio)
     ess_last = float(ess[~np.isnan(ess)][-1])
     enough = ess_last >= max(config.min_ess, config.min_ess_share * n_windows)
     supported = bool(enough and not share > config.max_top10_share)
@@ -687,7 +696,7 @@ def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     >>> step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0)).value  # 1.25 + 0.5 * 2.5
     2.5
     """
-    return _run(data, config, _Plan("step_wis", ((_STEP, data.rewards),), True, data.log_ratios))
+    return _run(data, config, _plan_step_wis(data, config or OPEConfig()))
 
 
 def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -698,7 +707,7 @@ def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     With ``partial_windows='truncate'`` a cut window's weight is its rho at its own last step,
     normalised at each t over the windows alive at t. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _Plan("trajectory_wis", ((_FINAL, data.rewards),), True, data.log_ratios))
+    return _run(data, config, _plan_trajectory_wis(data, config or OPEConfig()))
 
 
 def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -710,7 +719,7 @@ def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult
     with the spread of rho_t, which at 40 Hz is huge: prefer the weighted estimators. ``inf``
     when the estimate is beyond float64. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _Plan("per_decision_is", ((_STEP, data.rewards),), False, data.log_ratios))
+    return _run(data, config, _plan_per_decision_is(data, config or OPEConfig()))
 
 
 def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -726,8 +735,7 @@ def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     :math:`\hat q` removes most of the weights' variance; a bad one costs little (consistent
     like step-WIS). Interval as in :func:`step_wis`.
     """
-    terms = _dr_terms(data, "weighted_dr")
-    return _run(data, config, _Plan("weighted_dr", terms, True, data.log_ratios))
+    return _run(data, config, _plan_weighted_dr(data, config or OPEConfig()))
 
 
 def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -737,8 +745,7 @@ def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult
     the true behaviour policy, whatever ``data.q_hat``; with the true Q its variance is that of the
     transitions alone. Interval as in :func:`step_wis`.
     """
-    terms = _dr_terms(data, "per_decision_dr")
-    return _run(data, config, _Plan("per_decision_dr", terms, False, data.log_ratios))
+    return _run(data, config, _plan_per_decision_dr(data, config or OPEConfig()))
 
 
 def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -749,7 +756,7 @@ def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     (paper: "the batch data consists of an average value of 21.47"). ``data.target_laugh`` is not
     used. Interval as in :func:`step_wis`; the ESS is the number of windows.
     """
-    return _run(data, config, _Plan("behavior_value", ((_STEP, data.rewards),), True, np.zeros(data.n_steps)))
+    return _run(data, config, _plan_behavior_value(data, config or OPEConfig()))
 
 
 def _causal_terms(
@@ -793,8 +800,7 @@ def causal_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     the value that the simulator's window truth measures; interval as in :func:`step_wis`.
     """
     c = config or OPEConfig()
-    terms, discounts = _causal_terms(data, c, "causal_wis")
-    return _run(data, c, _Plan("causal_wis", tuple(terms), True, data.log_ratios, tuple(discounts)))
+    return _run(data, c, _plan_causal_wis(data, c))
 
 
 def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -808,13 +814,7 @@ def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     variance. ``data.events`` and ``data.q_hat`` must be set.
     """
     c = config or OPEConfig()
-    terms, discounts = _causal_terms(data, c, "causal_wdr")
-    q_hat = data._require_q_hat("causal_wdr")
-    taken = np.where(data.actions == 1, q_hat[:, 1], q_hat[:, 0])
-    v_hat = (1.0 - data.target_laugh) * q_hat[:, 0] + data.target_laugh * q_hat[:, 1]
-    terms += [(_STEP, -taken), (_PREVIOUS, v_hat)]
-    discounts += [None, None]  # type: ignore[list-item]
-    return _run(data, c, _Plan("causal_wdr", tuple(terms), True, data.log_ratios, tuple(discounts)))
+    return _run(data, c, _plan_causal_wdr(data, c))
 
 
 ESTIMATORS: dict[str, OPEEstimator] = {
@@ -828,3 +828,88 @@ ESTIMATORS: dict[str, OPEEstimator] = {
     "behavior_value": behavior_value,
 }
 """The estimators by name (the name each puts in OPEResult.estimator)."""
+
+
+def _plan_step_wis(data: OPEData, config: OPEConfig) -> _Plan:
+    return _Plan("step_wis", ((_STEP, data.rewards),), True, data.log_ratios)
+
+
+def _plan_trajectory_wis(data: OPEData, config: OPEConfig) -> _Plan:
+    return _Plan("trajectory_wis", ((_FINAL, data.rewards),), True, data.log_ratios)
+
+
+def _plan_per_decision_is(data: OPEData, config: OPEConfig) -> _Plan:
+    return _Plan("per_decision_is", ((_STEP, data.rewards),), False, data.log_ratios)
+
+
+def _plan_behavior_value(data: OPEData, config: OPEConfig) -> _Plan:
+    return _Plan("behavior_value", ((_STEP, data.rewards),), True, np.zeros(data.n_steps))
+
+
+def _plan_weighted_dr(data: OPEData, config: OPEConfig) -> _Plan:
+    return _Plan("weighted_dr", _dr_terms(data, "weighted_dr"), True, data.log_ratios)
+
+
+def _plan_per_decision_dr(data: OPEData, config: OPEConfig) -> _Plan:
+    return _Plan("per_decision_dr", _dr_terms(data, "per_decision_dr"), False, data.log_ratios)
+
+
+def _plan_causal_wis(data: OPEData, config: OPEConfig) -> _Plan:
+    terms, discounts = _causal_terms(data, config, "causal_wis")
+    return _Plan("causal_wis", tuple(terms), True, data.log_ratios, tuple(discounts))
+
+
+def _plan_causal_wdr(data: OPEData, config: OPEConfig) -> _Plan:
+    terms, discounts = _causal_terms(data, config, "causal_wdr")
+    q_hat = data._require_q_hat("causal_wdr")
+    taken = np.where(data.actions == 1, q_hat[:, 1], q_hat[:, 0])
+    v_hat = (1.0 - data.target_laugh) * q_hat[:, 0] + data.target_laugh * q_hat[:, 1]
+    terms += [(_STEP, -taken), (_PREVIOUS, v_hat)]
+    discounts += [None, None]  # type: ignore[list-item]
+    return _Plan("causal_wdr", tuple(terms), True, data.log_ratios, tuple(discounts))
+
+
+_PLANS: dict[str, Callable[[OPEData, OPEConfig], _Plan]] = {
+    "causal_wis": _plan_causal_wis,
+    "causal_wdr": _plan_causal_wdr,
+    "step_wis": _plan_step_wis,
+    "trajectory_wis": _plan_trajectory_wis,
+    "per_decision_is": _plan_per_decision_is,
+    "weighted_dr": _plan_weighted_dr,
+    "per_decision_dr": _plan_per_decision_dr,
+    "behavior_value": _plan_behavior_value,
+}
+
+
+def estimate_many(data: OPEData, config: OPEConfig | None, names: Sequence[str]) -> dict[str, OPEResult]:
+    """Several estimators of one ``data`` at once: each result equals ``ESTIMATORS[name](data, config)``.
+
+    Most of an estimate's cost is the windows' weights: one exponential per window and step, for
+    every term of every estimator. Here the terms that share a log-weight kind and the same ratios
+    are summed in one pass over the weights (their values stacked), and the weight diagnostics are
+    computed once per set of ratios: for the seven estimators ``evaluate`` runs, 4 passes instead of 13.
+    """
+    c = config or OPEConfig()
+    unknown = [name for name in names if name not in _PLANS]
+    if unknown:
+        raise ParameterError(f"unknown estimator(s) {', '.join(unknown)}; choose among {', '.join(_PLANS)}")
+    plans = {name: _PLANS[name](data, c) for name in names}
+    ratios: dict[int, np.ndarray] = {}
+    groups: dict[tuple[int, int], list[np.ndarray]] = {}
+    for plan in plans.values():
+        ratios[id(plan.log_ratio)] = plan.log_ratio
+        for kind, values in plan.terms:
+            groups.setdefault((kind, id(plan.log_ratio)), []).append(values)
+    stacked = {key: _stats(data, c, key[0], np.stack(values), ratios[key[1]]) for key, values in groups.items()}
+    diagnostics = {key: _window_weight_diagnostics(data, c, log_ratio) for key, log_ratio in ratios.items()}
+    used = dict.fromkeys(groups, 0)
+    results = {}
+    for name, plan in plans.items():
+        stats = []
+        for kind, _ in plan.terms:
+            key = (kind, id(plan.log_ratio))
+            whole, i = stacked[key], used[key]
+            used[key] += 1
+            stats.append(dataclasses.replace(whole, sums=whole.sums[:, i : i + 1]))
+        results[name] = _run(data, c, plan, stats, diagnostics[id(plan.log_ratio)])
+    return results

@@ -189,10 +189,9 @@ def _run_jobs(
     n = max(1, min(workers, len(jobs)))
     if n == 1:
         return [function(policies, **job) for job in jobs]
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    from backchannel._workers import spawn_pool
 
-    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with spawn_pool(n) as pool:
         futures = [pool.submit(_job, function, policies, {**job, "progress": False}) for job in jobs]
         return [f.result() for f in futures]
 
@@ -223,23 +222,20 @@ def true_deployed_values(
     if not sessions:
         raise DataError("no trajectories to take the test sessions from")
     n = dialogs * len(sessions)
-    jobs = [
-        {
-            "config": origin.config,
-            "dialogs": n,
-            "seed": origin.seed,
-            "horizon": horizon,
-            "gamma": gamma,
-            "sessions": sessions,
-            "agent": agent,
-            "first_dialog": agent * n,  # the two roles get independent dialogs
-            "progress": progress,
-            "reward": reward,
-        }
-        for agent in (0, 1)
-    ]
-    parts = _run_jobs(deployed_values_many, list(make_policies()), jobs, workers)
-    return np.concatenate(parts, axis=1)
+    # both roles in one world (its per-step cost is mostly fixed, not per row); the two roles get
+    # independent dialogs, the agent's own n dialogs each
+    job = {
+        "config": origin.config,
+        "dialogs": 2 * n,
+        "seed": origin.seed,
+        "horizon": horizon,
+        "gamma": gamma,
+        "sessions": sessions,
+        "agent": [0] * n + [1] * n,
+        "progress": progress,
+        "reward": reward,
+    }
+    return np.asarray(_run_jobs(deployed_values_many, list(make_policies()), [job], workers)[0])
 
 
 def hidden_opportunities(trajectory: Trajectory, origin: SimulatedOrigin) -> np.ndarray:

@@ -155,6 +155,15 @@ class BatchStreamingExtractor:
             setattr(self, name, np.concatenate([getattr(self, name), getattr(fresh, name)]))
         self.rows = rows
 
+    def fork(self, parents: np.ndarray) -> None:
+        """Append one row per entry of ``parents``: a copy of that row's stream, to go on from here
+        (the truth's rollouts share a stream until their actions differ)."""
+        parents = np.asarray(parents, np.int64)
+        for name in _STATE:
+            value = getattr(self, name)
+            setattr(self, name, np.concatenate([value, value[parents]]))
+        self.rows += len(parents)
+
     def clear(self, row: int) -> None:
         """Row ``row`` starts a fresh stream (a new session reusing the row of one that ended)."""
         fresh = BatchStreamingExtractor(self.config, 1)

@@ -15,11 +15,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from backchannel.actions import ActionModel, BoutGate
 from backchannel.errors import ParameterError
 from backchannel.learn._networks import QNetwork
+from backchannel.learn._step import NetworkStep
 
 __all__ = ["NetworkPolicy", "TargetPolicy", "laugh_scores"]
 
@@ -80,22 +80,18 @@ class NetworkPolicy:
         self.net, self.policy, self.deterministic = net, policy, deterministic
         self.model = model if model is not None and model.config.kind == "bout" else None
         self.gate = BoutGate(self.model) if self.model is not None else None
-        self.state: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.network = NetworkStep(net)  # the network's own function, stepped in NumPy (small batches)
 
     def reset(self, n: int) -> None:
-        self.state = None
+        self.network.reset(n)
         if self.gate is not None:
             self.gate.reset(n)
 
-    @torch.no_grad()
     def __call__(self, view: object) -> np.ndarray:
-        obs = torch.from_numpy(np.asarray(view.observation, np.float32)).to(self.net.mean.device)  # type: ignore[attr-defined]
-        if self.net.recurrent:
-            q, self.state = self.net(obs[:, None], self.state)
-            q = q[:, 0]
-        else:
-            q = self.net(obs)[0]
-        scores = laugh_scores(q.cpu().numpy().astype(np.float64))
+        obs = np.asarray(view.observation, np.float32)  # type: ignore[attr-defined]
+        if self.network.recurrent and len(self.network.h) == 0:
+            self.network.reset(len(obs))
+        scores = laugh_scores(self.network.step(obs).astype(np.float64))
         choose = self.policy.chooses_laugh(scores)
         if self.gate is not None and self.model is not None:
             self.gate.observe(view.agent_laughing)  # type: ignore[attr-defined]

@@ -319,8 +319,7 @@ def train_many(
             for i, result in zip(members, _train_unit(*job, options), strict=True):
                 results[i] = result
     else:  # one thread each in `n` spawned processes, the costliest pieces first; the bytes do not depend on n
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+        from backchannel._workers import spawn_pool
 
         order = sorted(range(len(jobs)), key=lambda u: -sum(_cost(configs[i]) for i in units[u][1]))
         quiet = {**options, "progress": False}
@@ -330,7 +329,7 @@ def train_many(
         from tqdm import tqdm
 
         with (
-            ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool,
+            spawn_pool(n) as pool,
             tqdm(total=len(runs), unit="run", disable=not progress, desc="runs finished") as bar,
         ):  # the workers train without bars of their own: this one counts the runs they finish
             futures = {pool.submit(_train_unit, *jobs[u], quiet): u for u in order}

@@ -239,17 +239,16 @@ def reproduce(
             log(what)
             with clock(stage):
                 _evaluate_job(runs, dataset_path, k, target, settings, truth, log)
-    else:  # the folds' evaluations side by side; a truth's replays take their own processes as well
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+    else:  # the folds' evaluations side by side, one process (of one thread) each
+        from backchannel._workers import spawn_pool
 
         log(f"evaluating {len(jobs)} folds and protocols on {n_workers} processes")
         with clock("evaluation (folds side by side)"):
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=n_workers, mp_context=context) as pool:
+            with spawn_pool(n_workers) as pool:
                 futures = []
                 for _, what, runs, k, target, settings, truth in jobs:
-                    quiet = dataclasses.replace(settings, progress=False)
+                    # the cores are the pool's: a truth's replays stay in their job's process
+                    quiet = dataclasses.replace(settings, progress=False, truth_workers=1)
                     futures.append(pool.submit(_evaluate_job, runs, dataset_path, k, target, quiet, truth, _say))
                     log(f"{what} (in a worker process)")
                 for future in futures:

@@ -163,6 +163,13 @@ class RenderState:
         self.state = np.zeros((len(voices), 2, N_STATE))
         self.sample = np.zeros(len(voices), np.int64)
 
+    def fork(self, parents: np.ndarray) -> None:
+        """Append one row per entry of ``parents``, a copy of that row's memory (see ``World.fork``)."""
+        parents = np.asarray(parents, np.int64)
+        for name in ("voice", "seeds", "state", "sample"):
+            value = getattr(self, name)
+            setattr(self, name, np.concatenate([value, value[parents]]))
+
     @staticmethod
     def concat(parts: list[RenderState], rows: list[np.ndarray]) -> RenderState:
         """Rows of several render states stacked into one (copies)."""

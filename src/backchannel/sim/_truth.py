@@ -310,7 +310,7 @@ def deployed_values_many(
     horizon: int = 200,
     gamma: float = 0.99,
     sessions: Sequence[int] | None = None,
-    agent: int = 1,
+    agent: int | Sequence[int] = 1,
     first_dialog: int = 0,
     progress: bool = False,
     reward: RewardConfig | None = None,
@@ -318,21 +318,24 @@ def deployed_values_many(
     """(policies, dialogs): :func:`deployed_values` of several policies, run as rows of one world.
 
     Dialog ``i`` is between the persons of session ``sessions[i % len(sessions)]`` (by default
-    ``i % config.sessions``); person ``agent`` is controlled by the policy (``None``: the recorded
-    behaviour), the other is the user, whose microphone the policies hear. Dialog ``i`` draws the
-    randomness of dialog number ``first_dialog + i``, so disjoint ranges give independent dialogs.
-    Each policy gets exactly what it gets alone (the same dialogs, its own action draws); sharing
-    the world only saves time. ``progress`` shows a bar over the dialogs' steps. ``reward`` says which
-    events count (the dataset's ``RewardConfig``; default: the user's and the mutual ones).
+    ``i % config.sessions``); person ``agent`` (one for all dialogs, or one per dialog) is controlled
+    by the policy (``None``: the recorded behaviour), the other is the user, whose microphone the
+    policies hear. Dialog ``i`` draws the randomness of dialog number ``first_dialog + i``, so
+    disjoint ranges give independent dialogs. Each policy gets exactly what it gets alone (the same
+    dialogs, its own action draws: one stream per run of dialogs with the same agent, seeded by the
+    run's first dialog number, so the dialogs of both roles in one call draw what two calls, one per
+    role, would draw); sharing the world only saves time. ``progress`` shows a bar over the dialogs'
+    steps. ``reward`` says which events count (the dataset's ``RewardConfig``; default: the user's
+    and the mutual ones).
     """
     from tqdm import tqdm
 
     c = config or SimConfig()
     rw = reward_of(c, reward)
-    if agent not in (0, 1):
-        raise ValueError(f"agent must be 0 or 1, found {agent!r}")
+    agents = np.broadcast_to(np.asarray(agent, np.int64), (dialogs,)).copy()
+    if not np.isin(agents, (0, 1)).all():
+        raise ValueError(f"agent must be 0 or 1 (per dialog), found {agent!r}")
     chosen = [as_policy(p) for p in policies]
-    user = 1 - agent
     n_pol = len(chosen)
     rows = n_pol * dialogs
     of_session = list(sessions) if sessions is not None else list(range(c.sessions))
@@ -345,15 +348,22 @@ def deployed_values_many(
     ]
     seeds = one * n_pol
     groups = [np.arange(i * dialogs, (i + 1) * dialogs) for i in range(n_pol)]
+    agent_of = np.tile(agents, n_pol)  # per row
+    users = 1 - agent_of
     controlled = np.zeros((rows, 2), bool)
     for i, p in enumerate(chosen):
         if p is not None:
-            controlled[groups[i], agent] = True
+            controlled[groups[i], agent_of[groups[i]]] = True
             p.reset(dialogs)
     world = World(c, persons, seeds, controlled=controlled)
-    # each policy its own action draws, the same as alone; first_dialog 0 keeps the earlier seeds' values
-    samplers = [np.random.default_rng([seed, 8] + ([first_dialog] if first_dialog else [])) for _ in chosen]
-    users = np.full(rows, user, np.int64)
+    # each policy its own action draws, the same as alone, per run of dialogs of one agent (a run's
+    # first dialog number 0 keeps the earlier seeds' values)
+    runs = np.flatnonzero(np.r_[True, agents[1:] != agents[:-1]])
+    bounds = list(zip(runs, [*runs[1:], dialogs], strict=True))
+    samplers = [
+        [np.random.default_rng([seed, 8] + ([first_dialog + a] if first_dialog + a else [])) for a, _ in bounds]
+        for _ in chosen
+    ]
     ce = np.zeros((c.n_steps, rows), np.int64)
     listening = [i for i, p in enumerate(chosen) if p is not None and p.needs_observation]
     heard = np.concatenate([groups[i] for i in listening]) if listening else np.zeros(0, np.int64)
@@ -374,7 +384,7 @@ def deployed_values_many(
     ce[0] = user_events(hidden, users, rw)
     for k in tqdm(range(1, c.n_steps), desc="truth: deployed", unit="step", disable=not progress):
         if listening:
-            mic = mix(render_steps(audio, [_rows(hidden, heard)], c), c.crosstalk)[:, user]
+            mic = mix(render_steps(audio, [_rows(hidden, heard)], c), c.crosstalk)[np.arange(len(heard)), users[heard]]
             states, ready = batch.push(mic)
             obs[heard[ready]] = states[ready]
         actions = np.zeros(rows, np.int64)
@@ -384,7 +394,8 @@ def deployed_values_many(
                 continue
             g = groups[i]
             view = PolicyView(obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], t[g])
-            actions[g] = (samplers[i].random(dialogs) < p(view)).astype(np.int64)
+            draws = np.concatenate([sampler.random(b - a) for sampler, (a, b) in zip(samplers[i], bounds, strict=True)])
+            actions[g] = (draws < p(view)).astype(np.int64)
         hidden = world.step(actions)
         ce[k] = user_events(hidden, users, rw)
     values = np.array(
@@ -491,12 +502,16 @@ def branch_values_many(
     warm_up: int = 40,
     progress: bool = False,
     reward: RewardConfig | None = None,
+    share_streams: bool = True,
 ) -> list[list[BranchResult]]:
     """:func:`branch_values` for several policies at once: one recording pass shared by all of them.
 
     Returns, per policy, one result per dialog. The rollouts of different policies are rows of one
     vectorised world; each policy sees (and is reset for) its own rows only, with the same fresh
     randomness per (start, rollout) as when it runs alone. ``progress`` shows a bar per pass.
+    Rollouts with the same history so far share one row of the world, voices and extractor
+    (``share_streams=False`` gives every rollout its own from the start: the same values, at several
+    times the cost; the tests compare the two).
     """
 
     from tqdm import tqdm
@@ -549,47 +564,83 @@ def branch_values_many(
         if listening is not None:
             listening.push(mix(render_steps(render, [out], c), c.crosstalk)[:, user])
 
-    # 2. all rollouts of all branches of all dialogs at once
+    # 2. all rollouts of all branches of all dialogs at once. A *rollout* is a (policy, start, rollout)
+    # row; the world, the voices and the extractor hold one *stream* row per distinct history instead:
+    # rows fed the same actions from the same state are the same row, so a start's rollouts share one
+    # stream through the warm-up, and the policies' copies of a rollout share it until their actions
+    # part (most rollouts of policies that seldom laugh never do). ``slot`` maps rollouts to streams.
     one_policy = [(row, int(s), k) for row, st in enumerate(starts_sorted) for s in st for k in range(rollouts)]
     order = one_policy * len(chosen)
     policy_of = np.repeat(np.arange(len(chosen)), len(one_policy))
     groups = [np.flatnonzero(policy_of == i) for i in range(len(chosen))]
-    keys = [(row, s - warm_up) for row, s, _ in order]
-    one = [np.array([0])] * len(order)
-    world = World.concat([snapshots[key][0] for key in keys], one)
-    world.controlled = np.zeros((len(order), 2), bool)
     # rows of the behaviour (policy None) stay with the behaviour model, which alone retraces the recording
-    world.controlled[:, agent] = np.array([chosen[i] is not None for i in policy_of], bool)
+    acting = np.array([chosen[i] is not None for i in policy_of], bool)
+    start_of = {key: i for i, key in enumerate(sorted({(row, s) for row, s, _ in one_policy}))}
+    # a stream's first key: its start and whether a policy acts (2 x start + acting), then which rollout
+    first = np.array([start_of[(row, s)] * 2 + int(a) for (row, s, _), a in zip(order, acting, strict=True)])
+    if not share_streams:
+        first = first + 2 * len(start_of) * np.arange(len(order))  # every rollout its own stream
+    streams, slot = np.unique(first, return_inverse=True)
+    starts_of = sorted(start_of, key=start_of.__getitem__)
+    keys = [(row, s - warm_up) for row, s in (starts_of[v % (2 * len(start_of)) // 2] for v in streams)]
+    one = [np.array([0])] * len(streams)
+    world = World.concat([snapshots[key][0] for key in keys], one)
+    world.controlled = np.zeros((len(streams), 2), bool)
+    world.controlled[:, agent] = streams % 2 == 1
     audio = RenderState.concat([snapshots[key][1] for key in keys], one)
-    # one batched extractor continues every rollout's copy of its recording's extractor
+    # one batched extractor continues every stream's copy of its recording's extractor
     batch = BatchStreamingExtractor.from_extractors([snapshots[key][2] for key in keys]) if watch else None
+    del snapshots
+    obs = np.zeros((len(streams), 209), np.float32)
+    hidden: StepOut | None = None
+
+    def split(by: np.ndarray) -> None:
+        """Fork every stream whose rollouts now differ in ``by`` (small non-negative ints per rollout)."""
+        nonlocal slot, obs, hidden
+        width = int(by.max()) + 1
+        pairs, inverse = np.unique(slot * width + by, return_inverse=True)
+        parent = pairs // width
+        keeps = np.r_[True, parent[1:] != parent[:-1]]  # a stream's first value keeps its row
+        if keeps.all():
+            return
+        forks = parent[~keeps]
+        target = parent.copy()
+        target[~keeps] = world.n + np.arange(len(forks))
+        world.fork(forks)
+        audio.fork(forks)
+        if batch is not None:
+            batch.fork(forks)
+        obs = np.concatenate([obs, obs[forks]])
+        if hidden is not None:
+            hidden = _rows(hidden, np.r_[np.arange(len(hidden.ce)), forks])
+        slot = target[inverse]
+
     for i, p in enumerate(chosen):
         if p is not None:
             p.reset(len(groups[i]))
     dialog_of = np.array([row for row, _, _ in order])
     samplers = [np.random.default_rng([seed, 6, d, agent]) for d in dialogs]
     row_ce = np.zeros((len(order), warm_up + horizon + tail), np.int64)
-    obs = np.zeros((len(order), 209), np.float32)
-    hidden: StepOut | None = None
     users = np.full(len(order), user)
     for j in tqdm(range(warm_up + horizon + tail), desc="truth: rollouts", unit="step", disable=not progress):
-        step_index = world.t.copy()
-        if j == warm_up:
+        if j == warm_up:  # each rollout's fresh randomness from here on
+            split(np.array([k for _, _, k in order]))
+            representative = np.zeros(world.n, np.int64)
+            representative[slot] = np.arange(len(order))
             fresh: list[np.random.SeedSequence | int] = [
-                np.random.SeedSequence([seed, 5, dialogs[row], s, k]) for row, s, k in order
+                np.random.SeedSequence([seed, 5, dialogs[order[r][0]], order[r][1], order[r][2]])
+                for r in representative
             ]
-            world.reseed(np.arange(len(order)), fresh)
+            world.reseed(np.arange(world.n), fresh)
+        step_index = world.t[slot]
         if j < warm_up:
             actions = laughing[dialog_of, np.minimum(step_index, c.n_steps - 1)].astype(np.int64)
             if hidden is not None:
                 for i, p in enumerate(chosen):  # policies watch the prefix (recurrent memory, the laugh gate)
                     if p is not None:
-                        g = groups[i]
-                        p(
-                            PolicyView(
-                                obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], step_index[g]
-                            )
-                        )
+                        g, at = groups[i], slot[groups[i]]
+                        seen = obs[at] if p.needs_observation else None
+                        p(PolicyView(seen, _rows(hidden, at), users[g], step_index[g]))
         elif j < warm_up + horizon:
             u = np.empty(len(order))
             for row, rng in enumerate(samplers):  # the same draws for every policy's copy of a rollout
@@ -600,16 +651,20 @@ def branch_values_many(
             for i, p in enumerate(chosen):
                 if p is None:
                     continue
-                g = groups[i]
-                view = PolicyView(obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], step_index[g])  # type: ignore[arg-type]
+                g, at = groups[i], slot[groups[i]]
+                assert hidden is not None
+                view = PolicyView(obs[at] if p.needs_observation else None, _rows(hidden, at), users[g], step_index[g])
                 actions[g] = (u[g] < p(view)).astype(np.int64)
+            split(actions)
         else:
             if j == warm_up + horizon:
                 world.release(agent)  # the recorded behaviour takes over again
             actions = np.zeros(len(order), np.int64)
-        out = world.step(actions)
+        stream_actions = np.zeros(world.n, np.int64)
+        stream_actions[slot] = actions
+        out = world.step(stream_actions)
         hidden = out
-        row_ce[:, j] = np.where(step_index < c.n_steps, user_events(out, user, rw), 0)
+        row_ce[:, j] = np.where(step_index < c.n_steps, user_events(out, user, rw)[slot], 0)
         if batch is not None and j < warm_up + horizon:
             mic = mix(render_steps(audio, [out], c), c.crosstalk)[:, user]
             states, ready = batch.push(mic)

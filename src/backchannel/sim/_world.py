@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from backchannel.errors import ParameterError
 from backchannel.reward import CE_KINDS
 from backchannel.sim._config import SimConfig
 
@@ -212,6 +213,25 @@ class World:
         new.log = None
         new._open = {}
         return new
+
+    def fork(self, parents: np.ndarray) -> None:
+        """Append one row per entry of ``parents``: a copy of that row (state and generator), in place.
+
+        Rows that have been fed the same actions from the same state are the same row; the truth's
+        rollouts are kept as one row until their actions differ, then forked (``sim._truth``).
+        """
+        import copy
+
+        if self.log is not None:
+            raise ParameterError("World.fork: a world that keeps an event log cannot fork")
+        parents = np.asarray(parents, np.int64)
+        n = self.n
+        for name, value in list(vars(self).items()):
+            if name != "_hazard" and isinstance(value, np.ndarray) and value.shape[:1] == (n,):  # shared by all rows
+                setattr(self, name, np.concatenate([value, value[parents]]))
+        self.persons = self.persons + [self.persons[i] for i in parents]
+        self.generators = self.generators + [copy.deepcopy(self.generators[i]) for i in parents]
+        self.n = n + len(parents)
 
     def _reopen_laugh(self, row: int, person: int) -> None:
         """Continue the person's last laugh: take its logged event back and keep it open."""
