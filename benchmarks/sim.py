@@ -10,6 +10,9 @@
 4. Ground truth (a), deployed: 10 observation-driven policies over the same new dialogs of 4.5
    minutes, as rows of one world (``deployed_values_many``, what ``evaluate --truth`` does) against
    one policy alone (``deployed_values``), per dialog-step.
+5. Ground truth (b) of many policies at once, as ``evaluate --truth`` runs it (``branch_values_many``):
+   rollouts that share a history share one stream of the world, voices and extractor, against one
+   row per rollout (``share_streams=False``, the same values bit for bit), in the same run.
 """
 
 from __future__ import annotations
@@ -21,16 +24,20 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from backchannel.sim import (
+    AlwaysNever,
     BackchannelEnv,
     BackchannelVectorEnv,
     OraclePolicy,
     PolicyView,
+    RandomBouts,
     SimConfig,
     branch_values,
+    branch_values_many,
     deployed_values,
     deployed_values_many,
     simulate_corpus,
@@ -59,6 +66,7 @@ def main() -> None:
     parser.add_argument("--dialogs", type=int, default=151, help="dialogs to generate (scaled to 151)")
     parser.add_argument("--branches", type=int, default=2000)
     parser.add_argument("--deployed-dialogs", type=int, default=2, help="new dialogs per deployed policy")
+    parser.add_argument("--many-branches", type=int, default=120, help="branch points of the many-policy truth")
     args = parser.parse_args()
 
     config = dataclasses.replace(SimConfig(), dialogs=args.dialogs)
@@ -113,6 +121,32 @@ def main() -> None:
     print(
         f"ground truth (a), deployed: {1e3 * alone:.2f} ms per dialog-step alone, {1e3 * together:.2f} ms for "
         f"10 policies x {n} dialogs as one world ({alone / together:.1f}x)"
+    )
+
+    def policies() -> list[object]:
+        return [
+            None,
+            AlwaysNever(),
+            OraclePolicy(config),
+            *(RandomBouts(config, fraction=f, seed=1) for f in (0.01, 0.04, 0.2)),
+            *(LoudnessPolicy(240 + 20 * i) for i in range(6)),
+        ]
+
+    per_dialog = max(1, args.many_branches // 6)
+    starts = [np.linspace(100, config.n_steps - 300, per_dialog).astype(int) for _ in range(6)]
+    kw: dict[str, Any] = {"config": config, "seed": 0, "dialogs": list(range(6)), "starts": starts, "rollouts": 2}
+    timings = {}
+    for share in (True, False):
+        start = time.perf_counter()
+        values = branch_values_many(policies(), share_streams=share, **kw)
+        timings[share] = time.perf_counter() - start
+        flat = np.concatenate([r.values.ravel() for per in values for r in per])
+        if share:
+            shared = flat
+    assert np.array_equal(shared, flat)  # the same values bit for bit
+    print(
+        f"ground truth (b), 12 policies x {6 * per_dialog} branch points x 2 rollouts: shared streams "
+        f"{timings[True]:.0f} s, one row per rollout {timings[False]:.0f} s ({timings[False] / timings[True]:.1f}x)"
     )
 
 
