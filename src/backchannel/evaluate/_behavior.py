@@ -87,7 +87,7 @@ class BehaviorConfig:
     train_sample: int = 200_000
     """ivfpq: training states (drawn at random) that fit the PCA, the k-means lists and the codes"""
     threads: int = 0
-    """threads for faiss (0: every core this process may use)"""
+    """threads for faiss (0: OMP_NUM_THREADS where set, as in a pool's worker; else every core this process may use)"""
     chunk: int = 65_536
     """states standardised and added or searched at a time (bounds the memory of a pass)"""
     seed: int = 0
@@ -171,9 +171,10 @@ def _faiss_threads(threads: int) -> Iterator[Any]:
     import faiss
 
     before = faiss.omp_get_max_threads()
-    # 0: every core, unless this process is one of a pool's workers (one thread each: OMP_NUM_THREADS)
-    pooled = os.environ.get("OMP_NUM_THREADS") == "1"
-    faiss.omp_set_num_threads(threads or (1 if pooled else len(os.sched_getaffinity(0))))
+    # 0: OMP_NUM_THREADS where it is set (a pool's worker sets 1), else every core this process may use
+    default = os.environ.get("OMP_NUM_THREADS", "")
+    cores = int(default) if default.isdigit() and int(default) > 0 else len(os.sched_getaffinity(0))
+    faiss.omp_set_num_threads(threads or cores)
     try:
         yield faiss
     finally:

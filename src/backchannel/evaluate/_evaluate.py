@@ -84,7 +84,8 @@ class EvaluateConfig:
     """evaluate a run on a fold or dataset other than the one it was trained on (its training data would be
     scored as test data); marked in results.json"""
     truth_workers: int = 2
-    """processes for the ground truth's replays (the two roles replay independently; same values whatever)"""
+    """processes for the window truth's replays (the two roles replay independently; same values whatever);
+    the deployed truth runs both roles in one world, in this process"""
     fqe: FQEConfig = field(default_factory=FQEConfig)
     dr_policies: str = "greedy"
     """which policies get an FQE model for the doubly robust estimator: greedy | all"""
@@ -595,7 +596,6 @@ def _evaluate(
                     gamma=opc.gamma,
                     progress=c.progress,
                     reward=ds.reward_config,
-                    workers=c.truth_workers,
                 )
                 if not deterministic:
                     results["behavior"]["deployed"] = summary(d[0], "dialogs")

@@ -73,6 +73,18 @@ def _rows(
     return starts, states, actions, rewards
 
 
+def _start(states: np.ndarray, rewards: torch.Tensor, gamma: float) -> QNetwork:
+    """The fit's first network (torch's seed set before): the MLP, normalised by these states, its
+    output bias at the value of a constant reward."""
+    net = QNetwork(NetworkConfig(kind="mlp", inputs=states.shape[1]))
+    net.set_normalization(torch.from_numpy(states.mean(axis=0)), torch.from_numpy(states.std(axis=0)))
+    last = net.body[-1] if isinstance(net.body, torch.nn.Sequential) else None
+    if isinstance(last, torch.nn.Linear):
+        with torch.no_grad():
+            last.bias.fill_(float(rewards.mean()) / (1 - gamma))
+    return net
+
+
 def fit_fqe(
     dataset: Dataset,
     trajectories: Sequence[Trajectory],
@@ -97,14 +109,7 @@ def fit_fqe(
     x = torch.from_numpy(states)
     pi = torch.from_numpy(np.stack([1 - target_laugh, target_laugh], axis=1).astype(np.float32))
 
-    net = QNetwork(NetworkConfig(kind="mlp", inputs=states.shape[1]))
-    mean = states.mean(axis=0)
-    std = states.std(axis=0)
-    net.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
-    last = net.body[-1] if isinstance(net.body, torch.nn.Sequential) else None
-    if isinstance(last, torch.nn.Linear):
-        with torch.no_grad():
-            last.bias.fill_(float(rewards.mean()) / (1 - c.gamma))
+    net = _start(states, rewards, c.gamma)
     target = QNetwork(net.config)
     target.load_state_dict(net.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=c.lr)
@@ -154,12 +159,7 @@ def fit_fqe_many(
     laugh = torch.from_numpy(target_laughs.astype(np.float32))
     pi = torch.stack([1 - laugh, laugh], dim=2)  # (P, N, 2)
 
-    net = QNetwork(NetworkConfig(kind="mlp", inputs=states.shape[1]))  # the seed's weights, as fit_fqe's
-    net.set_normalization(torch.from_numpy(states.mean(axis=0)), torch.from_numpy(states.std(axis=0)))
-    last = net.body[-1] if isinstance(net.body, torch.nn.Sequential) else None
-    if isinstance(last, torch.nn.Linear):
-        with torch.no_grad():
-            last.bias.fill_(float(rewards.mean()) / (1 - c.gamma))
+    net = _start(states, rewards, c.gamma)  # the seed's weights, as fit_fqe's
     # every row normalised once, as each QNetwork would normalise it (the fits share the statistics)
     z_all = (torch.from_numpy(states) - net.mean) / net.std
     online = StackedQNetwork([net] * p, requires_grad=True)

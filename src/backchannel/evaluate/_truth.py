@@ -206,12 +206,12 @@ def true_deployed_values(
     gamma: float = 0.99,
     progress: bool = False,
     reward: RewardConfig | None = None,
-    workers: int = 1,
 ) -> np.ndarray:
     """(policies, 2 x sessions x dialogs): each policy deployed over whole new dialogs (None: the behaviour).
 
-    ``make_policies`` makes fresh policies for each role (the simulator policies as evaluated, or
-    acting on their choice alone).
+    ``make_policies`` makes the simulator policies (as evaluated, or acting on their choice alone).
+    Both roles run as rows of one world in this process: a world's step costs mostly the same for
+    twice the rows, so one world beats two processes of one world each on the same cores.
 
     The dialogs are between the persons of the sessions that ``trajectories`` come from (a fold's
     test sessions), ``dialogs`` per session with the policy as each person in turn; they are new
@@ -222,20 +222,19 @@ def true_deployed_values(
     if not sessions:
         raise DataError("no trajectories to take the test sessions from")
     n = dialogs * len(sessions)
-    # both roles in one world (its per-step cost is mostly fixed, not per row); the two roles get
-    # independent dialogs, the agent's own n dialogs each
-    job = {
-        "config": origin.config,
-        "dialogs": 2 * n,
-        "seed": origin.seed,
-        "horizon": horizon,
-        "gamma": gamma,
-        "sessions": sessions,
-        "agent": [0] * n + [1] * n,
-        "progress": progress,
-        "reward": reward,
-    }
-    return np.asarray(_run_jobs(deployed_values_many, list(make_policies()), [job], workers)[0])
+    # the two roles get independent dialogs, the agent's own n dialogs each
+    return deployed_values_many(
+        list(make_policies()),
+        config=origin.config,
+        dialogs=2 * n,
+        seed=origin.seed,
+        horizon=horizon,
+        gamma=gamma,
+        sessions=sessions,
+        agent=[0] * n + [1] * n,
+        progress=progress,
+        reward=reward,
+    )
 
 
 def hidden_opportunities(trajectory: Trajectory, origin: SimulatedOrigin) -> np.ndarray:
