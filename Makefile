@@ -4,7 +4,9 @@
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml Makefile | sha1sum | cut -c1-12)
+HASH   := $(shell cat pyproject.toml Makefile | sha1sum | cut -c1-12)
+RUN_STAMP := $(VENV)/.installed-run-$(HASH)
+STAMP  := $(VENV)/.installed-dev-$(HASH)
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 .PHONY: demo test test-fast bench lint format typecheck system-deps browser-deps peers clean
@@ -14,10 +16,16 @@ $(BIN)/python:
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 # torch is pinned to the CPU build that this machine keeps on disk, so no multi-GB CUDA build is pulled.
-$(STAMP): pyproject.toml Makefile | $(BIN)/python
+# The demo needs only the package and what it runs on; the tests add the dev tools and the peers.
+$(RUN_STAMP): pyproject.toml Makefile | $(BIN)/python
 	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e .
+	rm -f $(VENV)/.installed-run-*
+	touch $(RUN_STAMP)
+
+$(STAMP): $(RUN_STAMP)
 	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 $(BIN)/pip install --quiet -e ".[dev]"
-	rm -f $(VENV)/.installed-*
+	rm -f $(VENV)/.installed-dev-*
 	touch $(STAMP)
 
 # The peer libraries that cannot share .venv (d3rlpy 2.8.1 pins gymnasium 1.0): their own environment,
@@ -59,7 +67,7 @@ browser-deps:
 		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq chromium >/dev/null; }
 
 # the main job: the paper's experiment on a small simulated corpus, every figure (demo-output/index.html)
-demo: $(STAMP) system-deps
+demo: $(RUN_STAMP) system-deps
 	$(BIN)/backchannel reproduce --quick --out demo-output
 
 test: $(STAMP) $(PEERS_STAMP) system-deps browser-deps

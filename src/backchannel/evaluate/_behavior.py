@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from backchannel._io import atomic_savefig
+from backchannel._standardize import standardize
 from backchannel.errors import ParameterError
 
 if TYPE_CHECKING:
@@ -250,7 +251,7 @@ class BehaviorModel:
 
     def standardize(self, states: np.ndarray) -> np.ndarray:
         """(n, d) float32 C-contiguous ``(states - mean) / std``."""
-        return np.ascontiguousarray((np.asarray(states, np.float64) - self.mean) / self.std, dtype=np.float32)
+        return standardize(states, self.mean, self.std)
 
     def training_states(self, ids: np.ndarray) -> np.ndarray:
         """Raw training states (len(ids), d) of neighbour ids (sorted reads; works on memory maps)."""

@@ -231,11 +231,11 @@ def _onset_hazard(
     held = which[ready] >= len(train) - max(1, round(config.validation_share * len(train)))
     onsets = int(actions[ready].sum())
     log(f"behavior policy: onset hazard over {int(ready.sum()):,} ready training steps ({onsets} onsets)")
-    features = onset_features(np.asarray(ds.states[rows[ready]]), silent[ready], mean, std)
+    features = onset_features(ds.states, silent[ready], mean, std, rows=rows[ready])
     hazard = fit_onset_hazard(features, actions[ready], held, config, log=log)
     del features
     test_rows, _, test_silent, _, _ = ready_rows(test)
-    p = hazard.predict(onset_features(np.asarray(ds.states[test_rows]), test_silent, mean, std))
+    p = hazard.predict(onset_features(ds.states, test_silent, mean, std, rows=test_rows))
     log(f"behavior policy: onset hazard {hazard.kind} (lowest held-out log-loss)")
     return np.clip(p, 1e-9, 1 - 1e-9), hazard.report()
 
@@ -805,7 +805,9 @@ def _write_steps(
         """(n, width) bytes of the formatted values, padded with trailing spaces (int() and float() ignore them)."""
         distinct, found = np.unique(values, return_inverse=True)
         inverse: np.ndarray | None = found
-        if len(distinct) <= 64:  # the target policies take two values: format each distinct one once
+        # a policy's pi(laugh) takes few values (onset choices, the lengths' continuation hazard), and
+        # formatting is the cost (a few microseconds a value): each distinct value is formatted once
+        if len(distinct) <= max(64, len(values) // 8):
             strings = np.array([fmt % v for v in distinct])
         else:
             strings, inverse = np.char.mod(fmt, values), None

@@ -31,6 +31,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from backchannel._standardize import standardize
 from backchannel.errors import ParameterError
 
 __all__ = ["ONSET_MODELS", "OnsetConfig", "OnsetHazard", "fit_onset_hazard", "onset_features"]
@@ -80,15 +81,21 @@ class OnsetConfig:
         return dataclasses.asdict(self)
 
 
-def onset_features(states: np.ndarray, silent: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+def onset_features(
+    states: np.ndarray, silent: np.ndarray, mean: np.ndarray, std: np.ndarray, *, rows: np.ndarray | None = None
+) -> np.ndarray:
     """The standardised state and the agent's own history: log(1 + seconds since its last laugh), and its square.
 
     ``silent`` counts the steps since the agent's last laugh (``backchannel.actions.gate_trace``); it is
-    capped at 100 s so that the start of a dialog (no laugh yet) is not an outlier.
+    capped at 100 s so that the start of a dialog (no laugh yet) is not an outlier. ``states`` may be
+    a memory map and ``rows`` the rows of it to use (read block by block, never copied whole).
     """
-    x = ((np.asarray(states, np.float32) - mean) / std).astype(np.float32)
-    g = np.log1p(np.minimum(np.asarray(silent, np.float64), 4000) / 40.0).astype(np.float32)[:, None]
-    return np.concatenate([x, g, g * g], axis=1)
+    x = standardize(states, mean, std, rows=rows, columns=2)
+    g = np.log1p(np.minimum(np.asarray(silent, np.float64), 4000) / 40.0).astype(np.float32)
+    d = states.shape[1]
+    x[:, d] = g
+    x[:, d + 1] = g * g
+    return x
 
 
 def _log_loss(p: np.ndarray, y: np.ndarray) -> float:
