@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backchannel.dataset import build_dataset
+from backchannel.dataset import Dataset, build_dataset
 from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
 from backchannel.evaluate._ope import OPEData, causal_wis, step_wis
 from backchannel.evaluate._truth import simulated_origin
@@ -112,7 +112,8 @@ def test_the_truth_is_reused_when_only_the_estimation_changes(
     import backchannel.evaluate._truth as truth_module
 
     dataset, runs = trained
-    config = dataclasses.replace(small_config(), deployed_dialogs=0, estimators=("causal_wis",))
+    # in this process (truth_workers=1), where the replay below is replaced
+    config = dataclasses.replace(small_config(), deployed_dialogs=0, estimators=("causal_wis",), truth_workers=1)
     first = evaluate_runs(runs, dataset, 0, tmp_path / "eval", config, truth=True)
 
     def replay(*args: object, **kwargs: object) -> None:
@@ -129,6 +130,55 @@ def test_the_truth_is_reused_when_only_the_estimation_changes(
     # more rollouts (or other weights, windows, world) change the truth: it is replayed
     with pytest.raises(AssertionError, match="the world was replayed"):
         evaluate_runs(runs, dataset, 0, tmp_path / "eval", dataclasses.replace(config, truth_rollouts=2), truth=True)
+
+
+def test_a_truth_replayed_beside_the_estimators_gives_what_it_gives_inline(trained, tmp_path: Path) -> None:
+    dataset, runs = trained
+    inline = evaluate_runs(
+        runs, dataset, 0, tmp_path / "a", dataclasses.replace(small_config(), truth_workers=1), truth=True
+    )
+    beside = evaluate_runs(
+        runs, dataset, 0, tmp_path / "b", dataclasses.replace(small_config(), truth_workers=2), truth=True
+    )
+    # the window truth, the deployed truths and every estimate (as text: NaN, where a value is undefined, is
+    # unequal to itself)
+    assert json.dumps(beside, sort_keys=True, default=float).replace("/b/", "/a/") == json.dumps(
+        inline, sort_keys=True, default=float
+    )
+    assert "deployed" in beside["runs"]["mlp"]["policies"]["greedy"]
+    assert np.array_equal(
+        np.load(tmp_path / "a" / "truth_windows.npz")["values"], np.load(tmp_path / "b" / "truth_windows.npz")["values"]
+    )
+    assert (tmp_path / "a" / "steps.csv.gz").read_bytes() == (tmp_path / "b" / "steps.csv.gz").read_bytes()
+
+
+def test_a_truth_that_fails_beside_fails_the_evaluation_as_it_would_inline(trained) -> None:
+    from backchannel.evaluate._truth import TruthJob, truth_points
+
+    dataset, _ = trained
+    ds = Dataset(dataset)
+    test, origin = ds.split(0, "test"), simulated_origin(ds)
+    points = truth_points(test, origin, per_trajectory=1, horizon=40, seed=0)
+    errors = []
+    for background in (False, True):
+        job = TruthJob(
+            ["not a policy"],
+            [],
+            test,
+            points,
+            origin,
+            rollouts=1,
+            dialogs=0,
+            horizon=40,
+            gamma=0.99,
+            reward=ds.reward_config,
+            background=background,
+        )  # type: ignore[list-item]
+        with pytest.raises(Exception) as caught:
+            job.result()
+        errors.append((type(caught.value), str(caught.value)))
+        assert job._pool is None  # the process beside is gone
+    assert errors[0] == errors[1]
 
 
 def test_the_truth_needs_the_simulated_corpus(trained, tmp_path: Path) -> None:

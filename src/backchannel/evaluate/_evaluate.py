@@ -10,6 +10,7 @@ can recompute each estimate) and the figures.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import gzip
@@ -84,8 +85,9 @@ class EvaluateConfig:
     """evaluate a run on a fold or dataset other than the one it was trained on (its training data would be
     scored as test data); marked in results.json"""
     truth_workers: int = 2
-    """processes for the window truth's replays (the two roles replay independently; same values whatever);
-    the deployed truth runs both roles in one world, in this process"""
+    """processes for the ground truth: 1 replays it in this process after the estimates; more replays it
+    (windows, then deployed) in a process of its own while this one fits the behaviour policy and FQE and
+    runs the estimators (the same values either way)"""
     fqe: FQEConfig = field(default_factory=FQEConfig)
     dr_policies: str = "greedy"
     """which policies get an FQE model for the doubly robust estimator: greedy | all"""
@@ -298,7 +300,7 @@ def evaluate_runs(
 ) -> dict[str, Any]:
     """Evaluate ``runs`` on fold ``fold``'s test split of the dataset; write EVAL; return results.json's content.
 
-    With ``truth`` and ``truth_workers > 1`` the replays run in spawned processes, so a script that calls
+    With ``truth`` and ``truth_workers > 1`` the replays run in a spawned process, so a script that calls
     this needs the usual ``if __name__ == "__main__":`` guard (the CLI has it).
     """
     c = config or EvaluateConfig()
@@ -307,7 +309,8 @@ def evaluate_runs(
     before = torch.get_num_threads()
     torch.set_num_threads(max(1, c.threads))
     try:
-        return _evaluate(runs, dataset_path, fold, out, c, truth=truth, log=log)
+        with contextlib.ExitStack() as cleanup:  # a truth replaying beside is stopped if the evaluation fails
+            return _evaluate(runs, dataset_path, fold, out, c, truth=truth, log=log, cleanup=cleanup)
     finally:
         torch.set_num_threads(before)
 
@@ -321,6 +324,7 @@ def _evaluate(
     *,
     truth: bool,
     log: Callable[[str], None],
+    cleanup: contextlib.ExitStack,
 ) -> dict[str, Any]:
     root = Path(out)
     ds = Dataset(dataset_path)
@@ -359,35 +363,6 @@ def _evaluate(
         except BackchannelError:
             if truth or c.behavior_source == "oracle":
                 raise
-    onset_calibration: dict[str, Any] | None = None
-    onset_model: dict[str, Any] | None = None
-    if c.behavior_source == "oracle":
-        from backchannel.evaluate._truth import oracle_behavior
-
-        assert origin is not None
-        log("behavior policy: the simulator's true propensity (oracle)")
-        behavior_laugh = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
-        fitted = calibration(behavior_laugh, actions)
-        plot_calibration(fitted, root / "calibration.png")
-        cal = fitted.to_dict()
-    elif c.behavior_source == "bout":
-        hazard, onset_model = _behavior(ds, fold, c.behavior, root, log, onsets_at=model.gap, onset=c.onset)
-        onset_calibration = calibration(hazard[ready], actions[ready]).to_dict()  # where the weights come from
-        # inside a laugh the data's own length hazard; elsewhere (the gap too) the onset hazard
-        cont = model.continuation[np.minimum(elapsed, model.max_steps)]
-        behavior_laugh = np.clip(np.where(elapsed > 0, cont, hazard), 1e-9, 1 - 1e-9)
-        fitted = calibration(behavior_laugh, actions)
-        plot_calibration(fitted, root / "calibration.png")
-        cal = fitted.to_dict()
-    else:
-        behavior_laugh, cal = _behavior(ds, fold, c.behavior, root, log)
-    base = OPEData(rewards, actions, behavior_laugh, behavior_laugh, lengths, events=events)
-    oracle_base = None
-    if c.compare_oracle and bout and origin is not None and c.behavior_source != "oracle" and events is not None:
-        from backchannel.evaluate._truth import oracle_behavior
-
-        true_pb = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
-        oracle_base = OPEData(rewards, actions, true_pb, true_pb, lengths, events=events)
     opc = dataclasses.replace(c.ope, window=ds.reward_config.window_steps(step_s), window_s=ds.reward_config.window_s)
 
     points = None
@@ -398,7 +373,6 @@ def _evaluate(
         points = truth_points(test, origin, per_trajectory=c.truth_per_trajectory, horizon=opc.horizon, seed=opc.seed)
         log(f"ground truth: {len(points.step)} windows x {c.truth_rollouts} rollouts per policy")
 
-    behavior = ESTIMATORS["behavior_value"](base, opc).to_dict()
     results: dict[str, Any] = {
         "dataset": str(dataset_path),
         "fold": fold,
@@ -408,35 +382,15 @@ def _evaluate(
         "headline_estimator": c.headline,
         "action_model": model.to_dict(),
         "config": {k: v for k, v in c.to_dict().items() if k not in _HOW},
-        "behavior": {
-            "source": c.behavior_source,
-            "calibration": cal,
-            "onset_calibration": onset_calibration,
-            "onset_model": onset_model,
-            "value": behavior,
-        },
         "runs": {},
     }
     wanted: list[tuple[str, str, Callable[[bool], Any]]] = []  # (run, policy name, make its sim policy)
     identities: list[Any] = []  # what each wanted policy's truth depends on (the truth cache's key)
     columns: dict[str, np.ndarray] = {}
 
-    dr_estimators = [e for e in c.estimators if e in ("weighted_dr", "per_decision_dr", "causal_wdr")]
-
-    def estimate(pi: np.ndarray, q_hat: np.ndarray | None) -> dict[str, Any]:
-        data = dataclasses.replace(base, target_laugh=pi, q_hat=q_hat)
-        names = [
-            e
-            for e in c.estimators
-            if not (e in dr_estimators and q_hat is None) and not (e.startswith("causal") and data.events is None)
-        ]
-        estimates: dict[str, Any] = {k: v.to_dict() for k, v in estimate_many(data, opc, names).items()}
-        if oracle_base is not None and c.headline in ESTIMATORS and not c.headline.endswith("_dr"):
-            with_truth = dataclasses.replace(oracle_base, target_laugh=pi)
-            estimates[f"{c.headline}@oracle_pi_b"] = ESTIMATORS[c.headline](with_truth, opc).to_dict()
-        return estimates
-
+    # 1. every run's policies (what the truth replays needs: it starts before the estimators' work)
     pending: list[tuple[dict[str, Any], np.ndarray, bool]] = []  # (record, pi, with FQE): estimated below
+    dr_estimators = [e for e in c.estimators if e in ("weighted_dr", "per_decision_dr", "causal_wdr")]
     for run in runs:
         name = Path(run).name
         if name in results["runs"]:
@@ -476,17 +430,7 @@ def _evaluate(
             entry["policies"][policy.name] = record
             columns[f"{name}:{policy.name}"] = pi
         results["runs"][name] = entry
-    # the doubly robust estimators' models: every policy's fitted-Q evaluation at once, stacked
-    with_fqe = [i for i, (_, _, dr) in enumerate(pending) if dr]
-    q_hats: dict[int, np.ndarray] = {}
-    if with_fqe:
-        log(f"fitted-Q evaluation of {len(with_fqe)} policies, stacked")
-        q_fitted = fit_fqe_many(ds, test, np.stack([pending[i][1] for i in with_fqe]), c.fqe)
-        q_hats = dict(zip(with_fqe, q_fitted, strict=True))
-    for i, (record, pi, _) in enumerate(pending):
-        record["estimates"] = estimate(pi, q_hats.get(i))
-    del q_hats
-
+    references: list[tuple[dict[str, Any], np.ndarray]] = []  # (record, pi): estimated below, without FQE
     if c.references and bout:
         refs: dict[str, tuple[np.ndarray, Callable[[Any], np.ndarray]]] = {
             "never": (np.zeros(len(rows)), ReferenceOnset(model, "never")),
@@ -503,42 +447,133 @@ def _evaluate(
             else:
                 pi = model.target_laugh(choice, actions, lengths)
             onset = np.full(len(rows), model.base_onset) if ref == "random-bouts" else model.target_onset(choice)
-            entry["policies"][ref] = {
+            record = {
                 "kind": "reference",
                 "fraction": float(np.mean(model.realised_laughing(onset, lengths))),
                 "threshold": float("nan"),
-                "estimates": estimate(pi, None),
             }
+            entry["policies"][ref] = record
+            references.append((record, pi))
             columns[f"reference:{ref}"] = pi
             if truth:
                 identities.append(["reference", ref])
                 wanted.append(("reference", ref, lambda det, fn=onset_fn: GatedPolicy(model, fn)))  # type: ignore[misc]
         results["runs"]["reference"] = entry
 
+    # 2. the ground truth: cached, or replayed beside the estimators' work (in a process of its own when
+    # truth_workers > 1; the values are the same wherever they are computed)
+    truth_job: Any = None
+    cached_v: np.ndarray | None = None
+    truth_names = ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted]
+    truth_key = ""
+    greedy = [w for w in wanted if w[1] == "greedy"]
     if truth:
-        from backchannel.evaluate._truth import true_window_values
-
         assert origin is not None and points is not None
-        names = ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted]
-        key = _truth_key(ds, origin, points, identities, model, c, opc)
-        v = _cached_truth(root / "truth_windows.npz", key, names)
-        if v is not None:
+        truth_key = _truth_key(ds, origin, points, identities, model, c, opc)
+        cached_v = _cached_truth(root / "truth_windows.npz", truth_key, truth_names)
+        if cached_v is not None:
             log(f"ground truth: {len(wanted)} policies, cached in truth_windows.npz (same policies, windows and world)")
         else:
             log(f"ground truth: {len(wanted)} policies and the batch data, replayed together")
-            v = true_window_values(
-                [None] + [w[2](False) for w in wanted],
-                test,
-                points,
-                origin,
-                rollouts=c.truth_rollouts,
-                horizon=opc.horizon,
-                gamma=opc.gamma,
-                progress=c.progress,
-                reward=ds.reward_config,
-                workers=c.truth_workers,
+        if c.deployed_dialogs > 0:
+            log(
+                f"ground truth deployed: {len(greedy)} greedy policies and the batch data over "
+                f"{2 * c.deployed_dialogs} new dialogs per test session"
             )
-            _save_truth(root / "truth_windows.npz", v, names, points, key)
+        from backchannel.evaluate._truth import TruthJob
+
+        truth_job = TruthJob(
+            None if cached_v is not None else [None] + [w[2](False) for w in wanted],
+            [[None] + [w[2](det) for w in greedy] for det in (False, True)] if c.deployed_dialogs > 0 else [],
+            test,
+            points,
+            origin,
+            rollouts=c.truth_rollouts,
+            dialogs=c.deployed_dialogs,
+            horizon=opc.horizon,
+            gamma=opc.gamma,
+            reward=ds.reward_config,
+            progress=c.progress,
+            background=c.truth_workers > 1,
+        )
+        cleanup.callback(truth_job.close)
+
+    # 3. the behaviour policy
+    onset_calibration: dict[str, Any] | None = None
+    onset_model: dict[str, Any] | None = None
+    if c.behavior_source == "oracle":
+        from backchannel.evaluate._truth import oracle_behavior
+
+        assert origin is not None
+        log("behavior policy: the simulator's true propensity (oracle)")
+        behavior_laugh = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
+        fitted = calibration(behavior_laugh, actions)
+        plot_calibration(fitted, root / "calibration.png")
+        cal = fitted.to_dict()
+    elif c.behavior_source == "bout":
+        hazard, onset_model = _behavior(ds, fold, c.behavior, root, log, onsets_at=model.gap, onset=c.onset)
+        onset_calibration = calibration(hazard[ready], actions[ready]).to_dict()  # where the weights come from
+        # inside a laugh the data's own length hazard; elsewhere (the gap too) the onset hazard
+        cont = model.continuation[np.minimum(elapsed, model.max_steps)]
+        behavior_laugh = np.clip(np.where(elapsed > 0, cont, hazard), 1e-9, 1 - 1e-9)
+        fitted = calibration(behavior_laugh, actions)
+        plot_calibration(fitted, root / "calibration.png")
+        cal = fitted.to_dict()
+    else:
+        behavior_laugh, cal = _behavior(ds, fold, c.behavior, root, log)
+    base = OPEData(rewards, actions, behavior_laugh, behavior_laugh, lengths, events=events)
+    oracle_base = None
+    if c.compare_oracle and bout and origin is not None and c.behavior_source != "oracle" and events is not None:
+        from backchannel.evaluate._truth import oracle_behavior
+
+        true_pb = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
+        oracle_base = OPEData(rewards, actions, true_pb, true_pb, lengths, events=events)
+    behavior = ESTIMATORS["behavior_value"](base, opc).to_dict()
+    results["behavior"] = {
+        "source": c.behavior_source,
+        "calibration": cal,
+        "onset_calibration": onset_calibration,
+        "onset_model": onset_model,
+        "value": behavior,
+    }
+
+    # 4. the estimates of every policy
+    def estimate(pi: np.ndarray, q_hat: np.ndarray | None) -> dict[str, Any]:
+        data = dataclasses.replace(base, target_laugh=pi, q_hat=q_hat)
+        names = [
+            e
+            for e in c.estimators
+            if not (e in dr_estimators and q_hat is None) and not (e.startswith("causal") and data.events is None)
+        ]
+        estimates: dict[str, Any] = {k: v.to_dict() for k, v in estimate_many(data, opc, names).items()}
+        if oracle_base is not None and c.headline in ESTIMATORS and not c.headline.endswith("_dr"):
+            with_truth = dataclasses.replace(oracle_base, target_laugh=pi)
+            estimates[f"{c.headline}@oracle_pi_b"] = ESTIMATORS[c.headline](with_truth, opc).to_dict()
+        return estimates
+
+    # the doubly robust estimators' models: every policy's fitted-Q evaluation at once, stacked
+    with_fqe = [i for i, (_, _, dr) in enumerate(pending) if dr]
+    q_hats: dict[int, np.ndarray] = {}
+    if with_fqe:
+        log(f"fitted-Q evaluation of {len(with_fqe)} policies, stacked")
+        q_fitted = fit_fqe_many(ds, test, np.stack([pending[i][1] for i in with_fqe]), c.fqe)
+        q_hats = dict(zip(with_fqe, q_fitted, strict=True))
+    for i, (record, pi, _) in enumerate(pending):
+        record["estimates"] = estimate(pi, q_hats.get(i))
+    del q_hats
+    for record, pi in references:
+        record["estimates"] = estimate(pi, None)
+
+    # 5. the truth's summaries
+    if truth:
+        assert truth_job is not None and points is not None
+        replayed, deployed = truth_job.result()
+        if replayed is None:
+            assert cached_v is not None
+            v = cached_v
+        else:
+            v = replayed
+            _save_truth(root / "truth_windows.npz", v, truth_names, points, truth_key)
 
         # The behaviour's value over *every* window is known (the data's mean window return), and each
         # policy's rollouts share the behaviour replay's windows and fresh random numbers: so a policy's
@@ -577,30 +612,12 @@ def _evaluate(
             "spearman_ceiling": spearman_ceiling(_split_half(v)),
         }
         results["truth_table"] = truth_table(results)
-        if c.deployed_dialogs > 0:
-            from backchannel.evaluate._truth import true_deployed_values
-
-            greedy = [w for w in wanted if w[1] == "greedy"]
-            log(
-                f"ground truth deployed: {len(greedy)} greedy policies and the batch data over "
-                f"{2 * c.deployed_dialogs} new dialogs per test session"
-            )
-            for key, deterministic in (("deployed", False), ("deployed_acting", True)):
-                # every policy meets the same dialogs both times; the behaviour (None) is the same too
-                d = true_deployed_values(
-                    lambda det=deterministic: [None] + [w[2](det) for w in greedy],  # type: ignore[misc]
-                    test,
-                    origin,
-                    dialogs=c.deployed_dialogs,
-                    horizon=opc.horizon,
-                    gamma=opc.gamma,
-                    progress=c.progress,
-                    reward=ds.reward_config,
-                )
-                if not deterministic:
-                    results["behavior"]["deployed"] = summary(d[0], "dialogs")
-                for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
-                    results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
+        for key, d in zip(("deployed", "deployed_acting"), deployed, strict=False):
+            # every policy met the same dialogs both times; the behaviour (None) is the same too
+            if key == "deployed":
+                results["behavior"]["deployed"] = summary(d[0], "dialogs")
+            for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
+                results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
     _write_results_csv(root / "results.csv", results)
     counted = events if events is not None else np.full(len(rows), np.nan)
     _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, counted, behavior_laugh, columns)

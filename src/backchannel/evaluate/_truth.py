@@ -29,6 +29,7 @@ from backchannel.sim import SimConfig, SimPolicy, branch_values_many, deployed_v
 from backchannel.sim._corpus import dialog_ids, speaker_ids
 
 __all__ = [
+    "TruthJob",
     "SimulatedOrigin",
     "hidden_opportunities",
     "opportunity_open",
@@ -274,3 +275,93 @@ def opportunity_open(trajectories: Sequence[Trajectory], origin: SimulatedOrigin
             is_open |= (steps >= start) & (steps < end)
         out.append(is_open)
     return np.concatenate(out)
+
+
+def _window_and_deployed(
+    window: Sequence[SimPolicy | None] | None,
+    deployed: Sequence[Sequence[SimPolicy | None]],
+    trajectories: Sequence[Trajectory],
+    points: TruthPoints,
+    origin: SimulatedOrigin,
+    settings: dict[str, Any],
+) -> tuple[np.ndarray | None, list[np.ndarray]]:
+    """The window truth of ``window`` (None: not wanted) and the deployed truth of each list in ``deployed``."""
+    common = {k: settings[k] for k in ("horizon", "gamma", "progress", "reward")}
+    v = None
+    if window is not None:
+        v = true_window_values(
+            window, trajectories, points, origin, rollouts=settings["rollouts"], workers=settings["workers"], **common
+        )
+    d = [
+        true_deployed_values(lambda p=list(policies): p, trajectories, origin, dialogs=settings["dialogs"], **common)  # type: ignore[misc]
+        for policies in deployed
+    ]
+    return v, d
+
+
+class TruthJob:
+    """The window and deployed truths of a fold's policies, computed in this process or in one beside it.
+
+    ``background=True`` starts them at once in a spawned process of one thread, so that the
+    evaluation's own work (the behaviour policy, fitted-Q evaluation, the estimators) runs meanwhile;
+    :meth:`result` waits for them. The values are the same wherever they are computed (the
+    simulator's randomness is its own, seeded per dialog and window). An evaluation that fails
+    first stops the process (:meth:`close`).
+    """
+
+    def __init__(
+        self,
+        window: Sequence[SimPolicy | None] | None,
+        deployed: Sequence[Sequence[SimPolicy | None]],
+        trajectories: Sequence[Trajectory],
+        points: TruthPoints,
+        origin: SimulatedOrigin,
+        *,
+        rollouts: int,
+        dialogs: int,
+        horizon: int,
+        gamma: float,
+        reward: RewardConfig | None,
+        progress: bool = False,
+        background: bool = False,
+    ) -> None:
+        settings = {
+            "rollouts": rollouts,
+            "dialogs": dialogs,
+            "horizon": horizon,
+            "gamma": gamma,
+            "reward": reward,
+            "progress": progress,
+            "workers": 1,
+        }
+        self._args = (window, deployed, trajectories, points, origin, settings)
+        self._pool: Any = None
+        self._pending: Any = None
+        if background:
+            import multiprocessing
+
+            from backchannel._workers import one_thread
+
+            self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=one_thread)
+            self._pending = self._pool.apply_async(_window_and_deployed, self._args)
+
+    def result(self) -> tuple[np.ndarray | None, list[np.ndarray]]:
+        """(window values or None, deployed values per list), as from :func:`true_window_values` and so on."""
+        if self._pool is None:
+            return _window_and_deployed(*self._args)
+        try:
+            out: tuple[np.ndarray | None, list[np.ndarray]] = self._pending.get()
+        except BaseException:
+            self.close()
+            raise
+        self._pool.close()
+        self._pool.join()
+        self._pool = None
+        return out
+
+    def close(self) -> None:
+        """Stop the background process, if any is left (its work is lost)."""
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None

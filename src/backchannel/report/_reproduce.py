@@ -247,8 +247,9 @@ def reproduce(
             with spawn_pool(n_workers) as pool:
                 futures = []
                 for _, what, runs, k, target, settings, truth in jobs:
-                    # the cores are the pool's: a truth's replays stay in their job's process
-                    quiet = dataclasses.replace(settings, progress=False, truth_workers=1)
+                    # a truth replays in a process beside its job's (the longest jobs are the truth's: the
+                    # other jobs fill the cores around them)
+                    quiet = dataclasses.replace(settings, progress=False, truth_workers=2)
                     futures.append(pool.submit(_evaluate_job, runs, dataset_path, k, target, quiet, truth, _say))
                     log(f"{what} (in a worker process)")
                 for future in futures:
