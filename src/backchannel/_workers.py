@@ -5,6 +5,10 @@ Every pool of the toolkit runs one piece per core, so a worker that opened threa
 cores, and an idle OpenMP or OpenBLAS thread spins before it sleeps: on 2 cores, measured, the
 evaluation stage of ``reproduce --quick`` took 128 s with NumPy's default BLAS threads and 108 s
 with one per worker. :func:`spawn_pool` gives every pool the same start: spawned processes, one thread each.
+
+A worker also ends with the process that started it (:func:`pool_worker`): a pool's own shutdown
+never runs when its parent is killed (SIGKILL, or a SIGTERM that Python does not turn into an
+exception), and its workers would otherwise finish their queue, and hold the cores, for nothing.
 """
 
 from __future__ import annotations
@@ -12,9 +16,13 @@ from __future__ import annotations
 import multiprocessing
 import os
 import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 
-__all__ = ["one_thread", "spawn_pool"]
+__all__ = ["one_thread", "pool_worker", "spawn_pool"]
+
+_PARENT_POLL_S = 1.0
 
 
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
@@ -36,8 +44,28 @@ def one_thread() -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
+def pool_worker(parent: int) -> None:
+    """A pool initializer: :func:`one_thread`, and exit as soon as process ``parent`` is gone.
+
+    ``parent`` is the pid of the process that makes the pool (``os.getpid()`` there): once it dies
+    this process is re-parented, which a daemon thread notices within a second and ends the
+    process at once (its piece of work is lost; a resumed run redoes it).
+    """
+    one_thread()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(_PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def spawn_pool(workers: int) -> ProcessPoolExecutor:
-    """A pool of ``workers`` spawned processes, each limited to one thread (:func:`one_thread`)."""
+    """A pool of ``workers`` spawned processes, each of one thread and ending with this one (:func:`pool_worker`)."""
     return ProcessPoolExecutor(
-        max_workers=workers, mp_context=multiprocessing.get_context("spawn"), initializer=one_thread
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=pool_worker,
+        initargs=(os.getpid(),),
     )

@@ -27,7 +27,7 @@ import numpy as np
 
 from backchannel._io import atomic_binary, atomic_path, atomic_write_text, remove_temporaries
 from backchannel._version import __version__
-from backchannel._workers import one_thread
+from backchannel._workers import pool_worker
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.corpus import Corpus, Dialog, Problem, read_corpus
 from backchannel.dataset._reward import RewardConfig, actions_of, ce_per_step, connection_events, events_per_step, pace
@@ -285,7 +285,7 @@ def build_dataset(
         for i, a in zip(todo, args, strict=True):
             finish(i, _trajectory(*a))
     else:
-        with ProcessPoolExecutor(max_workers=n_workers, initializer=one_thread) as pool:
+        with ProcessPoolExecutor(max_workers=n_workers, initializer=pool_worker, initargs=(os.getpid(),)) as pool:
             futures = {pool.submit(_trajectory, *a): i for i, a in zip(todo, args, strict=True)}
             for future in as_completed(futures):
                 finish(futures[future], future.result())

@@ -339,10 +339,11 @@ class TruthJob:
         self._pending: Any = None
         if background:
             import multiprocessing
+            import os
 
-            from backchannel._workers import one_thread
+            from backchannel._workers import pool_worker
 
-            self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=one_thread)
+            self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=pool_worker, initargs=(os.getpid(),))
             self._pending = self._pool.apply_async(_window_and_deployed, self._args)
 
     def result(self) -> tuple[np.ndarray | None, list[np.ndarray]]:

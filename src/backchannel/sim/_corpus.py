@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from backchannel._io import atomic_binary, remove_temporaries
-from backchannel._workers import one_thread
+from backchannel._workers import pool_worker
 from backchannel.corpus import DialogRecord, EventRecord, FolderCorpusWriter
 from backchannel.corpus._folder import CORPUS_FILE, write_dialog_folder
 from backchannel.errors import DataError, ParameterError
@@ -295,7 +295,7 @@ def simulate_corpus(
                 writer.add(dialog_id, entry)
                 bar.update(1)
     else:
-        with ProcessPoolExecutor(max_workers=workers, initializer=one_thread) as pool:
+        with ProcessPoolExecutor(max_workers=workers, initializer=pool_worker, initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_write_batch, str(root), config_json, seed, b) for b in batches]
             for future in as_completed(futures):
                 for dialog_id, entry in future.result():
