@@ -162,7 +162,7 @@ def test_a_truth_that_fails_beside_fails_the_evaluation_as_it_would_inline(train
     errors = []
     for background in (False, True):
         job = TruthJob(
-            ["not a policy"],
+            ["not a policy"],  # type: ignore[list-item]
             [],
             test,
             points,
@@ -173,12 +173,27 @@ def test_a_truth_that_fails_beside_fails_the_evaluation_as_it_would_inline(train
             gamma=0.99,
             reward=ds.reward_config,
             background=background,
-        )  # type: ignore[list-item]
+        )
         with pytest.raises(Exception) as caught:
             job.result()
         errors.append((type(caught.value), str(caught.value)))
         assert job._pool is None  # the process beside is gone
     assert errors[0] == errors[1]
+    # nothing to replay (the window truth cached, no deployed truth): no process is started for it
+    idle = TruthJob(
+        None,
+        [],
+        test,
+        points,
+        origin,
+        rollouts=1,
+        dialogs=0,
+        horizon=40,
+        gamma=0.99,
+        reward=ds.reward_config,
+        background=True,
+    )
+    assert idle._pool is None and idle.result() == (None, [])
 
 
 def test_the_truth_needs_the_simulated_corpus(trained, tmp_path: Path) -> None:

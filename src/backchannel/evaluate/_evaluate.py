@@ -20,7 +20,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -42,6 +42,9 @@ from backchannel.evaluate._targets import (
     target_policies,
 )
 from backchannel.learn import load_policy
+
+if TYPE_CHECKING:
+    from backchannel.evaluate._truth import TruthJob
 
 __all__ = ["EvaluateConfig", "evaluate_runs", "resolved_concordance", "spearman", "spearman_ceiling"]
 
@@ -462,7 +465,7 @@ def _evaluate(
 
     # 2. the ground truth: cached, or replayed beside the estimators' work (in a process of its own when
     # truth_workers > 1; the values are the same wherever they are computed)
-    truth_job: Any = None
+    truth_job: TruthJob | None = None
     cached_v: np.ndarray | None = None
     truth_names = ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted]
     truth_key = ""

@@ -17,6 +17,7 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -283,17 +284,18 @@ def _window_and_deployed(
     trajectories: Sequence[Trajectory],
     points: TruthPoints,
     origin: SimulatedOrigin,
-    settings: dict[str, Any],
+    *,
+    rollouts: int,
+    dialogs: int,
+    **common: Any,
 ) -> tuple[np.ndarray | None, list[np.ndarray]]:
-    """The window truth of ``window`` (None: not wanted) and the deployed truth of each list in ``deployed``."""
-    common = {k: settings[k] for k in ("horizon", "gamma", "progress", "reward")}
+    """The window truth of ``window`` (None: not wanted) and the deployed truth of each list in ``deployed``;
+    ``common``: horizon, gamma, progress and reward, as both take them."""
     v = None
     if window is not None:
-        v = true_window_values(
-            window, trajectories, points, origin, rollouts=settings["rollouts"], workers=settings["workers"], **common
-        )
+        v = true_window_values(window, trajectories, points, origin, rollouts=rollouts, **common)
     d = [
-        true_deployed_values(lambda p=list(policies): p, trajectories, origin, dialogs=settings["dialogs"], **common)  # type: ignore[misc]
+        true_deployed_values(partial(list, policies), trajectories, origin, dialogs=dialogs, **common)
         for policies in deployed
     ]
     return v, d
@@ -306,7 +308,7 @@ class TruthJob:
     evaluation's own work (the behaviour policy, fitted-Q evaluation, the estimators) runs meanwhile;
     :meth:`result` waits for them. The values are the same wherever they are computed (the
     simulator's randomness is its own, seeded per dialog and window). An evaluation that fails
-    first stops the process (:meth:`close`).
+    first stops the process (:meth:`close`). With nothing to replay no process is started.
     """
 
     def __init__(
@@ -325,31 +327,30 @@ class TruthJob:
         progress: bool = False,
         background: bool = False,
     ) -> None:
-        settings = {
+        self._args = (window, deployed, trajectories, points, origin)
+        self._kwargs: dict[str, Any] = {
             "rollouts": rollouts,
             "dialogs": dialogs,
             "horizon": horizon,
             "gamma": gamma,
             "reward": reward,
             "progress": progress,
-            "workers": 1,
         }
-        self._args = (window, deployed, trajectories, points, origin, settings)
         self._pool: Any = None
         self._pending: Any = None
-        if background:
+        if background and (window is not None or deployed):
             import multiprocessing
             import os
 
             from backchannel._workers import pool_worker
 
             self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=pool_worker, initargs=(os.getpid(),))
-            self._pending = self._pool.apply_async(_window_and_deployed, self._args)
+            self._pending = self._pool.apply_async(_window_and_deployed, self._args, self._kwargs)
 
     def result(self) -> tuple[np.ndarray | None, list[np.ndarray]]:
         """(window values or None, deployed values per list), as from :func:`true_window_values` and so on."""
         if self._pool is None:
-            return _window_and_deployed(*self._args)
+            return _window_and_deployed(*self._args, **self._kwargs)
         try:
             out: tuple[np.ndarray | None, list[np.ndarray]] = self._pending.get()
         except BaseException:
