@@ -61,10 +61,109 @@ def errors_of(ws: Any, *texts_or_bytes: str | bytes) -> list[str]:
     return codes
 
 
-def test_bad_input_gets_a_coded_error_and_the_server_keeps_serving(runs: dict[str, Path]) -> None:
-    app = create_app(load_agent_model(runs["mlp"]), ServerConfig(max_frame_s=0.5))
+def start_server(run: Path, tmp_path: Path, **config: Any) -> tuple[Any, int]:
+    """``serve`` (picows) of ``run`` in its own process on a free loopback port, with ``ServerConfig(**config)``;
+    returns the process and its port once it listens (it stops by itself after 180 s)."""
+    import subprocess
+    import sys
+    import time
+
+    port_file = tmp_path / f"port-{len(list(tmp_path.glob('port-*')))}"
+    code = (
+        "import json, sys; from pathlib import Path; "
+        "from backchannel.agent import ServerConfig, load_agent_model, serve; "
+        "serve(load_agent_model(sys.argv[1]), port=0, lifetime_s=180, config=ServerConfig(**json.loads(sys.argv[3])), "
+        "ready=lambda port, stop: Path(sys.argv[2]).write_text(str(port)))"
+    )
+    process = subprocess.Popen([sys.executable, "-c", code, str(run), str(port_file), json.dumps(config)])
+    deadline = time.monotonic() + 120
+    while not (port_file.exists() and port_file.read_text()):
+        assert process.poll() is None, "the server exited before it listened"
+        assert time.monotonic() < deadline, "the server did not start listening"
+        time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
+    return process, int(port_file.read_text())
+
+
+def stop_server(process: Any) -> None:
+    process.terminate()
+    assert process.wait(30) is not None
+
+
+class RealSocket:
+    """A real WebSocket (the websockets client) with the methods of Starlette's test socket that the
+    tests use, so one test drives the ASGI app in process and the picows server over loopback alike."""
+
+    def __init__(self, url: str) -> None:
+        from websockets.sync.client import connect
+
+        self.connection = connect(url, compression=None, max_size=2**24)
+
+    def __enter__(self) -> RealSocket:
+        self.ws = self.connection.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.connection.__exit__(None, None, None)
+
+    def send_text(self, text: str) -> None:
+        self.ws.send(text)
+
+    def send_bytes(self, data: bytes) -> None:
+        self.ws.send(data)
+
+    def receive_json(self) -> Any:
+        return json.loads(self.ws.recv(timeout=30))
+
+    def close_code(self) -> int | None:
+        """The code of the server's close frame, once the connection is closed."""
+        from websockets.exceptions import ConnectionClosed
+
+        with pytest.raises(ConnectionClosed) as closed:
+            self.ws.recv(timeout=30)
+        assert closed.value.rcvd is not None, "the server closed without a close frame"
+        return closed.value.rcvd.code
+
+
+class Transports:
+    """The ASGI app (Starlette's TestClient) or the picows server (``serve`` over loopback) of one
+    model and config, behind one interface: ``websocket()`` and ``get(path)``."""
+
+    def __init__(self, transport: str, run: Path, tmp_path: Path, **config: Any) -> None:
+        self.transport = transport
+        if transport == "asgi":
+            self.client = TestClient(create_app(load_agent_model(run), ServerConfig(**config)))
+            self.client.__enter__()
+        else:
+            self.process, self.port = start_server(run, tmp_path, **config)
+
+    def websocket(self, query: str = "") -> Any:
+        if self.transport == "asgi":
+            return self.client.websocket_connect("/ws" + query)
+        return RealSocket(f"ws://127.0.0.1:{self.port}/ws{query}")
+
+    def get(self, path: str) -> Any:
+        if self.transport == "asgi":
+            return self.client.get(path)
+        return httpx.get(f"http://127.0.0.1:{self.port}{path}", timeout=30)
+
+    def close(self) -> None:
+        if self.transport == "asgi":
+            self.client.__exit__(None, None, None)
+        else:
+            stop_server(self.process)
+
+
+@pytest.fixture(params=["asgi", "picows"])
+def transport(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
+
+
+def test_bad_input_gets_a_coded_error_and_the_server_keeps_serving(
+    runs: dict[str, Path], transport: str, tmp_path: Path
+) -> None:
+    server = Transports(transport, runs["mlp"], tmp_path, max_frame_s=0.5)
     good = pcm(user_audio(runs["wav"], 1.5))
-    with TestClient(app) as client:
+    try:
         fatal = {
             "no_session": [b"\x00\x00" * 160],
             "bad_protocol": [start(protocol="bc/9")],
@@ -74,17 +173,21 @@ def test_bad_input_gets_a_coded_error_and_the_server_keeps_serving(runs: dict[st
             "session_exists": [start(), start()],
         }
         for code, sequence in fatal.items():
-            with client.websocket_connect("/ws") as ws:
+            with server.websocket() as ws:
                 for item in sequence[:-1]:
                     (ws.send_bytes if isinstance(item, bytes) else ws.send_text)(item)
                     assert ws.receive_json()["type"] == "session.started"
                 assert errors_of(ws, sequence[-1]) == [code], code
+                if transport == "picows":  # the close frame's code says what kind of error it was
+                    assert ws.close_code() == (
+                        1008 if code in ("no_session", "session_exists", "bad_protocol") else 1003
+                    )
         for rate in (1000, 16001, "16000"):
-            with client.websocket_connect("/ws") as ws:
+            with server.websocket() as ws:
                 bad = {"type": "session.start", "audio": {"encoding": "pcm_s16le", "sample_rate": rate}}
                 assert errors_of(ws, json.dumps(bad)) == ["bad_format"]
         # recoverable: the session goes on and still decides
-        with client.websocket_connect("/ws") as ws:
+        with server.websocket() as ws:
             assert errors_of(ws, start()) == []
             assert errors_of(ws, "{not json", json.dumps({"type": "dance"}), json.dumps([1, 2])) == [
                 "bad_json",
@@ -95,18 +198,148 @@ def test_bad_input_gets_a_coded_error_and_the_server_keeps_serving(runs: dict[st
             assert ws.receive_json() == {"type": "pong", "t": 7}
             ws.send_bytes(good[:1600].tobytes())
             assert ws.receive_json()["type"] == "decision"
-        metrics = client.get("/metrics").text
+        metrics = server.get("/metrics").text
         assert 'backchannel_errors_total{code="bad_frame"} 1' in metrics
-        assert client.get("/health").json()["status"] == "ok"
+        assert server.get("/health").json()["status"] == "ok"
+        assert server.get("/nothing").status_code == 404
+    finally:
+        server.close()
 
 
-def test_a_token_is_required_when_set(runs: dict[str, Path]) -> None:
-    app = create_app(load_agent_model(runs["mlp"]), ServerConfig(token="s3cret"))
-    with TestClient(app) as client:
-        with client.websocket_connect("/ws?token=wrong") as ws:
-            assert errors_of(ws, start()) == ["unauthorized"] or ws.receive_json()["code"] == "unauthorized"
-        with client.websocket_connect("/ws?token=s3cret") as ws:
+def test_a_failing_network_ends_that_session_with_an_internal_error(runs: dict[str, Path]) -> None:
+    """The features or the network raising mid-stream: the session gets ``internal`` (1011) and ends,
+    its batcher row is given back, and the next session on the same server decides as offline."""
+    model = load_agent_model(runs["mlp"])
+    good_step = model.backend.step
+
+    def failing_step(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("the network's weights went away")
+
+    samples = pcm(user_audio(runs["wav"], 2.0))
+    with TestClient(create_app(model)) as client:
+        model.backend.step = failing_step  # type: ignore[method-assign]
+        with client.websocket_connect("/ws") as ws:
             assert errors_of(ws, start()) == []
+            ws.send_bytes(samples[:16000].tobytes())  # 1 s: the first state, so the network is asked
+            message = ws.receive_json()
+            assert message["code"] == "internal" and "weights went away" in message["message"]
+        model.backend.step = good_step  # type: ignore[method-assign]
+        with client.websocket_connect("/ws") as ws:
+            ws.send_text(start())
+            ws.receive_json()
+            ws.send_bytes(samples[:16000].tobytes())
+            ws.send_bytes(samples[16000:].tobytes())
+            ws.send_text(json.dumps({"type": "session.end"}))
+            got = []
+            while (message := ws.receive_json())["type"] != "session.ended":
+                got.append((message["step"], message["action"], message["onset"]))
+        assert got == offline(runs["mlp"], samples.astype(np.float32) / 32768)
+        assert client.get("/health").json()["sessions"] == 0
+
+
+def test_the_websocket_layer_reassembles_fragments_and_closes_on_broken_frames(
+    runs: dict[str, Path], tmp_path: Path
+) -> None:
+    """picows hands the server frames, not messages: a fragmented frame of audio decides as a whole one;
+    text that is not UTF-8 closes with 1007, a message beyond 1 MiB with 1009, and the server goes on."""
+    from websockets.exceptions import ConnectionClosed
+
+    process, port = start_server(runs["mlp"], tmp_path)
+    url = f"ws://127.0.0.1:{port}/ws"
+    samples = pcm(user_audio(runs["wav"], 2.0))[:14400]  # 0.9 s: one frame within max_frame_s
+    try:
+        with RealSocket(url) as ws:
+            ws.send_text(start())
+            assert ws.receive_json()["type"] == "session.started"
+            data = samples.tobytes()
+            ws.ws.send([data[i : i + 999] for i in range(0, len(data), 999)])  # one message in 999-byte fragments
+            ws.send_text(json.dumps({"type": "session.end"}))
+            got = []
+            while (message := ws.receive_json())["type"] != "session.ended":
+                got.append((message["step"], message["action"], message["onset"]))
+        assert got == offline(runs["mlp"], samples.astype(np.float32) / 32768)
+        with RealSocket(url) as ws:
+            ws.ws.send(b"\xff\xfe{", text=True)
+            assert ws.close_code() == 1009 - 2  # 1007: invalid frame payload data
+        with RealSocket(url) as ws:
+            ws.send_text(start())
+            ws.receive_json()
+            try:
+                ws.send_bytes(bytes(2**20 + 2))
+            except ConnectionClosed:
+                pass  # closed while the rest was still being sent
+            assert ws.close_code() == 1009
+        assert httpx.get(f"http://127.0.0.1:{port}/health", timeout=30).json()["status"] == "ok"
+    finally:
+        stop_server(process)
+
+
+def test_a_client_that_never_reads_is_held_back_not_buffered(runs: dict[str, Path], tmp_path: Path) -> None:
+    """A flood faster than real time from a client that never reads its replies: once its unsent replies
+    pass the transport's high-water mark the server stops reading it (TCP back-pressure holds the client),
+    its memory stays bounded, and another client is decided exactly as offline meanwhile."""
+    import socket
+    import time
+
+    from websockets.sync.client import connect
+
+    from backchannel.config import FeatureConfig
+    from backchannel.features import frame_feature_names
+
+    process, port = start_server(runs["mlp"], tmp_path)
+    url = f"ws://127.0.0.1:{port}/ws"
+    samples = pcm(user_audio(runs["wav"], 2.0))
+    frame = samples[:16000].tobytes()  # 1 s: 40 decisions of replies per frame
+    sent = {"frames": 0}
+    flood = connect(url, compression=None, legacy=True)
+
+    def push() -> None:
+        try:
+            for _ in range(4000):  # 4,000 s of audio, 160,000 decisions: far beyond any buffer
+                flood.send(frame)
+                sent["frames"] += 1
+        except Exception:
+            pass  # the test closed the socket under it
+
+    pusher = threading.Thread(target=push, daemon=True)
+    try:
+        flood.send(start(features=list(frame_feature_names(FeatureConfig()))))  # big replies fill buffers sooner
+        before = rss_mib(process.pid)
+        pusher.start()
+        deadline = time.monotonic() + 120
+        while 'backchannel_reading_paused_total{reason="unread"}' not in (
+            httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=30).text
+        ):
+            assert pusher.is_alive(), f"the flood of {sent['frames']} frames was read whole: nothing held it back"
+            assert time.monotonic() < deadline, f"the server never held back the client that does not read: {sent}"
+            time.sleep(0.05)  # polling the observable state (the server's metrics), not a fixed wait
+        with Client(url, pace="free") as c:
+            got = c.send(samples)
+            rest, _ = c.end()
+        assert [(m["step"], m["action"], m["onset"]) for m in got + rest] == offline(
+            runs["mlp"], samples.astype(np.float32) / 32768
+        )
+        assert pusher.is_alive() and sent["frames"] < 4000, "the flood was not held back"
+        metrics = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=30).text
+        unsent = int(metrics.split("backchannel_unsent_bytes ")[1].split()[0])
+        assert unsent < 2**18, f"{unsent} bytes of replies wait for the client that does not read: they pile up"
+        grown = rss_mib(process.pid) - before
+        assert grown < 64, f"the server's memory grew {grown:.0f} MiB under a client that does not read"
+    finally:
+        flood.socket.shutdown(socket.SHUT_RDWR)  # unblocks the pusher's send
+        pusher.join(30)
+        stop_server(process)
+
+
+def test_a_token_is_required_when_set(runs: dict[str, Path], transport: str, tmp_path: Path) -> None:
+    server = Transports(transport, runs["mlp"], tmp_path, token="s3cret")
+    try:
+        with server.websocket("?token=wrong") as ws:
+            assert ws.receive_json()["code"] == "unauthorized"
+        with server.websocket("?token=s3cret") as ws:
+            assert errors_of(ws, start()) == []
+    finally:
+        server.close()
     with pytest.raises(Exception, match="needs --token"):
         serve(load_agent_model(runs["mlp"]), host="0.0.0.0")
 

@@ -6,10 +6,12 @@ exported ONNX file (both self-sufficient); ``export_onnx`` writes the graph with
 """
 
 from backchannel.agent._agent import Agent, Decision, Stream
+from backchannel.agent._asgi import create_app
 from backchannel.agent._client import AsyncClient, Client, ServerError
 from backchannel.agent._export import export_onnx
 from backchannel.agent._model import METADATA_KEY, AgentModel, OnnxBackend, TorchBackend, load_agent_model
-from backchannel.agent._server import PROTOCOL, ServerConfig, create_app, serve
+from backchannel.agent._protocol import PROTOCOL, ServerConfig
+from backchannel.agent._server import serve
 
 __all__ = [
     "METADATA_KEY",

@@ -1,541 +1,222 @@
-"""``agent serve``: the live agent behind a WebSocket, protocol ``bc/1`` (``docs/agent.md``), many sessions at once.
+"""``agent serve``: the live agent behind a WebSocket on picows, protocol ``bc/1`` (``docs/agent.md``).
 
-Starlette on uvicorn (uvloop, the sans-I/O websockets implementation, no per-message deflate: the
-measured recipe of ``agent-anchors.md``). One app serves ``/ws`` (the protocol), ``/health``,
-``/metrics`` (Prometheus text) and, with ``demo``, the browser page.
+picows is a WebSocket library written in Cython: it parses frames and writes replies in C and calls
+a listener per frame, with no coroutine, queue or ASGI message per message. Measured on this 2-core
+machine at 200 streams sending 20 ms frames at real-time pace, a bare echo server cost 12 % of a
+core on picows against 31 % on uvicorn's ASGI path (``benchmarks/agent.py`` measures the agent's
+server). The same port serves ``/health``, ``/metrics`` and, with ``demo``, the browser page, as
+small HTTP replies to GET (``Connection: close``).
 
-Each session has its own :class:`~backchannel.agent._agent.Stream` (audio buffer and resampler,
-gate — the laugh's bout gate or, for a model of several kinds, the K-kind gate —, draws) and a row
-of one shared batch extractor and network backend. ``session.started`` names the model's actions;
-each decision's ``action`` is a kind's name and its ``q`` an object over every action name. The features and networks
-of all sessions step together: a frame's whole steps go to a :class:`Batcher`, which steps whatever
-is pending at that moment as one batch (it never waits for more), so sessions share the cost without
-waiting on each other. A session's reader
-processes one frame before it reads the next, so a client that sends faster than real time is slowed
-by TCP back-pressure (and, with ``pace: realtime``, held to at most ``max_lead_s`` ahead of the wall
-clock), never by unbounded buffers.
-
-Errors are JSON ``{"type": "error", "code": ..., "message": ...}``. Codes that leave the stream
-usable (``bad_json``, ``unknown_type``, ``bad_message``) keep the session open; the others
-(``unauthorized``, ``no_session``, ``bad_protocol``, ``bad_format``, ``bad_frame``,
-``frame_too_large``, ``session_exists``, ``busy``, ``bad_audio``) close it (1008 policy, 1003 data,
-1013 busy). ``--workers`` runs several such servers on one socket (:func:`serve`).
+The protocol itself is :class:`~backchannel.agent._protocol.Connection`, shared with the ASGI app of
+``_asgi.py``; this module is its transport: whole messages from fragments, UTF-8 text, close and
+ping frames, and back-pressure — reading a client stops while its connection's inbox is full or
+while its replies wait unsent (a client that does not read), so no buffer grows without bound.
+``--workers`` runs several such servers on one listening socket (:func:`serve`).
 """
 
 from __future__ import annotations
 
 import asyncio
-import bisect
-import collections
 import dataclasses
-import hmac
-import json
-import math
+import multiprocessing
 import os
+import signal
+import socket
+import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
+from urllib.parse import parse_qs
 
-import numpy as np
-
-from backchannel.agent._agent import Decision, Stream, _actions, _kinds, _threshold
 from backchannel.agent._model import AgentModel
-from backchannel.errors import BackchannelError, ParameterError
-from backchannel.features import frame_feature_names
-from backchannel.features._batch import BatchStreamingExtractor
+from backchannel.agent._protocol import (
+    LATENCY_BUCKETS_MS,
+    PROTOCOL,
+    Connection,
+    ServerConfig,
+    ServerState,
+    authorised,
+)
+from backchannel.errors import ParameterError
 
-__all__ = ["PROTOCOL", "ServerConfig", "create_app", "serve"]
+__all__ = ["LATENCY_BUCKETS_MS", "PROTOCOL", "ServerConfig", "serve"]
 
-PROTOCOL = "bc/1"
-ENCODINGS = ("pcm_s16le",)
-RECOVERABLE = ("bad_json", "unknown_type", "bad_message")
-LATENCY_BUCKETS_MS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 250.0, 1000.0)
-"""upper bounds of the decision latency histogram of ``/metrics`` (Prometheus ``le``), in ms"""
-
-
-@dataclass(frozen=True)
-class ServerConfig:
-    """Limits and defaults of the server."""
-
-    token: str | None = None
-    """required of every client (``?token=`` or ``Authorization: Bearer``) when set"""
-    max_sessions: int = 1000
-    max_frame_s: float = 1.0
-    """the longest frame accepted (a frame is any whole number of 10 ms)"""
-    max_lead_s: float = 2.0
-    """pace realtime: how far a session's stream time may run ahead of the wall clock before it is held"""
-    sample_rates: tuple[int, int] = (8000, 48000)
-    """the input rates accepted (resampled to the features' rate)"""
-    demo: bool = False
-    """also serve the browser demo at ``/``"""
-    latency_window: int = 20000
-    """decisions kept for the latency quantiles of ``/metrics``"""
+_MAX_MESSAGE = 1 << 20
+"""the largest WebSocket message read (bytes, fragments together): beyond it the connection is closed
+with 1009; the protocol's own limit (``max_frame_s``, a coded ``frame_too_large``) is far below it"""
+_SUPERVISE_S = 0.5
 
 
-class Batcher:
-    """Steps features and network for every session with pending audio, as one batch each round.
+def _listener_class() -> type:
+    from picows import WSCloseCode, WSFrame, WSListener, WSMsgType, WSTransport
 
-    Each session is a row of one :class:`BatchStreamingExtractor` and of the network backend. A round
-    takes whatever steps are pending at that moment (it never waits for more): the t-th pending step
-    of every session is stepped as one batch through the extractor, and the rows that have a state
-    through the network. Sessions share the cost of each call without waiting on each other.
-    """
+    class Listener(WSListener):
+        """One client's WebSocket: whole messages to its :class:`Connection`, which answers through it."""
 
-    def __init__(self, model: AgentModel) -> None:
-        self.backend = model.backend
-        self.backend.reset(0)
-        self.extractor = BatchStreamingExtractor(model.features, 0)
-        self.free: list[int] = []
-        self.rows = 0
-        self.pending: list[tuple[int, np.ndarray, asyncio.Future[tuple[list[np.ndarray | None], np.ndarray]]]] = []
-        self.wake = asyncio.Event()
-        self.batches = 0
-        self.batched_rows = 0
+        def __init__(self, state: ServerState, live: set[Any], allowed: bool) -> None:
+            self.state, self.live, self.allowed = state, live, allowed
+            self.ws: WSTransport | None = None
+            self.connection: Connection | None = None
+            self.fragments: tuple[WSMsgType, list[bytes], int] | None = None
+            self.holds = 0
 
-    def take_row(self) -> int:
-        if self.free:
-            row = self.free.pop()
-        else:
-            row = self.rows
-            self.rows += 1
-            self.backend.ensure(self.rows)
-            self.extractor.ensure(self.rows)
-        self.backend.clear(row)
-        self.extractor.clear(row)
-        return row
+        def on_ws_connected(self, transport: WSTransport) -> None:
+            self.ws = transport
+            self.live.add(self)
+            self.connection = Connection(self.state, self, authorised=self.allowed)
 
-    def give_back(self, row: int) -> None:
-        self.free.append(row)
+        def on_ws_disconnected(self, transport: WSTransport) -> None:
+            self.live.discard(self)
+            if self.connection is not None:
+                self.connection.disconnected()
 
-    async def steps(self, row: int, samples: np.ndarray) -> tuple[list[np.ndarray | None], np.ndarray]:
-        """One session's k consecutive steps of audio (k, hop): each step's Q (None before the first
-        state) and frame features (k, 19), its row's state carried through them."""
-        future: asyncio.Future[tuple[list[np.ndarray | None], np.ndarray]] = asyncio.get_running_loop().create_future()
-        self.pending.append((row, samples, future))
-        self.wake.set()
-        return await future
-
-    async def run(self) -> None:
-        while True:
-            await self.wake.wait()
-            self.wake.clear()
-            batch, self.pending = self.pending, []
-            try:
-                out = self._step(batch)
-            except Exception as exc:  # features or network failed: every waiting session hears it
-                for _, _, future in batch:
-                    if not future.done():
-                        future.set_exception(exc)
-                continue
-            for (_, _, future), result in zip(batch, out, strict=True):
-                if not future.done():
-                    future.set_result(result)
-
-    def _step(self, batch: list[tuple[int, np.ndarray, Any]]) -> list[tuple[list[np.ndarray | None], np.ndarray]]:
-        width = self.extractor.config.n_frame_features
-        qs: list[list[np.ndarray | None]] = [[None] * len(samples) for _, samples, _ in batch]
-        frames = [np.empty((len(samples), width), np.float32) for _, samples, _ in batch]
-        depth = max((len(samples) for _, samples, _ in batch), default=0)
-        for t in range(depth):  # round t: the t-th step of every session that has one, as one batch
-            live = [i for i, (_, samples, _) in enumerate(batch) if len(samples) > t]
-            rows = np.array([batch[i][0] for i in live], np.int64)
-            states, ready = self.extractor.push_rows(rows, np.stack([batch[i][1][t] for i in live]))
-            for j, i in enumerate(live):
-                frames[i][t] = self.extractor.last_frames[j]
-            stated = np.flatnonzero(ready)
-            if len(stated):
-                q = self.backend.step(states[stated], rows[stated])
-                for k, j in enumerate(stated.tolist()):
-                    qs[live[j]][t] = q[k]
-                self.batches += 1
-                self.batched_rows += len(stated)
-        return list(zip(qs, frames, strict=True))
-
-
-@dataclass
-class Metrics:
-    sessions: int = 0
-    sessions_total: int = 0
-    frames: int = 0
-    decisions: int = 0
-    errors: collections.Counter[str] = field(default_factory=collections.Counter)
-    latency_ms: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=20000))
-    """received -> sent of the last decisions (the quantiles' window)"""
-    histogram: np.ndarray = field(default_factory=lambda: np.zeros(len(LATENCY_BUCKETS_MS) + 1, np.int64))
-    """every decision's received -> sent, counted in LATENCY_BUCKETS_MS (the last: beyond them)"""
-    latency_sum_ms: float = 0.0
-
-    def decided(self, latency_ms: float) -> None:
-        self.latency_ms.append(latency_ms)
-        self.histogram[bisect.bisect_left(LATENCY_BUCKETS_MS, latency_ms)] += 1
-        self.latency_sum_ms += latency_ms
-
-    def text(self, batcher: Batcher) -> str:
-        lat = np.array(self.latency_ms) if self.latency_ms else np.zeros(1)
-        lines = [
-            f"backchannel_sessions {self.sessions}",
-            f"backchannel_sessions_total {self.sessions_total}",
-            f"backchannel_frames_total {self.frames}",
-            f"backchannel_decisions_total {self.decisions}",
-            f"backchannel_network_batches_total {batcher.batches}",
-            f"backchannel_network_rows_total {batcher.batched_rows}",
-        ]
-        lines += [f'backchannel_errors_total{{code="{c}"}} {n}' for c, n in sorted(self.errors.items())]
-        for q in (0.5, 0.9, 0.99):
-            lines.append(f'backchannel_decision_latency_ms{{quantile="{q}"}} {float(np.quantile(lat, q)):.4f}')
-        counts = np.cumsum(self.histogram)
-        for le, n in zip([*map(str, LATENCY_BUCKETS_MS), "+Inf"], counts, strict=True):
-            lines.append(f'backchannel_decision_latency_hist_ms_bucket{{le="{le}"}} {int(n)}')
-        lines.append(f"backchannel_decision_latency_hist_ms_sum {self.latency_sum_ms:.3f}")
-        lines.append(f"backchannel_decision_latency_hist_ms_count {int(counts[-1])}")
-        return "\n".join(lines) + "\n"
-
-
-class _Close(Exception):
-    def __init__(self, code: str, message: str, close: int) -> None:
-        super().__init__(message)
-        self.code, self.message, self.close = code, message, close
-
-
-def _decision_message(
-    d: Decision, compute_ms: float, features: dict[str, float] | None, names: tuple[str, ...] = ("none", "laugh")
-) -> str:
-    """The ``decision`` message as JSON text, written directly (the server sends 40 a second per session).
-
-    ``action`` is the kind performed (``"none"``, ``"laugh"``, ...), ``onset`` whether its bout starts
-    here, ``chosen`` whether the policy chose to act, ``q`` an object over ``names``. A model of several
-    kinds also says which kind it chose (``choice``); a laugh-only model's message is as it always was.
-    """
-    values = [d.q[n] for n in names]
-    if all(math.isfinite(v) for v in values):
-        q = "{" + ", ".join(f'"{n}": {round(v, 6)!r}' for n, v in zip(names, values, strict=True)) + "}"
-    else:
-        q = "null"
-    choice = "" if len(names) == 2 else f', "choice": "{d.choice}"'
-    text = (
-        f'{{"type": "decision", "step": {d.step}, "t_ms": {int(round(d.time_s * 1000))}, '
-        f'"action": "{d.action}", "onset": {"false" if d.kind_onset is None else "true"}, '
-        f'"chosen": {"false" if d.choice == "none" else "true"}{choice}, "q": {q}, '
-        f'"compute_ms": {round(compute_ms, 4)!r}'
-    )
-    if features is not None:
-        text += ', "features": ' + json.dumps(features)
-    return text + "}"
-
-
-class _Session:
-    def __init__(self, start: dict[str, Any], model: AgentModel, batcher: Batcher, config: ServerConfig) -> None:
-        if start.get("protocol", PROTOCOL) != PROTOCOL:
-            raise _Close("bad_protocol", f"protocol {start.get('protocol')!r}: this server speaks {PROTOCOL}", 1008)
-        audio = start.get("audio", {})
-        if not isinstance(audio, dict):
-            raise _Close("bad_format", "'audio' must be an object", 1003)
-        encoding = audio.get("encoding", "pcm_s16le")
-        if encoding not in ENCODINGS:
-            raise _Close("bad_format", f"encoding {encoding!r}: expected one of {', '.join(ENCODINGS)}", 1003)
-        rate = audio.get("sample_rate", 16000)
-        lo, hi = config.sample_rates
-        if not isinstance(rate, int) or isinstance(rate, bool) or not lo <= rate <= hi or rate % 100:
-            raise _Close(
-                "bad_format", f"sample_rate {rate!r}: expected an integer {lo}..{hi} Hz, a multiple of 100", 1003
-            )
-        if audio.get("channels", 1) != 1:
-            raise _Close("bad_format", f"channels {audio.get('channels')!r}: expected 1 (the user's microphone)", 1003)
-        self.emit = start.get("emit", "all")
-        if self.emit not in ("all", "changes"):
-            raise _Close("bad_format", f"emit {self.emit!r}: expected 'all' or 'changes'", 1003)
-        self.pace = start.get("pace", "realtime")
-        if self.pace not in ("realtime", "free"):
-            raise _Close("bad_format", f"pace {self.pace!r}: expected 'realtime' or 'free'", 1003)
-        policy = start.get("policy", {})
-        try:
-            threshold = _threshold(float(policy.get("threshold", 0.5)))
-            gap = policy.get("min_gap_ms")
-            actions = _actions(model, None if gap is None else float(gap) / 1000)
-            kinds = _kinds(model, None if gap is None else float(gap) / 1000)
-            seed = int(policy.get("seed", 0))
-        except (ParameterError, TypeError, ValueError, AttributeError) as exc:
-            raise _Close("bad_format", f"policy: {exc}", 1003) from None
-        names = frame_feature_names(model.features)
-        wanted = start.get("features", [])
-        if not isinstance(wanted, list) or not all(isinstance(n, str) and n in names for n in wanted):
-            raise _Close("bad_format", f"features {wanted!r}: expected a list of frame features of {names}", 1003)
-        self.features = [(n, names.index(n)) for n in wanted]
-        self.rate = rate
-        self.frame_bytes = 2 * rate // 100  # 10 ms of 16-bit samples
-        self.max_bytes = int(config.max_frame_s * 100) * self.frame_bytes
-        self.batcher, self.config = batcher, config
-        self.row = batcher.take_row()
-        self.stream = Stream(model, actions, threshold=threshold, seed=seed, input_rate=rate, row=self.row, kinds=kinds)
-        self.names = model.action_names
-        self.id = str(start.get("session_id", ""))[:100]
-        self.samples = 0
-        self.frames = 0
-        self.decisions = 0
-        self.started = time.perf_counter()
-        self.received = self.started
-        """when the last frame arrived (its last sample completes the steps it decides)"""
-        self.last_action = "none"
-
-    def close(self) -> None:
-        self.batcher.give_back(self.row)
-
-    async def frame(self, data: bytes) -> list[str]:
-        self.received = received = time.perf_counter()
-        if len(data) % self.frame_bytes:
-            raise _Close(
-                "bad_frame",
-                f"a frame of {len(data)} bytes: expected a whole number of 10 ms ({self.frame_bytes} bytes at "
-                f"{self.rate} Hz, 16-bit mono)",
-                1003,
-            )
-        if len(data) > self.max_bytes:
-            raise _Close("frame_too_large", f"a frame of {len(data)} bytes: at most {self.max_bytes}", 1003)
-        pcm = np.frombuffer(data, dtype="<i2")
-        self.samples += len(pcm)
-        self.frames += 1
-        steps = self.stream.hear(pcm)
-        decisions: list[Decision] = []
-        if len(steps):
-            qs, frames = await self.batcher.steps(self.row, steps)
-            decisions = [self.stream.act(q) for q in qs]
-        compute = (time.perf_counter() - received) * 1000
-        out = []
-        for i, d in enumerate(decisions):
-            if self.emit == "all" or d.action != self.last_action:
-                shown = {n: round(float(frames[i, j]), 4) for n, j in self.features} if self.features else None
-                out.append(_decision_message(d, compute, shown, self.names))
-            self.last_action = d.action
-        self.decisions += len(decisions)
-        return out
-
-    async def hold(self) -> None:
-        """pace realtime: wait while the stream runs more than max_lead_s ahead of the wall clock."""
-        if self.pace != "realtime":
-            return
-        lead = self.samples / self.rate - (time.perf_counter() - self.started)
-        if lead > self.config.max_lead_s:
-            await asyncio.sleep(lead - self.config.max_lead_s)
-
-
-def _authorised(websocket: Any, token: str | None) -> bool:
-    if token is None:
-        return True
-    given = websocket.query_params.get("token") or ""
-    header = websocket.headers.get("authorization", "")
-    if header.lower().startswith("bearer "):
-        given = given or header[7:]
-    return hmac.compare_digest(given.encode(), token.encode())
-
-
-def _laugh_wav(rate: int, seconds: float = 0.9) -> bytes:
-    """The sound the demo page plays at each onset: :func:`laugh_sound` as a 16-bit WAV."""
-    import io
-
-    import soundfile as sf
-
-    from backchannel.agent._run import laugh_sound
-
-    n = int(seconds * rate)
-    fade = np.minimum(1.0, np.minimum(np.arange(n), n - 1 - np.arange(n)) / (0.02 * rate))
-    buffer = io.BytesIO()
-    sf.write(buffer, (laugh_sound(n, rate) * fade * 2.5).astype(np.float32), rate, subtype="PCM_16", format="WAV")
-    return buffer.getvalue()
-
-
-def _mmhmm_wav(rate: int) -> bytes:
-    """The sound the demo page plays at each "mm-hmm" (``verbal``) onset: :func:`mmhmm_sound` as a 16-bit WAV."""
-    import io
-
-    import soundfile as sf
-
-    from backchannel.agent._run import MMHMM_S, mmhmm_sound
-
-    buffer = io.BytesIO()
-    sf.write(buffer, mmhmm_sound(int(MMHMM_S * rate), rate), rate, subtype="PCM_16", format="WAV")
-    return buffer.getvalue()
-
-
-def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
-    """The Starlette app: ``/ws`` (bc/1), ``/health``, ``/metrics`` and, with ``config.demo``, ``/``."""
-    from starlette.applications import Starlette
-    from starlette.responses import FileResponse, JSONResponse, PlainTextResponse, Response
-    from starlette.routing import Route
-    from starlette.websockets import WebSocket, WebSocketDisconnect
-
-    c = config or ServerConfig()
-    metrics = Metrics(latency_ms=collections.deque(maxlen=c.latency_window))
-    state: dict[str, Any] = {}
-
-    def batcher() -> Batcher:
-        if "batcher" not in state:  # made on the server's own event loop
-            state["batcher"] = Batcher(model)
-            state["task"] = asyncio.get_running_loop().create_task(state["batcher"].run())
-        b: Batcher = state["batcher"]
-        return b
-
-    async def send_error(ws: WebSocket, code: str, message: str) -> None:
-        metrics.errors[code] += 1
-        await ws.send_text(json.dumps({"type": "error", "code": code, "message": message}))
-
-    async def endpoint(ws: WebSocket) -> None:
-        await ws.accept()
-        session: _Session | None = None
-        try:
-            if not _authorised(ws, c.token):
-                raise _Close("unauthorized", "a missing or wrong token", 1008)
-            while True:
-                message = await ws.receive()
-                if message["type"] == "websocket.disconnect":
+        def on_ws_frame(self, transport: WSTransport, frame: WSFrame) -> None:
+            kind = frame.msg_type
+            if kind == WSMsgType.CLOSE:
+                self.connection.disconnected()  # type: ignore[union-attr]
+                transport.send_close(frame.get_close_code())
+                transport.disconnect()
+                return
+            if kind in (WSMsgType.PING, WSMsgType.PONG):
+                return  # pings are answered by picows itself
+            payload = frame.get_payload_as_bytes()
+            if kind == WSMsgType.CONTINUATION:
+                if self.fragments is None:
+                    self.close(WSCloseCode.PROTOCOL_ERROR.value)
                     return
-                if message.get("bytes") is not None:
-                    if session is None:
-                        raise _Close("no_session", "audio before session.start", 1008)
-                    before = session.decisions
-                    for reply in await session.frame(message["bytes"]):
-                        await ws.send_text(reply)
-                        metrics.decided(1000 * (time.perf_counter() - session.received))
-                    metrics.frames += 1
-                    metrics.decisions += session.decisions - before
-                    await session.hold()
-                    continue
-                text = message.get("text") or ""
+                kind, parts, size = self.fragments
+                parts.append(payload)
+                self.fragments = (kind, parts, size + len(payload))
+                if size + len(payload) > _MAX_MESSAGE:
+                    self.close(WSCloseCode.MESSAGE_TOO_BIG.value)
+                    return
+                if not frame.fin:
+                    return
+                payload, self.fragments = b"".join(parts), None
+            elif self.fragments is not None:  # a new message inside a fragmented one
+                self.close(WSCloseCode.PROTOCOL_ERROR.value)
+                return
+            elif not frame.fin:
+                self.fragments = (kind, [payload], len(payload))
+                return
+            if kind == WSMsgType.TEXT:
                 try:
-                    event = json.loads(text)
-                except json.JSONDecodeError as exc:
-                    await send_error(ws, "bad_json", f"not JSON ({exc.msg} at character {exc.pos})")
-                    continue
-                if not isinstance(event, dict) or not isinstance(event.get("type"), str):
-                    await send_error(ws, "bad_message", "expected a JSON object with a string 'type'")
-                    continue
-                kind = event["type"]
-                if kind == "session.start":
-                    if session is not None:
-                        raise _Close("session_exists", "session.start twice on one connection", 1008)
-                    if metrics.sessions >= c.max_sessions:
-                        raise _Close("busy", f"the server holds its maximum of {c.max_sessions} sessions", 1013)
-                    session = _Session(event, model, batcher(), c)
-                    metrics.sessions += 1
-                    metrics.sessions_total += 1
-                    await ws.send_text(
-                        json.dumps(
-                            {
-                                "type": "session.started",
-                                "protocol": PROTOCOL,
-                                "session_id": session.id,
-                                "hop_ms": round(session.stream.step_s * 1000, 3),
-                                "history_ms": round(model.features.window_frames * session.stream.step_s * 1000),
-                                "model": {"source": Path(model.source).name, "network": model.spec.get("network")},
-                                "actions": list(model.action_names),
-                            }
-                        )
-                    )
-                elif kind == "agent.state":
-                    if session is None:
-                        raise _Close("no_session", "agent.state before session.start", 1008)
-                    session.stream.speaking = bool(event.get("speaking", False))
-                elif kind == "ping":
-                    await ws.send_text(json.dumps({"type": "pong", "t": event.get("t")}))
-                elif kind == "session.end":
-                    if session is None:
-                        raise _Close("no_session", "session.end before session.start", 1008)
-                    await ws.send_text(
-                        json.dumps(
-                            {
-                                "type": "session.ended",
-                                "frames": session.frames,
-                                "steps": session.stream.steps,
-                                "stream_ms": round(1000 * session.samples / session.rate),
-                            }
-                        )
-                    )
-                    await ws.close(1000)
+                    text = payload.decode("utf-8")
+                except UnicodeDecodeError:
+                    self.close(WSCloseCode.INVALID_TEXT.value)
                     return
-                else:
-                    await send_error(ws, "unknown_type", f"unknown message type {kind!r}")
-        except _Close as exc:
-            try:
-                await send_error(ws, exc.code, exc.message)
-                await ws.close(exc.close)
-            except (RuntimeError, WebSocketDisconnect):
-                pass
-        except (WebSocketDisconnect, OSError, RuntimeError):
-            return  # the client went away (mid-frame or not), or the server is shutting down: that session only
-        except BackchannelError as exc:  # e.g. non-finite audio after decoding: that session only
-            try:
-                await send_error(ws, "bad_audio", str(exc))
-                await ws.close(1003)
-            except (RuntimeError, WebSocketDisconnect):
-                pass
-        finally:
-            if session is not None:
-                metrics.sessions -= 1
-                session.close()
-
-    async def health(request: Any) -> Any:
-        return JSONResponse({"status": "ok", "sessions": metrics.sessions, "protocol": PROTOCOL})
-
-    async def metrics_endpoint(request: Any) -> Any:
-        return PlainTextResponse(metrics.text(batcher()))
-
-    routes: list[Any] = [
-        Route("/health", health),
-        Route("/metrics", metrics_endpoint),
-    ]
-    if c.demo:
-        static = Path(__file__).parent / "demo"
-        rate = model.features.sample_rate
-        sounds = {"laugh.wav": _laugh_wav(rate), "mmhmm.wav": _mmhmm_wav(rate)}  # synthesised once
-
-        async def page(request: Any) -> Any:
-            name = request.path_params.get("name", "index.html")
-            if name in sounds:
-                return Response(sounds[name], media_type="audio/wav")
-            path = static / name
-            if path.parent != static or not path.is_file():
-                return PlainTextResponse("not found", status_code=404)
-            return FileResponse(path)
-
-        routes += [Route("/", page), Route("/demo/{name}", page)]
-    return _App(Starlette(routes=routes), endpoint)
-
-
-class _App:
-    """``/ws`` straight to the protocol's endpoint, everything else to Starlette.
-
-    A session sends 40 decisions a second; Starlette's router and middleware stack would wrap every
-    one of those sends (about a fifth of the server's time at 200 streams, measured with py-spy).
-    The endpoint gets Starlette's own ``WebSocket`` over the raw ASGI channel instead.
-    """
-
-    def __init__(self, http: Any, endpoint: Any) -> None:
-        self.http, self.endpoint = http, endpoint
-
-    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
-        if scope["type"] == "websocket":
-            from starlette.websockets import WebSocket
-
-            if scope["path"] == "/ws":
-                await self.endpoint(WebSocket(scope, receive, send))
+                self.connection.receive(text)  # type: ignore[union-attr]
             else:
-                await send({"type": "websocket.close", "code": 1008})
-            return
-        await self.http(scope, receive, send)
+                self.connection.receive(payload)  # type: ignore[union-attr]
+
+        # the Transport of the connection
+        def send(self, text: str) -> None:
+            if self.ws is not None and not self.ws.is_close_frame_sent:
+                self.ws.send(WSMsgType.TEXT, text.encode())
+
+        def close(self, code: int) -> None:
+            if self.ws is not None and not self.ws.is_close_frame_sent:
+                self.ws.send_close(WSCloseCode(code))
+                self.ws.disconnect()
+
+        def pause_reading(self) -> None:
+            self._hold(+1)
+
+        def resume_reading(self) -> None:
+            self._hold(-1)
+
+        def idle(self) -> None:
+            pass
+
+        # picows: the transport's write buffer is above (below) its high (low) water mark
+        def pause_writing(self) -> None:
+            self.state.metrics.paused["unread"] += 1
+            self._hold(+1)
+            if self.connection is not None:
+                self.connection.pause_sending()
+
+        def resume_writing(self) -> None:
+            self._hold(-1)
+            if self.connection is not None:
+                self.connection.resume_sending()
+
+        def _hold(self, by: int) -> None:
+            before, self.holds = self.holds, self.holds + by
+            underlying = self.ws.underlying_transport if self.ws is not None else None
+            if underlying is None or underlying.is_closing():
+                return
+            if before == 0 and self.holds > 0:
+                underlying.pause_reading()
+            elif before > 0 and self.holds == 0:
+                underlying.resume_reading()
+
+    return Listener
 
 
-_WORKER_ENV = "BACKCHANNEL_AGENT_WORKER"
-_UVICORN = {"loop": "uvloop", "ws": "websockets-sansio", "ws_per_message_deflate": False, "lifespan": "off"}
+def _router(state: ServerState, live: set[Any]) -> Callable[[Any], Any]:
+    """picows's listener factory: ``/ws`` upgrades to the protocol, GET elsewhere gets its HTTP reply."""
+    from picows import WSUpgradeResponse, WSUpgradeResponseWithListener
+
+    listener = _listener_class()
+
+    def route(request: Any) -> Any:
+        path, _, query = request.path.decode("latin-1").partition("?")
+        if path == "/ws":
+            token = parse_qs(query).get("token", [None])[0]
+            allowed = authorised(state.config.token, token, request.headers.get("authorization", ""))
+            return listener(state, live, allowed)
+        reply = state.http(path)
+        headers = {"Content-Type": reply.content_type}
+        if reply.status == 200:
+            response = WSUpgradeResponse.create_ok_response(reply.body, headers)
+        else:
+            response = WSUpgradeResponse.create_error_response(reply.status, reply.body, headers)
+        return WSUpgradeResponseWithListener(response, None)
+
+    return route
 
 
-def worker_app() -> Any:
-    """The app of one ``--workers`` process: the model and config named by the parent's environment."""
-    from backchannel.agent._model import load_agent_model
+async def _serve_here(
+    state: ServerState,
+    *,
+    host: str | None,
+    port: int | None,
+    sock: socket.socket | None,
+    lifetime_s: float | None,
+    ready: Any,
+) -> None:
+    """One server process: listen (or take ``sock``), then serve until stopped, signalled or out of time."""
+    from picows import WSCloseCode, ws_create_server
 
-    job = json.loads(os.environ[_WORKER_ENV])
-    config = job["config"]
-    config["sample_rates"] = tuple(config["sample_rates"])
-    return create_app(load_agent_model(job["source"], backend=job["backend"]), ServerConfig(**config))
+    loop = asyncio.get_running_loop()
+    stopped = asyncio.Event()
+    live: set[Any] = set()
+    state.unsent = lambda: sum(
+        listener.ws.underlying_transport.get_write_buffer_size() for listener in live if listener.ws is not None
+    )
+    where: dict[str, Any] = {"sock": sock} if sock is not None else {"host": host, "port": port}
+    server = await ws_create_server(
+        _router(state, live),
+        max_frame_size=_MAX_MESSAGE,
+        websocket_handshake_timeout=10,
+        use_aiofastnet=True,  # its transport, not uvloop's: 200 streams p99 5 ms against 168 ms (benchmarks/agent.py)
+        **where,
+    )
+    if threading.current_thread() is threading.main_thread():
+        for number in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(number, stopped.set)
+    if ready is not None:
+        ready(server.sockets[0].getsockname()[1], lambda: loop.call_soon_threadsafe(stopped.set))
+    try:
+        await asyncio.wait_for(stopped.wait(), lifetime_s)
+    except TimeoutError:
+        pass
+    server.close()
+    for listener in list(live):  # every session hears that the server is going away
+        if listener.ws is not None and not listener.ws.is_close_frame_sent:
+            listener.ws.send_close(WSCloseCode.GOING_AWAY)
+            listener.ws.disconnect()
+    await server.wait_closed()
 
 
 def serve(
@@ -548,17 +229,17 @@ def serve(
     ready: Any = None,
     workers: int = 1,
 ) -> None:
-    """Run the server (uvicorn, uvloop) until interrupted, or for ``lifetime_s`` seconds.
+    """Run the server (picows, uvloop) until interrupted, or for ``lifetime_s`` seconds.
 
     A host other than loopback needs a token. ``ready``, if given, is called with the bound port and a
     ``stop()`` function once the server listens (for tests and benchmarks that start it on port 0 in a
     thread; ``stop`` may be called from any thread).
 
-    ``workers`` > 1 runs that many server processes on one listening socket (uvicorn's supervisor,
-    which restarts a worker that dies); the kernel spreads new connections over them. Each worker
-    loads the model itself and has its own sessions, batcher, ``/health`` and ``/metrics``.
+    ``workers`` > 1 runs that many spawned server processes on one listening socket, restarting one
+    that dies; the kernel spreads new connections over them. Each worker loads the model itself and
+    has its own sessions, batcher, ``/health`` and ``/metrics``.
     """
-    import uvicorn
+    import uvloop
 
     c = config or ServerConfig()
     if host not in ("127.0.0.1", "localhost", "::1") and not c.token:
@@ -568,65 +249,57 @@ def serve(
     if workers > 1:
         _serve_workers(model, host, port, c, lifetime_s, ready, workers)
         return
-    app = create_app(model, c)
-    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", **_UVICORN))  # type: ignore[arg-type]
+    state = ServerState(model, c)
+    uvloop.run(_serve_here(state, host=host, port=port, sock=None, lifetime_s=lifetime_s, ready=ready))
 
-    async def main() -> None:
-        task = asyncio.create_task(server.serve())
-        while not server.started:
-            if task.done():
-                await task
-                return
-            await asyncio.sleep(0.01)
-        if ready is not None:
-            bound = server.servers[0].sockets[0].getsockname()[1] if server.servers else port
-            ready(bound, lambda: setattr(server, "should_exit", True))
-        if lifetime_s is not None:
-            try:
-                await asyncio.wait_for(asyncio.shield(task), lifetime_s)
-            except TimeoutError:
-                server.should_exit = True
-        await task
 
+def _worker(job: dict[str, Any], sock: socket.socket, parent: int) -> None:
+    """One ``--workers`` process: the model and config of ``job``, serving on the shared ``sock``;
+    it ends with its parent."""
     import uvloop
 
-    uvloop.run(main())
+    from backchannel._workers import pool_worker
+    from backchannel.agent._model import load_agent_model
+
+    pool_worker(parent)
+    config = dict(job["config"], sample_rates=tuple(job["config"]["sample_rates"]))
+    state = ServerState(load_agent_model(job["source"], backend=job["backend"]), ServerConfig(**config))
+    uvloop.run(_serve_here(state, host=None, port=None, sock=sock, lifetime_s=None, ready=None))
 
 
 def _serve_workers(
     model: AgentModel, host: str, port: int, c: ServerConfig, lifetime_s: float | None, ready: Any, workers: int
 ) -> None:
-    import threading
-
-    import uvicorn
-    from uvicorn.supervisors import Multiprocess
-
     from backchannel.agent._model import OnnxBackend
 
     backend = "onnx" if isinstance(model.backend, OnnxBackend) else "torch"
     job = {"source": str(model.source), "backend": backend, "config": dataclasses.asdict(c)}
-    os.environ[_WORKER_ENV] = json.dumps(job)  # the spawned workers inherit it
-    settings = uvicorn.Config(
-        "backchannel.agent._server:worker_app",
-        factory=True,
-        host=host,
-        port=port,
-        workers=workers,
-        log_level="warning",
-        **_UVICORN,  # type: ignore[arg-type]
-    )
-    sock = settings.bind_socket()
-    sock.listen(settings.backlog)  # at once: connections wait in the backlog until a worker accepts them
-    supervisor = Multiprocess(settings, sockets=[sock])
-    timer = threading.Timer(lifetime_s, supervisor.should_exit.set) if lifetime_s is not None else None
+    sock = socket.create_server((host, port), backlog=2048)  # listening at once: early clients wait in the backlog
+    context = multiprocessing.get_context("spawn")
+    stop = threading.Event()
+
+    def start() -> Any:
+        process = context.Process(target=_worker, args=(job, sock, os.getpid()), name="backchannel-agent-worker")
+        process.start()
+        return process
+
+    processes = [start() for _ in range(workers)]
+    if threading.current_thread() is threading.main_thread():
+        for number in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(number, lambda *_: stop.set())
     try:
         if ready is not None:
-            ready(sock.getsockname()[1], supervisor.should_exit.set)
-        if timer is not None:
-            timer.daemon = True
-            timer.start()
-        supervisor.run()
+            ready(sock.getsockname()[1], stop.set)
+        deadline = None if lifetime_s is None else time.monotonic() + lifetime_s
+        while not stop.wait(_SUPERVISE_S) and (deadline is None or time.monotonic() < deadline):
+            for i, process in enumerate(processes):
+                if not process.is_alive():  # a worker died: another takes its place on the socket
+                    processes[i] = start()
     finally:
-        if timer is not None:
-            timer.cancel()
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join(10)
+            if process.is_alive():
+                process.kill()
         sock.close()
