@@ -503,3 +503,18 @@ def test_workers_share_one_port_and_decide_as_the_agent_does(runs: dict[str, Pat
     finally:
         process.terminate()
         assert process.wait(30) is not None
+
+
+def test_workers_that_cannot_start_stop_the_server_with_a_clear_error(runs: dict[str, Path], tmp_path: Path) -> None:
+    """``--workers``: a dead worker is replaced, but one that cannot start (its model file gone) would be
+    replaced forever; after five quick ends in a row the server stops with an error naming why."""
+    import dataclasses
+    import shutil
+
+    from backchannel.errors import BackchannelError
+
+    shutil.copytree(runs["mlp"], tmp_path / "run")
+    model = load_agent_model(tmp_path / "run")
+    shutil.rmtree(tmp_path / "run")  # the workers load the model from its source, which is gone
+    with pytest.raises(BackchannelError, match="ended within 5 s of starting 5 times"):
+        serve(dataclasses.replace(model, source=str(tmp_path / "run")), port=0, workers=2, lifetime_s=120)

@@ -37,7 +37,7 @@ from backchannel.agent._protocol import (
     ServerState,
     authorised,
 )
-from backchannel.errors import ParameterError
+from backchannel.errors import BackchannelError, ParameterError
 
 __all__ = ["LATENCY_BUCKETS_MS", "PROTOCOL", "ServerConfig", "serve"]
 
@@ -45,6 +45,9 @@ _MAX_MESSAGE = 1 << 20
 """the largest WebSocket message read (bytes, fragments together): beyond it the connection is closed
 with 1009; the protocol's own limit (``max_frame_s``, a coded ``frame_too_large``) is far below it"""
 _SUPERVISE_S = 0.5
+_QUICK_EXIT_S = 5.0
+_QUICK_EXITS = 5
+"""a worker that ends within _QUICK_EXIT_S of its start, _QUICK_EXITS times in a row, stops the server"""
 
 
 def _listener_class() -> type:
@@ -284,6 +287,8 @@ def _serve_workers(
         return process
 
     processes = [start() for _ in range(workers)]
+    started = [time.monotonic()] * workers
+    quick = 0
     if threading.current_thread() is threading.main_thread():
         for number in (signal.SIGINT, signal.SIGTERM):
             signal.signal(number, lambda *_: stop.set())
@@ -293,8 +298,15 @@ def _serve_workers(
         deadline = None if lifetime_s is None else time.monotonic() + lifetime_s
         while not stop.wait(_SUPERVISE_S) and (deadline is None or time.monotonic() < deadline):
             for i, process in enumerate(processes):
-                if not process.is_alive():  # a worker died: another takes its place on the socket
-                    processes[i] = start()
+                if process.is_alive():
+                    continue
+                quick = quick + 1 if time.monotonic() - started[i] < _QUICK_EXIT_S else 0
+                if quick >= _QUICK_EXITS:  # it cannot start (its model gone, say): restarting would loop forever
+                    raise BackchannelError(
+                        f"agent serve --workers {workers}: a worker ended within {_QUICK_EXIT_S:g} s of starting "
+                        f"{quick} times in a row (last exit code {process.exitcode}); its output above says why"
+                    )
+                processes[i], started[i] = start(), time.monotonic()  # a worker died: another takes its place
     finally:
         for process in processes:
             process.terminate()
