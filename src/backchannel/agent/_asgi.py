@@ -13,7 +13,7 @@ from typing import Any
 from urllib.parse import parse_qs
 
 from backchannel.agent._model import AgentModel
-from backchannel.agent._protocol import Connection, ServerConfig, ServerState, authorised
+from backchannel.agent._protocol import Connection, HttpReply, ServerConfig, ServerState, authorised
 
 __all__ = ["create_app"]
 
@@ -94,9 +94,10 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
             connection.disconnected()
 
     async def http(scope: dict[str, Any], receive: Any, send: Any) -> None:
-        reply = state.http(scope["path"])
-        if scope["method"] not in ("GET", "HEAD"):
-            reply = reply._replace(status=405, content_type="text/plain; charset=utf-8", body=b"method not allowed")
+        if scope["method"] in ("GET", "HEAD"):
+            reply = state.http(scope["path"])
+        else:
+            reply = HttpReply(405, "text/plain; charset=utf-8", b"method not allowed")
         head = [(b"content-type", reply.content_type.encode()), (b"content-length", str(len(reply.body)).encode())]
         await send({"type": "http.response.start", "status": reply.status, "headers": head})
         await send({"type": "http.response.body", "body": b"" if scope["method"] == "HEAD" else reply.body})

@@ -216,9 +216,7 @@ async def _serve_here(
         pass
     server.close()
     for listener in list(live):  # every session hears that the server is going away
-        if listener.ws is not None and not listener.ws.is_close_frame_sent:
-            listener.ws.send_close(WSCloseCode.GOING_AWAY)
-            listener.ws.disconnect()
+        listener.close(WSCloseCode.GOING_AWAY.value)
     await server.wait_closed()
 
 
