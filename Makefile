@@ -97,6 +97,7 @@ bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps cluster-deps
 	$(BIN)/python benchmarks/behavior.py
 	$(BIN)/python benchmarks/ope.py
 	$(BIN)/python benchmarks/agent.py
+	$(BIN)/python benchmarks/websocket.py
 	$(BIN)/python benchmarks/agent_kinds.py
 	$(BIN)/python benchmarks/scale.py
 

@@ -2,9 +2,9 @@
 
 picows is a WebSocket library written in Cython: it parses frames and writes replies in C and calls
 a listener per frame, with no coroutine, queue or ASGI message per message. Measured on this 2-core
-machine at 200 streams sending 20 ms frames at real-time pace, a bare echo server cost 12 % of a
-core on picows against 31 % on uvicorn's ASGI path (``benchmarks/agent.py`` measures the agent's
-server). The same port serves ``/health``, ``/metrics`` and, with ``demo``, the browser page, as
+machine at 200 streams sending 20 ms frames at real-time pace, a bare echo server cost 2.3–2.4×
+less CPU on picows than on uvicorn's ASGI path (``benchmarks/websocket.py``; ``benchmarks/agent.py``
+measures the agent's server). The same port serves ``/health``, ``/metrics`` and, with ``demo``, the browser page, as
 small HTTP replies to GET (``Connection: close``).
 
 The protocol itself is :class:`~backchannel.agent._protocol.Connection`, shared with the ASGI app of
