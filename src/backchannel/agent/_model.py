@@ -87,7 +87,12 @@ class TorchBackend:
         if not self.recurrent:
             q, _ = self.net(x)
             return np.asarray(q.numpy(), np.float64)
-        index = torch.arange(self.h.shape[1]) if rows is None else torch.from_numpy(np.asarray(rows, np.int64))
+        if rows is None:  # every row, in order (one agent): the state goes in and comes back whole
+            q, state = self.net(x[:, None], (self.h, self.c))
+            assert state is not None
+            self.h, self.c = state
+            return np.asarray(q[:, 0].numpy(), np.float64)
+        index = torch.from_numpy(np.asarray(rows, np.int64))
         q, state = self.net(x[:, None], (self.h[:, index], self.c[:, index]))
         assert state is not None
         self.h[:, index], self.c[:, index] = state

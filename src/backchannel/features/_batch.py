@@ -15,7 +15,6 @@ from collections.abc import Sequence
 
 import numba
 import numpy as np
-import scipy.fft
 
 from backchannel.config import FeatureConfig
 from backchannel.errors import ParameterError
@@ -28,8 +27,9 @@ from backchannel.features._compiled import (
     power_spectrum,
     windowed_frames,
 )
+from backchannel.features._fft import irfft_rows, rfft_rows
 from backchannel.features._filters import kernels
-from backchannel.features._functionals import step_sorted
+from backchannel.features._functionals import _replace_sorted, _window_stats
 from backchannel.features._streaming import StreamingExtractor
 
 __all__ = ["BatchStreamingExtractor"]
@@ -49,7 +49,76 @@ _STATE = (
 
 
 @numba.njit(cache=True, nogil=True)
-def _pitch_rows(
+def _front(
+    buffer: np.ndarray,  # (R, context) float32: each row's last samples; row rows[i] moves on by one hop
+    rows: np.ndarray,  # (n,) int64: the rows stepped
+    x: np.ndarray,  # (n, hop) float32: their new samples
+    y: np.ndarray,  # (n, context + hop) float32 scratch: each row's frame, laid end to end
+    mfcc_window: np.ndarray,
+    window_sq: np.ndarray,
+    windowed: np.ndarray,  # (n, n_fft) out
+    dc: np.ndarray,  # (n,) out
+    decimator: np.ndarray,
+    factor: int,
+    first_end: int,  # stride // factor: where row 0's decimated frame ends
+    z: np.ndarray,  # (n * stride // factor,) scratch: the decimated block
+    pitch_window: np.ndarray,
+    peak_half_width: int,
+    pitch_windows: np.ndarray,  # (n, pitch_nfft) out
+    local_peak: np.ndarray,  # (n,) out
+) -> None:  # pragma: no cover - compiled
+    """The step's frames as one block (row i's frame ends where row i ends), windowed for the FFTs.
+
+    The same kernels as the batch extractor's, in the same order: the MFCC window, the decimation of
+    the whole block (each frame's filter reaches only into its own row) and the pitch window.
+    """
+    n, stride = y.shape
+    context = buffer.shape[1]
+    for i in range(n):
+        r = rows[i]
+        y[i, :context] = buffer[r]
+        y[i, context:] = x[i]
+        buffer[r] = y[i, stride - context :]
+    flat = y.reshape(-1)
+    windowed_frames(flat, stride, stride, mfcc_window, window_sq, windowed, dc)
+    if factor > 1:
+        z[:] = 0.0
+        decimate(flat, decimator, factor, first_end - pitch_window.shape[0], z)
+        centred_frames(z, first_end, stride // factor, pitch_window, peak_half_width, pitch_windows, local_peak)
+    else:
+        centred_frames(flat, stride, stride, pitch_window, peak_half_width, pitch_windows, local_peak)
+
+
+@numba.njit(cache=True, nogil=True)
+def _middle(
+    spectrum: np.ndarray,
+    bin_filter: np.ndarray,
+    bin_weights: np.ndarray,
+    dct: np.ndarray,
+    parseval: np.ndarray,
+    log_floor: float,
+    coefficients: np.ndarray,  # (n, n_mfcc) out
+    energy: np.ndarray,  # (n,) scratch
+    dc: np.ndarray,
+    window_sq_sum: float,
+    reference: float,
+    intensity: np.ndarray,  # (n,) out
+    pitch_spectrum: np.ndarray,
+    power: np.ndarray,  # (n, bins) float32 scratch
+    power_complex: np.ndarray,  # (n, bins) complex64 out: the power as the inverse FFT takes it
+) -> None:  # pragma: no cover - compiled
+    """MFCCs and intensity from the frame's spectrum; the pitch window's power spectrum."""
+    cepstrum(spectrum, bin_filter, bin_weights, dct, parseval, log_floor, coefficients, energy)
+    intensity_db(energy, dc, window_sq_sum, log_floor, reference, intensity)
+    power_spectrum(pitch_spectrum, power)
+    n, bins = power.shape
+    for i in range(n):
+        for j in range(bins):
+            power_complex[i, j] = power[i, j]  # as scipy.fft.irfft makes a real input complex (x + 0j)
+
+
+@numba.njit(cache=True, nogil=True)
+def _back(
     ac: np.ndarray,
     window_ac: np.ndarray,
     lag_lo: int,
@@ -61,13 +130,37 @@ def _pitch_rows(
     voicing: float,
     silence: float,
     local_peak: np.ndarray,
-    running: np.ndarray,
-    f0: np.ndarray,
-    confidence: np.ndarray,
+    f0: np.ndarray,  # (n,) scratch
+    confidence: np.ndarray,  # (n,) scratch
+    coefficients: np.ndarray,
+    intensity: np.ndarray,
+    rows: np.ndarray,
+    peak: np.ndarray,  # (R,) each row's running peak; the rows stepped are updated
+    previous: np.ndarray,  # (R, 3) each row's last prosody (intensity, F0, confidence); updated
+    has_previous: np.ndarray,  # (R,) bool; set
+    history: np.ndarray,  # (R, window - 1, F) each row's last frames, oldest first; moved on by one
+    leaving: np.ndarray,  # (R, F) the frame that leaves each row's window at its next step; set
+    frames_seen: np.ndarray,  # (R,) int64; incremented
+    sorted_windows: np.ndarray,  # (R, F, window) float64: each row's last window, sorted per feature
+    sorted_valid: np.ndarray,  # (R,) bool
+    frames: np.ndarray,  # (n, F) out: the step's frame features
+    states: np.ndarray,  # (n, 11 F) out, zeros where not ready
+    ready: np.ndarray,  # (n,) bool out: the row has 1 s of history
 ) -> None:  # pragma: no cover - compiled
-    for r in range(ac.shape[0]):
-        running[r] = pick_pitch(
-            ac[r : r + 1],
+    """Per row: its pitch (its own running peak), its frame, its window's functionals, its state moved on.
+
+    The functionals are those of :func:`~backchannel.features._functionals.step_sorted`: the sorted
+    window updated by one swap per feature (or sorted afresh where the last one is not at hand).
+    """
+    n = rows.shape[0]
+    m = coefficients.shape[1]
+    n_features = frames.shape[1]
+    past = history.shape[1]
+    window = past + 1
+    for i in range(n):
+        r = rows[i]
+        peak[r] = pick_pitch(
+            ac[i : i + 1],
             window_ac,
             lag_lo,
             lag_hi,
@@ -77,11 +170,87 @@ def _pitch_rows(
             octave_cost,
             voicing,
             silence,
-            local_peak[r : r + 1],
-            running[r],
-            f0[r : r + 1],
-            confidence[r : r + 1],
+            local_peak[i : i + 1],
+            peak[r],
+            f0[i : i + 1],
+            confidence[i : i + 1],
         )
+        frame = frames[i]
+        frame[:m] = coefficients[i]
+        frame[m] = intensity[i]
+        frame[m + 1] = f0[i]
+        frame[m + 2] = confidence[i]
+        for j in range(3):
+            frame[m + 3 + j] = frame[m + j] - previous[r, j] if has_previous[r] else np.float32(0.0)
+            previous[r, j] = frame[m + j]
+        has_previous[r] = True
+        frames_seen[r] += 1
+        ready[i] = frames_seen[r] >= window
+        if ready[i]:
+            for f in range(n_features):
+                buf = sorted_windows[r, f]
+                if sorted_valid[r]:
+                    _replace_sorted(buf, np.float64(leaving[r, f]), np.float64(frame[f]))
+                else:
+                    for t in range(past):
+                        buf[t] = history[r, t, f]
+                    buf[past] = frame[f]
+                    buf.sort()
+                _window_stats(buf, window, states[i, f * 11 : f * 11 + 11])
+            sorted_valid[r] = True
+        leaving[r] = history[r, 0]
+        for t in range(past - 1):
+            history[r, t] = history[r, t + 1]
+        history[r, past - 1] = frame
+
+
+class _Scratch:
+    """The step's intermediate arrays, kept between pushes (grown, never shrunk): no allocation per step.
+
+    :meth:`rows` points the attributes at the first ``n`` rows of each array (C-contiguous views).
+    """
+
+    def __init__(self, config: FeatureConfig) -> None:
+        c, k = config, kernels(config)
+        self.config = config
+        self._shapes: dict[str, tuple[tuple[int, ...], type]] = {
+            "y": ((c.context + c.hop_length,), np.float32),
+            "windowed": ((c.n_fft,), np.float32),
+            "dc": ((), np.float64),
+            "z": (((c.context + c.hop_length) // c.pitch_decimation,), np.float32),
+            "pitch_windows": ((k.pitch_nfft,), np.float32),
+            "local_peak": ((), np.float64),
+            "spectrum": ((c.n_fft // 2 + 1,), np.complex64),
+            "pitch_spectrum": ((k.pitch_nfft // 2 + 1,), np.complex64),
+            "coefficients": ((c.n_mfcc,), np.float32),
+            "energy": ((), np.float64),
+            "intensity": ((), np.float32),
+            "power": ((k.pitch_nfft // 2 + 1,), np.float32),
+            "power_complex": ((k.pitch_nfft // 2 + 1,), np.complex64),
+            "ac": ((k.pitch_nfft,), np.float32),
+            "f0": ((), np.float32),
+            "confidence": ((), np.float32),
+        }
+        self._full: dict[str, np.ndarray] = {}
+        self.capacity = 0
+        self.viewed = -1
+        self.rows(1)
+
+    def rows(self, n: int) -> _Scratch:
+        """This scratch with its attributes viewing the first ``n`` rows (grown to ``n`` where smaller)."""
+        if n > self.capacity:
+            self._full = {name: np.zeros((n, *shape), dtype) for name, (shape, dtype) in self._shapes.items()}
+            self.capacity, self.viewed = n, -1
+        if n != self.viewed:
+            v = {name: array[:n] for name, array in self._full.items()}
+            self.y, self.windowed, self.dc, self.pitch_windows = v["y"], v["windowed"], v["dc"], v["pitch_windows"]
+            self.z = v["z"].reshape(-1)  # the decimated block, rows end to end
+            self.local_peak, self.spectrum, self.pitch_spectrum = v["local_peak"], v["spectrum"], v["pitch_spectrum"]
+            self.coefficients, self.energy, self.intensity = v["coefficients"], v["energy"], v["intensity"]
+            self.power, self.power_complex, self.ac = v["power"], v["power_complex"], v["ac"]
+            self.f0, self.confidence = v["f0"], v["confidence"]
+            self.viewed = n
+        return self
 
 
 class BatchStreamingExtractor:
@@ -108,6 +277,9 @@ class BatchStreamingExtractor:
         self._leaving = np.zeros((rows, c.n_frame_features), np.float32)
         self.last_frames = np.zeros((0, c.n_frame_features), np.float32)
         """the frame features (R, 19) of the rows stepped by the last push"""
+        self._kernels = kernels(c)
+        self._scratch = _Scratch(c)
+        self._all_rows = np.arange(rows, dtype=np.int64)
 
     @classmethod
     def from_extractors(cls, extractors: Sequence[StreamingExtractor]) -> BatchStreamingExtractor:
@@ -188,48 +360,58 @@ class BatchStreamingExtractor:
 
     def _step(self, index: np.ndarray | None, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
-        k = kernels(c)
+        k = self._kernels
         n = self.rows if index is None else len(index)
         x = np.asarray(samples, np.float32)
         if x.shape != (n, c.hop_length):
             raise ParameterError(f"samples must be (rows, hop) = ({n}, {c.hop_length}), found {x.shape}")
-
-        def take(a: np.ndarray) -> np.ndarray:
-            return a if index is None else a[index]
-
-        y = np.ascontiguousarray(np.concatenate([take(self._buffer), x], axis=1))
-        stride = y.shape[1]  # context + hop: row r's frame ends where row r ends
-        flat = y.reshape(-1)
-        # MFCC and intensity, as frames of one block
-        windowed = np.empty((n, c.n_fft), np.float32)
-        dc = np.empty(n, np.float64)
-        windowed_frames(flat, stride, stride, k.mfcc_window, k.window_sq, windowed, dc)
-        spectrum = scipy.fft.rfft(windowed, axis=1)
-        coefficients = np.empty((n, c.n_mfcc), np.float32)
-        energy = np.empty(n, np.float64)
-        cepstrum(spectrum, k.bin_filter, k.bin_weights, k.dct, k.parseval, c.log_floor, coefficients, energy)
-        intensity = np.empty(n, np.float32)
-        intensity_db(energy, dc, k.window_sq_sum, c.log_floor, c.intensity_reference, intensity)
-        # pitch: decimated end to end (each frame's filter reaches only into its own row), running peak per row
+        rows = self._every_row() if index is None else index
+        s = self._scratch.rows(n)
         d = c.pitch_decimation
-        first_end = stride // d
-        if d > 1:
-            z = np.zeros(flat.shape[0] // d, np.float32)
-            decimate(flat, k.decimator, d, first_end - c.pitch_window, z)
-        else:
-            z = flat
-        pitch_windows = np.empty((n, k.pitch_nfft), np.float32)
-        local_peak = np.empty(n, np.float64)
-        centred_frames(z, first_end, stride // d, k.pitch_window, k.peak_half_width, pitch_windows, local_peak)
-        spectrum = scipy.fft.rfft(pitch_windows, axis=1)
-        power = np.empty(spectrum.shape, np.float32)
-        power_spectrum(spectrum, power)
-        ac = scipy.fft.irfft(power, n=k.pitch_nfft, axis=1)
-        f0 = np.empty(n, np.float32)
-        confidence = np.empty(n, np.float32)
-        peak = self._peak if index is None else self._peak[index]  # stepped in place, row by row
-        _pitch_rows(
-            ac,
+        stride = c.context + c.hop_length  # row r's frame ends where row r ends
+        _front(
+            self._buffer,
+            rows,
+            x,
+            s.y,
+            k.mfcc_window,
+            k.window_sq,
+            s.windowed,
+            s.dc,
+            k.decimator,
+            d,
+            stride // d,
+            s.z,
+            k.pitch_window,
+            k.peak_half_width,
+            s.pitch_windows,
+            s.local_peak,
+        )
+        rfft_rows(s.windowed, s.spectrum)
+        rfft_rows(s.pitch_windows, s.pitch_spectrum)
+        _middle(
+            s.spectrum,
+            k.bin_filter,
+            k.bin_weights,
+            k.dct,
+            k.parseval,
+            c.log_floor,
+            s.coefficients,
+            s.energy,
+            s.dc,
+            k.window_sq_sum,
+            c.intensity_reference,
+            s.intensity,
+            s.pitch_spectrum,
+            s.power,
+            s.power_complex,
+        )
+        irfft_rows(s.power_complex, k.pitch_nfft, s.ac)
+        frames = np.empty((n, c.n_frame_features), np.float32)
+        states = np.zeros((n, c.n_state_features), np.float32)
+        ready = np.empty(n, bool)
+        _back(
+            s.ac,
             k.window_ac,
             k.lag_lo,
             k.lag_hi,
@@ -239,50 +421,28 @@ class BatchStreamingExtractor:
             c.octave_cost,
             c.voicing_threshold,
             c.silence_threshold,
-            local_peak,
-            peak,
-            f0,
-            confidence,
-        )
-        m = c.n_mfcc
-        frames = np.empty((n, m + 6), np.float32)
-        frames[:, :m] = coefficients
-        frames[:, m] = intensity
-        frames[:, m + 1] = f0
-        frames[:, m + 2] = confidence
-        prosody = frames[:, m : m + 3]
-        frames[:, m + 3 :] = np.where(
-            take(self._has_previous)[:, None], prosody - take(self._previous), np.float32(0.0)
+            s.local_peak,
+            s.f0,
+            s.confidence,
+            s.coefficients,
+            s.intensity,
+            rows,
+            self._peak,
+            self._previous,
+            self._has_previous,
+            self._history,
+            self._leaving,
+            self._frames_seen,
+            self._sorted,
+            self._sorted_valid,
+            frames,
+            states,
+            ready,
         )
         self.last_frames = frames
-        # the functionals of the last second, for the rows that have one
-        window = np.concatenate([take(self._history), frames[:, None, :]], axis=1)
-        seen = take(self._frames_seen) + 1
-        ready = seen >= c.window_frames
-        states = np.zeros((n, c.n_state_features), np.float32)
-        if ready.any():
-            local = np.flatnonzero(ready)
-            out = np.empty((len(local), c.n_state_features), np.float32)
-            where = local if index is None else index[local]
-            if len(local) == n:
-                step_sorted(self._sorted, self._sorted_valid, where, window, take(self._leaving), out)
-            else:
-                leaving = take(self._leaving)[local]
-                step_sorted(self._sorted, self._sorted_valid, where, np.ascontiguousarray(window[local]), leaving, out)
-            states[local] = out
-        if index is None:
-            self._buffer = y[:, c.hop_length :].copy()
-            self._previous = prosody.copy()
-            self._has_previous[:] = True
-            self._leaving = window[:, 0].copy()
-            self._history = window[:, 1:].copy()
-            self._frames_seen = seen
-        else:
-            self._buffer[index] = y[:, c.hop_length :]
-            self._peak[index] = peak
-            self._previous[index] = prosody
-            self._has_previous[index] = True
-            self._leaving[index] = window[:, 0]
-            self._history[index] = window[:, 1:]
-            self._frames_seen[index] = seen
         return states, ready
+
+    def _every_row(self) -> np.ndarray:
+        if len(self._all_rows) != self.rows:
+            self._all_rows = np.arange(self.rows, dtype=np.int64)
+        return self._all_rows

@@ -1,0 +1,42 @@
+"""The real FFTs of one streaming step, by the transform ``scipy.fft`` itself ends in, into given arrays.
+
+``scipy.fft.rfft`` and ``irfft`` check and normalise their arguments in Python before calling
+pocketfft's ``r2c`` and ``c2r``. For one 640-sample frame that handling costs more than the transform
+(5.8 µs against 2.4 µs measured here), and a live step has three of them. These functions make the
+very call ``scipy.fft`` makes (same arguments, so the same numbers: a test compares them), writing
+into preallocated outputs. Where scipy's private module is not there (another scipy), they fall back
+to the public functions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft
+
+try:  # scipy's own binding of pocketfft, what scipy.fft.rfft / irfft call after their checks
+    from scipy.fft._pocketfft import pypocketfft as _pocketfft
+except ImportError:  # pragma: no cover - other scipy layouts
+    _pocketfft = None
+
+__all__ = ["irfft_rows", "rfft_rows"]
+
+_FORWARD_NORM = 0  # "backward" normalisation: none on the forward transform
+_INVERSE_NORM = 2  # ... and 1/n on the inverse, as scipy.fft's default norm=None
+
+
+def rfft_rows(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``scipy.fft.rfft(x, axis=1)`` for C-contiguous float32 ``x`` (n, L), into complex64 ``out`` (n, L // 2 + 1)."""
+    if _pocketfft is None:  # pragma: no cover - other scipy layouts
+        out[...] = scipy.fft.rfft(x, axis=1)
+        return out
+    result: np.ndarray = _pocketfft.r2c(x, (1,), True, _FORWARD_NORM, out, 1)
+    return result
+
+
+def irfft_rows(x: np.ndarray, n: int, out: np.ndarray) -> np.ndarray:
+    """``scipy.fft.irfft(x, n=n, axis=1)`` for complex64 ``x`` (rows, n // 2 + 1), into float32 ``out`` (rows, n)."""
+    if _pocketfft is None:  # pragma: no cover - other scipy layouts
+        out[...] = scipy.fft.irfft(x, n=n, axis=1)
+        return out
+    result: np.ndarray = _pocketfft.c2r(x, (1,), n, False, _INVERSE_NORM, out, 1)
+    return result
