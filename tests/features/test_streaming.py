@@ -114,3 +114,21 @@ def test_resampling_stream_tracks_resampled_batch(speech: np.ndarray) -> None:
     assert n >= len(batch) - 2
     mfcc_means = [i * 11 for i in range(13)]
     np.testing.assert_allclose(streamed[20 : n - 5][:, mfcc_means], batch[20 : n - 5][:, mfcc_means], atol=0.5)
+
+
+def test_a_copy_mid_stream_goes_on_as_the_original(speech: np.ndarray) -> None:
+    """A copy (deepcopy or pickle, as the simulator's snapshots take) carries the stream, not its step cache."""
+    import copy
+    import pickle
+
+    hop = 400
+    original, alone = StreamingExtractor(), StreamingExtractor()
+    for at in range(0, 60 * hop, hop):  # one step per push: the row of the fused step follows the stream
+        original.push(speech[at : at + hop])
+        alone.push(speech[at : at + hop])
+    copies = [copy.deepcopy(original), pickle.loads(pickle.dumps(original))]
+    assert all(c._row is None for c in copies)
+    for at in range(60 * hop, 120 * hop, hop):
+        want = alone.push(speech[at : at + hop])
+        for ex in [original, *copies]:
+            np.testing.assert_array_equal(ex.push(speech[at : at + hop]), want)

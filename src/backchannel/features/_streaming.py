@@ -8,6 +8,8 @@ of frames. The batch extractor calls the same two functions on the whole recordi
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import soxr
 
@@ -16,6 +18,9 @@ from backchannel.errors import ParameterError
 from backchannel.features._audio import check_finite
 from backchannel.features._frames import FrameCarry, frame_features
 from backchannel.features._functionals import window_functionals
+
+if TYPE_CHECKING:
+    from backchannel.features._batch import BatchStreamingExtractor
 
 __all__ = ["StreamingExtractor"]
 
@@ -70,6 +75,13 @@ class StreamingExtractor:
         """whole steps seen so far"""
         self.last_frames = np.empty((0, c.n_frame_features), np.float32)
         """frame features of the steps completed by the last push"""
+        self._row: BatchStreamingExtractor | None = None
+        """a one-row batch extractor that follows this stream while pushes complete one step each"""
+
+    def __getstate__(self) -> dict[str, object]:
+        state = self.__dict__.copy()
+        state["_row"] = None  # a cache of this state (rebuilt at the next one-step push): copies stay small
+        return state
 
     def push(self, samples: np.ndarray) -> np.ndarray:
         """Feed audio; return the states of the steps it completed.
@@ -101,6 +113,9 @@ class StreamingExtractor:
             self._buffer = buf
             self.last_frames = self._history[:0]
             return np.empty((0, c.n_state_features), np.float32)
+        if n == 1:
+            return self._one_step(buf)
+        self._row = None  # its sorted windows no longer follow this stream
         used = c.context + n * c.hop_length
         frames, self._carry = frame_features(y=buf[:used], config=c, carry=self._carry)
         self._buffer = buf[n * c.hop_length :].copy()
@@ -111,3 +126,36 @@ class StreamingExtractor:
         states = window_functionals(frames=history, window=window)
         self._history = history[-(window - 1) :].copy()
         return states
+
+    def _one_step(self, buf: np.ndarray) -> np.ndarray:
+        """A push that completes one step, the live case: one row of the fused batch step, the same bits.
+
+        The row keeps its last window sorted across steps (one swap per feature instead of a sort);
+        this extractor's own state is brought up to date from it after each step.
+        """
+        from backchannel.features._batch import BatchStreamingExtractor
+
+        c = self.config
+        past = c.window_frames - 1
+        row = self._row
+        if row is None:  # start the row from this stream's state
+            row = BatchStreamingExtractor(c, 1)
+            row._buffer[0] = buf[: c.context]
+            row._peak[0] = self._carry.running_peak
+            if self._carry.previous is not None:
+                row._previous[0] = self._carry.previous
+                row._has_previous[0] = True
+            if len(self._history):
+                row._history[0, past - len(self._history) :] = self._history
+            row._frames_seen[0] = self.steps
+            self._row = row
+        states, ready = row.push(buf[None, c.context : c.context + c.hop_length])
+        self._buffer = buf[c.hop_length :].copy()
+        previous = row._previous[0]
+        self._carry = FrameCarry(
+            running_peak=float(row._peak[0]), previous=(float(previous[0]), float(previous[1]), float(previous[2]))
+        )
+        self.steps += 1
+        self._history = row._history[0, past - min(self.steps, past) :].copy()
+        self.last_frames = row.last_frames
+        return states if ready[0] else states[:0]
