@@ -61,10 +61,15 @@ system-deps:
 
 # Debian's chromium: the real browser that the browser demo's test drives through Playwright (which
 # is installed without downloading browsers of its own; the test launches this one by its path).
+# Debian's firefox-esr, driven through Marionette, with PulseAudio for the null sink its audio graph
+# needs to run on a machine without a sound card.
 browser-deps:
 	@command -v chromium >/dev/null 2>&1 || { \
 		echo "installing chromium (apt)"; \
 		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq chromium >/dev/null; }
+	@{ command -v firefox-esr >/dev/null 2>&1 && command -v pulseaudio >/dev/null 2>&1; } || { \
+		echo "installing firefox-esr and pulseaudio (apt)"; \
+		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq firefox-esr pulseaudio >/dev/null; }
 
 # iproute2's ip: the Ray cluster test runs its two nodes in a network namespace whose only interface
 # is loopback (Ray's servers bind every interface they see).

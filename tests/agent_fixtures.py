@@ -2,11 +2,35 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import soundfile as sf
+
+PAGE_RECORD = """() => {
+    const d = window.bcDemo;
+    const n = d.sent.reduce((a, f) => a + f.length, 0);
+    const all = new Int16Array(n);
+    let at = 0;
+    for (const f of d.sent) { all.set(f, at); at += f.length; }
+    const bytes = new Uint8Array(all.buffer);
+    let text = "";
+    for (let i = 0; i < bytes.length; i += 0x8000)
+        text += String.fromCharCode.apply(null, bytes.subarray(i, i + 0x8000));
+    return {rate: d.rate, decisions: d.decisions, errors: d.errors, ended: d.ended,
+            pcm: btoa(text), shown: Number(document.getElementById("decisions").textContent),
+            listed: Array.from(document.querySelectorAll("#onsets li")).map(li => Number(li.dataset.tms)),
+            played: d.played, actions: d.actions, face: window.faceSeen || {},
+            seen: document.getElementById("face").dataset.seen.split(" ")};
+}"""
+"""JS (a function) that returns what the demo page kept with ``?record=1``: its rate, the decisions it
+showed, errors, the session's end, the PCM it sent (base64 of little-endian int16), what it listed,
+played and showed on the face (the browser tests read it, in Chromium and in Firefox)"""
 
 
 def user_audio(path: Path, seconds: float = 12.0) -> np.ndarray:
@@ -56,3 +80,41 @@ def kind_model_folder(folder: Path, kind: str, audio: np.ndarray, *, seed: int =
     }
     save_network(net, folder / "model", extra={"status": "finished", "agent": spec})
     return folder
+
+
+def serve(run: Path, tmp_path: Path, *options: str) -> Iterator[int]:
+    """``agent serve`` of ``run`` (with ``options``) in its own process on a free loopback port, its
+    port yielded once it listens; stopped at the end (and after 240 s)."""
+    port_file = tmp_path / "port"
+    argv = [sys.executable, "-m", "backchannel", "agent", "serve", str(run), "--port", "0", *options]
+    process = subprocess.Popen([*argv, "--lifetime", "240", "--port-file", str(port_file)])
+    deadline = time.monotonic() + 120
+    while not (port_file.exists() and port_file.read_text()):
+        assert process.poll() is None, "the server exited before it listened"
+        assert time.monotonic() < deadline, "the server did not start listening"
+        time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
+    yield int(port_file.read_text())
+    process.terminate()
+    assert process.wait(30) is not None
+
+
+def serve_demo(run: Path, tmp_path: Path) -> Iterator[int]:
+    """``agent serve --demo`` of ``run``, as :func:`serve`."""
+    yield from serve(run, tmp_path, "--demo")
+
+
+def assert_page_decided_as_agent(page: dict[str, Any], run: Path, sent: np.ndarray, threshold: float) -> None:
+    """Every decision the demo page showed (action, onset, Q-values) and every laugh it listed are the
+    in-process agent's on the PCM the page sent, at the page's rate."""
+    from backchannel.agent import Agent
+
+    agent = Agent(run, input_rate=page["rate"], seed=0, threshold=threshold)
+    expected = agent.push(sent.astype(np.float32) / 32768)
+    assert [(d["step"], d["action"], d["onset"]) for d in page["decisions"]] == [
+        (d.step, "laugh" if d.laughing else "none", d.onset) for d in expected
+    ]
+    got_q = np.array([[d["q"]["none"], d["q"]["laugh"]] if d["q"] else [np.nan] * 2 for d in page["decisions"]])
+    want_q = np.array([[d.q_silent, d.q_laugh] for d in expected])
+    np.testing.assert_allclose(got_q, want_q, atol=2e-6)  # the messages round Q to 6 decimals
+    onsets = [round(1000 * d.time_s) for d in expected if d.onset]
+    assert onsets and page["listed"][::-1] == onsets  # the page lists every laugh it started, newest first

@@ -12,9 +12,6 @@ from __future__ import annotations
 import base64
 import os
 import shutil
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -25,7 +22,7 @@ import soundfile as sf
 import soxr
 from scipy.signal import correlate
 
-from agent_fixtures import user_audio
+from agent_fixtures import PAGE_RECORD, assert_page_decided_as_agent, serve_demo, user_audio
 from backchannel.agent import Agent
 
 CHROMIUM = os.environ.get("BACKCHANNEL_CHROMIUM", "/usr/bin/chromium")
@@ -35,37 +32,6 @@ SECONDS = 6.0  # of decisions the test waits for (real time: the page streams at
 playwright_api = pytest.importorskip("playwright.sync_api", reason="Playwright is installed by `make test`")
 if shutil.which(CHROMIUM) is None:  # `make test` installs it (system-deps); elsewhere the test cannot run
     pytest.skip(f"no Chromium at {CHROMIUM} (make system-deps installs it)", allow_module_level=True)
-
-
-def serve_demo(run: Path, tmp_path: Path) -> Iterator[int]:
-    """``agent serve --demo`` of ``run`` in its own process on a free loopback port, stopped at the end
-    (and after 240 s)."""
-    port_file = tmp_path / "port"
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "backchannel",
-            "agent",
-            "serve",
-            str(run),
-            "--port",
-            "0",
-            "--demo",
-            "--lifetime",
-            "240",
-            "--port-file",
-            str(port_file),
-        ]
-    )
-    deadline = time.monotonic() + 120
-    while not (port_file.exists() and port_file.read_text()):
-        assert process.poll() is None, "the server exited before it listened"
-        assert time.monotonic() < deadline, "the server did not start listening"
-        time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
-    yield int(port_file.read_text())
-    process.terminate()
-    assert process.wait(30) is not None
 
 
 @pytest.fixture
@@ -112,24 +78,7 @@ def browse(port: int, wav: Path, screenshot: Path, until: str = ENOUGH) -> dict[
             page.evaluate("window.bcDemo.stop()")
             page.wait_for_function("window.bcDemo.state === 'ended'", timeout=30_000, polling=100)
             page.screenshot(path=str(screenshot))
-            kept = page.evaluate(
-                """() => {
-                const d = window.bcDemo;
-                const n = d.sent.reduce((a, f) => a + f.length, 0);
-                const all = new Int16Array(n);
-                let at = 0;
-                for (const f of d.sent) { all.set(f, at); at += f.length; }
-                const bytes = new Uint8Array(all.buffer);
-                let text = "";
-                for (let i = 0; i < bytes.length; i += 0x8000)
-                    text += String.fromCharCode.apply(null, bytes.subarray(i, i + 0x8000));
-                return {rate: d.rate, decisions: d.decisions, errors: d.errors, ended: d.ended,
-                        pcm: btoa(text), shown: Number(document.getElementById("decisions").textContent),
-                        listed: Array.from(document.querySelectorAll("#onsets li")).map(li => Number(li.dataset.tms)),
-                        played: d.played, actions: d.actions, face: window.faceSeen || {},
-                        seen: document.getElementById("face").dataset.seen.split(" ")};
-            }"""
-            )
+            kept = page.evaluate(PAGE_RECORD)
         finally:
             browser.close()
     kept["pcm"] = np.frombuffer(base64.b64decode(kept["pcm"]), dtype="<i2")
@@ -142,7 +91,7 @@ def scores(decisions: list[Any]) -> np.ndarray:
 
 
 def test_the_browser_demo_decides_as_agent_run(runs: dict[str, Path], demo_server: int, tmp_path: Path) -> None:
-    voice = user_audio(runs["wav"], 14.0)
+    voice = user_audio(runs["wav"], 30.0)  # longer than the page streams: no capture spans the loop point
     wav = tmp_path / "user.wav"
     sf.write(wav, voice, 16000, subtype="PCM_16")
     page = browse(demo_server, wav, tmp_path / "demo.png")
@@ -154,16 +103,7 @@ def test_the_browser_demo_decides_as_agent_run(runs: dict[str, Path], demo_serve
     assert (tmp_path / "demo.png").stat().st_size > 0
 
     # 1. what the page shows is exactly the agent on what the page sent (at the browser's rate)
-    agent = Agent(runs["fc-lstm"], input_rate=rate, seed=0, threshold=THRESHOLD)
-    expected = agent.push(sent.astype(np.float32) / 32768)
-    assert [(d["step"], d["action"], d["onset"]) for d in page["decisions"]] == [
-        (d.step, "laugh" if d.laughing else "none", d.onset) for d in expected
-    ]
-    got_q = np.array([[d["q"]["none"], d["q"]["laugh"]] if d["q"] else [np.nan] * 2 for d in page["decisions"]])
-    want_q = np.array([[d.q_silent, d.q_laugh] for d in expected])
-    np.testing.assert_allclose(got_q, want_q, atol=2e-6)  # the messages round Q to 6 decimals
-    onsets = [round(1000 * d.time_s) for d in expected if d.onset]
-    assert onsets and page["listed"][::-1] == onsets  # the page lists every laugh it started, newest first
+    assert_page_decided_as_agent(page, runs["fc-lstm"], sent, THRESHOLD)
 
     # 2. and close to `agent run` on the WAV, from the moment the browser's capture began
     heard = soxr.resample(sent.astype(np.float32) / 32768, rate, 16000)

@@ -14,7 +14,7 @@ import soundfile as sf
 import torch
 from starlette.testclient import TestClient
 
-from agent_fixtures import user_audio
+from agent_fixtures import serve, user_audio
 from backchannel import CheckpointError
 from backchannel.agent import Agent, Client, create_app, export_onnx, load_agent_model
 from backchannel.features import extract_states
@@ -250,21 +250,7 @@ def test_the_server_names_the_kinds_and_decides_as_the_agent(runs: dict[str, Pat
 @pytest.fixture
 def kind_server(kind_runs: dict[str, Path], tmp_path: Path) -> Any:
     """``agent serve`` of the five-kind FC-LSTM in its own process on a free port, stopped at the end."""
-    import subprocess
-    import sys
-    import time
-
-    port_file = tmp_path / "port"
-    argv = [sys.executable, "-m", "backchannel", "agent", "serve", str(kind_runs["fc-lstm"]), "--port", "0"]
-    process = subprocess.Popen([*argv, "--lifetime", "180", "--port-file", str(port_file)])
-    deadline = time.monotonic() + 120
-    while not (port_file.exists() and port_file.read_text()):
-        assert process.poll() is None, "the server exited before it listened"
-        assert time.monotonic() < deadline, "the server did not start listening"
-        time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
-    yield int(port_file.read_text())
-    process.terminate()
-    assert process.wait(30) is not None
+    yield from serve(kind_runs["fc-lstm"], tmp_path)
 
 
 def test_the_client_sends_agent_speaking_with_its_audio(
