@@ -132,3 +132,19 @@ def test_a_copy_mid_stream_goes_on_as_the_original(speech: np.ndarray) -> None:
         want = alone.push(speech[at : at + hop])
         for ex in [original, *copies]:
             np.testing.assert_array_equal(ex.push(speech[at : at + hop]), want)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        FeatureConfig(pitch_decimation=1, f0_max=500.0),
+        FeatureConfig(mel_scale="htk", mel_norm="none", n_mels=26, n_fft=1024),
+    ],
+    ids=["no-decimation", "htk-1024"],
+)
+def test_one_step_pushes_are_bitwise_batch_for_other_configs(speech: np.ndarray, config: FeatureConfig) -> None:
+    """The one-step path (the fused batch step) under configs other than the default."""
+    y = speech[: 16000 * 3]
+    streamed_states, streamed_frames = stream(y, [config.hop_length], config)
+    np.testing.assert_array_equal(streamed_frames, extract_frames(y, config=config))
+    np.testing.assert_array_equal(streamed_states, extract_states(y, config=config))
