@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from backchannel import ParameterError
-from backchannel.features import StreamingExtractor
+from backchannel.features import StreamingExtractor, extract_frames, extract_states
 from backchannel.features._batch import BatchStreamingExtractor
 
 HOP = 400
@@ -31,15 +31,22 @@ def test_fresh_rows_equal_their_own_streaming_extractors(audio: np.ndarray) -> N
     batch = BatchStreamingExtractor(rows=rows)
     singles = [StreamingExtractor() for _ in range(rows)]
     seen = 0
+    kept: list[list[np.ndarray]] = [[] for _ in range(rows)]
+    frames: list[list[np.ndarray]] = [[] for _ in range(rows)]
     for k in range(steps):
         states, ready = batch.push(audio[:, k * HOP : (k + 1) * HOP])
         for r, ex in enumerate(singles):
             own = ex.push(audio[r, k * HOP : (k + 1) * HOP])
             assert bool(ready[r]) == (len(own) == 1)
+            frames[r].append(batch.last_frames[r])
             if len(own):
                 np.testing.assert_array_equal(states[r], own[0])
+                kept[r].append(states[r])
                 seen += 1
     assert seen == rows * (steps - 39)
+    for r in range(rows):  # and the batch extractor's on each row's whole recording: a reference of its own
+        np.testing.assert_array_equal(np.stack(frames[r]), extract_frames(audio[r]))
+        np.testing.assert_array_equal(np.stack(kept[r]), extract_states(audio[r]))
 
 
 def test_rows_continue_extractors_and_hand_back_to_them(audio: np.ndarray) -> None:
@@ -70,6 +77,7 @@ def test_rows_stepped_at_their_own_times_equal_their_own_streaming_extractors(au
     singles = [StreamingExtractor() for _ in range(rows)]
     at = np.zeros(rows, np.int64)
     compared = 0
+    kept: dict[int, list[np.ndarray]] = {r: [] for r in range(rows)}
     while (at < steps).any():
         live = np.flatnonzero((at < steps) & (rng.random(rows) < 0.6))
         if not len(live):
@@ -77,6 +85,7 @@ def test_rows_stepped_at_their_own_times_equal_their_own_streaming_extractors(au
         if at[4] == 60 and 4 in live:  # row 4's stream ends; a new one starts on its row
             batch.clear(4)
             singles[4] = StreamingExtractor()
+            first_stream, kept[4] = kept[4], []
         x = np.stack([audio[r, at[r] * HOP : (at[r] + 1) * HOP] for r in live])
         states, ready = batch.push_rows(live, x)
         for j, r in enumerate(live):
@@ -85,9 +94,14 @@ def test_rows_stepped_at_their_own_times_equal_their_own_streaming_extractors(au
             assert bool(ready[j]) == (len(own) == 1)
             if len(own):
                 np.testing.assert_array_equal(states[j], own[0])
+                kept[r].append(states[j])
                 compared += 1
             at[r] += 1
     assert compared == rows * (steps - 39) - 39  # row 4 waited a second time for its first second
+    for r in range(4):  # and the batch extractor's on each row's whole recording
+        np.testing.assert_array_equal(np.stack(kept[r]), extract_states(audio[r]))
+    np.testing.assert_array_equal(np.stack(first_stream), extract_states(audio[4, : 60 * HOP]))
+    np.testing.assert_array_equal(np.stack(kept[4]), extract_states(audio[4, 60 * HOP :]))
 
 
 def test_a_partial_step_or_a_wrong_shape_is_refused() -> None:
@@ -97,3 +111,12 @@ def test_a_partial_step_or_a_wrong_shape_is_refused() -> None:
         BatchStreamingExtractor.from_extractors([ex])
     with pytest.raises(ParameterError, match="samples must be"):
         BatchStreamingExtractor(rows=2).push(np.zeros((2, 10), np.float32))
+
+
+def test_rows_out_of_range_or_repeated_are_refused() -> None:
+    """The compiled step indexes rows without bounds checks: a bad row is refused before it gets there."""
+    batch = BatchStreamingExtractor(rows=3)
+    for rows, message in (([3], "must lie in"), ([-1], "must lie in"), ([1, 1], "distinct")):
+        with pytest.raises(ParameterError, match=message):
+            batch.push_rows(np.array(rows), np.zeros((len(rows), HOP), np.float32))
+    assert (batch._frames_seen == 0).all()  # nothing was stepped

@@ -21,3 +21,10 @@ def test_the_direct_transforms_equal_scipy_fft_bit_for_bit() -> None:
         expected = scipy.fft.irfft(power, n=length, axis=1)
         assert expected.dtype == back.dtype
         np.testing.assert_array_equal(back, expected)
+
+
+def test_the_direct_binding_is_in_use_with_this_scipy() -> None:
+    """With the pinned scipy the step takes the direct path (the fallback would be correct but slow)."""
+    from backchannel.features import _fft
+
+    assert _fft._pocketfft is not None

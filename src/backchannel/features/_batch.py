@@ -349,8 +349,15 @@ class BatchStreamingExtractor:
         set of rows changes from one call to the next. Only these rows' state is read and written
         (each row's sorted windows are updated where they lie).
         """
-        rows = np.asarray(rows, np.int64)
-        if len(rows) == self.rows and np.array_equal(rows, np.arange(self.rows)):
+        rows = np.ascontiguousarray(rows, np.int64)
+        if rows.ndim != 1:
+            raise ParameterError(f"rows must be 1-D, found shape {rows.shape}")
+        if len(rows):  # the compiled step indexes without bounds checks: a bad row must not reach it
+            if rows.min() < 0 or rows.max() >= self.rows:
+                raise ParameterError(f"rows must lie in [0, {self.rows}), found {rows.min()}..{rows.max()}")
+            if np.bincount(rows, minlength=self.rows).max() > 1:
+                raise ParameterError("rows must be distinct: a row steps once per push")
+        if len(rows) == self.rows and np.array_equal(rows, self._every_row()):
             return self._step(None, samples)
         return self._step(rows, samples)
 

@@ -22,6 +22,10 @@ from backchannel.features._functionals import window_functionals
 if TYPE_CHECKING:
     from backchannel.features._batch import BatchStreamingExtractor
 
+_STEPWISE = 3
+"""pushes that complete at most this many steps go step by step through the fused one-row step (25-45 µs
+a step, measured); from four steps on, ``frame_features`` on the whole block costs less per step"""
+
 __all__ = ["StreamingExtractor"]
 
 
@@ -113,8 +117,8 @@ class StreamingExtractor:
             self._buffer = buf
             self.last_frames = self._history[:0]
             return np.empty((0, c.n_state_features), np.float32)
-        if n == 1:
-            return self._one_step(buf)
+        if n <= _STEPWISE:
+            return self._few_steps(buf, n)
         self._row = None  # its sorted windows no longer follow this stream
         used = c.context + n * c.hop_length
         frames, self._carry = frame_features(y=buf[:used], config=c, carry=self._carry)
@@ -127,11 +131,12 @@ class StreamingExtractor:
         self._history = history[-(window - 1) :].copy()
         return states
 
-    def _one_step(self, buf: np.ndarray) -> np.ndarray:
-        """A push that completes one step, the live case: one row of the fused batch step, the same bits.
+    def _few_steps(self, buf: np.ndarray, n: int) -> np.ndarray:
+        """A push that completes a few steps (one, the live case): step by step through one row of the
+        fused batch step, the same bits.
 
         The row keeps its last window sorted across steps (one swap per feature instead of a sort);
-        this extractor's own state is brought up to date from it after each step.
+        this extractor's own state is brought up to date from it after the push.
         """
         from backchannel.features._batch import BatchStreamingExtractor
 
@@ -149,13 +154,21 @@ class StreamingExtractor:
                 row._history[0, past - len(self._history) :] = self._history
             row._frames_seen[0] = self.steps
             self._row = row
-        states, ready = row.push(buf[None, c.context : c.context + c.hop_length])
-        self._buffer = buf[c.hop_length :].copy()
+        states, frames = [], []
+        for k in range(n):
+            at = c.context + k * c.hop_length
+            state, ready = row.push(buf[None, at : at + c.hop_length])
+            frames.append(row.last_frames)
+            if ready[0]:
+                states.append(state)
+        self._buffer = buf[n * c.hop_length :].copy()
         previous = row._previous[0]
         self._carry = FrameCarry(
             running_peak=float(row._peak[0]), previous=(float(previous[0]), float(previous[1]), float(previous[2]))
         )
-        self.steps += 1
+        self.steps += n
         self._history = row._history[0, past - min(self.steps, past) :].copy()
-        self.last_frames = row.last_frames
-        return states if ready[0] else states[:0]
+        self.last_frames = frames[0] if n == 1 else np.concatenate(frames)
+        if len(states) == n:
+            return states[0] if n == 1 else np.concatenate(states)
+        return np.concatenate(states) if states else np.empty((0, c.n_state_features), np.float32)
