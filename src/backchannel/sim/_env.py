@@ -28,7 +28,7 @@ import numpy as np
 from gymnasium import spaces
 
 from backchannel.config import FeatureConfig
-from backchannel.features import StreamingExtractor
+from backchannel.features._batch import BatchStreamingExtractor
 from backchannel.sim._config import SimConfig
 from backchannel.sim._corpus import mix, render_steps
 from backchannel.sim._people import session_persons
@@ -53,7 +53,7 @@ def register_envs() -> None:
 
 
 class _Dialogs:
-    """N simulated dialogs with their audio and one streaming extractor per user microphone."""
+    """N simulated dialogs with their audio and the user microphones' streaming features (one row each)."""
 
     def __init__(self, config: SimConfig, n: int, seeds: list[int]) -> None:
         self.c = config
@@ -66,7 +66,7 @@ class _Dialogs:
         self.render = RenderState(
             voices, np.stack([np.random.SeedSequence([s, 3]).generate_state(2, np.uint64) for s in seeds])
         )
-        self.extractors = [StreamingExtractor(FeatureConfig()) for _ in range(n)]
+        self.extractor = BatchStreamingExtractor(FeatureConfig(), n)  # each microphone a row, stepped together
         self.window = config.steps(config.reward_window_s)
         self.ce_history = np.zeros((n, self.window), np.int64)
         self.steps = 0
@@ -77,13 +77,7 @@ class _Dialogs:
         own = render_steps(self.render, [out], self.c)  # (N, 2, hop)
         user_mic = mix(own, self.c.crosstalk)[:, 0, :]
         self.last_mic = user_mic
-        obs = np.zeros((self.n, 209), np.float32)
-        have = np.zeros(self.n, bool)
-        for i, ex in enumerate(self.extractors):
-            states = ex.push(user_mic[i])
-            if len(states):
-                obs[i] = states[-1]
-                have[i] = True
+        obs, have = self.extractor.push(user_mic)  # zeros where a microphone has less than 1 s yet
         self.ce_history = np.roll(self.ce_history, -1, axis=1)
         from backchannel.sim._truth import reward_of, user_events
 
