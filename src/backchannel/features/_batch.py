@@ -29,7 +29,7 @@ from backchannel.features._compiled import (
 )
 from backchannel.features._fft import irfft_rows, rfft_rows
 from backchannel.features._filters import kernels
-from backchannel.features._functionals import _replace_sorted, _window_stats
+from backchannel.features._functionals import step_sorted_row
 from backchannel.features._streaming import StreamingExtractor
 
 __all__ = ["BatchStreamingExtractor"]
@@ -149,12 +149,11 @@ def _back(
 ) -> None:  # pragma: no cover - compiled
     """Per row: its pitch (its own running peak), its frame, its window's functionals, its state moved on.
 
-    The functionals are those of :func:`~backchannel.features._functionals.step_sorted`: the sorted
+    The functionals are :func:`~backchannel.features._functionals.step_sorted_row`'s: the sorted
     window updated by one swap per feature (or sorted afresh where the last one is not at hand).
     """
     n = rows.shape[0]
     m = coefficients.shape[1]
-    n_features = frames.shape[1]
     past = history.shape[1]
     window = past + 1
     for i in range(n):
@@ -187,16 +186,7 @@ def _back(
         frames_seen[r] += 1
         ready[i] = frames_seen[r] >= window
         if ready[i]:
-            for f in range(n_features):
-                buf = sorted_windows[r, f]
-                if sorted_valid[r]:
-                    _replace_sorted(buf, np.float64(leaving[r, f]), np.float64(frame[f]))
-                else:
-                    for t in range(past):
-                        buf[t] = history[r, t, f]
-                    buf[past] = frame[f]
-                    buf.sort()
-                _window_stats(buf, window, states[i, f * 11 : f * 11 + 11])
+            step_sorted_row(sorted_windows[r], sorted_valid[r], leaving[r], history[r], frame, states[i])
             sorted_valid[r] = True
         leaving[r] = history[r, 0]
         for t in range(past - 1):
@@ -212,7 +202,6 @@ class _Scratch:
 
     def __init__(self, config: FeatureConfig) -> None:
         c, k = config, kernels(config)
-        self.config = config
         self._shapes: dict[str, tuple[tuple[int, ...], type]] = {
             "y": ((c.context + c.hop_length,), np.float32),
             "windowed": ((c.n_fft,), np.float32),

@@ -130,33 +130,31 @@ def _kernel(frames: np.ndarray, window: int, out: np.ndarray) -> None:  # pragma
 
 
 @numba.njit(cache=True, nogil=True)
-def step_sorted(
-    sorted_windows: np.ndarray,  # (R, F, window) float64: rows' last windows, sorted; updated in place
-    valid: np.ndarray,  # (R,) bool: sorted_windows[r] holds row r's previous window; set here
-    rows: np.ndarray,  # (K,) int64: the rows of sorted_windows stepped now
-    frames: np.ndarray,  # (K, window, F) float32: those rows' current windows, oldest first
-    leaving: np.ndarray,  # (K, F) float32: the frame that left each of those windows at this step
-    out: np.ndarray,  # (K, 11 F) float32
+def step_sorted_row(
+    sorted_window: np.ndarray,  # (F, window) float64: the row's last window, sorted per feature; updated
+    valid: bool,  # sorted_window holds the row's previous window
+    leaving: np.ndarray,  # (F,) float32: the frame that leaves the window at this step
+    past: np.ndarray,  # (window - 1, F) float32: the frames before the arriving one, oldest first
+    arriving: np.ndarray,  # (F,) float32: the step's frame
+    out: np.ndarray,  # (11 F,) float32
 ) -> None:  # pragma: no cover - compiled
-    """The functionals of K rows' current windows, each updated from its previous sorted window.
+    """The functionals of one stream's current window, updated from its previous sorted window.
 
-    One swap per feature (the leaving frame's value for the arriving one) instead of a sort; a row
-    whose previous window is not at hand (``valid`` False) is sorted afresh. The sorted numbers are
-    the same either way, so are the functionals.
+    One swap per feature (the leaving frame's value for the arriving one) instead of a sort; where
+    the previous window is not at hand (``valid`` False) the window is sorted afresh. The sorted
+    numbers are the same either way, so are the functionals.
     """
-    n_rows, window, n_features = frames.shape
-    for k in range(n_rows):
-        r = rows[k]
-        for f in range(n_features):
-            buf = sorted_windows[r, f]
-            if valid[r]:
-                _replace_sorted(buf, np.float64(leaving[k, f]), np.float64(frames[k, window - 1, f]))
-            else:
-                for i in range(window):
-                    buf[i] = frames[k, i, f]
-                buf.sort()
-            _window_stats(buf, window, out[k, f * 11 : f * 11 + 11])
-        valid[r] = True
+    n_features, window = sorted_window.shape
+    for f in range(n_features):
+        buf = sorted_window[f]
+        if valid:
+            _replace_sorted(buf, np.float64(leaving[f]), np.float64(arriving[f]))
+        else:
+            for i in range(window - 1):
+                buf[i] = past[i, f]
+            buf[window - 1] = arriving[f]
+            buf.sort()
+        _window_stats(buf, window, out[f * 11 : f * 11 + 11])
 
 
 def window_functionals(*, frames: np.ndarray, window: int = 40) -> np.ndarray:

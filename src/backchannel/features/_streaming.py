@@ -80,11 +80,11 @@ class StreamingExtractor:
         self.last_frames = np.empty((0, c.n_frame_features), np.float32)
         """frame features of the steps completed by the last push"""
         self._row: BatchStreamingExtractor | None = None
-        """a one-row batch extractor that follows this stream while pushes complete one step each"""
+        """a one-row batch extractor that follows this stream while pushes complete a few steps each"""
 
     def __getstate__(self) -> dict[str, object]:
         state = self.__dict__.copy()
-        state["_row"] = None  # a cache of this state (rebuilt at the next one-step push): copies stay small
+        state["_row"] = None  # a cache of this state (rebuilt at the next short push): copies stay small
         return state
 
     def push(self, samples: np.ndarray) -> np.ndarray:
@@ -169,6 +169,6 @@ class StreamingExtractor:
         self.steps += n
         self._history = row._history[0, past - min(self.steps, past) :].copy()
         self.last_frames = frames[0] if n == 1 else np.concatenate(frames)
-        if len(states) == n:
-            return states[0] if n == 1 else np.concatenate(states)
-        return np.concatenate(states) if states else np.empty((0, c.n_state_features), np.float32)
+        if not states:
+            return np.empty((0, c.n_state_features), np.float32)
+        return states[0] if len(states) == 1 else np.concatenate(states)
