@@ -10,14 +10,22 @@
    not by the corpus). Then an MLP (Double DQN, batch 256) trains on each store, one thread, warm
    page cache, and the sampling speed on shards is a fraction of the single file's (goal >= 80 %).
 3. From the measured costs per hour of audio: what 100 h and 850 h (CANDOR) would take on this
-   machine and on a cluster, and their bytes (the 100 h corpus itself does not fit this disk: its
-   WAV alone is 23 GB).
+   machine and on a cluster, and their bytes; from the measured training speed (a whole ``train``
+   call, its start-up included, so an upper bound per run): a sweep of 500 runs on 1, 4 and 16 nodes.
+
+``--hours 100 --reference default`` measures the 100 h goal itself: the sharded float16 store is built
+from a simulated corpus of 100 h (1,333 dialogs; its WAV is 23 GB), while the single-file float32
+store that parts 1 and 2 compare against is built from the default corpus (11.3 h), because a
+single file of 100 h (22 GiB of states, as many again in its build's pieces) would fill this
+machine's 24 GiB of memory with resident pages. A batch samples 256 rows wherever they lie, so the
+larger sharded store is, if anything, the slower to sample (more of its rows miss the caches).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -107,40 +115,51 @@ def main() -> None:
     parser.add_argument("--shard-rows", type=int, default=262_144, help="rows per shard (default: 2^18)")
     parser.add_argument("--samples", type=int, default=400_000, help="training samples per store")
     parser.add_argument("--skip-ray", action="store_true", help="leave out part 1 (needs root for ip netns)")
+    parser.add_argument(
+        "--reference",
+        choices=("same", "default"),
+        default="same",
+        help="the corpus of the single-file float32 store (and of part 1): the same one, or the default "
+        "simulated corpus (for a corpus whose single file would not fit in memory)",
+    )
     args = parser.parse_args()
     from backchannel.dataset import Dataset
     from backchannel.sim import SimConfig, simulate_corpus
 
-    corpus = args.corpus
-    if corpus is None and args.hours is not None:
-        dialogs = round(args.hours * 60 / SimConfig().minutes)
-        corpus = CACHE / f"sim-{dialogs}"
-        if not (corpus / "corpus.toml").exists() or len(list(corpus.glob("sim*"))) < dialogs:
+    def simulated(dialogs: int) -> Path:
+        path = CACHE / ("sim-default" if dialogs == SimConfig().dialogs else f"sim-{dialogs}")
+        if not (path / "corpus.toml").exists() or len(list(path.glob("sim*"))) < dialogs:
             sessions = max(5, dialogs // 30)
-            simulate_corpus(corpus, config=SimConfig(dialogs=dialogs, sessions=sessions), seed=0, overwrite=True)
+            simulate_corpus(path, config=SimConfig(dialogs=dialogs, sessions=sessions), seed=0, overwrite=True)
+        return path
+
+    corpus = args.corpus
     if corpus is None:
-        corpus = CACHE / "sim-default"
-        if not (corpus / "corpus.toml").exists() or len(list(corpus.glob("sim*"))) < 151:
-            simulate_corpus(corpus, config=SimConfig(), seed=0, overwrite=True)
+        hours_asked = args.hours if args.hours is not None else SimConfig().dialogs * SimConfig().minutes / 60
+        corpus = simulated(round(hours_asked * 60 / SimConfig().minutes))
+    reference = simulated(SimConfig().dialogs) if args.reference == "default" else corpus
     from backchannel.corpus import read_corpus
 
-    hours = sum(d.duration for d in read_corpus(corpus).dialogs) / 3600
+    def corpus_hours(path: Path) -> float:
+        return sum(d.duration for d in read_corpus(path).dialogs) / 3600
+
+    hours, reference_hours = corpus_hours(corpus), corpus_hours(reference)
     work = CACHE / "scale"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
-    figures: dict[str, float] = {"hours": hours}
+    figures: dict[str, float] = {"hours": hours, "reference_hours": reference_hours}
 
     # 1. Ray's overhead on the two-node loopback cluster
     local = work / "local"
-    local_s, local_peak = run_measured(cli("dataset", "build", str(corpus), "--out", str(local)))
+    local_s, local_peak = run_measured(cli("dataset", "build", str(reference), "--out", str(local)))
     figures.update(local_s=local_s, local_peak_gib=local_peak / 2**30)
-    print(f"dataset build, {hours:.1f} h, local on {len(os.sched_getaffinity(0))} cores: {local_s:.1f} s")
+    print(f"dataset build, {reference_hours:.1f} h, local on {len(os.sched_getaffinity(0))} cores: {local_s:.1f} s")
     if not args.skip_ray:
         from backchannel._loopback import ENV, LoopbackCluster
 
         with LoopbackCluster(workers=1) as cluster:
             on_ray = work / "ray"
-            argv = cli("dataset", "build", str(corpus), "--out", str(on_ray), "--ray", cluster.address)
+            argv = cli("dataset", "build", str(reference), "--out", str(on_ray), "--ray", cluster.address)
             ray_s, _ = run_measured(["ip", "netns", "exec", cluster.namespace, *argv], env=ENV)
         same = snapshot(on_ray) == snapshot(local)
         overhead = (ray_s - local_s) / local_s
@@ -160,10 +179,11 @@ def main() -> None:
     state_gib = {"single": single.states.nbytes / 2**30, "sharded16": many.states.nbytes / 2**30}
     figures.update(shard_s=shard_s, shard_peak_gib=shard_peak / 2**30, shards=len(many.manifest["shards"]))
     print(
-        f"build peak memory (process tree): single file {local_peak / 2**30:.2f} GiB for "
-        f"{state_gib['single']:.2f} GiB of float32 states; sharded float16 {shard_peak / 2**30:.2f} GiB for "
-        f"{state_gib['sharded16']:.2f} GiB in {figures['shards']:.0f} shards of <= {args.shard_rows:,} rows "
-        f"({args.shard_rows * 209 * 2 / 2**20:.0f} MiB each); build {shard_s:.1f} s"
+        f"build peak memory (process tree): single file ({reference_hours:.1f} h) {local_peak / 2**30:.2f} GiB for "
+        f"{state_gib['single']:.2f} GiB of float32 states; sharded float16 ({hours:.1f} h) "
+        f"{shard_peak / 2**30:.2f} GiB (goal <= 4 GiB) for {state_gib['sharded16']:.2f} GiB in "
+        f"{figures['shards']:.0f} shards of <= {args.shard_rows:,} rows "
+        f"({args.shard_rows * 209 * 2 / 2**20:.0f} MiB each); build {shard_s:.1f} s ({shard_s / hours:.2f} s per hour)"
     )
     for store in (single, many):
         store.states[:: max(1, len(store) // 2000)]  # warm
@@ -177,21 +197,31 @@ def main() -> None:
         f"sharded float16 {speeds['sharded16']:,.0f} samples/s: {100 * ratio:.0f} % (goal >= 80 %)"
     )
 
-    # 3. projection per hour of audio
-    per_hour_s = local_s / hours
-    rows_per_hour = len(single) / hours
+    # 3. projection per hour of audio, from the sharded float16 build (the store a large corpus gets)
+    per_hour_s = shard_s / hours
+    rows_per_hour = len(many) / hours
     cores = len(os.sched_getaffinity(0))
     for target in (100, 850):
         gib32 = rows_per_hour * target * 209 * 4 / 2**30
         rows = rows_per_hour * target
         print(
-            f"{target} h (projected): {rows / 1e6:,.0f} M tuples, states {gib32:,.0f} GiB float32 / "
-            f"{gib32 / 2:,.0f} GiB float16, per-row arrays {rows * 16 / 2**30:.1f} GiB; build "
-            f"{per_hour_s * target / 60:,.0f} min on these {cores} cores, about "
-            f"{per_hour_s * target * cores / 64 / 60:.1f} min on 64 Ray CPUs "
+            f"{target} h ({'measured above' if abs(target - hours) < 1 else 'projected'}): {rows / 1e6:,.0f} M "
+            f"tuples, states {gib32:,.0f} GiB float32 / {gib32 / 2:,.0f} GiB float16, per-row arrays "
+            f"{rows * 16 / 2**30:.1f} GiB; sharded float16 build {per_hour_s * target / 60:,.0f} min on these "
+            f"{cores} cores, about {per_hour_s * target * cores / 64 / 60:.1f} min on 64 Ray CPUs "
             f"(plus reading the audio from the shared file system); a build of "
             f"{args.shard_rows:,}-row shards holds its workers' shards and the per-row maps, not the corpus's states"
         )
+    # a sweep: runs of 1 M samples at the measured single-thread speed on the large store, one run per CPU
+    run_s = 1_000_000 / speeds["sharded16"]
+    for nodes in (1, 4, 16):
+        cpus = 32 * nodes
+        print(
+            f"a sweep of 500 MLP runs of 1 M samples (projected): {500 * run_s / 3600:,.1f} CPU-hours at the "
+            f"measured {speeds['sharded16']:,.0f} samples/s of one thread; on {nodes} node(s) of 32 CPUs "
+            f"({cpus} runs at once): {math.ceil(500 / cpus) * run_s / 60:,.0f} min"
+        )
+    figures.update(run_s=run_s)
     (work / "figures.json").write_text(json.dumps(figures, indent=1))
     shutil.rmtree(local)
     shutil.rmtree(sharded)

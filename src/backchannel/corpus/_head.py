@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.ndimage
-import scipy.signal
 
 __all__ = ["HeadGestureConfig", "detect_head_gestures"]
 
@@ -71,6 +70,8 @@ def _pieces(valid: np.ndarray, max_gap: int) -> list[tuple[int, int]]:
 
 def _runs(x: np.ndarray, rate: float, c: HeadGestureConfig) -> list[tuple[int, int, float]]:
     """(first turning point, last turning point, mean swing) of each run of swings in ``x``."""
+    import scipy.signal  # here: its import costs every process that reads a corpus about 0.6 s
+
     prominence = c.min_amplitude_deg / 2
     peaks, _ = scipy.signal.find_peaks(x, prominence=prominence)
     troughs, _ = scipy.signal.find_peaks(-x, prominence=prominence)

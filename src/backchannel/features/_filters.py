@@ -12,11 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
-import scipy.signal
 
 from backchannel.config import FeatureConfig
 
-__all__ = ["Kernels", "hz_to_mel", "kernels", "mel_filterbank", "mel_to_hz"]
+__all__ = ["Kernels", "hz_to_mel", "kaiser_lowpass", "kernels", "mel_filterbank", "mel_to_hz"]
 
 
 def hz_to_mel(frequencies: np.ndarray, *, scale: str = "slaney") -> np.ndarray:
@@ -118,6 +117,21 @@ def mel_filterbank(
     return weights
 
 
+def kaiser_lowpass(taps: int, cutoff: float, sample_rate: float, beta: float = 6.0) -> np.ndarray:
+    """A windowed-sinc low-pass FIR of ``taps`` taps cut at ``cutoff`` Hz, unit gain at 0 Hz.
+
+    ``scipy.signal.firwin(taps, cutoff, window=("kaiser", beta), fs=sample_rate)`` computed the same
+    way, to the same bits (a test compares them): importing scipy.signal costs every process that
+    extracts features about 0.6 s (a pool's or a Ray node's worker among them), for one small filter.
+    """
+    m = np.arange(taps) - 0.5 * (taps - 1)
+    band = cutoff / (sample_rate / 2)
+    h: np.ndarray = band * np.sinc(band * m)
+    h *= np.kaiser(taps, beta)
+    h /= np.sum(h)
+    return h
+
+
 def _dct_matrix(n_in: int, n_out: int) -> np.ndarray:
     """Orthonormal DCT-II as a (n_in, n_out) matrix: ``x @ M == scipy.fft.dct(x, norm="ortho")[:n_out]``."""
     matrix: np.ndarray = scipy.fft.dct(np.eye(n_in), type=2, norm="ortho", axis=1)[:, :n_out]
@@ -195,9 +209,7 @@ def kernels(config: FeatureConfig) -> Kernels:
         # A windowed sinc cut at the new Nyquist; for a factor of 2 it is a half-band filter, whose
         # every other tap is zero (set exactly, so the kernel skips it). F0 and its first
         # harmonics pass untouched.
-        decimator = scipy.signal.firwin(
-            config.decimator_taps - 1, config.pitch_rate / 2, window=("kaiser", 6.0), fs=config.sample_rate
-        )
+        decimator = kaiser_lowpass(config.decimator_taps - 1, config.pitch_rate / 2, config.sample_rate)
         decimator[np.abs(decimator) < 1e-9 * np.abs(decimator).max()] = 0.0
     else:
         decimator = np.ones(1)
