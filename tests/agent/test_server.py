@@ -505,9 +505,56 @@ def test_workers_share_one_port_and_decide_as_the_agent_does(runs: dict[str, Pat
         assert process.wait(30) is not None
 
 
+def test_a_worker_killed_after_it_served_is_replaced_however_often(runs: dict[str, Path], tmp_path: Path) -> None:
+    """``--workers 2``: a worker that was serving and dies is replaced each time, however soon; only workers
+    that end before they are ready count towards stopping the server (the test below)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    port_file = tmp_path / "port"
+    argv = [sys.executable, "-m", "backchannel", "agent", "serve", str(runs["mlp"]), "--port", "0", "--workers", "2"]
+    process = subprocess.Popen([*argv, "--lifetime", "300", "--port-file", str(port_file)])
+
+    def workers() -> set[int]:
+        found = set()
+        for child in Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split():
+            try:
+                if "spawn_main" in Path(f"/proc/{child}/cmdline").read_text():
+                    found.add(int(child))
+            except FileNotFoundError:  # it ended (and was reaped) since the list was read
+                pass
+        return found
+
+    try:
+        deadline = time.monotonic() + 240
+        while not (port_file.exists() and port_file.read_text()):
+            assert process.poll() is None and time.monotonic() < deadline, "the server did not start listening"
+            time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
+        health = f"http://127.0.0.1:{port_file.read_text()}/health"
+        killed: set[int] = set()
+        for _ in range(6):  # more than the five failed starts that stop the server
+            pid = httpx.get(health, timeout=60).json()["pid"]  # it answered, so it was ready
+            assert pid in workers() and pid not in killed
+            os.kill(pid, signal.SIGKILL)
+            killed.add(pid)
+            while len(workers() - killed) < 2:
+                assert process.poll() is None, f"the server stopped after {len(killed)} killed workers"
+                assert time.monotonic() < deadline, "no worker took the killed one's place"
+                time.sleep(0.05)
+        assert httpx.get(health, timeout=60).json()["pid"] not in killed
+        assert process.poll() is None
+    finally:
+        process.terminate()
+        assert process.wait(30) is not None
+
+
 def test_workers_that_cannot_start_stop_the_server_with_a_clear_error(runs: dict[str, Path], tmp_path: Path) -> None:
     """``--workers``: a dead worker is replaced, but one that cannot start (its model file gone) would be
-    replaced forever; after five quick ends in a row the server stops with an error naming why."""
+    replaced forever; after five in a row that end before they are ready the server stops with an error naming
+    why (counted by readiness, not by time, so a slow machine's imports do not hide it)."""
     import dataclasses
     import shutil
 
@@ -516,5 +563,5 @@ def test_workers_that_cannot_start_stop_the_server_with_a_clear_error(runs: dict
     shutil.copytree(runs["mlp"], tmp_path / "run")
     model = load_agent_model(tmp_path / "run")
     shutil.rmtree(tmp_path / "run")  # the workers load the model from its source, which is gone
-    with pytest.raises(BackchannelError, match="ended within 5 s of starting 5 times"):
+    with pytest.raises(BackchannelError, match="ended before it was ready to serve 5 times in a row"):
         serve(dataclasses.replace(model, source=str(tmp_path / "run")), port=0, workers=2, lifetime_s=120)

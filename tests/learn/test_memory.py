@@ -63,8 +63,10 @@ def balanced_accuracy(run: Path, trajectories: list[ArrayTrajectory], truth: lis
 @pytest.mark.parametrize(
     "model,updates,seed,low,high",
     [  # a recurrent net learns the cue (balanced accuracy > 0.85); the MLP cannot see it (< 0.6)
-        ("fc-lstm", 300, 0, 0.85, 1.0),
-        pytest.param("fc-lstm", 300, 1, 0.85, 1.0, marks=pytest.mark.slow),
+        # 500 updates, not 300: on an AMD EPYC, seed 0 had reached only 0.64 after 300 (0.98 on the CPU
+        # where 300 were chosen); the arithmetic's rounding differs between CPUs, and so does the path
+        ("fc-lstm", 500, 0, 0.85, 1.0),
+        pytest.param("fc-lstm", 500, 1, 0.85, 1.0, marks=pytest.mark.slow),
         pytest.param("lstm2", 800, 1, 0.85, 1.0, marks=pytest.mark.slow),
         ("mlp", 400, 0, 0.0, 0.6),
     ],

@@ -37,6 +37,7 @@ import collections
 import hmac
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -395,7 +396,8 @@ class ServerState:
     def http(self, path: str) -> HttpReply:
         """The reply to ``GET path`` (the query left out): ``/health``, ``/metrics``, the demo's pages."""
         if path == "/health":
-            health = {"status": "ok", "sessions": self.metrics.sessions, "protocol": PROTOCOL}
+            # the pid tells a server's --workers apart (each answers for itself)
+            health = {"status": "ok", "sessions": self.metrics.sessions, "protocol": PROTOCOL, "pid": os.getpid()}
             return HttpReply(200, "application/json", json.dumps(health).encode())
         if path == "/metrics":
             text = self.metrics.text(self.batcher)

@@ -45,9 +45,8 @@ _MAX_MESSAGE = 1 << 20
 """the largest WebSocket message read (bytes, fragments together): beyond it the connection is closed
 with 1009; the protocol's own limit (``max_frame_s``, a coded ``frame_too_large``) is far below it"""
 _SUPERVISE_S = 0.5
-_QUICK_EXIT_S = 5.0
-_QUICK_EXITS = 5
-"""a worker that ends within _QUICK_EXIT_S of its start, _QUICK_EXITS times in a row, stops the server"""
+_FAILED_STARTS = 5
+"""a worker that ends before it was ready to serve, _FAILED_STARTS times in a row, stops the server"""
 
 
 def _listener_class() -> type:
@@ -254,9 +253,9 @@ def serve(
     uvloop.run(_serve_here(state, host=host, port=port, sock=None, lifetime_s=lifetime_s, ready=ready))
 
 
-def _worker(job: dict[str, Any], sock: socket.socket, parent: int) -> None:
+def _worker(job: dict[str, Any], sock: socket.socket, parent: int, ready: Any) -> None:
     """One ``--workers`` process: the model and config of ``job``, serving on the shared ``sock``;
-    it ends with its parent."""
+    it sets the event ``ready`` once its model is loaded, and ends with its parent."""
     import uvloop
 
     from backchannel._workers import pool_worker
@@ -265,6 +264,7 @@ def _worker(job: dict[str, Any], sock: socket.socket, parent: int) -> None:
     pool_worker(parent)
     config = dict(job["config"], sample_rates=tuple(job["config"]["sample_rates"]))
     state = ServerState(load_agent_model(job["source"], backend=job["backend"]), ServerConfig(**config))
+    ready.set()
     uvloop.run(_serve_here(state, host=None, port=None, sock=sock, lifetime_s=None, ready=None))
 
 
@@ -279,14 +279,15 @@ def _serve_workers(
     context = multiprocessing.get_context("spawn")
     stop = threading.Event()
 
-    def start() -> Any:
-        process = context.Process(target=_worker, args=(job, sock, os.getpid()), name="backchannel-agent-worker")
+    def start() -> tuple[Any, Any]:
+        ready = context.Event()
+        process = context.Process(target=_worker, args=(job, sock, os.getpid(), ready), name="backchannel-agent-worker")
         process.start()
-        return process
+        return process, ready
 
-    processes = [start() for _ in range(workers)]
-    started = [time.monotonic()] * workers
-    quick = 0
+    started = [start() for _ in range(workers)]
+    processes, readies = [p for p, _ in started], [r for _, r in started]
+    failed = 0
     if threading.current_thread() is threading.main_thread():
         for number in (signal.SIGINT, signal.SIGTERM):
             signal.signal(number, lambda *_: stop.set())
@@ -298,13 +299,14 @@ def _serve_workers(
             for i, process in enumerate(processes):
                 if process.is_alive():
                     continue
-                quick = quick + 1 if time.monotonic() - started[i] < _QUICK_EXIT_S else 0
-                if quick >= _QUICK_EXITS:  # it cannot start (its model gone, say): restarting would loop forever
+                # Counted by readiness, not by time: a slow machine may take seconds just to import.
+                failed = 0 if readies[i].is_set() else failed + 1
+                if failed >= _FAILED_STARTS:  # it cannot start (its model gone, say): restarting would loop forever
                     raise BackchannelError(
-                        f"agent serve --workers {workers}: a worker ended within {_QUICK_EXIT_S:g} s of starting "
-                        f"{quick} times in a row (last exit code {process.exitcode}); its output above says why"
+                        f"agent serve --workers {workers}: a worker ended before it was ready to serve {failed} "
+                        f"times in a row (last exit code {process.exitcode}); its output above says why"
                     )
-                processes[i], started[i] = start(), time.monotonic()  # a worker died: another takes its place
+                processes[i], readies[i] = start()  # a worker died: another takes its place
     finally:
         for process in processes:
             process.terminate()
