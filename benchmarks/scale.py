@@ -135,8 +135,7 @@ def main() -> None:
 
     corpus = args.corpus
     if corpus is None:
-        hours_asked = args.hours if args.hours is not None else SimConfig().dialogs * SimConfig().minutes / 60
-        corpus = simulated(round(hours_asked * 60 / SimConfig().minutes))
+        corpus = simulated(SimConfig().dialogs if args.hours is None else round(args.hours * 60 / SimConfig().minutes))
     reference = simulated(SimConfig().dialogs) if args.reference == "default" else corpus
     from backchannel.corpus import read_corpus
 
@@ -218,7 +217,8 @@ def main() -> None:
         cpus = 32 * nodes
         print(
             f"a sweep of 500 MLP runs of 1 M samples (projected): {500 * run_s / 3600:,.1f} CPU-hours at the "
-            f"measured {speeds['sharded16']:,.0f} samples/s of one thread; on {nodes} node(s) of 32 CPUs "
+            f"measured {speeds['sharded16']:,.0f} samples/s of one thread (an upper bound: a {args.samples:,}-sample "
+            f"run's start-up scaled up with it); on {nodes} node(s) of 32 CPUs "
             f"({cpus} runs at once): {math.ceil(500 / cpus) * run_s / 60:,.0f} min"
         )
     figures.update(run_s=run_s)

@@ -468,6 +468,18 @@ def test_thousands_of_sessions_leave_memory_flat(runs: dict[str, Path], server: 
     assert after - before < 16, f"memory grew {after - before:.1f} MiB over 1,500 sessions ({before:.0f} MiB before)"
 
 
+def worker_pids(server: Any) -> set[int]:
+    """The pids of the ``--workers`` processes of the server process ``server`` (a ``subprocess.Popen``)."""
+    found = set()
+    for child in Path(f"/proc/{server.pid}/task/{server.pid}/children").read_text().split():
+        try:
+            if "spawn_main" in Path(f"/proc/{child}/cmdline").read_text():
+                found.add(int(child))
+        except FileNotFoundError:  # it ended (and was reaped) since the list was read
+            pass
+    return found
+
+
 def test_workers_share_one_port_and_decide_as_the_agent_does(runs: dict[str, Path], tmp_path: Path) -> None:
     """``agent serve --workers 2``: two server processes behind one socket, each session decided as offline."""
     import subprocess
@@ -497,9 +509,8 @@ def test_workers_share_one_port_and_decide_as_the_agent_does(runs: dict[str, Pat
             return list(await asyncio.gather(*(one() for _ in range(6))))
 
         assert all(result == reference for result in asyncio.run(many()))
-        children = Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split()
-        workers = [c for c in children if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
-        assert len(workers) == 2, f"expected two worker processes, found {children}"
+        workers = worker_pids(process)
+        assert len(workers) == 2, f"expected two worker processes, found {workers}"
     finally:
         process.terminate()
         assert process.wait(30) is not None
@@ -518,16 +529,6 @@ def test_a_worker_killed_after_it_served_is_replaced_however_often(runs: dict[st
     argv = [sys.executable, "-m", "backchannel", "agent", "serve", str(runs["mlp"]), "--port", "0", "--workers", "2"]
     process = subprocess.Popen([*argv, "--lifetime", "300", "--port-file", str(port_file)])
 
-    def workers() -> set[int]:
-        found = set()
-        for child in Path(f"/proc/{process.pid}/task/{process.pid}/children").read_text().split():
-            try:
-                if "spawn_main" in Path(f"/proc/{child}/cmdline").read_text():
-                    found.add(int(child))
-            except FileNotFoundError:  # it ended (and was reaped) since the list was read
-                pass
-        return found
-
     try:
         deadline = time.monotonic() + 240
         while not (port_file.exists() and port_file.read_text()):
@@ -537,10 +538,10 @@ def test_a_worker_killed_after_it_served_is_replaced_however_often(runs: dict[st
         killed: set[int] = set()
         for _ in range(6):  # more than the five failed starts that stop the server
             pid = httpx.get(health, timeout=60).json()["pid"]  # it answered, so it was ready
-            assert pid in workers() and pid not in killed
+            assert pid in worker_pids(process) and pid not in killed
             os.kill(pid, signal.SIGKILL)
             killed.add(pid)
-            while len(workers() - killed) < 2:
+            while len(worker_pids(process) - killed) < 2:
                 assert process.poll() is None, f"the server stopped after {len(killed)} killed workers"
                 assert time.monotonic() < deadline, "no worker took the killed one's place"
                 time.sleep(0.05)
