@@ -82,14 +82,18 @@ cluster-deps:
 demo: $(RUN_STAMP) system-deps
 	$(BIN)/backchannel reproduce --quick --out demo-output
 
+# one pytest process per logical CPU (at most 4: each test may start processes of its own), a test file's tests
+# in one process so that its module fixtures are built once; 27 min serial, 16 min on 2 cores (README)
+PARALLEL := -n logical --maxprocesses=4 --dist loadfile
+
 test: $(STAMP) $(PEERS_STAMP) system-deps browser-deps cluster-deps
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
-	$(BIN)/pytest
+	$(BIN)/pytest $(PARALLEL)
 
 test-fast: $(STAMP) system-deps browser-deps cluster-deps
-	$(BIN)/pytest -m "not slow" -x -q
+	$(BIN)/pytest $(PARALLEL) -m "not slow" -x -q
 
 bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps cluster-deps
 	$(BIN)/python benchmarks/features.py
