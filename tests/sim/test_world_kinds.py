@@ -91,3 +91,27 @@ def test_the_gymnasium_environment_takes_every_kind() -> None:
     assert "nod" in seen
     laugh_env = BackchannelEnv(minutes=0.3)
     assert laugh_env.action_space.n == 2
+
+
+def test_the_vector_environment_names_what_the_single_one_names_dialog_for_dialog() -> None:
+    """One dialog stepped by the vector environment is the single environment's (same seed): the same
+    states, rewards, kinds performed and user's openings (of several kinds in one minute)."""
+    from backchannel.sim._env import BackchannelEnv, BackchannelVectorEnv
+
+    config = SimConfig(kinds=ACTION_KINDS)
+    single, vector = BackchannelEnv(config, minutes=1.0), BackchannelVectorEnv(1, config, minutes=1.0)
+    obs, info = single.reset(seed=4)
+    obs_v, info_v = vector.reset(seed=4)
+    assert info["dialog_seed"] == info_v["dialog_seed"][0]
+    np.testing.assert_array_equal(obs, obs_v[0])
+    rng = np.random.default_rng(0)
+    openings = []
+    for _ in range(SimConfig(minutes=1.0).n_steps - 40):
+        action = rng.integers(6) if rng.random() < 0.02 else 0
+        obs, reward, _, _, info = single.step(np.int64(action))
+        obs_v, reward_v, _, _, info_v = vector.step(np.array([action]))
+        np.testing.assert_array_equal(obs, obs_v[0])
+        assert reward == reward_v[0]
+        assert (info["doing"], info["opening"]) == (info_v["doing"][0], info_v["opening"][0])
+        openings.append(info["opening"])
+    assert len(set(openings) - {"none"}) >= 3, set(openings)

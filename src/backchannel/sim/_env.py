@@ -15,7 +15,9 @@ observation comes after 1 s of history (the agent silent until then).
 
 In the world of several kinds (``SimConfig(kinds=...)``) the action space is ``Discrete(K + 1)``: 0 is
 none and k is ``config.kinds[k - 1]`` (the codes of :class:`backchannel.kinds.KindsConfig` with
-``actions = config.kinds``), and ``info`` also names the kind the agent performs and the user's opening.
+``actions = config.kinds``), and ``info`` also names the kind the agent performs and the user's opening
+(``"doing"``, ``"opening"``: a kind's name or ``"none"``; an array of them, one per dialog, from the vector
+environment).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ __all__ = ["ENV_ID", "BackchannelEnv", "BackchannelVectorEnv", "register_envs"]
 
 ENV_ID = "backchannel/LaughSim-v0"
 _BOUND = float(np.finfo(np.float32).max)  # states are unbounded in principle; finite for the checker
+_KIND_NAMES = np.array(["none", *WORLD_CODE], dtype=object)  # a WORLD_CODE (1, 2, ... in order) -> its kind
 
 
 def register_envs() -> None:
@@ -131,9 +134,8 @@ class BackchannelEnv(gym.Env[np.ndarray, np.int64]):
             "step": self._dialogs.steps,
         }
         if out.doing is not None and out.opening is not None:
-            names = {v: k for k, v in WORLD_CODE.items()}
-            info["doing"] = names.get(int(out.doing[0, 1]), "none")
-            info["opening"] = names.get(int(out.opening[0, 0]), "none")
+            info["doing"] = str(_KIND_NAMES[out.doing[0, 1]])
+            info["opening"] = str(_KIND_NAMES[out.opening[0, 0]])
         return obs[0], float(self._dialogs.pace()[0]), False, truncated, info
 
 
@@ -172,15 +174,18 @@ class BackchannelVectorEnv(gym.vector.VectorEnv):
         if self._dialogs is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         if self._needs_reset:
-            obs, info = self.reset()
+            obs, first = self.reset()
             zeros = np.zeros(self.num_envs)
-            return obs, zeros, np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool), info
+            return obs, zeros, np.zeros(self.num_envs, bool), np.zeros(self.num_envs, bool), first
         obs, _, out = self._dialogs.advance(np.asarray(actions, np.int64))
         truncated = np.full(self.num_envs, self._dialogs.steps >= self.config.n_steps)
         self._needs_reset = bool(truncated.all())
-        info = {
+        info: dict[str, Any] = {
             "ce": out.ce.copy(),
             "engagement": out.engagement[:, 0].copy(),
             "opportunity": out.opportunity[:, 0].copy(),
         }
+        if out.doing is not None and out.opening is not None:
+            info["doing"] = _KIND_NAMES[out.doing[:, 1]]
+            info["opening"] = _KIND_NAMES[out.opening[:, 0]]
         return obs, self._dialogs.pace(), np.zeros(self.num_envs, bool), truncated, info
