@@ -46,11 +46,13 @@ def ours(dataset: Path, model: str, updates: int) -> float:
 
 
 def arithmetic_floor(batch: int = 256, repeats: int = 300) -> float:
-    """Transitions/s if an update cost only its matrix products: the online net forward at s and s', the
-    target net at s', and the backward pass (about twice a forward) -- 5 forward-sized products per tuple."""
+    """Transitions/s if a DQN update cost only its matrix products: the online net forward at s, the
+    target net at s', and the weight gradients -- 3 forward-sized products per tuple (the first layer,
+    which holds nearly all the arithmetic, needs no input gradient: the states are data; DQN needs no
+    online pass at s'; Double DQN would add it)."""
     torch.set_num_threads(1)
     w = [torch.randn(209, 100), torch.randn(100, 25), torch.randn(25, 2)]
-    x = torch.randn(5 * batch, 209)
+    x = torch.randn(3 * batch, 209)
     for _ in range(20):
         x @ w[0]
     start = time.perf_counter()
