@@ -6,7 +6,7 @@ that could have: the state not carrying the openings, or the learners not using 
 
 It steps dialogs of the five-kind world (the Gymnasium vector environment, the agent silent), labels
 each step with the user's opening (a laugh opportunity, a nod, head shake or "mm-hmm" opening, a
-smile while a joke is told, or none), fits the toolkit's MLP shape (209-100-25) as a classifier of
+smile while a joke is told, or none), fits the toolkit's MLP Q-network (209-100-25) as a classifier of
 the label on three quarters of the dialogs, and prints each kind's one-against-the-rest ROC AUC on
 the other quarter (0.5: the state says nothing of it; 1: it shows every opening).
 
@@ -22,12 +22,14 @@ from collections.abc import Callable
 import numpy as np
 import torch
 from scipy.stats import rankdata
+from tqdm import tqdm
 
 from backchannel.kinds import ACTION_KINDS
-from backchannel.sim import SimConfig
-from backchannel.sim._env import BackchannelVectorEnv
+from backchannel.learn import NetworkConfig, QNetwork
+from backchannel.sim import BackchannelVectorEnv, SimConfig
 
 LABELS = ("none", *ACTION_KINDS)
+CODE = {name: i for i, name in enumerate(LABELS)}
 
 
 def simulate(dialogs: int, minutes: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -36,13 +38,15 @@ def simulate(dialogs: int, minutes: float, seed: int) -> tuple[np.ndarray, np.nd
     env.reset(seed=seed)
     silent = np.zeros(dialogs, np.int64)
     states, labels = [], []
-    while True:
-        obs, _, _, truncated, info = env.step(silent)
-        opening = np.where(info["opportunity"], "laugh", info["opening"])
-        states.append(obs)
-        labels.append(np.array([LABELS.index(str(o)) for o in opening]))
-        if truncated.all():
-            return np.stack(states, axis=1), np.stack(labels, axis=1)
+    with tqdm(total=env.config.n_steps - env.config.steps(1.0), unit="step", desc=f"{dialogs} dialogs") as bar:
+        while True:
+            obs, _, _, truncated, info = env.step(silent)
+            opening = np.where(info["opportunity"], "laugh", info["opening"])
+            states.append(obs)
+            labels.append(np.array([CODE[str(o)] for o in opening]))
+            bar.update()
+            if truncated.all():
+                return np.stack(states, axis=1), np.stack(labels, axis=1)
 
 
 def auc(positive: np.ndarray, score: np.ndarray) -> float:
@@ -54,32 +58,24 @@ def auc(positive: np.ndarray, score: np.ndarray) -> float:
 
 
 def fit_classifier(x: np.ndarray, y: np.ndarray, updates: int, seed: int) -> Callable[[np.ndarray], np.ndarray]:
-    """The MLP shape of the toolkit's Q-networks, trained by cross-entropy on standardised states;
-    returns the label probabilities of new states."""
+    """The toolkit's MLP Q-network (normalisation inside) with one output per label, trained by
+    cross-entropy; returns the label probabilities of new states."""
     torch.manual_seed(seed)
-    mean, std = x.mean(axis=0), x.std(axis=0) + 1e-6
-    net = torch.nn.Sequential(
-        torch.nn.Linear(x.shape[1], 100),
-        torch.nn.ReLU(),
-        torch.nn.Linear(100, 25),
-        torch.nn.ReLU(),
-        torch.nn.Linear(25, len(LABELS)),
-    )
+    net = QNetwork(NetworkConfig(kind="mlp", inputs=x.shape[1], actions=len(LABELS)))
+    net.set_normalization(torch.from_numpy(x.mean(axis=0)), torch.from_numpy(x.std(axis=0)))
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
-    xt = torch.from_numpy(((x - mean) / std).astype(np.float32))
-    yt = torch.from_numpy(y.astype(np.int64))
+    xt, yt = torch.from_numpy(x.astype(np.float32)), torch.from_numpy(y.astype(np.int64))
     rng = np.random.default_rng(seed)
     for _ in range(updates):
         batch = torch.from_numpy(rng.integers(0, len(xt), 512))
-        loss = torch.nn.functional.cross_entropy(net(xt[batch]), yt[batch])
+        loss = torch.nn.functional.cross_entropy(net(xt[batch])[0], yt[batch])
         opt.zero_grad()
         loss.backward()  # type: ignore[no-untyped-call]
         opt.step()
 
     def predict(states: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            z = torch.from_numpy(((states - mean) / std).astype(np.float32))
-            return np.asarray(torch.softmax(net(z), dim=-1).numpy())
+            return np.asarray(torch.softmax(net(torch.from_numpy(states.astype(np.float32)))[0], dim=-1).numpy())
 
     return predict
 
@@ -91,6 +87,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=6000)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.dialogs < 4:
+        parser.error(f"--dialogs {args.dialogs}: at least 4 (three quarters to fit, a quarter to test)")
     torch.set_num_threads(1)
     started = time.perf_counter()
     states, labels = simulate(args.dialogs, args.minutes, args.seed)
