@@ -7,6 +7,8 @@ import hashlib
 import json
 import os
 import re
+import shlex
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -157,3 +159,32 @@ def test_killed_reproduce_resumes_to_the_same_bytes(finished: Finished) -> None:
     (work / "eval" / "fold0" / ".results.csv.k1ll3d.tmp").write_text("run")
     reproduce(root, config=CONFIG)
     assert _outputs(root) == finished.outputs
+
+
+@pytest.mark.slow
+def test_every_command_the_report_prints_runs_as_printed_and_gives_its_numbers(
+    finished: Finished, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Each "Recompute" line of report.md, with REPORT replaced by the report's folder, runs as printed;
+    the evaluation it recomputes is the report's own, number for number."""
+    root = finished.base  # where the experiment ran: its dataset knows its corpus there
+    if not (root / "index.html").exists():
+        shutil.copytree(finished.whole, root)
+    blocks = re.findall(r"Recompute:\n\n```\n(.*?)\n```", (root / "report.md").read_text(), flags=re.S)
+    lines = list(dict.fromkeys(line for block in blocks for line in block.splitlines()))
+    assert any(line.startswith("backchannel train ") for line in lines)
+    assert any(line.startswith("backchannel evaluate ") and "--truth" in line for line in lines)
+    intro = (root / "report.md").read_text().split("\n")[2]
+    lines.append(re.search(r"`(backchannel reproduce [^`]*)`", intro).group(1))  # type: ignore[union-attr]
+    for line in lines:
+        assert "REPORT" in line or line.startswith("backchannel report"), line
+        code, _, err = run(capsys, *shlex.split(line.replace("REPORT", str(root)))[1:])
+        assert code == 0, f"{line}\n{err}"
+    original = json.loads((root / "work" / "eval" / "fold0" / "results.json").read_text())
+    again = json.loads((root / "recomputed" / "eval" / "fold0" / "results.json").read_text())
+    assert json.dumps(again, sort_keys=True) == json.dumps(original, sort_keys=True)
+    for spec in CONFIG.models:  # trained alone as printed, as in the experiment's stacks
+        ours = (root / "recomputed" / "runs" / "fold0" / spec.name / "metrics.csv").read_text().splitlines()
+        theirs = (root / "work" / "runs" / "fold0" / spec.name / "metrics.csv").read_text().splitlines()
+        assert [r.split(",")[:7] for r in ours] == [r.split(",")[:7] for r in theirs], spec.name  # all but the clock
+    shutil.rmtree(root / "recomputed")

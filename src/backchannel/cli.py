@@ -9,6 +9,7 @@ catalogue of every bad input and its message.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import re
 import sys
@@ -551,7 +552,6 @@ def train_command(
                     lr=lr,
                     eval_every=eval_every,
                     seed=sd,
-                    checkpoint_every=max(eval_every, samples // 10),
                 )
             )
         except ParameterError as exc:
@@ -635,6 +635,14 @@ def train_command(
     show_default=True,
     help="--behavior bout: the onset hazard; auto picks the lowest held-out log-loss of constant, logistic, mlp.",
 )
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=None,
+    help="The settings as TOML (every evaluation writes its own: EVAL/evaluate.toml); then none of the "
+    "options from --deployed to --onset-model.",
+)
 @_ray_option
 def evaluate_command(
     runs: tuple[Path, ...],
@@ -642,6 +650,36 @@ def evaluate_command(
     fold: int,
     out: Path,
     truth: bool,
+    config_file: Path | None,
+    **settings: Any,
+) -> None:
+    """Off-policy evaluation of trained RUNs on a fold's test split (and, with --truth, the true values)."""
+    from backchannel.dataset import Dataset
+    from backchannel.evaluate import EvaluateConfig, KindEvalConfig, OPEConfig, evaluate_kinds, evaluate_runs
+
+    log = functools.partial(click.echo, err=True)
+    if Dataset(dataset_path).kinds.multi:  # several backchannel kinds: the K-action evaluation
+        config = KindEvalConfig(ope=OPEConfig(horizon=settings["horizon"], n_bootstrap=settings["bootstrap"]))
+        kinds = evaluate_kinds(runs, dataset_path, fold, out, config, truth=truth, log=log, progress=True)
+        click.echo(kinds.table())
+        click.echo(f"wrote {out}/results.json", err=True)
+        return
+    if config_file is None:
+        evaluation = _evaluate_config(**settings)
+    else:
+        ctx = click.get_current_context()
+        given = [name for name in settings if ctx.get_parameter_source(name) is ParameterSource.COMMANDLINE]
+        if given:
+            option = next(p.opts[0] for p in ctx.command.params if p.name == given[0])
+            raise ParameterError(f"--config {config_file}: its file holds the settings; give {option} there")
+        evaluation = EvaluateConfig.from_toml(config_file)
+    results = evaluate_runs(runs, dataset_path, fold, out, evaluation, truth=truth, log=log)
+    click.echo(results.table())
+    click.echo(f"wrote {out}/results.json, results.csv, steps.csv.gz, ope.png, calibration.png", err=True)
+
+
+def _evaluate_config(
+    *,
     deployed_dialogs: int,
     horizon: int,
     neighbours: int | None,
@@ -652,27 +690,13 @@ def evaluate_command(
     behavior_source: str,
     allow_other_fold: bool,
     onset_model: str,
-) -> None:
-    """Off-policy evaluation of trained RUNs on a fold's test split (and, with --truth, the true values)."""
-    import dataclasses
-
+) -> Any:
+    """The EvaluateConfig the settings options say."""
     from backchannel.actions import ActionModelConfig
-    from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OnsetConfig, OPEConfig, evaluate_runs
+    from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OnsetConfig, OPEConfig
 
     if bootstrap < 0:
         raise ParameterError(f"--bootstrap {bootstrap}: expected a number of resamples >= 0")
-    from backchannel.dataset import Dataset
-
-    if Dataset(dataset_path).kinds.multi:  # several backchannel kinds: the K-action evaluation
-        from backchannel.evaluate import KindEvalConfig, evaluate_kinds
-
-        config = KindEvalConfig(ope=OPEConfig(horizon=horizon, n_bootstrap=bootstrap))
-        kinds = evaluate_kinds(
-            runs, dataset_path, fold, out, config, truth=truth, log=lambda m: click.echo(m, err=True), progress=True
-        )
-        click.echo(format_kind_evaluation(kinds))
-        click.echo(f"wrote {out}/kinds_results.json", err=True)
-        return
     behavior = BehaviorConfig() if neighbours is None else dataclasses.replace(BehaviorConfig(), k=neighbours)
     try:
         sweep = tuple(float(f) for f in fractions.split(",")) if fractions else None
@@ -689,7 +713,6 @@ def evaluate_command(
         "onset": OnsetConfig(model=onset_model),  # type: ignore[arg-type]
         "allow_other_fold": allow_other_fold,
     }
-
     if fqe_updates > 0:
         kwargs["fqe"] = FQEConfig(updates=fqe_updates)
     else:
@@ -698,76 +721,7 @@ def evaluate_command(
     if sweep is not None:
         kwargs["fractions"] = sweep
         kwargs["truth_fractions"] = tuple(f for f in EvaluateConfig().truth_fractions if f in sweep)
-    results = evaluate_runs(
-        runs, dataset_path, fold, out, EvaluateConfig(**kwargs), truth=truth, log=lambda m: click.echo(m, err=True)
-    )
-    click.echo(format_evaluation(results))
-    click.echo(f"wrote {out}/results.json, results.csv, steps.csv.gz, ope.png, calibration.png", err=True)
-
-
-def _value(record: dict[str, Any], key: str) -> str:
-    return f"{record[key]['value']:.2f}" if key in record else ""
-
-
-def _interval(e: dict[str, Any]) -> str:
-    if e.get("ci_low") is None or e.get("ci_high") is None:
-        return f"{e['value']:.2f}"
-    return f"{e['value']:.2f} [{e['ci_low']:.2f}, {e['ci_high']:.2f}]"
-
-
-def format_kind_evaluation(results: dict[str, Any]) -> str:
-    """The K-kind table: every policy's realised share of each kind, its headline estimate and its truth."""
-    head = results["headline_estimator"]
-    names = results["actions"][1:]
-    lines = [
-        f"| run | policy | {' / '.join(names)} | {head} | support | true value |",
-        "|---|---|---|---|---|---|",
-    ]
-    for run, entry in results["runs"].items():
-        for name, record in entry["policies"].items():
-            share = record.get("realised_share")
-            shares = " / ".join(f"{share[k]:.1%}" for k in names) if share else ""
-            e = record["estimates"][head]
-            support = "ok" if e.get("supported", True) else "too little"
-            truth = _value(record, "truth")
-            lines.append(f"| {run} | {name} | {shares} | {_interval(e)} | {support} | {truth} |")
-    lines.append(f"| batch data | | | {results['behavior']['value']['value']:.2f} | | |")
-    return "\n".join(lines)
-
-
-def format_evaluation(results: dict[str, Any]) -> str:
-    """The headline table: each run's greedy and best supported rate policy by the headline estimator, the
-    reference policies, and the batch data. An estimate with too little support is marked, not ranked."""
-    head = results.get("headline_estimator", "step_wis")
-    lines = [
-        f"| run | policy | laughs | {head} [95 % CI] | support | true value | deployed | deployed, acting |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-
-    def row(name: str, pname: str, r: dict[str, Any]) -> str:
-        e = r["estimates"][head]
-        laughs = "" if r["fraction"] != r["fraction"] else f"{100 * r['fraction']:.1f} %"
-        support = "ok" if e.get("supported", True) else f"low (ESS {e['ess_last']:.0f})"
-        return (
-            f"| {name} | {pname} | {laughs} | {_interval(e)} | {support} | {_value(r, 'truth')} | "
-            f"{_value(r, 'deployed')} | {_value(r, 'deployed_acting')} |"
-        )
-
-    for name, entry in results["runs"].items():
-        policies = entry["policies"]
-        if name == "reference":
-            lines += [row(name, pname, r) for pname, r in policies.items()]
-            continue
-        rates = [p for p in policies if policies[p]["kind"] == "rate"]
-        supported = [p for p in rates if policies[p]["estimates"][head].get("supported", True)] or rates
-        best = max(supported, key=lambda p: policies[p]["estimates"][head]["value"])
-        lines += [row(name, pname, policies[pname]) for pname in ("greedy", best)]
-    b = results["behavior"]
-    lines.append(
-        f"| batch data | recorded | {100 * results['data_laugh_fraction']:.1f} % | {b['value']['value']:.2f} | "
-        f"{_value(b, 'truth')} | {_value(b, 'deployed')} | |"
-    )
-    return "\n".join(lines)
+    return EvaluateConfig(**kwargs)
 
 
 @cli.group()
@@ -919,14 +873,26 @@ def export_command(run: Path, fmt: str, out: Path) -> None:
     "--workers", type=int, default=None, help="Processes (default: all cores); the report does not depend on it."
 )
 @click.option("--kinds", is_flag=True, help="Add the experiment of five backchannel kinds (beyond laughs).")
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=None,
+    help="The experiment's size as TOML (each REPORT keeps its own: REPORT/work/reproduce.toml).",
+)
 @_ray_option
-def reproduce_command(corpus: str, quick: bool, out: Path, workers: int | None, kinds: bool) -> None:
+def reproduce_command(
+    corpus: str, quick: bool, out: Path, workers: int | None, kinds: bool, config_file: Path | None
+) -> None:
     """The paper's whole experiment: dataset, 5 folds x every model, evaluation, ground truth, the report."""
     from backchannel.report import ReproduceConfig, reproduce
 
-    config = ReproduceConfig.quick() if quick else ReproduceConfig.full()
-    if quick and corpus != "sim":
-        config = ReproduceConfig(folds=config.folds, samples=config.samples, eval_every=config.eval_every)
+    if config_file is not None and quick:
+        raise ParameterError(f"--config {config_file}: its file sets the size; leave out --quick")
+    if config_file is not None:
+        config = ReproduceConfig.from_toml(config_file)
+    else:
+        config = ReproduceConfig.quick(corpus) if quick else ReproduceConfig.full()
     _check_workers(workers)
     index = reproduce(
         out,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from backchannel.dataset import Dataset, DatasetConfig, build_dataset
 from backchannel.errors import ParameterError
+from backchannel.evaluate import load_results
 from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, kind_policies, realised_kinds
 from backchannel.evaluate._ope import ESTIMATORS, OPEData
 from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig, kind_trace
@@ -89,27 +91,27 @@ def test_evaluate_kinds_with_truth(trained: tuple[Path, Path, Path], tmp_path: P
     ds, laugh, run = trained
     config = KindEvalConfig(shares=(0.05,), truth_per_trajectory=2, truth_rollouts=2)
     results = evaluate_kinds([run], ds, 0, tmp_path, config, truth=True, log=lambda _: None)
-    assert (tmp_path / "kinds_results.json").is_file()
-    policies = results["runs"]["run"]["policies"]
+    written = json.dumps(json.loads((tmp_path / "results.json").read_text()), sort_keys=True)
+    assert json.dumps(load_results(tmp_path).to_dict(), sort_keys=True, default=float) == written  # one schema
+    assert results.actions == ("none", *ACTION_KINDS)
+    policies = results.runs["run"].policies
     assert set(policies) == {"greedy", "rate-0.05", *(f"only-{k}" for k in ACTION_KINDS)}
     for name, record in policies.items():
-        share = record["realised_share"]
-        assert sum(share.values()) == pytest.approx(1.0)
-        assert np.isfinite(record["truth"]["value"]) and np.isfinite(record["estimates"]["causal_wis"]["value"])
+        share = record.realised_share
+        assert share is not None and sum(share.values()) == pytest.approx(1.0)
+        assert record.fraction == pytest.approx(1.0 - share["none"])
+        assert record.truth and np.isfinite(record.truth.value) and np.isfinite(record.estimates["causal_wis"].value)
         if name.startswith("only-"):  # a kind alone: the others only by exploration at the data's rate
             kind = name[len("only-") :]
             others = sum(v for k, v in share.items() if k not in ("none", kind))
             assert others < 0.05 + 1e-9
-    refs = results["runs"]["reference"]["policies"]
+    refs = results.runs["reference"].policies
     assert set(refs) == {"never", "random-bouts"}
-    quality = results["truth_quality"]
-    assert quality["windows"] > 0 and quality["rollouts"] == 2
-    vs = results["headline_vs_truth"]
-    assert -1 <= vs["spearman"] <= 1
-    supported = [p for p in policies.values() if p["estimates"]["causal_wis"]["supported"]]
-    assert vs["supported_policies"] == len(supported) + sum(
-        r["estimates"]["causal_wis"]["supported"] for r in refs.values()
-    )
+    quality, vs = results.truth_quality, results.headline_vs_truth
+    assert quality is not None and quality["windows"] > 0 and quality["rollouts"] == 2
+    assert vs is not None and -1 <= vs["spearman"] <= 1
+    supported = [p for p in policies.values() if p.supported("causal_wis")]
+    assert vs["supported_policies"] == len(supported) + sum(r.supported("causal_wis") for r in refs.values())
     with pytest.raises(ParameterError, match="laugh dataset"):
         evaluate_kinds([run], laugh, 0, tmp_path / "laugh", config)
 
@@ -124,4 +126,4 @@ def test_the_evaluate_command_takes_a_dataset_of_kinds(
     assert code == 0, err
     assert "| run | policy | laugh / nod / head_shake / smile / verbal |" in out
     assert "| run | greedy |" in out and "| reference | never |" in out
-    assert (tmp_path / "kinds_results.json").is_file()
+    assert (tmp_path / "results.json").is_file()

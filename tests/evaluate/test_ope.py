@@ -432,18 +432,29 @@ def test_resolved_concordance_scores_only_the_pairs_the_truth_tells_apart() -> N
 
 
 def test_the_spearman_ceiling_and_the_data_needed() -> None:
-    from backchannel.evaluate import spearman_ceiling, truth_table
+    from backchannel.evaluate import (
+        BehaviorResult,
+        Evaluation,
+        OPEResult,
+        PolicyResult,
+        RunResult,
+        TruthResult,
+        spearman_ceiling,
+        truth_table,
+    )
 
     # Spearman-Brown: a split-half r gives a reliability 2r / (1 + r); the ceiling is its root
     assert spearman_ceiling(1.0) == 1.0 and spearman_ceiling(-0.3) == 0.0
     assert spearman_ceiling(0.5) == pytest.approx(math.sqrt(2 / 3))
 
     # two supported policies with bootstrap SE 1.0 (a 95 % interval of +-1.96) and true values 1 apart
-    def record(value: float, truth: float) -> dict[str, object]:
-        estimate = {"value": value, "ci_low": value - 1.959964, "ci_high": value + 1.959964, "confidence": 0.95}
-        return {"estimates": {"causal_wis": estimate}, "truth": {"value": truth, "sem": 0.1}}
+    def record(name: str, value: float, truth: float) -> PolicyResult:
+        e = OPEResult("causal_wis", value, value - 1.959964, value + 1.959964, 0.95, 200, 9.0, 9.0, 9, 3, 200, 1.0, "")
+        return PolicyResult(name, "rate", {"causal_wis": e}, truth=TruthResult(truth, 0.1))
 
-    results = {"runs": {"r": {"policies": {"a": record(1.0, 1.0), "b": record(2.5, 2.0)}}}}
+    run = RunResult("r", "mlp", {"a": record("a", 1.0, 1.0), "b": record("b", 2.5, 2.0)})
+    behavior = BehaviorResult(record("b", 0.0, 0.0).estimates["causal_wis"])
+    results = Evaluation("d", 0, ("none", "laugh"), {"none": 1.0, "laugh": 0.0}, 9, "causal_wis", behavior, {"r": run})
     t = truth_table(results)["causal_wis"]
     spread = np.std([1.0, 2.0], ddof=1)
     assert t["se_over_spread"] == pytest.approx(1.0 / spread, rel=1e-5)

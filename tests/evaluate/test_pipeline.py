@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from backchannel.dataset import Dataset, build_dataset
-from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs
+from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs, load_results
 from backchannel.evaluate._ope import OPEData, causal_wis, step_wis
 from backchannel.evaluate._truth import simulated_origin
 from backchannel.learn import LearnerConfig, TrainConfig, train
@@ -64,25 +64,28 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     for name in ("results.json", "results.csv", "steps.csv.gz", "ope.png", "calibration.png"):
         assert (tmp_path / "eval" / name).stat().st_size > 0, name
     assert json.loads((tmp_path / "eval" / "results.json").read_text())["fold"] == 0
-    policies = results["runs"]["mlp"]["policies"]
+    # the file is the records' schema, read back to the same records
+    text = json.dumps(results.to_dict(), sort_keys=True, default=float)
+    assert json.dumps(load_results(tmp_path / "eval").to_dict(), sort_keys=True, default=float) == text
+    assert results.actions == ("none", "laugh") and results.data_action_share["laugh"] == results.data_action_fraction
+    policies = results.runs["mlp"].policies
     assert set(policies) == {"greedy", "rate-0.02", "rate-0.2"}
-    assert "weighted_dr" in policies["greedy"]["estimates"]  # FQE for the greedy policy
-    assert "truth" in policies["greedy"] and "truth" in policies["rate-0.2"] and "truth" not in policies["rate-0.02"]
-    assert np.isfinite(results["behavior"]["truth"]["value"])
-    assert set(results["truth_table"]) >= {"step_wis", "trajectory_wis"}
+    assert "weighted_dr" in policies["greedy"].estimates  # FQE for the greedy policy
+    assert policies["greedy"].truth and policies["rate-0.2"].truth and policies["rate-0.02"].truth is None
+    assert results.behavior.truth is not None and np.isfinite(results.behavior.truth.value)
+    assert results.truth_table is not None and set(results.truth_table) >= {"step_wis", "trajectory_wis"}
     # deployed: the greedy policies only, over 1 new dialog per test session and role
-    assert "deployed" in policies["greedy"] and "deployed" not in policies["rate-0.2"]
-    assert policies["greedy"]["deployed_acting"]["dialogs"] == 2  # and acting on its choice alone
-    assert policies["greedy"]["deployed"]["dialogs"] == 2 and np.isfinite(results["behavior"]["deployed"]["value"])
-    # the deployed values answer another question (whole dialogs): no table compares them with window estimates
-    assert "deployed_table" not in results
-    assert results["headline_estimator"] == "causal_wis"
-    assert set(results["runs"]["reference"]["policies"]) == {"never", "random-bouts", "oracle"}
-    assert "truth" in results["runs"]["reference"]["policies"]["oracle"]
+    deployed, acting = policies["greedy"].deployed, policies["greedy"].deployed_acting
+    assert deployed is not None and policies["rate-0.2"].deployed is None
+    assert acting is not None and acting.count == 2 and acting.unit == "dialogs"  # and acting on its choice alone
+    assert deployed.count == 2 and results.behavior.deployed and np.isfinite(results.behavior.deployed.value)
+    assert results.headline_estimator == "causal_wis"
+    assert set(results.runs["reference"].policies) == {"never", "random-bouts", "oracle"}
+    assert results.runs["reference"].policies["oracle"].truth is not None
     saved = np.load(tmp_path / "eval" / "truth_windows.npz")
     assert saved["values"].shape[0] == len(saved["names"]) and saved["values"].shape[2] == 1  # per window, rollout
-    assert results["truth_quality"]["windows"] == saved["values"].shape[1]
-    assert {"spearman_supported", "relative_bias"} <= set(results["truth_table"]["causal_wis"])
+    assert results.truth_quality is not None and results.truth_quality["windows"] == saved["values"].shape[1]
+    assert {"spearman_supported", "relative_bias"} <= set(results.truth_table["causal_wis"])
 
     # every estimate is recomputable from the per-step table alone
     with gzip.open(tmp_path / "eval" / "steps.csv.gz", "rt") as f:
@@ -98,11 +101,11 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
         lengths=lengths,
     )
     again = step_wis(data, OPEConfig(n_bootstrap=0)).value
-    reported = results["runs"]["fc-lstm"]["policies"]["rate-0.2"]["estimates"]["step_wis"]["value"]
+    reported = results.runs["fc-lstm"].policies["rate-0.2"].estimates["step_wis"].value
     assert again == pytest.approx(reported, rel=1e-5)
     events = np.array([float(r["events"]) for r in rows])
     causal = causal_wis(dataclasses.replace(data, events=events), OPEConfig(n_bootstrap=0)).value
-    reported = results["runs"]["fc-lstm"]["policies"]["rate-0.2"]["estimates"]["causal_wis"]["value"]
+    reported = results.runs["fc-lstm"].policies["rate-0.2"].estimates["causal_wis"].value
     assert causal == pytest.approx(reported, rel=1e-5)
 
 
@@ -125,8 +128,8 @@ def test_the_truth_is_reused_when_only_the_estimation_changes(
     oracle = dataclasses.replace(config, behavior_source="oracle")
     again = evaluate_runs(runs, dataset, 0, tmp_path / "eval", oracle, truth=True, log=logged.append)
     assert any("cached in truth_windows.npz" in line for line in logged)
-    truth = again["runs"]["mlp"]["policies"]["greedy"]["truth"]
-    assert truth == first["runs"]["mlp"]["policies"]["greedy"]["truth"]
+    truth = again.runs["mlp"].policies["greedy"].truth
+    assert truth is not None and truth == first.runs["mlp"].policies["greedy"].truth
     # more rollouts (or other weights, windows, world) change the truth: it is replayed
     with pytest.raises(AssertionError, match="the world was replayed"):
         evaluate_runs(runs, dataset, 0, tmp_path / "eval", dataclasses.replace(config, truth_rollouts=2), truth=True)
@@ -142,10 +145,10 @@ def test_a_truth_replayed_beside_the_estimators_gives_what_it_gives_inline(train
     )
     # the window truth, the deployed truths and every estimate (as text: NaN, where a value is undefined, is
     # unequal to itself)
-    assert json.dumps(beside, sort_keys=True, default=float).replace("/b/", "/a/") == json.dumps(
-        inline, sort_keys=True, default=float
+    assert json.dumps(beside.to_dict(), sort_keys=True, default=float).replace("/b/", "/a/") == json.dumps(
+        inline.to_dict(), sort_keys=True, default=float
     )
-    assert "deployed" in beside["runs"]["mlp"]["policies"]["greedy"]
+    assert beside.runs["mlp"].policies["greedy"].deployed is not None
     assert np.array_equal(
         np.load(tmp_path / "a" / "truth_windows.npz")["values"], np.load(tmp_path / "b" / "truth_windows.npz")["values"]
     )

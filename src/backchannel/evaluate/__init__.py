@@ -25,6 +25,7 @@ from backchannel.evaluate._evaluate import (
     spearman,
     spearman_ceiling,
     truth_table,
+    write_results,
 )
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe
 from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_onsets, kind_policies
@@ -41,6 +42,7 @@ from backchannel.evaluate._ope import (
     trajectory_wis,
     weighted_dr,
 )
+from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, TruthResult
 from backchannel.evaluate._targets import (
     DEFAULT_FRACTIONS,
     NetworkPolicy,
@@ -55,6 +57,11 @@ __all__ = [
     "ESTIMATORS",
     "BehaviorConfig",
     "BehaviorModel",
+    "BehaviorResult",
+    "Evaluation",
+    "PolicyResult",
+    "RunResult",
+    "TruthResult",
     "Calibration",
     "EvaluateConfig",
     "FQEConfig",
@@ -94,4 +101,5 @@ __all__ = [
     "trajectory_wis",
     "truth_table",
     "weighted_dr",
+    "write_results",
 ]

@@ -25,13 +25,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from backchannel._io import atomic_binary, atomic_text, atomic_write_text
+from backchannel._records import read_toml, to_toml
 from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
 from backchannel.dataset import Dataset
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_behavior, plot_calibration
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._onset import OnsetConfig, fit_onset_hazard, onset_features
-from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, estimate_many
+from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, OPEResult, estimate_many
+from backchannel.evaluate._results import Evaluation, TruthResult
 from backchannel.evaluate._targets import (
     DEFAULT_FRACTIONS,
     GatedPolicy,
@@ -46,7 +48,16 @@ from backchannel.learn import load_policy
 if TYPE_CHECKING:
     from backchannel.evaluate._truth import TruthJob
 
-__all__ = ["EvaluateConfig", "evaluate_runs", "resolved_concordance", "spearman", "spearman_ceiling"]
+__all__ = [
+    "EvaluateConfig",
+    "evaluate_runs",
+    "load_results",
+    "truth_table",
+    "write_results",
+    "resolved_concordance",
+    "spearman",
+    "spearman_ceiling",
+]
 
 
 @dataclass(frozen=True)
@@ -125,10 +136,18 @@ class EvaluateConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def to_toml(self) -> str:
+        """What it computes (not how it runs) as TOML: ``backchannel evaluate --config`` reads it back."""
+        return to_toml(self, leave_out=_HOW)
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike[str]) -> EvaluateConfig:
+        return read_toml(cls, path)
+
 
 _HOW = ("threads", "truth_workers", "progress")
-"""how an evaluation runs, not what it computes: left out of results.json, which is then the same bytes
-however many processes made it"""
+"""how an evaluation runs, not what it computes: left out of results.json (and evaluate.toml), which is
+then the same bytes however many processes made it"""
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
@@ -300,8 +319,8 @@ def evaluate_runs(
     *,
     truth: bool = False,
     log: Callable[[str], None] = lambda message: None,
-) -> dict[str, Any]:
-    """Evaluate ``runs`` on fold ``fold``'s test split of the dataset; write EVAL; return results.json's content.
+) -> Evaluation:
+    """Evaluate ``runs`` on fold ``fold``'s test split of the dataset; write EVAL; return what results.json holds.
 
     With ``truth`` and ``truth_workers > 1`` the replays run in a spawned process, so a script that calls
     this needs the usual ``if __name__ == "__main__":`` guard (the CLI has it).
@@ -328,7 +347,7 @@ def _evaluate(
     truth: bool,
     log: Callable[[str], None],
     cleanup: contextlib.ExitStack,
-) -> dict[str, Any]:
+) -> Evaluation:
     root = Path(out)
     ds = Dataset(dataset_path)
     test = ds.split(fold, "test")
@@ -341,6 +360,7 @@ def _evaluate(
                 f"{Path(where) / 'model' / 'model.json'}: {foreign}; pass --allow-other-fold to evaluate it"
             )
     root.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(root / "evaluate.toml", c.to_toml())
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
     lengths = np.array([t.length for t in test])
     actions = np.asarray(ds.actions[rows], np.int64)
@@ -381,7 +401,8 @@ def _evaluate(
         "fold": fold,
         "test_steps": int(len(rows)),
         "test_trajectories": len(test),
-        "data_laugh_fraction": float(actions.mean()),
+        "actions": list(ds.action_names),
+        "data_action_share": {name: float(np.mean(actions == code)) for code, name in enumerate(ds.action_names)},
         "headline_estimator": c.headline,
         "action_model": model.to_dict(),
         "config": {k: v for k, v in c.to_dict().items() if k not in _HOW},
@@ -614,22 +635,24 @@ def _evaluate(
             "split_half_spearman": _split_half(v),
             "spearman_ceiling": spearman_ceiling(_split_half(v)),
         }
-        results["truth_table"] = truth_table(results)
         for key, d in zip(("deployed", "deployed_acting"), deployed, strict=False):
             # every policy met the same dialogs both times; the behaviour (None) is the same too
             if key == "deployed":
                 results["behavior"]["deployed"] = summary(d[0], "dialogs")
             for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
                 results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
-    _write_results_csv(root / "results.csv", results)
+    evaluation = Evaluation.from_dict(results)
+    if truth:
+        evaluation = dataclasses.replace(evaluation, truth_table=truth_table(evaluation))
+    _write_results_csv(root / "results.csv", evaluation)
     counted = events if events is not None else np.full(len(rows), np.nan)
     _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, counted, behavior_laugh, columns)
     from backchannel.evaluate._figures import plot_ope_sweep
 
-    plot_ope_sweep(results, root / "ope.png", estimator=c.headline)
+    plot_ope_sweep(evaluation, root / "ope.png", estimator=c.headline)
     # last: an evaluation with its results.json is finished (reproduce skips it), every other file written
-    atomic_write_text(root / "results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
-    return results
+    write_results(root, evaluation)
+    return evaluation
 
 
 # Bump when the simulator's truth changes what it computes for the same policies and windows.
@@ -700,7 +723,7 @@ def _save_truth(path: Path, values: np.ndarray, names: list[str], points: Any, k
         )
 
 
-def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]:
+def truth_table(evaluation: Evaluation, truth: str = "truth") -> dict[str, Any]:
     """Per estimator: bias, RMSE and rank correlation of estimates against the truth over all policies.
 
     ``truth`` names the true value: ``truth`` (the same windows, replayed) or ``deployed`` (whole
@@ -713,16 +736,14 @@ def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]
     asked to rank), if the error shrinks as one over the square root of the data, as a consistent
     estimator's does."""
     pairs: dict[str, list[tuple[float, float, bool, float, float]]] = {}
-    for entry in results["runs"].values():
-        for record in entry["policies"].values():
-            if truth not in record:
-                continue
-            for estimator, estimate in record["estimates"].items():
-                supported = bool(estimate.get("supported", True))
-                se = float(record[truth].get("sem", float("nan")))
-                pairs.setdefault(estimator, []).append(
-                    (estimate["value"], record[truth]["value"], supported, se, _bootstrap_se(estimate))
-                )
+    for _, policy in evaluation.policies():
+        true = getattr(policy, truth)
+        if true is None:
+            continue
+        for estimator, estimate in policy.estimates.items():
+            pairs.setdefault(estimator, []).append(
+                (estimate.value, true.value, estimate.supported, true.sem, _bootstrap_se(estimate))
+            )
     table = {}
     for estimator, values in pairs.items():
         est, tru, ok, sem, est_se = (np.array(x) for x in zip(*values, strict=True))
@@ -753,14 +774,14 @@ def truth_table(results: dict[str, Any], truth: str = "truth") -> dict[str, Any]
     return table
 
 
-def _bootstrap_se(estimate: dict[str, Any]) -> float:
+def _bootstrap_se(estimate: OPEResult) -> float:
     """The standard error implied by an estimate's percentile bootstrap interval (nan without one)."""
     from statistics import NormalDist
 
-    low, high = estimate.get("ci_low"), estimate.get("ci_high")  # None with --bootstrap 0
-    if not (isinstance(low, int | float) and isinstance(high, int | float) and np.isfinite(low) and np.isfinite(high)):
+    low, high = estimate.ci_low, estimate.ci_high
+    if not (np.isfinite(low) and np.isfinite(high)):
         return float("nan")
-    z = NormalDist().inv_cdf(0.5 + float(estimate.get("confidence", 0.95)) / 2)
+    z = NormalDist().inv_cdf(0.5 + float(estimate.confidence) / 2)
     return float((high - low) / (2 * z))
 
 
@@ -783,25 +804,33 @@ def resolved_concordance(estimates: np.ndarray, truths: np.ndarray, sems: np.nda
     return int(apart.sum()), float(np.mean(np.where(sign == 0, 0.5, sign > 0)))
 
 
-def _write_results_csv(path: Path, results: dict[str, Any]) -> None:
+def _blank(x: float) -> float | None:
+    return None if np.isnan(x) else x
+
+
+def _write_results_csv(path: Path, evaluation: Evaluation) -> None:
     header = ["run", "policy", "kind", "laugh_fraction", "estimator", "value", "ci_low", "ci_high", "ess_min"]
     header += ["truth", "truth_sem", "deployed", "deployed_sem", "deployed_acting", "deployed_acting_sem"]
+
+    def truth_cells(*truths: TruthResult | None) -> list[Any]:
+        return [x for t in truths for x in (("", "") if t is None else (t.value, t.sem))]
+
+    def interval(e: OPEResult) -> list[Any]:
+        return [_blank(e.ci_low), _blank(e.ci_high)]
+
     lines = []
-    for run, entry in results["runs"].items():
-        for name, record in entry["policies"].items():
-            t, d, g = record.get("truth", {}), record.get("deployed", {}), record.get("deployed_acting", {})
-            for estimator, e in record["estimates"].items():
-                lines.append(
-                    [run, name, record["kind"], record["fraction"], estimator, e["value"], e["ci_low"], e["ci_high"]]
-                    + [e["ess_min"], t.get("value", ""), t.get("sem", ""), d.get("value", ""), d.get("sem", "")]
-                    + [g.get("value", ""), g.get("sem", "")]
-                )
-    b = results["behavior"]
-    t, d = b.get("truth", {}), b.get("deployed", {})
+    for run, p in evaluation.policies():
+        for estimator, e in p.estimates.items():
+            lines.append(
+                [run.name, p.name, p.kind, p.fraction, estimator, e.value, *interval(e), _blank(e.ess_min)]
+                + truth_cells(p.truth, p.deployed, p.deployed_acting)
+            )
+    b = evaluation.behavior
     lines.append(
-        ["batch data", "behavior", "data", results["data_laugh_fraction"], "behavior_value", b["value"]["value"]]
-        + [b["value"]["ci_low"], b["value"]["ci_high"], ""]
-        + [t.get("value", ""), t.get("sem", ""), d.get("value", ""), d.get("sem", ""), "", ""]
+        ["batch data", "behavior", "data", evaluation.data_action_fraction, "behavior_value", b.value.value]
+        + [*interval(b.value), ""]
+        + truth_cells(b.truth, b.deployed)
+        + ["", ""]
     )
     with atomic_text(path) as f:
         w = csv.writer(f, lineterminator="\n")
@@ -867,10 +896,20 @@ def _write_steps(
             f.write(np.concatenate(pieces, axis=1).tobytes())
 
 
-def load_results(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """An EVAL folder's results.json."""
-    file = Path(path) / "results.json"
-    if not file.is_file():
-        raise CheckpointError(f"{file}: not found; not an evaluation folder")
-    data: dict[str, Any] = json.loads(file.read_text())
-    return data
+def write_results(folder: str | os.PathLike[str], evaluation: Evaluation) -> Path:
+    """``folder/results.json``, written atomically: an evaluation with it is finished."""
+    text = json.dumps(evaluation.to_dict(), indent=1, sort_keys=True, default=float) + "\n"
+    return atomic_write_text(Path(folder) / "results.json", text)
+
+
+def load_results(path: str | os.PathLike[str]) -> Evaluation:
+    """An EVAL folder's results.json (or, from an older evaluation of several kinds, kinds_results.json)."""
+    folder = Path(path)
+    for name in ("results.json", "kinds_results.json"):
+        file = folder / name
+        if file.is_file():
+            try:
+                return Evaluation.from_dict(json.loads(file.read_text()))
+            except (ValueError, KeyError, TypeError) as e:
+                raise CheckpointError(f"{file}: not an evaluation's results ({type(e).__name__}: {e})") from None
+    raise CheckpointError(f"{folder / 'results.json'}: not found; not an evaluation folder")

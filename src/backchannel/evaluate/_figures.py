@@ -8,29 +8,28 @@ from pathlib import Path
 from typing import Any
 
 from backchannel._io import atomic_savefig
+from backchannel.evaluate._results import Evaluation
 
 __all__ = ["plot_ope_protocols", "plot_ope_sweep"]
 
 
-def _draw_sweep(ax: Any, many: list[dict[str, Any]], estimator: str) -> None:
+def _draw_sweep(ax: Any, many: list[Evaluation], estimator: str) -> None:
     """Each run's rate policies against their laugh fraction on ``ax`` (mean over folds), truths as open marks."""
     import numpy as np
 
-    names = list(dict.fromkeys(name for r in many for name in r["runs"] if name != "reference"))
+    names = list(dict.fromkeys(name for r in many for name, run in r.runs.items() if not run.is_reference))
     for i, name in enumerate(names):
         curves: dict[str, list[tuple[float, float, float, float, float]]] = {}
         for r in many:
-            entry = r["runs"].get(name)
-            if entry is None:
+            run = r.runs.get(name)
+            if run is None:
                 continue
-            for pname, record in entry["policies"].items():
-                if record["kind"] != "rate" or estimator not in record["estimates"]:
+            for pname, p in run.policies.items():
+                if p.kind != "rate" or estimator not in p.estimates:
                     continue
-                e = record["estimates"][estimator]
-                low = e["ci_low"] if e["ci_low"] is not None else float("nan")
-                high = e["ci_high"] if e["ci_high"] is not None else float("nan")
-                truth = record.get("truth", {}).get("value", float("nan"))
-                curves.setdefault(pname, []).append((record["fraction"], e["value"], low, high, truth))
+                e = p.estimates[estimator]
+                truth = p.truth.value if p.truth is not None else float("nan")
+                curves.setdefault(pname, []).append((p.fraction, e.value, e.ci_low, e.ci_high, truth))
         if not curves:
             continue
         with warnings.catch_warnings():  # folds without ground truth leave nan in the truth column
@@ -54,19 +53,19 @@ def _draw_sweep(ax: Any, many: list[dict[str, Any]], estimator: str) -> None:
         )
         if np.isfinite(rows[:, 4]).any():
             ax.plot(x, rows[:, 4], "o", mfc="none", color=color, ms=8, label=f"{name} (true)")
-    batch = float(np.mean([r["behavior"]["value"]["value"] for r in many]))
+    batch = float(np.mean([r.behavior.value.value for r in many]))
     ax.axhline(batch, color="k", linestyle="--", linewidth=1, label=f"batch data ({batch:.2f})")
-    truths = [r["behavior"]["truth"]["value"] for r in many if "truth" in r["behavior"]]
+    truths = [r.behavior.truth.value for r in many if r.behavior.truth is not None]
     if truths:
         ax.axhline(float(np.mean(truths)), color="k", linestyle=":", linewidth=1, label="batch data (true)")
     ax.set_xscale("log")
     ax.set_xlabel("laughs (% of evaluation steps)")
-    ax.set_ylabel(f"value, {estimator.replace('_', '-')} (H = {many[0]['config']['ope']['horizon']})")
+    ax.set_ylabel(f"value, {estimator.replace('_', '-')} (H = {many[0].behavior.value.horizon})")
     ax.grid(alpha=0.3)
 
 
 def plot_ope_sweep(
-    results: dict[str, Any] | list[dict[str, Any]],
+    results: Evaluation | list[Evaluation],
     path: str | os.PathLike[str],
     *,
     estimator: str = "step_wis",
@@ -74,13 +73,13 @@ def plot_ope_sweep(
 ) -> Path:
     """Each run's rate policies (estimate and bootstrap interval) against their laugh fraction.
 
-    ``results`` is one evaluation's results.json, or several (folds): then each run's curve is the
+    ``results`` is one evaluation, or several (folds): then each run's curve is the
     mean over folds at each swept fraction. Ground-truth values, when present, are open markers.
     """
     return plot_ope_protocols([(title or "", results if isinstance(results, list) else [results], estimator)], path)
 
 
-def plot_ope_protocols(panels: list[tuple[str, list[dict[str, Any]], str]], path: str | os.PathLike[str]) -> Path:
+def plot_ope_protocols(panels: list[tuple[str, list[Evaluation], str]], path: str | os.PathLike[str]) -> Path:
     """One panel per protocol, ``(title, evaluations, estimator)`` each, with one legend outside the axes."""
     import matplotlib
 

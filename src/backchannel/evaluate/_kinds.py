@@ -24,7 +24,6 @@ dataset built with ``[kinds] actions = [...]``. It reads top to bottom:
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -34,13 +33,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from backchannel._io import atomic_write_text
 from backchannel._standardize import standardize
 from backchannel.actions import ActionModelConfig
 from backchannel.dataset import Dataset
 from backchannel.errors import ParameterError
-from backchannel.evaluate._evaluate import _split_half, resolved_concordance, spearman, spearman_ceiling
+from backchannel.evaluate._evaluate import (
+    _split_half,
+    resolved_concordance,
+    spearman,
+    spearman_ceiling,
+    write_results,
+)
 from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, estimate_many
+from backchannel.evaluate._results import Evaluation
 from backchannel.evaluate._targets import q_values
 from backchannel.kinds import KindGate, KindModel, kind_trace
 from backchannel.learn import load_policy
@@ -282,8 +287,8 @@ def evaluate_kinds(
     extra: dict[str, Any] | None = None,
     log: Callable[[str], None] = print,
     progress: bool = False,
-) -> dict[str, Any]:
-    """Evaluate K-kind runs on fold ``fold``'s test split; write ``OUT/kinds_results.json``; return it.
+) -> Evaluation:
+    """Evaluate K-kind runs on fold ``fold``'s test split; write ``OUT/results.json``; return what it holds.
 
     ``extra`` names further simulator policies (laugh-only ones, oracles) whose truth is replayed on the
     same windows beside the evaluated ones (``results["extra_truth"]``; no estimates: they need not be
@@ -325,7 +330,7 @@ def evaluate_kinds(
         "test_steps": int(len(rows)),
         "data_action_share": {n: float(np.mean(codes == i)) for i, n in enumerate(names)},
         "headline_estimator": c.headline,
-        "kind_model": model.to_dict(),
+        "action_model": model.to_dict(),
         "behavior": {"onset_model": onset_report, "value": behavior},
         "runs": {},
     }
@@ -434,5 +439,6 @@ def evaluate_kinds(
             "resolved_ordered_right": right,
         }
         results["behavior"]["truth"] = {"value": float(everywhere), "sampled_windows_value": float(v[0].mean())}
-    atomic_write_text(root / "kinds_results.json", json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
-    return results
+    evaluation = Evaluation.from_dict(results)
+    write_results(root, evaluation)
+    return evaluation

@@ -574,7 +574,7 @@ def _train_stacked(
             atomic_write_text(m.root / "config.json", json.dumps(m.config.to_dict(), indent=1, sort_keys=True) + "\n")
             m.board = _Board(m.root, tensorboard, m.samples)
             m.next_eval = (m.samples // m.config.eval_every + 1) * m.config.eval_every
-            m.next_checkpoint = (m.samples // m.config.checkpoint_every + 1) * m.config.checkpoint_every
+            m.next_checkpoint = (m.samples // m.config.checkpoint_interval + 1) * m.config.checkpoint_interval
         started = time.perf_counter()
         from tqdm import tqdm
 
@@ -683,7 +683,7 @@ def _train_stacked(
                     m.next_eval += m.config.eval_every
                 if samples >= m.next_checkpoint:
                     _checkpoint(m, online, target, opt, r)
-                    m.next_checkpoint += m.config.checkpoint_every
+                    m.next_checkpoint += m.config.checkpoint_interval
         bar.close()
         for r, m in enumerate(members):
             if m.live:

@@ -79,8 +79,8 @@ class TrainConfig:
     """samples between metric rows"""
     eval_rows: int = 200_000
     """at most this many rows of each split enter a metric (spread evenly; all when smaller)"""
-    checkpoint_every: int = 200_000
-    """samples between checkpoints"""
+    checkpoint_every: int | None = None
+    """samples between checkpoints (None: a fifth of the run, at least ``eval_every``: ``checkpoint_interval``)"""
     seed: int = 0
     diverge_at: float = 1e5
     """|loss| or |mean Q| beyond this (or not finite) means divergence"""
@@ -94,7 +94,7 @@ class TrainConfig:
         for name in ("samples", "batch", "sequences", "seq_len", "target_update", "eval_every", "eval_rows"):
             if getattr(self, name) < 1:
                 raise ParameterError(f"TrainConfig.{name}={getattr(self, name)!r} must be >= 1")
-        if self.checkpoint_every < 1:
+        if self.checkpoint_interval < 1:
             raise ParameterError(f"TrainConfig.checkpoint_every={self.checkpoint_every!r} must be >= 1")
         if not 0 <= self.burn_in < self.seq_len:
             raise ParameterError(f"TrainConfig.burn_in={self.burn_in!r} must be in [0, seq_len)")
@@ -110,6 +110,11 @@ class TrainConfig:
             raise ParameterError(f"TrainConfig.transitions={self.transitions!r} must be step|decision")
         if self.transitions == "decision" and self.recurrent:
             raise ParameterError("TrainConfig.transitions='decision' is for feed-forward networks (linear, mlp)")
+
+    @property
+    def checkpoint_interval(self) -> int:
+        """Samples between checkpoints."""
+        return self.checkpoint_every or max(self.eval_every, self.samples // 5)
 
     @property
     def recurrent(self) -> bool:
@@ -488,7 +493,7 @@ def train(
 
         bar = tqdm(total=config.samples, initial=samples, unit="sample", unit_scale=True, disable=not progress)
         next_eval = (samples // config.eval_every + 1) * config.eval_every
-        next_checkpoint = (samples // config.checkpoint_every + 1) * config.checkpoint_every
+        next_checkpoint = (samples // config.checkpoint_interval + 1) * config.checkpoint_interval
         loss_value = float("nan")
         board = _Board(root, tensorboard, samples)
 
@@ -596,7 +601,7 @@ def train(
                 next_eval += config.eval_every
             if samples >= next_checkpoint:
                 checkpoint()
-                next_checkpoint += config.checkpoint_every
+                next_checkpoint += config.checkpoint_interval
         bar.close()
         board.close()
         if status == "running":

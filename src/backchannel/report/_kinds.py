@@ -110,6 +110,7 @@ def _fold(
     progress: bool,
 ) -> dict[str, Any]:
     from backchannel.dataset import Dataset
+    from backchannel.evaluate import load_results
     from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_model
     from backchannel.kinds import KindModel, KindsConfig
     from backchannel.learn import train_many
@@ -127,10 +128,9 @@ def _fold(
             log(f"fold {fold}: training {len(todo)} runs on the {key} dataset")
             train_many(path, todo, resume=True, tensorboard=False, workers=config.workers, threads=1, progress=progress)
     eval_dir = out / "eval" / f"fold{fold}"
-    results_path = eval_dir / "kinds_results.json"
     laughs: dict[str, Any] = {}  # the laugh-only candidates, scored once for both stages below
-    if results_path.is_file():
-        results: dict[str, Any] = json.loads(results_path.read_text())
+    if (eval_dir / "results.json").is_file():
+        results: dict[str, Any] = load_results(eval_dir).to_dict()
     else:
         model = fit_kind_model(Dataset(kinds_ds), fold)
         laugh = model.kinds.actions.index("laugh")
@@ -145,7 +145,7 @@ def _fold(
         evaluation = KindEvalConfig(truth_per_trajectory=config.truth_per_trajectory)
         results = evaluate_kinds(
             runs["kinds"], kinds_ds, fold, eval_dir, evaluation, truth=True, extra=extra, log=log, progress=progress
-        )
+        ).to_dict()
     deployed_path = eval_dir / "deployed.json"
     if not deployed_path.is_file():
         laughs = laughs or _laugh_candidates(runs["laugh"], laugh_ds, fold)
@@ -215,7 +215,7 @@ def _deploy(
 
     ds = Dataset(kinds_ds)
     origin = simulated_origin(ds)
-    model = KindModel.from_dict(results["kind_model"])
+    model = KindModel.from_dict(results["action_model"])
     picks = _picks(results)
     by_run = {p.name: p for p in kind_runs}
     policies: dict[str, Any] = {"behaviour": None}

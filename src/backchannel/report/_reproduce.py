@@ -18,91 +18,14 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from backchannel._io import atomic_write_text, remove_temporaries
 from backchannel.errors import CheckpointError, ParameterError
+from backchannel.report._experiment import MODELS, ReproduceConfig, RunSpec
 
 __all__ = ["MODELS", "ReproduceConfig", "RunSpec", "reproduce"]
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """One trained model of the experiment."""
-
-    name: str
-    model: str
-    learner: str
-    seq_len: int = 80
-    section: str = "paper"
-    """paper: the paper's models; conservative: the learners the paper did not have"""
-
-
-MODELS = (
-    RunSpec("mlp", "mlp", "dqn"),
-    RunSpec("fc-lstm-80", "fc-lstm", "dqn", 80),
-    RunSpec("fc-lstm-240", "fc-lstm", "dqn", 240),
-    RunSpec("lstm2", "lstm2", "dqn", 80),
-    RunSpec("linear", "linear", "dqn"),
-    RunSpec("supervised", "supervised", "dqn"),
-    RunSpec("mlp-cql", "mlp", "cql", section="conservative"),
-    RunSpec("mlp-bcq", "mlp", "bcq", section="conservative"),
-    RunSpec("fc-lstm-80-cql", "fc-lstm", "cql", 80, section="conservative"),
-    RunSpec("fc-lstm-80-bcq", "fc-lstm", "bcq", 80, section="conservative"),
-)
-
-
-@dataclass(frozen=True)
-class ReproduceConfig:
-    """The experiment's size. ``full()`` is the paper's (on 2 cores in under 2 hours); ``quick()`` the demo."""
-
-    dialogs: int = 151
-    """simulated corpus only"""
-    minutes: float = 4.5
-    """simulated corpus only: minutes per dialog"""
-    folds: tuple[int, ...] = (0, 1, 2, 3, 4)
-    samples: int = 1_000_000
-    """training transitions per run"""
-    eval_every: int = 100_000
-    lr: float = 3e-4
-    target_sync_samples: int = 25_600
-    """training samples between hard target syncs (MLP: every 100 updates of 256; FC-LSTM: every 10 of 32 x 80)"""
-    truth_folds: tuple[int, ...] = (0, 1, 2, 3, 4)
-    """folds whose policies get ground truth (simulated corpus only; each policy costs a replay)"""
-    truth_per_trajectory: int = 4
-    truth_fractions: tuple[float, ...] = (0.05,)
-    """the rate policies (besides greedy and the references) that get ground truth (each costs a replay)"""
-    deployed_dialogs: int = 4
-    """ground truth deployed: new dialogs per test session and role for each greedy policy"""
-    fqe_updates: int = 3000
-    """fitted-Q evaluation of each greedy policy, for the doubly robust estimator"""
-    models: tuple[RunSpec, ...] = MODELS
-    seed: int = 0
-
-    @classmethod
-    def full(cls) -> ReproduceConfig:
-        return cls()
-
-    @classmethod
-    def quick(cls) -> ReproduceConfig:
-        """A small corpus and short runs: every stage and every figure in a few minutes."""
-        return cls(
-            dialogs=20,
-            minutes=1.5,
-            folds=(0, 1),
-            samples=200_000,
-            eval_every=20_000,
-            truth_per_trajectory=8,
-            truth_fractions=(0.05, 0.2),
-            truth_folds=(0,),
-            deployed_dialogs=1,
-            fqe_updates=800,
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 def _marker(path: Path, content: dict[str, Any]) -> None:
@@ -130,7 +53,7 @@ def reproduce(
 
     n_workers = workers or default_workers()
     from backchannel.dataset import Dataset, build_dataset
-    from backchannel.learn import LearnerConfig, TrainConfig, train_many
+    from backchannel.learn import train_many
     from backchannel.report._render import render_report
     from backchannel.sim import SimConfig, simulate_corpus
     from backchannel.sim._corpus import _complete
@@ -152,6 +75,7 @@ def reproduce(
             remove_temporaries(folder)
     else:
         _marker(stamp, identity)
+    atomic_write_text(work / "reproduce.toml", c.to_toml())  # what the report's command reads back
     clock = _Clock(work / "timings.json")
 
     # 1. corpus and dataset
@@ -183,21 +107,7 @@ def reproduce(
             run = work / "runs" / f"fold{k}" / spec.name
             if (run / "status.json").exists():
                 continue
-            run_config = TrainConfig(
-                model=spec.model,  # type: ignore[arg-type]
-                learner=LearnerConfig(kind=spec.learner),  # type: ignore[arg-type]
-                fold=k,
-                samples=c.samples,
-                seq_len=spec.seq_len,
-                lr=c.lr,
-                target_update=max(
-                    1, c.target_sync_samples // (32 * spec.seq_len if spec.model in ("fc-lstm", "lstm2") else 256)
-                ),
-                eval_every=c.eval_every,
-                checkpoint_every=max(c.eval_every, c.samples // 5),
-                seed=c.seed,
-            )
-            pending.append((run, run_config))
+            pending.append((run, c.train_config(spec, k)))
     if pending:
         log(f"training {len(pending)} runs ({c.samples:,} samples each), those of one architecture stacked")
         with clock("training"):
@@ -205,38 +115,19 @@ def reproduce(
 
     # 3. evaluation of every fold, and 4. the paper's protocol beside it (per-step 0.95 / 0.05 policies,
     # per-step kNN, step-wise WIS; no truth): independent jobs, the ones with ground truth first
-    from backchannel.actions import ActionModelConfig
-    from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig
+    from backchannel.evaluate import EvaluateConfig
 
     jobs: list[tuple[str, str, list[Path], int, Path, EvaluateConfig, bool]] = []
     for k in folds:
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
         truth = simulated and k in c.truth_folds
-        settings = EvaluateConfig(
-            ope=OPEConfig(),
-            truth_per_trajectory=c.truth_per_trajectory,
-            truth_fractions=c.truth_fractions,
-            deployed_dialogs=c.deployed_dialogs,
-            fqe=FQEConfig(updates=c.fqe_updates),
-            progress=progress,
-            truth_workers=n_workers,
-        )
+        settings = dataclasses.replace(c.evaluation(), progress=progress, truth_workers=n_workers)
         stage = "evaluation (with ground truth)" if truth else "evaluation"
         what = f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}"
         jobs.append((stage, what, runs, k, work / "eval" / f"fold{k}", settings, truth))
     for k in folds:
         runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
-        settings = EvaluateConfig(
-            ope=OPEConfig(),
-            estimators=("step_wis", "trajectory_wis"),
-            headline="step_wis",
-            action_model=ActionModelConfig(kind="step"),
-            behavior_source="knn",
-            references=False,
-            compare_oracle=False,
-            deployed_dialogs=0,
-            progress=progress,
-        )
+        settings = dataclasses.replace(c.paper_protocol(), progress=progress)
         what = f"fold {k}: the paper's protocol (per-step policies, per-step kNN, step-wise WIS)"
         jobs.append(("evaluation, paper's protocol", what, runs, k, work / "eval-paper" / f"fold{k}", settings, False))
     jobs = [job for job in jobs if not _evaluated(job[4] / "results.json", job[2])]
@@ -265,13 +156,13 @@ def reproduce(
     if kinds:
         from backchannel.report._kinds import QUICK_KINDS, BeyondLaughsConfig, beyond_laughs
 
-        quick = c.to_dict() == ReproduceConfig.quick().to_dict()
+        quick = c == ReproduceConfig.quick()
         kinds_config = dataclasses.replace(QUICK_KINDS if quick else BeyondLaughsConfig(), workers=n_workers)
         with clock("beyond laughs"):
             beyond_laughs(root / "beyond-laughs", kinds_config, log=log, progress=progress)
     clock.invocation_done()
     log("writing the report")
-    index = render_report(root, command=_command(corpus, c))
+    index = render_report(root)
     log(f"timings (work/timings.json): {clock.summary()}")
     return index
 
@@ -339,8 +230,3 @@ class _Clock:
     def invocation_done(self) -> None:
         self.data["invocations"] += 1
         _marker(self.path, self.data)
-
-
-def _command(corpus: str, c: ReproduceConfig) -> str:
-    quick = c.to_dict() == ReproduceConfig.quick().to_dict()  # the report redrawn later reads the same rule
-    return f"backchannel reproduce --corpus {corpus}{' --quick' if quick else ''} --out REPORT"

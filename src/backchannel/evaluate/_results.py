@@ -1,0 +1,366 @@
+"""What an evaluation found, as frozen records: the one schema of ``results.json`` for every action set.
+
+``Evaluation`` holds the runs, each run its policies, each policy its estimates (``OPEResult``) and,
+on a simulated corpus, its true values (``TruthResult``); the behaviour policy's value beside them.
+``to_dict`` writes ``results.json``; ``from_dict`` reads it back (``to_dict(from_dict(d)) == d``), and
+also reads the two older files: a laugh ``results.json`` without ``actions`` and the several-kinds
+``kinds_results.json``. Every consumer (the CLI's table, the figures, the report) reads these records,
+never string keys.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from backchannel.evaluate._ope import OPEResult
+
+__all__ = ["BehaviorResult", "Evaluation", "PolicyResult", "RunResult", "TruthResult", "estimate_from_dict"]
+
+_NAN_WHEN_NONE = {f.name for f in fields(OPEResult) if f.type in (float, "float")}
+
+
+def estimate_from_dict(data: Mapping[str, Any]) -> OPEResult:
+    """An estimate read back from JSON (``None`` where ``OPEResult.to_dict`` wrote nan)."""
+    known = {f.name for f in fields(OPEResult)}
+    values: dict[str, Any] = {k: (math.nan if v is None and k in _NAN_WHEN_NONE else v) for k, v in data.items()}
+    return OPEResult(**{k: v for k, v in values.items() if k in known})
+
+
+def _percent(x: float) -> str:
+    return "" if math.isnan(x) else f"{100 * x:.1f} %"
+
+
+def _value(truth: TruthResult | None) -> str:
+    return "" if truth is None else f"{truth.value:.2f}"
+
+
+def _interval(e: OPEResult) -> str:
+    if math.isnan(e.ci_low) or math.isnan(e.ci_high):
+        return f"{e.value:.2f}"
+    return f"{e.value:.2f} [{e.ci_low:.2f}, {e.ci_high:.2f}]"
+
+
+def _number(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+@dataclass(frozen=True)
+class TruthResult:
+    """A policy's true value in the simulated world: on the evaluation's windows or deployed over new dialogs.
+
+    On windows, ``value`` is the behaviour's value over every window plus the policy's mean paired gain
+    over the replayed ones (``gain``; ``sampled_windows_value`` is the plain mean of the replays).
+    """
+
+    value: float
+    sem: float = math.nan
+    count: int | None = None
+    """windows or dialogs behind the value"""
+    unit: str = "windows"
+    """``windows`` (the evaluation's windows, replayed) or ``dialogs`` (deployed over new dialogs)"""
+    gain: float | None = None
+    sampled_windows_value: float | None = None
+    sampled_windows_sem: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"value": self.value, "sem": self.sem}
+        if self.count is not None:
+            out[self.unit] = self.count
+        for key in ("gain", "sampled_windows_value", "sampled_windows_sem"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TruthResult:
+        unit = "dialogs" if "dialogs" in data else "windows"
+        return cls(
+            value=_number(data["value"]),
+            sem=_number(data.get("sem")),
+            count=data.get(unit),
+            unit=unit,
+            gain=data.get("gain"),
+            sampled_windows_value=data.get("sampled_windows_value"),
+            sampled_windows_sem=data.get("sampled_windows_sem"),
+        )
+
+
+def _truth(data: Mapping[str, Any], key: str) -> TruthResult | None:
+    return TruthResult.from_dict(data[key]) if key in data else None
+
+
+@dataclass(frozen=True)
+class PolicyResult:
+    """One target policy of a run: how often it acts, every estimate of its value, and its truth."""
+
+    name: str
+    kind: str
+    """``greedy``, ``rate`` (a share of the steps), ``share`` or ``only`` (several kinds), or ``reference``"""
+    estimates: Mapping[str, OPEResult]
+    fraction: float = math.nan
+    """the share of the test steps at which it acts (laughs, or does any backchannel), as it would act"""
+    chosen_fraction: float | None = None
+    requested_fraction: float | None = None
+    onsets_per_ready_step: float | None = None
+    threshold: float | None = None
+    realised_share: Mapping[str, float] | None = None
+    """several kinds: the share of the steps each kind takes"""
+    choice: Mapping[str, Any] | None = None
+    """several kinds: how the policy chooses among the kinds"""
+    truth: TruthResult | None = None
+    deployed: TruthResult | None = None
+    deployed_acting: TruthResult | None = None
+
+    def estimate(self, estimator: str) -> OPEResult:
+        return self.estimates[estimator]
+
+    def supported(self, estimator: str) -> bool:
+        return estimator in self.estimates and self.estimates[estimator].supported
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"kind": self.kind, "fraction": self.fraction}
+        out["estimates"] = {k: v.to_dict() for k, v in self.estimates.items()}
+        for key in ("chosen_fraction", "requested_fraction", "onsets_per_ready_step", "threshold"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        if self.realised_share is not None:
+            out["realised_share"] = dict(self.realised_share)
+        if self.choice is not None:
+            out["choice"] = dict(self.choice)
+        for key in ("truth", "deployed", "deployed_acting"):
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = value.to_dict()
+        return out
+
+    @classmethod
+    def from_dict(cls, name: str, data: Mapping[str, Any]) -> PolicyResult:
+        choice = data.get("choice")
+        kind = data.get("kind") or (str(choice["kind"]) if choice and "kind" in choice else "reference")
+        share = data.get("realised_share")
+        fraction = data.get("fraction")
+        if fraction is None and share:
+            fraction = sum(v for k, v in share.items() if k != "none")
+        return cls(
+            name=name,
+            kind=kind,
+            estimates={k: estimate_from_dict(v) for k, v in data["estimates"].items()},
+            fraction=_number(fraction),
+            chosen_fraction=data.get("chosen_fraction"),
+            requested_fraction=data.get("requested_fraction"),
+            onsets_per_ready_step=data.get("onsets_per_ready_step"),
+            threshold=data.get("threshold"),
+            realised_share=share,
+            choice=choice,
+            truth=_truth(data, "truth"),
+            deployed=_truth(data, "deployed"),
+            deployed_acting=_truth(data, "deployed_acting"),
+        )
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """One trained run (or ``reference``: the policies beside the learned ones) and its target policies."""
+
+    name: str
+    model: str
+    """the network (``mlp``, ``fc-lstm``, …) or ``reference``"""
+    policies: Mapping[str, PolicyResult]
+    path: str | None = None
+    other_fold: str | None = None
+    """why the run's own fold or dataset differs from the evaluated one (``--allow-other-fold``)"""
+
+    @property
+    def is_reference(self) -> bool:
+        return self.model == "reference"
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "path": self.path,
+            "model": self.model,
+            "policies": {k: p.to_dict() for k, p in self.policies.items()},
+        }
+        if self.other_fold is not None:
+            out["other_fold"] = self.other_fold
+        return out
+
+    @classmethod
+    def from_dict(cls, name: str, data: Mapping[str, Any]) -> RunResult:
+        return cls(
+            name=name,
+            model=str(data["model"]),
+            policies={k: PolicyResult.from_dict(k, v) for k, v in data["policies"].items()},
+            path=data.get("path"),
+            other_fold=data.get("other_fold"),
+        )
+
+
+@dataclass(frozen=True)
+class BehaviorResult:
+    """The recorded behaviour: how its propensity was had, and its value (estimated and true)."""
+
+    value: OPEResult
+    source: str | None = None
+    """``bout`` (a fitted onset hazard), ``knn`` (the paper's) or ``oracle`` (the simulator's propensity)"""
+    calibration: Mapping[str, Any] | None = None
+    onset_calibration: Mapping[str, Any] | None = None
+    onset_model: Mapping[str, Any] | None = None
+    truth: TruthResult | None = None
+    deployed: TruthResult | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"value": self.value.to_dict()}
+        if self.source is not None:
+            out |= {"source": self.source, "calibration": self.calibration}
+            out |= {"onset_calibration": self.onset_calibration}
+        if self.source is not None or self.onset_model is not None:
+            out["onset_model"] = self.onset_model
+        for key in ("truth", "deployed"):
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = value.to_dict()
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> BehaviorResult:
+        return cls(
+            value=estimate_from_dict(data["value"]),
+            source=data.get("source"),
+            calibration=data.get("calibration"),
+            onset_calibration=data.get("onset_calibration"),
+            onset_model=data.get("onset_model"),
+            truth=_truth(data, "truth"),
+            deployed=_truth(data, "deployed"),
+        )
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One evaluation of trained runs on one fold's test split: ``results.json``."""
+
+    dataset: str
+    fold: int
+    actions: tuple[str, ...]
+    """the action set, ``none`` first (``("none", "laugh")`` for the paper's)"""
+    data_action_share: Mapping[str, float]
+    """the share of the test steps the recorded behaviour spends in each action"""
+    test_steps: int
+    headline_estimator: str
+    behavior: BehaviorResult
+    runs: Mapping[str, RunResult]
+    action_model: Mapping[str, Any] = field(default_factory=dict)
+    """the fitted action model's ``to_dict`` (the target policies act through it)"""
+    test_trajectories: int | None = None
+    config: Mapping[str, Any] | None = None
+    truth_quality: Mapping[str, Any] | None = None
+    truth_table: Mapping[str, Any] | None = None
+    """per estimator against the truth on the same windows (:func:`backchannel.evaluate.truth_table`)"""
+    headline_vs_truth: Mapping[str, Any] | None = None
+    extra_truth: Mapping[str, TruthResult] | None = None
+    """the truth of further simulator policies replayed beside, without estimates"""
+
+    @property
+    def data_action_fraction(self) -> float:
+        """The share of the test steps with a backchannel of any kind (for laughs: the laugh steps)."""
+        return float(sum(v for k, v in self.data_action_share.items() if k != self.actions[0]))
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The backchannel kinds, without ``none``."""
+        return self.actions[1:]
+
+    def best_rate(self, run: str, estimator: str | None = None) -> PolicyResult | None:
+        """The run's rate policy of the highest estimate among the supported ones (all, if none is)."""
+        head = estimator or self.headline_estimator
+        rates = [p for p in self.runs[run].policies.values() if p.kind == "rate" and head in p.estimates]
+        supported = [p for p in rates if p.supported(head)] or rates
+        return max(supported, key=lambda p: p.estimates[head].value, default=None)
+
+    def table(self) -> str:
+        """The headline table (Markdown): each run's greedy and best supported rate policy by the headline
+        estimator, the reference policies, and the batch data. Too little support is marked, not ranked."""
+        head = self.headline_estimator
+        acts = "laughs" if self.kinds == ("laugh",) else " / ".join(self.kinds)
+        lines = [
+            f"| run | policy | {acts} | {head} [95 % CI] | support | true value | deployed | deployed, acting |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for run in self.runs.values():
+            chosen = list(run.policies.values())
+            if not run.is_reference:
+                best = self.best_rate(run.name)
+                chosen = [p for p in chosen if p.kind == "greedy" or p is best]
+            lines += [self._row(run.name, p) for p in chosen]
+        b = self.behavior
+        lines.append(
+            f"| batch data | recorded | {_percent(self.data_action_fraction)} | {b.value.value:.2f} | | "
+            f"{_value(b.truth)} | {_value(b.deployed)} | |"
+        )
+        return "\n".join(lines)
+
+    def _row(self, run: str, p: PolicyResult) -> str:
+        e = p.estimates[self.headline_estimator]
+        if p.realised_share is not None and len(self.kinds) > 1:
+            acts = " / ".join(_percent(p.realised_share.get(k, math.nan)) for k in self.kinds)
+        else:
+            acts = _percent(p.fraction)
+        support = "ok" if e.supported else f"low (ESS {e.ess_last:.0f})"
+        return (
+            f"| {run} | {p.name} | {acts} | {_interval(e)} | {support} | {_value(p.truth)} | "
+            f"{_value(p.deployed)} | {_value(p.deployed_acting)} |"
+        )
+
+    def policies(self, *, references: bool = True) -> Iterator[tuple[RunResult, PolicyResult]]:
+        """Every (run, policy) pair, in the file's order."""
+        for run in self.runs.values():
+            if references or not run.is_reference:
+                yield from ((run, p) for p in run.policies.values())
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "dataset": self.dataset,
+            "fold": self.fold,
+            "actions": list(self.actions),
+            "data_action_share": dict(self.data_action_share),
+            "test_steps": self.test_steps,
+            "headline_estimator": self.headline_estimator,
+            "action_model": dict(self.action_model),
+            "behavior": self.behavior.to_dict(),
+            "runs": {k: r.to_dict() for k, r in self.runs.items()},
+        }
+        if self.actions == ("none", "laugh"):
+            out["data_laugh_fraction"] = self.data_action_fraction  # the paper's figure, kept for old readers
+        optional = ("test_trajectories", "config", "truth_quality", "truth_table", "headline_vs_truth")
+        out |= {k: getattr(self, k) for k in optional if getattr(self, k) is not None}
+        if self.extra_truth is not None:
+            out["extra_truth"] = {k: v.to_dict() for k, v in self.extra_truth.items()}
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Evaluation:
+        actions = tuple(data.get("actions") or ("none", "laugh"))
+        share = data.get("data_action_share")
+        if share is None:  # a laugh results.json written before the action set was recorded
+            laughs = float(data["data_laugh_fraction"])
+            share = {"none": 1.0 - laughs, "laugh": laughs}
+        extra = data.get("extra_truth")
+        return cls(
+            dataset=str(data["dataset"]),
+            fold=int(data["fold"]),
+            actions=actions,
+            data_action_share=share,
+            test_steps=int(data["test_steps"]),
+            headline_estimator=str(data.get("headline_estimator", "step_wis")),
+            behavior=BehaviorResult.from_dict(data["behavior"]),
+            runs={k: RunResult.from_dict(k, v) for k, v in data["runs"].items()},
+            action_model=data.get("action_model") or data.get("kind_model") or {},
+            test_trajectories=data.get("test_trajectories"),
+            config=data.get("config"),
+            truth_quality=data.get("truth_quality"),
+            truth_table=data.get("truth_table"),
+            headline_vs_truth=data.get("headline_vs_truth"),
+            extra_truth=None if extra is None else {k: TruthResult.from_dict(v) for k, v in extra.items()},
+        )
