@@ -128,6 +128,11 @@ def test_relative_links_resolve(page: Path) -> None:
             assert anchor in anchors(resolved), f"{where}: {resolved.name} has no heading #{anchor}"
 
 
+@pytest.mark.parametrize("page", pages(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_design_is_pointed_to_inside_the_repository(page: Path) -> None:
+    assert "DESIGN.md" not in page.read_text(), f"{page.relative_to(ROOT)}: the design is docs/design.md"
+
+
 def test_the_readme_runs_as_written(tmp_path: Path) -> None:
     """The five commands on a tiny corpus, then the Python example on what they wrote."""
     text = README.read_text()
