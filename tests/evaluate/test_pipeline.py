@@ -273,7 +273,10 @@ def test_a_truth_table_without_bootstrap_intervals_has_no_standard_errors() -> N
     """``evaluate --truth --bootstrap 0``: estimates carry no interval (None), and their implied
     standard error is nan, not a crash; with an interval it is the interval's half-width over z."""
     from backchannel.evaluate._evaluate import _bootstrap_se
+    from backchannel.evaluate._results import estimate_from_dict
 
-    assert np.isnan(_bootstrap_se({"value": 1.0, "ci_low": None, "ci_high": None}))
-    assert np.isnan(_bootstrap_se({"value": 1.0}))
-    assert _bootstrap_se({"ci_low": 0.0, "ci_high": 2 * 1.959963984540054, "confidence": 0.95}) == pytest.approx(1.0)
+    common = {"estimator": "causal_wis", "confidence": 0.95, "n_bootstrap": 0, "ess_last": 9.0, "ess_min": 9.0}
+    common |= {"n_windows": 9, "n_trajectories": 3, "horizon": 200, "gamma": 0.99, "partial_windows": "drop"}
+    assert np.isnan(_bootstrap_se(estimate_from_dict({**common, "value": 1.0, "ci_low": None, "ci_high": None})))
+    interval = {"ci_low": 0.0, "ci_high": 2 * 1.959963984540054}
+    assert _bootstrap_se(estimate_from_dict({**common, "value": 1.0, **interval})) == pytest.approx(1.0)
