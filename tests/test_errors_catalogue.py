@@ -1438,6 +1438,32 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(args, "--bootstrap", out)
 
 
+@case(
+    "evaluate-config-unknown-setting",
+    "evaluate",
+    "an evaluation's settings file with a setting that does not exist (a typo)",
+    "unknown setting",
+)
+def _(m: Materials, tmp: Path) -> Setup:
+    settings = toml(tmp, "[ope]\nhorizon = 100\nbootstraps = 20\n", "evaluate.toml")
+    out = tmp / "eval"
+    args = ["evaluate", str(m.run), "--dataset", str(m.dataset), "--config", str(settings), "--out", str(out)]
+    return Setup(args, settings, out)
+
+
+@case(
+    "evaluate-config-and-an-option",
+    "evaluate",
+    "a settings file and a settings option on the same line (which one holds?)",
+    "--horizon",
+)
+def _(m: Materials, tmp: Path) -> Setup:
+    settings = toml(tmp, "[ope]\nhorizon = 100\n", "evaluate.toml")
+    out = tmp / "eval"
+    args = ["evaluate", str(m.run), "--dataset", str(m.dataset), "--config", str(settings), "--horizon", "50"]
+    return Setup([*args, "--out", str(out)], f"--config {settings}", out)
+
+
 # ------------------------------------------------------------------------------------------- agent
 
 

@@ -25,36 +25,34 @@ __all__ = ["from_mapping", "read_toml", "to_toml"]
 T = TypeVar("T")
 
 
-def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
-    """``cls`` (a dataclass) from ``data``; missing keys take their defaults, unknown keys are refused."""
+def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "", table: str = "") -> T:
+    """``cls`` (a dataclass) from ``data``; missing keys take their defaults, unknown keys are refused.
+
+    ``where`` (a file) and ``table`` (the dotted place in it) start an error's line.
+    """
+    place = f"{where or cls.__name__}: " + (f"[{table}] " if table else "")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ParameterError(
-            f"{where or cls.__name__}: unknown setting {unknown[0]!r}; known: {', '.join(sorted(names))}"
-        )
-    values = {key: _value(hints[key], value, f"{where}.{key}" if where else key) for key, value in data.items()}
+        raise ParameterError(f"{place}unknown setting {unknown[0]!r}; known: {', '.join(sorted(names))}")
+    values = {key: _value(hints[key], value, where, f"{table}.{key}" if table else key) for key, value in data.items()}
     try:
         return cls(**values)
     except TypeError as e:
-        raise ParameterError(f"{where or cls.__name__}: {e}") from None
+        raise ParameterError(f"{place}{e}") from None
 
 
-def _value(hint: Any, value: Any, where: str) -> Any:
+def _value(hint: Any, value: Any, where: str, table: str) -> Any:
     """``value`` read as ``hint`` says: a nested record from a table, a tuple from a list."""
-    options = (
-        typing.get_args(hint)
-        if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union
-        else (hint,)
-    )
-    for option in options:
+    union = isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union
+    for option in typing.get_args(hint) if union else (hint,):
         if dataclasses.is_dataclass(option) and isinstance(value, Mapping):
-            return from_mapping(option, value, where)  # type: ignore[arg-type]
+            return from_mapping(option, value, where, table)  # type: ignore[arg-type]
         if typing.get_origin(option) is tuple and isinstance(value, list):
             item = (typing.get_args(option) or (None,))[0]
             if dataclasses.is_dataclass(item):
-                return tuple(from_mapping(item, v, f"{where}[{i}]") for i, v in enumerate(value))  # type: ignore[arg-type]
+                return tuple(from_mapping(item, v, where, f"{table}[{i}]") for i, v in enumerate(value))  # type: ignore[arg-type]
             return tuple(value)
     return value
 

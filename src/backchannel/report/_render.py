@@ -53,7 +53,7 @@ class _Experiment:
         if not (work / "experiment.json").exists():
             raise CheckpointError(f"{root}: no experiment here (work/experiment.json is missing)")
         experiment = json.loads((work / "experiment.json").read_text())
-        config = from_mapping(ReproduceConfig, experiment["config"], f"{work / 'experiment.json'}: config")
+        config = from_mapping(ReproduceConfig, experiment["config"], str(work / "experiment.json"), "config")
         folds = tuple(sorted(int(p.name[4:]) for p in (work / "eval").glob("fold*") if (p / "results.json").exists()))
         if not folds:
             raise CheckpointError(f"{root}: no fold has been evaluated yet; run reproduce first")
