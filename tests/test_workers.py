@@ -50,3 +50,12 @@ def test_a_worker_ends_when_its_parent_is_killed(tmp_path: Path) -> None:
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_a_pool_worker_runs_one_thread_per_library() -> None:
+    from backchannel._threads import _THREAD_VARIABLES
+    from backchannel._workers import spawn_pool
+
+    with spawn_pool(1) as pool:
+        seen = [pool.submit(os.getenv, name).result() for name in _THREAD_VARIABLES]
+    assert seen == ["1"] * len(_THREAD_VARIABLES)

@@ -19,34 +19,17 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import sys
 import threading
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor
 from typing import Any, Literal
 
+from backchannel import cluster
+from backchannel._threads import one_thread
+
 __all__ = ["default_workers", "in_parallel", "one_thread", "pool_worker", "spawn_pool", "worker_pool"]
 
 _PARENT_POLL_S = 1.0
-
-
-_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
-
-
-def one_thread() -> None:
-    """Limit this process to one thread per library (a pool initializer).
-
-    The environment variables hold for the libraries a spawned worker loads later; the libraries
-    a forked worker inherits already loaded are limited in place (threadpoolctl, and PyTorch's own).
-    """
-    for name in _THREAD_VARIABLES:
-        os.environ[name] = "1"
-    if "numpy" in sys.modules:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(limits=1)
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
 
 
 def pool_worker(parent: int) -> None:
@@ -78,15 +61,11 @@ def spawn_pool(workers: int) -> ProcessPoolExecutor:
 
 def default_workers() -> int:
     """Pieces at once when the user named none: the cluster's CPUs when Ray is connected, else this machine's."""
-    from backchannel import cluster
-
     return cluster.cluster_cpus() if cluster.active() else len(os.sched_getaffinity(0))
 
 
 def in_parallel(workers: int) -> bool:
     """Whether ``workers`` pieces at once need a pool (more than one, or a Ray cluster to run them on)."""
-    from backchannel import cluster
-
     return workers > 1 or cluster.active()
 
 
@@ -96,8 +75,6 @@ def worker_pool(workers: int, start: Literal["spawn", "fork"] = "spawn") -> Exec
     ``start`` is the local processes' start method: ``spawn`` for stages that import PyTorch or faiss
     (a forked OpenMP runtime can deadlock), ``fork`` for the cheap NumPy-only workers.
     """
-    from backchannel import cluster
-
     if cluster.active():
         return cluster.RayPool()
     if start == "spawn":

@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from typing import Any
 
+from backchannel._threads import one_thread
 from backchannel.errors import BackchannelError, ParameterError
 
 __all__ = ["RAY_INSTALL", "RayPool", "active", "cluster_cpus", "connected"]
@@ -109,8 +110,6 @@ def _piece(cwd: str, function: Callable[..., Any], args: tuple[Any, ...], kwargs
     message, rather than as Ray's wrapper with a remote traceback); anything else is a bug and stays
     Ray's error, traceback included.
     """
-    from backchannel._workers import one_thread
-
     one_thread()
     if os.path.isdir(cwd):
         os.chdir(cwd)
