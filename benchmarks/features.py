@@ -85,7 +85,7 @@ def streaming_latency(y: np.ndarray) -> tuple[float, float]:
 
 def many_streams(y: np.ndarray, rows: int = 1000, steps: int = 200) -> tuple[float, float]:
     """Microseconds per row-step: ``rows`` streams through their own extractors, and through one batch."""
-    from backchannel.features._batch import BatchStreamingExtractor
+    from backchannel.features import BatchStreamingExtractor
 
     chunks = np.stack([np.roll(y, 977 * r)[: steps * 400] for r in range(rows)]).astype(np.float32)
     singles = [StreamingExtractor() for _ in range(rows)]

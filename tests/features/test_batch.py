@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
 
 from backchannel import ParameterError
-from backchannel.features import StreamingExtractor, extract_frames, extract_states
-from backchannel.features._batch import BatchStreamingExtractor
+from backchannel.features import BatchStreamingExtractor, StreamingExtractor, extract_frames, extract_states
 
 HOP = 400
 
@@ -55,17 +55,19 @@ def test_rows_continue_extractors_and_hand_back_to_them(audio: np.ndarray) -> No
     for k in range(50):
         for r, ex in enumerate(singles):
             ex.push(audio[r, k * HOP : (k + 1) * HOP])
-    batch = BatchStreamingExtractor.from_extractors([copy.deepcopy(e) for e in singles])
+    batch = BatchStreamingExtractor.from_states([copy.deepcopy(e.state) for e in singles])
     for k in range(50, 80):
         states, ready = batch.push(audio[:, k * HOP : (k + 1) * HOP])
         assert ready.all()
         for r, ex in enumerate(singles):
             np.testing.assert_array_equal(states[r], ex.push(audio[r, k * HOP : (k + 1) * HOP])[0])
-    back = batch.to_extractor(2)
+    back = StreamingExtractor.from_state(batch.state(2))
+    batch.set_state(0, singles[2].state)  # and a stream moved onto another row goes on there
     for k in range(80, 110):
-        np.testing.assert_array_equal(
-            back.push(audio[2, k * HOP : (k + 1) * HOP]), singles[2].push(audio[2, k * HOP : (k + 1) * HOP])
-        )
+        states, _ = batch.push(audio[[2, 2, 2, 3, 4], k * HOP : (k + 1) * HOP])
+        want = singles[2].push(audio[2, k * HOP : (k + 1) * HOP])
+        np.testing.assert_array_equal(back.push(audio[2, k * HOP : (k + 1) * HOP]), want)
+        np.testing.assert_array_equal(states[[0, 2]], np.repeat(want, 2, axis=0))
 
 
 def test_rows_stepped_at_their_own_times_equal_their_own_streaming_extractors(audio: np.ndarray) -> None:
@@ -108,7 +110,10 @@ def test_a_partial_step_or_a_wrong_shape_is_refused() -> None:
     ex = StreamingExtractor()
     ex.push(np.zeros(100, np.float32))
     with pytest.raises(ParameterError, match="no partial step"):
-        BatchStreamingExtractor.from_extractors([ex])
+        BatchStreamingExtractor.from_states([ex.state])
+    too_long = dataclasses.replace(StreamingExtractor().state, history=np.zeros((40, 19), np.float32))
+    with pytest.raises(ParameterError, match="history must be at most"):
+        BatchStreamingExtractor(rows=1).set_state(0, too_long)
     with pytest.raises(ParameterError, match="samples must be"):
         BatchStreamingExtractor(rows=2).push(np.zeros((2, 10), np.float32))
 

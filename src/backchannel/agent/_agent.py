@@ -32,8 +32,7 @@ import soxr
 from backchannel.actions import _NEVER, ActionModel
 from backchannel.agent._model import AgentModel, load_agent_model
 from backchannel.errors import ParameterError
-from backchannel.features._audio import check_finite
-from backchannel.features._batch import BatchStreamingExtractor
+from backchannel.features import BatchStreamingExtractor, check_finite
 from backchannel.kinds import KindModel
 
 __all__ = ["Agent", "Decision", "Stream"]

@@ -49,8 +49,7 @@ import numpy as np
 from backchannel.agent._agent import Decision, Stream, _actions, _kinds, _threshold
 from backchannel.agent._model import AgentModel
 from backchannel.errors import BackchannelError, ParameterError
-from backchannel.features import frame_feature_names
-from backchannel.features._batch import BatchStreamingExtractor
+from backchannel.features import BatchStreamingExtractor, frame_feature_names
 
 __all__ = ["LATENCY_BUCKETS_MS", "PROTOCOL", "Connection", "ServerConfig", "ServerState", "Transport"]
 

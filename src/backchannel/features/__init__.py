@@ -2,10 +2,13 @@
 
 A pure functional core (:func:`frame_features`, :func:`window_functionals`) with a batch front
 (:func:`extract_states`, :func:`extract_file`) and a thin streaming wrapper
-(:class:`StreamingExtractor`) that computes the same numbers chunk by chunk.
+(:class:`StreamingExtractor`) that computes the same numbers chunk by chunk; many streams in lock
+step as the rows of one :class:`BatchStreamingExtractor`, a stream's :class:`StreamState` moving
+between the two.
 """
 
 from backchannel.features._audio import Audio, check_finite, read_audio, resample
+from backchannel.features._batch import BatchStreamingExtractor
 from backchannel.features._extract import (
     FeatureTable,
     check_output,
@@ -15,7 +18,7 @@ from backchannel.features._extract import (
     write_table,
 )
 from backchannel.features._filters import hz_to_mel, mel_filterbank, mel_to_hz
-from backchannel.features._frames import FrameCarry, frame_features
+from backchannel.features._frames import FrameCarry, StreamState, frame_features
 from backchannel.features._functionals import STATISTICS, window_functionals
 from backchannel.features._names import frame_feature_names, state_names
 from backchannel.features._streaming import StreamingExtractor
@@ -23,8 +26,10 @@ from backchannel.features._streaming import StreamingExtractor
 __all__ = [
     "STATISTICS",
     "Audio",
+    "BatchStreamingExtractor",
     "FeatureTable",
     "FrameCarry",
+    "StreamState",
     "StreamingExtractor",
     "check_finite",
     "check_output",

@@ -29,8 +29,8 @@ from backchannel.features._compiled import (
 )
 from backchannel.features._fft import irfft_rows, rfft_rows
 from backchannel.features._filters import kernels
+from backchannel.features._frames import FrameCarry, StreamState
 from backchannel.features._functionals import step_sorted_row
-from backchannel.features._streaming import StreamingExtractor
 
 __all__ = ["BatchStreamingExtractor"]
 
@@ -246,8 +246,8 @@ class BatchStreamingExtractor:
     """R audio streams at ``config.sample_rate``, each pushed one step (``hop_length`` samples) at a time.
 
     ``push(samples (R, hop))`` returns the (R, 209) states of the step and a mask of the rows that
-    have 1 s of history (the others' rows are 0). Start fresh (``rows``) or from the state of
-    streaming extractors (:meth:`from_extractors`), which must hold no partial step.
+    have 1 s of history (the others' rows are 0). Start fresh (``rows``) or from streams' states
+    (:meth:`from_states`, a :class:`~backchannel.features.StreamState` each), which must hold no partial step.
     """
 
     def __init__(self, config: FeatureConfig | None = None, rows: int = 0) -> None:
@@ -271,41 +271,51 @@ class BatchStreamingExtractor:
         self._all_rows = np.arange(rows, dtype=np.int64)
 
     @classmethod
-    def from_extractors(cls, extractors: Sequence[StreamingExtractor]) -> BatchStreamingExtractor:
-        """The rows continue these extractors' streams (each exactly at a step boundary, no resampler)."""
-        if not extractors:
-            raise ParameterError("from_extractors needs at least one extractor")
-        c = extractors[0].config
-        out = cls(c, len(extractors))
-        w = c.window_frames - 1
-        for r, ex in enumerate(extractors):
-            if ex.config != c or ex._resampler is not None or ex._buffer.shape[0] != c.context:
-                raise ParameterError(
-                    "from_extractors: every extractor needs the same config, no resampler and no partial step"
-                )
-            out._buffer[r] = ex._buffer
-            out._peak[r] = ex._carry.running_peak
-            if ex._carry.previous is not None:
-                out._previous[r] = ex._carry.previous
-                out._has_previous[r] = True
-            h = ex._history[-w:]
-            if len(h):
-                out._history[r, w - len(h) :] = h
-            out._frames_seen[r] = ex.steps
+    def from_states(cls, states: Sequence[StreamState], config: FeatureConfig | None = None) -> BatchStreamingExtractor:
+        """The rows continue these streams (each exactly at a step boundary): row r goes on from ``states[r]``."""
+        if not states:
+            raise ParameterError("from_states needs at least one stream state")
+        out = cls(config, len(states))
+        for r, s in enumerate(states):
+            out.set_state(r, s)
         return out
 
-    def to_extractor(self, row: int) -> StreamingExtractor:
-        """A streaming extractor that continues row ``row``'s stream exactly (inverse of :meth:`from_extractors`)."""
-        from backchannel.features._frames import FrameCarry
-
-        ex = StreamingExtractor(self.config)
-        ex._buffer = self._buffer[row].copy()
-        previous = tuple(float(v) for v in self._previous[row]) if self._has_previous[row] else None
-        ex._carry = FrameCarry(running_peak=float(self._peak[row]), previous=previous)  # type: ignore[arg-type]
+    def state(self, row: int) -> StreamState:
+        """Row ``row``'s stream as it stands (a copy): :meth:`set_state` or a streaming extractor goes on from it."""
+        previous = self._previous[row].tolist() if self._has_previous[row] else None
         seen = int(min(self._frames_seen[row], self.config.window_frames - 1))
-        ex._history = self._history[row, self._history.shape[1] - seen :].copy()
-        ex.steps = int(self._frames_seen[row])
-        return ex
+        return StreamState(
+            buffer=self._buffer[row].copy(),
+            history=self._history[row, self._history.shape[1] - seen :].copy(),
+            carry=FrameCarry(
+                running_peak=float(self._peak[row]),
+                previous=None if previous is None else (previous[0], previous[1], previous[2]),
+            ),
+            steps=int(self._frames_seen[row]),
+        )
+
+    def set_state(self, row: int, state: StreamState) -> None:
+        """Row ``row`` goes on from ``state``, which must hold no partial step (a buffer of ``context`` samples)."""
+        c = self.config
+        past = c.window_frames - 1
+        if state.buffer.shape != (c.context,) or state.history.ndim != 2:
+            raise ParameterError(
+                f"a stream state for a batch row needs a buffer of context={c.context} samples (no partial step), "
+                f"found {state.buffer.shape[0]}"
+            )
+        if state.history.shape[0] > past or state.history.shape[1] != c.n_frame_features:
+            raise ParameterError(
+                f"a stream state's history must be at most ({past}, {c.n_frame_features}), found {state.history.shape}"
+            )
+        self._buffer[row] = state.buffer
+        self._peak[row] = state.carry.running_peak
+        self._has_previous[row] = state.carry.previous is not None
+        self._previous[row] = 0.0 if state.carry.previous is None else state.carry.previous
+        self._history[row] = 0.0
+        if len(state.history):
+            self._history[row, past - len(state.history) :] = state.history
+        self._frames_seen[row] = state.steps
+        self._sorted_valid[row] = False
 
     def ensure(self, rows: int) -> None:
         """Grow to at least ``rows`` rows; the new ones start fresh streams."""

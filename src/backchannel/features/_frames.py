@@ -30,7 +30,7 @@ from backchannel.features._filters import kernels
 BLOCK_FRAMES = 512
 """Frames computed together by the batch extractor (a cache-sized block; any size gives the same numbers)."""
 
-__all__ = ["FrameCarry", "frame_features", "mfcc", "pitch", "signal_frames"]
+__all__ = ["FrameCarry", "StreamState", "frame_features", "mfcc", "pitch", "signal_frames"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,35 @@ class FrameCarry:
     """largest absolute (mean-removed) sample seen so far"""
     previous: tuple[float, float, float] | None = None
     """intensity, F0 and confidence of the last frame; None before the first"""
+
+
+@dataclass(frozen=True)
+class StreamState:
+    """One audio stream between two pushes: all that its next steps need (at ``config.sample_rate``).
+
+    A :class:`~backchannel.features.StreamingExtractor` holds one; each row of a
+    :class:`~backchannel.features.BatchStreamingExtractor` holds the same numbers in its arrays
+    (``state(row)``, ``set_state(row, s)``, ``from_states``), so a stream moves from one to the
+    other and goes on bit for bit. The samples inside a resampler are not part of it.
+    """
+
+    buffer: np.ndarray
+    """(config.context + pending,) float32: the last ``context`` samples of the steps done, then the
+    samples of a step begun (fewer than ``hop_length``)"""
+    history: np.ndarray
+    """(min(steps, window_frames - 1), n_frame_features) float32: the last frames, oldest first"""
+    carry: FrameCarry = FrameCarry()
+    """the running peak and the last frame's prosody"""
+    steps: int = 0
+    """whole steps seen so far"""
+
+    @classmethod
+    def start(cls, config: FeatureConfig) -> StreamState:
+        """The state before the first sample of a recording (zeros as its history)."""
+        return cls(
+            buffer=np.zeros(config.context, np.float32),
+            history=np.empty((0, config.n_frame_features), np.float32),
+        )
 
 
 def _first_end(config: FeatureConfig) -> int:

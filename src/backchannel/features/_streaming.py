@@ -8,19 +8,15 @@ of frames. The batch extractor calls the same two functions on the whole recordi
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import soxr
 
 from backchannel.config import FeatureConfig
 from backchannel.errors import ParameterError
 from backchannel.features._audio import check_finite
-from backchannel.features._frames import FrameCarry, frame_features
+from backchannel.features._batch import BatchStreamingExtractor
+from backchannel.features._frames import StreamState, frame_features
 from backchannel.features._functionals import window_functionals
-
-if TYPE_CHECKING:
-    from backchannel.features._batch import BatchStreamingExtractor
 
 _STEPWISE = 3
 """pushes that complete at most this many steps go step by step through the fused one-row step (25-45 µs
@@ -63,6 +59,13 @@ class StreamingExtractor:
         self.input_rate = rate
         self.reset()
 
+    @classmethod
+    def from_state(cls, state: StreamState, config: FeatureConfig | None = None) -> StreamingExtractor:
+        """An extractor that goes on from ``state`` (a batch row's, say: ``batch.state(row)``), at the config's rate."""
+        ex = cls(config)
+        ex._state = state
+        return ex
+
     def reset(self) -> None:
         """Forget everything: the next sample is the start of a new recording.
 
@@ -72,15 +75,21 @@ class StreamingExtractor:
         c = self.config
         if self._resampler is not None:
             self._resampler.clear()
-        self._buffer = np.zeros(c.context, np.float32)
-        self._carry = FrameCarry()
-        self._history = np.empty((0, c.n_frame_features), np.float32)
-        self.steps = 0
-        """whole steps seen so far"""
+        self._state = StreamState.start(c)
         self.last_frames = np.empty((0, c.n_frame_features), np.float32)
         """frame features of the steps completed by the last push"""
         self._row: BatchStreamingExtractor | None = None
         """a one-row batch extractor that follows this stream while pushes complete a few steps each"""
+
+    @property
+    def state(self) -> StreamState:
+        """The stream as it stands (samples still inside the resampler not included)."""
+        return self._state
+
+    @property
+    def steps(self) -> int:
+        """Whole steps seen so far."""
+        return self._state.steps
 
     def __getstate__(self) -> dict[str, object]:
         state = self.__dict__.copy()
@@ -111,24 +120,28 @@ class StreamingExtractor:
 
     def _consume(self, x: np.ndarray) -> np.ndarray:
         c = self.config
-        buf = np.concatenate([self._buffer, x]) if x.size else self._buffer
+        was = self._state
+        buf = np.concatenate([was.buffer, x]) if x.size else was.buffer
         n = (buf.shape[0] - c.context) // c.hop_length
         if n == 0:
-            self._buffer = buf
-            self.last_frames = self._history[:0]
+            self._state = StreamState(buffer=buf, history=was.history, carry=was.carry, steps=was.steps)
+            self.last_frames = was.history[:0]
             return np.empty((0, c.n_state_features), np.float32)
         if n <= _STEPWISE:
             return self._few_steps(buf, n)
         self._row = None  # its sorted windows no longer follow this stream
         used = c.context + n * c.hop_length
-        frames, self._carry = frame_features(y=buf[:used], config=c, carry=self._carry)
-        self._buffer = buf[n * c.hop_length :].copy()
-        self.steps += n
+        frames, carry = frame_features(y=buf[:used], config=c, carry=was.carry)
         self.last_frames = frames
         window = c.window_frames
-        history = np.concatenate([self._history, frames]) if self._history.size else frames
+        history = np.concatenate([was.history, frames]) if was.history.size else frames
         states = window_functionals(frames=history, window=window)
-        self._history = history[-(window - 1) :].copy()
+        self._state = StreamState(
+            buffer=buf[n * c.hop_length :].copy(),
+            history=history[-(window - 1) :].copy(),
+            carry=carry,
+            steps=was.steps + n,
+        )
         return states
 
     def _few_steps(self, buf: np.ndarray, n: int) -> np.ndarray:
@@ -138,21 +151,13 @@ class StreamingExtractor:
         The row keeps its last window sorted across steps (one swap per feature instead of a sort);
         this extractor's own state is brought up to date from it after the push.
         """
-        from backchannel.features._batch import BatchStreamingExtractor
-
         c = self.config
-        past = c.window_frames - 1
         row = self._row
         if row is None:  # start the row from this stream's state
-            row = BatchStreamingExtractor(c, 1)
-            row._buffer[0] = buf[: c.context]
-            row._peak[0] = self._carry.running_peak
-            if self._carry.previous is not None:
-                row._previous[0] = self._carry.previous
-                row._has_previous[0] = True
-            if len(self._history):
-                row._history[0, past - len(self._history) :] = self._history
-            row._frames_seen[0] = self.steps
+            was = self._state
+            row = BatchStreamingExtractor.from_states(
+                [StreamState(buffer=buf[: c.context], history=was.history, carry=was.carry, steps=was.steps)], c
+            )
             self._row = row
         states, frames = [], []
         for k in range(n):
@@ -161,13 +166,10 @@ class StreamingExtractor:
             frames.append(row.last_frames)
             if ready[0]:
                 states.append(state)
-        self._buffer = buf[n * c.hop_length :].copy()
-        previous = row._previous[0]
-        self._carry = FrameCarry(
-            running_peak=float(row._peak[0]), previous=(float(previous[0]), float(previous[1]), float(previous[2]))
+        now = row.state(0)
+        self._state = StreamState(
+            buffer=buf[n * c.hop_length :].copy(), history=now.history, carry=now.carry, steps=now.steps
         )
-        self.steps += n
-        self._history = row._history[0, past - min(self.steps, past) :].copy()
         self.last_frames = frames[0] if n == 1 else np.concatenate(frames)
         if not states:
             return np.empty((0, c.n_state_features), np.float32)

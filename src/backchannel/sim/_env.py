@@ -30,7 +30,7 @@ import numpy as np
 from gymnasium import spaces
 
 from backchannel.config import FeatureConfig
-from backchannel.features._batch import BatchStreamingExtractor
+from backchannel.features import BatchStreamingExtractor
 from backchannel.sim._config import SimConfig
 from backchannel.sim._corpus import mix, render_steps
 from backchannel.sim._people import session_persons

@@ -397,7 +397,7 @@ def deployed_values_many(
     heard = np.concatenate([groups[i] for i in listening]) if listening else np.zeros(0, np.int64)
     if listening:  # the policies hear the user's microphone through the streaming extractor
         from backchannel.config import FeatureConfig
-        from backchannel.features._batch import BatchStreamingExtractor
+        from backchannel.features import BatchStreamingExtractor
         from backchannel.sim._corpus import mix, render_steps
         from backchannel.sim._render import RenderState
 
@@ -546,7 +546,7 @@ def branch_values_many(
     from tqdm import tqdm
 
     from backchannel.config import FeatureConfig
-    from backchannel.features._batch import BatchStreamingExtractor
+    from backchannel.features import BatchStreamingExtractor
     from backchannel.sim._corpus import dialog_ids, mix, render_seeds, render_steps, world_seed
     from backchannel.sim._people import session_persons
     from backchannel.sim._render import RenderState
@@ -585,7 +585,7 @@ def branch_values_many(
             snapshots[(row, k)] = (
                 recorder.copy_rows([row]),
                 RenderState.concat([render], [np.array([row])]),
-                listening.to_extractor(row) if listening is not None else None,
+                listening.state(row) if listening is not None else None,
             )
         out = recorder.step()
         ce[:, k] = user_events(out, user, rw)
@@ -618,7 +618,11 @@ def branch_values_many(
     world.controlled[:, agent] = streams % 2 == 1
     audio = RenderState.concat([snapshots[key][1] for key in keys], one)
     # one batched extractor continues every stream's copy of its recording's extractor
-    batch = BatchStreamingExtractor.from_extractors([snapshots[key][2] for key in keys]) if watch else None
+    batch = (
+        BatchStreamingExtractor.from_states([snapshots[key][2] for key in keys], listening.config)
+        if listening is not None
+        else None
+    )
     del snapshots
     obs = np.zeros((len(streams), 209), np.float32)
     hidden: StepOut | None = None
