@@ -130,6 +130,16 @@ def test_reproduce_runs_end_to_end_and_resumes(finished: Finished, capsys: pytes
     code, _, err = run(capsys, "report", str(root))
     assert code == 0 and "index.html" in err
 
+    # the report prints the command stamped in work/experiment.json; a stamp from before it, the full one
+    stamp = root / "work" / "experiment.json"
+    recorded = json.loads(stamp.read_text())
+    assert recorded["command"] == "backchannel reproduce --corpus sim --out REPORT"
+    for command in ("backchannel reproduce --corpus elsewhere --out REPORT", None):
+        stamp.write_text(json.dumps({k: v for k, v in {**recorded, "command": command}.items() if v is not None}))
+        code, _, err = run(capsys, "report", str(root))
+        assert code == 0 and f"Reproduced with `{command or recorded['command']}`" in (root / "report.md").read_text()
+    stamp.write_text(json.dumps(recorded))
+
 
 @pytest.mark.slow
 def test_killed_reproduce_resumes_to_the_same_bytes(finished: Finished) -> None:

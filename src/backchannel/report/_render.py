@@ -185,7 +185,7 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
     """Write ``report.md``, ``index.html`` and the PNGs of the experiment in ``out/work``; returns index.html.
 
     ``command`` is the command the report says recomputes it; by default the one that made the
-    experiment (``--quick`` when its config is the quick one), read from ``work/experiment.json``.
+    experiment, as ``reproduce`` stamped it in ``work/experiment.json``.
     """
     from backchannel.evaluate._figures import plot_ope_protocols, plot_ope_sweep
 
@@ -194,12 +194,9 @@ def render_report(out: str | os.PathLike[str], *, command: str | None = None) ->
     if not (work / "experiment.json").exists():
         raise CheckpointError(f"{root}: no experiment here (work/experiment.json is missing)")
     experiment = json.loads((work / "experiment.json").read_text())
-    if command is None:
-        from backchannel.report._reproduce import ReproduceConfig
-
-        quick = experiment.get("config") == json.loads(json.dumps(ReproduceConfig.quick().to_dict()))
+    if command is None:  # as reproduce stamped it; a stamp from before the command: the full experiment's
         corpus = experiment.get("corpus", "sim")
-        command = f"backchannel reproduce --corpus {corpus}{' --quick' if quick else ''} --out REPORT"
+        command = experiment.get("command", f"backchannel reproduce --corpus {corpus} --out REPORT")
     specs = experiment["config"]["models"]
     folds = sorted(int(p.name[4:]) for p in (work / "eval").glob("fold*") if (p / "results.json").exists())
     if not folds:

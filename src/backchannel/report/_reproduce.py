@@ -144,14 +144,15 @@ def reproduce(
     identity = {"corpus": corpus, "config": c.to_dict()}
     stamp = work / "experiment.json"
     if stamp.exists():
-        if json.loads(stamp.read_text()) != json.loads(json.dumps(identity)):
+        recorded = json.loads(stamp.read_text())
+        if {key: recorded.get(key) for key in identity} != json.loads(json.dumps(identity)):
             raise CheckpointError(f"{root}: holds another experiment (other corpus or config); choose another REPORT")
         # our experiment, resumed: what its killed writes left half-written in the folders only it writes
         # (the corpus, the dataset and every run clean their own when they resume)
         for folder in (root, root / "figures", work, *work.glob("eval*/fold*")):
             remove_temporaries(folder)
-    else:
-        _marker(stamp, identity)
+    # the command that recomputes it, for the report (redrawn later too) to print; an older stamp gains it
+    _marker(stamp, {**identity, "command": _command(corpus, c)})
     clock = _Clock(work / "timings.json")
 
     # 1. corpus and dataset
@@ -271,7 +272,7 @@ def reproduce(
             beyond_laughs(root / "beyond-laughs", kinds_config, log=log, progress=progress)
     clock.invocation_done()
     log("writing the report")
-    index = render_report(root, command=_command(corpus, c))
+    index = render_report(root)
     log(f"timings (work/timings.json): {clock.summary()}")
     return index
 
@@ -342,5 +343,5 @@ class _Clock:
 
 
 def _command(corpus: str, c: ReproduceConfig) -> str:
-    quick = c.to_dict() == ReproduceConfig.quick().to_dict()  # the report redrawn later reads the same rule
+    quick = c.to_dict() == ReproduceConfig.quick().to_dict()
     return f"backchannel reproduce --corpus {corpus}{' --quick' if quick else ''} --out REPORT"
