@@ -27,7 +27,7 @@ from typing import Any, Literal
 from backchannel import cluster
 from backchannel._threads import one_thread
 
-__all__ = ["default_workers", "in_parallel", "one_thread", "pool_worker", "spawn_pool", "worker_pool"]
+__all__ = ["default_workers", "in_parallel", "pool_worker", "spawn_pool", "worker_pool"]
 
 _PARENT_POLL_S = 1.0
 

@@ -158,21 +158,21 @@ def _back(
     window = past + 1
     for i in range(n):
         r = rows[i]
-        peak[r] = pick_pitch(
-            ac[i : i + 1],
-            window_ac,
-            lag_lo,
-            lag_hi,
-            rate,
-            f0_min,
-            f0_max,
-            octave_cost,
-            voicing,
-            silence,
-            local_peak[i : i + 1],
-            peak[r],
-            f0[i : i + 1],
-            confidence[i : i + 1],
+        peak[r] = pick_pitch(  # by keyword: resolved when compiled, free
+            ac=ac[i : i + 1],
+            window_ac=window_ac,
+            lag_lo=lag_lo,
+            lag_hi=lag_hi,
+            sample_rate=rate,
+            f0_min=f0_min,
+            f0_max=f0_max,
+            octave_cost=octave_cost,
+            voicing_threshold=voicing,
+            silence_threshold=silence,
+            local_peak=local_peak[i : i + 1],
+            running_peak=peak[r],
+            f0=f0[i : i + 1],
+            confidence=confidence[i : i + 1],
         )
         frame = frames[i]
         frame[:m] = coefficients[i]
