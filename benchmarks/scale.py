@@ -176,7 +176,7 @@ def main() -> None:
     )
     single, many = Dataset(local), Dataset(sharded)
     state_gib = {"single": single.states.nbytes / 2**30, "sharded16": many.states.nbytes / 2**30}
-    figures.update(shard_s=shard_s, shard_peak_gib=shard_peak / 2**30, shards=len(many.manifest["shards"]))
+    figures.update(shard_s=shard_s, shard_peak_gib=shard_peak / 2**30, shards=len(many.manifest.shards or ()))
     print(
         f"build peak memory (process tree): single file ({reference_hours:.1f} h) {local_peak / 2**30:.2f} GiB for "
         f"{state_gib['single']:.2f} GiB of float32 states; sharded float16 ({hours:.1f} h) "

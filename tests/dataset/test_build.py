@@ -42,6 +42,15 @@ def built(corpus: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def _as_written_by_88a04cf(built: Path, fixture: str) -> None:
+    """The manifest at ``built`` is the one the writer of 88a04cf wrote for the same inputs (``data/fixture``),
+    but for where the corpus lay and the package versions."""
+    new, old = (json.loads(p.read_text()) for p in (built / "manifest.json", Path(__file__).parent / "data" / fixture))
+    for m in (new, old):
+        del m["corpus"]["path"], m["versions"]
+    assert new == old
+
+
 def _same(a: Path, b: Path) -> None:
     """Every entry, hidden ones and folders too, the same, byte for byte."""
     assert snapshot(a) == snapshot(b)
@@ -64,6 +73,7 @@ def test_rows_follow_the_definitions(corpus: Path, built: Path) -> None:
         np.testing.assert_array_equal(ds.rewards[t.rows], pace(ce, step_s=0.025)[39:])
         assert t.seconds(0) == pytest.approx(1.0)
     assert ds.timeouts.sum() == len(ds.trajectories) and ds.timeouts[ds.trajectories[0].length - 1]
+    _as_written_by_88a04cf(built, "manifest-88a04cf-build.json")
 
 
 def test_folds_and_normalisation_from_the_training_split_only(built: Path) -> None:
@@ -114,14 +124,14 @@ def test_changed_config_or_corpus_is_refused(corpus: Path, built: Path, tmp_path
     rebuilt = tmp_path / "copy"
     build_dataset(corpus, rebuilt, warn=lambda m: None)
     build_dataset(other, rebuilt, force=True, warn=lambda m: None)
-    assert Dataset(rebuilt).manifest["corpus"]["path"] == str(other)
+    assert Dataset(rebuilt).manifest.corpus.path == str(other)
 
 
 def test_missing_connection_event_kinds_warn_or_fail(corpus: Path, tmp_path: Path) -> None:
     messages: list[str] = []
     config = DatasetConfig(reward=RewardConfig(kinds=("laugh", "nod")))
     build_dataset(corpus, tmp_path / "w", config=config, warn=messages.append)
-    lacking = Dataset(tmp_path / "w").manifest["missing_ce_kinds"]
+    lacking = Dataset(tmp_path / "w").manifest.missing_ce_kinds
     assert bool(lacking) == any("lack" in m for m in messages)  # a warning exactly when kinds are missing
     from backchannel.corpus import FolderCorpusWriter
     from backchannel.corpus._folder import DialogRecord, EventRecord
@@ -136,7 +146,7 @@ def test_missing_connection_event_kinds_warn_or_fail(corpus: Path, tmp_path: Pat
         build_dataset(bare, tmp_path / "strict", strict=True)
     messages.clear()
     build_dataset(bare, tmp_path / "lenient", warn=messages.append)
-    assert Dataset(tmp_path / "lenient").manifest["missing_ce_kinds"]["mutual_gaze"] == 1
+    assert Dataset(tmp_path / "lenient").manifest.missing_ce_kinds["mutual_gaze"] == 1
     assert any("mutual_gaze (missing in 1 of 1 dialogs)" in m for m in messages)
 
 
@@ -155,8 +165,9 @@ def test_short_dialogs_are_skipped_and_reported(tmp_path: Path) -> None:
     build_dataset(src, tmp_path / "d", warn=messages.append)
     ds = Dataset(tmp_path / "d")
     assert {t.dialog for t in ds} == {"ok"}
-    assert sum("tiny" in p["where"] and "shorter than" in p["message"] for p in ds.manifest["problems"]) == 2
+    assert sum("tiny" in p.where and "shorter than" in p.message for p in ds.manifest.problems) == 2
     assert any("tiny" in m for m in messages)
+    _as_written_by_88a04cf(tmp_path / "d", "manifest-88a04cf-short.json")
 
 
 def test_corrupt_or_foreign_store_is_a_clear_error(built: Path, tmp_path: Path) -> None:
@@ -324,7 +335,7 @@ def test_force_replaces_a_dataset_and_keeps_what_others_put_in_it(corpus: Path, 
     shutil.copytree(built, out)
     (out / "README.txt").write_text("my notes on this dataset\n")
     build_dataset(corpus, out, config=DatasetConfig(reward=RewardConfig(window_s=10)), force=True, warn=lambda m: None)
-    assert Dataset(out).manifest["config"]["reward"]["window_s"] == 10
+    assert Dataset(out).manifest.config["reward"]["window_s"] == 10
     assert (out / "README.txt").read_text() == "my notes on this dataset\n"
 
 

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from backchannel.dataset import Dataset, DatasetConfig, build_dataset
+from backchannel.dataset import Dataset, DatasetConfig, build_dataset, dataset_summary, format_dataset_summary
 from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig, kind_trace
 from backchannel.learn import LearnerConfig, TrainConfig, load_policy, train
 from backchannel.learn._policy import KindNetworkPolicy
 from backchannel.sim import SimConfig, simulate_corpus
 from backchannel.sim._truth import deployed_values_many
+
+from cli_runner import run
 
 # DatasetConfig().hash() before kinds existed (fe154cb): a laugh dataset keeps its identity and caches
 LAUGH_CONFIG_HASH = "d9f05b77575a4b02"
@@ -52,6 +56,52 @@ def test_the_logged_codes_are_kinds_the_gate_can_produce(kinds_dataset: tuple[Pa
     assert (p[np.arange(len(codes)), codes] > 0).all()  # every logged action possible: gaps, listening rule
     # the laugh codes of the kinds dataset are laughs of the laugh dataset (priority never invents one)
     assert not ((codes == 1) & (np.asarray(laugh.actions) == 0)).any()
+
+
+def _steps_and_onsets(ds: Dataset) -> tuple[Counter[int], Counter[int]]:
+    """Per action code, its steps and its bouts' first steps, counted row by row in each trajectory."""
+    steps: Counter[int] = Counter()
+    onsets: Counter[int] = Counter()
+    for t in ds.trajectories:
+        before = None
+        for code in np.asarray(ds.actions[t.rows]).tolist():
+            steps[code] += 1
+            onsets[code] += code != 0 and code != before
+            before = code
+    return steps, onsets
+
+
+@pytest.mark.parametrize("which", [0, 1], ids=["five kinds", "laughs"])
+def test_info_gives_each_kind_its_share_of_steps_and_onsets(
+    kinds_dataset: tuple[Path, Path], capsys: pytest.CaptureFixture[str], which: int
+) -> None:
+    ds = Dataset(kinds_dataset[which])
+    steps, onsets = _steps_and_onsets(ds)
+    all_onsets = sum(onsets.values())
+    code, out, err = run(capsys, "dataset", "info", str(ds.path), "--json")
+    assert code == 0, err
+    table = json.loads(out)["kinds"]
+    assert (
+        [row["kind"] for row in table] == list(ds.action_names[1:]) == (list(ACTION_KINDS) if which == 0 else ["laugh"])
+    )
+    for k, row in enumerate(table, start=1):
+        assert (row["steps"], row["onsets"]) == (steps[k], onsets[k]) and onsets[k] > 0
+        assert row["step_share"] == pytest.approx(steps[k] / len(ds), rel=1e-12)
+        assert row["onset_share"] == pytest.approx(onsets[k] / all_onsets, rel=1e-12)
+    code, text, _ = run(capsys, "dataset", "info", str(ds.path))
+    assert code == 0 and text.strip() == format_dataset_summary(dataset_summary(ds))
+    for k, row in enumerate(table, start=1):
+        line = next(line for line in text.splitlines() if line.startswith(f"{row['kind']} "))
+        assert line.split() == [
+            row["kind"],
+            f"{steps[k]:,}",
+            f"{100 * steps[k] / len(ds):.2f}",
+            "%",
+            f"{onsets[k]:,}",
+            f"{100 * onsets[k] / all_onsets:.2f}",
+            "%",
+        ]
+    assert "laugh steps" not in text
 
 
 @pytest.mark.parametrize("learner", ["bcq", "double-dqn"])

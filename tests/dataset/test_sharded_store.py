@@ -46,14 +46,14 @@ def stores(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 def test_shards_hold_whole_trajectories_at_most_shard_rows(stores: dict[str, Path]) -> None:
     ds = Dataset(stores["sharded"])
-    shards = ds.manifest["shards"]
-    assert len(shards) > 2 and isinstance(ds.states, ShardedRows)
+    shards = ds.manifest.shards
+    assert shards is not None and len(shards) > 2 and isinstance(ds.states, ShardedRows)
     starts = {t.offset for t in ds.trajectories}
     for entry in shards:
-        assert entry["offset"] in starts  # a shard begins where a trajectory does
-        inside = [t for t in ds.trajectories if entry["offset"] <= t.offset < entry["offset"] + entry["rows"]]
-        assert sum(t.length for t in inside) == entry["rows"]  # and ends where one ends
-        assert entry["rows"] <= 5000 or len(inside) == 1
+        assert entry.offset in starts  # a shard begins where a trajectory does
+        inside = [t for t in ds.trajectories if entry.offset <= t.offset < entry.offset + entry.rows]
+        assert sum(t.length for t in inside) == entry.rows  # and ends where one ends
+        assert entry.rows <= 5000 or len(inside) == 1
     assert not (stores["sharded"] / "states.npy").exists()
 
 

@@ -203,7 +203,9 @@ def test_the_truth_needs_the_simulated_corpus(trained, tmp_path: Path) -> None:
     dataset, _ = trained
     ds = Dataset(dataset)
     assert simulated_origin(ds).config.dialogs == 4
-    ds.manifest["corpus"]["path"] = str(tmp_path / "gone")
+    ds.manifest = dataclasses.replace(
+        ds.manifest, corpus=dataclasses.replace(ds.manifest.corpus, path=str(tmp_path / "gone"))
+    )
     with pytest.raises(DataError, match="corpus.toml: not found"):
         simulated_origin(ds)
 

@@ -6,7 +6,14 @@
 from backchannel.dataset._arrays import ArrayTrajectory, dataset_from_arrays
 from backchannel.dataset._build import DatasetConfig, build_dataset, corpus_fingerprint, missing_kinds
 from backchannel.dataset._export import export_d3rlpy, export_minari
-from backchannel.dataset._info import behavior_return, dataset_summary, format_dataset_summary, plot_trajectory
+from backchannel.dataset._info import (
+    behavior_return,
+    dataset_summary,
+    format_dataset_summary,
+    kind_shares,
+    plot_trajectory,
+)
+from backchannel.dataset._manifest import CorpusInfo, Counts, Manifest, StateShard
 from backchannel.dataset._reward import CE_KINDS, RewardConfig, actions_of, ce_per_step, connection_events, pace
 from backchannel.dataset._rows import ShardedRows, take_rows
 from backchannel.dataset._store import Dataset, StoreConfig, Trajectory
@@ -14,10 +21,14 @@ from backchannel.dataset._store import Dataset, StoreConfig, Trajectory
 __all__ = [
     "ArrayTrajectory",
     "CE_KINDS",
+    "CorpusInfo",
+    "Counts",
     "Dataset",
     "DatasetConfig",
+    "Manifest",
     "RewardConfig",
     "ShardedRows",
+    "StateShard",
     "StoreConfig",
     "Trajectory",
     "actions_of",
@@ -31,6 +42,7 @@ __all__ = [
     "export_d3rlpy",
     "export_minari",
     "format_dataset_summary",
+    "kind_shares",
     "missing_kinds",
     "pace",
     "plot_trajectory",

@@ -10,8 +10,6 @@ ends byte-identical to an uninterrupted one; the output does not depend on the w
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import hashlib
 import json
 import os
@@ -25,11 +23,12 @@ from typing import Any, Literal, TypeVar
 
 import numpy as np
 
-from backchannel._io import atomic_binary, atomic_path, atomic_write_text, remove_temporaries
+from backchannel._io import atomic_path, remove_temporaries
 from backchannel._version import __version__
 from backchannel._workers import default_workers, in_parallel, worker_pool
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.corpus import Corpus, Dialog, Problem, read_corpus
+from backchannel.dataset._manifest import CorpusInfo, StateShard, Trajectory
 from backchannel.dataset._reward import (
     RewardConfig,
     actions_of,
@@ -40,19 +39,17 @@ from backchannel.dataset._reward import (
     pace,
 )
 from backchannel.dataset._store import (
-    FORMAT,
     SHARDS,
     STATE_SHARDS,
-    VERSION,
     StoreConfig,
     check_store_folder,
     read_marker,
     remove_store,
 )
+from backchannel.dataset._writer import StoreWriter, write_json, write_npz
 from backchannel.errors import BackchannelError, DataError, ParameterError
 from backchannel.features import extract_states
 from backchannel.kinds import CORPUS_EVENT, KindsConfig, logged_kinds
-from backchannel.reward import CE_KINDS
 
 __all__ = ["DatasetConfig", "build_dataset", "corpus_fingerprint", "missing_kinds"]
 
@@ -168,17 +165,6 @@ def missing_kinds(corpus: Corpus, reward: RewardConfig) -> dict[str, int]:
     return {k: v for k, v in counts.items() if v}
 
 
-def _write_npz(path: Path, **arrays: np.ndarray) -> None:
-    """``arrays`` as an uncompressed ``.npz`` at ``path``, atomically."""
-    with atomic_binary(path) as f:
-        np.savez(f, **arrays)  # type: ignore[arg-type]
-
-
-def _write_json(path: Path, data: Any) -> None:
-    """``data`` as the store's JSON (indented, keys sorted) at ``path``, atomically."""
-    atomic_write_text(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
-
-
 def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, shard: str) -> dict[str, Any]:
     """Worker: one dialog from one role, written as a shard. Returns its summary (or its problem)."""
     config = DatasetConfig.from_dict(json.loads(config_json))
@@ -210,7 +196,7 @@ def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, 
     )[first:]
     stored = states.astype(np.float16) if config.store.states == "float16" else states  # rounded once, here
     s64 = stored.astype(np.float64)  # the normalisation of the values the store holds
-    _write_npz(
+    write_npz(
         Path(shard),
         states=stored,
         actions=actions,
@@ -227,12 +213,12 @@ def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, 
 def _write_state_shards(
     root: Path,
     pieces: list[str],
-    trajectories: list[dict[str, Any]],
+    trajectories: list[Trajectory],
     store: StoreConfig,
     dim: int,
     *,
     n_workers: int,
-) -> list[dict[str, Any]]:
+) -> list[StateShard]:
     """The states of the joined trajectories as shards of whole trajectories, each at most
     ``store.shard_rows`` rows; written side by side (each shard one piece of the pool); their manifest entries.
     """
@@ -240,24 +226,24 @@ def _write_state_shards(
     groups: list[list[int]] = []
     rows = 0
     for k, t in enumerate(trajectories):
-        if not groups or (rows and rows + t["length"] > store.shard_rows):
+        if not groups or (rows and rows + t.length > store.shard_rows):
             groups.append([])
             rows = 0
         groups[-1].append(k)
-        rows += t["length"]
+        rows += t.length
     folder = root / STATE_SHARDS
     shutil.rmtree(folder, ignore_errors=True)  # a killed join's: shards are redone from the pieces
     folder.mkdir()
     entries = [
-        {
-            "path": f"{STATE_SHARDS}/{g:05d}",
-            "offset": trajectories[members[0]]["offset"],
-            "rows": sum(trajectories[k]["length"] for k in members),
-        }
+        StateShard(
+            f"{STATE_SHARDS}/{g:05d}",
+            trajectories[members[0]].offset,
+            sum(trajectories[k].length for k in members),
+        )
         for g, members in enumerate(groups)
     ]
     jobs = [
-        (str(root / e["path"]), [pieces[k] for k in members], e["rows"], dim, store.states)
+        (str(root / e.path), [pieces[k] for k in members], e.rows, dim, store.states)
         for e, members in zip(entries, groups, strict=True)
     ]
     n = max(1, min(n_workers, len(jobs)))
@@ -295,17 +281,6 @@ def _plan(corpus: Corpus) -> list[dict[str, Any]]:
     return plan
 
 
-def _folds(kind: str, plan: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    key = "session" if kind == "session" else "environment"
-    groups = sorted({p[key] for p in plan})
-    folds = []
-    for g in groups:
-        test = [i for i, p in enumerate(plan) if p[key] == g]
-        train = [i for i, p in enumerate(plan) if p[key] != g]
-        folds.append({"held_out": g, "by": kind, "train": train, "test": test})
-    return folds
-
-
 def build_dataset(
     corpus: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -327,7 +302,6 @@ def build_dataset(
     root = Path(out)
     check_store_folder(root)  # before any work: a dataset is only ever written into a folder of its own
     source = read_corpus(Path(corpus), strict=strict)
-    problems: list[Problem] = source.all_problems()
     lacking = missing_kinds(source, config.reward)
     if lacking:
         message = "the reward counts connection events that dialogs lack: " + ", ".join(
@@ -340,7 +314,39 @@ def build_dataset(
     if not plan:
         raise DataError(f"{corpus}: no readable dialogs to build a dataset from")
     identity = {"config_hash": config.hash(), "corpus_fingerprint": corpus_fingerprint(source)}
+    if _built_before(root, identity, force=force):
+        return root
+    created = _start_build(root, identity, force=force)
+    summaries = _build_shards(root, source, plan, config, workers=workers, progress=progress)
+    dropped = _dropped(plan, summaries, warn)
+    kept = [i for i in range(len(plan)) if "length" in summaries[i]]
+    if not kept:  # nothing to resume either: leave no partial output behind
+        remove_store(root)
+        if created and not any(root.iterdir()):
+            root.rmdir()
+        raise DataError(
+            f"{corpus}: every trajectory failed ({len(plan)}); nothing to build. The first: {dropped[0].message}"
+        )
+    pieces = {i: _shard(root, i) for i in kept}
+    described = {
+        "corpus": CorpusInfo(str(corpus), source.name, source.format, len(source)),
+        **identity,
+        "missing_ce_kinds": lacking,
+        "problems": source.all_problems() + dropped,
+    }
+    _join(root, [{**plan[i], **summaries[i], "piece": pieces[i]} for i in kept], config, described, workers=workers)
+    shutil.rmtree(root / SHARDS, ignore_errors=True)
+    return root
 
+
+def _shard(root: Path, i: int) -> str:
+    """The shard (npz) of trajectory ``i`` of the plan; its summary is the same name in ``.json``."""
+    return str(root / SHARDS / f"{i:05d}.npz")
+
+
+def _built_before(root: Path, identity: dict[str, str], *, force: bool) -> bool:
+    """Whether ``root`` already holds this dataset; a dataset or an unfinished build of other inputs is
+    refused (unless ``force``)."""
     for marker in (root / "manifest.json", root / SHARDS / "build.json"):
         if marker.exists() and not force:
             old = read_marker(marker)
@@ -352,18 +358,32 @@ def build_dataset(
                 )
             if marker.name == "manifest.json":
                 shutil.rmtree(root / SHARDS, ignore_errors=True)  # a build killed after its manifest
-                return root  # already built from the same inputs
+                return True
+    return False
+
+
+def _start_build(root: Path, identity: dict[str, str], *, force: bool) -> bool:
+    """Make (or clean, to resume) the build's folders and mark them with ``identity``; whether ``root`` is new."""
     if force:
-        remove_store(root)  # only a dataset's own files; a folder that is not a dataset was refused above
+        remove_store(root)  # only a dataset's own files; a folder that is not a dataset was refused before
     created = not root.exists()
     (root / SHARDS).mkdir(parents=True, exist_ok=True)
     for folder in (root, root / SHARDS):  # what a killed build left half-written (it is the store's only writer)
         remove_temporaries(folder)
-    _write_json(root / SHARDS / "build.json", identity)
+    write_json(root / SHARDS / "build.json", identity)
+    return created
 
-    dialogs = {d.id: d for d in source.dialogs}
-    config_json = json.dumps(config.to_dict())
-    shard = [str(root / SHARDS / f"{i:05d}.npz") for i in range(len(plan))]
+
+def _build_shards(
+    root: Path,
+    source: Corpus,
+    plan: list[dict[str, Any]],
+    config: DatasetConfig,
+    *,
+    workers: int | None,
+    progress: bool,
+) -> dict[int, dict[str, Any]]:
+    """Every trajectory of ``plan`` as a shard (those a killed build committed are kept); their summaries."""
     summaries: dict[int, dict[str, Any]] = {}
     todo = []
     for i in range(len(plan)):
@@ -378,11 +398,16 @@ def build_dataset(
 
     def finish(i: int, summary: dict[str, Any]) -> None:
         summaries[i] = summary
-        _write_json(root / SHARDS / f"{i:05d}.json", summary)  # the shard is committed before this
+        write_json(root / SHARDS / f"{i:05d}.json", summary)  # the shard is committed before this
         bar.update(1)
 
+    dialogs = {d.id: d for d in source.dialogs}
+    config_json = json.dumps(config.to_dict())
     n_workers = max(1, min(workers or default_workers(), len(todo) or 1))
-    args = [(dialogs[plan[i]["dialog"]], plan[i]["environment"], plan[i]["agent"], config_json, shard[i]) for i in todo]
+    args = [
+        (dialogs[plan[i]["dialog"]], plan[i]["environment"], plan[i]["agent"], config_json, _shard(root, i))
+        for i in todo
+    ]
     if not in_parallel(n_workers) or not todo:
         for i, a in zip(todo, args, strict=True):
             finish(i, _trajectory(*a))
@@ -392,96 +417,60 @@ def build_dataset(
             for future in as_completed(futures):
                 finish(futures[future], future.result())
     bar.close()
+    return summaries
 
-    # join the shards (in plan order) into memory-mapped arrays, then the manifest
-    kept = [i for i in range(len(plan)) if "length" in summaries[i]]
+
+def _dropped(
+    plan: list[dict[str, Any]], summaries: dict[int, dict[str, Any]], warn: Callable[[str], None]
+) -> list[Problem]:
+    """The trajectories that failed, in plan order, each warned about."""
+    problems = []
     for i in range(len(plan)):
         if "problem" in summaries[i]:
             problems.append(Problem(summaries[i].get("where", plan[i]["dialog"]), summaries[i]["problem"], "error"))
             warn(f"warning: {summaries[i]['problem']}")
-    if not kept:  # nothing to resume either: leave no partial output behind
-        remove_store(root)
-        if created and not any(root.iterdir()):
-            root.rmdir()
-        first = next(summaries[i]["problem"] for i in range(len(plan)))
-        raise DataError(f"{corpus}: every trajectory failed ({len(plan)}); nothing to build. The first: {first}")
-    total = sum(summaries[i]["length"] for i in kept)
+    return problems
+
+
+def _join(
+    root: Path,
+    kept: list[dict[str, Any]],
+    config: DatasetConfig,
+    described: dict[str, Any],
+    *,
+    workers: int | None,
+) -> None:
+    """The shards of the ``kept`` trajectories (plan entries with their summaries), in order, as the store."""
+    total = sum(int(t["length"]) for t in kept)
     dim = config.features.n_state_features
-    states_dtype = np.float16 if config.store.states == "float16" else np.float32
     sharded = config.store.shard_rows is not None
-    shapes = {
-        **({} if sharded else {"states": (states_dtype, (total, dim))}),
-        "actions": (np.uint8, (total,)),
-        "rewards": (np.float32, (total,)),
-        "events": (np.uint8, (total, len(CE_KINDS), 2)),
-        "speaking": (np.uint8, (total,)),
-    }
-    trajectories = []
-    sums = {}
-    offset = 0
-    # each array filled in place as a memory map of a temporary, all four renamed in once complete (a
-    # killed join is redone from the shards; the manifest, written last, says the store is finished)
-    with contextlib.ExitStack() as stack:
-        arrays = {
-            name: np.lib.format.open_memmap(
-                stack.enter_context(atomic_path(root / f"{name}.npy")), mode="w+", dtype=dtype, shape=shape
-            )
-            for name, (dtype, shape) in shapes.items()
-        }
-        for new_index, i in enumerate(kept):
-            with np.load(shard[i]) as data:
-                n = int(summaries[i]["length"])
-                for name in arrays:
-                    if name in data:  # a shard from before the agent's speech was kept has none
-                        arrays[name][offset : offset + n] = data[name]
-                sums[new_index] = (data["sum"].copy(), data["sumsq"].copy(), n)
-            p = plan[i]
-            trajectories.append(
-                {
-                    "index": new_index,
-                    "dialog": p["dialog"],
-                    "session": p["session"],
-                    "environment": p["environment"],
-                    "agent": p["agent"],
-                    "offset": offset,
-                    "length": n,
-                    "first_step": int(summaries[i]["first_step"]),
-                    "step_s": config.features.step_seconds,
-                }
-            )
-            offset += n
-        for name in arrays:
-            arrays[name].flush()
-        arrays.clear()  # the maps closed before their files are renamed
-
-    shards = (
-        _write_state_shards(
-            root,
-            [shard[i] for i in kept],
-            trajectories,
-            config.store,
-            dim,
-            n_workers=max(1, workers or default_workers()),
-        )
-        if sharded
-        else None
+    # a killed join is redone from the shards; the manifest, written last, says the store is finished
+    with StoreWriter(root, rows=total, dim=dim, states=None if sharded else config.store.states) as writer:
+        for t in kept:
+            with np.load(t["piece"]) as data:
+                where = {k: t[k] for k in ("dialog", "session", "environment", "agent")}
+                writer.add(
+                    {**where, "first_step": int(t["first_step"]), "step_s": config.features.step_seconds},
+                    {name: data[name] for name in data.files if name in writer.shapes},
+                    sums=(data["sum"].copy(), data["sumsq"].copy(), int(t["length"])),
+                )
+    shards = None
+    if sharded:
+        pieces = [t["piece"] for t in kept]
+        n_workers = max(1, workers or default_workers())
+        shards = _write_state_shards(root, pieces, writer.trajectories, config.store, dim, n_workers=n_workers)
+    writer.finish(
+        folds=config.folds,
+        config=config.to_dict(),
+        feature_config_hash=config_hash(config.features),
+        versions=_versions(),
+        shards=shards,
+        **described,
     )
-    folds = _folds(config.folds, trajectories)
-    stats = {}
-    for k, fold in enumerate(folds):
-        # one session only: no training split, so the statistics of everything (nothing to leak into), as
-        # dataset_from_arrays does; a sum over nothing would store a scalar where (209,) belongs
-        members = fold["train"] or range(len(trajectories))
-        s = sum(sums[i][0] for i in members)
-        ss = sum(sums[i][1] for i in members)
-        count = sum(sums[i][2] for i in members)
-        mean = s / max(count, 1)
-        var = np.maximum(ss / max(count, 1) - mean * mean, 0.0)
-        stats[f"mean_{k}"] = mean
-        stats[f"std_{k}"] = np.maximum(np.sqrt(var), 1e-6)
-    _write_json(root / "folds.json", folds)
-    _write_npz(root / "normalization.npz", **stats)
 
+
+def _versions() -> dict[str, str]:
+    """The versions of the packages that decide a dataset's numbers."""
     import importlib.metadata as md
 
     versions = {"backchannel": __version__}
@@ -490,25 +479,4 @@ def build_dataset(
             versions[package] = md.version(package)
         except md.PackageNotFoundError:
             pass
-    manifest = {
-        "format": FORMAT,
-        "version": VERSION,
-        **identity,
-        "config": config.to_dict(),
-        "feature_config_hash": config_hash(config.features),
-        "corpus": {"path": str(corpus), "name": source.name, "format": source.format, "dialogs": len(source)},
-        "versions": versions,
-        "counts": {
-            "tuples": total,
-            "trajectories": len(trajectories),
-            "state_dim": dim,
-            "sessions": sorted({t["session"] for t in trajectories}),
-        },
-        "missing_ce_kinds": lacking,
-        "problems": [dataclasses.asdict(p) for p in problems],
-        "trajectories": trajectories,
-        **({} if shards is None else {"shards": shards}),
-    }
-    _write_json(root / "manifest.json", manifest)
-    shutil.rmtree(root / SHARDS, ignore_errors=True)
-    return root
+    return versions

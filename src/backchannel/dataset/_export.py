@@ -2,7 +2,7 @@
 
 Minari: each trajectory becomes one episode whose n states are its n observations and whose n - 1
 transitions carry the actions and rewards (the last row has no next state: the dialog ended, a
-truncation); ``minari.load_dataset`` reads it back with spaces ``Box(209)`` / ``Discrete(2)``.
+truncation); ``minari.load_dataset`` reads it back with spaces ``Box(209)`` / ``Discrete(K + 1)`` (2 for laughs).
 
 d3rlpy: the HDF5 layout of ``d3rlpy.dataset.ReplayBuffer.dump`` (dataset version 2.1): per episode
 ``observations_i`` (n, 209) float32, ``actions_i`` (n, 1) int64, ``rewards_i`` (n, 1) float32 and
@@ -28,10 +28,9 @@ __all__ = ["export_d3rlpy", "export_minari"]
 def _description(dataset: Dataset) -> str:
     """What the dataset was made from: its config hash and corpus, or that it was built from arrays."""
     m = dataset.manifest
-    corpus = m.get("corpus") or {}
-    if m.get("config_hash") is None:
-        return f"backchannel dataset built from arrays ({corpus.get('name', 'arrays')})"
-    return f"backchannel dataset {m['config_hash']} of corpus {corpus.get('name')} ({m.get('corpus_fingerprint')})"
+    if m.config_hash is None:
+        return f"backchannel dataset built from arrays ({m.corpus.name or 'arrays'})"
+    return f"backchannel dataset {m.config_hash} of corpus {m.corpus.name} ({m.corpus_fingerprint})"
 
 
 def export_minari(dataset: Dataset, out: str | os.PathLike[str], *, dataset_id: str = "backchannel/laughs-v0") -> Path:
@@ -72,7 +71,7 @@ def export_minari(dataset: Dataset, out: str | os.PathLike[str], *, dataset_id: 
                 dataset_id,
                 buffers,
                 observation_space=gym.spaces.Box(-np.inf, np.inf, (dataset.states.shape[1],), np.float32),
-                action_space=gym.spaces.Discrete(2),
+                action_space=gym.spaces.Discrete(dataset.n_actions),
                 algorithm_name="recorded human behaviour",
                 author="backchannel",
                 description=_description(dataset),

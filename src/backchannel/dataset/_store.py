@@ -22,13 +22,14 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 
+from backchannel.dataset._manifest import FORMAT, VERSION, Manifest, Trajectory
 from backchannel.dataset._rows import ShardedRows
 from backchannel.errors import CheckpointError, DataError, ParameterError
 from backchannel.kinds import KindsConfig
@@ -36,8 +37,6 @@ from backchannel.reward import CE_KINDS, RewardConfig, counted_events
 
 __all__ = ["FORMAT", "SHARDS", "STORE_FILES", "VERSION", "Dataset", "Trajectory", "read_marker", "remove_store"]
 
-FORMAT = "backchannel-dataset"
-VERSION = 1
 _C = TypeVar("_C")
 STATE_SHARDS = "shards"
 """the folder of a sharded store's state shards (``shards/00000/states.npy``, ...)"""
@@ -167,83 +166,6 @@ def remove_store(root: Path) -> None:
             entry.unlink()
 
 
-@dataclass(frozen=True)
-class Trajectory:
-    """One dialog seen from one role: where its rows are and what they mean."""
-
-    index: int
-    dialog: str
-    session: str
-    environment: str
-    """speaker whose audio makes the states (the user)"""
-    agent: str
-    """speaker whose laughs are the actions"""
-    offset: int
-    length: int
-    first_step: int
-    """step of the first row (the first step with 1 s of history)"""
-    step_s: float
-
-    @property
-    def rows(self) -> slice:
-        return slice(self.offset, self.offset + self.length)
-
-    def seconds(self, row: int) -> float:
-        """Time (end of the step) of row ``row`` of this trajectory."""
-        return (self.first_step + row + 1) * self.step_s
-
-
-def _is_shard(entry: object) -> bool:
-    """A manifest entry of a state shard: a path and non-negative integer offset and rows."""
-    return (
-        isinstance(entry, dict)
-        and isinstance(entry.get("path"), str)
-        and all(isinstance(entry.get(k), int) and not isinstance(entry.get(k), bool) for k in ("offset", "rows"))
-        and entry["offset"] >= 0
-        and entry["rows"] >= 1
-    )
-
-
-def _check_fields(path: Path, manifest: dict[str, Any]) -> None:
-    """The manifest's descriptive fields have the types their readers (info, export) expect."""
-    kinds = manifest.get("missing_ce_kinds", {})
-    config = manifest.get("config")
-    problems = manifest.get("problems", [])
-    checks = {
-        "config_hash": manifest.get("config_hash") is None or isinstance(manifest.get("config_hash"), str),
-        "corpus_fingerprint": manifest.get("corpus_fingerprint") is None
-        or isinstance(manifest.get("corpus_fingerprint"), str),
-        "corpus": isinstance(manifest.get("corpus", {}), dict),
-        "config": config is None
-        or (
-            isinstance(config, dict)
-            and all(isinstance(config.get(k, {}), dict) for k in ("features", "reward", "kinds", "store"))
-        ),
-        "missing_ce_kinds": isinstance(kinds, dict) and all(isinstance(v, int) for v in kinds.values()),
-        "problems": isinstance(problems, list)
-        and all(isinstance(p, dict) and isinstance(p.get("where"), str) for p in problems),
-    }
-    wrong = [k for k, ok in checks.items() if not ok]
-    if wrong:
-        raise CheckpointError(f"{path}: expected {', '.join(wrong)} of the manifest's types, found other values")
-
-
-def _check_trajectories(path: Path, trajectories: list[Trajectory], rows: int) -> None:
-    """Each manifest entry typed as :class:`Trajectory` says, its rows inside the ``rows`` of the arrays."""
-    for k, t in enumerate(trajectories):
-        ints = (t.index, t.offset, t.length, t.first_step)
-        typed = all(isinstance(v, int) and not isinstance(v, bool) for v in ints) and all(
-            isinstance(v, str) for v in (t.dialog, t.session, t.environment, t.agent)
-        )
-        if not (typed and isinstance(t.step_s, int | float) and not isinstance(t.step_s, bool) and t.step_s > 0):
-            raise CheckpointError(f"{path}: trajectory {k}: expected the types of a Trajectory, found {t}")
-        if t.index != k or t.offset < 0 or t.length < 2 or t.first_step < 0 or t.offset + t.length > rows:
-            raise CheckpointError(
-                f"{path}: trajectory {k}: expected index {k}, offset >= 0, length >= 2 and rows inside the "
-                f"{rows} of the arrays, found index {t.index}, offset {t.offset}, length {t.length}"
-            )
-
-
 class Dataset:
     """A built dataset, opened read-only and memory-mapped (never loaded whole)."""
 
@@ -252,26 +174,10 @@ class Dataset:
         manifest_path = self.path / "manifest.json"
         if not manifest_path.is_file():
             raise CheckpointError(f"{manifest_path}: no manifest; not a dataset, or its build did not finish")
-        self.manifest: dict[str, Any] = read_marker(manifest_path)
-        if self.manifest.get("format") != FORMAT:
-            raise CheckpointError(f"{manifest_path}: format {self.manifest.get('format')!r}, expected {FORMAT!r}")
-        if self.manifest.get("version") != VERSION:
-            raise CheckpointError(
-                f"{manifest_path}: version {self.manifest.get('version')!r}; this toolkit reads version {VERSION}"
-            )
-        try:
-            self.trajectories = [Trajectory(**t) for t in self.manifest["trajectories"]]
-            n = self.manifest["counts"]["tuples"]
-            dim = self.manifest["counts"]["state_dim"]
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CheckpointError(
-                f"{manifest_path}: expected trajectories and counts (tuples, state_dim) in the manifest, "
-                f"found {type(exc).__name__}: {exc}"
-            ) from None
-        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (n, dim)):
-            raise CheckpointError(f"{manifest_path}: expected counts.tuples and state_dim >= 0, found {n!r}, {dim!r}")
-        _check_trajectories(manifest_path, self.trajectories, n)
-        _check_fields(manifest_path, self.manifest)
+        self.manifest: Manifest = Manifest.from_dict(read_marker(manifest_path), where=manifest_path)
+        """what ``manifest.json`` says: configs and hashes, corpus, counts, problems, trajectories, shards"""
+        self.trajectories: list[Trajectory] = list(self.manifest.trajectories)
+        n, dim = self.manifest.counts.tuples, self.manifest.counts.state_dim
         self.store = self._config_table("store", StoreConfig.from_dict, StoreConfig())
         """the layout of the states on disk (one file or shards; float32 or float16)"""
         self.states: np.ndarray | ShardedRows = self._open_states(n, dim)
@@ -306,7 +212,7 @@ class Dataset:
 
     def _config_table(self, name: str, from_dict: Callable[[dict[str, Any]], _C], default: _C) -> _C:
         """The ``config.<name>`` table of the manifest (``default`` when absent), checked by ``from_dict``."""
-        data = (self.manifest.get("config") or {}).get(name)
+        data = (self.manifest.config or {}).get(name)
         try:
             return from_dict(data) if isinstance(data, dict) else default
         except ParameterError as exc:
@@ -315,23 +221,23 @@ class Dataset:
     def _open_states(self, n: int, dim: int) -> np.ndarray | ShardedRows:
         """The states: ``states.npy``, or the shards the manifest lists, in its stored type."""
         dtype = np.float16 if self.store.states == "float16" else np.float32
-        listed = self.manifest.get("shards")
+        listed = self.manifest.shards
         if self.store.shard_rows is None and listed is None:
             states = self._open("states.npy", (n, dim), dtype)
             return states if dtype == np.float32 else ShardedRows([states])
         where = self.path / "manifest.json"
-        if not (isinstance(listed, list) and listed and all(_is_shard(e) for e in listed)):
-            raise CheckpointError(f"{where}: expected shards, a list of {{path, offset, rows}}, found {listed!r:.80}")
+        if listed is None:
+            raise CheckpointError(f"{where}: expected shards, a list of {{path, offset, rows}}, found None")
         at = 0
         maps = []
         for k, entry in enumerate(listed):
-            if entry["offset"] != at or entry["path"] != f"{STATE_SHARDS}/{k:05d}":
+            if entry.offset != at or entry.path != f"{STATE_SHARDS}/{k:05d}":
                 raise CheckpointError(
-                    f"{where}: shard {k}: expected path {STATE_SHARDS}/{k:05d} at row {at}, found {entry['path']!r} "
-                    f"at row {entry['offset']}"
+                    f"{where}: shard {k}: expected path {STATE_SHARDS}/{k:05d} at row {at}, found {entry.path!r} "
+                    f"at row {entry.offset}"
                 )
-            maps.append(self._open(f"{entry['path']}/states.npy", (entry["rows"], dim), dtype))
-            at += entry["rows"]
+            maps.append(self._open(f"{entry.path}/states.npy", (entry.rows, dim), dtype))
+            at += entry.rows
         if at != n:
             raise CheckpointError(f"{where}: the shards hold {at} rows, expected counts.tuples = {n}")
         return ShardedRows(maps)
@@ -419,7 +325,7 @@ class Dataset:
     @property
     def reward_config(self) -> RewardConfig:
         """The reward the dataset was built with (the default for one made from bare arrays)."""
-        config = self.manifest.get("config") or {}
+        config = self.manifest.config or {}
         return RewardConfig.from_dict(config["reward"]) if "reward" in config else RewardConfig()
 
     def connection_events(self, rows: np.ndarray) -> np.ndarray:
@@ -432,6 +338,12 @@ class Dataset:
 
     def __len__(self) -> int:
         return int(self.states.shape[0])
+
+    @staticmethod
+    def rows(trajectories: Sequence[Trajectory]) -> np.ndarray:
+        """(sum of lengths,) int64: the rows of ``trajectories``, in their order (empty for none)."""
+        spans = [np.arange(t.offset, t.offset + t.length, dtype=np.int64) for t in trajectories]
+        return np.concatenate(spans) if spans else np.zeros(0, np.int64)
 
     def __iter__(self) -> Iterator[Trajectory]:
         return iter(self.trajectories)

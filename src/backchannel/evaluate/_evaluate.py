@@ -168,7 +168,7 @@ def _behavior(
     the agent was ready (not laughing, the gap passed) with an onset as the label: by ``onset`` (a
     classifier chosen by held-out log-loss, ``_onset``) or, with ``onset.model == "knn"``, the neighbours.
     """
-    identity = [ds.manifest.get("config_hash"), ds.manifest.get("corpus_fingerprint"), len(ds)]
+    identity = [ds.manifest.config_hash, ds.manifest.corpus_fingerprint, len(ds)]
     onset = onset or OnsetConfig()
     classifier = onsets_at is not None and onset.model != "knn"
     spec: list[Any] = [str(ds.path.resolve()), identity, fold, dataclasses.asdict(config), onsets_at]
@@ -257,8 +257,8 @@ def _foreign(run: str | os.PathLike[str], ds: Dataset, fold: int) -> str:
     identity = meta.get("dataset_identity")
     if isinstance(identity, dict):
         for key, value in identity.items():
-            if value is not None and ds.manifest.get(key) not in (None, value):
-                return f"trained on another dataset ({key} {value}, this one {ds.manifest.get(key)})"
+            if value is not None and ds.manifest.identity.get(key) not in (None, value):
+                return f"trained on another dataset ({key} {value}, this one {ds.manifest.identity.get(key)})"
     return ""
 
 
@@ -660,8 +660,8 @@ def _truth_key(
     h.update(points.trajectory.tobytes())
     spec = [
         TRUTH_VERSION,
-        ds.manifest.get("config_hash"),
-        ds.manifest.get("corpus_fingerprint"),
+        ds.manifest.config_hash,
+        ds.manifest.corpus_fingerprint,
         origin.config.to_dict(),
         origin.seed,
         identities,

@@ -54,7 +54,7 @@ class SimulatedOrigin:
 
 def simulated_origin(dataset: Dataset) -> SimulatedOrigin:
     """The simulator config and seed behind ``dataset``; a clear error when it is not simulated."""
-    path = dataset.manifest.get("corpus", {}).get("path")
+    path = dataset.manifest.corpus.path
     if not path:
         raise DataError(f"{dataset.path}: the manifest names no corpus; ground truth needs the simulated corpus")
     toml = Path(path) / "corpus.toml"

@@ -376,7 +376,7 @@ def _model_extra(
         "samples": samples,
         "fold": config.fold,
         "dataset": str(dataset_path),
-        "dataset_identity": {k: ds.manifest.get(k) for k in ("config_hash", "corpus_fingerprint")},
+        "dataset_identity": ds.manifest.identity,
         "train_config": config.to_dict(),
         "agent": agent_spec(ds, train_split),
     }
@@ -631,8 +631,8 @@ def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any
     step_s = trajectories[0].step_s if trajectories else 0.025
     model = ActionModel(step_s=step_s)
     spec: dict[str, Any] = {
-        "features": (ds.manifest.get("config") or {}).get("features"),  # None for an array-built dataset
-        "feature_config_hash": ds.manifest.get("feature_config_hash"),
+        "features": (ds.manifest.config or {}).get("features"),  # None for an array-built dataset
+        "feature_config_hash": ds.manifest.feature_config_hash,
         "step_s": step_s,
     }
     if trajectories:
