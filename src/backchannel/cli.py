@@ -372,7 +372,7 @@ def dataset_build(
 @click.argument("path", metavar="DATASET", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON.")
 def dataset_info(path: Path, as_json: bool) -> None:
-    """Tuples, trajectories, laugh fraction, rewards, the behaviour's 200-step return, fold sizes."""
+    """Tuples, trajectories, each kind's share of steps and onsets, rewards, the 200-step return, folds."""
     import json
 
     from backchannel.dataset import Dataset, dataset_summary, format_dataset_summary

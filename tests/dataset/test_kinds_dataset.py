@@ -9,7 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backchannel.dataset import Dataset, DatasetConfig, build_dataset, dataset_summary, format_dataset_summary
+from backchannel.dataset import (
+    ArrayTrajectory,
+    Dataset,
+    DatasetConfig,
+    build_dataset,
+    dataset_from_arrays,
+    dataset_summary,
+    format_dataset_summary,
+    kind_shares,
+)
 from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig, kind_trace
 from backchannel.learn import LearnerConfig, TrainConfig, load_policy, train
 from backchannel.learn._policy import KindNetworkPolicy
@@ -102,6 +111,20 @@ def test_info_gives_each_kind_its_share_of_steps_and_onsets(
             "%",
         ]
     assert "laugh steps" not in text
+
+
+def test_a_bout_at_a_trajectory_start_is_an_onset(tmp_path: Path) -> None:
+    """The next trajectory's rows follow the last one's: a bout at its first row is its own, an onset."""
+    kinds = KindsConfig(actions=("laugh", "nod"))
+    codes = [[0, 1, 1], [1, 1, 0, 2, 2, 0, 2], [2, 0]]
+    trajectories = [
+        ArrayTrajectory(np.zeros((len(c), 2), np.float32), np.array(c, np.uint8), np.zeros(len(c), np.float32), "s")
+        for c in codes
+    ]
+    ds = Dataset(dataset_from_arrays(tmp_path / "ds", trajectories, kinds=kinds))
+    steps, onsets = _steps_and_onsets(ds)
+    assert (onsets[1], onsets[2]) == (2, 3)
+    assert [(row["steps"], row["onsets"]) for row in kind_shares(ds)] == [(steps[1], onsets[1]), (steps[2], onsets[2])]
 
 
 @pytest.mark.parametrize("learner", ["bcq", "double-dqn"])

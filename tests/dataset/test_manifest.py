@@ -127,3 +127,20 @@ def test_rows_of_trajectories_in_their_order(tmp_path: Path) -> None:
     expected = [row for t in picked for row in range(t.offset, t.offset + t.length)]
     assert Dataset.rows(picked).tolist() == expected and Dataset.rows(picked).dtype == np.int64
     assert Dataset.rows([]).shape == (0,)
+
+
+def test_a_dataset_of_k_kinds_exports_k_plus_one_actions(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import minari
+
+    from backchannel.dataset import export_minari
+
+    kinds = KindsConfig(actions=("laugh", "nod", "smile"))
+    codes = np.array([0, 1, 1, 0, 2, 0, 3, 3], np.uint8)
+    states = np.arange(16, dtype=np.float32).reshape(8, 2)
+    trajectory = ArrayTrajectory(states, codes, np.zeros(8, np.float32), "s")
+    ds = Dataset(dataset_from_arrays(tmp_path / "ds", [trajectory], kinds=kinds))
+    export_minari(ds, tmp_path / "minari", dataset_id="backchannel/kinds-v0")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    loaded = minari.load_dataset("backchannel/kinds-v0")
+    assert loaded.action_space.n == 4
+    np.testing.assert_array_equal(next(loaded.iterate_episodes()).actions, codes[:-1])
