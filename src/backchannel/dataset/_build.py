@@ -327,14 +327,15 @@ def build_dataset(
         raise DataError(
             f"{corpus}: every trajectory failed ({len(plan)}); nothing to build. The first: {dropped[0].message}"
         )
-    pieces = {i: _shard(root, i) for i in kept}
     described = {
         "corpus": CorpusInfo(str(corpus), source.name, source.format, len(source)),
         **identity,
         "missing_ce_kinds": lacking,
         "problems": source.all_problems() + dropped,
     }
-    _join(root, [{**plan[i], **summaries[i], "piece": pieces[i]} for i in kept], config, described, workers=workers)
+    _join(
+        root, [{**plan[i], **summaries[i], "piece": _shard(root, i)} for i in kept], config, described, workers=workers
+    )
     shutil.rmtree(root / SHARDS, ignore_errors=True)
     return root
 
