@@ -59,11 +59,10 @@ def windows(x):
     parts = [np.lib.stride_tricks.sliding_window_view(p, horizon, axis=0) for p in np.split(x, cut)]
     parts = [p.swapaxes(-1, -2) if p.ndim == 3 else p for p in parts]
     return np.concatenate(parts).reshape(-1, *x.shape[1:])
-laugh = data["target_laugh"]
 action = windows(data["actions"].astype(np.int64))
 reward = windows(data["rewards"])
-pscore = windows(np.where(data["actions"] == 1, data["behavior_laugh"], 1 - data["behavior_laugh"]))
-dist = windows(np.stack([1 - laugh, laugh], axis=1))
+pscore = windows(data["behavior_taken"])
+dist = windows(data["target_probs"])
 estimator = SelfNormalizedPDIS()
 times = []
 for _ in range(repeats):
@@ -90,9 +89,7 @@ def synthetic(rng: np.random.Generator, *, n_trajectories: int = 60, steps: int 
     chosen = rng.random(n) < 0.02  # the target policy's laugh decisions
     target = np.where(chosen, 0.95, 0.05)
     q_hat = np.stack([rewards / 0.01, rewards / 0.01 + rng.normal(0, 1, n)], axis=1)
-    return OPEData(
-        rewards=rewards, actions=actions, target_laugh=target, behavior_laugh=behavior, lengths=lengths, q_hat=q_hat
-    )
+    return OPEData.binary(rewards, actions, target, behavior, lengths, q_hat=q_hat)
 
 
 def timed(fn: Callable[[], OPEResult], repeats: int) -> tuple[float, OPEResult]:
@@ -110,12 +107,14 @@ def subset(data: OPEData, windows: int, horizon: int) -> OPEData:
     per = np.maximum(data.lengths - horizon + 1, 0)
     keep = int(np.searchsorted(np.cumsum(per), windows) + 1)
     rows = int(data.lengths[:keep].sum())
+    assert data.actions is not None and data.target_probs is not None
     return OPEData(
-        rewards=data.rewards[:rows],
+        data.rewards[:rows],
+        data.target_taken[:rows],
+        data.behavior_taken[:rows],
+        data.lengths[:keep],
         actions=data.actions[:rows],
-        target_laugh=data.target_laugh[:rows],
-        behavior_laugh=data.behavior_laugh[:rows],
-        lengths=data.lengths[:keep],
+        target_probs=data.target_probs[:rows],
     )
 
 
@@ -171,8 +170,8 @@ def main() -> None:
             path,
             rewards=small.rewards,
             actions=small.actions,
-            target_laugh=small.target_laugh,
-            behavior_laugh=small.behavior_laugh,
+            target_probs=small.target_probs,
+            behavior_taken=small.behavior_taken,
             lengths=small.lengths,
             horizon=200,
             gamma=config.gamma,

@@ -11,7 +11,6 @@ pairs). The figures in docs/evaluation.md come from this script.
 
 from __future__ import annotations
 
-import dataclasses
 import glob
 import json
 import sys
@@ -85,10 +84,11 @@ def main(work: str, fold: int) -> None:
     print(f"\ncausal WIS against the truth over {len(truth)} policies")
     for name, p in hazards.items():
         pb = np.clip(p if name == "oracle" else np.where(e2 > 0, cont, p), 1e-9, 1 - 1e-9)
-        base = OPEData(rewards, ate, pb, pb, lte, events=events)
         est = np.array(
             [
-                causal_wis(dataclasses.replace(base, target_laugh=steps[k].to_numpy(np.float64)), opc).value
+                causal_wis(
+                    OPEData.binary(rewards, ate, steps[k].to_numpy(np.float64), pb, lte, events=events), opc
+                ).value
                 for k in truth
             ]
         )

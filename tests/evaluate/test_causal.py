@@ -73,7 +73,7 @@ def toy():
     for fn in targets().values():
         pi = MODEL.laugh_probability(fn(x.reshape(-1)), elapsed, silent)
         behavior = np.clip(probs.reshape(-1), 1e-9, 1 - 1e-9)
-        data = OPEData(rewards, acts.reshape(-1), pi, behavior, lengths, events=events.reshape(-1))
+        data = OPEData.binary(rewards, acts.reshape(-1), pi, behavior, lengths, events=events.reshape(-1))
         est["step_wis"].append(step_wis(data, config).value)
         est["causal_wis"].append(causal_wis(data, config).value)
         # the truth: the behaviour until the window, the target for H steps, the behaviour again

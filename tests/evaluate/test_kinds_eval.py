@@ -69,7 +69,6 @@ def test_the_behaviour_as_target_has_weights_one(trained: tuple[Path, Path, Path
     pa = np.clip(p[np.arange(len(rows)), codes], 1e-9, 1 - 1e-9)
     data = OPEData(
         np.asarray(ds.rewards[rows], np.float64),
-        np.ones(len(rows), np.int64),
         pa,
         pa,
         lengths,
@@ -81,7 +80,7 @@ def test_the_behaviour_as_target_has_weights_one(trained: tuple[Path, Path, Path
     causal = ESTIMATORS["causal_wis"](data, opc).value
     behaviour = ESTIMATORS["behavior_value"](data, opc).value
     assert causal == pytest.approx(behaviour, rel=1e-6)  # the events and the float32 rewards
-    flipped = dataclasses.replace(data, target_laugh=np.where(codes > 0, pa * 0.5, pa))
+    flipped = dataclasses.replace(data, target_taken=np.where(codes > 0, pa * 0.5, pa))
     assert ESTIMATORS["causal_wis"](flipped, opc).value != pytest.approx(behaviour, rel=1e-6)
 
 
@@ -125,3 +124,20 @@ def test_the_evaluate_command_takes_a_dataset_of_kinds(
     assert "| run | policy | laugh / nod / head_shake / smile / verbal |" in out
     assert "| run | greedy |" in out and "| reference | never |" in out
     assert (tmp_path / "kinds_results.json").is_file()
+
+
+def test_evaluate_kinds_offers_the_doubly_robust_estimators(trained: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    """The greedy policy of every run gets an FQE model over the K + 1 actions and its DR estimates."""
+    from backchannel.evaluate import FQEConfig
+
+    ds, _, run = trained
+    estimators = ("causal_wis", "causal_wdr", "weighted_dr")
+    config = KindEvalConfig(shares=(0.05,), per_kind=False, estimators=estimators, fqe=FQEConfig(updates=50))
+    results = evaluate_kinds([run], ds, 0, tmp_path, config, log=lambda _: None)
+    policies = results["runs"]["run"]["policies"]
+    assert set(policies["greedy"]["estimates"]) == set(estimators)
+    assert all(np.isfinite(policies["greedy"]["estimates"][e]["value"]) for e in estimators)
+    assert set(policies["rate-0.05"]["estimates"]) == {"causal_wis"}  # dr_policies = greedy
+    assert set(results["runs"]["reference"]["policies"]["never"]["estimates"]) == {"causal_wis"}
+    with pytest.raises(ParameterError, match="dr_policies"):
+        KindEvalConfig(dr_policies="some")

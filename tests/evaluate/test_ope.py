@@ -31,26 +31,46 @@ def random_data(rng: np.random.Generator, lengths: list[int], *, zeros: bool = F
     if zeros:  # the target policy cannot take some logged actions: rho = 0 from there on
         target[rng.random(n) < 0.04] = 0.0
         target[rng.random(n) < 0.04] = 1.0
-    return OPEData(
+    return OPEData.binary(
         rewards=rng.normal(0.3, 1.0, n),
         actions=rng.integers(0, 2, n),
-        target_laugh=target,
-        behavior_laugh=rng.uniform(0.1, 0.9, n),
+        p_target=target,
+        p_behavior=rng.uniform(0.1, 0.9, n),
         lengths=np.array(lengths),
         q_hat=rng.normal(0, 1, (n, 2)),
     )
 
 
+def random_kinds(rng: np.random.Generator, lengths: list[int], kinds: int, *, zeros: bool = False) -> OPEData:
+    """Rows of kinds + 1 actions: Dirichlet target policies, a behaviour giving each logged action 0.05-0.9."""
+    n = sum(lengths)
+    probs = rng.dirichlet(np.ones(kinds + 1), size=n)
+    if zeros:  # some actions the target never takes
+        probs[rng.random((n, kinds + 1)) < 0.1] = 0.0
+        probs[probs.sum(axis=1) == 0, 0] = 1.0
+        probs /= probs.sum(axis=1, keepdims=True)
+    actions = rng.integers(0, kinds + 1, n)
+    return OPEData(
+        rewards=rng.normal(0.3, 1.0, n),
+        target_taken=probs[np.arange(n), actions],
+        behavior_taken=rng.uniform(0.05, 0.9, n),
+        lengths=np.array(lengths),
+        actions=actions,
+        target_probs=probs,
+        q_hat=rng.normal(0, 1, (n, kinds + 1)),
+    )
+
+
 def brute_force(data: OPEData, horizon: int, gamma: float, partial: str) -> dict[str, float]:
     """Every estimator window by window with plain products of ratios (an independent implementation)."""
-    laugh = data.actions == 1
-    ratio = np.where(laugh, data.target_laugh, 1 - data.target_laugh) / np.where(
-        laugh, data.behavior_laugh, 1 - data.behavior_laugh
-    )
+    assert data.actions is not None and data.target_probs is not None and data.q_hat is not None
+    rows = np.arange(data.n_steps)
+    ratio = data.target_probs[rows, data.actions] / data.behavior_taken
     q = data.q_hat
-    assert q is not None
-    taken = np.where(laugh, q[:, 1], q[:, 0])
-    v_hat = (1 - data.target_laugh) * q[:, 0] + data.target_laugh * q[:, 1]
+    taken = q[rows, data.actions]
+    v_hat = np.array(
+        [sum(p * x for p, x in zip(pi, qs, strict=True)) for pi, qs in zip(data.target_probs, q, strict=True)]
+    )
     windows = []  # each window as its rows
     first = 0
     for length in data.lengths:
@@ -99,11 +119,11 @@ def test_step_wis_by_hand():
     # Window 0: rho = 1.5, 0.75 on rewards 1, 2.  Window 1: rho = 0.5, 0.75 on rewards 2, 3.
     # t = 0: (1.5 * 1 + 0.5 * 2) / 2 = 1.25;  t = 1: (0.75 * 2 + 0.75 * 3) / 1.5 = 2.5
     # V = 1.25 + 0.5 * 2.5 = 2.5
-    data = OPEData(
+    data = OPEData.binary(
         rewards=np.array([1.0, 2.0, 3.0]),
         actions=np.array([1, 0, 1]),
-        target_laugh=np.full(3, 0.75),
-        behavior_laugh=np.full(3, 0.5),
+        p_target=np.full(3, 0.75),
+        p_behavior=np.full(3, 0.5),
         lengths=np.array([3]),
     )
     result = step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0))
@@ -117,11 +137,11 @@ def test_on_policy_equals_the_data_average(rng):
     lengths = [300, 520, 260]
     n = sum(lengths)
     behavior = rng.uniform(0.01, 0.2, n)
-    data = OPEData(
+    data = OPEData.binary(
         rewards=rng.uniform(0.1, 0.4, n),
         actions=(rng.random(n) < behavior).astype(int),
-        target_laugh=behavior,
-        behavior_laugh=behavior,
+        p_target=behavior,
+        p_behavior=behavior,
         lengths=np.array(lengths),
     )
     config = OPEConfig(horizon=50, gamma=0.99, n_bootstrap=0)
@@ -140,9 +160,11 @@ def test_on_policy_equals_the_data_average(rng):
         assert result.ess_min == pytest.approx(returns.size, rel=1e-12)
 
 
+@pytest.mark.parametrize("kinds", [1, 3])
 @pytest.mark.parametrize("partial", ["drop", "truncate"])
-def test_agrees_with_brute_force(rng, partial):
-    data = random_data(rng, [23, 5, 40, 11, 1, 17, 9], zeros=True)
+def test_agrees_with_brute_force(rng, partial, kinds):
+    lengths = [23, 5, 40, 11, 1, 17, 9]
+    data = random_data(rng, lengths, zeros=True) if kinds == 1 else random_kinds(rng, lengths, kinds, zeros=True)
     config = OPEConfig(horizon=9, gamma=0.9, partial_windows=partial, n_bootstrap=0)
     expected = brute_force(data, 9, 0.9, partial)
     for name, estimate in ESTIMATORS.items():
@@ -213,11 +235,11 @@ def test_per_decision_dr_is_unbiased_on_a_small_mdp(rng):
     n, datasets = 50, 400
     for _ in range(datasets):
         states, actions, rewards = mdp.sample(rng, n)
-        base = OPEData(
+        base = OPEData.binary(
             rewards=rewards.ravel(),
             actions=actions.ravel(),
-            target_laugh=mdp.target[states].ravel(),
-            behavior_laugh=mdp.behavior[states].ravel(),
+            p_target=mdp.target[states].ravel(),
+            p_behavior=mdp.behavior[states].ravel(),
             lengths=np.full(n, h),
             q_hat=wrong_q[states].reshape(-1, 2),
         )
@@ -244,9 +266,7 @@ def test_log_space_survives_what_a_direct_product_cannot(rng):
     actions = np.where(first, rng.random(n) < 0.9, 0).astype(int)
     target = np.where(first, 0.95, 0.99)
     rewards = rng.uniform(0.1, 0.4, n)
-    data = OPEData(
-        rewards=rewards, actions=actions, target_laugh=target, behavior_laugh=behavior, lengths=np.array([n])
-    )
+    data = OPEData.binary(rewards=rewards, actions=actions, p_target=target, p_behavior=behavior, lengths=np.array([n]))
     ratio = np.where(actions == 1, target / behavior, (1 - target) / (1 - behavior))
     windows = np.lib.stride_tricks.sliding_window_view(ratio, h)
     with np.errstate(over="ignore", under="ignore"):
@@ -290,9 +310,8 @@ def test_bootstrap_recomputes_the_normalisation_per_resample(rng):
     rows = np.concatenate([np.arange(offsets[j], offsets[j + 1]) for j in pieces])
     resampled = OPEData(
         rewards=data.rewards[rows],
-        actions=data.actions[rows],
-        target_laugh=data.target_laugh[rows],
-        behavior_laugh=data.behavior_laugh[rows],
+        target_taken=data.target_taken[rows],
+        behavior_taken=data.behavior_taken[rows],
         lengths=data.lengths[pieces],
     )
     assert combined == pytest.approx(step_wis(resampled, config).value, rel=1e-12)
@@ -302,11 +321,11 @@ def synthetic(rng: np.random.Generator, n_trajectories: int) -> OPEData:
     lengths = rng.integers(400, 800, n_trajectories)
     n = int(lengths.sum())
     behavior = np.full(n, 0.1)
-    return OPEData(
+    return OPEData.binary(
         rewards=rng.uniform(0.1, 0.4, n) + np.repeat(rng.normal(0, 0.1, n_trajectories), lengths),
         actions=(rng.random(n) < behavior).astype(int),
-        target_laugh=np.where(rng.random(n) < 0.1, 0.95, 0.05),
-        behavior_laugh=behavior,
+        p_target=np.where(rng.random(n) < 0.1, 0.95, 0.05),
+        p_behavior=behavior,
         lengths=lengths,
     )
 
@@ -341,27 +360,27 @@ def test_result_is_json_ready(rng):
     [
         ({"rewards": np.zeros((10, 1))}, r"rewards has shape \(10, 1\)"),
         ({"rewards": np.r_[np.zeros(9), np.nan]}, "rewards must be finite; found nan at row 9"),
-        ({"actions": np.r_[np.zeros(9), 2]}, "actions must be 0 or 1; found 2.0 at row 9"),
+        ({"actions": np.r_[np.zeros(9), 2]}, "OPEData.binary.actions must be 0 or 1; found 2.0 at row 9"),
         ({"actions": np.zeros(9)}, r"actions has shape \(9,\); expected \(N,\) = \(10,\)"),
-        ({"target_laugh": np.r_[np.zeros(9), 1.5]}, r"target_laugh must be in \[0, 1\]; found 1.5 at row 9"),
-        ({"behavior_laugh": np.r_[np.full(9, 0.5), 0.0]}, r"strictly inside \(0, 1\).*found 0.0 at row 9"),
-        ({"behavior_laugh": np.r_[np.full(9, 0.5), 1.0]}, "found 1.0 at row 9"),
+        ({"p_target": np.r_[np.zeros(9), 1.5]}, r"p_target must be in \[0, 1\]; found 1.5 at row 9"),
+        ({"p_behavior": np.r_[np.full(9, 0.5), 0.0]}, r"strictly inside \(0, 1\).*found 0.0 at row 9"),
+        ({"p_behavior": np.r_[np.full(9, 0.5), 1.0]}, "found 1.0 at row 9"),
         ({"lengths": [4, 5]}, "lengths sum to 9, but there are 10 rows"),
         ({"lengths": [10, 0]}, "lengths must be >= 1; found 0 at row 1"),
         ({"lengths": [4.0, 6.0]}, "lengths must be integers"),
-        ({"q_hat": np.zeros((10, 3))}, r"q_hat has shape \(10, 3\); expected \(N, 2\)"),
+        ({"q_hat": np.zeros((10, 3))}, r"q_hat has shape \(10, 3\); expected \(N, A\) = \(10, 2\)"),
     ],
 )
 def test_bad_input_says_what_it_found(change, message):
     good = {
         "rewards": np.zeros(10),
         "actions": np.zeros(10),
-        "target_laugh": np.full(10, 0.5),
-        "behavior_laugh": np.full(10, 0.5),
+        "p_target": np.full(10, 0.5),
+        "p_behavior": np.full(10, 0.5),
         "lengths": [4, 6],
     }
     with pytest.raises(ParameterError, match=message):
-        OPEData(**{**good, **change})
+        OPEData.binary(**{**good, **change})
 
 
 @pytest.mark.parametrize(
@@ -460,11 +479,11 @@ def test_estimating_many_at_once_gives_each_estimators_own_result(partial: str) 
 
     rng = np.random.default_rng(5)
     n = 3000
-    data = OPEData(
+    data = OPEData.binary(
         rewards=rng.random(n),
         actions=(rng.random(n) < 0.1).astype(np.int64),
-        target_laugh=np.clip(rng.random(n) * 0.3, 0.01, 0.99),
-        behavior_laugh=np.full(n, 0.1),
+        p_target=np.clip(rng.random(n) * 0.3, 0.01, 0.99),
+        p_behavior=np.full(n, 0.1),
         lengths=np.array([1500, 900, 600]),
         events=rng.poisson(0.2, n).astype(np.float64),
         q_hat=rng.random((n, 2)) * 5,

@@ -90,11 +90,11 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     trajectories = [int(r["trajectory"]) for r in rows]
     lengths = np.diff(np.flatnonzero(np.diff(trajectories, prepend=-1, append=-2) != 0))
     column = np.array([float(r["fc-lstm:rate-0.2"]) for r in rows])
-    data = OPEData(
+    data = OPEData.binary(
         rewards=np.array([float(r["reward"]) for r in rows]),
         actions=np.array([int(r["action"]) for r in rows]),
-        target_laugh=column,
-        behavior_laugh=np.array([float(r["behavior_laugh"]) for r in rows]),
+        p_target=column,
+        p_behavior=np.array([float(r["behavior_laugh"]) for r in rows]),
         lengths=lengths,
     )
     again = step_wis(data, OPEConfig(n_bootstrap=0)).value

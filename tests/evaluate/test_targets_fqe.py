@@ -93,11 +93,12 @@ def test_fqe_recovers_the_closed_form_q_of_the_target_policy(tmp_path: Path) -> 
     v = np.linalg.solve(np.eye(3) - gamma * P, (1 - pi) * R[:, 0] + pi * R[:, 1])
     q_true = R + gamma * (P @ v)[:, None]
     s = ds.states[:].argmax(axis=1)
-    q = fit_fqe(ds, ds.trajectories, pi[s], FQEConfig(updates=3000, gamma=gamma, lr=3e-3, target_update=100))
+    probs = np.stack([1 - pi[s], pi[s]], axis=1)
+    q = fit_fqe(ds, ds.trajectories, probs, FQEConfig(updates=3000, gamma=gamma, lr=3e-3, target_update=100))
     error = np.abs(q - q_true[s]).max(axis=0)
     assert np.all(error < 0.05 * np.abs(q_true).max()), (error, q_true)
     with pytest.raises(ParameterError, match="expected"):
-        fit_fqe(ds, ds.trajectories, pi[s][:-1])
+        fit_fqe(ds, ds.trajectories, probs[:-1])
 
 
 def test_stacked_fqe_is_each_policys_fqe_alone(tmp_path: Path) -> None:
@@ -108,7 +109,8 @@ def test_stacked_fqe_is_each_policys_fqe_alone(tmp_path: Path) -> None:
     rng = np.random.default_rng(3)
     ds = Dataset(dataset_from_arrays(tmp_path / "ds", [chain(rng, 700, 0.5) for _ in range(3)]))
     n = len(ds.states)
-    pis = np.stack([np.full(n, 0.1), rng.random(n), np.full(n, 0.9)])
+    laughs = np.stack([np.full(n, 0.1), rng.random(n), np.full(n, 0.9)])
+    pis = np.stack([1 - laughs, laughs], axis=2)
     config = FQEConfig(updates=30, target_update=10, batch=64, gamma=0.9)
     many = fit_fqe_many(ds, ds.trajectories, pis, config)
     assert many.shape == (3, n, 2)
@@ -118,6 +120,8 @@ def test_stacked_fqe_is_each_policys_fqe_alone(tmp_path: Path) -> None:
     assert np.abs(many[0] - many[2]).max() > 1e-3  # the fits' targets really differ
     with pytest.raises(ParameterError, match="expected \\(policies"):
         fit_fqe_many(ds, ds.trajectories, pis[:, :-1], config)
+    with pytest.raises(ParameterError, match="log action 1; target_probs has 1 actions"):
+        fit_fqe_many(ds, ds.trajectories, pis[:, :, :1], config)
 
 
 def test_stacked_fqe_recovers_each_closed_form_q(tmp_path: Path) -> None:
@@ -128,7 +132,8 @@ def test_stacked_fqe_recovers_each_closed_form_q(tmp_path: Path) -> None:
     pis = np.array([[0.2, 0.9, 0.1], [0.0, 0.7, 0.3]])
     gamma = 0.9
     s = ds.states[:].argmax(axis=1)
-    q = fit_fqe_many(ds, ds.trajectories, pis[:, s], FQEConfig(updates=3000, gamma=gamma, lr=3e-3, target_update=100))
+    probs = np.stack([1 - pis[:, s], pis[:, s]], axis=2)
+    q = fit_fqe_many(ds, ds.trajectories, probs, FQEConfig(updates=3000, gamma=gamma, lr=3e-3, target_update=100))
     for pi, q_fit in zip(pis, q, strict=True):
         v = np.linalg.solve(np.eye(3) - gamma * P, (1 - pi) * R[:, 0] + pi * R[:, 1])
         q_true = R + gamma * (P @ v)[:, None]

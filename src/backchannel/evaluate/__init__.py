@@ -26,10 +26,11 @@ from backchannel.evaluate._evaluate import (
     spearman_ceiling,
     truth_table,
 )
-from backchannel.evaluate._fqe import FQEConfig, fit_fqe
+from backchannel.evaluate._fqe import FQEConfig, fit_fqe, fit_fqe_many
 from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_onsets, kind_policies
 from backchannel.evaluate._onset import OnsetConfig, OnsetHazard, fit_onset_hazard
 from backchannel.evaluate._ope import (
+    DOUBLY_ROBUST,
     ESTIMATORS,
     OPEConfig,
     OPEData,
@@ -52,6 +53,7 @@ from backchannel.evaluate._targets import (
 
 __all__ = [
     "DEFAULT_FRACTIONS",
+    "DOUBLY_ROBUST",
     "ESTIMATORS",
     "BehaviorConfig",
     "BehaviorModel",
@@ -75,6 +77,7 @@ __all__ = [
     "exact_neighbours",
     "fit_behavior",
     "fit_fqe",
+    "fit_fqe_many",
     "fit_kind_onsets",
     "fit_onset_hazard",
     "kind_policies",

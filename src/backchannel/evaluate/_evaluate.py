@@ -31,7 +31,7 @@ from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_behavior, plot_calibration
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._onset import OnsetConfig, fit_onset_hazard, onset_features
-from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, estimate_many
+from backchannel.evaluate._ope import DOUBLY_ROBUST, ESTIMATORS, OPEConfig, OPEData, estimate_many
 from backchannel.evaluate._targets import (
     DEFAULT_FRACTIONS,
     GatedPolicy,
@@ -393,7 +393,7 @@ def _evaluate(
 
     # 1. every run's policies (what the truth replays needs: it starts before the estimators' work)
     pending: list[tuple[dict[str, Any], np.ndarray, bool]] = []  # (record, pi, with FQE): estimated below
-    dr_estimators = [e for e in c.estimators if e in ("weighted_dr", "per_decision_dr", "causal_wdr")]
+    dr_estimators = [e for e in c.estimators if e in DOUBLY_ROBUST]
     for run in runs:
         name = Path(run).name
         if name in results["runs"]:
@@ -524,13 +524,13 @@ def _evaluate(
         cal = fitted.to_dict()
     else:
         behavior_laugh, cal = _behavior(ds, fold, c.behavior, root, log)
-    base = OPEData(rewards, actions, behavior_laugh, behavior_laugh, lengths, events=events)
+    base = OPEData.binary(rewards, actions, behavior_laugh, behavior_laugh, lengths, events=events)
     oracle_base = None
     if c.compare_oracle and bout and origin is not None and c.behavior_source != "oracle" and events is not None:
         from backchannel.evaluate._truth import oracle_behavior
 
         true_pb = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
-        oracle_base = OPEData(rewards, actions, true_pb, true_pb, lengths, events=events)
+        oracle_base = OPEData.binary(rewards, actions, true_pb, true_pb, lengths, events=events)
     behavior = ESTIMATORS["behavior_value"](base, opc).to_dict()
     results["behavior"] = {
         "source": c.behavior_source,
@@ -542,7 +542,7 @@ def _evaluate(
 
     # 4. the estimates of every policy
     def estimate(pi: np.ndarray, q_hat: np.ndarray | None) -> dict[str, Any]:
-        data = dataclasses.replace(base, target_laugh=pi, q_hat=q_hat)
+        data = base.with_target(np.stack([1 - pi, pi], axis=1), q_hat)
         names = [
             e
             for e in c.estimators
@@ -550,7 +550,7 @@ def _evaluate(
         ]
         estimates: dict[str, Any] = {k: v.to_dict() for k, v in estimate_many(data, opc, names).items()}
         if oracle_base is not None and c.headline in ESTIMATORS and not c.headline.endswith("_dr"):
-            with_truth = dataclasses.replace(oracle_base, target_laugh=pi)
+            with_truth = oracle_base.with_target(np.stack([1 - pi, pi], axis=1))
             estimates[f"{c.headline}@oracle_pi_b"] = ESTIMATORS[c.headline](with_truth, opc).to_dict()
         return estimates
 
@@ -559,7 +559,8 @@ def _evaluate(
     q_hats: dict[int, np.ndarray] = {}
     if with_fqe:
         log(f"fitted-Q evaluation of {len(with_fqe)} policies, stacked")
-        q_fitted = fit_fqe_many(ds, test, np.stack([pending[i][1] for i in with_fqe]), c.fqe)
+        laugh = np.stack([pending[i][1] for i in with_fqe]).astype(np.float32)
+        q_fitted = fit_fqe_many(ds, test, np.stack([1 - laugh, laugh], axis=2), c.fqe)
         q_hats = dict(zip(with_fqe, q_fitted, strict=True))
     for i, (record, pi, _) in enumerate(pending):
         record["estimates"] = estimate(pi, q_hats.get(i))

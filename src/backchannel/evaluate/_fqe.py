@@ -9,17 +9,17 @@ with the MLP of the paper, shuffled tuples, Adam and a target network synced eve
 ``target_update`` updates (Le, Voloshin and Yue, "Batch policy learning under constraints", ICML
 2019). The doubly robust estimators use it as their model q̂(s, a); their unbiasedness does not
 depend on it, only their variance, so FQE here is a variance-reduction device, trained on the
-evaluation trajectories themselves (the tuples the estimate is about), with π(laugh | s') given per
-row (recurrent target policies included: their probabilities are computed beforehand).
+evaluation trajectories themselves (the tuples the estimate is about), with π(a | s') of every action
+given per row (recurrent target policies included: their probabilities are computed beforehand), for
+any action set: a laugh or not, or K kinds of backchannel.
 
 The output bias starts at mean(r) / (1 - γ), the value of a constant reward, so the
 bootstrap does not have to climb from 0 over hundreds of target syncs.
 
 :func:`fit_fqe_many` fits the Q-functions of several target policies on the same trajectories as
 one stacked model (:class:`~backchannel.learn.StackedQNetwork`): every fit starts from the same
-seed, so they share the initial weights and the sampled rows, and only their targets differ; each
-equals :func:`fit_fqe` of its policy alone to floating-point rounding, at a fraction of the cost
-(one evaluation scores every run's greedy policy; issue 15).
+seed, so they share the initial weights and the sampled rows, and only their targets differ (one
+evaluation scores every run's greedy policy; issue 15). :func:`fit_fqe` is the same fit for one policy.
 """
 
 from __future__ import annotations
@@ -73,10 +73,10 @@ def _rows(
     return starts, states, actions, rewards
 
 
-def _start(states: np.ndarray, rewards: torch.Tensor, gamma: float) -> QNetwork:
+def _start(states: np.ndarray, rewards: torch.Tensor, gamma: float, actions: int) -> QNetwork:
     """The fit's first network (torch's seed set before): the MLP, normalised by these states, its
     output bias at the value of a constant reward."""
-    net = QNetwork(NetworkConfig(kind="mlp", inputs=states.shape[1]))
+    net = QNetwork(NetworkConfig(kind="mlp", inputs=states.shape[1], actions=actions))
     net.set_normalization(torch.from_numpy(states.mean(axis=0)), torch.from_numpy(states.std(axis=0)))
     last = net.body[-1] if isinstance(net.body, torch.nn.Sequential) else None
     if isinstance(last, torch.nn.Linear):
@@ -88,78 +88,57 @@ def _start(states: np.ndarray, rewards: torch.Tensor, gamma: float) -> QNetwork:
 def fit_fqe(
     dataset: Dataset,
     trajectories: Sequence[Trajectory],
-    target_laugh: np.ndarray,
+    target_probs: np.ndarray,
     config: FQEConfig | None = None,
     *,
     progress: Callable[[int], None] | None = None,
 ) -> np.ndarray:
-    """q̂(s, a) (N, 2) of the target policy at every row of ``trajectories`` (concatenated in order).
+    """q̂(s, a) (N, A) of the target policy at every row of ``trajectories`` (concatenated in order).
 
-    ``target_laugh`` (N,) is π(laugh | s) at those rows. A trajectory's last row is a truncation: it
-    never starts a tuple.
+    ``target_probs`` (N, A) is π(a | s) of every action at those rows (for a laugh policy,
+    ``np.stack([1 - p, p], axis=1)``). A trajectory's last row is a truncation: it never starts a
+    tuple. The fit of :func:`fit_fqe_many` for one policy.
     """
-    c = config or FQEConfig()
-    lengths = np.array([t.length for t in trajectories])
-    n = int(lengths.sum())
-    if target_laugh.shape != (n,):
-        raise ParameterError(f"target_laugh has shape {target_laugh.shape}, expected ({n},) for these trajectories")
-    torch.manual_seed(c.seed)
-    rng = np.random.default_rng(c.seed)
-    starts, states, actions, rewards = _rows(dataset, trajectories)
-    x = torch.from_numpy(states)
-    pi = torch.from_numpy(np.stack([1 - target_laugh, target_laugh], axis=1).astype(np.float32))
-
-    net = _start(states, rewards, c.gamma)
-    target = QNetwork(net.config)
-    target.load_state_dict(net.state_dict())
-    opt = torch.optim.Adam(net.parameters(), lr=c.lr)
-    for update in range(c.updates):
-        rows = torch.from_numpy(starts[rng.integers(len(starts), size=c.batch)])
-        with torch.no_grad():
-            nxt = (target(x[rows + 1])[0] * pi[rows + 1]).sum(dim=1)
-            y = rewards[rows] + c.gamma * nxt
-        q = net(x[rows])[0].gather(1, actions[rows, None])[:, 0]
-        loss = F.mse_loss(q, y)
-        opt.zero_grad()
-        loss.backward()  # type: ignore[no-untyped-call]
-        opt.step()
-        if (update + 1) % c.target_update == 0:
-            target.load_state_dict(net.state_dict())
-        if progress is not None:
-            progress(1)
-    with torch.no_grad():
-        return np.concatenate([net(x[i : i + 65536])[0].numpy() for i in range(0, n, 65536)]).astype(np.float64)
+    target_probs = np.asarray(target_probs)
+    if target_probs.ndim != 2:
+        raise ParameterError(f"target_probs has shape {target_probs.shape}, expected (N, A) for these trajectories")
+    q: np.ndarray = fit_fqe_many(dataset, trajectories, target_probs[None], config, progress=progress)[0]
+    return q
 
 
 def fit_fqe_many(
     dataset: Dataset,
     trajectories: Sequence[Trajectory],
-    target_laughs: np.ndarray,
+    target_probs: np.ndarray,
     config: FQEConfig | None = None,
+    *,
+    progress: Callable[[int], None] | None = None,
 ) -> np.ndarray:
-    """q̂(s, a) (P, N, 2) of P target policies, ``target_laughs`` (P, N), fitted together.
+    """q̂(s, a) (P, N, A) of P target policies, ``target_probs`` (P, N, A) = π_p(a | s), fitted together.
 
-    The same fits as :func:`fit_fqe` of each policy in turn (same seed, rows and initial weights),
-    stacked: one batched update for all P per step.
+    Each fit is :func:`fit_fqe` of its policy alone (same seed, rows and initial weights), stacked:
+    one batched update for all P per step. The probabilities are used in float32.
     """
     c = config or FQEConfig()
-    lengths = np.array([t.length for t in trajectories])
-    n = int(lengths.sum())
-    target_laughs = np.asarray(target_laughs)
-    if target_laughs.ndim != 2 or target_laughs.shape[1] != n:
+    n = sum(t.length for t in trajectories)
+    target_probs = np.asarray(target_probs)
+    if target_probs.ndim != 3 or target_probs.shape[1] != n or target_probs.shape[2] < 1:
         raise ParameterError(
-            f"target_laughs has shape {target_laughs.shape}, expected (policies, {n}) for these trajectories"
+            f"target_probs has shape {target_probs.shape}, expected (policies, {n}, A) for these trajectories"
         )
-    p = len(target_laughs)
+    p, a = len(target_probs), target_probs.shape[2]
+    if not np.all((target_probs >= 0) & (target_probs <= 1)):
+        raise ParameterError("target_probs must be probabilities in [0, 1]")
+    starts, states, actions, rewards = _rows(dataset, trajectories)
+    if len(actions) and int(actions.max()) >= a:
+        raise ParameterError(f"the trajectories log action {int(actions.max())}; target_probs has {a} actions")
     if p == 0:
-        return np.zeros((0, n, 2))
+        return np.zeros((0, n, a))
     torch.manual_seed(c.seed)
     rng = np.random.default_rng(c.seed)
-    starts, states, actions, rewards = _rows(dataset, trajectories)
-    laugh = torch.from_numpy(target_laughs.astype(np.float32))
-    pi = torch.stack([1 - laugh, laugh], dim=2)  # (P, N, 2)
+    pi = torch.from_numpy(np.asarray(target_probs, np.float32))  # (P, N, A)
 
-    net = _start(states, rewards, c.gamma)  # the seed's weights, as fit_fqe's
+    net = _start(states, rewards, c.gamma, a)  # every fit's initial weights: the seed's
     # every row normalised once, as each QNetwork would normalise it (the fits share the statistics)
     z_all = (torch.from_numpy(states) - net.mean) / net.std
     online = StackedQNetwork([net] * p, requires_grad=True)
@@ -179,6 +158,8 @@ def fit_fqe_many(
         opt.step()
         if (update + 1) % c.target_update == 0:
             target.copy_from(online, range(p))
+        if progress is not None:
+            progress(1)
     with torch.no_grad():
         weights = online.weights()
         out = [_shared_forward(online, z_all[i : i + 65536], weights) for i in range(0, n, 65536)]
@@ -188,7 +169,7 @@ def fit_fqe_many(
 def _shared_forward(
     stack: StackedQNetwork, z: torch.Tensor, weights: dict[str, torch.Tensor] | None = None
 ) -> torch.Tensor:
-    """The stacked MLP's Q-values (P, B, 2) of states z (B, inputs) that every fit shares: the first
+    """The stacked MLP's Q-values (P, B, A) of states z (B, inputs) that every fit shares: the first
     layer is one matrix product for all P (wider and faster than P small ones)."""
     w = stack.weights() if weights is None else weights
     p, hidden, inputs = w["body.0.weight"].shape

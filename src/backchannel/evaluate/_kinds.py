@@ -12,9 +12,8 @@ dataset built with ``[kinds] actions = [...]``. It reads top to bottom:
    kind's own length hazard, so pi_b(a_t | h_t) of every logged action is known;
 3. per run, Q (N, K + 1) at every test row, and the target policies (:func:`kind_policies`): greedy over
    the allowed kinds, the same choice acting at a share of the ready steps, and each kind alone;
-4. every estimator on pi(a_t | h_t) / pi_b(a_t | h_t) (the estimators need only the ratio of the logged
-   action, so a K-kind policy enters them as a policy whose logged action is always taken with that
-   probability);
+4. every estimator on pi(a_t | h_t) / pi_b(a_t | h_t), the doubly robust ones (when asked for) with a
+   fitted-Q evaluation of the chosen policies over the K + 1 actions;
 5. optionally the ground truth: each policy replayed on the same windows of the simulated world
    (:func:`backchannel.evaluate.true_window_values`), with the never and random-bouts references.
 
@@ -40,7 +39,8 @@ from backchannel.actions import ActionModelConfig
 from backchannel.dataset import Dataset
 from backchannel.errors import ParameterError
 from backchannel.evaluate._evaluate import _split_half, resolved_concordance, spearman, spearman_ceiling
-from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, estimate_many
+from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
+from backchannel.evaluate._ope import DOUBLY_ROBUST, ESTIMATORS, OPEConfig, OPEData, estimate_many
 from backchannel.evaluate._targets import q_values
 from backchannel.kinds import KindGate, KindModel, kind_trace
 from backchannel.learn import load_policy
@@ -55,6 +55,8 @@ class KindEvalConfig:
 
     ope: OPEConfig = field(default_factory=OPEConfig)
     estimators: tuple[str, ...] = ("causal_wis", "trajectory_wis", "step_wis", "behavior_value")
+    """the estimators; the doubly robust ones (``causal_wdr``, ``weighted_dr``, ``per_decision_dr``) fit
+    a Q-function of each policy chosen by ``dr_policies`` (see ``fqe``)"""
     headline: str = "causal_wis"
     shares: tuple[float, ...] = (0.02, 0.05, 0.1, 0.3)
     """rate policies: the greedy candidate kind chosen at this share of the ready steps"""
@@ -66,6 +68,10 @@ class KindEvalConfig:
     truth_per_trajectory: int = 8
     truth_rollouts: int = 2
     seed: int = 0
+    fqe: FQEConfig = field(default_factory=FQEConfig)
+    """the doubly robust estimators' fitted-Q evaluation of the target policies"""
+    dr_policies: str = "greedy"
+    """which policies get an FQE model for the doubly robust estimators: greedy | all"""
 
     def __post_init__(self) -> None:
         if self.onset not in ("auto", "constant", "logistic"):
@@ -75,6 +81,8 @@ class KindEvalConfig:
             raise ParameterError(f"KindEvalConfig: unknown estimator(s) {unknown}; known: {', '.join(ESTIMATORS)}")
         if any(not 0 < s <= 1 for s in self.shares):
             raise ParameterError(f"KindEvalConfig.shares={self.shares!r} must lie in (0, 1]")
+        if self.dr_policies not in ("greedy", "all"):
+            raise ParameterError(f"KindEvalConfig.dr_policies={self.dr_policies!r} must be greedy|all")
 
 
 def _rows(trajectories: Sequence[Any]) -> np.ndarray:
@@ -315,8 +323,7 @@ def evaluate_kinds(
     onset_of, onset_report = fit_kind_onsets(ds, fold, model, method=c.onset, seed=c.seed)
     pb = model.probabilities(onset_of(rows, speaking), current, elapsed, silent, speaking)
     behavior_a = np.clip(pb[np.arange(len(rows)), codes], 1e-9, 1 - 1e-9)
-    ones = np.ones(len(rows), np.int64)
-    base = OPEData(rewards, ones, behavior_a, behavior_a, lengths, events=events)
+    base = OPEData(rewards, behavior_a, behavior_a, lengths, actions=codes, events=events)
     behavior = ESTIMATORS["behavior_value"](base, opc).to_dict()
     results: dict[str, Any] = {
         "dataset": str(dataset_path),
@@ -330,11 +337,13 @@ def evaluate_kinds(
         "runs": {},
     }
 
-    def estimate(pi_a: np.ndarray) -> dict[str, Any]:
-        data = dataclasses.replace(base, target_laugh=pi_a)
-        return {k: v.to_dict() for k, v in estimate_many(data, opc, list(c.estimators)).items()}
+    def estimate(pi: np.ndarray, q_hat: np.ndarray | None) -> dict[str, Any]:
+        names = [e for e in c.estimators if q_hat is not None or e not in DOUBLY_ROBUST]
+        return {k: v.to_dict() for k, v in estimate_many(base.with_target(pi, q_hat), opc, names).items()}
 
     wanted: list[tuple[str, str, Any]] = []
+    pending: list[tuple[dict[str, Any], np.ndarray, bool]] = []  # (record, pi, with FQE): estimated below
+    with_dr = any(e in DOUBLY_ROBUST for e in c.estimators)
     for run in runs:
         name = Path(run).name
         net = load_policy(run)
@@ -347,11 +356,11 @@ def evaluate_kinds(
             choice = policy.choice(q, allowed)
             pi = model.probabilities(model.target_onset(choice), current, elapsed, silent, speaking)
             share = realised_kinds(model, _Chooser(policy, q), lengths, speaking)
-            record = {
+            record: dict[str, Any] = {
                 "choice": policy.to_dict(),
                 "realised_share": {n: float(v) for n, v in zip(names, share, strict=True)},
-                "estimates": estimate(pi[np.arange(len(rows)), codes]),
             }
+            pending.append((record, pi, with_dr and (c.dr_policies == "all" or policy.name == "greedy")))
             entry["policies"][policy.name] = record
             wanted.append((name, policy.name, KindNetworkPolicy(net, model, choice=policy)))
         results["runs"][name] = entry
@@ -361,9 +370,19 @@ def evaluate_kinds(
     never = np.zeros((len(rows), model.k))
     pi_never = model.probabilities(never, current, elapsed, silent, speaking)
     for ref, pi in (("random-bouts", pi_random), ("never", pi_never)):
-        entry["policies"][ref] = {"estimates": estimate(pi[np.arange(len(rows)), codes])}
+        entry["policies"][ref] = {}
+        pending.append((entry["policies"][ref], pi, False))
         wanted.append(("reference", ref, refs[ref]))
     results["runs"]["reference"] = entry
+    fitted = [i for i, (_, _, dr) in enumerate(pending) if dr]
+    q_hats: dict[int, np.ndarray] = {}
+    if fitted:
+        log(f"fitted-Q evaluation of {len(fitted)} policies, stacked")
+        q_fitted = fit_fqe_many(ds, test, np.stack([pending[i][1] for i in fitted]), c.fqe)
+        q_hats = dict(zip(fitted, q_fitted, strict=True))
+    for i, (record, pi, _) in enumerate(pending):
+        record["estimates"] = estimate(pi, q_hats.get(i))
+    del q_hats
 
     if truth:
         from backchannel.evaluate._truth import simulated_origin, true_window_values, truth_points

@@ -75,6 +75,7 @@ import numpy as np
 from backchannel.errors import ParameterError
 
 __all__ = [
+    "DOUBLY_ROBUST",
     "ESTIMATORS",
     "estimate_many",
     "causal_wdr",
@@ -157,54 +158,108 @@ class OPEConfig:
         return cls(**data)
 
 
-def _vector(name: str, value: Any, n: int | None, dtype: type) -> np.ndarray:
+def _vector(name: str, value: Any, n: int | None, dtype: type, owner: str = "OPEData") -> np.ndarray:
     array: np.ndarray = np.ascontiguousarray(value, dtype=dtype)
     if array.ndim != 1 or (n is not None and array.shape[0] != n):
         expected = "(N,)" if n is None else f"(N,) = ({n},)"
-        raise ParameterError(f"OPEData.{name} has shape {array.shape}; expected {expected}")
+        raise ParameterError(f"{owner}.{name} has shape {array.shape}; expected {expected}")
     return array
 
 
-def _first_bad(name: str, bad: np.ndarray, values: np.ndarray, expected: str) -> None:
+def _matrix(name: str, value: Any, n: int, actions: int | None) -> np.ndarray:
+    array: np.ndarray = np.ascontiguousarray(value, dtype=np.float64)
+    if array.ndim != 2 or array.shape[0] != n or array.shape[1] < 1 or actions not in (None, array.shape[1]):
+        a = "A" if actions is None else str(actions)
+        raise ParameterError(f"OPEData.{name} has shape {array.shape}; expected (N, A) = ({n}, {a})")
+    bad = ~np.isfinite(array).all(axis=1)
     if bad.any():
         row = int(np.argmax(bad))
-        raise ParameterError(f"OPEData.{name} must be {expected}; found {values[row].item()!r} at row {row}")
+        raise ParameterError(f"OPEData.{name} must be finite; found {array[row].tolist()!r} at row {row}")
+    return array
+
+
+def _first_bad(name: str, bad: np.ndarray, values: np.ndarray, expected: str, owner: str = "OPEData") -> None:
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise ParameterError(f"{owner}.{name} must be {expected}; found {values[row].item()!r} at row {row}")
+
+
+def _action_indices(value: Any, n: int, count: int | None) -> np.ndarray:
+    """The logged actions as int64 indices into the A actions (whole numbers of any dtype accepted)."""
+    raw = _vector("actions", value, n, np.float64)
+    whole = np.isfinite(raw) & (raw == np.round(raw)) & (raw >= 0)
+    _first_bad("actions", ~whole, raw, "action indices (whole numbers >= 0)")
+    if count is not None:
+        _first_bad("actions", raw >= count, raw, f"< A = {count} (the columns of target_probs / q_hat)")
+    return raw.astype(np.int64)
+
+
+_PROBABILITY_SUM_TOLERANCE = 1e-6
+_TAKEN_TOLERANCE = 1e-9
+_ROUNDING = 1e-12  # a probability this far outside [0, 1] (1 - a sum of the others) is rounding: clipped
+
+
+def _probabilities(value: Any, n: int) -> np.ndarray:
+    """target_probs (N, A) checked: finite, in [0, 1] (to rounding, then clipped), rows summing to 1."""
+    probs = _matrix("target_probs", value, n, None)
+    row_bad = ~((probs >= -_ROUNDING) & (probs <= 1 + _ROUNDING)).all(axis=1)
+    if row_bad.any():
+        row = int(np.argmax(row_bad))
+        raise ParameterError(f"OPEData.target_probs must be in [0, 1]; found {probs[row].tolist()!r} at row {row}")
+    sums = probs.sum(axis=1)
+    off = np.abs(sums - 1) > _PROBABILITY_SUM_TOLERANCE
+    if off.any():
+        row = int(np.argmax(off))
+        raise ParameterError(f"OPEData.target_probs rows must sum to 1; row {row} sums to {float(sums[row])!r}")
+    if (probs < 0).any() or (probs > 1).any():
+        probs = np.clip(probs, 0.0, 1.0)  # a copy: the caller's array is left as it was
+    return probs
 
 
 @dataclass(frozen=True, eq=False)
 class OPEData:
-    """The evaluation rows: concatenated trajectories with the two policies' laugh probabilities.
+    """The evaluation rows: concatenated trajectories and the probability of each logged action
+    under the target and the behaviour policy.
 
-    Arrays are converted (float64, contiguous) and checked on construction; replace the target
-    policy with ``dataclasses.replace(data, target_laugh=...)`` (checked again).
+    The importance ratios need only the logged action's two probabilities, so these rows serve any
+    action set (a laugh or not, or K kinds of backchannel). The doubly robust estimators also need
+    the target's probabilities of every action and a model of its Q-values, with the logged
+    action's index. Arrays are converted (float64, contiguous) and checked on construction; give the
+    rows another target policy with :meth:`with_target` (checked again). :meth:`binary` builds them
+    from laugh probabilities.
 
     Parameters
     ----------
     rewards : np.ndarray [shape=(N,)]
         r_t, finite.
-    actions : np.ndarray [shape=(N,)]
-        a_t of the data, 0 (no laugh) or 1 (laugh).
-    target_laugh : np.ndarray [shape=(N,)]
-        pi(laugh | s_t) of the evaluated policy, in [0, 1].
-    behavior_laugh : np.ndarray [shape=(N,)]
-        pi_b(laugh | s_t), strictly inside (0, 1): the ratios divide by pi_b(a_t | s_t).
+    target_taken : np.ndarray [shape=(N,)]
+        pi(a_t | s_t) of the evaluated policy at the logged action, in [0, 1].
+    behavior_taken : np.ndarray [shape=(N,)]
+        pi_b(a_t | s_t), in (0, 1]: the ratios divide by it.
     lengths : np.ndarray [shape=(n_trajectories,)]
         steps per trajectory, each >= 1, in row order; they sum to N.
-    q_hat : np.ndarray [shape=(N, 2)] or None
-        Q^pi(s_t, a) for a = 0, 1 from a fitted-Q evaluation of the target policy; needed by the
-        doubly robust estimators only.
+    actions : np.ndarray [shape=(N,)] or None
+        a_t, the logged action's index in [0, A); needed with ``target_probs`` and ``q_hat``.
     events : np.ndarray [shape=(N,)] or None
         the connection events counted at each step (whose pace the rewards are); needed by the causal
         estimators only.
+    target_probs : np.ndarray [shape=(N, A)] or None
+        pi(a | s_t) of every action, each row summing to 1, and equal to ``target_taken`` at a_t;
+        needed by the doubly robust estimators (with ``q_hat``).
+    q_hat : np.ndarray [shape=(N, A)] or None
+        Q^pi(s_t, a) from a fitted-Q evaluation of the target policy; needed by the doubly robust
+        estimators only (and needs ``target_probs``).
     """
 
     rewards: np.ndarray  # (N,) float64
-    actions: np.ndarray  # (N,) int8, 0/1
-    target_laugh: np.ndarray  # (N,) float64 in [0, 1]
-    behavior_laugh: np.ndarray  # (N,) float64 in (0, 1)
+    target_taken: np.ndarray  # (N,) float64 in [0, 1]
+    behavior_taken: np.ndarray  # (N,) float64 in (0, 1]
     lengths: np.ndarray  # (n_trajectories,) int64
-    q_hat: np.ndarray | None = None  # (N, 2) float64
+    _: dataclasses.KW_ONLY
+    actions: np.ndarray | None = None  # (N,) int64 in [0, A)
     events: np.ndarray | None = None  # (N,) float64, counted CEs per step
+    target_probs: np.ndarray | None = None  # (N, A) float64, rows summing to 1
+    q_hat: np.ndarray | None = None  # (N, A) float64
 
     def __post_init__(self) -> None:
         rewards = _vector("rewards", self.rewards, None, np.float64)
@@ -212,50 +267,123 @@ class OPEData:
         if n == 0:
             raise ParameterError("OPEData has no rows")
         _first_bad("rewards", ~np.isfinite(rewards), rewards, "finite")
-        raw_actions = _vector("actions", self.actions, n, np.float64)
-        _first_bad("actions", (raw_actions != 0) & (raw_actions != 1), raw_actions, "0 or 1")
-        target = _vector("target_laugh", self.target_laugh, n, np.float64)
-        _first_bad("target_laugh", ~((target >= 0) & (target <= 1)), target, "in [0, 1]")
-        behavior = _vector("behavior_laugh", self.behavior_laugh, n, np.float64)
+        target = _vector("target_taken", self.target_taken, n, np.float64)
+        _first_bad("target_taken", ~((target >= 0) & (target <= 1)), target, "in [0, 1]")
+        behavior = _vector("behavior_taken", self.behavior_taken, n, np.float64)
         _first_bad(
-            "behavior_laugh",
-            ~((behavior > 0) & (behavior < 1)),
+            "behavior_taken",
+            ~((behavior > 0) & (behavior <= 1)),
             behavior,
-            "strictly inside (0, 1) (the importance ratios divide by it)",
+            "in (0, 1] (the importance ratios divide by it)",
         )
-        raw_lengths = np.asarray(self.lengths)
-        if raw_lengths.ndim != 1 or raw_lengths.shape[0] == 0:
-            raise ParameterError(f"OPEData.lengths has shape {raw_lengths.shape}; expected (n_trajectories,)")
-        if not np.issubdtype(raw_lengths.dtype, np.integer):
-            raise ParameterError(f"OPEData.lengths must be integers; found dtype {raw_lengths.dtype}")
-        lengths = np.ascontiguousarray(raw_lengths, dtype=np.int64)
-        _first_bad("lengths", lengths < 1, lengths, ">= 1")
-        if int(lengths.sum()) != n:
-            raise ParameterError(f"OPEData.lengths sum to {int(lengths.sum())}, but there are {n} rows")
-        q_hat = None
-        if self.q_hat is not None:
-            q_hat = np.ascontiguousarray(self.q_hat, dtype=np.float64)
-            if q_hat.shape != (n, 2):
-                raise ParameterError(f"OPEData.q_hat has shape {q_hat.shape}; expected (N, 2) = ({n}, 2)")
-            flat = q_hat.reshape(-1)
-            bad = ~np.isfinite(flat)
-            if bad.any():
-                row = int(np.argmax(bad)) // 2
-                raise ParameterError(f"OPEData.q_hat must be finite; found {q_hat[row].tolist()!r} at row {row}")
+        lengths = self._checked_lengths(n)
         events = None
         if self.events is not None:
             events = _vector("events", self.events, n, np.float64)
             _first_bad("events", ~((events >= 0) & np.isfinite(events)), events, "finite counts >= 0")
+        probs, q_hat, actions = self._checked_model(n, target)
         for name, value in (
-            ("events", events),
             ("rewards", rewards),
-            ("actions", raw_actions.astype(np.int8)),
-            ("target_laugh", target),
-            ("behavior_laugh", behavior),
+            ("target_taken", target),
+            ("behavior_taken", behavior),
             ("lengths", lengths),
+            ("actions", actions),
+            ("events", events),
+            ("target_probs", probs),
             ("q_hat", q_hat),
         ):
             object.__setattr__(self, name, value)
+
+    def _checked_lengths(self, n: int) -> np.ndarray:
+        raw = np.asarray(self.lengths)
+        if raw.ndim != 1 or raw.shape[0] == 0:
+            raise ParameterError(f"OPEData.lengths has shape {raw.shape}; expected (n_trajectories,)")
+        if not np.issubdtype(raw.dtype, np.integer):
+            raise ParameterError(f"OPEData.lengths must be integers; found dtype {raw.dtype}")
+        lengths = np.ascontiguousarray(raw, dtype=np.int64)
+        _first_bad("lengths", lengths < 1, lengths, ">= 1")
+        if int(lengths.sum()) != n:
+            raise ParameterError(f"OPEData.lengths sum to {int(lengths.sum())}, but there are {n} rows")
+        return lengths
+
+    def _checked_model(
+        self, n: int, target: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """target_probs, q_hat and actions, checked against each other and against target_taken."""
+        if self.q_hat is not None and self.target_probs is None:
+            raise ParameterError(
+                "OPEData.q_hat needs OPEData.target_probs (pi(a|s) of every action, for sum_a pi(a|s) q_hat(s, a))"
+            )
+        if self.target_probs is not None and self.actions is None:
+            raise ParameterError("OPEData.target_probs needs OPEData.actions (the logged action's index per row)")
+        probs = None if self.target_probs is None else _probabilities(self.target_probs, n)
+        count = None if probs is None else probs.shape[1]
+        q_hat = None if self.q_hat is None else _matrix("q_hat", self.q_hat, n, count)
+        actions = None if self.actions is None else _action_indices(self.actions, n, count)
+        if probs is not None and actions is not None:
+            taken = probs[np.arange(n), actions]
+            gap = np.abs(taken - target) > _TAKEN_TOLERANCE
+            if gap.any():
+                row = int(np.argmax(gap))
+                raise ParameterError(
+                    f"OPEData.target_taken must be target_probs at the logged action; found {float(target[row])!r} "
+                    f"against target_probs[{row}, {actions[row]}] = {float(taken[row])!r} at row {row}"
+                )
+        return probs, q_hat, actions
+
+    @classmethod
+    def binary(
+        cls,
+        rewards: np.ndarray,
+        actions: np.ndarray,
+        p_target: np.ndarray,
+        p_behavior: np.ndarray,
+        lengths: np.ndarray,
+        *,
+        events: np.ndarray | None = None,
+        q_hat: np.ndarray | None = None,
+    ) -> OPEData:
+        """Rows of a laugh-or-not action set from the laugh probabilities.
+
+        ``actions`` (N,) are 0 (no laugh) or 1 (laugh); ``p_target`` (N,) is pi(laugh | s_t), in
+        [0, 1]; ``p_behavior`` (N,) is pi_b(laugh | s_t), strictly inside (0, 1); ``q_hat`` (N, 2)
+        as in :class:`OPEData`. The target's probabilities of both actions are kept, so the doubly
+        robust estimators can use ``q_hat``.
+        """
+        owner = "OPEData.binary"
+        n = _vector("rewards", rewards, None, np.float64, owner).shape[0]
+        raw_actions = _vector("actions", actions, n, np.float64, owner)
+        _first_bad("actions", (raw_actions != 0) & (raw_actions != 1), raw_actions, "0 or 1", owner)
+        target = _vector("p_target", p_target, n, np.float64, owner)
+        _first_bad("p_target", ~((target >= 0) & (target <= 1)), target, "in [0, 1]", owner)
+        behavior = _vector("p_behavior", p_behavior, n, np.float64, owner)
+        _first_bad(
+            "p_behavior",
+            ~((behavior > 0) & (behavior < 1)),
+            behavior,
+            "strictly inside (0, 1) (the importance ratios divide by pi_b of either action)",
+            owner,
+        )
+        laugh = raw_actions == 1
+        return cls(
+            rewards,
+            np.where(laugh, target, 1.0 - target),
+            np.where(laugh, behavior, 1.0 - behavior),
+            lengths,
+            actions=raw_actions.astype(np.int64),
+            events=events,
+            target_probs=np.stack([1.0 - target, target], axis=1),
+            q_hat=q_hat,
+        )
+
+    def with_target(self, target_probs: np.ndarray, q_hat: np.ndarray | None = None) -> OPEData:
+        """These rows with another target policy, pi(a | s_t) of every action (N, A), and its q_hat (N, A)."""
+        if self.actions is None:
+            raise ParameterError("OPEData.with_target needs OPEData.actions (the logged action's index per row)")
+        probs = _probabilities(target_probs, self.n_steps)
+        _action_indices(self.actions, self.n_steps, probs.shape[1])
+        taken = probs[np.arange(self.n_steps), self.actions]
+        return dataclasses.replace(self, target_taken=taken, target_probs=probs, q_hat=q_hat)
 
     @property
     def n_steps(self) -> int:
@@ -273,21 +401,22 @@ class OPEData:
     @cached_property
     def log_ratios(self) -> np.ndarray:
         """log pi(a_t|s_t) - log pi_b(a_t|s_t), (N,); -inf where the target policy cannot take a_t."""
-        laugh = self.actions == 1
-        target = np.where(laugh, self.target_laugh, 1.0 - self.target_laugh)
-        behavior = np.where(laugh, self.behavior_laugh, 1.0 - self.behavior_laugh)
         with np.errstate(divide="ignore"):
-            return np.log(target) - np.log(behavior)
+            ratios: np.ndarray = np.log(self.target_taken) - np.log(self.behavior_taken)
+        return ratios
 
     def _require_events(self, estimator: str) -> np.ndarray:
         if self.events is None:
             raise ParameterError(f"{estimator} needs OPEData.events (connection events per step); it is None")
         return self.events
 
-    def _require_q_hat(self, estimator: str) -> np.ndarray:
+    def _control_variate(self, estimator: str) -> tuple[np.ndarray, np.ndarray]:
+        """The doubly robust model's q_hat(s_t, a_t) and v_hat(s_t) = sum_a pi(a|s_t) q_hat(s_t, a), each (N,)."""
         if self.q_hat is None:
             raise ParameterError(f"{estimator} needs OPEData.q_hat (Q^pi(s, a) of a fitted-Q evaluation); it is None")
-        return self.q_hat
+        assert self.target_probs is not None and self.actions is not None  # checked on construction
+        taken = self.q_hat[np.arange(self.n_steps), self.actions]
+        return taken, (self.target_probs * self.q_hat).sum(axis=1)
 
 
 @dataclass(frozen=True)
@@ -649,9 +778,7 @@ def _run(
 
 
 def _dr_terms(data: OPEData, estimator: str) -> tuple[tuple[int, np.ndarray], ...]:
-    q_hat = data._require_q_hat(estimator)
-    taken = np.where(data.actions == 1, q_hat[:, 1], q_hat[:, 0])
-    v_hat = (1.0 - data.target_laugh) * q_hat[:, 0] + data.target_laugh * q_hat[:, 1]
+    taken, v_hat = data._control_variate(estimator)
     return ((_STEP, data.rewards - taken), (_PREVIOUS, v_hat))
 
 
@@ -671,7 +798,7 @@ def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     Parameters
     ----------
     data : OPEData
-        The evaluation rows with pi(laugh|s) and pi_b(laugh|s).
+        The evaluation rows with pi(a_t|s_t) and pi_b(a_t|s_t).
     config : OPEConfig or None
         Horizon, discount, partial windows, bootstrap; None for the defaults.
 
@@ -691,8 +818,8 @@ def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     1.5 and 0.5 on rewards 1 and 2, at t = 1 they are 0.75 and 0.75 on rewards 2 and 3.
 
     >>> import numpy as np
-    >>> data = OPEData(rewards=np.array([1.0, 2.0, 3.0]), actions=np.array([1, 0, 1]),
-    ...                target_laugh=np.full(3, 0.75), behavior_laugh=np.full(3, 0.5), lengths=np.array([3]))
+    >>> data = OPEData(rewards=np.array([1.0, 2.0, 3.0]), target_taken=np.array([0.75, 0.25, 0.75]),
+    ...                behavior_taken=np.full(3, 0.5), lengths=np.array([3]))
     >>> step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0)).value  # 1.25 + 0.5 * 2.5
     2.5
     """
@@ -753,7 +880,7 @@ def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
 
     .. math:: \hat V = \frac1n \sum_i \sum_{t=0}^{H-1} \gamma^t r_t^{(i)}
 
-    (paper: "the batch data consists of an average value of 21.47"). ``data.target_laugh`` is not
+    (paper: "the batch data consists of an average value of 21.47"). ``data.target_taken`` is not
     used. Interval as in :func:`step_wis`; the ESS is the number of windows.
     """
     return _run(data, config, _plan_behavior_value(data, config or OPEConfig()))
@@ -829,6 +956,9 @@ ESTIMATORS: dict[str, OPEEstimator] = {
 }
 """The estimators by name (the name each puts in OPEResult.estimator)."""
 
+DOUBLY_ROBUST = ("causal_wdr", "weighted_dr", "per_decision_dr")
+"""The estimators that need OPEData.q_hat (and target_probs)."""
+
 
 def _plan_step_wis(data: OPEData, config: OPEConfig) -> _Plan:
     return _Plan("step_wis", ((_STEP, data.rewards),), True, data.log_ratios)
@@ -861,9 +991,7 @@ def _plan_causal_wis(data: OPEData, config: OPEConfig) -> _Plan:
 
 def _plan_causal_wdr(data: OPEData, config: OPEConfig) -> _Plan:
     terms, discounts = _causal_terms(data, config, "causal_wdr")
-    q_hat = data._require_q_hat("causal_wdr")
-    taken = np.where(data.actions == 1, q_hat[:, 1], q_hat[:, 0])
-    v_hat = (1.0 - data.target_laugh) * q_hat[:, 0] + data.target_laugh * q_hat[:, 1]
+    taken, v_hat = data._control_variate("causal_wdr")
     terms += [(_STEP, -taken), (_PREVIOUS, v_hat)]
     discounts += [None, None]  # type: ignore[list-item]
     return _Plan("causal_wdr", tuple(terms), True, data.log_ratios, tuple(discounts))
