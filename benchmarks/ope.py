@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backchannel.evaluate import _ope
+from backchannel.evaluate import _ope, _ope_kernels
 from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, OPEResult, step_wis
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -123,8 +123,8 @@ def with_scope_epsilon(data: OPEData, config: OPEConfig) -> float:
 
     sum_i rho r / (n (mean rho + eps)) = S_r / (S + n eps e^-M) with S = sum e^(log rho - M).
     """
-    stats = _ope._stats(data, config, _ope._STEP, data.rewards[None], data.log_ratios)
-    c = _ope._combine(stats, np.ones((1, data.n_trajectories)))
+    stats = _ope._stats(data, config, _ope_kernels.STEP, data.rewards[None], data.log_ratios)
+    c = _ope_kernels.combine(stats, np.ones((1, data.n_trajectories)))
     with np.errstate(over="ignore"):
         denominator = c.total[0] + c.alive[0] * 1e-10 * np.exp(-c.top[0])
     return float((c.sums[0, 0] / denominator) @ config.gamma ** np.arange(config.horizon))

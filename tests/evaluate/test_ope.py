@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from backchannel.errors import ParameterError
-from backchannel.evaluate import _ope
+from backchannel.evaluate import _ope, _ope_kernels
 from backchannel.evaluate._ope import (
     ESTIMATORS,
     OPEConfig,
@@ -293,7 +293,7 @@ def test_log_space_survives_what_a_direct_product_cannot(rng):
 def test_fast_exponential_matches_math_exp():
     y = np.concatenate([-np.geomspace(1e-300, 708, 200_000), [0.0, -0.3465735902799727, -707.9, -709.0, -np.inf]])
     out = np.empty_like(y)
-    _ope._exp_shifted(y, 0.0, y.size, out, np.empty(y.size, np.int64))
+    _ope_kernels.exp_shifted(y, 0.0, y.size, out, np.empty(y.size, np.int64))
     reference = np.array([math.exp(v) if v >= -708 else 0.0 for v in y])
     assert np.all(np.abs(out - reference) <= 3e-16 * reference)
 
@@ -302,9 +302,9 @@ def test_bootstrap_recomputes_the_normalisation_per_resample(rng):
     data = random_data(rng, [30, 25, 41, 19])
     config = OPEConfig(horizon=10, n_bootstrap=0)
     counts = np.array([[2.0, 0.0, 1.0, 1.0]])  # trajectory 0 twice, 1 left out
-    stats = _ope._stats(data, config, _ope._STEP, data.rewards[None], data.log_ratios)
-    plan = _ope._Plan("step_wis", ((_ope._STEP, data.rewards),), True, data.log_ratios)
-    combined = _ope._values([_ope._combine(stats, counts)], plan, config.gamma, config.horizon)[0]
+    stats = _ope._stats(data, config, _ope_kernels.STEP, data.rewards[None], data.log_ratios)
+    plan = _ope._Plan("step_wis", ((_ope_kernels.STEP, data.rewards),), True, data.log_ratios)
+    combined = _ope._values([_ope_kernels.combine(stats, counts)], plan, config.gamma, config.horizon)[0]
     pieces = [0, 0, 2, 3]
     offsets = np.concatenate([[0], np.cumsum(data.lengths)])
     rows = np.concatenate([np.arange(offsets[j], offsets[j + 1]) for j in pieces])

@@ -50,7 +50,8 @@ the normalised weights never under- or overflow. A zero target probability gives
 largest log-weight and the scaled sums :math:`\sum_i e^{\log\rho - m}`, :math:`\sum_i e^{2(\log\rho - m)}`
 and :math:`\sum_i e^{\log\rho - m} x_t^{(i)}` over that trajectory's windows. Every estimate, on
 the full data or on a bootstrap resample of trajectories, is a rescaled weighted sum of these
-(J, H) arrays, so a resample costs O(J H), not O(N H).
+(J, H) arrays, so a resample costs O(J H), not O(N H). The compiled pass and the combination of its
+sums are in :mod:`backchannel.evaluate._ope_kernels`.
 
 References:
     D. Precup, R. S. Sutton, S. Singh, "Eligibility traces for off-policy policy evaluation", ICML 2000.
@@ -69,10 +70,20 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Literal, Protocol
 
-import numba
 import numpy as np
 
 from backchannel.errors import ParameterError
+from backchannel.evaluate._ope_kernels import (
+    FINAL,
+    PREVIOUS,
+    STEP,
+    Combined,
+    Sums,
+    combine,
+    plain_mean,
+    weighted_mean,
+    window_sums,
+)
 
 __all__ = [
     "DOUBLY_ROBUST",
@@ -92,8 +103,6 @@ __all__ = [
     "weighted_dr",
 ]
 
-# Which log-weight a sum at step t uses: rho_t, rho_{t-1} (rho_{-1} = 1) or the window's last rho.
-_STEP, _PREVIOUS, _FINAL = 0, 1, 2
 # Resamples combined at once: bounds the (resamples, trajectories, H) temporaries.
 _BOOTSTRAP_CHUNK = 32
 
@@ -476,138 +485,16 @@ class OPEEstimator(Protocol):
     def __call__(self, data: OPEData, config: OPEConfig | None = None) -> OPEResult: ...
 
 
-# exp(y) for y <= 0 as a loop LLVM can vectorise (no libm call): y = k ln 2 + r, |r| <= ln 2 / 2, a
-# degree-13 Taylor polynomial for e^r (error < 1e-17) and 2^k from its exponent bits. Within 2.3e-16
-# of math.exp on [-708, 0]; below -708 (e^y < 3e-308, nothing next to the max's e^0 = 1) it is 0.
-_LOG2E = 1.4426950408889634
-_LN2_HI = 6.93147180369123816490e-01
-_LN2_LO = 1.90821492927058770002e-10
-_TAYLOR = tuple(1.0 / math.factorial(i) for i in range(14))
-_FAST = {"reassoc", "contract"}
-
-
-@numba.njit(cache=True, nogil=True, fastmath={"contract"})  # no reassociation: it would undo the r split
-def _exp_shifted(log_weight: np.ndarray, shift: float, n: int, out: np.ndarray, bits: np.ndarray) -> None:
-    """out[:n] = exp(log_weight[:n] - shift), for arguments <= 0 (-inf gives 0)."""  # pragma: no cover - compiled
-    c = _TAYLOR
-    for s in range(n):
-        y = log_weight[s] - shift
-        tiny = y < -708.0
-        y = max(y, -708.0)
-        k = np.floor(y * _LOG2E + 0.5)
-        r = y - k * _LN2_HI - k * _LN2_LO
-        p = c[13]
-        p = p * r + c[12]
-        p = p * r + c[11]
-        p = p * r + c[10]
-        p = p * r + c[9]
-        p = p * r + c[8]
-        p = p * r + c[7]
-        p = p * r + c[6]
-        p = p * r + c[5]
-        p = p * r + c[4]
-        p = p * r + c[3]
-        p = p * r + c[2]
-        p = p * r + c[1]
-        p = p * r + c[0]
-        bits[s] = (np.int64(k) + 1023) << 52
-        out[s] = 0.0 if tiny else p
-    scale = bits.view(np.float64)
-    for s in range(n):
-        out[s] *= scale[s]
-
-
-@numba.njit(cache=True, nogil=True, fastmath=_FAST)
-def _trajectory_stats(
-    log_ratio: np.ndarray,
-    values: np.ndarray,
-    offsets: np.ndarray,
-    lengths: np.ndarray,
-    horizon: int,
-    truncate: bool,
-    kind: int,
-    top: np.ndarray,
-    total: np.ndarray,
-    square: np.ndarray,
-    sums: np.ndarray,
-    alive: np.ndarray,
-) -> None:  # pragma: no cover - compiled
-    """Per trajectory j and window step t, over the windows of j alive at t (a prefix of the starts):
-    ``top[j, t]`` the largest log-weight m, ``total`` = sum e^(lw - m), ``square`` = sum e^(2 (lw - m)),
-    ``sums[j, c, t]`` = sum e^(lw - m) values[c, start + t], ``alive`` their number. The log-weight lw
-    is log rho_t (kind 0), log rho_{t-1} (1; 0 at t = 0) or the window's last log rho (2).
-
-    The loop runs over t outside and window starts inside, so log rho_t of every window is one add
-    to its log rho_{t-1}, and each inner loop is a pass over a contiguous vector.
-    """
-    n_values = values.shape[0]
-    for j in range(lengths.shape[0]):
-        first = offsets[j]
-        length = lengths[j]
-        starts = length if truncate else length - horizon + 1
-        if starts <= 0:
-            continue
-        log_rho = np.zeros(starts)
-        if kind == 2:
-            for t in range(horizon):
-                for s in range(min(starts, length - t)):
-                    log_rho[s] += log_ratio[first + s + t]
-        weight = np.empty(starts)
-        bits = np.empty(starts, np.int64)
-        for t in range(horizon):
-            n_alive = min(starts, length - t)
-            if n_alive <= 0:
-                break
-            lw = log_rho
-            if kind == 0:
-                for s in range(n_alive):
-                    log_rho[s] += log_ratio[first + s + t]
-            m = -np.inf
-            for s in range(n_alive):
-                m = max(m, lw[s])
-            top[j, t] = m
-            alive[j, t] = n_alive
-            if m > -np.inf:
-                _exp_shifted(lw, m, n_alive, weight, bits)
-                acc = 0.0
-                acc2 = 0.0
-                for s in range(n_alive):
-                    acc += weight[s]
-                    acc2 += weight[s] * weight[s]
-                total[j, t] = acc
-                square[j, t] = acc2
-                for c in range(n_values):
-                    row = values[c, first + t : first + t + n_alive]
-                    acc = 0.0
-                    for s in range(n_alive):
-                        acc += weight[s] * row[s]
-                    sums[j, c, t] = acc
-            if kind == 1:
-                for s in range(n_alive):
-                    log_rho[s] += log_ratio[first + s + t]
-
-
-@dataclass(frozen=True)
-class _Stats:
-    """Per-trajectory sums of one log-weight kind (see _trajectory_stats); all (J, H) or (J, C, H)."""
-
-    top: np.ndarray
-    total: np.ndarray
-    square: np.ndarray
-    sums: np.ndarray
-    alive: np.ndarray
-
-
-def _stats(data: OPEData, config: OPEConfig, kind: int, values: np.ndarray, log_ratio: np.ndarray) -> _Stats:
+def _stats(data: OPEData, config: OPEConfig, kind: int, values: np.ndarray, log_ratio: np.ndarray) -> Sums:
     j, h = data.n_trajectories, config.horizon
-    out = _Stats(
+    out = Sums(
         top=np.full((j, h), -np.inf),
         total=np.zeros((j, h)),
         square=np.zeros((j, h)),
         sums=np.zeros((j, values.shape[0], h)),
         alive=np.zeros((j, h), np.int64),
     )
-    _trajectory_stats(
+    window_sums(
         log_ratio,
         np.ascontiguousarray(values),
         data.offsets,
@@ -625,49 +512,6 @@ def _stats(data: OPEData, config: OPEConfig, kind: int, values: np.ndarray, log_
 
 
 @dataclass(frozen=True)
-class _Combined:
-    """Sums over the windows of a multiset of trajectories, per resample b: (B, H) or (B, C, H)."""
-
-    top: np.ndarray
-    total: np.ndarray
-    square: np.ndarray
-    sums: np.ndarray
-    alive: np.ndarray
-
-
-def _combine(stats: _Stats, counts: np.ndarray) -> _Combined:
-    """Add the trajectories' sums with multiplicities ``counts`` (B, J), rescaled to a common max per t."""
-    used = (counts[:, :, None] > 0) & (stats.top[None] > -np.inf)  # (B, J, H)
-    top = np.where(used, stats.top[None], -np.inf).max(axis=1)  # (B, H)
-    shift = np.where(np.isfinite(top), top, 0.0)
-    scale = np.exp(np.where(used, stats.top[None] - shift[:, None, :], -np.inf))  # (B, J, H), <= 1
-    weight = counts[:, :, None] * scale
-    return _Combined(
-        top=top,
-        total=np.einsum("bjh,jh->bh", weight, stats.total),
-        square=np.einsum("bjh,jh->bh", counts[:, :, None] * scale * scale, stats.square),
-        sums=np.einsum("bjh,jch->bch", weight, stats.sums),
-        alive=np.einsum("bj,jh->bh", counts.astype(np.float64), stats.alive.astype(np.float64)),
-    )
-
-
-def _weighted_mean(c: _Combined, index: int) -> np.ndarray:
-    """sum_i w_t^(i) x_t^(i) with w normalised over the windows alive at t; 0 where every weight is 0."""
-    positive = c.total > 0
-    return np.where(positive, c.sums[:, index] / np.where(positive, c.total, 1.0), 0.0)
-
-
-def _plain_mean(c: _Combined, index: int) -> np.ndarray:
-    """(1 / n_t) sum_i rho_t^(i) x_t^(i), put together in log space; inf where it leaves float64."""
-    x = c.sums[:, index]
-    keep = (x != 0) & (c.alive > 0) & np.isfinite(c.top)
-    with np.errstate(divide="ignore", over="ignore"):
-        log_size = np.where(keep, np.log(np.abs(np.where(keep, x, 1.0))), 0.0)
-        log_size += np.where(keep, c.top - np.log(np.where(keep, c.alive, 1.0)), 0.0)
-        return np.where(keep, np.sign(x) * np.exp(log_size), 0.0)
-
-
-@dataclass(frozen=True)
 class _Plan:
     """An estimator as sum_terms sum_t d_t mean_t(term): each term a log-weight kind, its values and
     its per-step coefficients d (None: gamma^t)."""
@@ -679,8 +523,8 @@ class _Plan:
     discounts: tuple[np.ndarray | None, ...] | None = None
 
 
-def _values(combined: list[_Combined], plan: _Plan, gamma: float, horizon: int) -> np.ndarray:
-    mean = _weighted_mean if plan.weighted else _plain_mean
+def _values(combined: list[Combined], plan: _Plan, gamma: float, horizon: int) -> np.ndarray:
+    mean = weighted_mean if plan.weighted else plain_mean
     plain = gamma ** np.arange(horizon)
     discounts = plan.discounts or (None,) * len(combined)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -716,7 +560,7 @@ def _run(
     data: OPEData,
     config: OPEConfig | None,
     plan: _Plan,
-    stats: list[_Stats] | None = None,
+    stats: list[Sums] | None = None,
     diagnostics: tuple[float, float] | None = None,
 ) -> OPEResult:
     config = config or OPEConfig()
@@ -730,7 +574,7 @@ def _run(
             "(use a shorter horizon or partial_windows='truncate')"
         )
     everything = np.ones((1, data.n_trajectories))
-    full = [_combine(s, everything) for s in stats]
+    full = [combine(s, everything) for s in stats]
     value = float(_values(full, plan, config.gamma, config.horizon)[0])
     with np.errstate(invalid="ignore", divide="ignore"):
         ess = np.where(full[0].square[0] > 0, full[0].total[0] ** 2 / full[0].square[0], 0.0)
@@ -746,7 +590,7 @@ def _run(
         boot = np.concatenate(
             [
                 _values(
-                    [_combine(s, counts[i : i + _BOOTSTRAP_CHUNK]) for s in stats], plan, config.gamma, config.horizon
+                    [combine(s, counts[i : i + _BOOTSTRAP_CHUNK]) for s in stats], plan, config.gamma, config.horizon
                 )
                 for i in range(0, config.n_bootstrap, _BOOTSTRAP_CHUNK)
             ]
@@ -779,7 +623,7 @@ def _run(
 
 def _dr_terms(data: OPEData, estimator: str) -> tuple[tuple[int, np.ndarray], ...]:
     taken, v_hat = data._control_variate(estimator)
-    return ((_STEP, data.rewards - taken), (_PREVIOUS, v_hat))
+    return ((STEP, data.rewards - taken), (PREVIOUS, v_hat))
 
 
 def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -909,7 +753,7 @@ def _causal_terms(
         tail[offset : offset + length] = full[len(tail_kernel) - 1 : len(tail_kernel) - 1 + length]
     inside = np.where(np.arange(h) < h - 1, c[:h], 0.0) / config.window_s
     last = np.where(np.arange(h) == h - 1, 1.0 / config.window_s, 0.0)
-    return [(_STEP, events), (_STEP, tail)], [inside, last]
+    return [(STEP, events), (STEP, tail)], [inside, last]
 
 
 def causal_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -961,19 +805,19 @@ DOUBLY_ROBUST = ("causal_wdr", "weighted_dr", "per_decision_dr")
 
 
 def _plan_step_wis(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("step_wis", ((_STEP, data.rewards),), True, data.log_ratios)
+    return _Plan("step_wis", ((STEP, data.rewards),), True, data.log_ratios)
 
 
 def _plan_trajectory_wis(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("trajectory_wis", ((_FINAL, data.rewards),), True, data.log_ratios)
+    return _Plan("trajectory_wis", ((FINAL, data.rewards),), True, data.log_ratios)
 
 
 def _plan_per_decision_is(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("per_decision_is", ((_STEP, data.rewards),), False, data.log_ratios)
+    return _Plan("per_decision_is", ((STEP, data.rewards),), False, data.log_ratios)
 
 
 def _plan_behavior_value(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("behavior_value", ((_STEP, data.rewards),), True, np.zeros(data.n_steps))
+    return _Plan("behavior_value", ((STEP, data.rewards),), True, np.zeros(data.n_steps))
 
 
 def _plan_weighted_dr(data: OPEData, config: OPEConfig) -> _Plan:
@@ -992,7 +836,7 @@ def _plan_causal_wis(data: OPEData, config: OPEConfig) -> _Plan:
 def _plan_causal_wdr(data: OPEData, config: OPEConfig) -> _Plan:
     terms, discounts = _causal_terms(data, config, "causal_wdr")
     taken, v_hat = data._control_variate("causal_wdr")
-    terms += [(_STEP, -taken), (_PREVIOUS, v_hat)]
+    terms += [(STEP, -taken), (PREVIOUS, v_hat)]
     discounts += [None, None]  # type: ignore[list-item]
     return _Plan("causal_wdr", tuple(terms), True, data.log_ratios, tuple(discounts))
 
