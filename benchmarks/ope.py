@@ -89,7 +89,8 @@ def synthetic(rng: np.random.Generator, *, n_trajectories: int = 60, steps: int 
     chosen = rng.random(n) < 0.02  # the target policy's laugh decisions
     target = np.where(chosen, 0.95, 0.05)
     q_hat = np.stack([rewards / 0.01, rewards / 0.01 + rng.normal(0, 1, n)], axis=1)
-    return OPEData.binary(rewards, actions, target, behavior, lengths, q_hat=q_hat)
+    events = rng.poisson(0.02, n).astype(np.float64)  # for the causal estimators
+    return OPEData.binary(rewards, actions, target, behavior, lengths, events=events, q_hat=q_hat)
 
 
 def timed(fn: Callable[[], OPEResult], repeats: int) -> tuple[float, OPEResult]:
