@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backchannel.evaluate import _ope
+from backchannel.evaluate import _ope, _ope_kernels
 from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, OPEResult, step_wis
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -59,11 +59,10 @@ def windows(x):
     parts = [np.lib.stride_tricks.sliding_window_view(p, horizon, axis=0) for p in np.split(x, cut)]
     parts = [p.swapaxes(-1, -2) if p.ndim == 3 else p for p in parts]
     return np.concatenate(parts).reshape(-1, *x.shape[1:])
-laugh = data["target_laugh"]
 action = windows(data["actions"].astype(np.int64))
 reward = windows(data["rewards"])
-pscore = windows(np.where(data["actions"] == 1, data["behavior_laugh"], 1 - data["behavior_laugh"]))
-dist = windows(np.stack([1 - laugh, laugh], axis=1))
+pscore = windows(data["behavior_taken"])
+dist = windows(data["target_probs"])
 estimator = SelfNormalizedPDIS()
 times = []
 for _ in range(repeats):
@@ -90,9 +89,8 @@ def synthetic(rng: np.random.Generator, *, n_trajectories: int = 60, steps: int 
     chosen = rng.random(n) < 0.02  # the target policy's laugh decisions
     target = np.where(chosen, 0.95, 0.05)
     q_hat = np.stack([rewards / 0.01, rewards / 0.01 + rng.normal(0, 1, n)], axis=1)
-    return OPEData(
-        rewards=rewards, actions=actions, target_laugh=target, behavior_laugh=behavior, lengths=lengths, q_hat=q_hat
-    )
+    events = rng.poisson(0.02, n).astype(np.float64)  # for the causal estimators
+    return OPEData.binary(rewards, actions, target, behavior, lengths, events=events, q_hat=q_hat)
 
 
 def timed(fn: Callable[[], OPEResult], repeats: int) -> tuple[float, OPEResult]:
@@ -110,12 +108,14 @@ def subset(data: OPEData, windows: int, horizon: int) -> OPEData:
     per = np.maximum(data.lengths - horizon + 1, 0)
     keep = int(np.searchsorted(np.cumsum(per), windows) + 1)
     rows = int(data.lengths[:keep].sum())
+    assert data.actions is not None and data.target_probs is not None
     return OPEData(
-        rewards=data.rewards[:rows],
+        data.rewards[:rows],
+        data.target_taken[:rows],
+        data.behavior_taken[:rows],
+        data.lengths[:keep],
         actions=data.actions[:rows],
-        target_laugh=data.target_laugh[:rows],
-        behavior_laugh=data.behavior_laugh[:rows],
-        lengths=data.lengths[:keep],
+        target_probs=data.target_probs[:rows],
     )
 
 
@@ -124,8 +124,8 @@ def with_scope_epsilon(data: OPEData, config: OPEConfig) -> float:
 
     sum_i rho r / (n (mean rho + eps)) = S_r / (S + n eps e^-M) with S = sum e^(log rho - M).
     """
-    stats = _ope._stats(data, config, _ope._STEP, data.rewards[None], data.log_ratios)
-    c = _ope._combine(stats, np.ones((1, data.n_trajectories)))
+    stats = _ope._stats(data, config, _ope_kernels.STEP, data.rewards[None], data.log_ratios)
+    c = _ope_kernels.combine(stats, np.ones((1, data.n_trajectories)))
     with np.errstate(over="ignore"):
         denominator = c.total[0] + c.alive[0] * 1e-10 * np.exp(-c.top[0])
     return float((c.sums[0, 0] / denominator) @ config.gamma ** np.arange(config.horizon))
@@ -171,8 +171,8 @@ def main() -> None:
             path,
             rewards=small.rewards,
             actions=small.actions,
-            target_laugh=small.target_laugh,
-            behavior_laugh=small.behavior_laugh,
+            target_probs=small.target_probs,
+            behavior_taken=small.behavior_taken,
             lengths=small.lengths,
             horizon=200,
             gamma=config.gamma,

@@ -50,7 +50,8 @@ the normalised weights never under- or overflow. A zero target probability gives
 largest log-weight and the scaled sums :math:`\sum_i e^{\log\rho - m}`, :math:`\sum_i e^{2(\log\rho - m)}`
 and :math:`\sum_i e^{\log\rho - m} x_t^{(i)}` over that trajectory's windows. Every estimate, on
 the full data or on a bootstrap resample of trajectories, is a rescaled weighted sum of these
-(J, H) arrays, so a resample costs O(J H), not O(N H).
+(J, H) arrays, so a resample costs O(J H), not O(N H). The compiled pass and the combination of its
+sums are in :mod:`backchannel.evaluate._ope_kernels`.
 
 References:
     D. Precup, R. S. Sutton, S. Singh, "Eligibility traces for off-policy policy evaluation", ICML 2000.
@@ -69,12 +70,23 @@ from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Literal, Protocol
 
-import numba
 import numpy as np
 
 from backchannel.errors import ParameterError
+from backchannel.evaluate._ope_kernels import (
+    FINAL,
+    PREVIOUS,
+    STEP,
+    Combined,
+    Sums,
+    combine,
+    plain_mean,
+    weighted_mean,
+    window_sums,
+)
 
 __all__ = [
+    "DOUBLY_ROBUST",
     "ESTIMATORS",
     "estimate_many",
     "causal_wdr",
@@ -91,8 +103,6 @@ __all__ = [
     "weighted_dr",
 ]
 
-# Which log-weight a sum at step t uses: rho_t, rho_{t-1} (rho_{-1} = 1) or the window's last rho.
-_STEP, _PREVIOUS, _FINAL = 0, 1, 2
 # Resamples combined at once: bounds the (resamples, trajectories, H) temporaries.
 _BOOTSTRAP_CHUNK = 32
 
@@ -157,54 +167,108 @@ class OPEConfig:
         return cls(**data)
 
 
-def _vector(name: str, value: Any, n: int | None, dtype: type) -> np.ndarray:
+def _vector(name: str, value: Any, n: int | None, dtype: type, owner: str = "OPEData") -> np.ndarray:
     array: np.ndarray = np.ascontiguousarray(value, dtype=dtype)
     if array.ndim != 1 or (n is not None and array.shape[0] != n):
         expected = "(N,)" if n is None else f"(N,) = ({n},)"
-        raise ParameterError(f"OPEData.{name} has shape {array.shape}; expected {expected}")
+        raise ParameterError(f"{owner}.{name} has shape {array.shape}; expected {expected}")
     return array
 
 
-def _first_bad(name: str, bad: np.ndarray, values: np.ndarray, expected: str) -> None:
+def _matrix(name: str, value: Any, n: int, actions: int | None) -> np.ndarray:
+    array: np.ndarray = np.ascontiguousarray(value, dtype=np.float64)
+    if array.ndim != 2 or array.shape[0] != n or array.shape[1] < 1 or actions not in (None, array.shape[1]):
+        a = "A" if actions is None else str(actions)
+        raise ParameterError(f"OPEData.{name} has shape {array.shape}; expected (N, A) = ({n}, {a})")
+    bad = ~np.isfinite(array).all(axis=1)
     if bad.any():
         row = int(np.argmax(bad))
-        raise ParameterError(f"OPEData.{name} must be {expected}; found {values[row].item()!r} at row {row}")
+        raise ParameterError(f"OPEData.{name} must be finite; found {array[row].tolist()!r} at row {row}")
+    return array
+
+
+def _first_bad(name: str, bad: np.ndarray, values: np.ndarray, expected: str, owner: str = "OPEData") -> None:
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise ParameterError(f"{owner}.{name} must be {expected}; found {values[row].item()!r} at row {row}")
+
+
+def _action_indices(value: Any, n: int, count: int | None) -> np.ndarray:
+    """The logged actions as int64 indices into the A actions (whole numbers of any dtype accepted)."""
+    raw = _vector("actions", value, n, np.float64)
+    whole = np.isfinite(raw) & (raw == np.round(raw)) & (raw >= 0)
+    _first_bad("actions", ~whole, raw, "action indices (whole numbers >= 0)")
+    if count is not None:
+        _first_bad("actions", raw >= count, raw, f"< A = {count} (the columns of target_probs / q_hat)")
+    return raw.astype(np.int64)
+
+
+_PROBABILITY_SUM_TOLERANCE = 1e-6
+_TAKEN_TOLERANCE = 1e-9
+_ROUNDING = 1e-12  # a probability this far outside [0, 1] (1 - a sum of the others) is rounding: clipped
+
+
+def _probabilities(value: Any, n: int) -> np.ndarray:
+    """target_probs (N, A) checked: finite, in [0, 1] (to rounding, then clipped), rows summing to 1."""
+    probs = _matrix("target_probs", value, n, None)
+    row_bad = ~((probs >= -_ROUNDING) & (probs <= 1 + _ROUNDING)).all(axis=1)
+    if row_bad.any():
+        row = int(np.argmax(row_bad))
+        raise ParameterError(f"OPEData.target_probs must be in [0, 1]; found {probs[row].tolist()!r} at row {row}")
+    sums = probs.sum(axis=1)
+    off = np.abs(sums - 1) > _PROBABILITY_SUM_TOLERANCE
+    if off.any():
+        row = int(np.argmax(off))
+        raise ParameterError(f"OPEData.target_probs rows must sum to 1; row {row} sums to {float(sums[row])!r}")
+    if (probs < 0).any() or (probs > 1).any():
+        probs = np.clip(probs, 0.0, 1.0)  # a copy: the caller's array is left as it was
+    return probs
 
 
 @dataclass(frozen=True, eq=False)
 class OPEData:
-    """The evaluation rows: concatenated trajectories with the two policies' laugh probabilities.
+    """The evaluation rows: concatenated trajectories and the probability of each logged action
+    under the target and the behaviour policy.
 
-    Arrays are converted (float64, contiguous) and checked on construction; replace the target
-    policy with ``dataclasses.replace(data, target_laugh=...)`` (checked again).
+    The importance ratios need only the logged action's two probabilities, so these rows serve any
+    action set (a laugh or not, or K kinds of backchannel). The doubly robust estimators also need
+    the target's probabilities of every action and a model of its Q-values, with the logged
+    action's index. Arrays are converted (float64, contiguous) and checked on construction; give the
+    rows another target policy with :meth:`with_target` (checked again). :meth:`binary` builds them
+    from laugh probabilities.
 
     Parameters
     ----------
     rewards : np.ndarray [shape=(N,)]
         r_t, finite.
-    actions : np.ndarray [shape=(N,)]
-        a_t of the data, 0 (no laugh) or 1 (laugh).
-    target_laugh : np.ndarray [shape=(N,)]
-        pi(laugh | s_t) of the evaluated policy, in [0, 1].
-    behavior_laugh : np.ndarray [shape=(N,)]
-        pi_b(laugh | s_t), strictly inside (0, 1): the ratios divide by pi_b(a_t | s_t).
+    target_taken : np.ndarray [shape=(N,)]
+        pi(a_t | s_t) of the evaluated policy at the logged action, in [0, 1].
+    behavior_taken : np.ndarray [shape=(N,)]
+        pi_b(a_t | s_t), in (0, 1]: the ratios divide by it.
     lengths : np.ndarray [shape=(n_trajectories,)]
         steps per trajectory, each >= 1, in row order; they sum to N.
-    q_hat : np.ndarray [shape=(N, 2)] or None
-        Q^pi(s_t, a) for a = 0, 1 from a fitted-Q evaluation of the target policy; needed by the
-        doubly robust estimators only.
+    actions : np.ndarray [shape=(N,)] or None
+        a_t, the logged action's index in [0, A); needed with ``target_probs`` and ``q_hat``.
     events : np.ndarray [shape=(N,)] or None
         the connection events counted at each step (whose pace the rewards are); needed by the causal
         estimators only.
+    target_probs : np.ndarray [shape=(N, A)] or None
+        pi(a | s_t) of every action, each row summing to 1, and equal to ``target_taken`` at a_t;
+        needed by the doubly robust estimators (with ``q_hat``).
+    q_hat : np.ndarray [shape=(N, A)] or None
+        Q^pi(s_t, a) from a fitted-Q evaluation of the target policy; needed by the doubly robust
+        estimators only (and needs ``target_probs``).
     """
 
     rewards: np.ndarray  # (N,) float64
-    actions: np.ndarray  # (N,) int8, 0/1
-    target_laugh: np.ndarray  # (N,) float64 in [0, 1]
-    behavior_laugh: np.ndarray  # (N,) float64 in (0, 1)
+    target_taken: np.ndarray  # (N,) float64 in [0, 1]
+    behavior_taken: np.ndarray  # (N,) float64 in (0, 1]
     lengths: np.ndarray  # (n_trajectories,) int64
-    q_hat: np.ndarray | None = None  # (N, 2) float64
+    _: dataclasses.KW_ONLY
+    actions: np.ndarray | None = None  # (N,) int64 in [0, A)
     events: np.ndarray | None = None  # (N,) float64, counted CEs per step
+    target_probs: np.ndarray | None = None  # (N, A) float64, rows summing to 1
+    q_hat: np.ndarray | None = None  # (N, A) float64
 
     def __post_init__(self) -> None:
         rewards = _vector("rewards", self.rewards, None, np.float64)
@@ -212,50 +276,123 @@ class OPEData:
         if n == 0:
             raise ParameterError("OPEData has no rows")
         _first_bad("rewards", ~np.isfinite(rewards), rewards, "finite")
-        raw_actions = _vector("actions", self.actions, n, np.float64)
-        _first_bad("actions", (raw_actions != 0) & (raw_actions != 1), raw_actions, "0 or 1")
-        target = _vector("target_laugh", self.target_laugh, n, np.float64)
-        _first_bad("target_laugh", ~((target >= 0) & (target <= 1)), target, "in [0, 1]")
-        behavior = _vector("behavior_laugh", self.behavior_laugh, n, np.float64)
+        target = _vector("target_taken", self.target_taken, n, np.float64)
+        _first_bad("target_taken", ~((target >= 0) & (target <= 1)), target, "in [0, 1]")
+        behavior = _vector("behavior_taken", self.behavior_taken, n, np.float64)
         _first_bad(
-            "behavior_laugh",
-            ~((behavior > 0) & (behavior < 1)),
+            "behavior_taken",
+            ~((behavior > 0) & (behavior <= 1)),
             behavior,
-            "strictly inside (0, 1) (the importance ratios divide by it)",
+            "in (0, 1] (the importance ratios divide by it)",
         )
-        raw_lengths = np.asarray(self.lengths)
-        if raw_lengths.ndim != 1 or raw_lengths.shape[0] == 0:
-            raise ParameterError(f"OPEData.lengths has shape {raw_lengths.shape}; expected (n_trajectories,)")
-        if not np.issubdtype(raw_lengths.dtype, np.integer):
-            raise ParameterError(f"OPEData.lengths must be integers; found dtype {raw_lengths.dtype}")
-        lengths = np.ascontiguousarray(raw_lengths, dtype=np.int64)
-        _first_bad("lengths", lengths < 1, lengths, ">= 1")
-        if int(lengths.sum()) != n:
-            raise ParameterError(f"OPEData.lengths sum to {int(lengths.sum())}, but there are {n} rows")
-        q_hat = None
-        if self.q_hat is not None:
-            q_hat = np.ascontiguousarray(self.q_hat, dtype=np.float64)
-            if q_hat.shape != (n, 2):
-                raise ParameterError(f"OPEData.q_hat has shape {q_hat.shape}; expected (N, 2) = ({n}, 2)")
-            flat = q_hat.reshape(-1)
-            bad = ~np.isfinite(flat)
-            if bad.any():
-                row = int(np.argmax(bad)) // 2
-                raise ParameterError(f"OPEData.q_hat must be finite; found {q_hat[row].tolist()!r} at row {row}")
+        lengths = self._checked_lengths(n)
         events = None
         if self.events is not None:
             events = _vector("events", self.events, n, np.float64)
             _first_bad("events", ~((events >= 0) & np.isfinite(events)), events, "finite counts >= 0")
+        probs, q_hat, actions = self._checked_model(n, target)
         for name, value in (
-            ("events", events),
             ("rewards", rewards),
-            ("actions", raw_actions.astype(np.int8)),
-            ("target_laugh", target),
-            ("behavior_laugh", behavior),
+            ("target_taken", target),
+            ("behavior_taken", behavior),
             ("lengths", lengths),
+            ("actions", actions),
+            ("events", events),
+            ("target_probs", probs),
             ("q_hat", q_hat),
         ):
             object.__setattr__(self, name, value)
+
+    def _checked_lengths(self, n: int) -> np.ndarray:
+        raw = np.asarray(self.lengths)
+        if raw.ndim != 1 or raw.shape[0] == 0:
+            raise ParameterError(f"OPEData.lengths has shape {raw.shape}; expected (n_trajectories,)")
+        if not np.issubdtype(raw.dtype, np.integer):
+            raise ParameterError(f"OPEData.lengths must be integers; found dtype {raw.dtype}")
+        lengths = np.ascontiguousarray(raw, dtype=np.int64)
+        _first_bad("lengths", lengths < 1, lengths, ">= 1")
+        if int(lengths.sum()) != n:
+            raise ParameterError(f"OPEData.lengths sum to {int(lengths.sum())}, but there are {n} rows")
+        return lengths
+
+    def _checked_model(
+        self, n: int, target: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """target_probs, q_hat and actions, checked against each other and against target_taken."""
+        if self.q_hat is not None and self.target_probs is None:
+            raise ParameterError(
+                "OPEData.q_hat needs OPEData.target_probs (pi(a|s) of every action, for sum_a pi(a|s) q_hat(s, a))"
+            )
+        if self.target_probs is not None and self.actions is None:
+            raise ParameterError("OPEData.target_probs needs OPEData.actions (the logged action's index per row)")
+        probs = None if self.target_probs is None else _probabilities(self.target_probs, n)
+        count = None if probs is None else probs.shape[1]
+        q_hat = None if self.q_hat is None else _matrix("q_hat", self.q_hat, n, count)
+        actions = None if self.actions is None else _action_indices(self.actions, n, count)
+        if probs is not None and actions is not None:
+            taken = probs[np.arange(n), actions]
+            gap = np.abs(taken - target) > _TAKEN_TOLERANCE
+            if gap.any():
+                row = int(np.argmax(gap))
+                raise ParameterError(
+                    f"OPEData.target_taken must be target_probs at the logged action; found {float(target[row])!r} "
+                    f"against target_probs[{row}, {actions[row]}] = {float(taken[row])!r} at row {row}"
+                )
+        return probs, q_hat, actions
+
+    @classmethod
+    def binary(
+        cls,
+        rewards: np.ndarray,
+        actions: np.ndarray,
+        p_target: np.ndarray,
+        p_behavior: np.ndarray,
+        lengths: np.ndarray,
+        *,
+        events: np.ndarray | None = None,
+        q_hat: np.ndarray | None = None,
+    ) -> OPEData:
+        """Rows of a laugh-or-not action set from the laugh probabilities.
+
+        ``actions`` (N,) are 0 (no laugh) or 1 (laugh); ``p_target`` (N,) is pi(laugh | s_t), in
+        [0, 1]; ``p_behavior`` (N,) is pi_b(laugh | s_t), strictly inside (0, 1); ``q_hat`` (N, 2)
+        as in :class:`OPEData`. The target's probabilities of both actions are kept, so the doubly
+        robust estimators can use ``q_hat``.
+        """
+        owner = "OPEData.binary"
+        n = _vector("rewards", rewards, None, np.float64, owner).shape[0]
+        raw_actions = _vector("actions", actions, n, np.float64, owner)
+        _first_bad("actions", (raw_actions != 0) & (raw_actions != 1), raw_actions, "0 or 1", owner)
+        target = _vector("p_target", p_target, n, np.float64, owner)
+        _first_bad("p_target", ~((target >= 0) & (target <= 1)), target, "in [0, 1]", owner)
+        behavior = _vector("p_behavior", p_behavior, n, np.float64, owner)
+        _first_bad(
+            "p_behavior",
+            ~((behavior > 0) & (behavior < 1)),
+            behavior,
+            "strictly inside (0, 1) (the importance ratios divide by pi_b of either action)",
+            owner,
+        )
+        laugh = raw_actions == 1
+        return cls(
+            rewards,
+            np.where(laugh, target, 1.0 - target),
+            np.where(laugh, behavior, 1.0 - behavior),
+            lengths,
+            actions=raw_actions.astype(np.int64),
+            events=events,
+            target_probs=np.stack([1.0 - target, target], axis=1),
+            q_hat=q_hat,
+        )
+
+    def with_target(self, target_probs: np.ndarray, q_hat: np.ndarray | None = None) -> OPEData:
+        """These rows with another target policy, pi(a | s_t) of every action (N, A), and its q_hat (N, A)."""
+        if self.actions is None:
+            raise ParameterError("OPEData.with_target needs OPEData.actions (the logged action's index per row)")
+        probs = _probabilities(target_probs, self.n_steps)
+        _action_indices(self.actions, self.n_steps, probs.shape[1])
+        taken = probs[np.arange(self.n_steps), self.actions]
+        return dataclasses.replace(self, target_taken=taken, target_probs=probs, q_hat=q_hat)
 
     @property
     def n_steps(self) -> int:
@@ -273,21 +410,22 @@ class OPEData:
     @cached_property
     def log_ratios(self) -> np.ndarray:
         """log pi(a_t|s_t) - log pi_b(a_t|s_t), (N,); -inf where the target policy cannot take a_t."""
-        laugh = self.actions == 1
-        target = np.where(laugh, self.target_laugh, 1.0 - self.target_laugh)
-        behavior = np.where(laugh, self.behavior_laugh, 1.0 - self.behavior_laugh)
         with np.errstate(divide="ignore"):
-            return np.log(target) - np.log(behavior)
+            ratios: np.ndarray = np.log(self.target_taken) - np.log(self.behavior_taken)
+        return ratios
 
     def _require_events(self, estimator: str) -> np.ndarray:
         if self.events is None:
             raise ParameterError(f"{estimator} needs OPEData.events (connection events per step); it is None")
         return self.events
 
-    def _require_q_hat(self, estimator: str) -> np.ndarray:
+    def _control_variate(self, estimator: str) -> tuple[np.ndarray, np.ndarray]:
+        """The doubly robust model's q_hat(s_t, a_t) and v_hat(s_t) = sum_a pi(a|s_t) q_hat(s_t, a), each (N,)."""
         if self.q_hat is None:
             raise ParameterError(f"{estimator} needs OPEData.q_hat (Q^pi(s, a) of a fitted-Q evaluation); it is None")
-        return self.q_hat
+        assert self.target_probs is not None and self.actions is not None  # checked on construction
+        taken = self.q_hat[np.arange(self.n_steps), self.actions]
+        return taken, (self.target_probs * self.q_hat).sum(axis=1)
 
 
 @dataclass(frozen=True)
@@ -347,138 +485,16 @@ class OPEEstimator(Protocol):
     def __call__(self, data: OPEData, config: OPEConfig | None = None) -> OPEResult: ...
 
 
-# exp(y) for y <= 0 as a loop LLVM can vectorise (no libm call): y = k ln 2 + r, |r| <= ln 2 / 2, a
-# degree-13 Taylor polynomial for e^r (error < 1e-17) and 2^k from its exponent bits. Within 2.3e-16
-# of math.exp on [-708, 0]; below -708 (e^y < 3e-308, nothing next to the max's e^0 = 1) it is 0.
-_LOG2E = 1.4426950408889634
-_LN2_HI = 6.93147180369123816490e-01
-_LN2_LO = 1.90821492927058770002e-10
-_TAYLOR = tuple(1.0 / math.factorial(i) for i in range(14))
-_FAST = {"reassoc", "contract"}
-
-
-@numba.njit(cache=True, nogil=True, fastmath={"contract"})  # no reassociation: it would undo the r split
-def _exp_shifted(log_weight: np.ndarray, shift: float, n: int, out: np.ndarray, bits: np.ndarray) -> None:
-    """out[:n] = exp(log_weight[:n] - shift), for arguments <= 0 (-inf gives 0)."""  # pragma: no cover - compiled
-    c = _TAYLOR
-    for s in range(n):
-        y = log_weight[s] - shift
-        tiny = y < -708.0
-        y = max(y, -708.0)
-        k = np.floor(y * _LOG2E + 0.5)
-        r = y - k * _LN2_HI - k * _LN2_LO
-        p = c[13]
-        p = p * r + c[12]
-        p = p * r + c[11]
-        p = p * r + c[10]
-        p = p * r + c[9]
-        p = p * r + c[8]
-        p = p * r + c[7]
-        p = p * r + c[6]
-        p = p * r + c[5]
-        p = p * r + c[4]
-        p = p * r + c[3]
-        p = p * r + c[2]
-        p = p * r + c[1]
-        p = p * r + c[0]
-        bits[s] = (np.int64(k) + 1023) << 52
-        out[s] = 0.0 if tiny else p
-    scale = bits.view(np.float64)
-    for s in range(n):
-        out[s] *= scale[s]
-
-
-@numba.njit(cache=True, nogil=True, fastmath=_FAST)
-def _trajectory_stats(
-    log_ratio: np.ndarray,
-    values: np.ndarray,
-    offsets: np.ndarray,
-    lengths: np.ndarray,
-    horizon: int,
-    truncate: bool,
-    kind: int,
-    top: np.ndarray,
-    total: np.ndarray,
-    square: np.ndarray,
-    sums: np.ndarray,
-    alive: np.ndarray,
-) -> None:  # pragma: no cover - compiled
-    """Per trajectory j and window step t, over the windows of j alive at t (a prefix of the starts):
-    ``top[j, t]`` the largest log-weight m, ``total`` = sum e^(lw - m), ``square`` = sum e^(2 (lw - m)),
-    ``sums[j, c, t]`` = sum e^(lw - m) values[c, start + t], ``alive`` their number. The log-weight lw
-    is log rho_t (kind 0), log rho_{t-1} (1; 0 at t = 0) or the window's last log rho (2).
-
-    The loop runs over t outside and window starts inside, so log rho_t of every window is one add
-    to its log rho_{t-1}, and each inner loop is a pass over a contiguous vector.
-    """
-    n_values = values.shape[0]
-    for j in range(lengths.shape[0]):
-        first = offsets[j]
-        length = lengths[j]
-        starts = length if truncate else length - horizon + 1
-        if starts <= 0:
-            continue
-        log_rho = np.zeros(starts)
-        if kind == 2:
-            for t in range(horizon):
-                for s in range(min(starts, length - t)):
-                    log_rho[s] += log_ratio[first + s + t]
-        weight = np.empty(starts)
-        bits = np.empty(starts, np.int64)
-        for t in range(horizon):
-            n_alive = min(starts, length - t)
-            if n_alive <= 0:
-                break
-            lw = log_rho
-            if kind == 0:
-                for s in range(n_alive):
-                    log_rho[s] += log_ratio[first + s + t]
-            m = -np.inf
-            for s in range(n_alive):
-                m = max(m, lw[s])
-            top[j, t] = m
-            alive[j, t] = n_alive
-            if m > -np.inf:
-                _exp_shifted(lw, m, n_alive, weight, bits)
-                acc = 0.0
-                acc2 = 0.0
-                for s in range(n_alive):
-                    acc += weight[s]
-                    acc2 += weight[s] * weight[s]
-                total[j, t] = acc
-                square[j, t] = acc2
-                for c in range(n_values):
-                    row = values[c, first + t : first + t + n_alive]
-                    acc = 0.0
-                    for s in range(n_alive):
-                        acc += weight[s] * row[s]
-                    sums[j, c, t] = acc
-            if kind == 1:
-                for s in range(n_alive):
-                    log_rho[s] += log_ratio[first + s + t]
-
-
-@dataclass(frozen=True)
-class _Stats:
-    """Per-trajectory sums of one log-weight kind (see _trajectory_stats); all (J, H) or (J, C, H)."""
-
-    top: np.ndarray
-    total: np.ndarray
-    square: np.ndarray
-    sums: np.ndarray
-    alive: np.ndarray
-
-
-def _stats(data: OPEData, config: OPEConfig, kind: int, values: np.ndarray, log_ratio: np.ndarray) -> _Stats:
+def _stats(data: OPEData, config: OPEConfig, kind: int, values: np.ndarray, log_ratio: np.ndarray) -> Sums:
     j, h = data.n_trajectories, config.horizon
-    out = _Stats(
+    out = Sums(
         top=np.full((j, h), -np.inf),
         total=np.zeros((j, h)),
         square=np.zeros((j, h)),
         sums=np.zeros((j, values.shape[0], h)),
         alive=np.zeros((j, h), np.int64),
     )
-    _trajectory_stats(
+    window_sums(
         log_ratio,
         np.ascontiguousarray(values),
         data.offsets,
@@ -496,49 +512,6 @@ def _stats(data: OPEData, config: OPEConfig, kind: int, values: np.ndarray, log_
 
 
 @dataclass(frozen=True)
-class _Combined:
-    """Sums over the windows of a multiset of trajectories, per resample b: (B, H) or (B, C, H)."""
-
-    top: np.ndarray
-    total: np.ndarray
-    square: np.ndarray
-    sums: np.ndarray
-    alive: np.ndarray
-
-
-def _combine(stats: _Stats, counts: np.ndarray) -> _Combined:
-    """Add the trajectories' sums with multiplicities ``counts`` (B, J), rescaled to a common max per t."""
-    used = (counts[:, :, None] > 0) & (stats.top[None] > -np.inf)  # (B, J, H)
-    top = np.where(used, stats.top[None], -np.inf).max(axis=1)  # (B, H)
-    shift = np.where(np.isfinite(top), top, 0.0)
-    scale = np.exp(np.where(used, stats.top[None] - shift[:, None, :], -np.inf))  # (B, J, H), <= 1
-    weight = counts[:, :, None] * scale
-    return _Combined(
-        top=top,
-        total=np.einsum("bjh,jh->bh", weight, stats.total),
-        square=np.einsum("bjh,jh->bh", counts[:, :, None] * scale * scale, stats.square),
-        sums=np.einsum("bjh,jch->bch", weight, stats.sums),
-        alive=np.einsum("bj,jh->bh", counts.astype(np.float64), stats.alive.astype(np.float64)),
-    )
-
-
-def _weighted_mean(c: _Combined, index: int) -> np.ndarray:
-    """sum_i w_t^(i) x_t^(i) with w normalised over the windows alive at t; 0 where every weight is 0."""
-    positive = c.total > 0
-    return np.where(positive, c.sums[:, index] / np.where(positive, c.total, 1.0), 0.0)
-
-
-def _plain_mean(c: _Combined, index: int) -> np.ndarray:
-    """(1 / n_t) sum_i rho_t^(i) x_t^(i), put together in log space; inf where it leaves float64."""
-    x = c.sums[:, index]
-    keep = (x != 0) & (c.alive > 0) & np.isfinite(c.top)
-    with np.errstate(divide="ignore", over="ignore"):
-        log_size = np.where(keep, np.log(np.abs(np.where(keep, x, 1.0))), 0.0)
-        log_size += np.where(keep, c.top - np.log(np.where(keep, c.alive, 1.0)), 0.0)
-        return np.where(keep, np.sign(x) * np.exp(log_size), 0.0)
-
-
-@dataclass(frozen=True)
 class _Plan:
     """An estimator as sum_terms sum_t d_t mean_t(term): each term a log-weight kind, its values and
     its per-step coefficients d (None: gamma^t)."""
@@ -550,8 +523,8 @@ class _Plan:
     discounts: tuple[np.ndarray | None, ...] | None = None
 
 
-def _values(combined: list[_Combined], plan: _Plan, gamma: float, horizon: int) -> np.ndarray:
-    mean = _weighted_mean if plan.weighted else _plain_mean
+def _values(combined: list[Combined], plan: _Plan, gamma: float, horizon: int) -> np.ndarray:
+    mean = weighted_mean if plan.weighted else plain_mean
     plain = gamma ** np.arange(horizon)
     discounts = plan.discounts or (None,) * len(combined)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -587,7 +560,7 @@ def _run(
     data: OPEData,
     config: OPEConfig | None,
     plan: _Plan,
-    stats: list[_Stats] | None = None,
+    stats: list[Sums] | None = None,
     diagnostics: tuple[float, float] | None = None,
 ) -> OPEResult:
     config = config or OPEConfig()
@@ -601,7 +574,7 @@ def _run(
             "(use a shorter horizon or partial_windows='truncate')"
         )
     everything = np.ones((1, data.n_trajectories))
-    full = [_combine(s, everything) for s in stats]
+    full = [combine(s, everything) for s in stats]
     value = float(_values(full, plan, config.gamma, config.horizon)[0])
     with np.errstate(invalid="ignore", divide="ignore"):
         ess = np.where(full[0].square[0] > 0, full[0].total[0] ** 2 / full[0].square[0], 0.0)
@@ -617,7 +590,7 @@ def _run(
         boot = np.concatenate(
             [
                 _values(
-                    [_combine(s, counts[i : i + _BOOTSTRAP_CHUNK]) for s in stats], plan, config.gamma, config.horizon
+                    [combine(s, counts[i : i + _BOOTSTRAP_CHUNK]) for s in stats], plan, config.gamma, config.horizon
                 )
                 for i in range(0, config.n_bootstrap, _BOOTSTRAP_CHUNK)
             ]
@@ -649,10 +622,8 @@ def _run(
 
 
 def _dr_terms(data: OPEData, estimator: str) -> tuple[tuple[int, np.ndarray], ...]:
-    q_hat = data._require_q_hat(estimator)
-    taken = np.where(data.actions == 1, q_hat[:, 1], q_hat[:, 0])
-    v_hat = (1.0 - data.target_laugh) * q_hat[:, 0] + data.target_laugh * q_hat[:, 1]
-    return ((_STEP, data.rewards - taken), (_PREVIOUS, v_hat))
+    taken, v_hat = data._control_variate(estimator)
+    return ((STEP, data.rewards - taken), (PREVIOUS, v_hat))
 
 
 def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -671,7 +642,7 @@ def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     Parameters
     ----------
     data : OPEData
-        The evaluation rows with pi(laugh|s) and pi_b(laugh|s).
+        The evaluation rows with pi(a_t|s_t) and pi_b(a_t|s_t).
     config : OPEConfig or None
         Horizon, discount, partial windows, bootstrap; None for the defaults.
 
@@ -691,8 +662,8 @@ def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     1.5 and 0.5 on rewards 1 and 2, at t = 1 they are 0.75 and 0.75 on rewards 2 and 3.
 
     >>> import numpy as np
-    >>> data = OPEData(rewards=np.array([1.0, 2.0, 3.0]), actions=np.array([1, 0, 1]),
-    ...                target_laugh=np.full(3, 0.75), behavior_laugh=np.full(3, 0.5), lengths=np.array([3]))
+    >>> data = OPEData(rewards=np.array([1.0, 2.0, 3.0]), target_taken=np.array([0.75, 0.25, 0.75]),
+    ...                behavior_taken=np.full(3, 0.5), lengths=np.array([3]))
     >>> step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0)).value  # 1.25 + 0.5 * 2.5
     2.5
     """
@@ -753,7 +724,7 @@ def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
 
     .. math:: \hat V = \frac1n \sum_i \sum_{t=0}^{H-1} \gamma^t r_t^{(i)}
 
-    (paper: "the batch data consists of an average value of 21.47"). ``data.target_laugh`` is not
+    (paper: "the batch data consists of an average value of 21.47"). ``data.target_taken`` is not
     used. Interval as in :func:`step_wis`; the ESS is the number of windows.
     """
     return _run(data, config, _plan_behavior_value(data, config or OPEConfig()))
@@ -782,7 +753,7 @@ def _causal_terms(
         tail[offset : offset + length] = full[len(tail_kernel) - 1 : len(tail_kernel) - 1 + length]
     inside = np.where(np.arange(h) < h - 1, c[:h], 0.0) / config.window_s
     last = np.where(np.arange(h) == h - 1, 1.0 / config.window_s, 0.0)
-    return [(_STEP, events), (_STEP, tail)], [inside, last]
+    return [(STEP, events), (STEP, tail)], [inside, last]
 
 
 def causal_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -829,21 +800,24 @@ ESTIMATORS: dict[str, OPEEstimator] = {
 }
 """The estimators by name (the name each puts in OPEResult.estimator)."""
 
+DOUBLY_ROBUST = ("causal_wdr", "weighted_dr", "per_decision_dr")
+"""The estimators that need OPEData.q_hat (and target_probs)."""
+
 
 def _plan_step_wis(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("step_wis", ((_STEP, data.rewards),), True, data.log_ratios)
+    return _Plan("step_wis", ((STEP, data.rewards),), True, data.log_ratios)
 
 
 def _plan_trajectory_wis(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("trajectory_wis", ((_FINAL, data.rewards),), True, data.log_ratios)
+    return _Plan("trajectory_wis", ((FINAL, data.rewards),), True, data.log_ratios)
 
 
 def _plan_per_decision_is(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("per_decision_is", ((_STEP, data.rewards),), False, data.log_ratios)
+    return _Plan("per_decision_is", ((STEP, data.rewards),), False, data.log_ratios)
 
 
 def _plan_behavior_value(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("behavior_value", ((_STEP, data.rewards),), True, np.zeros(data.n_steps))
+    return _Plan("behavior_value", ((STEP, data.rewards),), True, np.zeros(data.n_steps))
 
 
 def _plan_weighted_dr(data: OPEData, config: OPEConfig) -> _Plan:
@@ -861,10 +835,8 @@ def _plan_causal_wis(data: OPEData, config: OPEConfig) -> _Plan:
 
 def _plan_causal_wdr(data: OPEData, config: OPEConfig) -> _Plan:
     terms, discounts = _causal_terms(data, config, "causal_wdr")
-    q_hat = data._require_q_hat("causal_wdr")
-    taken = np.where(data.actions == 1, q_hat[:, 1], q_hat[:, 0])
-    v_hat = (1.0 - data.target_laugh) * q_hat[:, 0] + data.target_laugh * q_hat[:, 1]
-    terms += [(_STEP, -taken), (_PREVIOUS, v_hat)]
+    taken, v_hat = data._control_variate("causal_wdr")
+    terms += [(STEP, -taken), (PREVIOUS, v_hat)]
     discounts += [None, None]  # type: ignore[list-item]
     return _Plan("causal_wdr", tuple(terms), True, data.log_ratios, tuple(discounts))
 
