@@ -42,9 +42,8 @@ def model_folders(root: Path) -> dict[str, Path]:
     """The laugh-only and the five-kind FC-LSTM, each a self-sufficient model folder (the agent spec inside)."""
     import torch
 
-    from backchannel.actions import ActionModel
+    from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig
     from backchannel.config import FeatureConfig, config_hash, config_to_dict
-    from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig
     from backchannel.learn import save_network
     from backchannel.learn._networks import NetworkConfig, QNetwork
 
@@ -54,11 +53,11 @@ def model_folders(root: Path) -> dict[str, Path]:
         "step_s": 0.025,
         "action_model": ActionModel().to_dict(),
     }
-    kinds = KindModel(KindsConfig(actions=ACTION_KINDS))
+    kinds = ActionModel(ActionsConfig(actions=ACTION_KINDS))
     out = {}
     for name, actions, extra in (
         ("laugh-only", 2, {}),
-        ("five kinds", len(ACTION_KINDS) + 1, {"kind_model": kinds.to_dict(), "actions": list(kinds.kinds.names)}),
+        ("five kinds", len(ACTION_KINDS) + 1, {"kind_model": kinds.to_dict(), "actions": list(kinds.names)}),
     ):
         torch.manual_seed(0)  # the same LSTM and first head layer for both
         net = QNetwork(NetworkConfig(kind="fc-lstm", actions=actions))

@@ -24,7 +24,7 @@ import torch
 from scipy.stats import rankdata
 from tqdm import tqdm
 
-from backchannel.kinds import ACTION_KINDS
+from backchannel.actions import ACTION_KINDS
 from backchannel.learn import NetworkConfig, QNetwork
 from backchannel.sim import BackchannelVectorEnv, SimConfig
 

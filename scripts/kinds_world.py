@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig
+from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig
 from backchannel.sim import SimConfig
 from backchannel.sim._kinds import KindOracle, RandomKinds
 from backchannel.sim._truth import deployed_values_many
@@ -28,14 +28,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     world = SimConfig(kinds=ACTION_KINDS, minutes=args.minutes)
-    full = KindModel(KindsConfig(actions=ACTION_KINDS))
+    full = ActionModel(ActionsConfig(actions=ACTION_KINDS))
     policies = {
         "behaviour": None,
         "oracle: 5 kinds": KindOracle(full),
-        "oracle: laughs only": KindOracle(KindModel(KindsConfig())),
+        "oracle: laughs only": KindOracle(ActionModel(ActionsConfig())),
         "oracle timing, wrong kind": KindOracle(full, wrong=True),
         "random bouts of every kind": RandomKinds(full),
-        "never": RandomKinds(KindModel(KindsConfig(), base_onset=(1e-12,))),
+        "never": RandomKinds(ActionModel(ActionsConfig(), base_onset=(1e-12,))),
     }
     started = time.perf_counter()
     values = deployed_values_many(list(policies.values()), config=world, dialogs=args.dialogs, seed=args.seed)

@@ -50,10 +50,9 @@ def kind_model_folder(folder: Path, kind: str, audio: np.ndarray, *, seed: int =
     """
     import torch
 
-    from backchannel.actions import ActionModel
+    from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig
     from backchannel.config import FeatureConfig, config_hash, config_to_dict
     from backchannel.features import extract_states
-    from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig
     from backchannel.learn._checkpoint import save_network
     from backchannel.learn._networks import NetworkConfig, QNetwork
 
@@ -69,14 +68,14 @@ def kind_model_folder(folder: Path, kind: str, audio: np.ndarray, *, seed: int =
         bias = np.zeros(len(ACTION_KINDS) + 1, np.float32)
         bias[1:] = 0.2 - (q[:, 1:] - q[:, :1]).mean(axis=0)
         last.bias.copy_(torch.from_numpy(bias))
-    model = KindModel(KindsConfig(actions=ACTION_KINDS))
+    model = ActionModel(ActionsConfig(actions=ACTION_KINDS))
     spec = {
         "features": config_to_dict(FeatureConfig()),
         "feature_config_hash": config_hash(FeatureConfig()),
         "step_s": 0.025,
         "action_model": ActionModel().to_dict(),
         "kind_model": model.to_dict(),
-        "actions": list(model.kinds.names),
+        "actions": list(model.names),
     }
     save_network(net, folder / "model", extra={"status": "finished", "agent": spec})
     return folder

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from backchannel import ParameterError
-from backchannel.actions import ActionModel, ActionModelConfig, BoutGate, bouts, gate_trace
+from backchannel.actions import ActionModel, ActionsConfig, Gate, bouts, gate_trace
 
 
 def run_gate(model: ActionModel, onset: np.ndarray, seed: int = 0) -> np.ndarray:
     """Act with the gate for len(onset) steps on each of the rows; (rows, steps) laughing."""
     rng = np.random.default_rng(seed)
-    gate = BoutGate(model)
+    gate = Gate(model)
     rows, steps = onset.shape
     gate.reset(rows)
     out = np.zeros((rows, steps), bool)
@@ -24,7 +24,7 @@ def run_gate(model: ActionModel, onset: np.ndarray, seed: int = 0) -> np.ndarray
 
 
 def test_a_greedy_policy_laughs_with_the_configured_lengths_and_gaps() -> None:
-    model = ActionModel(ActionModelConfig(lengths="lognormal", median_s=1.2, sigma=0.35, min_gap_s=0.75))
+    model = ActionModel(ActionsConfig(lengths="lognormal", median_s=1.2, sigma=0.35, min_gap_s=0.75))
     laughing = run_gate(model, np.ones((200, 4000)))  # it wants to laugh at every step
     runs = bouts(laughing.reshape(-1), np.full(200, 4000))
     # lengths: the configured distribution (median 1.2 s = 48 steps)
@@ -39,8 +39,8 @@ def test_a_greedy_policy_laughs_with_the_configured_lengths_and_gaps() -> None:
 
 
 def test_a_policy_that_never_chooses_laughs_only_by_exploration() -> None:
-    model = ActionModel(base_onset=0.001)
-    laughing = run_gate(model, np.full((100, 4000), model.target_onset(np.zeros(1))[0]))
+    model = ActionModel(base_onset=(0.001,))
+    laughing = run_gate(model, np.full((100, 4000), model.target_onset(np.zeros(1))[0, 0]))
     starts = bouts(laughing.reshape(-1), np.full(100, 4000))
     assert len(starts) / (100 * 4000) == pytest.approx(0.05 * 0.001, rel=0.35)  # eps x the data's onset rate
 
@@ -48,8 +48,8 @@ def test_a_policy_that_never_chooses_laughs_only_by_exploration() -> None:
 def test_the_trace_of_logged_actions_is_the_gate_state() -> None:
     model = ActionModel()
     laughing = run_gate(model, np.full((3, 3000), 0.01), seed=4)
-    elapsed, silent = gate_trace(laughing.reshape(-1), np.full(3, 3000))
-    gate = BoutGate(model)
+    _, elapsed, silent = gate_trace(laughing.reshape(-1), np.full(3, 3000))
+    gate = Gate(model)
     gate.reset(3)
     for t in range(3000):
         assert (gate.elapsed == elapsed.reshape(3, -1)[:, t]).all()
@@ -61,25 +61,27 @@ def test_fitted_lengths_and_onset_rate_follow_the_data() -> None:
     actions = np.zeros(10_000, np.uint8)
     for start in range(100, 10_000, 500):
         actions[start : start + 40] = 1  # 20 laughs of 40 steps
-    model = ActionModel.fit(actions, np.array([10_000]), config=ActionModelConfig(prior_laughs=0.5))
+    model = ActionModel.fit(actions, np.array([10_000]), config=ActionsConfig(prior_laughs=0.5))
     assert model.laugh_lengths.pmf.argmax() == 40
     ready = 10_000 - 20 * (40 + model.gap)
-    assert model.base_onset == pytest.approx(20 / ready, rel=0.05)
+    assert model.base_onset[0] == pytest.approx(20 / ready, rel=0.05)
     assert ActionModel.from_dict(model.to_dict()).to_dict() == model.to_dict()
 
 
-@pytest.mark.parametrize("field,value", [("kind", "flicker"), ("min_gap_s", -1.0), ("explore", 0.0), ("median_s", 0.0)])
+@pytest.mark.parametrize(
+    "field,value", [("model", "flicker"), ("min_gap_s", -1.0), ("explore", 0.0), ("median_s", 0.0)]
+)
 def test_bad_config_fields_are_named(field: str, value: object) -> None:
-    with pytest.raises(ParameterError, match=f"ActionModelConfig.{field}"):
-        ActionModelConfig(**{field: value})  # type: ignore[arg-type]
+    with pytest.raises(ParameterError, match=f"ActionsConfig.{field}"):
+        ActionsConfig(**{field: value})  # type: ignore[arg-type]
 
 
 def test_realised_laughs_follow_the_gate() -> None:
-    """The compiled act loop (how often a policy would laugh offline) obeys the same gate as BoutGate."""
-    model = ActionModel(ActionModelConfig(lengths="lognormal", median_s=1.2, sigma=0.35, min_gap_s=0.75))
+    """The compiled act loop (how often a policy would laugh offline) obeys the same gate as Gate."""
+    model = ActionModel(ActionsConfig(lengths="lognormal", median_s=1.2, sigma=0.35, min_gap_s=0.75))
     laughing = model.realised_laughing(np.ones(200 * 2000), np.full(200, 2000), seed=1)
     runs = bouts(laughing, np.full(200, 2000))
     assert np.mean(runs) == pytest.approx(model.laugh_lengths.mean, rel=0.05)
-    elapsed, silent = gate_trace(laughing, np.full(200, 2000))
+    _, elapsed, silent = gate_trace(laughing, np.full(200, 2000))
     starts = laughing & (elapsed == 0)
     assert (silent[starts] >= model.gap).all() and (silent[starts][silent[starts] < 10**6] == model.gap).all()

@@ -755,7 +755,7 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(build(m, tmp, "--config", str(cfg)), cfg)
 
 
-@case("build-config-kinds-unknown", "dataset build", "an unknown backchannel kind in [kinds]", "[kinds]: KindsConfig")
+@case("build-config-kinds-unknown", "dataset build", "an unknown backchannel kind in [kinds]", "[kinds]: ActionsConfig")
 def _(m: Materials, tmp: Path) -> Setup:
     cfg = toml(tmp, '[kinds]\nactions = ["laugh", "wink"]\n')
     return Setup(build(m, tmp, "--config", str(cfg)), cfg)
@@ -1458,10 +1458,10 @@ def _agent_run(m: Materials, run: Path, tmp: Path) -> list[str]:
 
 @case("agent-kind-model-for-two-outputs", "agent run", "a kind model of 5 kinds beside a 2-output network", "outputs")
 def _(m: Materials, tmp: Path) -> Setup:
-    from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig
+    from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig
 
     def change(spec: dict[str, object]) -> None:
-        spec["kind_model"] = KindModel(KindsConfig(actions=ACTION_KINDS)).to_dict()
+        spec["kind_model"] = ActionModel(ActionsConfig(actions=ACTION_KINDS)).to_dict()
         spec["actions"] = ["none", *ACTION_KINDS]
 
     run = _damaged_model(m, tmp, change)

@@ -656,7 +656,7 @@ def evaluate_command(
     """Off-policy evaluation of trained RUNs on a fold's test split (and, with --truth, the true values)."""
     import dataclasses
 
-    from backchannel.actions import ActionModelConfig
+    from backchannel.actions import ActionsConfig
     from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OnsetConfig, OPEConfig, evaluate_runs
 
     if bootstrap < 0:
@@ -684,7 +684,7 @@ def evaluate_command(
         "ope": OPEConfig(horizon=horizon, n_bootstrap=bootstrap),
         "behavior": behavior,
         "deployed_dialogs": deployed_dialogs,
-        "action_model": ActionModelConfig(kind=action_model),  # type: ignore[arg-type]
+        "action_model": ActionsConfig(model=action_model),  # type: ignore[arg-type]
         "behavior_source": behavior_source,
         "onset": OnsetConfig(model=onset_model),  # type: ignore[arg-type]
         "allow_other_fold": allow_other_fold,

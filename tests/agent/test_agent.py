@@ -168,8 +168,8 @@ def test_agent_run_and_export_on_the_command_line(
 
 
 def test_the_streams_scalar_gate_is_the_bout_gate(runs: dict[str, Path]) -> None:
-    """Stream.act steps the bout model as scalars; it must act as BoutGate (the simulator's) does, draw for draw."""
-    from backchannel.actions import BoutGate
+    """Stream.act steps the bout model as scalars; it must act as Gate (the simulator's) does, draw for draw."""
+    from backchannel.actions import Gate
     from backchannel.learn import laugh_scores
 
     agent = Agent(runs["mlp"], threshold=0.4, min_gap_s=0.2, seed=3)
@@ -180,7 +180,7 @@ def test_the_streams_scalar_gate_is_the_bout_gate(runs: dict[str, Path]) -> None
     for t in range(3000):
         agent.stream.speaking = bool(speaking[t])
         got.append(agent.stream.act(None if t < 5 else q[t]).laughing)
-    gate, draws, laughing, want = BoutGate(agent.actions), np.random.default_rng(3), False, []
+    gate, draws, laughing, want = Gate(agent.actions), np.random.default_rng(3), False, []
     gate.reset(1)
     for t in range(3000):
         chosen = t >= 5 and not speaking[t] and bool(laugh_scores(q[t][None])[0] > 0.4)

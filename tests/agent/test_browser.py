@@ -124,7 +124,7 @@ def test_the_browser_demo_decides_as_agent_run(runs: dict[str, Path], demo_serve
 def test_the_face_nods_smiles_and_hums_with_a_model_of_five_kinds(
     runs: dict[str, Path], kind_runs: dict[str, Path], kind_demo_server: int, tmp_path: Path
 ) -> None:
-    from backchannel.kinds import ACTION_KINDS
+    from backchannel.actions import ACTION_KINDS
 
     wav = tmp_path / "user.wav"
     sf.write(wav, user_audio(runs["wav"], 30.0), 16000, subtype="PCM_16")

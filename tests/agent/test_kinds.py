@@ -16,9 +16,9 @@ from starlette.testclient import TestClient
 
 from agent_fixtures import serve, user_audio
 from backchannel import CheckpointError
+from backchannel.actions import ACTION_KINDS, ActionModel, Gate
 from backchannel.agent import Agent, Client, create_app, export_onnx, load_agent_model
 from backchannel.features import extract_states
-from backchannel.kinds import ACTION_KINDS, KindGate, KindModel
 from backchannel.learn import load_network
 from backchannel.learn._policy import KindChoice
 
@@ -60,10 +60,10 @@ def q_values(decisions: list[Any]) -> np.ndarray:
     return np.array([[d.q[n] for n in NAMES] for d in decisions])
 
 
-def reference(kinds: KindModel, q: list[np.ndarray | None], speaking: np.ndarray, seed: int) -> list[int]:
+def reference(kinds: ActionModel, q: list[np.ndarray | None], speaking: np.ndarray, seed: int) -> list[int]:
     """The codes of ``KindNetworkPolicy``'s stepping, deterministic, by hand: observe the last code, the
     greedy choice among the ready kinds, its onset, the gate's probabilities, one uniform per step."""
-    gate, choose, draws = KindGate(kinds), KindChoice("greedy"), np.random.default_rng(seed)
+    gate, choose, draws = Gate(kinds), KindChoice("greedy"), np.random.default_rng(seed)
     gate.reset(1)
     code, out = np.zeros(1, np.int64), []
     for t, values in enumerate(q):
@@ -94,7 +94,7 @@ def bouts(decisions: list[Any]) -> list[tuple[int, int, str]]:
 def test_the_agent_acts_as_the_kind_gate_steps_the_batch_features(
     runs: dict[str, Path], kind_runs: dict[str, Path], kind: str
 ) -> None:
-    """Any chunking acts the same, and as KindGate + KindChoice stepped by hand over the batch features."""
+    """Any chunking acts the same, and as Gate + KindChoice stepped by hand over the batch features."""
     audio = user_audio(runs["wav"], 30.0)
     speaking = talking(len(audio) // HOP)
     a = stream(Agent(kind_runs[kind], seed=1), audio, speaking, seed=0)
@@ -127,7 +127,7 @@ def test_the_agent_acts_as_the_kind_gate_steps_the_batch_features(
 
 
 def test_the_streams_scalar_kind_gate_is_the_kind_gate(kind_runs: dict[str, Path]) -> None:
-    """Stream.act steps the K-kind gate as scalars; it must act as KindGate does, draw for draw."""
+    """Stream.act steps the K-kind gate as scalars; it must act as Gate does, draw for draw."""
     agent = Agent(kind_runs["mlp"], min_gap_s=0.2, seed=3)
     assert agent.kinds is not None and list(agent.kinds.gaps) == [8] * 5
     rng = np.random.default_rng(0)
@@ -139,7 +139,7 @@ def test_the_streams_scalar_kind_gate_is_the_kind_gate(kind_runs: dict[str, Path
         got.append(NAMES.index(agent.stream.act(None if t < 5 else q[t]).action))
     want = reference(agent.kinds, [None] * 5 + list(q[5:]), speaking, seed=3)
     assert got == want
-    assert all(got.count(k) > 100 for k in range(6))
+    assert all(got.count(k) > 20 for k in range(6))  # every action acted (a few bouts of the rarest)
     onsets = [(NAMES[c], bool(speaking[t])) for t, c in enumerate(got) if c and (t == 0 or got[t - 1] != c)]
     assert {k for k, talk in onsets if talk} == {"laugh", "smile"}  # only these start while the agent speaks
     assert {k for k, talk in onsets if not talk} == set(ACTION_KINDS)

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig, gate_trace
 from backchannel.dataset import Dataset, DatasetConfig, build_dataset
-from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig, kind_trace
 from backchannel.learn import LearnerConfig, TrainConfig, load_policy, train
 from backchannel.learn._policy import KindNetworkPolicy
 from backchannel.sim import SimConfig, simulate_corpus
@@ -21,7 +21,7 @@ LAUGH_CONFIG_HASH = "d9f05b77575a4b02"
 def test_a_laugh_dataset_keeps_its_identity() -> None:
     assert DatasetConfig().hash() == LAUGH_CONFIG_HASH
     assert "kinds" not in DatasetConfig().to_dict()
-    config = DatasetConfig(kinds=KindsConfig(actions=ACTION_KINDS))
+    config = DatasetConfig(kinds=ActionsConfig(actions=ACTION_KINDS))
     assert DatasetConfig.from_dict(config.to_dict()) == config
     assert config.hash() != LAUGH_CONFIG_HASH
 
@@ -31,7 +31,7 @@ def kinds_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
     root = tmp_path_factory.mktemp("kinds")
     world = SimConfig(kinds=ACTION_KINDS, dialogs=6, minutes=1.0)
     corpus = simulate_corpus(root / "corpus", config=world, seed=0, workers=1)
-    config = DatasetConfig(kinds=KindsConfig(actions=ACTION_KINDS))
+    config = DatasetConfig(kinds=ActionsConfig(actions=ACTION_KINDS))
     return build_dataset(corpus, root / "kinds", config=config, workers=1), build_dataset(
         corpus, root / "laugh", workers=1
     )
@@ -40,14 +40,14 @@ def kinds_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
 def test_the_logged_codes_are_kinds_the_gate_can_produce(kinds_dataset: tuple[Path, Path]) -> None:
     ds, laugh = Dataset(kinds_dataset[0]), Dataset(kinds_dataset[1])
     assert ds.action_names == ("none", *ACTION_KINDS) and ds.n_actions == 6
-    assert laugh.n_actions == 2 and laugh.kinds == KindsConfig()
+    assert laugh.n_actions == 2 and laugh.kinds == ActionsConfig()
     codes = np.asarray(ds.actions)
     assert set(np.unique(codes).tolist()) >= {0, 1, 2, 4}  # none, laughs, nods and smiles at least
     lengths = np.array([t.length for t in ds.trajectories])
     speaking = ds.agent_speaking(slice(None))
     assert 0.1 < speaking.mean() < 0.9
-    model = KindModel.fit(codes, lengths, speaking, kinds=ds.kinds)
-    current, elapsed, silent = kind_trace(codes, lengths)
+    model = ActionModel.fit(codes, lengths, speaking, config=ds.kinds)
+    current, elapsed, silent = gate_trace(codes, lengths)
     p = model.probabilities(np.full((len(codes), 5), 1e-3), current, elapsed, silent, speaking)
     assert (p[np.arange(len(codes)), codes] > 0).all()  # every logged action possible: gaps, listening rule
     # the laugh codes of the kinds dataset are laughs of the laugh dataset (priority never invents one)
@@ -72,7 +72,7 @@ def test_a_network_learns_k_actions_and_acts_in_the_world(kinds_dataset: tuple[P
     net = load_policy(tmp_path / "run")
     assert net.config.actions == 6
     lengths = np.array([t.length for t in ds.trajectories])
-    model = KindModel.fit(np.asarray(ds.actions), lengths, ds.agent_speaking(slice(None)), kinds=ds.kinds)
+    model = ActionModel.fit(np.asarray(ds.actions), lengths, ds.agent_speaking(slice(None)), config=ds.kinds)
     policy = KindNetworkPolicy(net, model)
     values = deployed_values_many([policy], config=SimConfig(kinds=ACTION_KINDS, minutes=0.5), dialogs=2, seed=0)
     assert values.shape == (1, 2) and np.isfinite(values).all()

@@ -11,14 +11,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from backchannel.actions import ActionModel, ActionModelConfig, BoutGate, gate_trace
+from backchannel.actions import ActionModel, ActionsConfig, Gate, gate_trace
 from backchannel.evaluate import spearman
 from backchannel.evaluate._ope import OPEConfig, OPEData, causal_wis, step_wis
 from backchannel.reward import RewardConfig, event_kernel, pace
 
 H, W, STEP, GAMMA = 20, 60, 0.025, 0.95
 MODEL = ActionModel(
-    ActionModelConfig(lengths="lognormal", median_s=0.2, sigma=0.3, min_gap_s=0.1, max_s=1.0), STEP, base_onset=0.03
+    ActionsConfig(lengths="lognormal", median_s=0.2, sigma=0.3, min_gap_s=0.1, max_s=1.0), STEP, base_onset=(0.03,)
 )
 REWARD = RewardConfig(window_s=W * STEP)
 
@@ -33,7 +33,7 @@ def simulate(rng, n: int, length: int, switch: int | None = None, target=None):
     acts = np.zeros((n, length), np.uint8)
     probs = np.zeros((n, length))
     events = np.zeros((n, length))
-    gate = BoutGate(MODEL)
+    gate = Gate(MODEL)
     gate.reset(n)
     quiet_until = np.zeros(n, np.int64)
     for t in range(length):
@@ -55,8 +55,8 @@ def targets():
     eps = MODEL.config.explore
     out = {}
     for p in (0.0, 0.2, 0.6):
-        out[f"welcome-{p}"] = lambda x, p=p: (1 - eps) * np.where(x > 0.5, p, 0.0) + eps * MODEL.base_onset
-        out[f"anytime-{p}"] = lambda x, p=p: np.full(len(x), (1 - eps) * p + eps * MODEL.base_onset)
+        out[f"welcome-{p}"] = lambda x, p=p: (1 - eps) * np.where(x > 0.5, p, 0.0) + eps * MODEL.base_onset[0]
+        out[f"anytime-{p}"] = lambda x, p=p: np.full(len(x), (1 - eps) * p + eps * MODEL.base_onset[0])
     return out
 
 
@@ -67,7 +67,7 @@ def toy():
     x, acts, probs, events = simulate(rng, n, length)
     rewards = np.concatenate([pace(e, step_s=STEP, config=REWARD) for e in events])
     lengths = np.full(n, length)
-    elapsed, silent = gate_trace(acts.reshape(-1), lengths)
+    _, elapsed, silent = gate_trace(acts.reshape(-1), lengths)
     config = OPEConfig(horizon=H, gamma=GAMMA, window=W, window_s=W * STEP, n_bootstrap=0)
     truth, est = [], {"step_wis": [], "causal_wis": []}
     for fn in targets().values():

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig, gate_trace
 from backchannel.dataset import Dataset, DatasetConfig, build_dataset
 from backchannel.errors import ParameterError
-from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, kind_policies, realised_kinds
+from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, kind_policies
 from backchannel.evaluate._ope import ESTIMATORS, OPEData
-from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig, kind_trace
 from backchannel.learn import LearnerConfig, TrainConfig, train
 from backchannel.sim import SimConfig, simulate_corpus
 
@@ -22,7 +22,9 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]
     root = tmp_path_factory.mktemp("kinds-eval")
     world = SimConfig(kinds=ACTION_KINDS, dialogs=10, minutes=1.0)
     corpus = simulate_corpus(root / "corpus", config=world, seed=0, workers=1)
-    ds = build_dataset(corpus, root / "kinds", config=DatasetConfig(kinds=KindsConfig(actions=ACTION_KINDS)), workers=1)
+    ds = build_dataset(
+        corpus, root / "kinds", config=DatasetConfig(kinds=ActionsConfig(actions=ACTION_KINDS)), workers=1
+    )
     laugh = build_dataset(corpus, root / "laugh", workers=1)
     config = TrainConfig(model="mlp", learner=LearnerConfig(kind="dqn"), samples=4096, eval_every=4096)
     train(ds, root / "run", config, tensorboard=False)
@@ -47,13 +49,16 @@ def test_rate_thresholds_choose_their_share_of_the_allowed_rows() -> None:
 
 
 def test_never_realises_no_backchannel_and_greedy_only_allowed_kinds() -> None:
-    model = KindModel(KindsConfig(actions=("laugh", "nod")))
+    model = ActionModel(ActionsConfig(actions=("laugh", "nod")))
     lengths = np.array([3000, 2000])
     speaking = np.zeros(5000, bool)
     speaking[1000:3000] = True
-    share = realised_kinds(model, lambda rows, ok: np.zeros(len(rows), np.int64), lengths, speaking, deterministic=True)
-    np.testing.assert_allclose(share, [1.0, 0.0, 0.0])
-    nodder = realised_kinds(model, lambda rows, ok: np.where(ok[:, 1], 2, 0), lengths, speaking, deterministic=True)
+    never = model.realised_actions(
+        lambda rows, ok: np.zeros(len(rows), np.int64), lengths, speaking, deterministic=True
+    )
+    np.testing.assert_allclose(model.shares_of(never), [1.0, 0.0, 0.0])
+    nods = model.realised_actions(lambda rows, ok: np.where(ok[:, 1], 2, 0), lengths, speaking, deterministic=True)
+    nodder = model.shares_of(nods)
     assert nodder[2] > 0.05 and nodder[1] == 0
 
 
@@ -63,8 +68,8 @@ def test_the_behaviour_as_target_has_weights_one(trained: tuple[Path, Path, Path
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in ds.split(0, "test")])
     lengths = np.array([t.length for t in ds.split(0, "test")])
     codes = np.asarray(ds.actions[rows], np.int64)
-    current, elapsed, silent = kind_trace(codes, lengths)
-    model = KindModel(ds.kinds)
+    current, elapsed, silent = gate_trace(codes, lengths)
+    model = ActionModel(ds.kinds)
     p = model.probabilities(np.full((len(rows), 5), 0.002), current, elapsed, silent, ds.agent_speaking(rows))
     pa = np.clip(p[np.arange(len(rows)), codes], 1e-9, 1 - 1e-9)
     data = OPEData(

@@ -7,7 +7,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from backchannel.kinds import ACTION_KINDS, KindModel, KindsConfig
+from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig
 from backchannel.sim._config import SimConfig
 from backchannel.sim._kinds import KindOracle, RandomKinds
 from backchannel.sim._people import session_persons
@@ -55,8 +55,8 @@ def test_choosing_the_kind_matters_to_the_true_value() -> None:
     """Deployed over the same dialogs: the oracle of five kinds beats the laughs-only oracle, which beats
     the recorded behaviour; the oracle that times well but chooses the wrong kind is below the behaviour."""
     world = SimConfig(kinds=ACTION_KINDS, minutes=3)
-    full = KindModel(KindsConfig(actions=ACTION_KINDS))
-    laugh = KindModel(KindsConfig(actions=("laugh",)))
+    full = ActionModel(ActionsConfig(actions=ACTION_KINDS))
+    laugh = ActionModel(ActionsConfig(actions=("laugh",)))
     v = deployed_values_many(
         [None, KindOracle(full), KindOracle(laugh), KindOracle(full, wrong=True), RandomKinds(full)],
         config=world,
@@ -72,7 +72,7 @@ def test_choosing_the_kind_matters_to_the_true_value() -> None:
 
 
 def test_world_codes_name_the_policy_kinds() -> None:
-    model = KindModel(KindsConfig(actions=("nod", "laugh", "verbal"), priority=("laugh", "verbal", "nod")))
+    model = ActionModel(ActionsConfig(actions=("nod", "laugh", "verbal"), priority=("laugh", "verbal", "nod")))
     np.testing.assert_array_equal(model.world_codes, [0, NOD, 1, VERBAL])
     np.testing.assert_array_equal(model.own_codes([0, 1, NOD, SHAKE, VERBAL]), [0, 2, 1, 0, 3])
 

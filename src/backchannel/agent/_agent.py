@@ -8,7 +8,7 @@ choice gives it, and lasts a human length. It is the policy the simulator's trut
 (``NetworkPolicy`` acting on its choice), run on a microphone.
 
 A model of several backchannel kinds (its spec has a ``kind_model``: laugh, nod, head shake, smile,
-"mm-hmm") acts by the K-kind gate of :mod:`backchannel.kinds` instead, as ``KindNetworkPolicy``
+"mm-hmm") acts by the K-kind gate of :mod:`backchannel.actions` instead, as ``KindNetworkPolicy``
 acting deterministically does: among the kinds ready now (no bout under way, that kind's gap passed,
 and, for the kinds that need it, the agent listening) the one of largest advantage Q(k) - Q(none)
 is chosen where the advantage is positive (``KindChoice("greedy")``), it starts with the onset rate,
@@ -34,7 +34,6 @@ from backchannel.agent._model import AgentModel, load_agent_model
 from backchannel.errors import ParameterError
 from backchannel.features._audio import check_finite
 from backchannel.features._batch import BatchStreamingExtractor
-from backchannel.kinds import KindModel
 
 __all__ = ["Agent", "Decision", "Stream"]
 
@@ -73,13 +72,14 @@ class Decision:
 
 
 class _KindTables:
-    """A :class:`KindModel` as Python scalars for one stream: each kind's gap, speaking rule, continuation.
+    """An :class:`~backchannel.actions.ActionModel` as Python scalars for one stream: each kind's gap, speaking
+    rule, continuation.
 
     :meth:`Stream.act` steps the K-kind gate with these (a NumPy call per step would cost more than
-    the whole gate); a test checks it against :class:`~backchannel.kinds.KindGate` draw for draw.
+    the whole gate); a test checks it against :class:`~backchannel.actions.Gate` draw for draw.
     """
 
-    def __init__(self, model: KindModel, threshold: float) -> None:
+    def __init__(self, model: ActionModel, threshold: float) -> None:
         self.model = model
         self.k = model.k
         self.names = model.kinds.names
@@ -88,7 +88,7 @@ class _KindTables:
         width = max(len(x.pmf) for x in model.lengths)
         self.width = width
         self.continuation: list[list[float]] = [[]]  # by code; code 0 (none) has none
-        for x in model.lengths:  # as KindModel builds its table: each kind's hazard, its last one beyond
+        for x in model.lengths:  # as ActionModel builds its table: each kind's hazard, its last one beyond
             c = [float(v) for v in x.continuation()]
             self.continuation.append(c + [c[-1]] * (width - len(c)))
         self.onset = float(model.config.onset_rate)
@@ -124,7 +124,7 @@ class Stream:
         seed: int,
         input_rate: int | None,
         row: int,
-        kinds: KindModel | None = None,
+        kinds: ActionModel | None = None,
     ) -> None:
         self.model, self.actions, self.threshold, self.seed, self.row = model, actions, threshold, seed, row
         self.kinds = kinds
@@ -236,8 +236,8 @@ class Stream:
 
         Observe the code acted at the last step (:meth:`KindGate.observe`); among the kinds ready now
         the one of largest advantage, where it exceeds the margin (``KindChoice.choice``); its onset
-        rate, or the bout's continuation (:meth:`KindModel.probabilities`); one uniform drawn into a
-        code by the inverse CDF (:meth:`KindModel.act`), float for float.
+        rate, or the bout's continuation (:meth:`ActionModel.probabilities`); one uniform drawn into a
+        code by the inverse CDF (:meth:`ActionModel.act`), float for float.
         """
         a, was = self._code, self._current
         if a != 0:
@@ -264,8 +264,7 @@ class Stream:
                     choice = best
             j, x = choice, t.onset if choice else 0.0
         u = self._rng.random()
-        first = 1.0 - x  # the CDF: P(none), then P(none) + x from code j on
-        code = 0 if u < first else (j if u < first + x else t.k)
+        code = j if u < x else 0  # the CDF of :func:`~backchannel.actions.draw`: the kinds first, none last
         decision = Decision(
             step=self.steps,
             time_s=(self.steps + 1) * self.step_s,
@@ -292,18 +291,18 @@ def _actions(model: AgentModel, min_gap_s: float | None) -> ActionModel:
     if not min_gap_s >= 0:
         raise ParameterError(f"min_gap_s={min_gap_s!r} must be >= 0")
     config = dataclasses.replace(actions.config, min_gap_s=float(min_gap_s))
-    return ActionModel(config, actions.step_s, actions.laugh_lengths, actions.base_onset)
+    return ActionModel(config, actions.step_s, actions.lengths, actions.base_onset)
 
 
-def _kinds(model: AgentModel, min_gap_s: float | None) -> KindModel | None:
+def _kinds(model: AgentModel, min_gap_s: float | None) -> ActionModel | None:
     """The model's K-kind action model (None: laugh-only), every kind's gap replaced by ``min_gap_s`` if given."""
     kinds = model.kind_model
     if kinds is None or min_gap_s is None:
         return kinds
     if not min_gap_s >= 0:
         raise ParameterError(f"min_gap_s={min_gap_s!r} must be >= 0")
-    config = dataclasses.replace(kinds.kinds, min_gap_s=(float(min_gap_s),) * kinds.k)
-    return KindModel(config, kinds.config, kinds.step_s, kinds.lengths, kinds.base_onset)
+    config = dataclasses.replace(kinds.config, min_gap_s=(float(min_gap_s),) * kinds.k)
+    return ActionModel(config, kinds.step_s, kinds.lengths, kinds.base_onset)
 
 
 def _threshold(threshold: float) -> float:

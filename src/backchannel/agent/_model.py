@@ -27,7 +27,6 @@ import torch
 from backchannel.actions import ActionModel
 from backchannel.config import FeatureConfig, config_from_dict, config_hash
 from backchannel.errors import CheckpointError, ParameterError
-from backchannel.kinds import KindModel
 from backchannel.learn import QNetwork, load_network
 
 __all__ = ["LAUGH_ACTIONS", "METADATA_KEY", "AgentModel", "Backend", "OnnxBackend", "TorchBackend", "load_agent_model"]
@@ -163,7 +162,7 @@ class AgentModel:
     spec: dict[str, Any]
     """the agent spec as stored (features, feature_config_hash, step_s, action_model, network; and, for
     several kinds, kind_model and actions)"""
-    kind_model: KindModel | None = None
+    kind_model: ActionModel | None = None
     """the K-kind action model (each kind's lengths, gap, speaking rule), None for a laugh-only model"""
     action_names: tuple[str, ...] = LAUGH_ACTIONS
     """the action of each network output, by code: ("none", "laugh") or ("none", *kinds)"""
@@ -172,6 +171,11 @@ class AgentModel:
     def multi(self) -> bool:
         """The model chooses among several backchannel kinds (not only laughs)."""
         return self.kind_model is not None
+
+    @property
+    def actions(self) -> ActionModel:
+        """The one action model the agent acts by: the model of several kinds, or the laugh's (K = 1)."""
+        return self.kind_model if self.kind_model is not None else self.action_model
 
 
 def _spec_of_folder(folder: Path, meta: dict[str, Any]) -> dict[str, Any]:
@@ -210,25 +214,36 @@ def _features(spec: dict[str, Any], where: str) -> FeatureConfig:
     return features
 
 
-def _kinds(spec: dict[str, Any], where: str, outputs: int) -> tuple[KindModel | None, tuple[str, ...]]:
-    """The kind model and action names of the spec, checked against the network's ``outputs``."""
+def _action_model(raw: object, where: str, key: str) -> ActionModel:
+    """One action model of the spec: today's dict, or an older laugh-only ``ActionModel``'s or ``KindModel``'s."""
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{where}: the agent spec has no {key}")
+    try:
+        return ActionModel.from_dict(raw)
+    except (ParameterError, KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where}: the agent spec's {key}: {type(exc).__name__}: {exc}") from None
+
+
+def _actions(spec: dict[str, Any], where: str, outputs: int) -> tuple[ActionModel, ActionModel | None, tuple[str, ...]]:
+    """The spec's laugh model, its model of several kinds (None: laughs, K = 1) and the action names,
+    checked against the network's ``outputs``."""
+    laugh = _action_model(spec.get("action_model"), where, "action_model")
     raw = spec.get("kind_model")
-    if raw is None:
+    kinds = _action_model(raw, where, "kind_model") if raw is not None else (laugh if laugh.k > 1 else None)
+    if kinds is None:
         if outputs != len(LAUGH_ACTIONS):
             raise CheckpointError(
                 f"{where}: the network has {outputs} outputs but the agent spec no kind_model (laugh-only is 2)"
             )
-        return None, LAUGH_ACTIONS
-    try:
-        model = KindModel.from_dict(raw)
-    except (ParameterError, KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{where}: the agent spec's kind_model: {type(exc).__name__}: {exc}") from None
-    names = tuple(str(n) for n in spec.get("actions") or model.kinds.names)
-    if names != model.kinds.names:
-        raise CheckpointError(f"{where}: the actions {list(names)} are not the kind model's {list(model.kinds.names)}")
+        return laugh, None, LAUGH_ACTIONS
+    if laugh.k > 1:  # one action_model of several kinds: the laugh gate's is a placeholder
+        laugh = ActionModel(step_s=kinds.step_s)
+    names = tuple(str(n) for n in spec.get("actions") or kinds.names)
+    if names != kinds.names:
+        raise CheckpointError(f"{where}: the actions {list(names)} are not the kind model's {list(kinds.names)}")
     if outputs != len(names):
         raise CheckpointError(f"{where}: the network has {outputs} outputs, the actions are {len(names)}: {names}")
-    return model, names
+    return laugh, kinds, names
 
 
 def load_agent_model(source: str | os.PathLike[str], *, backend: str = "auto") -> AgentModel:
@@ -259,8 +274,7 @@ def load_agent_model(source: str | os.PathLike[str], *, backend: str = "auto") -
         except Exception as exc:  # onnx's and onnxruntime's own errors for a file that is not a model
             raise CheckpointError(f"{path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
         where = str(path)
-        kinds, names = _kinds(spec, where, session.actions)
-        actions = ActionModel.from_dict(spec["action_model"])
+        actions, kinds, names = _actions(spec, where, session.actions)
         return AgentModel(session, _features(spec, where), actions, where, spec, kinds, names)
     folder = path / "model" if (path / "model" / "model.json").is_file() else path
     if backend == "onnx":
@@ -273,6 +287,5 @@ def load_agent_model(source: str | os.PathLike[str], *, backend: str = "auto") -
     spec = dict(_spec_of_folder(folder, meta))
     spec["network"] = meta.get("network")
     where = str(folder / "model.json")
-    kinds, names = _kinds(spec, where, net.config.actions)
-    actions = ActionModel.from_dict(spec["action_model"])
+    actions, kinds, names = _actions(spec, where, net.config.actions)
     return AgentModel(TorchBackend(net), _features(spec, where), actions, str(path), spec, kinds, names)

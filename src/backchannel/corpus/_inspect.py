@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from backchannel.actions import ACTION_KINDS as KIND_NAMES
+from backchannel.actions import CORPUS_EVENT, step_span
 from backchannel.corpus._model import EVENT_KINDS, Corpus, Dialog, EventKind, Speaker
-from backchannel.kinds import ACTION_KINDS as KIND_NAMES
-from backchannel.kinds import CORPUS_EVENT
 
 __all__ = [
     "ABSENT",
@@ -46,7 +46,7 @@ ACTION_EVENT_KIND: Mapping[str, EventKind] = MappingProxyType(CORPUS_EVENT)
 corpus's ``backchannel`` event: a short verbal backchannel ("mm-hmm", "yeah") the readers find with their
 lexicon; the other kinds have the same name in both."""
 ACTION_KINDS: tuple[str, ...] = KIND_NAMES
-"""The action kinds (:data:`backchannel.kinds.ACTION_KINDS`), in the order ``inspect`` reports them."""
+"""The action kinds (:data:`backchannel.actions.ACTION_KINDS`), in the order ``inspect`` reports them."""
 
 LEARNABLE_MIN_BOUTS = 20
 """Fewest bouts of a kind for it to be ``learnable``: below this there are too few onsets to fit when an
@@ -67,9 +67,8 @@ def laugh_steps(dialog: Dialog, speaker_id: str, *, step_s: float = STEP_S) -> t
     n = int(dialog.duration / step_s)
     marked = np.zeros(n, bool)
     for e in dialog.speaker(speaker_id).of("laugh"):
-        a = int(np.floor(e.start / step_s))
-        b = int(np.ceil(e.end / step_s)) if e.end > e.start else a + 1
-        marked[max(0, a) : min(n, b)] = True
+        first, last = step_span(e.start, e.end, step_s, n)
+        marked[first:last] = True
     return int(marked.sum()), n
 
 

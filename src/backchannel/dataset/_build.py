@@ -28,6 +28,7 @@ import numpy as np
 from backchannel._io import atomic_binary, atomic_path, atomic_write_text, remove_temporaries
 from backchannel._version import __version__
 from backchannel._workers import default_workers, in_parallel, worker_pool
+from backchannel.actions import CORPUS_EVENT, ActionsConfig, logged_actions
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.corpus import Corpus, Dialog, Problem, read_corpus
 from backchannel.dataset._reward import (
@@ -51,7 +52,6 @@ from backchannel.dataset._store import (
 )
 from backchannel.errors import BackchannelError, DataError, ParameterError
 from backchannel.features import extract_states
-from backchannel.kinds import CORPUS_EVENT, KindsConfig, logged_kinds
 from backchannel.reward import CE_KINDS
 
 __all__ = ["DatasetConfig", "build_dataset", "corpus_fingerprint", "missing_kinds"]
@@ -67,7 +67,7 @@ class DatasetConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     folds: Literal["session", "speaker"] = "session"
     """leave one session out (IEMOCAP: 5 folds, 4:1), or leave one speaker out"""
-    kinds: KindsConfig = field(default_factory=KindsConfig)
+    kinds: ActionsConfig = field(default_factory=ActionsConfig)
     """the agent's backchannel kinds (``[kinds] actions = ["laugh"]``, the default, is the paper's action)"""
     store: StoreConfig = field(default_factory=StoreConfig)
     """the states' layout on disk (``[store] shard_rows``, ``states = "float16"``); one float32 file by default"""
@@ -80,7 +80,7 @@ class DatasetConfig:
         """JSON-ready; ``kinds`` only when it is more than laughs, so a laugh dataset keeps its identity
         (its hash, the caches keyed by it) from before there were kinds."""
         out = {"features": self.features.to_dict(), "reward": self.reward.to_dict(), "folds": self.folds}
-        if self.kinds != KindsConfig():
+        if self.kinds != ActionsConfig():
             out["kinds"] = self.kinds.to_dict()
         if self.store != StoreConfig():  # likewise: the default layout keeps the hash of before there were layouts
             out["store"] = self.store.to_dict()
@@ -107,7 +107,7 @@ class DatasetConfig:
         folds = data.get("folds", "session")
         if folds not in ("session", "speaker"):
             raise ParameterError(f"folds={folds!r}: expected session|speaker")
-        kinds_config = _table(data, "kinds", KindsConfig.from_dict)
+        kinds_config = _table(data, "kinds", ActionsConfig.from_dict)
         store = _table(data, "store", StoreConfig.from_dict)
         return cls(features=features, reward=reward, folds=folds, kinds=kinds_config, store=store)
 
@@ -202,7 +202,7 @@ def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, 
     speaking = agent_speaking(dialog.speaker(agent), n_steps=n_steps, step_s=f.step_seconds)
     if config.kinds.multi:
         bouts = {k: [(e.start, e.end) for e in dialog.speaker(agent).of(CORPUS_EVENT[k])] for k in config.kinds.actions}
-        actions = logged_kinds(bouts, speaking, config=config.kinds, n_steps=n_steps, step_s=f.step_seconds)[first:]
+        actions = logged_actions(bouts, speaking, config=config.kinds, n_steps=n_steps, step_s=f.step_seconds)[first:]
     else:
         actions = actions_of(dialog.speaker(agent), n_steps=n_steps, step_s=f.step_seconds)[first:]
     kinds = events_per_step(

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from backchannel.actions import step_span
 from backchannel.corpus import Dialog, Event, Speaker
 from backchannel.reward import CE_KINDS, MUTUAL_KINDS, RewardConfig, pace
 
@@ -116,9 +117,8 @@ def actions_of(speaker: Speaker, *, n_steps: int, step_s: float) -> np.ndarray:
     """1 at every step that the speaker's laugh overlaps, else 0: (n_steps,) uint8."""
     a = np.zeros(n_steps, np.uint8)
     for e in speaker.of("laugh"):
-        first = int(math.floor(e.start / step_s + 1e-6))
-        last = int(math.ceil(e.end / step_s - 1e-6)) if e.end > e.start else first + 1
-        a[max(0, first) : min(n_steps, max(last, first + 1))] = 1
+        first, last = step_span(e.start, e.end, step_s, n_steps)
+        a[first:last] = 1
     return a
 
 

@@ -29,9 +29,9 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from backchannel.actions import KindsConfig
 from backchannel.dataset._rows import ShardedRows
 from backchannel.errors import CheckpointError, DataError, ParameterError
-from backchannel.kinds import KindsConfig
 from backchannel.reward import CE_KINDS, RewardConfig, counted_events
 
 __all__ = ["FORMAT", "SHARDS", "STORE_FILES", "VERSION", "Dataset", "Trajectory", "read_marker", "remove_store"]

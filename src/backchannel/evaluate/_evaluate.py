@@ -195,7 +195,7 @@ def _behavior(
         mean, std = ds.normalization(fold)
         actions = np.asarray(ds.actions[train_rows])
         if onsets_at is not None:
-            elapsed, silent = gate_trace(actions, np.array([t.length for t in train]))
+            _, elapsed, silent = gate_trace(actions, np.array([t.length for t in train]))
             ready = (elapsed == 0) & (silent >= onsets_at)
             train_rows, actions = train_rows[ready], actions[ready]
         what = "onsets at ready" if onsets_at is not None else "training"
@@ -228,7 +228,7 @@ def _onset_hazard(
         """Rows, logged actions, steps since the last laugh, ready steps, trajectory index."""
         rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
         actions = np.asarray(ds.actions[rows])
-        elapsed, silent = gate_trace(actions, np.array([t.length for t in trajectories]))
+        _, elapsed, silent = gate_trace(actions, np.array([t.length for t in trajectories]))
         which = np.repeat(np.arange(len(trajectories)), [t.length for t in trajectories])
         return rows, actions, silent, (elapsed == 0) & (silent >= gap), which
 
@@ -354,7 +354,7 @@ def _evaluate(
     train_lengths = np.array([t.length for t in train]) if train else lengths
     model = ActionModel.fit(np.asarray(ds.actions[train_rows]), train_lengths, config=c.action_model, step_s=step_s)
     bout = c.action_model.kind == "bout"
-    elapsed, silent = gate_trace(actions, lengths)
+    _, elapsed, silent = gate_trace(actions, lengths)
     ready = (elapsed == 0) & (silent >= model.gap)
 
     origin = None

@@ -4,7 +4,7 @@ the same estimators, and (simulated corpus) the truth of the same policies on th
 The laugh pipeline (:mod:`backchannel.evaluate._evaluate`) is untouched; this is its K-action twin for a
 dataset built with ``[kinds] actions = [...]``. It reads top to bottom:
 
-1. the action model of the training split (:class:`backchannel.kinds.KindModel`: each kind's lengths and
+1. the action model of the training split (:class:`backchannel.actions.ActionModel`: each kind's lengths and
    onset rate) and the gate's state at every logged test row;
 2. the behaviour's onset propensity at ready rows, a softmax over none and the kinds, chosen by held-out
    log-loss between the data's constant rates and a multinomial logistic regression on the states (the
@@ -36,17 +36,16 @@ import torch
 
 from backchannel._io import atomic_write_text
 from backchannel._standardize import standardize
-from backchannel.actions import ActionModelConfig
+from backchannel.actions import ActionModel, ActionsConfig, gate_trace
 from backchannel.dataset import Dataset
 from backchannel.errors import ParameterError
 from backchannel.evaluate._evaluate import _split_half, resolved_concordance, spearman, spearman_ceiling
 from backchannel.evaluate._ope import ESTIMATORS, OPEConfig, OPEData, estimate_many
 from backchannel.evaluate._targets import q_values
-from backchannel.kinds import KindGate, KindModel, kind_trace
 from backchannel.learn import load_policy
 from backchannel.learn._policy import KindChoice, KindNetworkPolicy
 
-__all__ = ["KindEvalConfig", "evaluate_kinds", "fit_kind_model", "fit_kind_onsets", "kind_policies", "realised_kinds"]
+__all__ = ["KindEvalConfig", "evaluate_kinds", "fit_kind_model", "fit_kind_onsets", "kind_policies"]
 
 
 @dataclass(frozen=True)
@@ -60,7 +59,7 @@ class KindEvalConfig:
     """rate policies: the greedy candidate kind chosen at this share of the ready steps"""
     per_kind: bool = True
     """add each kind alone (greedy over that kind only): does the choice of kind matter?"""
-    action_model: ActionModelConfig = field(default_factory=ActionModelConfig)
+    action_model: ActionsConfig = field(default_factory=ActionsConfig)
     onset: str = "auto"
     """behaviour onset propensity: constant, logistic, or auto (held-out log-loss)"""
     truth_per_trajectory: int = 8
@@ -86,17 +85,16 @@ def _features(ds: Dataset, rows: np.ndarray, speaking: np.ndarray, mean: np.ndar
     return np.concatenate([x, speaking[:, None].astype(np.float32)], axis=1)
 
 
-def fit_kind_model(ds: Dataset, fold: int, config: ActionModelConfig | None = None) -> KindModel:
+def fit_kind_model(ds: Dataset, fold: int, config: ActionsConfig | None = None) -> ActionModel:
     """The action model of fold ``fold``'s training split (the test split when there is none, as for
     laughs): each kind's lengths and onset rate."""
     train = ds.split(fold, "train") or ds.split(fold, "test")
     rows = _rows(train)
-    return KindModel.fit(
+    return ActionModel.fit(
         np.asarray(ds.actions[rows]),
         np.array([t.length for t in train]),
         ds.agent_speaking(rows),
-        kinds=ds.kinds,
-        config=config,
+        config=(config or ActionsConfig()).with_kinds(ds.kinds),
         step_s=train[0].step_s,
     )
 
@@ -136,7 +134,7 @@ def _log_loss(p: np.ndarray, y: np.ndarray) -> float:
 
 
 def fit_kind_onsets(
-    ds: Dataset, fold: int, model: KindModel, *, method: str = "auto", sample: int = 200_000, seed: int = 0
+    ds: Dataset, fold: int, model: ActionModel, *, method: str = "auto", sample: int = 200_000, seed: int = 0
 ) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], dict[str, Any]]:
     """The behaviour's onset propensity at free rows: predict(rows, speaking) -> (N, K) P(start kind k).
 
@@ -152,7 +150,7 @@ def fit_kind_onsets(
     def free_rows(trajectories: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = _rows(trajectories)
         codes = np.asarray(ds.actions[rows], np.int64)
-        current, _, silent = kind_trace(codes, np.array([t.length for t in trajectories]))
+        current, _, silent = gate_trace(codes, np.array([t.length for t in trajectories]))
         speaking = ds.agent_speaking(rows)
         ready = model.ready(current, silent, speaking).any(axis=1)
         keep = np.flatnonzero(ready)
@@ -211,37 +209,6 @@ def kind_policies(
     return policies
 
 
-def realised_kinds(
-    model: KindModel,
-    choose: Callable[[np.ndarray, np.ndarray], np.ndarray],
-    lengths: np.ndarray,
-    speaking: np.ndarray,
-    *,
-    deterministic: bool = False,
-    seed: int = 0,
-) -> np.ndarray:
-    """(K + 1,) the share of steps a policy would spend in each action, acting through the gate over the
-    logged trajectories (its choices ``choose(rows_now) -> codes`` given the gate's allowed mask)."""
-    rng = np.random.default_rng(seed)
-    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    gate = KindGate(model)
-    gate.reset(len(lengths))
-    counts = np.zeros(model.k + 1)
-    for t in range(int(np.max(lengths))):
-        live = np.flatnonzero(lengths > t)
-        rows = offsets[live] + t
-        allowed = model.ready(gate.current[live], gate.silent[live], speaking[rows])
-        choice = choose(rows, allowed)
-        onset = model.chosen_onset(choice) if deterministic else model.target_onset(choice)
-        p = model.probabilities(onset, gate.current[live], gate.elapsed[live], gate.silent[live], speaking[rows])
-        a = model.act(p, rng.random(len(live)))
-        full = np.zeros(len(lengths), np.int64)  # a finished trajectory's gate is never read again
-        full[live] = a
-        gate.observe(full)
-        counts += np.bincount(a, minlength=model.k + 1)
-    return np.asarray(counts / counts.sum())
-
-
 @dataclass(frozen=True)
 class _Chooser:
     """A policy's choice at logged rows given the allowed kinds: ``(rows, allowed) -> codes``."""
@@ -258,7 +225,7 @@ class _Never:
 
     needs_observation = False
 
-    def __init__(self, model: KindModel) -> None:
+    def __init__(self, model: ActionModel) -> None:
         self.world_codes = model.world_codes
         self.k = model.k
 
@@ -306,7 +273,7 @@ def evaluate_kinds(
     step_s = test[0].step_s
     model = fit_kind_model(ds, fold, c.action_model)
     names = ds.action_names
-    current, elapsed, silent = kind_trace(codes, lengths)
+    current, elapsed, silent = gate_trace(codes, lengths)
     allowed = model.ready(current, silent, speaking)
     opc = dataclasses.replace(c.ope, window=ds.reward_config.window_steps(step_s), window_s=ds.reward_config.window_s)
     root.mkdir(parents=True, exist_ok=True)
@@ -346,7 +313,7 @@ def evaluate_kinds(
         for policy in kind_policies(q, allowed, shares=c.shares, per_kind=c.per_kind, names=names):
             choice = policy.choice(q, allowed)
             pi = model.probabilities(model.target_onset(choice), current, elapsed, silent, speaking)
-            share = realised_kinds(model, _Chooser(policy, q), lengths, speaking)
+            share = model.shares_of(model.realised_actions(_Chooser(policy, q), lengths, speaking))
             record = {
                 "choice": policy.to_dict(),
                 "realised_share": {n: float(v) for n, v in zip(names, share, strict=True)},

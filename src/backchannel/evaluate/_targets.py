@@ -26,7 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from backchannel.actions import ActionModel, BoutGate
+from backchannel.actions import ActionModel, Gate
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
 from backchannel.learn import QNetwork
@@ -133,7 +133,7 @@ class GatedPolicy:
 
     def __init__(self, model: ActionModel, onset: object) -> None:
         self.model, self.onset = model, onset
-        self.gate = BoutGate(model)
+        self.gate = Gate(model)
 
     def reset(self, n: int) -> None:
         self.gate.reset(n)

@@ -16,9 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from backchannel.actions import ActionModel, BoutGate
+from backchannel.actions import ActionModel, Gate
 from backchannel.errors import ParameterError
-from backchannel.kinds import KindGate, KindModel
 from backchannel.learn._networks import QNetwork
 from backchannel.learn._step import NetworkStep
 
@@ -80,7 +79,7 @@ class NetworkPolicy:
     ) -> None:
         self.net, self.policy, self.deterministic = net, policy, deterministic
         self.model = model if model is not None and model.config.kind == "bout" else None
-        self.gate = BoutGate(self.model) if self.model is not None else None
+        self.gate = Gate(self.model) if self.model is not None else None
         self.network = NetworkStep(net)  # the network's own function, stepped in NumPy (small batches)
 
     def reset(self, n: int) -> None:
@@ -162,7 +161,7 @@ class KindNetworkPolicy:
     def __init__(
         self,
         net: QNetwork,
-        model: KindModel,
+        model: ActionModel,
         *,
         choice: KindChoice | None = None,
         deterministic: bool = False,
@@ -173,7 +172,7 @@ class KindNetworkPolicy:
             )
         self.net, self.model, self.deterministic = net, model, deterministic
         self.choose = choice or KindChoice("greedy")
-        self.gate = KindGate(model)
+        self.gate = Gate(model)
         self.network = NetworkStep(net)
         self.world_codes = model.world_codes
 

@@ -626,7 +626,6 @@ def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any
     kinds, each kind's, and the action names, beside the laugh model's defaults).
     """
     from backchannel.actions import ActionModel
-    from backchannel.kinds import KindModel
 
     step_s = trajectories[0].step_s if trajectories else 0.025
     model = ActionModel(step_s=step_s)
@@ -639,7 +638,7 @@ def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any
         rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
         codes, lengths = np.asarray(ds.actions[rows]), np.array([t.length for t in trajectories])
         if ds.kinds.multi:
-            kinds = KindModel.fit(codes, lengths, ds.agent_speaking(rows), kinds=ds.kinds, step_s=step_s)
+            kinds = ActionModel.fit(codes, lengths, ds.agent_speaking(rows), config=ds.kinds, step_s=step_s)
             spec["kind_model"] = kinds.to_dict()
             spec["actions"] = list(ds.action_names)
         else:

@@ -87,7 +87,7 @@ def _laugh_candidates(runs: list[Path], dataset: Path, fold: int) -> dict[str, A
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
     lengths = np.array([t.length for t in test])
     actions = np.asarray(ds.actions[rows])
-    elapsed, silent = gate_trace(actions, lengths)
+    _, elapsed, silent = gate_trace(actions, lengths)
     ready = (elapsed == 0) & (silent >= model.gap)
     rate = float(np.mean(actions))
     out: dict[str, Any] = {}
@@ -109,9 +109,9 @@ def _fold(
     log: Callable[[str], None],
     progress: bool,
 ) -> dict[str, Any]:
+    from backchannel.actions import KindModel, KindsConfig
     from backchannel.dataset import Dataset
     from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_model
-    from backchannel.kinds import KindModel, KindsConfig
     from backchannel.learn import train_many
     from backchannel.sim._kinds import KindOracle
 
@@ -205,9 +205,9 @@ def _deploy(
     progress: bool,
 ) -> dict[str, Any]:
     """The headline policies acting on their choices over new dialogs of the test session(s)."""
+    from backchannel.actions import KindModel
     from backchannel.dataset import Dataset
     from backchannel.evaluate._truth import _places, simulated_origin
-    from backchannel.kinds import KindModel
     from backchannel.learn import load_policy
     from backchannel.learn._policy import KindChoice, KindNetworkPolicy
     from backchannel.sim._kinds import KindOracle
@@ -427,8 +427,8 @@ def beyond_laughs(
     """Run the experiment of several kinds into ``out`` (resuming what is there); returns ``out/beyond_laughs.md``.
 
     ``progress`` shows bars over the corpus, the trainings, the truth's replays and the deployments."""
+    from backchannel.actions import ACTION_KINDS, KindsConfig
     from backchannel.dataset import DatasetConfig, build_dataset
-    from backchannel.kinds import ACTION_KINDS, KindsConfig
     from backchannel.sim import SimConfig, simulate_corpus
     from backchannel.sim._corpus import _complete
 

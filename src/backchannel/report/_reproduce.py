@@ -205,7 +205,7 @@ def reproduce(
 
     # 3. evaluation of every fold, and 4. the paper's protocol beside it (per-step 0.95 / 0.05 policies,
     # per-step kNN, step-wise WIS; no truth): independent jobs, the ones with ground truth first
-    from backchannel.actions import ActionModelConfig
+    from backchannel.actions import ActionsConfig
     from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig
 
     jobs: list[tuple[str, str, list[Path], int, Path, EvaluateConfig, bool]] = []
@@ -230,7 +230,7 @@ def reproduce(
             ope=OPEConfig(),
             estimators=("step_wis", "trajectory_wis"),
             headline="step_wis",
-            action_model=ActionModelConfig(kind="step"),
+            action_model=ActionsConfig(model="step"),
             behavior_source="knn",
             references=False,
             compare_oracle=False,

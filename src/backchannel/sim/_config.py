@@ -202,7 +202,7 @@ class SimConfig:
             value = getattr(self, name)
             if not 0 <= value <= 1:
                 raise ParameterError(f"SimConfig.{name}={value!r} must be a probability in [0, 1]")
-        from backchannel.kinds import ACTION_KINDS
+        from backchannel.actions import ACTION_KINDS
 
         if (
             "laugh" not in self.kinds

@@ -14,7 +14,7 @@ Episodes are whole dialogs (``minutes``); their end is a truncation, never a ter
 observation comes after 1 s of history (the agent silent until then).
 
 In the world of several kinds (``SimConfig(kinds=...)``) the action space is ``Discrete(K + 1)``: 0 is
-none and k is ``config.kinds[k - 1]`` (the codes of :class:`backchannel.kinds.KindsConfig` with
+none and k is ``config.kinds[k - 1]`` (the codes of :class:`backchannel.actions.ActionsConfig` with
 ``actions = config.kinds``), and ``info`` also names the kind the agent performs and the user's opening
 (``"doing"``, ``"opening"``: a kind's name or ``"none"``; an array of them, one per dialog, from the vector
 environment).

@@ -1,6 +1,6 @@
 """Reference policies of several backchannel kinds for the world of several kinds (oracles, random bouts).
 
-They act through :class:`backchannel.kinds.KindGate` exactly as a learned policy does and return
+They act through :class:`backchannel.actions.Gate` exactly as a learned policy does and return
 (N, K + 1) probabilities over their own codes, with ``world_codes`` (their model's) mapping them to
 the world's, so :func:`backchannel.sim._truth.draw_actions` runs them.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from backchannel.kinds import KindGate, KindModel
+from backchannel.actions import ActionModel, Gate
 from backchannel.sim._world import LAUGH
 
 __all__ = ["KindOracle", "RandomKinds"]
@@ -18,9 +18,9 @@ __all__ = ["KindOracle", "RandomKinds"]
 class _GatedKinds:
     needs_observation = False
 
-    def __init__(self, model: KindModel) -> None:
+    def __init__(self, model: ActionModel) -> None:
         self.model = model
-        self.gate = KindGate(model)
+        self.gate = Gate(model)
         self.world_codes = model.world_codes
 
     def reset(self, n: int) -> None:
@@ -46,7 +46,7 @@ class KindOracle(_GatedKinds):
     laugh opportunity), if that kind is among its own; ``wrong`` starts the first other kind it has
     instead (a chooser that times well and chooses badly)."""
 
-    def __init__(self, model: KindModel, *, wrong: bool = False) -> None:
+    def __init__(self, model: ActionModel, *, wrong: bool = False) -> None:
         super().__init__(model)
         self.wrong = wrong
 

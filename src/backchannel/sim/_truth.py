@@ -25,7 +25,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from backchannel.actions import ActionModel, ActionModelConfig, BoutGate
+from backchannel.actions import ActionModel, ActionsConfig, Gate, draw
 from backchannel.reward import RewardConfig, counted_events
 from backchannel.sim._config import SimConfig
 from backchannel.sim._world import StepOut, World
@@ -88,13 +88,11 @@ def draw_actions(policy: SimPolicy, view: PolicyView, u: np.ndarray) -> np.ndarr
     returns (N, K + 1) probabilities over its own codes and has ``world_codes`` (K + 1,) mapping them
     to the world's (:data:`backchannel.sim._world.WORLD_CODE`); the code is drawn by inverse CDF.
     """
-    from backchannel.kinds import draw_codes
-
     probs = np.asarray(policy(view), np.float64)
     if probs.ndim == 1:
         return (u < probs).astype(np.int64)
     codes: np.ndarray = np.asarray(policy.world_codes, np.int64)  # type: ignore[attr-defined]
-    return np.asarray(codes[draw_codes(probs, u)])
+    return np.asarray(codes[draw(probs, u)])
 
 
 def reward_of(config: SimConfig, reward: RewardConfig | None) -> RewardConfig:
@@ -157,7 +155,7 @@ class AlwaysNever:
 
 def _default_model(config: SimConfig) -> ActionModel:
     """Laughs as the world's recorded persons laugh: its log-normal lengths, its merge gap."""
-    c = ActionModelConfig(lengths="lognormal", median_s=config.laugh_median_s, min_gap_s=config.laugh_merge_s)
+    c = ActionsConfig(lengths="lognormal", median_s=config.laugh_median_s, min_gap_s=config.laugh_merge_s)
     return ActionModel(c, config.step_s)
 
 
@@ -173,7 +171,7 @@ class BoutPolicy:
     def __init__(self, config: SimConfig, *, model: ActionModel | None = None) -> None:
         self.c = config
         self.model = model or _default_model(config)
-        self.gate = BoutGate(self.model)
+        self.gate = Gate(self.model)
 
     def reset(self, n: int) -> None:
         self.gate.reset(n)

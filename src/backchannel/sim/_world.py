@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from backchannel.actions import ACTION_KINDS
 from backchannel.errors import ParameterError
-from backchannel.kinds import ACTION_KINDS
 from backchannel.reward import CE_KINDS
 from backchannel.sim._config import SimConfig
 
@@ -32,7 +32,7 @@ _K = 24  # uniforms per row per step
 U_NOD, U_SHAKE, U_SMILE, U_BC, U_GAZE, U_SPONT = 11, 13, 15, 17, 19, 21  # two columns each (persons 0 and 1)
 U_PAUSE = 10  # a plain turn's internal pause: whether and where (used only by the world of several kinds)
 _KIND = {kind: k for k, kind in enumerate(CE_KINDS)}
-# the codes of the backchannel kinds (their place in backchannel.kinds.ACTION_KINDS + 1; 0 is none)
+# the codes of the backchannel kinds (their place in backchannel.actions.ACTION_KINDS + 1; 0 is none)
 WORLD_CODE = {kind: i + 1 for i, kind in enumerate(ACTION_KINDS)}
 LAUGH, NOD, SHAKE, SMILE, VERBAL = (WORLD_CODE[k] for k in ("laugh", "nod", "head_shake", "smile", "verbal"))
 _PRIORITY = (LAUGH, VERBAL, SHAKE, NOD, SMILE)  # what a person "does" when several bouts overlap
@@ -685,7 +685,7 @@ def behavior_laugh_propensity(
     )
     a = np.asarray(actions, np.uint8)
     n = len(a)
-    elapsed, silent = gate_trace(a, np.array([n]))
+    _, elapsed, silent = gate_trace(a, np.array([n]))
     t = first_step + np.arange(n)
     starts = np.sort(np.asarray(opportunity_starts, np.int64))
     idx = np.searchsorted(starts, t, side="right") - 1
