@@ -16,8 +16,7 @@ import time
 import numpy as np
 
 from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig
-from backchannel.sim import SimConfig
-from backchannel.sim._kinds import KindOracle, RandomKinds
+from backchannel.sim import Never, Oracle, RandomBouts, SimConfig
 from backchannel.sim._truth import deployed_values_many
 
 
@@ -31,11 +30,11 @@ def main() -> None:
     full = ActionModel(ActionsConfig(actions=ACTION_KINDS))
     policies = {
         "behaviour": None,
-        "oracle: 5 kinds": KindOracle(full),
-        "oracle: laughs only": KindOracle(ActionModel(ActionsConfig())),
-        "oracle timing, wrong kind": KindOracle(full, wrong=True),
-        "random bouts of every kind": RandomKinds(full),
-        "never": RandomKinds(ActionModel(ActionsConfig(), base_onset=(1e-12,))),
+        "oracle: 5 kinds": Oracle(model=full, onset=0.4),
+        "oracle: laughs only": Oracle(model=ActionModel(ActionsConfig()), onset=0.4),
+        "oracle timing, wrong kind": Oracle(model=full, onset=0.4, wrong=True),
+        "random bouts of every kind": RandomBouts(model=full, fraction=None),
+        "never": Never(),
     }
     started = time.perf_counter()
     values = deployed_values_many(list(policies.values()), config=world, dialogs=args.dialogs, seed=args.seed)

@@ -112,13 +112,14 @@ def test_random_policy_laughs_at_the_requested_rate() -> None:
     n = 16
     policy.reset(n)
     from backchannel.sim import PolicyView
+    from backchannel.sim._policies import draw_actions
 
     world = World(c, [session_persons(c, 0, 0)] * n, list(range(n)), controlled=np.tile([False, True], (n, 1)))
     out = world.step(np.zeros(n))
     laughed = []
     rng = np.random.default_rng(0)
     for _ in range(c.n_steps):
-        p = policy(PolicyView(None, out, np.zeros(n, np.int64), world.t.copy()))
-        out = world.step((rng.random(n) < p).astype(np.int64))
+        view = PolicyView(None, out, np.zeros(n, np.int64), world.t.copy())
+        out = world.step(draw_actions(policy, view, rng.random(n)))
         laughed.append(out.laughing[:, 1])
     assert 0.010 <= np.mean(laughed) <= 0.020

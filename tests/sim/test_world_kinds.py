@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig
+from backchannel.sim import Oracle, RandomBouts
 from backchannel.sim._config import SimConfig
-from backchannel.sim._kinds import KindOracle, RandomKinds
 from backchannel.sim._people import session_persons
 from backchannel.sim._truth import deployed_values_many
 from backchannel.sim._world import NOD, SHAKE, SMILE, VERBAL, World
@@ -58,7 +58,13 @@ def test_choosing_the_kind_matters_to_the_true_value() -> None:
     full = ActionModel(ActionsConfig(actions=ACTION_KINDS))
     laugh = ActionModel(ActionsConfig(actions=("laugh",)))
     v = deployed_values_many(
-        [None, KindOracle(full), KindOracle(laugh), KindOracle(full, wrong=True), RandomKinds(full)],
+        [
+            None,
+            Oracle(model=full, onset=0.4),
+            Oracle(model=laugh, onset=0.4),
+            Oracle(model=full, onset=0.4, wrong=True),
+            RandomBouts(model=full, fraction=None),
+        ],
         config=world,
         dialogs=40,
         seed=2,

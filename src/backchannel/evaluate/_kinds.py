@@ -220,24 +220,6 @@ class _Chooser:
         return self.policy.choice(self.q[rows], allowed)
 
 
-class _Never:
-    """The reference that never backchannels (K-kind codes, for the truth)."""
-
-    needs_observation = False
-
-    def __init__(self, model: ActionModel) -> None:
-        self.world_codes = model.world_codes
-        self.k = model.k
-
-    def reset(self, n: int) -> None:
-        self.n = n
-
-    def __call__(self, view: Any) -> np.ndarray:
-        out = np.zeros((len(view.user), self.k + 1))
-        out[:, 0] = 1.0
-        return out
-
-
 def evaluate_kinds(
     runs: Sequence[str | os.PathLike[str]],
     dataset_path: str | os.PathLike[str],
@@ -256,7 +238,7 @@ def evaluate_kinds(
     same windows beside the evaluated ones (``results["extra_truth"]``; no estimates: they need not be
     policies of the logged state's K actions). ``progress`` shows the truth's replay as bars.
     """
-    from backchannel.sim._kinds import RandomKinds
+    from backchannel.sim import Never, RandomBouts
 
     c = config or KindEvalConfig()
     root = Path(out)
@@ -322,7 +304,7 @@ def evaluate_kinds(
             entry["policies"][policy.name] = record
             wanted.append((name, policy.name, KindNetworkPolicy(net, model, choice=policy)))
         results["runs"][name] = entry
-    refs: dict[str, Any] = {"random-bouts": RandomKinds(model), "never": _Never(model)}
+    refs: dict[str, Any] = {"random-bouts": RandomBouts(model=model, fraction=None), "never": Never(model)}
     entry = {"path": None, "model": "reference", "policies": {}}
     pi_random = model.probabilities(np.broadcast_to(model.h0, (len(rows), model.k)), current, elapsed, silent, speaking)
     never = np.zeros((len(rows), model.k))

@@ -113,7 +113,7 @@ def _fold(
     from backchannel.dataset import Dataset
     from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_model
     from backchannel.learn import train_many
-    from backchannel.sim._kinds import KindOracle
+    from backchannel.sim import Oracle
 
     runs: dict[str, list[Path]] = {"kinds": [], "laugh": []}
     for key, path in (("kinds", kinds_ds), ("laugh", laugh_ds)):
@@ -137,9 +137,9 @@ def _fold(
         laugh_model = KindModel(KindsConfig(), base_onset=(model.base_onset[laugh],), lengths=(model.lengths[laugh],))
         laughs = _laugh_candidates(runs["laugh"], laugh_ds, fold)
         extra = {
-            "oracle: 5 kinds": KindOracle(model),
-            "oracle: laughs only": KindOracle(laugh_model),
-            "oracle timing, wrong kind": KindOracle(model, wrong=True),
+            "oracle: 5 kinds": Oracle(model=model, onset=4 * model.config.onset_rate),
+            "oracle: laughs only": Oracle(model=laugh_model, onset=4 * laugh_model.config.onset_rate),
+            "oracle timing, wrong kind": Oracle(model=model, onset=4 * model.config.onset_rate, wrong=True),
             **laughs,
         }
         evaluation = KindEvalConfig(truth_per_trajectory=config.truth_per_trajectory)
@@ -210,7 +210,7 @@ def _deploy(
     from backchannel.evaluate._truth import _places, simulated_origin
     from backchannel.learn import load_policy
     from backchannel.learn._policy import KindChoice, KindNetworkPolicy
-    from backchannel.sim._kinds import KindOracle
+    from backchannel.sim import Oracle
     from backchannel.sim._truth import deployed_values_many
 
     ds = Dataset(kinds_ds)
@@ -229,7 +229,7 @@ def _deploy(
         best = laughs[picks.laugh]
         best.deterministic = True
         policies[f"{picks.laugh} (best laugh-only by truth)"] = best
-    policies["oracle: 5 kinds"] = KindOracle(model)
+    policies["oracle: 5 kinds"] = Oracle(model=model, onset=4 * model.config.onset_rate)
     sessions = sorted({place.session for place in _places(ds.split(fold, "test"), origin.config)})
     log(f"fold {fold}: {len(policies)} policies deployed over {config.deploy_dialogs} new dialogs")
     values = deployed_values_many(

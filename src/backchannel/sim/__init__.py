@@ -8,16 +8,18 @@ put an agent in it; ``deployed_value`` and ``branch_value`` give a policy's true
 from backchannel.sim._config import SimConfig
 from backchannel.sim._corpus import HIDDEN, dialog_ids, simulate_corpus, simulate_dialogs
 from backchannel.sim._env import ENV_ID, BackchannelEnv, BackchannelVectorEnv, register_envs
-from backchannel.sim._truth import (
-    AlwaysNever,
+from backchannel.sim._policies import (
     BoutPolicy,
     CallablePolicy,
-    Estimate,
-    OraclePolicy,
+    Never,
+    Oracle,
     PolicyView,
     RandomBouts,
     RestrictedOracle,
     SimPolicy,
+)
+from backchannel.sim._truth import (
+    Estimate,
     branch_value,
     branch_values,
     branch_values_many,
@@ -32,6 +34,9 @@ from backchannel.sim._world import EventLog, PersonParams, StepOut, World, behav
 
 register_envs()
 
+AlwaysNever = Never  # deprecated names of the laugh-only references (one release)
+OraclePolicy = Oracle
+
 __all__ = [
     "ENV_ID",
     "HIDDEN",
@@ -42,6 +47,8 @@ __all__ = [
     "CallablePolicy",
     "Estimate",
     "EventLog",
+    "Never",
+    "Oracle",
     "OraclePolicy",
     "PersonParams",
     "PolicyView",

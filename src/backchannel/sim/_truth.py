@@ -1,9 +1,7 @@
-"""Ground truth: the true value of a laugh policy in the simulated world, with Monte Carlo intervals.
+"""Ground truth: the true value of a policy in the simulated world, with Monte Carlo intervals.
 
-A *policy* maps what it sees at each step to P(laugh). It is called once per step for a batch of
-rows, ``policy(view) -> (N,) probabilities``, where ``view`` carries the 209-dim observation (when the
-policy asks for it, ``needs_observation = True``) and, for the oracles the checks need, the world's
-hidden state. ``policy.reset(n)`` starts n new dialogs (recurrent policies clear their memory).
+A policy (:mod:`backchannel.sim._policies`) is called once per step for a batch of rows and gives the
+probabilities of its actions; the world acts on the codes drawn from them.
 
 The value of a policy at a step is the discounted return over the next ``horizon`` steps,
 ``sum_k gamma^k r_{t+k}``, with ``r`` the pace of connection events in ``[t, t + 15 s)`` (truncated
@@ -21,27 +19,18 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from backchannel.actions import ActionModel, ActionsConfig, Gate, draw
 from backchannel.reward import RewardConfig, counted_events
 from backchannel.sim._config import SimConfig
+from backchannel.sim._policies import PolicyView, SimPolicy, as_policy, draw_actions
 from backchannel.sim._world import StepOut, World
 
 __all__ = [
-    "AlwaysNever",
-    "CallablePolicy",
-    "as_policy",
-    "BoutPolicy",
     "BranchResult",
     "Estimate",
-    "OraclePolicy",
-    "PolicyView",
-    "RandomBouts",
-    "RestrictedOracle",
-    "SimPolicy",
     "branch_value",
     "branch_values",
     "branch_values_many",
@@ -54,47 +43,6 @@ __all__ = [
 ]
 
 
-@dataclass
-class PolicyView:
-    """What a policy may look at this step (rows of a batch)."""
-
-    observation: np.ndarray | None  # (N, 209) float32 state of the user's audio, if asked for
-    hidden: StepOut  # the world's last step (oracles only)
-    user: np.ndarray  # (N,) int: which person is the user in each row
-    t: np.ndarray  # (N,) int: step of each row
-
-    @property
-    def agent_laughing(self) -> np.ndarray:
-        """(N,) bool: whether the agent laughed at the last step (the action it took)."""
-        return np.asarray(self.hidden.laughing[np.arange(len(self.user)), 1 - self.user], bool)
-
-    @property
-    def agent_doing(self) -> np.ndarray:
-        """(N,) int: the backchannel the agent performed at the last step (``sim._world.WORLD_CODE``, 0 none)."""
-        if self.hidden.doing is None:
-            return self.agent_laughing.astype(np.int64)
-        return np.asarray(self.hidden.doing[np.arange(len(self.user)), 1 - self.user], np.int64)
-
-    @property
-    def agent_speaking(self) -> np.ndarray:
-        """(N,) bool: whether the agent's voice sounded at the last step."""
-        return np.asarray(self.hidden.speaking[np.arange(len(self.user)), 1 - self.user], bool)
-
-
-def draw_actions(policy: SimPolicy, view: PolicyView, u: np.ndarray) -> np.ndarray:
-    """The actions (world codes) a policy takes with uniforms ``u``.
-
-    A laugh policy returns P(laugh) (N,): laugh where ``u`` is below it. A policy of several kinds
-    returns (N, K + 1) probabilities over its own codes and has ``world_codes`` (K + 1,) mapping them
-    to the world's (:data:`backchannel.sim._world.WORLD_CODE`); the code is drawn by inverse CDF.
-    """
-    probs = np.asarray(policy(view), np.float64)
-    if probs.ndim == 1:
-        return (u < probs).astype(np.int64)
-    codes: np.ndarray = np.asarray(policy.world_codes, np.int64)  # type: ignore[attr-defined]
-    return np.asarray(codes[draw(probs, u)])
-
-
 def reward_of(config: SimConfig, reward: RewardConfig | None) -> RewardConfig:
     """The reward config the truth counts with: the dataset's, or the default with the world's window."""
     return reward if reward is not None else RewardConfig(window_s=config.reward_window_s)
@@ -105,140 +53,6 @@ def user_events(out: StepOut, user: np.ndarray | int, reward: RewardConfig) -> n
     users = np.broadcast_to(np.asarray(user), (out.events.shape[0],))
     ordered = np.where((users == 0)[:, None, None], out.events, out.events[:, :, ::-1])
     return counted_events(ordered, reward)
-
-
-class SimPolicy(Protocol):
-    """A laugh policy the simulator can run."""
-
-    needs_observation: bool
-
-    def reset(self, n: int) -> None: ...
-
-    def __call__(self, view: PolicyView) -> np.ndarray: ...
-
-
-class CallablePolicy:
-    """A plain function ``f(observations (N, 209)) -> P(laugh) (N,)`` as a :class:`SimPolicy`."""
-
-    needs_observation = True
-
-    def __init__(self, fn: object) -> None:
-        self.fn = fn
-
-    def reset(self, n: int) -> None:
-        self.n = n
-
-    def __call__(self, view: PolicyView) -> np.ndarray:
-        return np.asarray(self.fn(view.observation), dtype=np.float64).reshape(len(view.user))  # type: ignore[operator]
-
-
-def as_policy(policy: object) -> SimPolicy | None:
-    """``policy`` itself when it has ``reset`` and ``needs_observation``; a plain callable wrapped."""
-    if policy is None or (hasattr(policy, "reset") and hasattr(policy, "needs_observation")):
-        return policy  # type: ignore[return-value]
-    if callable(policy):
-        return CallablePolicy(policy)
-    raise TypeError(f"a policy must be callable, found {type(policy).__name__}")
-
-
-class AlwaysNever:
-    """Never laughs."""
-
-    needs_observation = False
-
-    def reset(self, n: int) -> None:
-        self.n = n
-
-    def __call__(self, view: PolicyView) -> np.ndarray:
-        return np.zeros(len(view.user))
-
-
-def _default_model(config: SimConfig) -> ActionModel:
-    """Laughs as the world's recorded persons laugh: its log-normal lengths, its merge gap."""
-    c = ActionsConfig(lengths="lognormal", median_s=config.laugh_median_s, min_gap_s=config.laugh_merge_s)
-    return ActionModel(c, config.step_s)
-
-
-class BoutPolicy:
-    """Laughs as a person performs them (:mod:`backchannel.actions`): onsets decided, human lengths, a gap.
-
-    Subclasses say the onset probability at ready steps (:meth:`start`); each call first observes the
-    agent's last action, so the gate knows whether it is laughing and for how long.
-    """
-
-    needs_observation = False
-
-    def __init__(self, config: SimConfig, *, model: ActionModel | None = None) -> None:
-        self.c = config
-        self.model = model or _default_model(config)
-        self.gate = Gate(self.model)
-
-    def reset(self, n: int) -> None:
-        self.gate.reset(n)
-
-    def start(self, view: PolicyView) -> np.ndarray:
-        raise NotImplementedError
-
-    def __call__(self, view: PolicyView) -> np.ndarray:
-        self.gate.observe(view.agent_laughing)
-        return self.gate.laugh_probability(np.asarray(self.start(view), np.float64))
-
-
-class RandomBouts(BoutPolicy):
-    """Laughs at random times, as long as humans do, so that about ``fraction`` of steps laugh."""
-
-    def __init__(
-        self, config: SimConfig, *, fraction: float = 0.015, seed: int = 0, model: ActionModel | None = None
-    ) -> None:
-        super().__init__(config, model=model)
-        mean = self.model.laugh_lengths.mean
-        # a cycle is a laugh (mean L), the gap G, and a geometric wait of mean 1 / h: f = L / (L + G + 1 / h)
-        wait = max(1.0, mean * (1 - fraction) / fraction - self.model.gap)
-        self.rate = 1.0 / wait
-
-    def start(self, view: PolicyView) -> np.ndarray:
-        return np.full(len(view.user), self.rate)
-
-
-class OraclePolicy(BoutPolicy):
-    """Sees the hidden opportunities: starts a laugh whenever one of the user's is open."""
-
-    def start(self, view: PolicyView) -> np.ndarray:
-        return np.asarray(view.hidden.opportunity[np.arange(len(view.user)), view.user], np.float64)
-
-
-class RestrictedOracle(BoutPolicy):
-    """Sees the humour cue only as far back as a 1-second state window reaches.
-
-    It laughs when the user's turn ends (the opportunity opens) only if the cue was audible in the
-    last ``window_s`` of the user's speech at strength ``threshold`` or more — the residue after a
-    cue, which is all that a memoryless policy on 1-second states can ever see.
-    """
-
-    def __init__(self, config: SimConfig, *, threshold: float = 0.2, window_s: float = 1.0) -> None:
-        super().__init__(config)
-        self.threshold = threshold
-        self.window = config.steps(window_s)
-
-    def reset(self, n: int) -> None:
-        super().reset(n)
-        self.history = np.zeros((n, self.window))
-        self.was_speaking = np.zeros(n, bool)
-        self.pending = np.zeros(n, bool)
-
-    def start(self, view: PolicyView) -> np.ndarray:
-        rows = np.arange(len(view.user))
-        cue = view.hidden.cue[rows, view.user]
-        speaking = view.hidden.speaking[rows, view.user]
-        self.history = np.roll(self.history, -1, axis=1)
-        self.history[:, -1] = cue
-        turn_ended = self.was_speaking & ~speaking
-        self.was_speaking = speaking
-        # the decision waits for a ready step: keep it until taken or the user speaks again
-        self.pending = (self.pending | (turn_ended & (self.history.max(axis=1) >= self.threshold))) & ~speaking
-        go = self.pending & self.gate.ready
-        self.pending &= ~go
-        return np.asarray(go, np.float64)
 
 
 @dataclass(frozen=True)
