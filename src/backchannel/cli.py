@@ -692,7 +692,7 @@ def _evaluate_config(
     onset_model: str,
 ) -> Any:
     """The EvaluateConfig the settings options say."""
-    from backchannel.actions import ActionModelConfig
+    from backchannel.actions import ActionsConfig
     from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OnsetConfig, OPEConfig
 
     if bootstrap < 0:
@@ -708,7 +708,7 @@ def _evaluate_config(
         "ope": OPEConfig(horizon=horizon, n_bootstrap=bootstrap),
         "behavior": behavior,
         "deployed_dialogs": deployed_dialogs,
-        "action_model": ActionModelConfig(kind=action_model),  # type: ignore[arg-type]
+        "action_model": ActionsConfig(model=action_model),  # type: ignore[arg-type]
         "behavior_source": behavior_source,
         "onset": OnsetConfig(model=onset_model),  # type: ignore[arg-type]
         "allow_other_fold": allow_other_fold,

@@ -10,11 +10,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from backchannel.kinds import KindsConfig
 
 from backchannel import DataError
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.dataset import ArrayTrajectory, Dataset, Manifest, dataset_from_arrays
-from backchannel.kinds import KindsConfig
 
 DATA = Path(__file__).parent / "data"
 OLD = sorted(DATA.glob("manifest-88a04cf-*.json"))

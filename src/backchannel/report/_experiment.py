@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from backchannel._records import read_toml, to_toml
-from backchannel.actions import ActionModelConfig
+from backchannel.actions import ActionsConfig
 from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig
 from backchannel.learn import LearnerConfig, TrainConfig
 
@@ -154,7 +154,7 @@ class ReproduceConfig:
             ope=OPEConfig(),
             estimators=("step_wis", "trajectory_wis"),
             headline="step_wis",
-            action_model=ActionModelConfig(kind="step"),
+            action_model=ActionsConfig(model="step"),
             behavior_source="knn",
             references=False,
             compare_oracle=False,

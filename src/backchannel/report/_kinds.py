@@ -87,7 +87,7 @@ def _laugh_candidates(runs: list[Path], dataset: Path, fold: int) -> dict[str, A
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
     lengths = np.array([t.length for t in test])
     actions = np.asarray(ds.actions[rows])
-    elapsed, silent = gate_trace(actions, lengths)
+    _, elapsed, silent = gate_trace(actions, lengths)
     ready = (elapsed == 0) & (silent >= model.gap)
     rate = float(np.mean(actions))
     out: dict[str, Any] = {}
@@ -109,12 +109,12 @@ def _fold(
     log: Callable[[str], None],
     progress: bool,
 ) -> dict[str, Any]:
+    from backchannel.actions import KindModel, KindsConfig
     from backchannel.dataset import Dataset
     from backchannel.evaluate import load_results
     from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_model
-    from backchannel.kinds import KindModel, KindsConfig
     from backchannel.learn import train_many
-    from backchannel.sim._kinds import KindOracle
+    from backchannel.sim import Oracle
 
     runs: dict[str, list[Path]] = {"kinds": [], "laugh": []}
     for key, path in (("kinds", kinds_ds), ("laugh", laugh_ds)):
@@ -137,9 +137,9 @@ def _fold(
         laugh_model = KindModel(KindsConfig(), base_onset=(model.base_onset[laugh],), lengths=(model.lengths[laugh],))
         laughs = _laugh_candidates(runs["laugh"], laugh_ds, fold)
         extra = {
-            "oracle: 5 kinds": KindOracle(model),
-            "oracle: laughs only": KindOracle(laugh_model),
-            "oracle timing, wrong kind": KindOracle(model, wrong=True),
+            "oracle: 5 kinds": Oracle(model=model, onset=4 * model.config.onset_rate),
+            "oracle: laughs only": Oracle(model=laugh_model, onset=4 * laugh_model.config.onset_rate),
+            "oracle timing, wrong kind": Oracle(model=model, onset=4 * model.config.onset_rate, wrong=True),
             **laughs,
         }
         evaluation = KindEvalConfig(truth_per_trajectory=config.truth_per_trajectory)
@@ -205,12 +205,12 @@ def _deploy(
     progress: bool,
 ) -> dict[str, Any]:
     """The headline policies acting on their choices over new dialogs of the test session(s)."""
+    from backchannel.actions import KindModel
     from backchannel.dataset import Dataset
     from backchannel.evaluate._truth import _places, simulated_origin
-    from backchannel.kinds import KindModel
     from backchannel.learn import load_policy
     from backchannel.learn._policy import KindChoice, KindNetworkPolicy
-    from backchannel.sim._kinds import KindOracle
+    from backchannel.sim import Oracle
     from backchannel.sim._truth import deployed_values_many
 
     ds = Dataset(kinds_ds)
@@ -229,7 +229,7 @@ def _deploy(
         best = laughs[picks.laugh]
         best.deterministic = True
         policies[f"{picks.laugh} (best laugh-only by truth)"] = best
-    policies["oracle: 5 kinds"] = KindOracle(model)
+    policies["oracle: 5 kinds"] = Oracle(model=model, onset=4 * model.config.onset_rate)
     sessions = sorted({place.session for place in _places(ds.split(fold, "test"), origin.config)})
     log(f"fold {fold}: {len(policies)} policies deployed over {config.deploy_dialogs} new dialogs")
     values = deployed_values_many(
@@ -427,8 +427,8 @@ def beyond_laughs(
     """Run the experiment of several kinds into ``out`` (resuming what is there); returns ``out/beyond_laughs.md``.
 
     ``progress`` shows bars over the corpus, the trainings, the truth's replays and the deployments."""
+    from backchannel.actions import ACTION_KINDS, KindsConfig
     from backchannel.dataset import DatasetConfig, build_dataset
-    from backchannel.kinds import ACTION_KINDS, KindsConfig
     from backchannel.sim import SimConfig, simulate_corpus
     from backchannel.sim._corpus import _complete
 
