@@ -19,35 +19,22 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 _KINDS_TWIN = "the K-kind twin of the laugh path, merged into it by issue 29"
 ALLOWED_PRIVATE: dict[tuple[str, str, tuple[str, ...]], str] = {
     # (file under src/backchannel, module, names taken): why it is kept for now
-    ("agent/_agent.py", "backchannel.actions", ("_NEVER",)): "the gate's no-gap sentinel (actions.py is being merged)",
+    ("agent/_agent.py", "backchannel.actions", ("_NEVER",)): "the gate's no-gap sentinel, for the agent's scalar gate",
     ("agent/_model.py", "backchannel.learn._train", ("agent_spec",)): "a checkpoint's model spec, not in learn's API",
     ("cli.py", "backchannel.agent._run", ("run_recording",)): "the CLI's replay of a recording through the agent",
     ("cli.py", "backchannel.report._kinds", ("BeyondLaughsConfig", "QUICK_KINDS", "beyond_laughs")): _KINDS_TWIN,
     ("evaluate/_kinds.py", "backchannel.learn._policy", ("KindChoice", "KindNetworkPolicy")): _KINDS_TWIN,
-    ("evaluate/_kinds.py", "backchannel.sim._kinds", ("RandomKinds",)): _KINDS_TWIN,
-    ("evaluate/_targets.py", "backchannel.learn._policy", ("NetworkPolicy", "TargetPolicy", "laugh_scores")): (
-        "all three are public in backchannel.learn: to switch (evaluate/ is being rewritten)"
-    ),
     ("evaluate/_truth.py", "backchannel.sim._corpus", ("dialog_ids", "speaker_ids")): (
         "the simulated corpus's dialog and speaker names, which the truth replays"
     ),
-    (
-        "kinds.py",
-        "backchannel.corpus._model",
-        ("EventKind",),
-    ): "public in backchannel.corpus: to switch (kinds.py goes)",
     ("report/_kinds.py", "backchannel.evaluate._targets", ("q_values", "target_policies")): _KINDS_TWIN,
     ("report/_kinds.py", "backchannel.evaluate._kinds", ("KindEvalConfig", "evaluate_kinds", "fit_kind_model")): (
         _KINDS_TWIN
     ),
-    ("report/_kinds.py", "backchannel.sim._kinds", ("KindOracle",)): _KINDS_TWIN,
     ("report/_kinds.py", "backchannel.evaluate._truth", ("_places", "simulated_origin")): _KINDS_TWIN,
     ("report/_kinds.py", "backchannel.learn._policy", ("KindChoice", "KindNetworkPolicy")): _KINDS_TWIN,
     ("report/_kinds.py", "backchannel.sim._truth", ("deployed_values_many",)): _KINDS_TWIN,
     ("report/_kinds.py", "backchannel.sim._corpus", ("_complete",)): _KINDS_TWIN,
-    ("report/_render.py", "backchannel.evaluate._figures", ("plot_ope_protocols", "plot_ope_sweep")): (
-        "the report's OPE figures, which evaluate does not export"
-    ),
     ("report/_reproduce.py", "backchannel.sim._corpus", ("_complete",)): (
         "whether a killed run had finished its simulated corpus (the simulator's own rule)"
     ),

@@ -1442,7 +1442,7 @@ def _(m: Materials, tmp: Path) -> Setup:
     "evaluate-config-unknown-setting",
     "evaluate",
     "an evaluation's settings file with a setting that does not exist (a typo)",
-    "unknown setting",
+    "has no field(s) bootstraps",
 )
 def _(m: Materials, tmp: Path) -> Setup:
     settings = toml(tmp, "[ope]\nhorizon = 100\nbootstraps = 20\n", "evaluate.toml")

@@ -57,7 +57,7 @@ from backchannel.config import config_from_dict, config_to_dict
 from backchannel.errors import ParameterError
 
 if TYPE_CHECKING:
-    from backchannel.corpus._model import EventKind
+    from backchannel.corpus import EventKind
 
 __all__ = [
     "ACTION_KINDS",

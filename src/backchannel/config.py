@@ -29,23 +29,25 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return {"type": type(config).__name__, **dataclasses.asdict(config)}
 
 
-def config_from_dict(cls: type[_C], data: dict[str, Any]) -> _C:
-    """Rebuild a config of class ``cls`` from :func:`config_to_dict` output.
+def config_from_dict(cls: type[_C], data: dict[str, Any], where: str | None = None) -> _C:
+    """Rebuild a config of class ``cls`` from :func:`config_to_dict` output (or a TOML table).
 
     Unknown keys are an error (they mean the file was written by another version or for another
-    part); missing keys take their defaults.
+    part, or a typo); missing keys take their defaults; a nested table is the nested config, a list
+    of tables a tuple of them. ``where`` names the place in errors (default: the class name).
     """
+    where = where or cls.__name__
     data = dict(data)
     kind = data.pop("type", cls.__name__)
     if kind != cls.__name__:
-        raise ParameterError(f"expected a {cls.__name__}, found a {kind}")
+        raise ParameterError(f"{where}: expected a {cls.__name__}, found a {kind}")
     names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ParameterError(f"{cls.__name__} has no field(s) {', '.join(unknown)}")
+        raise ParameterError(f"{where} has no field(s) {', '.join(unknown)}")
     hints = typing.get_type_hints(cls)
     for name, value in data.items():
-        data[name] = _typed(value, hints[name], f"{cls.__name__}.{name}")
+        data[name] = _typed(value, hints[name], f"{where}.{name}")
     return cls(**data)
 
 
@@ -56,6 +58,8 @@ def _typed(value: Any, hint: Any, where: str) -> Any:
     read, naming the field, not fail (or worse, pass) somewhere deep in the pipeline.
     """
     origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+        return config_from_dict(hint, value, where)  # type: ignore[arg-type]
     if origin is Literal:
         if value in typing.get_args(hint) and not isinstance(value, bool):
             return value

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from backchannel.kinds import KindsConfig
 
 from backchannel import DataError
+from backchannel.actions import ActionsConfig
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.dataset import ArrayTrajectory, Dataset, Manifest, dataset_from_arrays
 
@@ -76,7 +76,7 @@ def test_an_old_build_opens(tmp_path: Path) -> None:
     ds = Dataset(root)
     assert len(ds) == n and ds.manifest.config == old["config"] and ds.manifest.corpus.path == old["corpus"]["path"]
     assert ds.manifest.feature_config_hash == old["feature_config_hash"] == config_hash(FeatureConfig())
-    assert ds.reward_config.to_dict() == old["config"]["reward"] and ds.kinds == KindsConfig()
+    assert ds.reward_config.to_dict() == old["config"]["reward"] and ds.kinds == ActionsConfig()
     assert ds.manifest.counts.sessions == tuple(old["counts"]["sessions"])
 
 
@@ -92,7 +92,7 @@ def test_the_arrays_normalisation_is_the_statistics_of_the_training_split(tmp_pa
 
 def test_the_arrays_writer_takes_k_kinds_speech_and_a_feature_config(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
-    kinds = KindsConfig(actions=("laugh", "nod"))
+    kinds = ActionsConfig(actions=("laugh", "nod"))
     features = FeatureConfig()
     trajectories = [
         ArrayTrajectory(
@@ -134,7 +134,7 @@ def test_a_dataset_of_k_kinds_exports_k_plus_one_actions(tmp_path: Path, monkeyp
 
     from backchannel.dataset import export_minari
 
-    kinds = KindsConfig(actions=("laugh", "nod", "smile"))
+    kinds = ActionsConfig(actions=("laugh", "nod", "smile"))
     codes = np.array([0, 1, 1, 0, 2, 0, 3, 3], np.uint8)
     states = np.arange(16, dtype=np.float32).reshape(8, 2)
     trajectory = ArrayTrajectory(states, codes, np.zeros(8, np.float32), "s")

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from backchannel._version import __version__
+from backchannel.actions import ActionsConfig
 from backchannel.config import FeatureConfig, config_hash
 from backchannel.dataset._manifest import CorpusInfo
 from backchannel.dataset._store import remove_store
 from backchannel.dataset._writer import StoreWriter
 from backchannel.errors import CheckpointError, DataError, ParameterError
-from backchannel.kinds import KindsConfig
 
 __all__ = ["ArrayTrajectory", "dataset_from_arrays"]
 
@@ -46,7 +46,7 @@ def dataset_from_arrays(
     trajectories: Sequence[ArrayTrajectory],
     *,
     step_s: float | None = None,
-    kinds: KindsConfig | None = None,
+    kinds: ActionsConfig | None = None,
     features: FeatureConfig | None = None,
     force: bool = False,
 ) -> Path:
@@ -57,7 +57,7 @@ def dataset_from_arrays(
     trained on them extracts the same states; ``step_s`` is its step (25 ms without it).
     """
     root = Path(out)
-    kinds = kinds or KindsConfig()
+    kinds = kinds or ActionsConfig()
     if features is not None and step_s is not None and step_s != features.step_seconds:
         raise ParameterError(f"step_s={step_s} differs from the features' step of {features.step_seconds} s")
     step = step_s if step_s is not None else features.step_seconds if features is not None else 0.025
@@ -94,7 +94,7 @@ def dataset_from_arrays(
     return root
 
 
-def _check_trajectories(root: Path, trajectories: Sequence[ArrayTrajectory], kinds: KindsConfig) -> int:
+def _check_trajectories(root: Path, trajectories: Sequence[ArrayTrajectory], kinds: ActionsConfig) -> int:
     """The width of the states, every trajectory checked: shapes, codes of ``kinds``, finite values."""
     if not trajectories:
         raise DataError(f"{root}: no trajectories given")

@@ -27,6 +27,7 @@ from backchannel.evaluate._evaluate import (
     truth_table,
     write_results,
 )
+from backchannel.evaluate._figures import plot_ope_protocols, plot_ope_sweep
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe, fit_fqe_many
 from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_onsets, kind_policies
 from backchannel.evaluate._onset import OnsetConfig, OnsetHazard, fit_onset_hazard
@@ -92,6 +93,8 @@ __all__ = [
     "load_results",
     "per_decision_dr",
     "per_decision_is",
+    "plot_ope_protocols",
+    "plot_ope_sweep",
     "plot_calibration",
     "q_values",
     "recall_at_k",

@@ -29,8 +29,7 @@ import torch
 from backchannel.actions import ActionModel, Gate
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
-from backchannel.learn import QNetwork
-from backchannel.learn._policy import NetworkPolicy, TargetPolicy, laugh_scores
+from backchannel.learn import NetworkPolicy, QNetwork, TargetPolicy, laugh_scores
 
 __all__ = [
     "DEFAULT_FRACTIONS",

@@ -19,10 +19,18 @@ from typing import Any
 import numpy as np
 
 from backchannel._io import atomic_write
-from backchannel._records import from_mapping
+from backchannel.config import config_from_dict
 from backchannel.errors import CheckpointError
-from backchannel.evaluate import Evaluation, PolicyResult, TruthResult, load_results, spearman_ceiling, truth_table
-from backchannel.evaluate._figures import plot_ope_protocols, plot_ope_sweep
+from backchannel.evaluate import (
+    Evaluation,
+    PolicyResult,
+    TruthResult,
+    load_results,
+    plot_ope_protocols,
+    plot_ope_sweep,
+    spearman_ceiling,
+    truth_table,
+)
 from backchannel.report._experiment import ReproduceConfig, RunSpec, train_command
 from backchannel.report._figures import curves, line_figure, plot_truth
 from backchannel.report._page import Commands, Figure, Section, Table, write_page
@@ -53,7 +61,7 @@ class _Experiment:
         if not (work / "experiment.json").exists():
             raise CheckpointError(f"{root}: no experiment here (work/experiment.json is missing)")
         experiment = json.loads((work / "experiment.json").read_text())
-        config = from_mapping(ReproduceConfig, experiment["config"], str(work / "experiment.json"), "config")
+        config = config_from_dict(ReproduceConfig, experiment["config"], f"{work / 'experiment.json'}: config")
         folds = tuple(sorted(int(p.name[4:]) for p in (work / "eval").glob("fold*") if (p / "results.json").exists()))
         if not folds:
             raise CheckpointError(f"{root}: no fold has been evaluated yet; run reproduce first")
