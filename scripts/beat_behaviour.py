@@ -231,14 +231,20 @@ class Learned:
     notes: dict[str, float]
 
 
-def advantages(z: np.ndarray, d: FoldData, *, tau: float | None) -> tuple[np.ndarray, dict[str, float]]:
-    """A_i = outcome_i - V(h_i), V by ridge on the non-onset rows (tau None) or the tau-expectile over all rows."""
-    lam = 1e3
-    if tau is None:
-        base = linear(ridge(z[~d.onset], d.outcome[~d.onset], lam))
-    else:
-        base = linear(expectile(z, d.outcome, tau, lam))
-    adv = d.outcome - base(z)
+_BASELINES: dict[tuple[bool, float | None], np.ndarray] = {}
+
+
+def advantages(z: np.ndarray, d: FoldData, *, memory: bool, tau: float | None) -> tuple[np.ndarray, dict[str, float]]:
+    """A_i = outcome_i - V(h_i), V by ridge on the non-onset rows (tau None) or the tau-expectile over all rows
+    (fitted once per feature set and kept: the Gram matrix of the rows is the costly part)."""
+    key = (memory, tau)
+    if key not in _BASELINES:
+        lam = 1e3
+        if tau is None:
+            _BASELINES[key] = ridge(z[~d.onset], d.outcome[~d.onset], lam)
+        else:
+            _BASELINES[key] = expectile(z, d.outcome, tau, lam, iterations=3)
+    adv = d.outcome - linear(_BASELINES[key])(z)
     return adv, {"mean_A_onset": float(adv[d.onset].mean()), "sd_A_onset": float(adv[d.onset].std())}
 
 
@@ -253,7 +259,7 @@ def fit_learner(name: str, d: FoldData, *, share: float, beta: float, epochs: in
         score = logistic(z, d.opportunity)
         return Learned(name, memory, score, 0.0, standard, notes)  # P > 0.5: logit > 0
     if family in ("uplift", "onestep"):
-        adv, notes = advantages(z, d, tau=None)
+        adv, notes = advantages(z, d, memory=memory, tau=None)
         lam = grouped_cv_ridge(z[d.onset], adv[d.onset], d.group[d.onset], (1e2, 1e3, 1e4, 1e5))
         uplift = linear(ridge(z[d.onset], adv[d.onset], lam))
         notes["ridge_lambda"] = lam
@@ -267,7 +273,7 @@ def fit_learner(name: str, d: FoldData, *, share: float, beta: float, epochs: in
     elif family == "bc":
         score = logistic(z, d.onset)
     elif family in ("awr", "iql"):
-        adv, notes = advantages(z, d, tau=None if family == "awr" else 0.8)
+        adv, notes = advantages(z, d, memory=memory, tau=None if family == "awr" else 0.8)
         scale = float(adv[d.onset].std())
         weights = np.exp(np.clip(adv / (beta * scale), -5.0, 3.0)) if beta > 0 else np.ones(len(adv))
         score = mlp_classifier(z, d.onset, weights, epochs=epochs, seed=seed)
@@ -391,6 +397,7 @@ def main() -> None:
     parser.add_argument("--share", type=float, default=0.04, help="share of training ready rows a policy chooses")
     parser.add_argument("--beta", type=float, default=1.0, help="temperature, in sd of the onsets' advantage")
     parser.add_argument("--refractory", type=float, default=5.0, help="seconds after its own onset")
+    parser.add_argument("--ceiling-refractory", type=float, default=5.0, help="the same for the ceiling rows")
     parser.add_argument("--stride", type=int, default=16)
     parser.add_argument("--lookahead", type=float, default=30.0)
     parser.add_argument("--epochs", type=int, default=3)
@@ -425,7 +432,7 @@ def main() -> None:
     ]
     names = ["oracle", "never"]
     for fit in learned:
-        refr = 0 if fit.name.startswith("ceiling") else refractory
+        refr = int(round(args.ceiling_refractory / 0.025)) if fit.name.startswith("ceiling") else refractory
         counted.append(Counted(HistoryPolicy(fit, model, refr)))  # type: ignore[arg-type]
         names.append(fit.name)
     values, minutes = deploy(
