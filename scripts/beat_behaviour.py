@@ -83,7 +83,7 @@ def fold_data(ds: Dataset, fold: int, part: str, *, stride: int, lookahead_s: fl
     n_onsets = 0
     for k, t in enumerate(tqdm(trajectories, desc=f"fold {fold} {part} rows", unit="trajectory")):
         a = np.asarray(ds.actions[t.rows])
-        elapsed, silent = gate_trace(a, np.array([t.length]))
+        _, elapsed, silent = gate_trace(a, np.array([t.length]))
         ready = (elapsed == 0) & (silent >= model.gap)
         onset = ready & (a > 0)
         n_onsets += int(onset.sum())
