@@ -14,7 +14,7 @@ import torch
 from backchannel import CheckpointError
 from backchannel.dataset import Dataset, build_dataset
 from backchannel.learn import METRICS, LearnerConfig, TrainConfig, bellman_residual, load_policy, train
-from backchannel.learn._train import _resumable
+from backchannel.learn._run import resumable
 from backchannel.sim import SimConfig, simulate_corpus
 
 from tree import kill_when, python, snapshot
@@ -125,7 +125,7 @@ def test_resume_continues_to_the_same_bytes(dataset: Path, tmp_path: Path) -> No
     aside = run / ".checkpoint.old"
     shutil.rmtree(aside, ignore_errors=True)  # the kill itself may have come before this clean-up: one state
     (run / "checkpoint").rename(aside)  # killed between the two renames
-    assert _resumable(run, config) is not None and _checkpointed(run) == checkpointed  # the older one, back
+    assert resumable(run, config) is not None and _checkpointed(run) == checkpointed  # the older one, back
     shutil.copytree(run / "checkpoint", aside)  # killed after both renames, before the clean-up
     (run / ".metrics.csv.k1ll3d.tmp").write_text("samples\n")
     (run / ".checkpoint.k1ll3d.tmp").mkdir()
@@ -209,7 +209,7 @@ def test_a_rejected_run_leaves_nothing_that_blocks_the_corrected_rerun(
     out = tmp_path / "run"
     code, _, err = run(capsys, *args, "--model", "fc-lstm", "--seq-len", "5000", "--out", str(out))
     assert code == 2 and "choose a shorter --seq-len" in err and not out.exists()  # refused before any folder
-    import backchannel.learn._train as loop
+    import backchannel.learn._run as loop
 
     def broken(*a: object, **k: object) -> None:
         raise RuntimeError("the metric failed mid-run")

@@ -25,6 +25,7 @@ References:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -33,7 +34,7 @@ import torch.nn.functional as F
 
 from backchannel.errors import ParameterError
 
-__all__ = ["LEARNERS", "LearnerConfig", "Losses", "q_loss", "supervised_loss", "td_target"]
+__all__ = ["LEARNERS", "LearnerConfig", "Losses", "StackedLosses", "q_loss", "supervised_loss", "td_target"]
 
 LEARNERS = ("dqn", "double-dqn", "cql", "bcq")
 
@@ -154,3 +155,82 @@ def supervised_loss(logits: torch.Tensor, actions: torch.Tensor, *, laugh_weight
     weight = torch.full((logits.shape[-1],), laugh_weight, dtype=logits.dtype, device=logits.device)
     weight[0] = 1.0  # every backchannel kind weighted alike against none
     return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), actions.long().reshape(-1), weight=weight)
+
+
+class StackedLosses:
+    """Each of R runs' loss (R,) on their stacked Q-values, as :func:`q_loss` (DQN, Double DQN, CQL) or
+    :func:`supervised_loss` gives it for that run alone; the runs' settings become per-run constants once.
+
+    A separate, vectorised form rather than :func:`q_loss` called per run: a stack exists to replace
+    the R runs' few dozen small tensor operations each by one set (calling :func:`q_loss` R times would
+    bring the per-run dispatch back), and its runs may mix learners, TD losses and discounts, chosen
+    per run by ``torch.where``. It covers only what stacks take (no BCQ, no decision transitions), and
+    ``tests/learn/test_stacked.py`` holds it equal to :func:`q_loss` run by run.
+    """
+
+    def __init__(
+        self,
+        family: Literal["q", "supervised"],
+        learners: Sequence[LearnerConfig],
+        laugh_weights: Sequence[float],
+        dims: int,
+        device: torch.device,
+    ) -> None:
+        shape = (-1,) + (1,) * dims
+
+        def per_run(values: Sequence[float | bool], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            return torch.tensor(values, dtype=dtype, device=device).view(shape)
+
+        self.family, self.dims = family, tuple(range(1, dims + 1))
+        self.laugh_weight = per_run(laugh_weights)
+        self.kinds = {lc.kind for lc in learners}
+        self.is_dqn = per_run([lc.kind == "dqn" for lc in learners], torch.bool)
+        gammas = {lc.gamma for lc in learners}
+        self.gamma: float | torch.Tensor = (
+            next(iter(gammas)) if len(gammas) == 1 else per_run([lc.gamma for lc in learners])
+        )
+        self.td_kinds = {lc.td_loss for lc in learners}
+        self.is_huber = per_run([lc.td_loss == "huber" for lc in learners], torch.bool)
+        self.alpha = per_run([lc.cql_alpha if lc.kind == "cql" else 0.0 for lc in learners]).view(-1)
+        self.one = torch.ones((), device=device)
+
+    def __call__(
+        self,
+        q: torch.Tensor,
+        q_next_online: torch.Tensor,
+        q_next_target: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        mask: torch.Tensor,
+    ) -> torch.Tensor:
+        dims = self.dims
+        if self.family == "supervised":
+            w = torch.where(actions > 0, self.laugh_weight, self.one)  # every kind alike against none
+            nll = -F.log_softmax(q, dim=-1).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+            return (w * nll).sum(dims) / w.sum(dims)
+        with torch.no_grad():
+            nxt_max = q_next_target.max(dim=-1).values if "dqn" in self.kinds else None
+            nxt_double = None
+            if self.kinds - {"dqn"}:
+                nxt_double = q_next_target.gather(-1, q_next_online.argmax(dim=-1, keepdim=True)).squeeze(-1)
+            if nxt_max is None or nxt_double is None:
+                nxt = nxt_max if nxt_double is None else nxt_double
+            else:
+                nxt = torch.where(self.is_dqn, nxt_max, nxt_double)
+            assert nxt is not None
+            y = rewards + self.gamma * nxt
+        q_taken = q.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        m = mask.float()
+        count = m.sum(dims).clamp(min=1.0)
+        huber = F.smooth_l1_loss(q_taken, y, reduction="none") if "huber" in self.td_kinds else None
+        mse = (q_taken - y) ** 2 if "mse" in self.td_kinds else None
+        if huber is None or mse is None:
+            err = huber if mse is None else mse
+        else:
+            err = torch.where(self.is_huber, huber, mse)
+        assert err is not None
+        total = (err * m).sum(dims) / count
+        if "cql" in self.kinds:
+            conservative = ((torch.logsumexp(q, dim=-1) - q_taken) * m).sum(dims) / count
+            total = total + self.alpha * conservative
+        return total

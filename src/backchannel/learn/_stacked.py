@@ -18,43 +18,42 @@ a second, imitation network), train one at a time.
 from __future__ import annotations
 
 import copy
+import functools
 import json
-import math
 import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-from safetensors.torch import load_file
 
 from backchannel._io import atomic_write_text, remove_temporaries
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import CheckpointError, ParameterError
-from backchannel.learn._checkpoint import save_network
+from backchannel.learn._learner import Update, adam_tensors, load_adam, network, q_values
+from backchannel.learn._losses import StackedLosses
 from backchannel.learn._networks import QNetwork
-from backchannel.learn._samplers import Batch, SequenceSampler, TupleSampler, gather_tuples
-from backchannel.learn._train import (
-    TrainConfig,
-    _Board,
-    _checkpoint_state,
-    _model_extra,
-    _network,
-    _read_metrics,
-    _remove_unstarted,
-    _resumable,
-    _save_state,
-    _write_metrics,
+from backchannel.learn._run import (
+    Board,
+    diverged_row,
+    finish_run,
+    load_checkpoint,
     metrics_row,
+    model_extra,
+    read_metrics,
+    remove_unstarted,
     resolve_device,
-    train,
+    resumable,
+    save_checkpoint,
+    set_up_torch,
 )
+from backchannel.learn._samplers import Batch, DecisionSampler, SequenceSampler, TupleSampler, gather_tuples
+from backchannel.learn._train import TrainConfig, agent_spec, train, training_data
 
-__all__ = ["StackedQNetwork", "run_name", "stack_groups", "train_many"]
+__all__ = ["StackedLearner", "StackedQNetwork", "run_name", "stack_groups", "train_many"]
 
 STACKED_NETWORKS = ("linear", "mlp", "fc-lstm")
 
@@ -157,6 +156,24 @@ class StackedQNetwork:
             outs.append(h)
         return torch.stack(outs, dim=1).view(len(self), steps * batch, hidden)
 
+    def split(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """A flat tensor of one run's (its weights, or a moment of them) as views in :class:`QNetwork`'s shapes."""
+        return [self._view(flat, i) for i in range(len(self.names))]
+
+    @torch.no_grad()
+    def load_run(self, run: int, weights: dict[str, torch.Tensor]) -> None:
+        """Run ``run``'s weights and normalisation become ``weights`` (:meth:`state_dict`'s names, all of them)."""
+        if set(weights) != {"mean", "std", *self.names}:
+            raise KeyError(
+                f"expected the weights {', '.join(['mean', 'std', *self.names])}, found {', '.join(weights)}"
+            )
+        for name, into in [("mean", self.mean[run]), ("std", self.std[run])] + [
+            (name, self.parameter(run, i)) for i, name in enumerate(self.names)
+        ]:
+            if weights[name].shape != into.shape:  # copy_ would broadcast
+                raise ValueError(f"{name}: expected the shape {tuple(into.shape)}, found {tuple(weights[name].shape)}")
+            into.copy_(weights[name])
+
     def parameter(self, run: int, i: int) -> torch.Tensor:
         """Run ``run``'s i-th weight (in :class:`QNetwork`'s parameter order), a view."""
         return self._view(self.flats[run], i) if self.flats else self.stacked[i][run]
@@ -227,29 +244,30 @@ class _Member:
     root: Path
     config: TrainConfig
     net: QNetwork
+    """the run's network alone: built and seeded as :func:`train` builds it, then its weights for metrics"""
     target: QNetwork
     rng: np.random.Generator
     sampler: TupleSampler | SequenceSampler
+    per_update: int
     train_split: list[Trajectory]
     test_split: list[Trajectory]
     torch_rng: torch.Tensor
     checkpoint_state: dict[str, Any] | None
-    opt_tensors: dict[str, torch.Tensor] = field(default_factory=dict)
     samples: int = 0
     updates: int = 0
     status: str = "running"
     rows: list[dict[str, Any]] = field(default_factory=list)
-    loss_value: float = float("nan")
+    step: Update = Update(float("nan"), float("nan"))
     fresh: bool = True
     live: bool = True
-    board: _Board | None = None
+    board: Board | None = None
     next_eval: int = 0
     next_checkpoint: int = 0
 
 
 def _position(root: Path, config: TrainConfig, resume: bool) -> tuple[int, int, str]:
     """Where a run stands: (samples, updates, status) of its checkpoint, or the start."""
-    state = _resumable(root, config) if resume else None
+    state = resumable(root, config) if resume else None
     if state is None:
         return 0, 0, "running"
     return int(state["samples"]), int(state["updates"]), str(state["status"])
@@ -285,7 +303,7 @@ def train_many(
     resumes = [resume and root.exists() for root in roots]
     for root, (_, config), again in zip(roots, runs, resumes, strict=True):  # refuse before training any
         if again:
-            _resumable(root, config)
+            resumable(root, config)
         elif root.exists() and (not root.is_dir() or any(root.iterdir())):
             raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")
     configs = [config for _, config in runs]
@@ -293,7 +311,7 @@ def train_many(
         resolve_device(device)
         ds = Dataset(dataset_path)
         for config in configs:
-            _data(ds, config)
+            training_data(ds, config)  # its sampler too: it refuses windows longer than the dialogs
     results: list[dict[str, Any] | None] = [None] * len(runs)
     options = {"progress": progress, "device": device, "tensorboard": tensorboard, "threads": threads}
     units: list[tuple[bool, list[int]]] = []  # (stacked, members): independent pieces of work
@@ -367,170 +385,173 @@ def _train_unit(
     return [train(dataset_path, Path(r), c, resume=again, **options) for r, c, again in members]
 
 
-def _data(
-    ds: Dataset, config: TrainConfig
-) -> tuple[list[Trajectory], list[Trajectory], TupleSampler | SequenceSampler]:
-    """A run's training and test splits and its sampler, checked as :func:`train` checks them."""
-    train_split, test_split = ds.split(config.fold, "train"), ds.split(config.fold, "test")
-    for part, split in (("train", train_split), ("test", test_split)):
-        if not split:
-            raise ParameterError(
-                f"{ds.path / 'folds.json'}: fold {config.fold}: expected trajectories in its {part} split, found none"
-            )
-    if config.recurrent:
-        return (
-            train_split,
-            test_split,
-            SequenceSampler(ds, train_split, config.sequences, config.seq_len, config.burn_in),
-        )
-    return train_split, test_split, TupleSampler(ds, train_split, config.batch)
-
-
-def _member(
-    ds: Dataset, root: Path, config: TrainConfig, resume: bool, dev: torch.device, dataset_path: Any
-) -> _Member:
-    """A run set up as :func:`train` sets it up: seeded, its networks, sampler and (resumed) state."""
-    checkpoint_state = _resumable(root, config) if resume else None
+def _member(ds: Dataset, root: Path, config: TrainConfig, resume: bool, dev: torch.device) -> _Member:
+    """A run set up as :func:`train` sets it up: seeded, its networks and sampler, its resumed position."""
+    checkpoint_state = resumable(root, config) if resume else None
     if resume:
         remove_temporaries(root)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    train_split, test_split, sampler = _data(ds, config)
-    net = _network(config, int(ds.states.shape[1]), ds.n_actions)
+    train_split, test_split, sampler, per_update = training_data(ds, config)
+    assert not isinstance(sampler, DecisionSampler)  # a stack takes step transitions only (_family)
+    net = network(config, int(ds.states.shape[1]), ds.n_actions)
     mean, std = ds.normalization(config.fold)
     net.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
     target = copy.deepcopy(net)
     net.to(dev)
     target.to(dev)
-    m = _Member(root, config, net, target, rng, sampler, train_split, test_split, torch.get_rng_state(), None)
+    m = _Member(
+        root, config, net, target, rng, sampler, per_update, train_split, test_split, torch.get_rng_state(), None
+    )
     m.checkpoint_state = checkpoint_state
     if checkpoint_state is not None:
-        where = root / "checkpoint" / "state.safetensors"
-        try:
-            tensors = load_file(str(where), device=str(dev))
-            net.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("online.")})
-            target.load_state_dict({k[7:]: v for k, v in tensors.items() if k.startswith("target.")})
-            m.opt_tensors = {k: v for k, v in tensors.items() if k.startswith("opt.")}
-            m.torch_rng = tensors["torch_rng"].cpu()
-        except Exception as exc:  # safetensors and load_state_dict raise several kinds for damaged files
-            raise CheckpointError(
-                f"{where}: expected the weights of this run's networks, found an unreadable or mismatched file "
-                f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
-            ) from None
         rng.bit_generator.state = checkpoint_state["numpy_rng"]
         m.samples, m.updates = checkpoint_state["samples"], checkpoint_state["updates"]
-        m.rows = _read_metrics(root / "metrics.csv", m.samples)
+        m.rows = read_metrics(root / "metrics.csv", m.samples)
         m.status = checkpoint_state["status"]
     m.fresh = not root.exists()
     return m
 
 
-class _Losses:
-    """Each run's loss (R,), as :func:`~backchannel.learn.q_loss` or ``supervised_loss`` gives it alone;
-    the runs' learner settings become per-run constants once."""
+class StackedLearner:
+    """The learners of R runs as one: :class:`~backchannel.learn._learner.Learner`'s stacked form.
 
-    def __init__(self, members: list[_Member], family: str, dims: int, device: torch.device) -> None:
-        learners = [m.config.learner for m in members]
-        shape = (-1,) + (1,) * dims
+    The same methods, each for every run or for run ``r``: :meth:`update` (the Q-values of
+    :func:`~backchannel.learn._learner.q_values` through :class:`StackedQNetwork`, the loss of
+    :class:`~backchannel.learn._losses.StackedLosses`, whose docstring says why it is a vectorised form
+    of its own, and one fused Adam step), :meth:`sync_target`, :meth:`state_dict` and
+    :meth:`load_state_dict` (a checkpoint's tensors, the very ones :class:`Learner` gives and takes).
+    """
 
-        def per_run(values: Sequence[float | bool], dtype: torch.dtype = torch.float32) -> torch.Tensor:
-            return torch.tensor(values, dtype=dtype, device=device).view(shape)
-
-        self.family, self.dims = family, tuple(range(1, dims + 1))
-        self.laugh_weight = per_run([m.config.laugh_weight for m in members])
-        self.kinds = {lc.kind for lc in learners}
-        self.is_dqn = per_run([lc.kind == "dqn" for lc in learners], torch.bool)
-        gammas = {lc.gamma for lc in learners}
-        self.gamma: float | torch.Tensor = (
-            next(iter(gammas)) if len(gammas) == 1 else per_run([lc.gamma for lc in learners])
+    def __init__(
+        self,
+        configs: Sequence[TrainConfig],
+        nets: Sequence[QNetwork],
+        targets: Sequence[QNetwork],
+        torch_rngs: Sequence[torch.Tensor],
+        device: torch.device,
+    ) -> None:
+        first = configs[0]
+        self.configs = list(configs)
+        self.recurrent = first.recurrent
+        self.family: Literal["q", "supervised"] = "supervised" if first.model == "supervised" else "q"
+        self.online = StackedQNetwork(nets, requires_grad=True)
+        self.target = StackedQNetwork(targets, requires_grad=False)
+        self.opt = torch.optim.Adam(self.online.flats, lr=first.lr, fused=True)
+        self.torch_rngs = list(torch_rngs)
+        self.losses = StackedLosses(
+            self.family,
+            [c.learner for c in configs],
+            [c.laugh_weight for c in configs],
+            2 if self.recurrent else 1,
+            device,
         )
-        self.td_kinds = {lc.td_loss for lc in learners}
-        self.is_huber = per_run([lc.td_loss == "huber" for lc in learners], torch.bool)
-        self.alpha = per_run([lc.cql_alpha if lc.kind == "cql" else 0.0 for lc in learners]).view(-1)
-        self.one = torch.ones((), device=device)
+        self.online_next = self.family == "q" and any(c.learner.kind != "dqn" for c in configs)
 
-    def __call__(
-        self, q: torch.Tensor, q_next_online: torch.Tensor, q_next_target: torch.Tensor, batch: Batch
-    ) -> torch.Tensor:
-        dims, actions = self.dims, batch.actions
-        if self.family == "supervised":
-            w = torch.where(actions > 0, self.laugh_weight, self.one)  # every kind alike against none
-            nll = -F.log_softmax(q, dim=-1).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-            return (w * nll).sum(dims) / w.sum(dims)
-        with torch.no_grad():
-            nxt_max = q_next_target.max(dim=-1).values if "dqn" in self.kinds else None
-            nxt_double = None
-            if self.kinds - {"dqn"}:
-                nxt_double = q_next_target.gather(-1, q_next_online.argmax(dim=-1, keepdim=True)).squeeze(-1)
-            if nxt_max is None or nxt_double is None:
-                nxt = nxt_max if nxt_double is None else nxt_double
-            else:
-                nxt = torch.where(self.is_dqn, nxt_max, nxt_double)
-            assert nxt is not None
-            y = batch.rewards + self.gamma * nxt
-        q_taken = q.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-        m = batch.mask.float()
-        count = m.sum(dims).clamp(min=1.0)
-        huber = F.smooth_l1_loss(q_taken, y, reduction="none") if "huber" in self.td_kinds else None
-        mse = (q_taken - y) ** 2 if "mse" in self.td_kinds else None
-        if huber is None or mse is None:
-            err = huber if mse is None else mse
+    def update(self, batch: Batch) -> list[Update]:
+        """One gradient step of every run on its slice of ``batch`` (raw states, normalised here in place)."""
+        z = self.online.normalize_(batch.states)  # the target's normalisation is the same buffers
+        weights = self.online.weights()  # stacked once for the two passes of the online network
+        q, q_next_online, q_next_target = q_values(
+            lambda x: self.online.forward(x, weights),
+            self.target.forward,
+            z,
+            recurrent=self.recurrent,
+            online_next=self.online_next,
+            supervised=self.family == "supervised",
+        )
+        loss = self.losses(q, q_next_online, q_next_target, batch.actions, batch.rewards, batch.mask)
+        self.opt.zero_grad()
+        loss.sum().backward()  # type: ignore[no-untyped-call]
+        self.opt.step()
+        mean_dims = (1, 2, 3) if self.recurrent else (1, 2)
+        loss_values, mean_qs = torch.stack([loss.detach(), q.detach().mean(dim=mean_dims)]).tolist()
+        return [Update(value, mean_q) for value, mean_q in zip(loss_values, mean_qs, strict=True)]
+
+    def sync_target(self, updates: int, runs: Sequence[int]) -> None:
+        """:meth:`Learner.sync_target` for each of ``runs`` after update number ``updates``."""
+        due = []
+        for r in runs:
+            config = self.configs[r]
+            if config.polyak > 0:
+                self.target.soft_update(self.online, r, config.polyak)
+            elif updates % config.target_update == 0:
+                due.append(r)
+        if due:
+            self.target.copy_from(self.online, due)
+
+    @property
+    def lr(self) -> float:
+        return float(self.opt.param_groups[0]["lr"])
+
+    def network(self, r: int, net: QNetwork) -> QNetwork:
+        """``net`` (run r's network alone) holding run r's weights now."""
+        net.load_state_dict(self.online.state_dict(r))
+        return net
+
+    def state_dict(self, r: int) -> dict[str, torch.Tensor]:
+        """Run r's checkpoint tensors, those :meth:`Learner.state_dict` gives for it trained alone."""
+        tensors = {f"online.{k}": v for k, v in self.online.state_dict(r).items()}
+        tensors |= {f"target.{k}": v for k, v in self.target.state_dict(r).items()}
+        tensors |= adam_tensors(self.opt, [self.online.flats[r]], self.online.split)
+        tensors["torch_rng"] = self.torch_rngs[r]
+        return tensors
+
+    def load_state_dict(self, r: int, tensors: dict[str, torch.Tensor], lr: float) -> None:
+        """Take back run r's :meth:`state_dict` (or :meth:`Learner.state_dict`'s of the run alone)."""
+        self.online.load_run(r, {k[7:]: v for k, v in tensors.items() if k.startswith("online.")})
+        self.target.load_run(r, {k[7:]: v for k, v in tensors.items() if k.startswith("target.")})
+        load_adam(self.opt, [self.online.flats[r]], self.online.split, tensors)
+        self.torch_rngs[r] = tensors["torch_rng"].cpu()
+        self.opt.param_groups[0]["lr"] = lr
+
+
+class _Batches:
+    """One buffer for every run's batch, each sampler writing its slice: (R, 2, B, D) s then s',
+    recurrent time-major (R, L + 1, B, D), so that each step of the recurrence reads contiguous rows."""
+
+    def __init__(self, ds: Dataset, members: list[_Member]) -> None:
+        first = members[0].config
+        self.ds, self.members, self.recurrent = ds, members, first.recurrent
+        shape = (first.seq_len + 1, first.sequences) if first.recurrent else (2, first.batch)
+        self.buffer = torch.empty((len(members), *shape, int(ds.states.shape[1])), dtype=torch.float32)
+        # samplers write (B, L + 1)
+        self.slices = self.buffer.numpy().transpose(0, 2, 1, 3) if first.recurrent else self.buffer.numpy()
+        self.mask = torch.ones(
+            (len(members), first.sequences, first.seq_len) if first.recurrent else (len(members), first.batch),
+            dtype=torch.bool,
+        )
+        if first.recurrent:
+            self.mask[:, :, : first.burn_in] = False
+
+    def draw(self, dev: torch.device) -> Batch:
+        """Every run's next batch (a run that stopped draws on, unused: the others' batches stay theirs)."""
+        if self.recurrent:
+            drawn = [m.sampler.sample_into(m.rng, self.slices[r]) for r, m in enumerate(self.members)]  # type: ignore[union-attr]
+            actions, rewards = np.stack([a for a, _ in drawn]), np.stack([w for _, w in drawn])
         else:
-            err = torch.where(self.is_huber, huber, mse)
-        assert err is not None
-        total = (err * m).sum(dims) / count
-        if "cql" in self.kinds:
-            conservative = ((torch.logsumexp(q, dim=-1) - q_taken) * m).sum(dims) / count
-            total = total + self.alpha * conservative
-        return total
+            rows = np.stack([m.sampler.draw(m.rng) for m in self.members])  # type: ignore[union-attr]
+            actions, rewards = gather_tuples(self.ds, rows, self.slices)
+        return Batch(self.buffer, torch.from_numpy(actions), torch.from_numpy(rewards), self.mask).to(dev)
 
 
-def _checkpoint(m: _Member, online: StackedQNetwork, target: StackedQNetwork, opt: torch.optim.Adam, r: int) -> None:
-    """Run r's checkpoint, the same files as :func:`train` writes (metrics first, for the same reason)."""
-    tensors = {f"online.{k}": v for k, v in online.state_dict(r).items()}
-    tensors |= {f"target.{k}": v for k, v in target.state_dict(r).items()}
-    st = opt.state.get(online.flats[r])
-    if st:
-        for i in range(len(online.names)):
-            tensors |= {
-                f"opt.{i}.step": st["step"].clone(),
-                f"opt.{i}.exp_avg": online._view(st["exp_avg"], i).clone(),
-                f"opt.{i}.exp_avg_sq": online._view(st["exp_avg_sq"], i).clone(),
-            }
-    tensors["torch_rng"] = m.torch_rng
-    state = _checkpoint_state(m.config, m.samples, m.updates, m.status, opt.param_groups[0]["lr"], m.rng)
-    _write_metrics(m.root / "metrics.csv", m.rows)
-    _save_state(m.root, state, tensors)
+def _checkpoint(m: _Member, learner: StackedLearner, r: int) -> None:
+    """Run r's checkpoint, the same files as :func:`train` writes."""
+    position = (m.samples, m.updates, m.status)
+    save_checkpoint(m.root, m.config, position, learner.lr, m.rng, m.rows, learner.state_dict(r))
 
 
-def _finish(
-    m: _Member,
-    online: StackedQNetwork,
-    target: StackedQNetwork,
-    opt: torch.optim.Adam,
-    r: int,
-    ds: Dataset,
-    dataset_path: Any,
-) -> dict[str, Any]:
+def _finish(m: _Member, learner: StackedLearner, r: int, ds: Dataset, dataset_path: Any) -> dict[str, Any]:
     """Run r's last checkpoint, model and status, as :func:`train` ends."""
     if m.status == "running":
         m.status = "finished"
-    _checkpoint(m, online, target, opt, r)
-    m.net.load_state_dict(online.state_dict(r))
-    save_network(
-        m.net, m.root / "model", extra=_model_extra(m.config, dataset_path, ds, m.train_split, m.status, m.samples)
-    )
-    result = {"status": m.status, "samples": m.samples, "updates": m.updates}
-    atomic_write_text(m.root / "status.json", json.dumps(result, indent=1) + "\n")
+    _checkpoint(m, learner, r)
+    extra = model_extra(m.config, dataset_path, ds, m.status, m.samples, agent_spec(ds, m.train_split))
+    result = finish_run(m.root, learner.network(r, m.net), extra, m.samples, m.updates, m.status)
     if m.board is not None:
         m.board.close()
     m.live = False
     return result
-
-
-def _metrics_row(m: _Member, online: StackedQNetwork, r: int, ds: Dataset, started: float) -> dict[str, Any]:
-    m.net.load_state_dict(online.state_dict(r))
-    return metrics_row(m.net, ds, m.train_split, m.test_split, m.config, m.samples, m.updates, m.loss_value, started)
 
 
 def _train_stacked(
@@ -543,154 +564,84 @@ def _train_stacked(
     threads: int | None,
 ) -> list[dict[str, Any]]:
     """Train runs of one stack key standing at the same point as one stacked model (see the module)."""
-    dev = resolve_device(device)
-    if threads is not None and threads < 1:
-        raise ParameterError(f"threads={threads}: expected a number of CPU threads >= 1 (or None: PyTorch's choice)")
-    if threads is not None:
-        torch.set_num_threads(threads)
+    dev = set_up_torch(device, threads)
     ds = Dataset(dataset_path)
-    members = [_member(ds, root, config, resume, dev, dataset_path) for root, config, resume in runs]
-    first = members[0].config
-    family = "supervised" if first.model == "supervised" else "q"
-    online = StackedQNetwork([m.net for m in members], requires_grad=True)
-    target = StackedQNetwork([m.target for m in members], requires_grad=False)
-    opt = torch.optim.Adam(online.flats, lr=first.lr, fused=True)
-    if members[0].checkpoint_state is not None:
-        count = len(online.names)
-        for m, flat in zip(members, online.flats, strict=True):
-            t = m.opt_tensors
-            if all(f"opt.{i}.exp_avg" in t for i in range(count)):
-                opt.state[flat] = {
-                    "step": t["opt.0.step"].float(),
-                    "exp_avg": torch.cat([t[f"opt.{i}.exp_avg"].reshape(-1) for i in range(count)]),
-                    "exp_avg_sq": torch.cat([t[f"opt.{i}.exp_avg_sq"].reshape(-1) for i in range(count)]),
-                }
-        opt.param_groups[0]["lr"] = members[0].checkpoint_state["optimizer"]["lr"]
-    per_update = first.sequences * (first.seq_len - first.burn_in) if first.recurrent else first.batch
+    members = [_member(ds, root, config, resume, dev) for root, config, resume in runs]
+    learner = StackedLearner(
+        [m.config for m in members],
+        [m.net for m in members],
+        [m.target for m in members],
+        [m.torch_rng for m in members],
+        dev,
+    )
+    for r, m in enumerate(members):
+        if m.checkpoint_state is not None:
+            lr = m.checkpoint_state["optimizer"]["lr"]
+            load_checkpoint(m.root, dev, functools.partial(learner.load_state_dict, r, lr=lr))
+    first = members[0]
     for m in members:
         m.root.mkdir(parents=True, exist_ok=True)
     try:
         for m in members:
             atomic_write_text(m.root / "config.json", json.dumps(m.config.to_dict(), indent=1, sort_keys=True) + "\n")
-            m.board = _Board(m.root, tensorboard, m.samples)
+            m.board = Board(m.root, tensorboard, m.samples)
             m.next_eval = (m.samples // m.config.eval_every + 1) * m.config.eval_every
             m.next_checkpoint = (m.samples // m.config.checkpoint_interval + 1) * m.config.checkpoint_interval
         started = time.perf_counter()
         from tqdm import tqdm
 
-        samples, updates = members[0].samples, members[0].updates
+        samples, updates, total = first.samples, first.updates, first.config.samples
         bar = tqdm(
-            total=first.samples * len(members),
+            total=total * len(members),
             initial=samples * len(members),
             unit="sample",
             unit_scale=True,
             disable=not progress,
         )
         results: dict[int, dict[str, Any]] = {}
-        need_online_next = family == "q" and any(m.config.learner.kind != "dqn" for m in members)
-        mean_dims: tuple[int, ...] = (1, 2, 3) if first.recurrent else (1, 2)
-        losses = _Losses(members, family, 2 if first.recurrent else 1, dev)
-        # one buffer for every run's batch, each sampler writing its slice: (R, 2, B, D) s then s',
-        # recurrent time-major (R, L + 1, B, D), so that each step of the recurrence reads contiguous rows
-        dim = int(ds.states.shape[1])
-        shape = (first.seq_len + 1, first.sequences) if first.recurrent else (2, first.batch)
-        buffer = torch.empty((len(members), *shape, dim), dtype=torch.float32)
-        slices = (
-            buffer.numpy().transpose(0, 2, 1, 3) if first.recurrent else buffer.numpy()
-        )  # samplers write (B, L + 1)
-        mask = torch.ones(
-            (len(members), first.sequences, first.seq_len) if first.recurrent else (len(members), first.batch),
-            dtype=torch.bool,
-        )
-        if first.recurrent:
-            mask[:, :, : first.burn_in] = False
+        batches = _Batches(ds, members)
 
         # the loop: one update of every run
-        while any(m.live for m in members) and samples < first.samples:
-            if first.recurrent:
-                drawn = [m.sampler.sample_into(m.rng, slices[r]) for r, m in enumerate(members)]  # type: ignore[union-attr]
-                actions, rewards = np.stack([a for a, _ in drawn]), np.stack([w for _, w in drawn])
-            else:
-                rows = np.stack([m.sampler.draw(m.rng) for m in members])  # type: ignore[union-attr]
-                actions, rewards = gather_tuples(ds, rows, slices)
-            batch = Batch(buffer, torch.from_numpy(actions), torch.from_numpy(rewards), mask).to(dev)
-            z = online.normalize_(batch.states)  # the target's normalisation is the same buffers
-            weights = online.weights()
-            if first.recurrent:
-                q_all = online.forward(z, weights)
-                q, q_next_online = q_all[:, :, :-1], q_all[:, :, 1:].detach()
-                with torch.no_grad():
-                    q_next_target = target.forward(z)[:, :, 1:]
-            else:
-                s0, s1 = z[:, 0], z[:, 1]
-                q = online.forward(s0, weights)
-                with torch.no_grad():
-                    if family == "supervised":
-                        q_next_online = q_next_target = q
-                    else:
-                        q_next_online = online.forward(s1, weights) if need_online_next else q
-                        q_next_target = target.forward(s1)
-            loss = losses(q, q_next_online, q_next_target, batch)
-            opt.zero_grad()
-            loss.sum().backward()  # type: ignore[no-untyped-call]
-            opt.step()
+        while any(m.live for m in members) and samples < total:
+            steps = learner.update(batches.draw(dev))
             updates += 1
-            samples += per_update
-            bar.update(per_update * len(members))
-            loss_values, mean_qs = torch.stack([loss.detach(), q.detach().mean(dim=mean_dims)]).tolist()
-            due: list[int] = []
+            samples += first.per_update
+            bar.update(first.per_update * len(members))
+            live = []
             for r, m in enumerate(members):
                 if not m.live:
                     continue
-                m.samples, m.updates, m.loss_value = samples, updates, loss_values[r]
-                mean_q = mean_qs[r]
-                c = m.config
-                if (
-                    not (math.isfinite(m.loss_value) and math.isfinite(mean_q))
-                    or max(abs(m.loss_value), abs(mean_q)) > c.diverge_at
-                ):
+                m.samples, m.updates, m.step = samples, updates, steps[r]
+                if m.step.diverged(m.config.diverge_at):
                     m.status = f"diverged at sample {samples}"
+                    m.rows.append(diverged_row(samples, updates, m.step, m.status, started))
+                    assert m.board is not None
+                    m.board.row(m.rows[-1])
+                    results[r] = _finish(m, learner, r, ds, dataset_path)  # its slice trains on, unused
+                else:
+                    live.append(r)
+            learner.sync_target(updates, live)
+            for r in live:
+                m = members[r]
+                if samples >= m.next_eval:
+                    net = learner.network(r, m.net)
+                    c = m.config
                     m.rows.append(
-                        {
-                            "samples": samples,
-                            "updates": updates,
-                            "loss": f"{m.loss_value:.6g}",
-                            "train_bellman_residual": "",
-                            "test_bellman_residual": "",
-                            "train_mean_q": f"{mean_q:.6g}",
-                            "test_mean_q": "",
-                            "seconds": f"{time.perf_counter() - started:.1f}",
-                            "status": m.status,
-                        }
+                        metrics_row(net, ds, m.train_split, m.test_split, c, samples, updates, m.step.loss, started)
                     )
                     assert m.board is not None
                     m.board.row(m.rows[-1])
-                    results[r] = _finish(m, online, target, opt, r, ds, dataset_path)  # its slice trains on, unused
-                    continue
-                if c.polyak > 0:
-                    target.soft_update(online, r, c.polyak)
-                elif updates % c.target_update == 0:
-                    due.append(r)
-            if due:
-                target.copy_from(online, due)
-            for r, m in enumerate(members):
-                if not m.live:
-                    continue
-                if samples >= m.next_eval:
-                    m.rows.append(_metrics_row(m, online, r, ds, started))
-                    assert m.board is not None
-                    m.board.row(m.rows[-1])
-                    m.next_eval += m.config.eval_every
+                    m.next_eval += c.eval_every
                 if samples >= m.next_checkpoint:
-                    _checkpoint(m, online, target, opt, r)
+                    _checkpoint(m, learner, r)
                     m.next_checkpoint += m.config.checkpoint_interval
         bar.close()
         for r, m in enumerate(members):
             if m.live:
-                results[r] = _finish(m, online, target, opt, r, ds, dataset_path)
+                results[r] = _finish(m, learner, r, ds, dataset_path)
         return [results[r] for r in range(len(members))]
     except BaseException:
         for m in members:
             if m.checkpoint_state is None and not (m.root / "checkpoint").exists():
-                _remove_unstarted(m.root, m.fresh)
+                remove_unstarted(m.root, m.fresh)
         raise
