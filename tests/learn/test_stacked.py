@@ -187,7 +187,7 @@ def test_cli_with_single_values_trains_one_run_as_before(
         str(tmp_path / "run"),
     )
     assert code == 0, err
-    config = small("mlp", "double-dqn", samples=640, eval_every=320, checkpoint_every=320, fold=1, seed=2)
+    config = small("mlp", "double-dqn", samples=640, eval_every=320, checkpoint_every=None, fold=1, seed=2)
     config = TrainConfig.from_dict(
         config.to_dict() | {"eval_rows": 200_000, "target_update": 100, "lr": 3e-4, "sequences": 32, "seq_len": 80}
     )
