@@ -19,6 +19,9 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 _KINDS_TWIN = "the K-kind twin of the laugh path, merged into it by issue 29"
 ALLOWED_PRIVATE: dict[tuple[str, str, tuple[str, ...]], str] = {
     # (file under src/backchannel, module, names taken): why it is kept for now
+    ("actions.py", "backchannel.corpus._model", ("EventKind",)): (
+        "a type only (TYPE_CHECKING): the corpus's event names; the package itself would be an import circle"
+    ),
     ("agent/_agent.py", "backchannel.actions", ("_NEVER",)): "the gate's no-gap sentinel, for the agent's scalar gate",
     ("agent/_model.py", "backchannel.learn._train", ("agent_spec",)): "a checkpoint's model spec, not in learn's API",
     ("cli.py", "backchannel.agent._run", ("run_recording",)): "the CLI's replay of a recording through the agent",

@@ -1,0 +1,99 @@
+"""One training run's settings: the model, the learner, the fold and the budget."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from backchannel.errors import ParameterError
+from backchannel.learn._losses import LearnerConfig
+
+__all__ = ["TrainConfig"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: the model, the learner, the fold and the budget."""
+
+    model: Literal["linear", "mlp", "fc-lstm", "lstm2", "supervised"] = "mlp"
+    """a Q-network, or the supervised baseline (the MLP with softmax and cross-entropy)"""
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    fold: int = 0
+    samples: int = 1_000_000
+    """training transitions (a feed-forward batch counts its tuples, a sequence batch its loss steps)"""
+    batch: int = 256
+    """tuples per update (feed-forward)"""
+    sequences: int = 32
+    """windows per update (recurrent)"""
+    seq_len: int = 80
+    """L, steps per window (80 = 2 s)"""
+    burn_in: int = 0
+    """steps at the start of each window that only warm the LSTM"""
+    lr: float = 3e-4
+    """Adam's learning rate (chosen by experiment: docs/learning.md)"""
+    target_update: int = 100
+    """hard target sync every this many updates (chosen by experiment: docs/learning.md)"""
+    polyak: float = 0.0
+    """soft target update rate tau (0: hard updates)"""
+    laugh_weight: float = 1.0
+    """supervised baseline: weight of the laugh class in the cross-entropy"""
+    eval_every: int = 100_000
+    """samples between metric rows"""
+    eval_rows: int = 200_000
+    """at most this many rows of each split enter a metric (spread evenly; all when smaller)"""
+    checkpoint_every: int | None = None
+    """samples between checkpoints (None: a fifth of the run, at least ``eval_every``: ``checkpoint_interval``)"""
+    seed: int = 0
+    diverge_at: float = 1e5
+    """|loss| or |mean Q| beyond this (or not finite) means divergence"""
+    transitions: Literal["step", "decision"] = "step"
+    """step: the paper's tuples, one per 25 ms; decision: the semi-MDP of the bout model (a bout's reward
+    and discount accumulate over its length; feed-forward networks, trained alone: docs/kinds.md)"""
+
+    def __post_init__(self) -> None:
+        if self.model not in ("linear", "mlp", "fc-lstm", "lstm2", "supervised"):
+            raise ParameterError(f"TrainConfig.model={self.model!r} must be linear|mlp|fc-lstm|lstm2|supervised")
+        for name in ("samples", "batch", "sequences", "seq_len", "target_update", "eval_every", "eval_rows"):
+            if getattr(self, name) < 1:
+                raise ParameterError(f"TrainConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if self.checkpoint_interval < 1:
+            raise ParameterError(f"TrainConfig.checkpoint_every={self.checkpoint_every!r} must be >= 1")
+        if not 0 <= self.burn_in < self.seq_len:
+            raise ParameterError(f"TrainConfig.burn_in={self.burn_in!r} must be in [0, seq_len)")
+        if not 0 <= self.polyak <= 1:
+            raise ParameterError(f"TrainConfig.polyak={self.polyak!r} must be in [0, 1]")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ParameterError(f"TrainConfig.lr={self.lr!r} must be a finite number > 0")
+        if not (math.isfinite(self.laugh_weight) and self.laugh_weight > 0):
+            raise ParameterError(f"TrainConfig.laugh_weight={self.laugh_weight!r} must be a finite number > 0")
+        if self.fold < 0:
+            raise ParameterError(f"TrainConfig.fold={self.fold!r} must be >= 0")
+        if self.transitions not in ("step", "decision"):
+            raise ParameterError(f"TrainConfig.transitions={self.transitions!r} must be step|decision")
+        if self.transitions == "decision" and self.recurrent:
+            raise ParameterError("TrainConfig.transitions='decision' is for feed-forward networks (linear, mlp)")
+
+    @property
+    def checkpoint_interval(self) -> int:
+        """Samples between checkpoints."""
+        return self.checkpoint_every or max(self.eval_every, self.samples // 5)
+
+    @property
+    def recurrent(self) -> bool:
+        return self.model in ("fc-lstm", "lstm2")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready; ``transitions`` only when not the default, so a run's config.json (and a resume's
+        check of it) is what it was before decision transitions existed."""
+        out = dataclasses.asdict(self)
+        if out["transitions"] == "step":
+            del out["transitions"]
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        data = dict(data)
+        data["learner"] = LearnerConfig(**data.get("learner", {}))
+        return cls(**data)
