@@ -85,6 +85,7 @@ def test_reproduce_runs_end_to_end_and_resumes(finished: Finished, capsys: pytes
     index = root / "index.html"
     page = index.read_text()
     for needle in (
+        "The recommended policy",
         "Off-policy values beside the paper",
         "Ground truth",
         "figures/ope.png",
@@ -108,6 +109,7 @@ def test_reproduce_runs_end_to_end_and_resumes(finished: Finished, capsys: pytes
     assert set(results["runs"]) == {"mlp", "fc-lstm-80", "supervised", "mlp-cql", "reference"}
     assert results["runs"]["mlp"]["policies"]["greedy"]["deployed"]["dialogs"] == 2  # one session, both roles
     assert results["headline_estimator"] == "causal_wis" and "truth_quality" in results
+    assert results["selected"]["run"] in set(results["runs"]) - {"reference"}  # chosen by OPE, among the learned
     paper = json.loads((root / "work" / "eval-paper" / "fold0" / "results.json").read_text())
     assert paper["headline_estimator"] == "step_wis" and paper["action_model"]["config"]["kind"] == "step"
     assert "reference" not in paper["runs"] and "truth_table" not in paper  # the paper's protocol, estimates only

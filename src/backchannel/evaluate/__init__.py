@@ -44,7 +44,8 @@ from backchannel.evaluate._ope import (
     trajectory_wis,
     weighted_dr,
 )
-from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, TruthResult
+from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, Selection, TruthResult
+from backchannel.evaluate._selection import recommendation, select_policy
 from backchannel.evaluate._targets import (
     DEFAULT_FRACTIONS,
     NetworkPolicy,
@@ -64,6 +65,7 @@ __all__ = [
     "Evaluation",
     "PolicyResult",
     "RunResult",
+    "Selection",
     "TruthResult",
     "Calibration",
     "EvaluateConfig",
@@ -98,6 +100,8 @@ __all__ = [
     "plot_calibration",
     "q_values",
     "recall_at_k",
+    "recommendation",
+    "select_policy",
     "resolved_concordance",
     "smoothed_probability",
     "spearman",

@@ -34,6 +34,7 @@ from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._onset import OnsetConfig, fit_onset_hazard, onset_features
 from backchannel.evaluate._ope import DOUBLY_ROBUST, ESTIMATORS, OPEConfig, OPEData, OPEResult, estimate_many
 from backchannel.evaluate._results import Evaluation, TruthResult
+from backchannel.evaluate._selection import with_selection
 from backchannel.evaluate._targets import (
     DEFAULT_FRACTIONS,
     GatedPolicy,
@@ -645,6 +646,7 @@ def _evaluate(
     evaluation = Evaluation.from_dict(results)
     if truth:
         evaluation = dataclasses.replace(evaluation, truth_table=truth_table(evaluation))
+    evaluation = with_selection(evaluation)
     _write_results_csv(root / "results.csv", evaluation)
     counted = events if events is not None else np.full(len(rows), np.nan)
     _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, counted, behavior_laugh, columns)

@@ -46,6 +46,7 @@ from backchannel.evaluate._evaluate import (
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._ope import DOUBLY_ROBUST, ESTIMATORS, OPEConfig, OPEData, estimate_many
 from backchannel.evaluate._results import Evaluation
+from backchannel.evaluate._selection import with_selection
 from backchannel.evaluate._targets import q_values
 from backchannel.learn import load_policy
 from backchannel.learn._policy import KindChoice, KindNetworkPolicy
@@ -407,6 +408,6 @@ def evaluate_kinds(
             "resolved_ordered_right": right,
         }
         results["behavior"]["truth"] = {"value": float(everywhere), "sampled_windows_value": float(v[0].mean())}
-    evaluation = Evaluation.from_dict(results)
+    evaluation = with_selection(Evaluation.from_dict(results))
     write_results(root, evaluation)
     return evaluation

@@ -17,7 +17,15 @@ from typing import Any
 
 from backchannel.evaluate._ope import OPEResult
 
-__all__ = ["BehaviorResult", "Evaluation", "PolicyResult", "RunResult", "TruthResult", "estimate_from_dict"]
+__all__ = [
+    "BehaviorResult",
+    "Evaluation",
+    "PolicyResult",
+    "RunResult",
+    "Selection",
+    "TruthResult",
+    "estimate_from_dict",
+]
 
 _NAN_WHEN_NONE = {f.name for f in fields(OPEResult) if f.type in (float, "float")}
 
@@ -238,6 +246,53 @@ class BehaviorResult:
 
 
 @dataclass(frozen=True)
+class Selection:
+    """The policy an evaluation recommends, chosen by off-policy evaluation alone (never by the truth).
+
+    ``run`` is the run's folder name and ``policy`` the policy's name (``greedy``, ``rate-0.05``, …);
+    ``estimate`` is its headline estimate, whose interval's lower end chose it. Where the simulated world
+    refereed the candidates, ``gain`` is the pick's true gain over the recorded behaviour on the same
+    windows with its 95 % interval, and ``regret`` the share of the best candidate's true gain that the
+    pick leaves (0: it was the best; regret@1, Fu et al. 2021).
+    """
+
+    run: str
+    policy: str
+    estimator: str
+    estimate: OPEResult
+    threshold: float = 0.5
+    """the live agent's ``--threshold`` (a session's ``policy.threshold``) that acts as this policy does"""
+    path: str | None = None
+    """the run's folder, as evaluated"""
+    criterion: str = "lower end of the headline estimate's interval, among supported estimates"
+    candidates: int = 0
+    """learned policies with a supported estimate"""
+    behaviour_estimate: float = math.nan
+    gain: float | None = None
+    gain_low: float | None = None
+    gain_high: float | None = None
+    best: str | None = None
+    """the candidate of the highest true value (run/policy), where the truth was replayed"""
+    best_gain: float | None = None
+    regret: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        keys = ("run", "policy", "estimator", "threshold", "path", "criterion", "candidates")
+        out = {k: getattr(self, k) for k in keys}
+        out |= {"estimate": self.estimate.to_dict(), "behaviour_estimate": self.behaviour_estimate}
+        for key in ("gain", "gain_low", "gain_high", "best", "best_gain", "regret"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Selection:
+        values = {k: v for k, v in data.items() if k != "estimate"}
+        values["behaviour_estimate"] = _number(values.get("behaviour_estimate"))
+        return cls(estimate=estimate_from_dict(data["estimate"]), **values)
+
+
+@dataclass(frozen=True)
 class Evaluation:
     """One evaluation of trained runs on one fold's test split: ``results.json``."""
 
@@ -261,6 +316,8 @@ class Evaluation:
     headline_vs_truth: Mapping[str, Any] | None = None
     extra_truth: Mapping[str, TruthResult] | None = None
     """the truth of further simulator policies replayed beside, without estimates"""
+    selected: Selection | None = None
+    """the recommended policy (:func:`backchannel.evaluate.select_policy`); None where no estimate is supported"""
 
     @property
     def data_action_fraction(self) -> float:
@@ -337,6 +394,7 @@ class Evaluation:
         out |= {k: getattr(self, k) for k in optional if getattr(self, k) is not None}
         if self.extra_truth is not None:
             out["extra_truth"] = {k: v.to_dict() for k, v in self.extra_truth.items()}
+        out["selected"] = None if self.selected is None else self.selected.to_dict()
         return out
 
     @classmethod
@@ -363,4 +421,5 @@ class Evaluation:
             truth_table=data.get("truth_table"),
             headline_vs_truth=data.get("headline_vs_truth"),
             extra_truth=None if extra is None else {k: TruthResult.from_dict(v) for k, v in extra.items()},
+            selected=Selection.from_dict(data["selected"]) if data.get("selected") else None,
         )

@@ -92,6 +92,7 @@ def render_report(out: str | os.PathLike[str]) -> Path:
     figures = exp.root / "figures"
     figures.mkdir(exist_ok=True)
     sections = [
+        _recommended(exp),
         _paper_values(exp, figures),
         _training_curves(exp, figures),
         *_conservative(exp, figures),
@@ -100,6 +101,59 @@ def render_report(out: str | os.PathLike[str]) -> Path:
         *_beyond_laughs(exp, figures),
     ]
     return write_page(exp.root, TITLE, _intro(exp), sections)
+
+
+def _recommended(exp: _Experiment) -> Section:
+    """Per fold, the policy off-policy evaluation recommends, and what the simulated world says of it."""
+    rows = []
+    for e in exp.evaluations:
+        s = e.selected
+        if s is None:
+            rows.append((str(e.fold), "none supported", "", "", "", "", ""))
+            continue
+        est = s.estimate
+        interval = (
+            f"{est.value:.2f} [{est.ci_low:.2f}, {est.ci_high:.2f}]" if np.isfinite(est.ci_low) else f"{est.value:.2f}"
+        )
+        gain = "" if s.gain is None else f"{s.gain:+.2f} [{s.gain_low:+.2f}, {s.gain_high:+.2f}]"
+        regret = "" if s.regret is None else f"{100 * s.regret:.0f} % ({s.best}, {s.best_gain:+.2f})"
+        support = f"{est.ess_last:.0f} of {est.n_windows} windows"
+        rows.append(
+            (str(e.fold), f"{s.run} / {s.policy}", interval, support, f"{s.behaviour_estimate:.2f}", gain, regret)
+        )
+    header = (
+        "fold",
+        "recommended policy",
+        f"{exp.head} [95 % CI]",
+        "effective windows",
+        "recorded behaviour, estimated",
+        "true gain over the behaviour [95 % CI]",
+        "regret (best candidate)",
+    )
+    first = exp.evaluations[0]
+    text = (
+        "The product of the pipeline: per fold, the learned policy chosen by off-policy evaluation alone, "
+        "the highest lower end of the headline estimate's interval among the supported estimates. Where the "
+        "simulated world replayed the candidates, its truth scores the choice: the pick's gain over the "
+        "recorded behaviour on the same windows, and the share of the best candidate's gain it leaves."
+    )
+    items: tuple[Figure | Table | Commands, ...] = (Table(header, tuple(rows)),)
+    s = first.selected
+    if s is not None:
+        run = _report_path(s.path or s.run)
+        text += (
+            f" Fold {first.fold}'s pick runs live as `backchannel agent run {run} --threshold {s.threshold:.6g} "
+            f"--audio USER.wav --out decisions.csv`, or served by `backchannel agent serve {run}` with each "
+            f'session\'s "policy": {{"threshold": {s.threshold:.6g}}}; exported for another run-time as below.'
+        )
+        items += (Commands((f"backchannel export {run} --to onnx --out REPORT/recommended-fold{first.fold}.onnx",)),)
+    return Section("The recommended policy", text, items)
+
+
+def _report_path(path: str) -> str:
+    """A run's folder as REPORT/work/runs/... (the report may be redrawn from another place than it ran)."""
+    head, sep, tail = path.rpartition("work/runs/")
+    return f"REPORT/work/runs/{tail}" if sep else path
 
 
 def _only(evaluations: tuple[Evaluation, ...], names: list[str]) -> list[Evaluation]:

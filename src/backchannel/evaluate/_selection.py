@@ -1,0 +1,118 @@
+"""One recommended policy per evaluation, chosen by off-policy evaluation alone; then scored by the truth.
+
+The candidates are the learned policies (every run's greedy and rate policies, not the references)
+whose headline estimate is supported (enough effective windows, no few windows carrying the weight).
+The pick has the highest lower end of the estimate's bootstrap interval: a policy is recommended for
+what the data can vouch for, not for a high estimate with a wide interval. Without intervals
+(``--bootstrap 0``) the estimate itself decides.
+
+Where the simulated world replayed the candidates on the same windows, the truth says how good the
+choice was: the pick's paired gain over the recorded behaviour with a 95 % interval, and its regret
+against the best candidate, as a share of that candidate's gain (regret@1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from backchannel.evaluate._results import Evaluation, PolicyResult, RunResult, Selection
+
+__all__ = ["recommendation", "select_policy", "with_selection"]
+
+_Z95 = 1.959963984540054
+
+
+def _score(p: PolicyResult, estimator: str) -> float:
+    e = p.estimates[estimator]
+    return e.ci_low if math.isfinite(e.ci_low) else e.value
+
+
+def select_policy(evaluation: Evaluation) -> Selection | None:
+    """The recommended policy of ``evaluation`` (None when no learned policy has a supported estimate)."""
+    head = evaluation.headline_estimator
+    candidates = [
+        (run, p)
+        for run, p in evaluation.policies(references=False)
+        if p.supported(head) and math.isfinite(p.estimates[head].value)
+    ]
+    if not candidates:
+        return None
+    run, pick = max(candidates, key=lambda c: _score(c[1], head))
+    chosen = Selection(
+        run.name,
+        pick.name,
+        head,
+        pick.estimates[head],
+        threshold=_agent_threshold(pick),
+        path=run.path,
+        candidates=len(candidates),
+        behaviour_estimate=evaluation.behavior.value.value,
+    )
+    return _scored(chosen, pick, candidates)
+
+
+def _agent_threshold(p: PolicyResult) -> float:
+    """The agent's score threshold, sigmoid(advantage), that makes the choice ``p`` made when evaluated."""
+    if p.kind != "rate":
+        return 0.5
+    if p.choice is not None:  # several kinds: the threshold is on the best kind's advantage
+        return 1.0 / (1.0 + math.exp(-float(p.choice["threshold"])))
+    return float(p.threshold) if p.threshold is not None else 0.5
+
+
+def _gain(p: PolicyResult) -> float | None:
+    return None if p.truth is None else p.truth.gain
+
+
+def _scored(chosen: Selection, pick: PolicyResult, candidates: list[tuple[RunResult, PolicyResult]]) -> Selection:
+    """``chosen`` with the truth's verdict, where the pick and the other candidates were replayed."""
+    refereed = [(run, p, g) for run, p in candidates if (g := _gain(p)) is not None]
+    gain = _gain(pick)
+    if gain is None or pick.truth is None or not refereed:
+        return chosen
+    best_run, best, best_gain = max(refereed, key=lambda c: c[2])
+    sem = pick.truth.sem
+    return dataclasses.replace(
+        chosen,
+        gain=gain,
+        gain_low=gain - _Z95 * sem,
+        gain_high=gain + _Z95 * sem,
+        best=f"{best_run.name}/{best.name}",
+        best_gain=best_gain,
+        regret=(best_gain - gain) / best_gain if best_gain > 0 else None,
+    )
+
+
+def recommendation(evaluation: Evaluation) -> list[str]:
+    """What the recommendation says, line by line: the pick, its estimate, the truth's verdict, the commands."""
+    s = evaluation.selected
+    if s is None:
+        return ["No recommendation: no learned policy has a supported estimate (too few effective windows)."]
+    e = s.estimate
+    interval = f" [{e.ci_low:.2f}, {e.ci_high:.2f}]" if math.isfinite(e.ci_low) else ""
+    lines = [
+        f"Recommended: {s.run} / {s.policy}, chosen by off-policy evaluation alone ({s.criterion}; "
+        f"{s.candidates} candidates): {s.estimator} {e.value:.2f}{interval}, effective windows {e.ess_last:.0f} "
+        f"of {e.n_windows}, against the recorded behaviour's {s.behaviour_estimate:.2f}."
+    ]
+    if s.gain is not None:
+        regret = "" if s.regret is None else f"; regret {100 * s.regret:.0f} % of the best candidate's gain"
+        lines.append(
+            f"The simulated world's verdict: a true gain over the behaviour of {s.gain:+.2f} "
+            f"[{s.gain_low:+.2f}, {s.gain_high:+.2f}] on the same windows (best candidate {s.best}: "
+            f"{s.best_gain:+.2f}){regret}."
+        )
+    run = s.path or s.run
+    lines += [
+        f"Export it: backchannel export {run} --to onnx --out {s.run}.onnx",
+        f"Run it on a recording: backchannel agent run {run} --threshold {s.threshold:.6g} --audio USER.wav "
+        "--out decisions.csv",
+        f'Serve it: backchannel agent serve {run} (each session\'s "policy": {{"threshold": {s.threshold:.6g}}})',
+    ]
+    return lines
+
+
+def with_selection(evaluation: Evaluation) -> Evaluation:
+    """``evaluation`` with its ``selected`` policy."""
+    return dataclasses.replace(evaluation, selected=select_policy(evaluation))

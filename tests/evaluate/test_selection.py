@@ -1,0 +1,83 @@
+"""The recommended policy: chosen by off-policy evaluation alone (the highest lower end of a supported
+estimate's interval), scored by the truth where it was replayed, and kept in results.json."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from backchannel.evaluate import (
+    BehaviorResult,
+    Evaluation,
+    OPEResult,
+    PolicyResult,
+    RunResult,
+    TruthResult,
+    select_policy,
+)
+from backchannel.evaluate._selection import recommendation, with_selection
+
+
+def estimate(value: float, half: float, supported: bool = True) -> OPEResult:
+    low, high = value - half, value + half
+    return OPEResult(
+        "causal_wis", value, low, high, 0.95, 200, 80.0, 60.0, 400, 20, 200, 0.99, "drop", supported=supported
+    )
+
+
+def policy(name: str, value: float, half: float, *, gain: float | None = None, supported: bool = True) -> PolicyResult:
+    truth = None if gain is None else TruthResult(20.0 + gain, 0.5, 300, gain=gain)
+    kind = "greedy" if name == "greedy" else "rate"
+    return PolicyResult(name, kind, {"causal_wis": estimate(value, half, supported)}, 0.02, threshold=0.7, truth=truth)
+
+
+def evaluation(*runs: RunResult) -> Evaluation:
+    behavior = BehaviorResult(estimate(20.0, 1.0), truth=TruthResult(20.0, 0.1))
+    share = {"none": 0.98, "laugh": 0.02}
+    named = {r.name: r for r in runs}
+    return Evaluation("d", 0, ("none", "laugh"), share, 1000, "causal_wis", behavior, named)
+
+
+def test_the_pick_is_the_highest_lower_bound_among_supported_learned_policies() -> None:
+    mlp = RunResult(
+        "mlp",
+        "mlp",
+        {
+            "greedy": policy("greedy", 23.0, 4.0, gain=2.0),  # high estimate, wide interval: lower end 19
+            "rate-0.05": policy("rate-0.05", 22.0, 1.0, gain=1.0),  # lower end 21: the pick
+            "rate-0.2": policy("rate-0.2", 40.0, 1.0, gain=-3.0, supported=False),  # unsupported: never picked
+        },
+        path="runs/fold0/mlp",
+    )
+    reference = RunResult("reference", "reference", {"oracle": policy("oracle", 50.0, 1.0, gain=9.0)})
+    chosen = select_policy(evaluation(mlp, reference))
+    assert chosen is not None and (chosen.run, chosen.policy) == ("mlp", "rate-0.05")
+    assert chosen.candidates == 2 and chosen.threshold == 0.7 and chosen.path == "runs/fold0/mlp"
+    # the truth's verdict: the pick's paired gain with its interval, and its regret against the best candidate
+    assert chosen.gain == 1.0 and chosen.gain_low == pytest.approx(1.0 - 1.959964 * 0.5, abs=1e-6)
+    assert chosen.best == "mlp/greedy" and chosen.regret == pytest.approx(0.5)  # the references are no candidates
+
+
+def test_without_intervals_the_estimate_decides_and_without_support_nothing_is_recommended() -> None:
+    a = RunResult(
+        "a", "mlp", {"greedy": policy("greedy", 21.0, math.nan), "rate-0.05": policy("rate-0.05", 22.0, math.nan)}
+    )
+    chosen = select_policy(evaluation(a))
+    assert chosen is not None and chosen.policy == "rate-0.05" and chosen.gain is None  # no truth: no verdict
+    none = RunResult("a", "mlp", {"greedy": policy("greedy", 30.0, 1.0, supported=False)})
+    assert select_policy(evaluation(none)) is None
+    assert "No recommendation" in recommendation(with_selection(evaluation(none)))[0]
+
+
+def test_a_greedy_pick_runs_at_the_agents_default_threshold_and_the_record_round_trips() -> None:
+    a = RunResult("a", "mlp", {"greedy": policy("greedy", 25.0, 1.0, gain=3.0)}, path="runs/a")
+    chosen = with_selection(evaluation(a))
+    assert chosen.selected is not None and chosen.selected.threshold == 0.5
+    text = json.dumps(chosen.to_dict(), sort_keys=True)
+    again = Evaluation.from_dict(json.loads(text))
+    assert json.dumps(again.to_dict(), sort_keys=True) == text and again.selected == chosen.selected
+    lines = recommendation(chosen)
+    assert lines[0].startswith("Recommended: a / greedy") and "--threshold 0.5 " in lines[3]
+    assert "backchannel export runs/a --to onnx" in lines[2]
