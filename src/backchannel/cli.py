@@ -275,6 +275,52 @@ def simulate_corpus_command(
     )
 
 
+@simulate.command("deploy")
+@click.argument("run", metavar="RUN", type=click.Path(path_type=Path))
+@click.option("--policy", default="greedy", show_default=True, help="greedy, or a rate policy (rate-0.05) of --eval.")
+@click.option(
+    "--eval",
+    "eval_folder",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="EVAL of the run: a rate policy's threshold.",
+)
+@click.option("--threshold", type=float, default=None, help="Or the score threshold itself (the agent's --threshold).")
+@click.option("--dialogs", type=int, default=40, show_default=True, help="New dialogs of new persons.")
+@click.option("--seed", type=int, default=1000, show_default=True, help="The world's seed: its persons and dialogs.")
+@click.option("--minutes", type=float, default=None, help="Minutes per dialog (default: the run's world's).")
+@click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout instead of the text.")
+def simulate_deploy_command(
+    run: Path,
+    policy: str,
+    eval_folder: Path | None,
+    threshold: float | None,
+    dialogs: int,
+    seed: int,
+    minutes: float | None,
+    as_json: bool,
+) -> None:
+    """A trained policy deployed in the simulated world over new dialogs of new persons, paired with the
+    recorded behaviour on the same dialogs: its value, the behaviour's, the gain with a 95 % interval,
+    its laughs a minute and the share of them inside the user's opportunities."""
+    import json
+
+    from backchannel.evaluate import deploy, load_results
+
+    evaluation = load_results(eval_folder) if eval_folder is not None else None
+    found = deploy(
+        run,
+        policy=policy,
+        threshold=threshold,
+        evaluation=evaluation,
+        dialogs=dialogs,
+        seed=seed,
+        minutes=minutes,
+        progress=not as_json,
+    )
+    click.echo(json.dumps(found.to_dict(), indent=1) if as_json else found.text())
+
+
 @cli.group()
 def dataset() -> None:
     """The batch: tuples with the engagement reward, both roles of every dialog, folds, a resumable store."""

@@ -17,6 +17,7 @@ from backchannel.evaluate._behavior import (
     recall_at_k,
     smoothed_probability,
 )
+from backchannel.evaluate._deploy import Deployment, deploy
 from backchannel.evaluate._evaluate import (
     EvaluateConfig,
     evaluate_runs,
@@ -57,6 +58,7 @@ from backchannel.evaluate._targets import (
 
 __all__ = [
     "DEFAULT_FRACTIONS",
+    "Deployment",
     "DOUBLY_ROBUST",
     "ESTIMATORS",
     "BehaviorConfig",
@@ -82,6 +84,7 @@ __all__ = [
     "behavior_for_fold",
     "behavior_value",
     "calibration",
+    "deploy",
     "evaluate_kinds",
     "evaluate_runs",
     "exact_neighbours",

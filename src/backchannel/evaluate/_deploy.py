@@ -1,0 +1,188 @@
+"""A trained policy deployed in the simulated world over new dialogs of new persons, paired with the
+recorded behaviour: what it would be worth on a robot, before it goes on one (``simulate deploy``).
+
+The policy acts on its own choice (no exploration), through the action model of its model folder,
+hearing the user's microphone; the recorded behaviour (the world's own agent) meets the very same
+dialogs in the same call, so the gain is paired and its interval narrow. The world is the one the
+run's dataset was simulated from (its config), with the persons of another seed: persons no
+experiment met. Counted beside the value: the policy's laughs (onsets) per minute and the share of
+them that fell inside one of the user's opportunities.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from backchannel.actions import ActionModel
+from backchannel.dataset import Dataset
+from backchannel.errors import BackchannelError, CheckpointError, ParameterError
+from backchannel.evaluate._results import Evaluation
+from backchannel.evaluate._truth import simulated_origin
+from backchannel.learn import KindChoice, KindNetworkPolicy, NetworkPolicy, TargetPolicy, load_policy
+from backchannel.sim import CallablePolicy, Estimate, SimConfig, deployed_values_many
+
+__all__ = ["Deployment", "deploy"]
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """What a policy was worth deployed, against the recorded behaviour on the same dialogs."""
+
+    run: str
+    policy: str
+    threshold: float
+    """the score threshold it acted at (the agent's ``--threshold``)"""
+    dialogs: int
+    seed: int
+    minutes: float
+    """minutes per dialog"""
+    value: float
+    value_low: float
+    value_high: float
+    behaviour_value: float
+    gain: float
+    gain_low: float
+    gain_high: float
+    laughs_per_minute: float
+    onsets_in_opportunity: float
+    """the share of its onsets that fell inside an opportunity of the user (nan without onsets)"""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def text(self) -> str:
+        share = "no onsets" if math.isnan(self.onsets_in_opportunity) else f"{self.onsets_in_opportunity:.0%}"
+        return "\n".join(
+            [
+                f"{self.run} / {self.policy} (threshold {self.threshold:.6g}) deployed over {self.dialogs} new "
+                f"dialogs of {self.minutes:g} min (seed {self.seed}), paired with the recorded behaviour:",
+                f"  value      {self.value:.2f} [{self.value_low:.2f}, {self.value_high:.2f}]",
+                f"  behaviour  {self.behaviour_value:.2f}",
+                f"  gain       {self.gain:+.2f} [{self.gain_low:+.2f}, {self.gain_high:+.2f}] (95 % interval)",
+                f"  laughs     {self.laughs_per_minute:.2f} a minute, {share} of them inside an opportunity",
+            ]
+        )
+
+
+class _Counted:
+    """A policy that counts the agent's onsets, and those inside one of the user's opportunities."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy if hasattr(policy, "world_codes") else CallablePolicy(policy)  # a laugh policy: P(laugh)
+        self.needs_observation = self.policy.needs_observation
+        self.world_codes = self.policy.world_codes
+
+    def reset(self, n: int) -> None:
+        self.policy.reset(n)
+        self.was_acting = np.zeros(n, bool)
+        self.onsets = np.zeros(n, np.int64)
+        self.hits = np.zeros(n, np.int64)
+
+    def __call__(self, view: Any) -> np.ndarray:
+        acting = np.asarray(view.agent_doing, np.int64) > 0
+        started = acting & ~self.was_acting
+        self.was_acting = acting
+        self.onsets += started
+        self.hits += started & view.hidden.opportunity[np.arange(len(acting)), view.user]
+        return np.asarray(self.policy(view))
+
+
+def _threshold(run: Path, policy: str, threshold: float | None, evaluation: Evaluation | None) -> float:
+    """The score threshold of ``policy``: given, 0.5 for greedy, or a rate policy's from its evaluation."""
+    if threshold is not None:
+        if not 0 < threshold < 1:
+            raise ParameterError(f"--threshold {threshold}: expected a score in (0, 1)")
+        return threshold
+    if policy == "greedy":
+        return 0.5
+    if evaluation is None:
+        raise ParameterError(
+            f"--policy {policy}: its threshold is set by an evaluation; give --eval EVAL or --threshold"
+        )
+    found = evaluation.runs.get(run.name)
+    p = None if found is None else found.policies.get(policy)
+    if p is None or p.threshold is None or not math.isfinite(p.threshold):
+        known = ", ".join(found.policies) if found else ", ".join(evaluation.runs)
+        raise ParameterError(f"--policy {policy}: not a policy of {run.name} in that evaluation (it has {known})")
+    if p.choice is not None:  # several kinds: the evaluation's threshold is on the advantage
+        return 1.0 / (1.0 + math.exp(-float(p.choice["threshold"])))
+    return float(p.threshold)
+
+
+def _sim_policy(run: Path, policy: str, threshold: float) -> Any:
+    """The run's network acting on its own choice through its model folder's action model."""
+    net = load_policy(run)
+    spec = json.loads((run / "model" / "model.json").read_text()).get("agent") or {}
+    kind = "greedy" if threshold == 0.5 else "rate"
+    if net.config.actions > 2:
+        if "kind_model" not in spec:
+            raise CheckpointError(f"{run / 'model' / 'model.json'}: a network of several kinds without its kind model")
+        model = ActionModel.from_dict(spec["kind_model"])
+        choice = KindChoice(policy, kind, math.log(threshold / (1 - threshold)))
+        return KindNetworkPolicy(net, model, choice=choice, deterministic=True)
+    if "action_model" not in spec:
+        raise CheckpointError(f"{run / 'model' / 'model.json'}: no action model in its agent spec; retrain the run")
+    model = ActionModel.from_dict(spec["action_model"])
+    choice_of = TargetPolicy(policy, kind, threshold, float("nan"))
+    return NetworkPolicy(net, choice_of, deterministic=True, model=model)
+
+
+def _world(run: Path) -> SimConfig:
+    """The world the run's dataset was simulated from (the default world when it was not simulated)."""
+    try:
+        dataset = json.loads((run / "model" / "model.json").read_text()).get("dataset")
+        return simulated_origin(Dataset(dataset)).config if dataset else SimConfig()
+    except (BackchannelError, OSError, ValueError):
+        return SimConfig()
+
+
+def deploy(
+    run: str | os.PathLike[str],
+    *,
+    policy: str = "greedy",
+    threshold: float | None = None,
+    evaluation: Evaluation | None = None,
+    dialogs: int = 40,
+    seed: int = 1000,
+    minutes: float | None = None,
+    progress: bool = False,
+) -> Deployment:
+    """Deploy ``run``'s ``policy`` (``greedy``, or a rate policy with its ``evaluation`` or ``threshold``)."""
+    root = Path(run)
+    if dialogs < 2:
+        raise ParameterError(f"--dialogs {dialogs}: expected at least 2 (an interval needs two dialogs)")
+    if minutes is not None and not minutes > 0:
+        raise ParameterError(f"--minutes {minutes}: expected a positive number of minutes")
+    t = _threshold(root, policy, threshold, evaluation)
+    counted = _Counted(_sim_policy(root, policy, t))
+    world = _world(root)
+    if minutes is not None:
+        world = dataclasses.replace(world, minutes=minutes)
+    values = deployed_values_many([None, counted], config=world, dialogs=dialogs, seed=seed, progress=progress)
+    mine, gain = Estimate.of(values[1]), Estimate.of(values[1] - values[0])
+    onsets = int(counted.onsets.sum())
+    return Deployment(
+        root.name,
+        policy,
+        t,
+        dialogs,
+        seed,
+        world.minutes,
+        mine.mean,
+        mine.low,
+        mine.high,
+        float(values[0].mean()),
+        gain.mean,
+        gain.low,
+        gain.high,
+        onsets / (dialogs * world.minutes),
+        counted.hits.sum() / onsets if onsets else float("nan"),
+    )
