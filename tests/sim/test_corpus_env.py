@@ -314,7 +314,7 @@ def test_env_observation_is_the_extractors_state_of_the_user_microphone() -> Non
     dialogs = _Dialogs(env.config, 1, [env._dialogs and int(np.random.default_rng(11).integers(2**31))])
     for _ in range(140):
         dialogs.advance(np.zeros(1, np.int64))
-        mic.append(dialogs.last_mic[0])
+        mic.append(dialogs.microphone.last[0])
     batch = extract_states(np.concatenate(mic))
     np.testing.assert_array_equal(np.array(observations), batch[: len(observations)])
 

@@ -504,7 +504,7 @@ def _evaluate(
                 f"ground truth deployed: {len(greedy)} greedy policies and the batch data over "
                 f"{2 * c.deployed_dialogs} new dialogs per test session"
             )
-        from backchannel.evaluate._truth import TruthJob
+        from backchannel.evaluate._truth import TruthJob, dataset_features
 
         truth_job = TruthJob(
             None if cached_v is not None else [None] + [w[2](False) for w in wanted],
@@ -517,6 +517,7 @@ def _evaluate(
             horizon=opc.horizon,
             gamma=opc.gamma,
             reward=ds.reward_config,
+            features=dataset_features(ds),
             progress=c.progress,
             background=c.truth_workers > 1,
         )

@@ -23,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from backchannel.config import FeatureConfig
 from backchannel.dataset import Dataset, Trajectory
-from backchannel.errors import DataError
+from backchannel.errors import CheckpointError, DataError, ParameterError
 from backchannel.reward import RewardConfig
 from backchannel.sim import SimConfig, SimPolicy, branch_values_many, deployed_values_many
 from backchannel.sim._corpus import dialog_ids, speaker_ids
@@ -32,6 +33,7 @@ from backchannel.sim._corpus import dialog_ids, speaker_ids
 __all__ = [
     "TruthJob",
     "SimulatedOrigin",
+    "dataset_features",
     "hidden_opportunities",
     "opportunity_open",
     "oracle_behavior",
@@ -64,6 +66,18 @@ def simulated_origin(dataset: Dataset) -> SimulatedOrigin:
     if meta.get("generator") != "backchannel.sim":
         raise DataError(f"{toml}: not a simulated corpus (generator {meta.get('generator')!r}); no ground truth")
     return SimulatedOrigin(SimConfig.from_dict(meta["config"]), int(meta["seed"]), Path(path))
+
+
+def dataset_features(dataset: Dataset) -> FeatureConfig | None:
+    """The feature config that made ``dataset``'s states, the ears its policies are refereed on (None: the
+    default, for a dataset made from arrays); a clear error for a manifest whose table is not one."""
+    table = (dataset.manifest.config or {}).get("features")
+    if not isinstance(table, dict):
+        return None
+    try:
+        return FeatureConfig.from_dict(table)
+    except ParameterError as exc:
+        raise CheckpointError(f"{dataset.path / 'manifest.json'}: config.features: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -133,11 +147,13 @@ def true_window_values(
     progress: bool = False,
     reward: RewardConfig | None = None,
     workers: int = 1,
+    features: FeatureConfig | None = None,
 ) -> np.ndarray:
     """(policies, P, rollouts): the true value of each rollout of each point's window (None: the recorded behaviour).
 
     All policies share one replay of the recordings (``branch_values_many``); ``reward`` is the
-    dataset's reward config, so the truth counts the events the estimators see. The two roles (which
+    dataset's reward config, so the truth counts the events the estimators see, and ``features`` its
+    feature config (:func:`dataset_features`), so the policies hear what they learnt on. The two roles (which
     person is the agent) replay independently, on up to ``workers`` processes; the values do not
     depend on the worker count.
     """
@@ -160,6 +176,7 @@ def true_window_values(
             "gamma": gamma,
             "progress": progress,
             "reward": reward,
+            "features": features,
         }
         jobs.append((members, kwargs))
     outputs = _run_jobs(branch_values_many, sim_policies, [kw for _, kw in jobs], workers)
@@ -208,6 +225,7 @@ def true_deployed_values(
     gamma: float = 0.99,
     progress: bool = False,
     reward: RewardConfig | None = None,
+    features: FeatureConfig | None = None,
 ) -> np.ndarray:
     """(policies, 2 x sessions x dialogs): each policy deployed over whole new dialogs (None: the behaviour).
 
@@ -218,7 +236,7 @@ def true_deployed_values(
     The dialogs are between the persons of the sessions that ``trajectories`` come from (a fold's
     test sessions), ``dialogs`` per session with the policy as each person in turn; they are new
     dialogs (randomness the corpus never used), the same ones for every policy, so differences
-    between policies are paired.
+    between policies are paired. ``reward`` and ``features``: as :func:`true_window_values` takes them.
     """
     sessions = sorted({place.session for place in _places(trajectories, origin.config)})
     if not sessions:
@@ -236,6 +254,7 @@ def true_deployed_values(
         agent=[0] * n + [1] * n,
         progress=progress,
         reward=reward,
+        features=features,
     )
 
 
@@ -290,7 +309,7 @@ def _window_and_deployed(
     **common: Any,
 ) -> tuple[np.ndarray | None, list[np.ndarray]]:
     """The window truth of ``window`` (None: not wanted) and the deployed truth of each list in ``deployed``;
-    ``common``: horizon, gamma, progress and reward, as both take them."""
+    ``common``: horizon, gamma, progress, reward and features, as both take them."""
     v = None
     if window is not None:
         v = true_window_values(window, trajectories, points, origin, rollouts=rollouts, **common)
@@ -324,6 +343,7 @@ class TruthJob:
         horizon: int,
         gamma: float,
         reward: RewardConfig | None,
+        features: FeatureConfig | None = None,
         progress: bool = False,
         background: bool = False,
     ) -> None:
@@ -334,6 +354,7 @@ class TruthJob:
             "horizon": horizon,
             "gamma": gamma,
             "reward": reward,
+            "features": features,
             "progress": progress,
         }
         self._pool: Any = None

@@ -2,12 +2,14 @@
 
 ``simulate_corpus`` writes the corpus (folder format, hidden truth beside it); ``World`` is the
 vectorised dynamics; ``BackchannelEnv`` / ``BackchannelVectorEnv`` (``gymnasium.make("backchannel/LaughSim-v0")``)
-put an agent in it; ``deployed_value`` and ``branch_value`` give a policy's true value.
+put an agent in it; ``deployed_value`` and ``branch_value`` give a policy's true value. All of them hear the
+user through one ``UserMicrophone``, with the feature config of the policy's dataset (``features=``).
 """
 
 from backchannel.sim._config import SimConfig
 from backchannel.sim._corpus import HIDDEN, dialog_ids, simulate_corpus, simulate_dialogs
 from backchannel.sim._env import ENV_ID, BackchannelEnv, BackchannelVectorEnv, register_envs
+from backchannel.sim._microphone import UserMicrophone
 from backchannel.sim._policies import (
     BoutPolicy,
     CallablePolicy,
@@ -57,6 +59,7 @@ __all__ = [
     "SimConfig",
     "SimPolicy",
     "StepOut",
+    "UserMicrophone",
     "World",
     "behavior_laugh_propensity",
     "response_hazard",

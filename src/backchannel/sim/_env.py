@@ -1,8 +1,9 @@
 """The simulated world as a Gymnasium environment: the agent laughs (or not) every 25 ms.
 
 One person of a simulated dialog is controlled by the agent's actions (``1`` = laughing during this
-step), the other is the user. The observation is the 209-dim state that the toolkit's streaming
-extractor computes from the user's microphone (their voice and a little of the agent's); the
+step), the other is the user. The observation is the state (209 numbers with the default
+``FeatureConfig``; ``features=`` gives another) that the toolkit's streaming extractor computes from
+the user's microphone (their voice and a little of the agent's, :mod:`backchannel.sim._microphone`); the
 reward is the pace of the connection events that the reward counts (by default the user's and the
 mutual ones; ``RewardConfig``). The future-aligned pace of DESIGN.md needs
 15 s of the future, which an online environment does not have, so the environment pays the
@@ -30,11 +31,9 @@ import numpy as np
 from gymnasium import spaces
 
 from backchannel.config import FeatureConfig
-from backchannel.features import BatchStreamingExtractor
 from backchannel.sim._config import SimConfig
-from backchannel.sim._corpus import mix, render_steps
+from backchannel.sim._microphone import UserMicrophone, check_ears
 from backchannel.sim._people import session_persons
-from backchannel.sim._render import RenderState
 from backchannel.sim._world import WORLD_CODE, StepOut, World
 
 __all__ = ["ENV_ID", "BackchannelEnv", "BackchannelVectorEnv", "register_envs"]
@@ -58,18 +57,15 @@ def register_envs() -> None:
 class _Dialogs:
     """N simulated dialogs with their audio and the user microphones' streaming features (one row each)."""
 
-    def __init__(self, config: SimConfig, n: int, seeds: list[int]) -> None:
+    def __init__(self, config: SimConfig, n: int, seeds: list[int], features: FeatureConfig | None = None) -> None:
         self.c = config
         self.n = n
         persons = [session_persons(config, s, s % config.sessions) for s in seeds]
         controlled = np.zeros((n, 2), bool)
         controlled[:, 1] = True
         self.world = World(config, persons, [np.random.SeedSequence([s, 2]) for s in seeds], controlled=controlled)
-        voices = np.array([[[p.f0, *p.formants] for p in pair] for pair in persons])
-        self.render = RenderState(
-            voices, np.stack([np.random.SeedSequence([s, 3]).generate_state(2, np.uint64) for s in seeds])
-        )
-        self.extractor = BatchStreamingExtractor(FeatureConfig(), n)  # each microphone a row, stepped together
+        render_seeds = np.stack([np.random.SeedSequence([s, 3]).generate_state(2, np.uint64) for s in seeds])
+        self.microphone = UserMicrophone.fresh(config, persons, render_seeds, 0, features)  # person 0 is the user
         self.window = config.steps(config.reward_window_s)
         self.ce_history = np.zeros((n, self.window), np.int64)
         self.steps = 0
@@ -77,10 +73,7 @@ class _Dialogs:
 
     def advance(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, StepOut]:
         out = self.world.step(self.world_codes[np.asarray(actions, np.int64)] if self.c.multi else actions)
-        own = render_steps(self.render, [out], self.c)  # (N, 2, hop)
-        user_mic = mix(own, self.c.crosstalk)[:, 0, :]
-        self.last_mic = user_mic
-        obs, have = self.extractor.push(user_mic)  # zeros where a microphone has less than 1 s yet
+        obs, have = self.microphone.hear(out)  # zeros where a microphone has less than 1 s yet
         self.ce_history = np.roll(self.ce_history, -1, axis=1)
         from backchannel.sim._truth import reward_of, user_events
 
@@ -104,10 +97,15 @@ class BackchannelEnv(gym.Env[np.ndarray, np.int64]):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, config: SimConfig | None = None, *, minutes: float | None = None) -> None:
+    def __init__(
+        self, config: SimConfig | None = None, *, minutes: float | None = None, features: FeatureConfig | None = None
+    ) -> None:
         base = config or SimConfig()
         self.config = base if minutes is None else dataclasses.replace(base, minutes=minutes)
-        self.observation_space = spaces.Box(-_BOUND, _BOUND, shape=(209,), dtype=np.float32)
+        self.features = features or FeatureConfig()
+        """how the user's microphone becomes the observation (the policy's dataset's ``[features]``)"""
+        check_ears(self.config, self.features)
+        self.observation_space = spaces.Box(-_BOUND, _BOUND, shape=(self.features.n_state_features,), dtype=np.float32)
         self.action_space = spaces.Discrete(len(self.config.kinds) + 1)
         self._dialogs: _Dialogs | None = None
 
@@ -116,7 +114,7 @@ class BackchannelEnv(gym.Env[np.ndarray, np.int64]):
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         dialog_seed = int(self.np_random.integers(2**31))
-        self._dialogs = _Dialogs(self.config, 1, [dialog_seed])
+        self._dialogs = _Dialogs(self.config, 1, [dialog_seed], self.features)
         obs = self._dialogs.warm_up()[0]
         return obs, {"dialog_seed": dialog_seed, "step": self._dialogs.steps}
 
@@ -148,11 +146,22 @@ class BackchannelVectorEnv(gym.vector.VectorEnv):
 
     metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int, config: SimConfig | None = None, *, minutes: float | None = None) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        config: SimConfig | None = None,
+        *,
+        minutes: float | None = None,
+        features: FeatureConfig | None = None,
+    ) -> None:
         base = config or SimConfig()
         self.config = base if minutes is None else dataclasses.replace(base, minutes=minutes)
+        self.features = features or FeatureConfig()
+        check_ears(self.config, self.features)
         self.num_envs = num_envs
-        self.single_observation_space = spaces.Box(-_BOUND, _BOUND, shape=(209,), dtype=np.float32)
+        self.single_observation_space = spaces.Box(
+            -_BOUND, _BOUND, shape=(self.features.n_state_features,), dtype=np.float32
+        )
         self.single_action_space = spaces.Discrete(len(self.config.kinds) + 1)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
@@ -166,7 +175,7 @@ class BackchannelVectorEnv(gym.vector.VectorEnv):
         if seed is not None:
             self._rng = np.random.default_rng(seed if isinstance(seed, int) else seed[0])
         seeds = [int(s) for s in self._rng.integers(2**31, size=self.num_envs)]
-        self._dialogs = _Dialogs(self.config, self.num_envs, seeds)
+        self._dialogs = _Dialogs(self.config, self.num_envs, seeds, self.features)
         self._needs_reset = False
         return self._dialogs.warm_up(), {"dialog_seed": np.array(seeds)}
 

@@ -19,12 +19,13 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
+from backchannel.config import FeatureConfig
 from backchannel.reward import RewardConfig, counted_events
 from backchannel.sim._config import SimConfig
+from backchannel.sim._microphone import MicrophoneSnapshot, UserMicrophone
 from backchannel.sim._policies import PolicyView, SimPolicy, as_policy, draw_actions
 from backchannel.sim._world import StepOut, World
 
@@ -120,6 +121,7 @@ def deployed_values(
     agent: int = 1,
     first_dialog: int = 0,
     reward: RewardConfig | None = None,
+    features: FeatureConfig | None = None,
 ) -> np.ndarray:
     """Per dialog, the mean window value of ``policy`` deployed (see :func:`deployed_value`).
 
@@ -137,6 +139,7 @@ def deployed_values(
         agent=agent,
         first_dialog=first_dialog,
         reward=reward,
+        features=features,
     )[0]
     return values
 
@@ -154,6 +157,7 @@ def deployed_values_many(
     first_dialog: int = 0,
     progress: bool = False,
     reward: RewardConfig | None = None,
+    features: FeatureConfig | None = None,
 ) -> np.ndarray:
     """(policies, dialogs): :func:`deployed_values` of several policies, run as rows of one world.
 
@@ -166,7 +170,8 @@ def deployed_values_many(
     run's first dialog number, so the dialogs of both roles in one call draw what two calls, one per
     role, would draw); sharing the world only saves time. ``progress`` shows a bar over the dialogs'
     steps. ``reward`` says which events count (the dataset's ``RewardConfig``; default: the user's
-    and the mutual ones).
+    and the mutual ones); ``features`` how the policies hear the user (the ``FeatureConfig`` of the
+    dataset they learnt from; default: the default one).
     """
     from tqdm import tqdm
 
@@ -207,25 +212,20 @@ def deployed_values_many(
     ce = np.zeros((c.n_steps, rows), np.int64)
     listening = [i for i, p in enumerate(chosen) if p is not None and p.needs_observation]
     heard = np.concatenate([groups[i] for i in listening]) if listening else np.zeros(0, np.int64)
+    microphone = None
     if listening:  # the policies hear the user's microphone through the streaming extractor
-        from backchannel.config import FeatureConfig
-        from backchannel.features import BatchStreamingExtractor
-        from backchannel.sim._corpus import mix, render_steps
-        from backchannel.sim._render import RenderState
-
-        voices = np.array([[[p.f0, *p.formants] for p in pair] for pair in pair_of])
         render_seeds = np.stack(
             [np.random.SeedSequence([seed, 9, first_dialog + i]).generate_state(2, np.uint64) for i in range(dialogs)]
         )
-        audio = RenderState(np.tile(voices, (len(listening), 1, 1)), np.tile(render_seeds, (len(listening), 1)))
-        batch = BatchStreamingExtractor(FeatureConfig(), len(heard))
-    obs = np.zeros((rows, 209), np.float32)
+        microphone = UserMicrophone.fresh(
+            c, pair_of * len(listening), np.tile(render_seeds, (len(listening), 1)), users[heard], features
+        )
+    obs = np.zeros((rows, (features or FeatureConfig()).n_state_features), np.float32)
     hidden = world.step(np.zeros(rows, np.int64))
     ce[0] = user_events(hidden, users, rw)
     for k in tqdm(range(1, c.n_steps), desc="truth: deployed", unit="step", disable=not progress):
-        if listening:
-            mic = mix(render_steps(audio, [_rows(hidden, heard)], c), c.crosstalk)[np.arange(len(heard)), users[heard]]
-            states, ready = batch.push(mic)
+        if microphone is not None:
+            states, ready = microphone.hear(_rows(hidden, heard))
             obs[heard[ready]] = states[ready]
         actions = np.zeros(rows, np.int64)
         t = world.t.copy()
@@ -308,8 +308,10 @@ def branch_values(
     horizon: int = 200,
     gamma: float = 0.99,
     warm_up: int = 40,
+    features: FeatureConfig | None = None,
 ) -> list[BranchResult]:
-    """:func:`branch_value` for several dialogs in one vectorised run; one result per dialog."""
+    """:func:`branch_value` for several dialogs in one vectorised run; one result per dialog (``features``:
+    as :func:`branch_values_many` takes it)."""
     return branch_values_many(
         [policy],
         config=config,
@@ -321,6 +323,7 @@ def branch_values(
         horizon=horizon,
         gamma=gamma,
         warm_up=warm_up,
+        features=features,
     )[0]
 
 
@@ -344,6 +347,7 @@ def branch_values_many(
     progress: bool = False,
     reward: RewardConfig | None = None,
     share_streams: bool = True,
+    features: FeatureConfig | None = None,
 ) -> list[list[BranchResult]]:
     """:func:`branch_values` for several policies at once: one recording pass shared by all of them.
 
@@ -352,16 +356,14 @@ def branch_values_many(
     randomness per (start, rollout) as when it runs alone. ``progress`` shows a bar per pass.
     Rollouts with the same history so far share one row of the world, voices and extractor
     (``share_streams=False`` gives every rollout its own from the start: the same values, at several
-    times the cost; the tests compare the two).
+    times the cost; the tests compare the two). ``features``: how the policies hear the user (the
+    ``FeatureConfig`` of the dataset they learnt from; default: the default one).
     """
 
     from tqdm import tqdm
 
-    from backchannel.config import FeatureConfig
-    from backchannel.features import BatchStreamingExtractor
-    from backchannel.sim._corpus import dialog_ids, mix, render_seeds, render_steps, world_seed
+    from backchannel.sim._corpus import dialog_ids, render_seeds, world_seed
     from backchannel.sim._people import session_persons
-    from backchannel.sim._render import RenderState
 
     c = config or SimConfig()
     rw = reward_of(c, reward)
@@ -379,31 +381,27 @@ def branch_values_many(
 
     # 1. the recordings (all dialogs together), with snapshots where the branches begin
     recorder = World(c, pairs, [world_seed(seed, d) for d in dialogs])
-    render = RenderState(
-        np.array([[[p.f0, *p.formants] for p in pair] for pair in pairs]),
-        np.stack([render_seeds(seed, d) for d in dialogs]),
-    )
-    listening = BatchStreamingExtractor(FeatureConfig(), len(dialogs)) if watch else None
+    seeds = np.stack([render_seeds(seed, d) for d in dialogs])
+    listening = UserMicrophone.fresh(c, pairs, seeds, user, features) if watch else None
     wanted: dict[int, list[int]] = {}
     for row, st in enumerate(starts_sorted):
         for s in set((st - warm_up).tolist()):
             wanted.setdefault(s, []).append(row)
-    snapshots: dict[tuple[int, int], tuple[World, RenderState, Any]] = {}
+    snapshots: dict[tuple[int, int], World] = {}
+    heard: dict[tuple[int, int], MicrophoneSnapshot] = {}
     last = min(c.n_steps, max(int(st[-1]) for st in starts_sorted) + horizon + tail)
     ce = np.zeros((n_dialogs, c.n_steps), np.int64)
     laughing = np.zeros((n_dialogs, c.n_steps), np.int64)  # the agent's recorded action codes
     for k in tqdm(range(last), desc="truth: recordings", unit="step", disable=not progress):
         for row in wanted.get(k, []):
-            snapshots[(row, k)] = (
-                recorder.copy_rows([row]),
-                RenderState.concat([render], [np.array([row])]),
-                listening.state(row) if listening is not None else None,
-            )
+            snapshots[(row, k)] = recorder.copy_rows([row])
+            if listening is not None:
+                heard[(row, k)] = listening.snapshot(row)
         out = recorder.step()
         ce[:, k] = user_events(out, user, rw)
         laughing[:, k] = out.laughing[:, agent] if out.doing is None else out.doing[:, agent]
         if listening is not None:
-            listening.push(mix(render_steps(render, [out], c), c.crosstalk)[:, user])
+            listening.hear(out)
 
     # 2. all rollouts of all branches of all dialogs at once. A *rollout* is a (policy, start, rollout)
     # row; the world, the voices and the extractor hold one *stream* row per distinct history instead:
@@ -425,18 +423,13 @@ def branch_values_many(
     starts_of = sorted(start_of, key=start_of.__getitem__)
     keys = [(row, s - warm_up) for row, s in (starts_of[v % (2 * len(start_of)) // 2] for v in streams)]
     one = [np.array([0])] * len(streams)
-    world = World.concat([snapshots[key][0] for key in keys], one)
+    world = World.concat([snapshots[key] for key in keys], one)
     world.controlled = np.zeros((len(streams), 2), bool)
     world.controlled[:, agent] = streams % 2 == 1
-    audio = RenderState.concat([snapshots[key][1] for key in keys], one)
-    # one batched extractor continues every stream's copy of its recording's extractor
-    batch = (
-        BatchStreamingExtractor.from_states([snapshots[key][2] for key in keys], listening.config)
-        if listening is not None
-        else None
-    )
-    del snapshots
-    obs = np.zeros((len(streams), 209), np.float32)
+    # one microphone continues every stream's copy of its recording's microphone
+    microphone = UserMicrophone.resume(c, [heard[key] for key in keys], listening.features) if listening else None
+    del snapshots, heard
+    obs = np.zeros((len(streams), (features or FeatureConfig()).n_state_features), np.float32)
     hidden: StepOut | None = None
 
     def split(by: np.ndarray) -> None:
@@ -452,9 +445,8 @@ def branch_values_many(
         target = parent.copy()
         target[~keeps] = world.n + np.arange(len(forks))
         world.fork(forks)
-        audio.fork(forks)
-        if batch is not None:
-            batch.fork(forks)
+        if microphone is not None:
+            microphone.fork(forks)
         obs = np.concatenate([obs, obs[forks]])
         if hidden is not None:
             hidden = _rows(hidden, np.r_[np.arange(len(hidden.ce)), forks])
@@ -510,9 +502,8 @@ def branch_values_many(
         out = world.step(stream_actions)
         hidden = out
         row_ce[:, j] = np.where(step_index < c.n_steps, user_events(out, user, rw)[slot], 0)
-        if batch is not None and j < warm_up + horizon:
-            mic = mix(render_steps(audio, [out], c), c.crosstalk)[:, user]
-            states, ready = batch.push(mic)
+        if microphone is not None and j < warm_up + horizon:
+            states, ready = microphone.hear(out)
             obs[ready] = states[ready]
 
     # 3. returns from each start; before the branch the rollouts retrace the recording exactly
