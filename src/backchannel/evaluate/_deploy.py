@@ -22,10 +22,11 @@ from typing import Any
 import numpy as np
 
 from backchannel.actions import ActionModel
+from backchannel.config import FeatureConfig
 from backchannel.dataset import Dataset
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._results import Evaluation
-from backchannel.evaluate._truth import simulated_origin
+from backchannel.evaluate._truth import dataset_features, simulated_origin
 from backchannel.learn import KindChoice, KindNetworkPolicy, NetworkPolicy, TargetPolicy, load_policy
 from backchannel.sim import CallablePolicy, Estimate, SimConfig, deployed_values_many
 
@@ -135,13 +136,21 @@ def _sim_policy(run: Path, policy: str, threshold: float) -> Any:
     return NetworkPolicy(net, choice_of, deterministic=True, model=model)
 
 
-def _world(run: Path) -> SimConfig:
-    """The world the run's dataset was simulated from (the default world when it was not simulated)."""
+def _world(run: Path) -> tuple[SimConfig, FeatureConfig | None]:
+    """The world the run's dataset was simulated from (else the default world), and the features the run
+    was trained on (its ears: the microphone hears with them)."""
     try:
         dataset = json.loads((run / "model" / "model.json").read_text()).get("dataset")
-        return simulated_origin(Dataset(dataset)).config if dataset else SimConfig()
+        ds = Dataset(dataset) if dataset else None
     except (BackchannelError, OSError, ValueError):
-        return SimConfig()
+        return SimConfig(), None
+    if ds is None:
+        return SimConfig(), None
+    features = dataset_features(ds)
+    try:
+        return simulated_origin(ds).config, features
+    except BackchannelError:
+        return SimConfig(), features
 
 
 def deploy(
@@ -163,10 +172,13 @@ def deploy(
         raise ParameterError(f"--minutes {minutes}: expected a positive number of minutes")
     t = _threshold(root, policy, threshold, evaluation)
     counted = _Counted(_sim_policy(root, policy, t))
-    world = _world(root)
+    world, features = _world(root)
     if minutes is not None:
         world = dataclasses.replace(world, minutes=minutes)
-    values = deployed_values_many([None, counted], config=world, dialogs=dialogs, seed=seed, progress=progress)
+    policies = [None, counted]
+    values = deployed_values_many(
+        policies, config=world, dialogs=dialogs, seed=seed, progress=progress, features=features
+    )
     mine, gain = Estimate.of(values[1]), Estimate.of(values[1] - values[0])
     onsets = int(counted.onsets.sum())
     return Deployment(
