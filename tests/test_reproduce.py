@@ -111,7 +111,7 @@ def test_reproduce_runs_end_to_end_and_resumes(finished: Finished, capsys: pytes
     assert results["headline_estimator"] == "causal_wis" and "truth_quality" in results
     assert results["selected"]["run"] in set(results["runs"]) - {"reference"}  # chosen by OPE, among the learned
     paper = json.loads((root / "work" / "eval-paper" / "fold0" / "results.json").read_text())
-    assert paper["headline_estimator"] == "step_wis" and paper["action_model"]["config"]["kind"] == "step"
+    assert paper["headline_estimator"] == "step_wis" and paper["action_model"]["config"]["model"] == "step"
     assert "reference" not in paper["runs"] and "truth_table" not in paper  # the paper's protocol, estimates only
 
     # a rerun finds everything finished: the same report, nothing retrained
