@@ -1,6 +1,6 @@
 """backchannel: learn when a conversational agent should backchannel, from recorded dialogs.
 
-The public API, box by box (see DESIGN.md): configuration and errors, then the feature pipeline.
+The public API, box by box (see docs/design.md): configuration and errors, then the feature pipeline.
 Later boxes (corpus, sim, dataset, learn, evaluate, report, agent) are imported as subpackages.
 """
 

@@ -1,7 +1,7 @@
 """Typed, documented configuration, written next to every artefact it produced.
 
 Each configurable part of the pipeline has one frozen dataclass here. Every field has a default that
-follows ``DESIGN.md`` (and through it the paper), a one-line docstring, and is validated when the
+follows ``docs/design.md`` (and through it the paper), a one-line docstring, and is validated when the
 object is built, so a misconfigured extractor fails at start-up rather than mid-conversation.
 Configs round-trip through plain JSON (:meth:`FeatureConfig.to_dict` / :meth:`FeatureConfig.from_dict`)
 so that a saved artefact can rebuild the exact pipeline that made it.

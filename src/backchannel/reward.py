@@ -5,7 +5,7 @@ starts within ``adjacency_gap_s`` of the partner's turn end), and backchannel on
 nod, head shake). The reward at every step is the *pace*, the CEs in a window of ``window_s``
 divided by ``window_s`` (1 / MTBCE). By default only the **user's** backchannels count, beside the
 mutual events: the paper's reward "comes from the engagement measures of the user", and counting
-the agent's own laughs would let a policy buy reward by laughing often (DESIGN.md).
+the agent's own laughs would let a policy buy reward by laughing often (docs/design.md).
 
 One definition serves the dataset (recorded dialogs), the simulator's ground truth and its
 environment, so the three cannot disagree. A future-aligned pace looks ahead, so

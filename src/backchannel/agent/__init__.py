@@ -1,6 +1,6 @@
 """The real-time agent: the user's audio in, a backchannel decision every 25 ms out; export to ONNX.
 
-DESIGN.md box ``agent/``: it imports ``features``, ``learn``, the action model and ``config``, never
+docs/design.md box ``agent/``: it imports ``features``, ``learn``, the action model and ``config``, never
 ``evaluate`` or ``sim``. ``Agent`` runs one stream; ``load_agent_model`` reads a RUN folder or an
 exported ONNX file (both self-sufficient); ``export_onnx`` writes the graph with explicit state.
 """

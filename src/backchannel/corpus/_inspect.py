@@ -39,7 +39,7 @@ __all__ = [
 SCHEMA = "backchannel.corpus.inspect/1"
 STEP_S = 0.025
 CONNECTION_EVENT_KINDS = ("mutual_gaze", "adjacency_pair", "laugh", "smile", "nod", "head_shake")
-"""The connection events of the reward (DESIGN.md): mutual facial gaze, adjacency pairs, backchannels."""
+"""The connection events of the reward (docs/design.md): mutual facial gaze, adjacency pairs, backchannels."""
 
 ACTION_EVENT_KIND: Mapping[str, EventKind] = MappingProxyType(CORPUS_EVENT)
 """The policy's backchannel action kinds and the corpus event kind each is learned from. ``verbal`` is the

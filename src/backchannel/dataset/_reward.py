@@ -1,4 +1,4 @@
-"""Actions, connection events and the engagement reward of one trajectory (DESIGN.md's definitions).
+"""Actions, connection events and the engagement reward of one trajectory (docs/design.md's definitions).
 
 Connection events (CEs) are points in time: mutual facial gaze onsets, adjacency pairs (a turn that
 starts within ``adjacency_gap_s`` of the partner's turn end, overlaps included), and backchannel

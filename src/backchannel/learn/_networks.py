@@ -1,4 +1,4 @@
-"""The Q-networks of DESIGN.md: Linear, MLP 209-100-25-2, FC-LSTM and LSTM-2.
+"""The Q-networks of docs/design.md: Linear, MLP 209-100-25-2, FC-LSTM and LSTM-2.
 
 Every network normalises its raw input with the fold's training-split statistics, held as buffers,
 so a saved model takes raw states. Feed-forward networks map (..., 209) to (..., 2); recurrent ones

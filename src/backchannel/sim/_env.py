@@ -5,7 +5,7 @@ step), the other is the user. The observation is the state (209 numbers with the
 ``FeatureConfig``; ``features=`` gives another) that the toolkit's streaming extractor computes from
 the user's microphone (their voice and a little of the agent's, :mod:`backchannel.sim._microphone`); the
 reward is the pace of the connection events that the reward counts (by default the user's and the
-mutual ones; ``RewardConfig``). The future-aligned pace of DESIGN.md needs
+mutual ones; ``RewardConfig``). The future-aligned pace of docs/design.md needs
 15 s of the future, which an online environment does not have, so the environment pays the
 *past*-aligned pace (events in the last 15 s / 15 s) and reports every step's events in
 ``info["ce"]``; the ground-truth values (``branch_value``, ``deployed_value``) use the future
