@@ -27,7 +27,7 @@ from backchannel.dataset import Dataset
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._results import Evaluation
 from backchannel.evaluate._truth import dataset_features, simulated_origin
-from backchannel.learn import KindChoice, KindNetworkPolicy, NetworkPolicy, TargetPolicy, load_policy
+from backchannel.learn import KindChoice, KindNetworkPolicy, NetworkPolicy, QNetwork, TargetPolicy, load_policy
 from backchannel.sim import CallablePolicy, Estimate, SimConfig, deployed_values_many
 
 __all__ = ["Deployment", "deploy"]
@@ -118,10 +118,9 @@ def _threshold(run: Path, policy: str, threshold: float | None, evaluation: Eval
     return float(p.threshold)
 
 
-def _sim_policy(run: Path, policy: str, threshold: float) -> Any:
-    """The run's network acting on its own choice through its model folder's action model."""
-    net = load_policy(run)
-    spec = json.loads((run / "model" / "model.json").read_text()).get("agent") or {}
+def _sim_policy(run: Path, net: QNetwork, meta: dict[str, Any], policy: str, threshold: float) -> Any:
+    """The run's network acting on its own choice through its model folder's action model (``meta``: model.json)."""
+    spec = meta.get("agent") or {}
     kind = "greedy" if threshold == 0.5 else "rate"
     if net.config.actions > 2:
         if "kind_model" not in spec:
@@ -136,13 +135,12 @@ def _sim_policy(run: Path, policy: str, threshold: float) -> Any:
     return NetworkPolicy(net, choice_of, deterministic=True, model=model)
 
 
-def _world(run: Path) -> tuple[SimConfig, FeatureConfig | None]:
+def _world(meta: dict[str, Any]) -> tuple[SimConfig, FeatureConfig | None]:
     """The world the run's dataset was simulated from (else the default world), and the features the run
     was trained on (its ears: the microphone hears with them)."""
     try:
-        dataset = json.loads((run / "model" / "model.json").read_text()).get("dataset")
-        ds = Dataset(dataset) if dataset else None
-    except (BackchannelError, OSError, ValueError):
+        ds = Dataset(meta["dataset"]) if meta.get("dataset") else None
+    except BackchannelError:  # the dataset moved or is gone: the default world, the default ears
         return SimConfig(), None
     if ds is None:
         return SimConfig(), None
@@ -171,13 +169,14 @@ def deploy(
     if minutes is not None and not minutes > 0:
         raise ParameterError(f"--minutes {minutes}: expected a positive number of minutes")
     t = _threshold(root, policy, threshold, evaluation)
-    counted = _Counted(_sim_policy(root, policy, t))
-    world, features = _world(root)
+    net = load_policy(root)  # a missing or broken model folder: its one-line error before model.json is read
+    meta: dict[str, Any] = json.loads((root / "model" / "model.json").read_text())
+    counted = _Counted(_sim_policy(root, net, meta, policy, t))
+    world, features = _world(meta)
     if minutes is not None:
         world = dataclasses.replace(world, minutes=minutes)
-    policies = [None, counted]
     values = deployed_values_many(
-        policies, config=world, dialogs=dialogs, seed=seed, progress=progress, features=features
+        [None, counted], config=world, dialogs=dialogs, seed=seed, progress=progress, features=features
     )
     mine, gain = Estimate.of(values[1]), Estimate.of(values[1] - values[0])
     onsets = int(counted.onsets.sum())

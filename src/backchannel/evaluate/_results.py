@@ -122,9 +122,6 @@ class PolicyResult:
     deployed: TruthResult | None = None
     deployed_acting: TruthResult | None = None
 
-    def estimate(self, estimator: str) -> OPEResult:
-        return self.estimates[estimator]
-
     def supported(self, estimator: str) -> bool:
         return estimator in self.estimates and self.estimates[estimator].supported
 

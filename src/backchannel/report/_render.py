@@ -9,6 +9,7 @@ One function per section, each from the :class:`~backchannel.evaluate.Evaluation
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -158,8 +159,6 @@ def _report_path(path: str) -> str:
 
 def _only(evaluations: tuple[Evaluation, ...], names: list[str]) -> list[Evaluation]:
     """The evaluations with only the runs named (in the order named)."""
-    import dataclasses
-
     return [dataclasses.replace(e, runs={n: e.runs[n] for n in names if n in e.runs}) for e in evaluations]
 
 
