@@ -117,6 +117,8 @@ def _recommended(exp: _Experiment) -> Section:
             f"{est.value:.2f} [{est.ci_low:.2f}, {est.ci_high:.2f}]" if np.isfinite(est.ci_low) else f"{est.value:.2f}"
         )
         gain = "" if s.gain is None else f"{s.gain:+.2f} [{s.gain_low:+.2f}, {s.gain_high:+.2f}]"
+        if s.gain is None and e.truth_table is not None:
+            gain = "not replayed (the truth replays the greedy and the truth_fractions rate policies)"
         regret = "" if s.regret is None else f"{100 * s.regret:.0f} % ({s.best}, {s.best_gain:+.2f})"
         support = f"{est.ess_last:.0f} of {est.n_windows} windows"
         rows.append(
