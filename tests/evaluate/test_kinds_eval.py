@@ -148,3 +148,17 @@ def test_evaluate_kinds_offers_the_doubly_robust_estimators(trained: tuple[Path,
     assert set(results.runs["reference"].policies["never"].estimates) == {"causal_wis"}
     with pytest.raises(ParameterError, match="dr_policies"):
         KindEvalConfig(dr_policies="some")
+
+
+def test_evaluate_runs_on_a_dataset_of_several_kinds_is_the_kind_evaluation(
+    trained: tuple[Path, Path, Path], tmp_path: Path
+) -> None:
+    """One entry point: ``evaluate_runs`` on a K-kind dataset gives the K-kind evaluation's numbers."""
+    from backchannel.evaluate import EvaluateConfig, evaluate_runs
+
+    ds, _, run = trained
+    kinds = KindEvalConfig()
+    config = EvaluateConfig(fractions=kinds.shares, truth_fractions=(), estimators=kinds.estimators)
+    one = evaluate_runs([run], ds, 0, tmp_path / "one", config)
+    two = evaluate_kinds([run], ds, 0, tmp_path / "two", kinds)
+    assert one.to_dict()["runs"] == two.to_dict()["runs"]

@@ -17,7 +17,7 @@ import gzip
 import hashlib
 import json
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -319,14 +319,34 @@ def evaluate_runs(
     config: EvaluateConfig | None = None,
     *,
     truth: bool = False,
+    extra: Mapping[str, Any] | None = None,
     log: Callable[[str], None] = lambda message: None,
 ) -> Evaluation:
     """Evaluate ``runs`` on fold ``fold``'s test split of the dataset; write EVAL; return what results.json holds.
 
-    With ``truth`` and ``truth_workers > 1`` the replays run in a spawned process, so a script that calls
-    this needs the usual ``if __name__ == "__main__":`` guard (the CLI has it).
+    ``extra`` names further simulator policies whose truth is replayed on the same windows beside the
+    evaluated ones (``Evaluation.extra_truth``; no estimates). With ``truth`` and ``truth_workers > 1``
+    the replays run in a spawned process, so a script that calls this needs the usual
+    ``if __name__ == "__main__":`` guard (the CLI has it).
     """
     c = config or EvaluateConfig()
+    if Dataset(dataset_path).kinds.multi:  # transitional: the K-kind twin until it folds in here
+        from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds
+
+        kinds = KindEvalConfig(
+            ope=c.ope,
+            estimators=tuple(e for e in c.estimators if e in KindEvalConfig().estimators or e in DOUBLY_ROBUST),
+            headline=c.headline,
+            shares=c.fractions,
+            action_model=c.action_model,
+            truth_per_trajectory=c.truth_per_trajectory,
+            truth_rollouts=c.truth_rollouts,
+            fqe=c.fqe,
+            dr_policies=c.dr_policies,
+        )
+        return evaluate_kinds(runs, dataset_path, fold, out, kinds, truth=truth, extra=dict(extra or {}), log=log)
+    if extra:
+        raise ParameterError("evaluate_runs: extra truth policies are replayed for datasets of several kinds only")
     import torch
 
     before = torch.get_num_threads()
