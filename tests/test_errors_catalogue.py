@@ -249,13 +249,13 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(["features", "extract", str(wav(tmp)), "--out", str(out)], out)
 
 
-@case("extract-config-missing", "features extract", "--config names no file", "expected a TOML config file")
+@case("extract-config-missing", "features extract", "--config names no file", "not a readable TOML file")
 def _(m: Materials, tmp: Path) -> Setup:
     cfg = tmp / "none.toml"
     return Setup(["features", "extract", str(wav(tmp)), "--config", str(cfg), "--out", str(tmp / "o.npy")], cfg)
 
 
-@case("extract-config-not-toml", "features extract", "--config is not TOML", "expected a TOML config file")
+@case("extract-config-not-toml", "features extract", "--config is not TOML", "not a readable TOML file")
 def _(m: Materials, tmp: Path) -> Setup:
     cfg = toml(tmp, "[features\nn_mels = 3\n")
     return Setup(["features", "extract", str(wav(tmp)), "--config", str(cfg), "--out", str(tmp / "o.npy")], cfg)
@@ -703,7 +703,7 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(build(m, tmp, out=tmp / "f"), tmp / "f")
 
 
-@case("build-config-not-toml", "dataset build", "--config is not TOML", "expected a TOML config file")
+@case("build-config-not-toml", "dataset build", "--config is not TOML", "not a readable TOML file")
 def _(m: Materials, tmp: Path) -> Setup:
     cfg = toml(tmp, "folds = \n")
     return Setup(build(m, tmp, "--config", str(cfg)), cfg)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -32,14 +33,15 @@ def _without_none(data: dict[str, Any]) -> dict[str, Any]:
     return {k: (_without_none(v) if isinstance(v, dict) else v) for k, v in data.items() if v is not None}
 
 
-def read_toml(cls: type[T], path: str | os.PathLike[str]) -> T:
-    """``cls`` from a TOML file; a file that cannot be read, parsed or used is a one-line error naming it."""
+def read_toml(cls: type[T], path: str | os.PathLike[str], build: Callable[[dict[str, Any]], T] | None = None) -> T:
+    """``cls`` from a TOML file (``build``: its own reading of the dict, if it has one); a file that cannot
+    be read, parsed or used is a one-line error naming it."""
     file = Path(path)
     try:
         data = tomllib.loads(file.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise ParameterError(f"{file}: not a readable TOML file ({e})") from None
     try:
-        return config_from_dict(cls, data)
+        return config_from_dict(cls, data) if build is None else build(data)
     except ParameterError as e:
         raise ParameterError(f"{file}: {e}") from None

@@ -9,47 +9,22 @@ catalogue of every bad input and its message.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import re
 import sys
 import time
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import click
 import numpy as np
-from click.core import ParameterSource
 
+from backchannel._options import SettingsCommand, field_options, option_error, settings_configs
 from backchannel._version import __version__
 from backchannel.config import FeatureConfig
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 
 __all__ = ["cli", "main"]
-
-
-def _read_toml(path: Path) -> dict[str, Any]:
-    """A TOML config file as a dict, or a ParameterError naming the file."""
-    try:
-        return tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ParameterError(f"{path}: expected a TOML config file ({exc})") from None
-
-
-def _option_error(exc: ParameterError) -> ParameterError:
-    """A config field's error as the option the user set it with: ``--seq-len 5000: TrainConfig.seq_len=...``.
-
-    The library names the field (``TrainConfig.samples=0 must be >= 1``); the user typed an option, so
-    the line starts with that option and its value where one of the fields named was given on the line.
-    """
-    ctx = click.get_current_context()
-    params = {p.name: p for p in ctx.command.params if isinstance(p, click.Option)}
-    for name in re.findall(r"\b(\w+)=", str(exc)):
-        if name in params and ctx.get_parameter_source(name) is ParameterSource.COMMANDLINE:
-            return ParameterError(f"{params[name].opts[0]} {ctx.params[name]}: {exc}")
-    return exc
 
 
 def _check_workers(workers: int | None) -> None:
@@ -79,23 +54,6 @@ def _ray_option(command: Callable[..., Any]) -> Callable[..., Any]:
     return on_cluster
 
 
-def _load_feature_config(path: Path | None) -> FeatureConfig:
-    """A FeatureConfig from the ``[features]`` table of a TOML file (defaults for what it omits)."""
-    if path is None:
-        return FeatureConfig()
-    data = _read_toml(path)
-    unknown = sorted(set(data) - {"features", "reward", "folds"})  # a dataset's TOML serves here too
-    if unknown:
-        raise ParameterError(f"{path}: unknown key(s) {', '.join(unknown)}; expected a [features] table")
-    table = data.get("features", {})
-    if not isinstance(table, dict):
-        raise ParameterError(f"{path}: [features] must be a table, found {type(table).__name__}")
-    try:
-        return FeatureConfig.from_dict(table)
-    except (TypeError, ParameterError) as exc:
-        raise ParameterError(f"{path}: [features]: {exc}") from None
-
-
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="backchannel")
 def cli() -> None:
@@ -117,7 +75,7 @@ def features() -> None:
     "config_path",
     type=click.Path(path_type=Path),
     default=None,
-    help="TOML file whose [features] table overrides FeatureConfig defaults.",
+    help="TOML file whose [features] table overrides FeatureConfig defaults (a dataset's config serves).",
 )
 def features_extract(audio: Path, out: Path, channel: int | None, frames: bool, config_path: Path | None) -> None:
     """Extract states (or frame features) of one channel of AUDIO (WAV/FLAC, any rate).
@@ -125,10 +83,11 @@ def features_extract(audio: Path, out: Path, channel: int | None, frames: bool, 
     Writes OUT (float32 .npy, or .csv with a time_s column and a header of names) and OUT.json with
     the names, the source and the feature config. Both appear atomically.
     """
+    from backchannel.dataset import DatasetConfig
     from backchannel.features import check_output, extract_file, write_table
 
     check_output(out)
-    config = _load_feature_config(config_path)
+    config = DatasetConfig.from_toml(config_path).features if config_path else FeatureConfig()
     started = time.perf_counter()
     table = extract_file(audio, channel=channel, frames=frames, config=config)
     write_table(table, out)
@@ -231,41 +190,31 @@ def simulate() -> None:
     """The simulated dyadic world: the built-in corpus and ground truth for off-policy evaluation."""
 
 
-@simulate.command("corpus")
+def _world_settings() -> list[click.Option]:
+    """simulate corpus's settings options: the size of SimConfig's world."""
+    from backchannel.sim import SimConfig
+
+    return list(field_options(SimConfig(), only=("sessions", "dialogs", "minutes")))
+
+
+@simulate.command("corpus", cls=SettingsCommand, settings=_world_settings)
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--dialogs", type=int, default=None, help="Dialogs (default 151, IEMOCAP's count).")
-@click.option("--minutes", type=float, default=None, help="Minutes per dialog (default 4.5).")
-@click.option("--sessions", type=int, default=None, help="Sessions of two persons each (default 5).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option(
     "--workers", type=int, default=None, help="Processes (default: all cores); the output does not depend on it."
 )
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it is a simulated corpus (nothing else is deleted).")
 @_ray_option
-def simulate_corpus_command(
-    out: Path,
-    dialogs: int | None,
-    minutes: float | None,
-    sessions: int | None,
-    seed: int,
-    workers: int | None,
-    overwrite: bool,
-) -> None:
+def simulate_corpus_command(out: Path, seed: int, workers: int | None, overwrite: bool, **settings: Any) -> None:
     """Write a simulated corpus to OUT in the folder format (hidden truth in OUT/_hidden/).
 
     An unfinished corpus of the same settings is resumed dialog by dialog; any other existing OUT is
     refused unless --overwrite.
     """
-    import dataclasses
-
     from backchannel.sim import SimConfig, simulate_corpus
 
     _check_workers(workers)
-    changes = {k: v for k, v in {"dialogs": dialogs, "minutes": minutes, "sessions": sessions}.items() if v is not None}
-    try:
-        config = dataclasses.replace(SimConfig(), **changes)  # type: ignore[arg-type]
-    except ParameterError as exc:
-        raise _option_error(exc) from None
+    (config,) = settings_configs(SimConfig, None, settings)
     started = time.perf_counter()
     simulate_corpus(out, config=config, seed=seed, workers=workers, overwrite=overwrite, progress=True)
     hours = config.dialogs * config.minutes / 60
@@ -326,18 +275,6 @@ def dataset() -> None:
     """The batch: tuples with the engagement reward, both roles of every dialog, folds, a resumable store."""
 
 
-def _dataset_config(path: Path | None) -> Any:
-    from backchannel.dataset import DatasetConfig
-
-    if path is None:
-        return DatasetConfig()
-    data = _read_toml(path)
-    try:
-        return DatasetConfig.from_dict(data)
-    except (TypeError, ParameterError) as exc:
-        raise ParameterError(f"{path}: {exc}") from None
-
-
 @dataset.command("build")
 @click.argument("corpus_path", metavar="CORPUS", type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="DATASET folder.")
@@ -380,11 +317,11 @@ def dataset_build(
     Exit status: 0 when nothing was dropped or caveated, 1 when the build met problems (a dialog whose
     audio is missing or broken, an events line that cannot be used; each listed), 2 on error.
     """
-    from backchannel.dataset import Dataset, build_dataset, dataset_summary, format_dataset_summary
+    from backchannel.dataset import Dataset, DatasetConfig, build_dataset, dataset_summary, format_dataset_summary
 
     _check_workers(workers)
     started = time.perf_counter()
-    config = _dataset_config(config_path)
+    config = DatasetConfig.from_toml(config_path) if config_path else DatasetConfig()
     if shard_rows is not None or float16:
         import dataclasses
 
@@ -396,7 +333,7 @@ def dataset_build(
                 states="float16" if float16 else config.store.states,
             )
         except ParameterError as exc:
-            raise _option_error(exc) from None
+            raise option_error(exc) from None
         config = dataclasses.replace(config, store=store)
     build_dataset(
         corpus_path,
@@ -457,49 +394,30 @@ def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
         click.echo(f"wrote {target} (d3rlpy.dataset.ReplayBuffer.load(open(..., 'rb'), InfiniteBuffer()))", err=True)
 
 
-_MODELS = ("mlp", "fc-lstm", "lstm2", "linear", "supervised")
-_LEARNERS = ("dqn", "double-dqn", "cql", "bcq")
+def _train_settings() -> list[click.Option]:
+    """train's settings options: TrainConfig's fields, then how ``train()`` runs (with its defaults)."""
+    import inspect
+
+    from backchannel.learn import TrainConfig, train
+
+    runs = inspect.signature(train).parameters  # its defaults; click types each option by its default
+    how = [
+        ("--device", "device", "auto (a GPU when present), cpu or cuda[:N]."),
+        ("--tensorboard/--no-tensorboard", "tensorboard", "Mirror metrics to RUN/tensorboard."),
+        ("--threads", "threads", "PyTorch CPU threads (per process)."),
+    ]
+    return [
+        *field_options(TrainConfig(), names={"learner.kind": "--learner"}, several=_PRODUCT),
+        *(click.Option([decl], default=runs[name].default, show_default=True, help=help) for decl, name, help in how),
+    ]
 
 
-def _values(choices: tuple[str, ...] | None = None) -> Any:
-    """A click callback for an option that takes one value or a comma-separated list (kept as typed).
-
-    Each item must be one of ``choices`` (or, without choices, a whole number), and no item may repeat;
-    the option's value stays the string the user typed, so error messages quote it as typed.
-    """
-
-    def check(ctx: click.Context, param: click.Parameter, value: str) -> str:
-        items = [item.strip() for item in str(value).split(",")]
-        for item in items:
-            if choices is not None and item not in choices:
-                raise click.BadParameter(f"{item!r} is not one of {', '.join(map(repr, choices))}.")
-            if choices is None and not re.fullmatch(r"[+-]?\d+", item):
-                raise click.BadParameter(f"{item!r} is not a valid integer.")
-        if len(set(items)) != len(items):
-            raise click.BadParameter(f"{value!r} repeats a value.")
-        return ",".join(items)
-
-    return check
+_PRODUCT = ("model", "learner.kind", "fold", "seed")
+"""train's fields that take several values: every combination trains, one RUN each"""
 
 
-@cli.command("train")
+@cli.command("train", cls=SettingsCommand, settings=_train_settings)
 @click.argument("dataset_path", metavar="DATASET", type=click.Path(path_type=Path))
-@click.option(
-    "--model",
-    default="mlp",
-    show_default=True,
-    callback=_values(_MODELS),
-    help=f"{'|'.join(_MODELS)}, or several, comma-separated.",
-)
-@click.option(
-    "--learner",
-    default="double-dqn",
-    show_default=True,
-    callback=_values(_LEARNERS),
-    help=f"{'|'.join(_LEARNERS)}, or several, comma-separated.",
-)
-@click.option("--fold", default="0", show_default=True, callback=_values(), help="A fold, or several: 0,1,2.")
-@click.option("--samples", type=int, default=1_000_000, show_default=True, help="Training transitions.")
 @click.option(
     "--out",
     required=True,
@@ -507,25 +425,13 @@ def _values(choices: tuple[str, ...] | None = None) -> Any:
     help="RUN folder; with several models, learners, folds or seeds, the RUNS folder that holds one "
     "MODEL-LEARNER-foldK-seedS RUN per combination.",
 )
-@click.option("--seq-len", type=int, default=80, show_default=True, help="L, steps per window (recurrent models).")
-@click.option("--burn-in", type=int, default=0, show_default=True)
-@click.option("--lr", type=float, default=3e-4, show_default=True)
-@click.option("--eval-every", type=int, default=100_000, show_default=True, help="Samples between metric rows.")
-@click.option("--batch", type=int, default=256, show_default=True, help="Tuples per update (feed-forward).")
-@click.option("--sequences", type=int, default=32, show_default=True, help="Windows per update (recurrent).")
-@click.option("--target-update", type=int, default=100, show_default=True, help="Updates between target syncs.")
-@click.option("--polyak", type=float, default=0.0, show_default=True, help="Soft target rate tau (0: hard syncs).")
-@click.option("--td-loss", type=click.Choice(["huber", "mse"]), default="huber", show_default=True)
-@click.option("--gamma", type=float, default=0.99, show_default=True)
-@click.option("--cql-alpha", type=float, default=1.0, show_default=True)
-@click.option("--bcq-threshold", type=float, default=0.3, show_default=True)
-@click.option("--laugh-weight", type=float, default=1.0, show_default=True, help="Supervised: laugh-class weight.")
-@click.option("--seed", default="0", show_default=True, callback=_values(), help="A seed, or several: 0,1.")
-@click.option("--device", default="auto", show_default=True, help="auto (a GPU when present), cpu or cuda[:N].")
 @click.option(
-    "--tensorboard/--no-tensorboard", default=True, show_default=True, help="Mirror metrics to RUN/tensorboard."
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=None,
+    help="One run's settings as TOML (TrainConfig.to_toml); then none of the options from --model to --transitions.",
 )
-@click.option("--threads", type=int, default=1, show_default=True, help="PyTorch CPU threads (per process).")
 @click.option(
     "--workers",
     type=int,
@@ -536,75 +442,25 @@ def _values(choices: tuple[str, ...] | None = None) -> Any:
 @_ray_option
 def train_command(
     dataset_path: Path,
-    model: str,
-    learner: str,
-    fold: str,
-    samples: int,
     out: Path,
-    seq_len: int,
-    burn_in: int,
-    lr: float,
-    eval_every: int,
-    batch: int,
-    sequences: int,
-    target_update: int,
-    polyak: float,
-    td_loss: str,
-    gamma: float,
-    cql_alpha: float,
-    bcq_threshold: float,
-    laugh_weight: float,
-    seed: str,
+    config_file: Path | None,
+    workers: int | None,
+    resume: bool,
     device: str,
     tensorboard: bool,
     threads: int,
-    workers: int | None,
-    resume: bool,
+    **settings: Any,
 ) -> None:
     """Learn a Q-function (or the supervised baseline) on one fold of DATASET; curves in RUN/metrics.csv.
 
     Several models, learners, folds or seeds (comma-separated) train every combination, one RUN each
     under --out; the runs of one network shape train as one stacked model (docs/learning.md).
     """
-    import itertools
-
-    from backchannel.learn import LearnerConfig, TrainConfig, run_name, train, train_many
-
-    combinations = list(
-        itertools.product(model.split(","), learner.split(","), map(int, fold.split(",")), map(int, seed.split(",")))
-    )
-    configs = []
-    for m, lk, k, sd in combinations:
-        try:
-            configs.append(
-                TrainConfig(
-                    model=m,  # type: ignore[arg-type]
-                    learner=LearnerConfig(
-                        kind=lk,  # type: ignore[arg-type]
-                        gamma=gamma,
-                        td_loss=td_loss,  # type: ignore[arg-type]
-                        cql_alpha=cql_alpha,
-                        bcq_threshold=bcq_threshold,
-                    ),
-                    fold=k,
-                    batch=batch,
-                    sequences=sequences,
-                    target_update=target_update,
-                    polyak=polyak,
-                    laugh_weight=laugh_weight,
-                    samples=samples,
-                    seq_len=seq_len,
-                    burn_in=burn_in,
-                    lr=lr,
-                    eval_every=eval_every,
-                    seed=sd,
-                )
-            )
-        except ParameterError as exc:
-            raise _option_error(exc) from None
-    options: dict[str, Any] = {"progress": True, "device": device, "tensorboard": tensorboard, "threads": threads}
     from backchannel.cluster import active
+    from backchannel.learn import TrainConfig, run_name, train, train_many
 
+    configs = settings_configs(TrainConfig, config_file, settings)
+    options: dict[str, Any] = {"progress": True, "device": device, "tensorboard": tensorboard, "threads": threads}
     if len(configs) == 1 and not active():  # one run: --out is the RUN itself
         runs, results = [(out, configs[0])], [train(dataset_path, out, configs[0], resume=resume, **options)]
     else:  # a product (one RUN per combination under --out), or one run as a task of a Ray cluster
@@ -617,7 +473,7 @@ def train_command(
                 )
             runs = [(out, configs[0])]
         else:
-            runs = [(out / run_name(*c), config) for c, config in zip(combinations, configs, strict=True)]
+            runs = [(out / run_name(c.model, c.learner.kind, c.fold, c.seed), c) for c in configs]
         # a single run trains alone, as without Ray (a stack of one would equal it only to rounding)
         results = train_many(dataset_path, runs, resume=resume, stack=len(runs) > 1, workers=workers, **options)
     for (run, _), result in zip(runs, results, strict=True):
@@ -626,7 +482,29 @@ def train_command(
         )
 
 
-@cli.command("evaluate")
+def _evaluate_settings() -> list[click.Option]:
+    """evaluate's settings options: the fields of EvaluateConfig named in ``_EVALUATE``."""
+    from backchannel.evaluate import EvaluateConfig
+
+    return list(field_options(EvaluateConfig(), names=_EVALUATE, only=_EVALUATE))
+
+
+_EVALUATE = {
+    "ope.horizon": "--horizon",
+    "ope.n_bootstrap": "--bootstrap",
+    "behavior.k": "--k",
+    "fractions": "--fractions",
+    "action_model.model": "--action-model",
+    "behavior_source": "--behavior",
+    "onset.model": "--onset-model",
+    "allow_other_fold": "--allow-other-fold",
+    "fqe.updates": "--fqe-updates",
+    "deployed_dialogs": "--deployed",
+}
+"""EvaluateConfig's fields that evaluate takes as options, and their names (the rest: --config)"""
+
+
+@cli.command("evaluate", cls=SettingsCommand, settings=_evaluate_settings)
 @click.argument("runs", metavar="RUN...", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--dataset", "dataset_path", required=True, type=click.Path(path_type=Path), help="The DATASET.")
 @click.option("--fold", type=int, default=0, show_default=True, help="Its test split is evaluated.")
@@ -638,56 +516,12 @@ def train_command(
     "policies deployed over whole new dialogs.",
 )
 @click.option(
-    "--deployed",
-    "deployed_dialogs",
-    type=click.IntRange(min=0),
-    default=4,
-    show_default=True,
-    help="With --truth: new dialogs per test session and role for each deployed greedy policy (0: none).",
-)
-@click.option("--horizon", type=int, default=200, show_default=True, help="H, steps per window.")
-@click.option(
-    "--k", "neighbours", type=int, default=None, help="Neighbours of the behaviour policy (default: its config)."
-)
-@click.option("--fractions", default=None, help="Laugh-rate sweep, comma-separated (e.g. 0.005,0.015,0.05).")
-@click.option("--bootstrap", type=int, default=200, show_default=True, help="Bootstrap resamples (0: no intervals).")
-@click.option(
-    "--fqe-updates", type=int, default=3000, show_default=True, help="FQE updates for the DR estimator (0: no DR)."
-)
-@click.option(
-    "--action-model",
-    type=click.Choice(["bout", "step"]),
-    default="bout",
-    show_default=True,
-    help="bout: policies decide laugh onsets, laughs of human lengths; step: the paper's per-step 0.95 / 0.05.",
-)
-@click.option(
-    "--allow-other-fold",
-    is_flag=True,
-    help="Evaluate runs trained on another fold or dataset (their training data scored as test data; marked).",
-)
-@click.option(
-    "--behavior",
-    "behavior_source",
-    type=click.Choice(["bout", "knn", "oracle"]),
-    default="bout",
-    show_default=True,
-    help="pi_b: kNN onset hazard + laugh continuation (bout), the paper's per-step kNN, or the simulator's truth.",
-)
-@click.option(
-    "--onset-model",
-    type=click.Choice(["auto", "logistic", "mlp", "constant", "knn"]),
-    default="auto",
-    show_default=True,
-    help="--behavior bout: the onset hazard; auto picks the lowest held-out log-loss of constant, logistic, mlp.",
-)
-@click.option(
     "--config",
     "config_file",
     type=click.Path(path_type=Path, dir_okay=False),
     default=None,
     help="The settings as TOML (every evaluation writes its own: EVAL/evaluate.toml); then none of the "
-    "options from --deployed to --onset-model.",
+    "options from --horizon to --deployed.",
 )
 @_ray_option
 def evaluate_command(
@@ -718,65 +552,25 @@ def evaluate_command(
         click.echo("\n".join(["", *recommendation(kinds)]))
         click.echo(f"wrote {out}/results.json", err=True)
         return
-    if config_file is None:
-        evaluation = _evaluate_config(**settings)
-    else:
-        ctx = click.get_current_context()
-        given = [name for name in settings if ctx.get_parameter_source(name) is ParameterSource.COMMANDLINE]
-        if given:
-            option = next(p.opts[0] for p in ctx.command.params if p.name == given[0])
-            raise ParameterError(f"--config {config_file}: its file holds the settings; give {option} there")
-        evaluation = EvaluateConfig.from_toml(config_file)
+    (evaluation,) = settings_configs(EvaluateConfig, config_file, settings, _evaluate_rules)
     results = evaluate_runs(runs, dataset_path, fold, out, evaluation, truth=truth, log=log)
     click.echo(results.table())
     click.echo("\n".join(["", *recommendation(results)]))
     click.echo(f"wrote {out}/results.json, results.csv, steps.csv.gz, ope.png, calibration.png", err=True)
 
 
-def _evaluate_config(
-    *,
-    deployed_dialogs: int,
-    horizon: int,
-    neighbours: int | None,
-    fractions: str | None,
-    bootstrap: int,
-    fqe_updates: int,
-    action_model: str,
-    behavior_source: str,
-    allow_other_fold: bool,
-    onset_model: str,
-) -> Any:
-    """The EvaluateConfig the settings options say."""
-    from backchannel.actions import ActionsConfig
-    from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OnsetConfig, OPEConfig
+def _evaluate_rules(data: dict[str, Any]) -> dict[str, Any]:
+    """evaluate's reading of its options: --fqe-updates 0 is no doubly robust estimator (the headline then
+    causal_wis), and the truth replays the rate policies of EvaluateConfig's truth_fractions that --fractions keeps."""
+    from backchannel.evaluate import EvaluateConfig
 
-    if bootstrap < 0:
-        raise ParameterError(f"--bootstrap {bootstrap}: expected a number of resamples >= 0")
-    behavior = BehaviorConfig() if neighbours is None else dataclasses.replace(BehaviorConfig(), k=neighbours)
-    try:
-        sweep = tuple(float(f) for f in fractions.split(",")) if fractions else None
-    except ValueError:
-        raise click.BadParameter(
-            f"{fractions!r}: expected numbers separated by commas", param_hint="--fractions"
-        ) from None
-    kwargs: dict[str, Any] = {
-        "ope": OPEConfig(horizon=horizon, n_bootstrap=bootstrap),
-        "behavior": behavior,
-        "deployed_dialogs": deployed_dialogs,
-        "action_model": ActionsConfig(model=action_model),  # type: ignore[arg-type]
-        "behavior_source": behavior_source,
-        "onset": OnsetConfig(model=onset_model),  # type: ignore[arg-type]
-        "allow_other_fold": allow_other_fold,
-    }
-    if fqe_updates > 0:
-        kwargs["fqe"] = FQEConfig(updates=fqe_updates)
-    else:
-        kwargs["estimators"] = tuple(e for e in EvaluateConfig().estimators if not e.endswith("_dr"))
-        kwargs["headline"] = "causal_wis"
-    if sweep is not None:
-        kwargs["fractions"] = sweep
-        kwargs["truth_fractions"] = tuple(f for f in EvaluateConfig().truth_fractions if f in sweep)
-    return EvaluateConfig(**kwargs)
+    default = EvaluateConfig()
+    if data["fqe"]["updates"] == 0:
+        del data["fqe"]
+        data["estimators"] = tuple(e for e in default.estimators if not e.endswith("_dr"))
+        data["headline"] = "causal_wis"
+    data["truth_fractions"] = tuple(f for f in default.truth_fractions if f in data["fractions"])
+    return data
 
 
 @cli.group()

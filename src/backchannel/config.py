@@ -9,17 +9,21 @@ so that a saved artefact can rebuild the exact pipeline that made it.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import functools
 import hashlib
+import inspect
+import itertools
 import json
+import textwrap
 import typing
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
 from backchannel.errors import ParameterError
 
-__all__ = ["FeatureConfig", "config_from_dict", "config_hash", "config_to_dict"]
+__all__ = ["FeatureConfig", "config_from_dict", "config_hash", "config_to_dict", "field_docs"]
 
 _C = TypeVar("_C")
 
@@ -94,6 +98,19 @@ def config_hash(config: Any) -> str:
     """A short, stable hash of a config's content (sha256 of its sorted JSON, 16 hex digits)."""
     text = json.dumps(config_to_dict(config), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """Each field's attribute docstring (the string literal under it in the class body), by field name,
+    its whitespace folded to single spaces; a field without one is absent."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0]
+    assert isinstance(tree, ast.ClassDef)
+    docs = {}
+    for field, doc in itertools.pairwise(tree.body):
+        if isinstance(field, ast.AnnAssign) and isinstance(field.target, ast.Name) and isinstance(doc, ast.Expr):
+            if isinstance(doc.value, ast.Constant) and isinstance(doc.value.value, str):
+                docs[field.target.id] = " ".join(doc.value.value.split())
+    return docs
 
 
 def _check(condition: bool, field: str, value: object, must: str) -> None:

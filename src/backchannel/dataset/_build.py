@@ -24,6 +24,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 
 from backchannel._io import atomic_path, remove_temporaries
+from backchannel._records import read_toml
 from backchannel._version import __version__
 from backchannel._workers import default_workers, in_parallel, worker_pool
 from backchannel.actions import CORPUS_EVENT, ActionsConfig, logged_actions
@@ -107,6 +108,11 @@ class DatasetConfig:
         kinds_config = _table(data, "kinds", ActionsConfig.from_dict)
         store = _table(data, "store", StoreConfig.from_dict)
         return cls(features=features, reward=reward, folds=folds, kinds=kinds_config, store=store)
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike[str]) -> DatasetConfig:
+        """From a TOML file (``dataset build --config``); errors name the file."""
+        return read_toml(cls, path, cls.from_dict)
 
     def hash(self) -> str:
         """Hash of the content (16 hex digits)."""

@@ -43,7 +43,7 @@ class FQEConfig:
     """How long and how FQE learns."""
 
     updates: int = 3000
-    """gradient updates"""
+    """gradient updates (``evaluate --fqe-updates 0``: no FQE, and no doubly robust estimator)"""
     batch: int = 512
     lr: float = 1e-3
     target_update: int = 200

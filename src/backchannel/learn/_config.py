@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from backchannel._records import read_toml, to_toml
 from backchannel.errors import ParameterError
 from backchannel.learn._losses import LearnerConfig
 
@@ -21,6 +23,7 @@ class TrainConfig:
     """a Q-network, or the supervised baseline (the MLP with softmax and cross-entropy)"""
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     fold: int = 0
+    """the dataset's fold: trains on its training split, its test split gives the test metrics"""
     samples: int = 1_000_000
     """training transitions (a feed-forward batch counts its tuples, a sequence batch its loss steps)"""
     batch: int = 256
@@ -44,8 +47,9 @@ class TrainConfig:
     eval_rows: int = 200_000
     """at most this many rows of each split enter a metric (spread evenly; all when smaller)"""
     checkpoint_every: int | None = None
-    """samples between checkpoints (None: a fifth of the run, at least ``eval_every``: ``checkpoint_interval``)"""
+    """samples between checkpoints (unset: a fifth of the run, at least ``eval_every``: ``checkpoint_interval``)"""
     seed: int = 0
+    """seed of the network's initialisation and of the batches drawn"""
     diverge_at: float = 1e5
     """|loss| or |mean Q| beyond this (or not finite) means divergence"""
     transitions: Literal["step", "decision"] = "step"
@@ -97,3 +101,11 @@ class TrainConfig:
         data = dict(data)
         data["learner"] = LearnerConfig(**data.get("learner", {}))
         return cls(**data)
+
+    def to_toml(self) -> str:
+        """As TOML (its [learner] a table; ``checkpoint_every`` left out when None): ``train --config`` reads it."""
+        return to_toml(self)
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike[str]) -> TrainConfig:
+        return read_toml(cls, path)
