@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -160,3 +162,10 @@ def test_field_docs_are_the_string_under_each_field() -> None:
     from backchannel.config import field_docs
 
     assert field_docs(Example) == {"documented": "its meaning, on two lines"}
+
+
+def test_the_settings_options_are_made_when_their_command_runs_so_help_imports_no_torch() -> None:
+    """The configs' modules import PyTorch; ``backchannel --help`` and ``backchannel features ...`` should not."""
+    code = "import sys\nfrom backchannel.cli import main\nmain(['--help'])\nprint('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.splitlines()[-1] == "False", done.stderr
