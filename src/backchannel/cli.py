@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 
 from backchannel._options import SettingsCommand, field_options, option_error, settings_configs
 from backchannel._version import __version__
@@ -91,22 +90,7 @@ def features_extract(audio: Path, out: Path, channel: int | None, frames: bool, 
     started = time.perf_counter()
     table = extract_file(audio, channel=channel, frames=frames, config=config)
     write_table(table, out)
-    seconds = time.perf_counter() - started
-    duration = table.source["duration_s"]
-    f0_column = table.names.index("f0" if frames else "f0.mean")
-    voiced = float(np.mean(table.values[:, f0_column] > 0))
-    resampled = (
-        f", resampled {table.source['source_rate']} -> {config.sample_rate} Hz"
-        if table.source["source_rate"] != config.sample_rate
-        else ""
-    )
-    click.echo(
-        f"wrote {out}: {table.values.shape[0]} {table.kind} x {table.values.shape[1]} from {duration:.1f} s of "
-        f"{audio} (channel {table.source['channel']}{resampled}) in {seconds:.2f} s "
-        f"({duration / max(seconds, 1e-9):.0f}x real time); "
-        f"{100 * voiced:.0f} % of {'frames voiced' if frames else 'states with voice in their window'}",
-        err=True,
-    )
+    click.echo(f"wrote {out}: {table.summary(time.perf_counter() - started)}", err=True)
 
 
 @features.command("names")

@@ -112,6 +112,18 @@ class FeatureTable:
             "feature_config": self.config.to_dict(),
         }
 
+    def summary(self, seconds: float) -> str:
+        """One line on a table extracted in ``seconds``: its shape, its audio, the speed, the share voiced."""
+        duration, rate, frames = self.source["duration_s"], self.source["source_rate"], self.kind == "frames"
+        voiced = float(np.mean(self.values[:, self.names.index("f0" if frames else "f0.mean")] > 0))
+        resampled = f", resampled {rate} -> {self.config.sample_rate} Hz" if rate != self.config.sample_rate else ""
+        return (
+            f"{self.values.shape[0]} {self.kind} x {self.values.shape[1]} from {duration:.1f} s of "
+            f"{self.source['path']} (channel {self.source['channel']}{resampled}) in {seconds:.2f} s "
+            f"({duration / max(seconds, 1e-9):.0f}x real time); "
+            f"{100 * voiced:.0f} % of {'frames voiced' if frames else 'states with voice in their window'}"
+        )
+
 
 def extract_file(
     path: str | os.PathLike[str],
