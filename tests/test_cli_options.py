@@ -17,6 +17,7 @@ import pytest
 
 from backchannel._options import FieldOption
 from backchannel.cli import cli
+from backchannel.errors import ParameterError
 from backchannel.evaluate import EvaluateConfig, FQEConfig
 from backchannel.learn import TrainConfig, train
 
@@ -169,3 +170,23 @@ def test_the_settings_options_are_made_when_their_command_runs_so_help_imports_n
     code = "import sys\nfrom backchannel.cli import main\nmain(['--help'])\nprint('torch' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0 and done.stdout.splitlines()[-1] == "False", done.stderr
+
+
+def test_a_dataset_config_file_is_read_whole_and_serves_features_extract(tmp_path: Path) -> None:
+    from backchannel.actions import ActionsConfig
+    from backchannel.config import FeatureConfig
+    from backchannel.dataset import DatasetConfig, StoreConfig
+
+    file = tmp_path / "dataset.toml"
+    text = 'folds = "speaker"\n[features]\nn_mels = 26\n[kinds]\nactions = ["laugh", "nod"]\n'
+    file.write_text(text + '[store]\nstates = "float16"\n')
+    expected = DatasetConfig(
+        features=FeatureConfig(n_mels=26),
+        folds="speaker",
+        kinds=ActionsConfig(actions=("laugh", "nod")),
+        store=StoreConfig(states="float16"),
+    )
+    assert DatasetConfig.from_toml(file) == expected
+    file.write_text("[feature]\nn_mels = 26\n")
+    with pytest.raises(ParameterError, match=f"^{file}: unknown key\\(s\\) feature"):
+        DatasetConfig.from_toml(file)
