@@ -52,6 +52,18 @@ def _option_error(exc: ParameterError) -> ParameterError:
     return exc
 
 
+def _file_to_write(path: Path | None, option: str) -> None:
+    """``option`` names a file to write: a folder of that name is a one-line error, not a traceback."""
+    if path is not None and path.is_dir():
+        raise ParameterError(f"{path}: {option} must be a file to write, found a folder")
+
+
+def _agent_model(model: Path) -> None:
+    """An empty ``.onnx`` file says so (not that it lacks the agent's metadata)."""
+    if model.suffix == ".onnx" and model.is_file() and model.stat().st_size == 0:
+        raise CheckpointError(f"{model}: an empty file (0 bytes), not an ONNX model; backchannel export writes one")
+
+
 def _check_workers(workers: int | None) -> None:
     """``--workers`` must name at least one process (None: all cores)."""
     if workers is not None and workers < 1:
@@ -824,6 +836,11 @@ def agent_run_command(
     from backchannel.agent import Agent
     from backchannel.agent._run import run_recording
 
+    if not 0 <= seed < 2**64:  # the server's rule for policy.seed too
+        raise ParameterError(f"--seed {seed}: expected an integer 0..2**64-1")
+    _file_to_write(out, "--out")
+    _file_to_write(mix, "--mix")
+    _agent_model(model)
     live = Agent(model, threshold=threshold, min_gap_s=min_gap_s, seed=seed, backend=backend)
     summary = run_recording(live, audio, out, channel=channel, realtime=realtime, mix=mix, progress=True)
     kinds = summary.get("onsets_by_kind") or {}
@@ -842,7 +859,10 @@ def agent_run_command(
 @click.option("--host", default="127.0.0.1", show_default=True, help="Interface (beyond loopback needs --token).")
 @click.option("--port", type=click.IntRange(0, 65535), default=8765, show_default=True, help="TCP port (0: any free).")
 @click.option("--token", default=None, help="Secret every client must present (?token= or Authorization: Bearer).")
-@click.option("--max-sessions", type=click.IntRange(min=1), default=1000, show_default=True, help="Sessions at once.")
+@click.option(
+    "--max-sessions", type=click.IntRange(min=1), default=1000, show_default=True, help="Connections at once."
+)
+@click.option("--start-timeout", "start_timeout_s", type=click.FloatRange(min=0, min_open=True), default=10.0)
 @click.option("--lifetime", "lifetime_s", type=float, default=None, help="Stop after this many seconds.")
 @click.option(
     "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True, help="Run-time."
@@ -871,6 +891,7 @@ def agent_serve_command(
     port: int,
     token: str | None,
     max_sessions: int,
+    start_timeout_s: float,
     lifetime_s: float | None,
     backend: str,
     demo: bool,
@@ -880,6 +901,7 @@ def agent_serve_command(
     """Serve the agent over WebSocket, protocol bc/1 (docs/agent.md): /ws, /health, /metrics (and, --demo, /)."""
     from backchannel.agent import ServerConfig, load_agent_model, serve
 
+    _agent_model(model)
     loaded = load_agent_model(model, backend=backend)
 
     def ready(bound: int, stop: object) -> None:
@@ -895,7 +917,7 @@ def agent_serve_command(
         loaded,
         host=host,
         port=port,
-        config=ServerConfig(token=token, max_sessions=max_sessions, demo=demo),
+        config=ServerConfig(token=token, max_sessions=max_sessions, start_timeout_s=start_timeout_s, demo=demo),
         lifetime_s=lifetime_s,
         ready=ready,
         workers=workers,
@@ -910,6 +932,7 @@ def export_command(run: Path, fmt: str, out: Path) -> None:
     """Export RUN's network for a run-time: ONNX with explicit state, normalisation and the agent spec inside."""
     from backchannel.agent import export_onnx
 
+    _file_to_write(out, "--out")
     report = export_onnx(run, out)
     click.echo(
         f"wrote {out} ({'recurrent, state in / state out' if report['recurrent'] else 'feed-forward'}); "
@@ -944,6 +967,8 @@ def reproduce_command(
 
     if config_file is not None and quick:
         raise ParameterError(f"--config {config_file}: its file sets the size; leave out --quick")
+    if out.exists() and not out.is_dir():
+        raise ParameterError(f"{out}: --out must be a folder, found a file")
     if config_file is not None:
         config = ReproduceConfig.from_toml(config_file)
     else:

@@ -45,3 +45,9 @@ def kind_runs(runs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -
     root = tmp_path_factory.mktemp("kinds")
     audio = user_audio(runs["wav"], 30.0)
     return {kind: kind_model_folder(root / kind, kind, audio) for kind in ("mlp", "fc-lstm")}
+
+
+@pytest.fixture(params=["asgi", "picows"])
+def transport(request: pytest.FixtureRequest) -> str:
+    """The server tests' transports: the ASGI app in process, or ``serve`` (picows) over loopback."""
+    return str(request.param)

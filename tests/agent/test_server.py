@@ -14,22 +14,20 @@ import pytest
 from starlette.testclient import TestClient
 
 from agent_fixtures import user_audio
-from backchannel.agent import Agent, AsyncClient, Client, ServerConfig, ServerError, create_app, load_agent_model, serve
-
-
-def start(**extra: Any) -> str:
-    message = {"type": "session.start", "protocol": "bc/1", "audio": {"encoding": "pcm_s16le", "sample_rate": 16000}}
-    message.update(pace="free", **extra)
-    return json.dumps(message)
-
-
-def pcm(audio: np.ndarray) -> np.ndarray:
-    return (np.clip(audio, -1, 1) * 32767).astype(np.int16)
-
-
-def offline(run: Path, samples: np.ndarray, seed: int = 0) -> list[tuple[int, str, bool]]:
-    agent = Agent(run, seed=seed)
-    return [(d.step, "laugh" if d.laughing else "none", d.onset) for d in agent.push(samples)]
+from agent_servers import (
+    RealSocket,
+    Transports,
+    errors_of,
+    offline,
+    pcm,
+    rss_mib,
+    start,
+    start_server,
+    start_workers,
+    stop_server,
+    worker_pids,
+)
+from backchannel.agent import AsyncClient, Client, ServerError, create_app, load_agent_model, serve
 
 
 @pytest.mark.parametrize("kind", ["mlp", "fc-lstm"])
@@ -49,113 +47,6 @@ def test_the_server_decides_as_the_agent_does(runs: dict[str, Path], kind: str) 
             got.append((message["step"], message["action"], message["onset"]))
         assert message["steps"] == len(samples) // 400
     assert got == offline(runs[kind], samples.astype(np.float32) / 32768)
-
-
-def errors_of(ws: Any, *texts_or_bytes: str | bytes) -> list[str]:
-    codes = []
-    for item in texts_or_bytes:
-        (ws.send_bytes if isinstance(item, bytes) else ws.send_text)(item)
-        message = ws.receive_json()
-        if message["type"] == "error":
-            codes.append(message["code"])
-    return codes
-
-
-def start_server(run: Path, tmp_path: Path, **config: Any) -> tuple[Any, int]:
-    """``serve`` (picows) of ``run`` in its own process on a free loopback port, with ``ServerConfig(**config)``;
-    returns the process and its port once it listens (it stops by itself after 180 s)."""
-    import subprocess
-    import sys
-    import time
-
-    port_file = tmp_path / f"port-{len(list(tmp_path.glob('port-*')))}"
-    code = (
-        "import json, sys; from pathlib import Path; "
-        "from backchannel.agent import ServerConfig, load_agent_model, serve; "
-        "serve(load_agent_model(sys.argv[1]), port=0, lifetime_s=180, config=ServerConfig(**json.loads(sys.argv[3])), "
-        "ready=lambda port, stop: Path(sys.argv[2]).write_text(str(port)))"
-    )
-    process = subprocess.Popen([sys.executable, "-c", code, str(run), str(port_file), json.dumps(config)])
-    deadline = time.monotonic() + 120
-    while not (port_file.exists() and port_file.read_text()):
-        assert process.poll() is None, "the server exited before it listened"
-        assert time.monotonic() < deadline, "the server did not start listening"
-        time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
-    return process, int(port_file.read_text())
-
-
-def stop_server(process: Any) -> None:
-    process.terminate()
-    assert process.wait(30) is not None
-
-
-class RealSocket:
-    """A real WebSocket (the websockets client) with the methods of Starlette's test socket that the
-    tests use, so one test drives the ASGI app in process and the picows server over loopback alike."""
-
-    def __init__(self, url: str) -> None:
-        from websockets.sync.client import connect
-
-        self.connection = connect(url, compression=None, max_size=2**24)
-
-    def __enter__(self) -> RealSocket:
-        self.ws = self.connection.__enter__()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.connection.__exit__(None, None, None)
-
-    def send_text(self, text: str) -> None:
-        self.ws.send(text)
-
-    def send_bytes(self, data: bytes) -> None:
-        self.ws.send(data)
-
-    def receive_json(self) -> Any:
-        return json.loads(self.ws.recv(timeout=30))
-
-    def close_code(self) -> int | None:
-        """The code of the server's close frame, once the connection is closed."""
-        from websockets.exceptions import ConnectionClosed
-
-        with pytest.raises(ConnectionClosed) as closed:
-            self.ws.recv(timeout=30)
-        assert closed.value.rcvd is not None, "the server closed without a close frame"
-        return closed.value.rcvd.code
-
-
-class Transports:
-    """The ASGI app (Starlette's TestClient) or the picows server (``serve`` over loopback) of one
-    model and config, behind one interface: ``websocket()`` and ``get(path)``."""
-
-    def __init__(self, transport: str, run: Path, tmp_path: Path, **config: Any) -> None:
-        self.transport = transport
-        if transport == "asgi":
-            self.client = TestClient(create_app(load_agent_model(run), ServerConfig(**config)))
-            self.client.__enter__()
-        else:
-            self.process, self.port = start_server(run, tmp_path, **config)
-
-    def websocket(self, query: str = "") -> Any:
-        if self.transport == "asgi":
-            return self.client.websocket_connect("/ws" + query)
-        return RealSocket(f"ws://127.0.0.1:{self.port}/ws{query}")
-
-    def get(self, path: str) -> Any:
-        if self.transport == "asgi":
-            return self.client.get(path)
-        return httpx.get(f"http://127.0.0.1:{self.port}{path}", timeout=30)
-
-    def close(self) -> None:
-        if self.transport == "asgi":
-            self.client.__exit__(None, None, None)
-        else:
-            stop_server(self.process)
-
-
-@pytest.fixture(params=["asgi", "picows"])
-def transport(request: pytest.FixtureRequest) -> str:
-    return str(request.param)
 
 
 def test_bad_input_gets_a_coded_error_and_the_server_keeps_serving(
@@ -291,7 +182,8 @@ def test_a_client_that_never_reads_is_held_back_not_buffered(runs: dict[str, Pat
     samples = pcm(user_audio(runs["wav"], 2.0))
     frame = samples[:16000].tobytes()  # 1 s: 40 decisions of replies per frame
     sent = {"frames": 0}
-    flood = connect(url, compression=None, legacy=True)
+    # its own keepalive off: the server stops reading it by design, so its pings would go unanswered
+    flood = connect(url, compression=None, legacy=True, ping_interval=None)
 
     def push() -> None:
         try:
@@ -347,7 +239,7 @@ def test_a_token_is_required_when_set(runs: dict[str, Path], transport: str, tmp
 @pytest.fixture
 def server(runs: dict[str, Path], tmp_path: Path) -> Any:
     """``agent serve`` in its own process on a free loopback port (its port written to a file once it
-    listens), stopped at the end and, whatever happens, after 180 s."""
+    listens), stopped at the end and, whatever happens, after 900 s."""
     import subprocess
     import sys
     import time
@@ -355,7 +247,7 @@ def server(runs: dict[str, Path], tmp_path: Path) -> Any:
     port_file = tmp_path / "port"
     code = (
         "import sys; from pathlib import Path; from backchannel.agent import load_agent_model, serve; "
-        "serve(load_agent_model(sys.argv[1]), port=0, lifetime_s=180, "
+        "serve(load_agent_model(sys.argv[1]), port=0, lifetime_s=900, "
         "ready=lambda port, stop: Path(sys.argv[2]).write_text(str(port)))"
     )
     process = subprocess.Popen([sys.executable, "-c", code, str(runs["fc-lstm"]), str(port_file)])
@@ -376,7 +268,9 @@ def test_clients_over_a_real_server_and_a_stalled_one_delays_nobody(runs: dict[s
     # a client that starts a session, sends audio and never reads: its replies pile up on its own socket only
     from websockets.sync.client import connect
 
-    with connect(url) as stalled:
+    # Its own keepalive off: the server stops reading a client that does not read, so that client's pings
+    # go unanswered, and on a loaded machine (the block below outliving 20 s + 20 s) it would end itself.
+    with connect(url, ping_interval=None) as stalled:
         stalled.send(start())
         for _ in range(50):
             stalled.send(a[:16000].tobytes())
@@ -425,13 +319,6 @@ def test_clients_over_a_real_server_and_a_stalled_one_delays_nobody(runs: dict[s
         pass
 
 
-def rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError(f"no VmRSS for process {pid}")
-
-
 def test_thousands_of_sessions_leave_memory_flat(runs: dict[str, Path], server: Any) -> None:
     """A soak: 1,800 sessions open, stream past the first state and close (one in three abruptly, mid-stream);
     the server's memory after the last 1,500 is where it was after the first 300, and no session is left."""
@@ -466,18 +353,6 @@ def test_thousands_of_sessions_leave_memory_flat(runs: dict[str, Path], server: 
     assert "backchannel_sessions_total 1800" in metrics
     assert health["sessions"] == 0
     assert after - before < 16, f"memory grew {after - before:.1f} MiB over 1,500 sessions ({before:.0f} MiB before)"
-
-
-def worker_pids(server: Any) -> set[int]:
-    """The pids of the ``--workers`` processes of the server process ``server`` (a ``subprocess.Popen``)."""
-    found = set()
-    for child in Path(f"/proc/{server.pid}/task/{server.pid}/children").read_text().split():
-        try:
-            if "spawn_main" in Path(f"/proc/{child}/cmdline").read_text():
-                found.add(int(child))
-        except FileNotFoundError:  # it ended (and was reaped) since the list was read
-            pass
-    return found
 
 
 def test_workers_share_one_port_and_decide_as_the_agent_does(runs: dict[str, Path], tmp_path: Path) -> None:
@@ -521,20 +396,12 @@ def test_a_worker_killed_after_it_served_is_replaced_however_often(runs: dict[st
     that end before they are ready count towards stopping the server (the test below)."""
     import os
     import signal
-    import subprocess
-    import sys
     import time
 
-    port_file = tmp_path / "port"
-    argv = [sys.executable, "-m", "backchannel", "agent", "serve", str(runs["mlp"]), "--port", "0", "--workers", "2"]
-    process = subprocess.Popen([*argv, "--lifetime", "300", "--port-file", str(port_file)])
-
+    process, port = start_workers(runs["mlp"], tmp_path)
     try:
         deadline = time.monotonic() + 240
-        while not (port_file.exists() and port_file.read_text()):
-            assert process.poll() is None and time.monotonic() < deadline, "the server did not start listening"
-            time.sleep(0.05)  # polling the observable state (the port file), not a fixed wait
-        health = f"http://127.0.0.1:{port_file.read_text()}/health"
+        health = f"http://127.0.0.1:{port}/health"
         killed: set[int] = set()
         for _ in range(6):  # more than the five failed starts that stop the server
             pid = httpx.get(health, timeout=60).json()["pid"]  # it answered, so it was ready

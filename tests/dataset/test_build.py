@@ -142,10 +142,11 @@ def test_missing_connection_event_kinds_warn_or_fail(corpus: Path, tmp_path: Pat
     writer.write(
         DialogRecord("d1", "s1", ("A", "B"), {"A": y, "B": y}, 16000, [EventRecord("A", "utterance", 0.1, 1.0)])
     )
+    by_speaker = DatasetConfig(folds="speaker")  # one session: its folds leave one speaker out
     with pytest.raises(DataError, match="mutual_gaze .*missing in 1 of 1 dialogs"):
-        build_dataset(bare, tmp_path / "strict", strict=True)
+        build_dataset(bare, tmp_path / "strict", config=by_speaker, strict=True)
     messages.clear()
-    build_dataset(bare, tmp_path / "lenient", warn=messages.append)
+    build_dataset(bare, tmp_path / "lenient", config=by_speaker, warn=messages.append)
     assert Dataset(tmp_path / "lenient").manifest.missing_ce_kinds["mutual_gaze"] == 1
     assert any("mutual_gaze (missing in 1 of 1 dialogs)" in m for m in messages)
 

@@ -133,7 +133,11 @@ def test_the_evaluations_truth_job_referees_on_the_datasets_features(tmp_path: P
     config = SimConfig(dialogs=2, sessions=1, minutes=0.5)
     simulate_corpus(tmp_path / "c", config=config, seed=5, workers=1)
     build_dataset(
-        tmp_path / "c", tmp_path / "d", config=DatasetConfig(features=features), warn=lambda m: None, workers=1
+        tmp_path / "c",
+        tmp_path / "d",
+        config=DatasetConfig(features=features, folds="speaker"),
+        warn=lambda m: None,
+        workers=1,
     )
     ds = Dataset(tmp_path / "d")
     assert dataset_features(ds) == features and ds.manifest.counts.state_dim == features.n_state_features

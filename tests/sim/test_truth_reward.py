@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from backchannel.dataset import Dataset, build_dataset
+from backchannel.dataset import Dataset, DatasetConfig, build_dataset
 from backchannel.sim import SimConfig, World, behavior_laugh_propensity, simulate_corpus, user_events
 from backchannel.sim._corpus import dialog_ids, speaker_ids, world_seed
 from backchannel.sim._people import session_persons
@@ -16,7 +16,7 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[SimConfig, Dataset]
     root = tmp_path_factory.mktemp("replay")
     config = SimConfig(dialogs=2, sessions=1, minutes=1.0)
     simulate_corpus(root / "c", config=config, seed=5, workers=1)
-    build_dataset(root / "c", root / "d", warn=lambda m: None, workers=1)
+    build_dataset(root / "c", root / "d", config=DatasetConfig(folds="speaker"), warn=lambda m: None, workers=1)
     return config, Dataset(root / "d")
 
 

@@ -60,6 +60,12 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
     """The ASGI app: ``/ws`` (bc/1), ``/health``, ``/metrics`` and, with ``config.demo``, ``/``."""
     state = ServerState(model, config)
 
+    def allowed(scope: dict[str, Any]) -> bool:
+        """Whether the request gave the server's token (always, without one)."""
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        token = parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token", [None])[0]
+        return authorised(state.config.token, token, headers.get("authorization", ""))
+
     async def websocket(scope: dict[str, Any], receive: Any, send: Any) -> None:
         if (await receive())["type"] != "websocket.connect":
             return
@@ -67,23 +73,25 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
             await send({"type": "websocket.close", "code": 1008})
             return
         await send({"type": "websocket.accept"})
-        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
-        token = parse_qs(scope.get("query_string", b"").decode("latin-1")).get("token", [None])[0]
         transport = _AsgiTransport()
-        connection = Connection(
-            state,
-            transport,
-            authorised=authorised(state.config.token, token, headers.get("authorization", "")),
-        )
+        connection = Connection(state, transport, authorised=allowed(scope))
+        reading: asyncio.Future[Any] | None = None
         try:
             while True:
                 if await transport.flush(send):
                     return
+                transport.wake.clear()
                 if not connection.idle:
-                    transport.wake.clear()
                     await transport.wake.wait()
                     continue
-                message = await receive()
+                # the next message, or the connection's own news (a timeout closing it) meanwhile
+                reading = reading or asyncio.ensure_future(receive())
+                woken = asyncio.ensure_future(transport.wake.wait())
+                await asyncio.wait((reading, woken), return_when=asyncio.FIRST_COMPLETED)
+                woken.cancel()
+                if not reading.done():
+                    continue
+                message, reading = reading.result(), None
                 if message["type"] == "websocket.disconnect":
                     return
                 data = message.get("bytes")
@@ -91,11 +99,13 @@ def create_app(model: AgentModel, config: ServerConfig | None = None) -> Any:
         except OSError:
             return  # the client went away: that session only
         finally:
+            if reading is not None:
+                reading.cancel()
             connection.disconnected()
 
     async def http(scope: dict[str, Any], receive: Any, send: Any) -> None:
         if scope["method"] in ("GET", "HEAD"):
-            reply = state.http(scope["path"])
+            reply = state.http(scope["path"], authorised=allowed(scope))
         else:
             reply = HttpReply(405, "text/plain; charset=utf-8", b"method not allowed")
         head = [(b"content-type", reply.content_type.encode()), (b"content-length", str(len(reply.body)).encode())]

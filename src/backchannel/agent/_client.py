@@ -30,6 +30,9 @@ from backchannel.errors import BackchannelError
 
 __all__ = ["AsyncClient", "Client", "ServerError"]
 
+KEEPALIVE_TIMEOUT_S = 120.0
+"""how long the clients wait for the answer to their keepalive ping before they give the connection up"""
+
 
 class ServerError(BackchannelError):
     """The server answered with an ``error`` message (its ``code`` is kept)."""
@@ -109,8 +112,18 @@ class _Session:
         return json.dumps({"type": "agent.state", "speaking": self.agent_speaking})
 
     @property
-    def headers(self) -> dict[str, str] | None:
-        return {"Authorization": f"Bearer {self.token}"} if self.token else None
+    def options(self) -> dict[str, Any]:
+        """``websockets``' connect options: the token, no compression, and a keepalive that outlasts
+        back-pressure (the server stops reading a client that sends faster than it is decided, pings
+        included, so a short ping timeout would end a busy server's fast clients)."""
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
+        return {
+            "additional_headers": headers,
+            "compression": None,
+            "max_size": 2**20,
+            "ping_interval": 20,
+            "ping_timeout": KEEPALIVE_TIMEOUT_S,
+        }
 
 
 class Client(_Session):
@@ -119,7 +132,7 @@ class Client(_Session):
     def __enter__(self) -> Client:
         from websockets.sync.client import connect
 
-        self._connection = connect(self.url, additional_headers=self.headers, compression=None, max_size=2**20)
+        self._connection = connect(self.url, **self.options)
         self.ws = self._connection.__enter__()
         try:
             self.ws.send(self.hello)
@@ -181,7 +194,7 @@ class AsyncClient(_Session):
 
         from websockets.asyncio.client import connect
 
-        self._connection = connect(self.url, additional_headers=self.headers, compression=None, max_size=2**20)
+        self._connection = connect(self.url, **self.options)
         self.ws = await self._connection.__aenter__()
         try:
             await self.ws.send(self.hello)

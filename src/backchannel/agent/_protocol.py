@@ -38,6 +38,7 @@ import hmac
 import json
 import math
 import os
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -46,6 +47,7 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
+from backchannel.actions import ActionModel
 from backchannel.agent._agent import Decision, Stream, _actions, _kinds, _threshold
 from backchannel.agent._model import AgentModel
 from backchannel.errors import BackchannelError, ParameterError
@@ -60,6 +62,18 @@ LATENCY_BUCKETS_MS = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 250.0, 
 """upper bounds of the decision latency histogram of ``/metrics`` (Prometheus ``le``), in ms"""
 INBOX_LIMIT = 16
 """messages a connection holds while busy before its transport stops reading that client"""
+MAX_JSON_CHARS = 16384
+"""the longest text message read as a control message (``bad_json`` beyond it; the session goes on)"""
+MAX_JSON_DEPTH = 8
+"""the deepest nesting of arrays and objects in a control message (``session.start`` needs 3)"""
+MAX_JSON_DIGITS = 40
+"""the most digits of an integer in a control message (a seed below 2**64 has 20)"""
+SHARE_STEPS = 4
+"""the most steps of one session the batcher takes in a round (100 ms of audio): a session with more
+pending waits for the next round, so one client's backlog never delays the others' decisions"""
+SEED_LIMIT = 2**64
+"""``policy.seed`` is an integer 0 .. SEED_LIMIT - 1 (``agent run --seed`` the same)"""
+"""messages a connection holds while busy before its transport stops reading that client"""
 
 
 @dataclass(frozen=True)
@@ -69,6 +83,9 @@ class ServerConfig:
     token: str | None = None
     """required of every client (``?token=`` or ``Authorization: Bearer``) when set"""
     max_sessions: int = 1000
+    """connections held at once, with a session or still without one (``busy`` beyond them)"""
+    start_timeout_s: float = 10.0
+    """a connection that has sent no ``session.start`` this long after it opened is closed (``start_timeout``)"""
     max_frame_s: float = 1.0
     """the longest frame accepted (a frame is any whole number of 10 ms)"""
     max_lead_s: float = 2.0
@@ -85,14 +102,29 @@ StepResult = tuple[list[np.ndarray | None], np.ndarray]
 """a session's k steps: each step's Q (None before the first state) and its frame features (k, 19)"""
 
 
+@dataclass(eq=False)
+class _Job:
+    """One session's submitted steps at the batcher, stepped a share at a time, and what they gave so far."""
+
+    row: int
+    samples: np.ndarray
+    done: Callable[[StepResult | BaseException], None]
+    qs: list[np.ndarray | None]
+    frames: np.ndarray
+    at: int = 0
+    """the next step to take"""
+
+
 class Batcher:
     """Steps features and network for every session with pending audio, as one batch each round.
 
     Each session is a row of one :class:`BatchStreamingExtractor` and of the network backend. A round
     runs at the event loop's next turn after the first submission and takes whatever steps are
-    pending at that moment (it never waits for more): the t-th pending step of every session is
-    stepped as one batch through the extractor, and the rows that have a state through the network.
-    Sessions share the cost of each call without waiting on each other. Made on the loop it serves.
+    pending at that moment (it never waits for more), at most :data:`SHARE_STEPS` of each session: the
+    t-th of them of every session is stepped as one batch through the extractor, and the rows that
+    have a state through the network. A session with more steps pending (a free-paced client's long
+    frames) takes its turn again in the next round, after the loop has read what arrived meanwhile, so
+    its backlog never lengthens the others' round. Made on the loop it serves.
     """
 
     def __init__(self, model: AgentModel) -> None:
@@ -101,11 +133,12 @@ class Batcher:
         self.extractor = BatchStreamingExtractor(model.features, 0)
         self.free: list[int] = []
         self.rows = 0
-        self.pending: list[tuple[int, np.ndarray, Callable[[StepResult | BaseException], None]]] = []
+        self.pending: list[_Job] = []
         self.loop = asyncio.get_running_loop()
         self.scheduled = False
         self.batches = 0
         self.batched_rows = 0
+        self.rounds = 0
 
     def take_row(self) -> int:
         if self.free:
@@ -122,43 +155,65 @@ class Batcher:
     def give_back(self, row: int) -> None:
         self.free.append(row)
 
+    def _job(self, row: int, samples: np.ndarray, done: Callable[[StepResult | BaseException], None]) -> _Job:
+        width = self.extractor.config.n_frame_features
+        return _Job(row, samples, done, [None] * len(samples), np.empty((len(samples), width), np.float32))
+
     def submit(self, row: int, samples: np.ndarray, done: Callable[[StepResult | BaseException], None]) -> None:
         """One session's k consecutive steps of audio (k, hop); ``done`` gets their :data:`StepResult`
-        (or the exception that failed the round) once the round that takes them has run."""
-        self.pending.append((row, samples, done))
+        (or the exception that failed a round) once the rounds that take them have run."""
+        self.pending.append(self._job(row, samples, done))
+        self._schedule()
+
+    def step_now(self, work: list[tuple[int, np.ndarray]]) -> list[StepResult]:
+        """Step ``(row, samples)`` of several rows to their end at once, outside the loop's rounds (the warm-up)."""
+        jobs = [self._job(row, samples, lambda _: None) for row, samples in work]
+        while any(job.at < len(job.samples) for job in jobs):
+            self._step(jobs)
+        return [(job.qs, job.frames) for job in jobs]
+
+    def _schedule(self) -> None:
         if not self.scheduled:
             self.scheduled = True
             self.loop.call_soon(self._round)
 
     def _round(self) -> None:
         self.scheduled = False
-        batch, self.pending = self.pending, []
+        self.rounds += 1
+        jobs, self.pending = self.pending, []
         try:
-            out: list[StepResult | BaseException] = list(self._step(batch))
+            self._step(jobs)
         except Exception as exc:  # features or network failed: every waiting session hears it
-            out = [exc] * len(batch)
-        for (_, _, done), result in zip(batch, out, strict=True):
-            done(result)
+            for job in jobs:
+                job.done(exc)
+            return
+        for job in jobs:
+            if job.at < len(job.samples):
+                self.pending.append(job)  # its next share, in a round after what arrives meanwhile
+            else:
+                job.done((job.qs, job.frames))
+        if self.pending:
+            self._schedule()
 
-    def _step(self, batch: list[tuple[int, np.ndarray, Any]]) -> list[StepResult]:
-        width = self.extractor.config.n_frame_features
-        qs: list[list[np.ndarray | None]] = [[None] * len(samples) for _, samples, _ in batch]
-        frames = [np.empty((len(samples), width), np.float32) for _, samples, _ in batch]
-        depth = max((len(samples) for _, samples, _ in batch), default=0)
-        for t in range(depth):  # round t: the t-th step of every session that has one, as one batch
-            live = [i for i, (_, samples, _) in enumerate(batch) if len(samples) > t]
-            rows = np.array([batch[i][0] for i in live], np.int64)
-            states, ready = self.extractor.push_rows(rows, np.stack([batch[i][1][t] for i in live]))
-            for j, i in enumerate(live):
-                frames[i][t] = self.extractor.last_frames[j]
+    def _step(self, jobs: list[_Job]) -> None:
+        """Up to :data:`SHARE_STEPS` steps of each job, the t-th of every job that has one as one batch."""
+        for _ in range(SHARE_STEPS):
+            live = [job for job in jobs if job.at < len(job.samples)]
+            if not live:
+                return
+            rows = np.array([job.row for job in live], np.int64)
+            states, ready = self.extractor.push_rows(rows, np.stack([job.samples[job.at] for job in live]))
+            for j, job in enumerate(live):
+                job.frames[job.at] = self.extractor.last_frames[j]
             stated = np.flatnonzero(ready)
             if len(stated):
                 q = self.backend.step(states[stated], rows[stated])
                 for k, j in enumerate(stated.tolist()):
-                    qs[live[j]][t] = q[k]
+                    live[j].qs[live[j].at] = q[k]
                 self.batches += 1
                 self.batched_rows += len(stated)
-        return list(zip(qs, frames, strict=True))
+            for job in live:
+                job.at += 1
 
 
 @dataclass
@@ -166,6 +221,8 @@ class Metrics:
     """The counters of ``/metrics`` (Prometheus text) of one server process."""
 
     sessions: int = 0
+    connections: int = 0
+    """open connections, with a session or not (what ``max_sessions`` bounds)"""
     sessions_total: int = 0
     frames: int = 0
     decisions: int = 0
@@ -188,6 +245,10 @@ class Metrics:
         lat = np.array(self.latency_ms) if self.latency_ms else np.zeros(1)
         lines = [
             f"backchannel_sessions {self.sessions}",
+            f"backchannel_connections {self.connections}",
+            f"backchannel_batcher_rows_held {batcher.rows - len(batcher.free)}",
+            f"backchannel_batcher_rows {batcher.rows}",
+            f"backchannel_batcher_rounds_total {batcher.rounds}",
             f"backchannel_sessions_total {self.sessions_total}",
             f"backchannel_frames_total {self.frames}",
             f"backchannel_decisions_total {self.decisions}",
@@ -204,6 +265,47 @@ class Metrics:
         lines.append(f"backchannel_decision_latency_hist_ms_sum {self.latency_sum_ms:.3f}")
         lines.append(f"backchannel_decision_latency_hist_ms_count {int(counts[-1])}")
         return "\n".join(lines) + "\n"
+
+
+class _BadJson(Exception):
+    """A text message that is not JSON, or JSON beyond the bounds of a control message."""
+
+
+_STRINGS = re.compile(r'"(?:[^"\\]|\\.)*"')
+_BRACKETS = str.maketrans({"[": "(", "{": "(", "]": ")", "}": ")"})
+
+
+def _too_deep(text: str) -> bool:
+    """Whether ``text`` nests arrays and objects deeper than :data:`MAX_JSON_DEPTH` (outside its strings)."""
+    bare = _STRINGS.sub("", text).translate(_BRACKETS)
+    if bare.count("(") <= MAX_JSON_DEPTH:
+        return False
+    codes = np.frombuffer(bare.encode("utf-8", "replace"), np.uint8)
+    depth = np.cumsum((codes == ord("(")).astype(np.int32) - (codes == ord(")")))
+    return bool(depth.max() > MAX_JSON_DEPTH)
+
+
+def _bounded_int(digits: str) -> int:
+    if len(digits.lstrip("-")) > MAX_JSON_DIGITS:
+        raise _BadJson(f"an integer of {len(digits.lstrip('-'))} digits: at most {MAX_JSON_DIGITS}")
+    return int(digits)
+
+
+def _no_constant(name: str) -> float:
+    raise _BadJson(f"{name} is not JSON")
+
+
+def _parse_json(text: str) -> Any:
+    """A control message's JSON, bounded (size, depth, digits): a :class:`_BadJson` otherwise, never a
+    RecursionError or an int conversion's ValueError."""
+    if len(text) > MAX_JSON_CHARS:
+        raise _BadJson(f"a text message of {len(text)} characters: at most {MAX_JSON_CHARS}")
+    if _too_deep(text):
+        raise _BadJson(f"nested deeper than {MAX_JSON_DEPTH} arrays or objects")
+    try:
+        return json.loads(text, parse_int=_bounded_int, parse_constant=_no_constant)
+    except json.JSONDecodeError as exc:
+        raise _BadJson(f"not JSON ({exc.msg} at character {exc.pos})") from None
 
 
 class _Close(Exception):
@@ -238,54 +340,101 @@ def _decision_message(
     return text + "}"
 
 
-class _Session:
-    """One session of a connection: its settings from ``session.start``, its stream and its batcher row."""
+def _strict_number(value: object, name: str) -> float:
+    """A JSON number (not a boolean, not a string), finite: a ``bad_format`` :class:`_Close` otherwise."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise _Close("bad_format", f"{name} {value!r}: expected a finite number", 1003)
+    return float(value)
 
-    def __init__(self, start: dict[str, Any], model: AgentModel, batcher: Batcher, config: ServerConfig) -> None:
-        if start.get("protocol", PROTOCOL) != PROTOCOL:
-            raise _Close("bad_protocol", f"protocol {start.get('protocol')!r}: this server speaks {PROTOCOL}", 1008)
-        audio = start.get("audio", {})
-        if not isinstance(audio, dict):
-            raise _Close("bad_format", "'audio' must be an object", 1003)
-        encoding = audio.get("encoding", "pcm_s16le")
-        if encoding not in ENCODINGS:
-            raise _Close("bad_format", f"encoding {encoding!r}: expected one of {', '.join(ENCODINGS)}", 1003)
-        rate = audio.get("sample_rate", 16000)
-        lo, hi = config.sample_rates
-        if not isinstance(rate, int) or isinstance(rate, bool) or not lo <= rate <= hi or rate % 100:
-            raise _Close(
-                "bad_format", f"sample_rate {rate!r}: expected an integer {lo}..{hi} Hz, a multiple of 100", 1003
-            )
-        if audio.get("channels", 1) != 1:
-            raise _Close("bad_format", f"channels {audio.get('channels')!r}: expected 1 (the user's microphone)", 1003)
-        self.emit = start.get("emit", "all")
-        if self.emit not in ("all", "changes"):
-            raise _Close("bad_format", f"emit {self.emit!r}: expected 'all' or 'changes'", 1003)
-        self.pace = start.get("pace", "realtime")
-        if self.pace not in ("realtime", "free"):
-            raise _Close("bad_format", f"pace {self.pace!r}: expected 'realtime' or 'free'", 1003)
-        policy = start.get("policy", {})
-        try:
-            threshold = _threshold(float(policy.get("threshold", 0.5)))
-            gap = policy.get("min_gap_ms")
-            actions = _actions(model, None if gap is None else float(gap) / 1000)
-            kinds = _kinds(model, None if gap is None else float(gap) / 1000)
-            seed = int(policy.get("seed", 0))
-        except (ParameterError, TypeError, ValueError, AttributeError) as exc:
-            raise _Close("bad_format", f"policy: {exc}", 1003) from None
-        names = frame_feature_names(model.features)
-        wanted = start.get("features", [])
-        if not isinstance(wanted, list) or not all(isinstance(n, str) and n in names for n in wanted):
-            raise _Close("bad_format", f"features {wanted!r}: expected a list of frame features of {names}", 1003)
-        self.features = [(n, names.index(n)) for n in wanted]
-        self.rate = rate
-        self.frame_bytes = 2 * rate // 100  # 10 ms of 16-bit samples
+
+def _choice(value: object, name: str, allowed: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in allowed:
+        raise _Close("bad_format", f"{name} {value!r}: expected {' or '.join(map(repr, allowed))}", 1003)
+    return value
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """A ``session.start`` message, every field checked: what a session needs before it takes a batcher row."""
+
+    rate: int
+    emit: str
+    pace: str
+    threshold: float
+    seed: int
+    actions: ActionModel
+    kinds: ActionModel | None
+    features: tuple[tuple[str, int], ...]
+    session_id: str
+
+
+def _settings(start: dict[str, Any], model: AgentModel, config: ServerConfig) -> _Settings:
+    """The checked settings of ``start``, or a :class:`_Close` naming the first field that is wrong
+    (nothing is taken before every field has passed, so a refused start holds nothing)."""
+    if start.get("protocol", PROTOCOL) != PROTOCOL:
+        raise _Close("bad_protocol", f"protocol {start.get('protocol')!r}: this server speaks {PROTOCOL}", 1008)
+    audio = start.get("audio", {})
+    if not isinstance(audio, dict):
+        raise _Close("bad_format", "'audio' must be an object", 1003)
+    _choice(audio.get("encoding", "pcm_s16le"), "encoding", ENCODINGS)
+    rate = audio.get("sample_rate", 16000)
+    lo, hi = config.sample_rates
+    if not isinstance(rate, int) or isinstance(rate, bool) or not lo <= rate <= hi or rate % 100:
+        raise _Close("bad_format", f"sample_rate {rate!r}: expected an integer {lo}..{hi} Hz, a multiple of 100", 1003)
+    channels = audio.get("channels", 1)
+    if not isinstance(channels, int) or isinstance(channels, bool) or channels != 1:
+        raise _Close("bad_format", f"channels {channels!r}: expected 1 (the user's microphone)", 1003)
+    policy = start.get("policy", {})
+    if not isinstance(policy, dict):
+        raise _Close("bad_format", f"policy {policy!r}: expected an object", 1003)
+    seed = policy.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < SEED_LIMIT:
+        raise _Close("bad_format", f"policy.seed {seed!r}: expected an integer 0..2**64-1", 1003)
+    gap = policy.get("min_gap_ms")
+    gap_s = None if gap is None else _strict_number(gap, "policy.min_gap_ms") / 1000
+    try:
+        threshold = _threshold(_strict_number(policy.get("threshold", 0.5), "policy.threshold"))
+        actions, kinds = _actions(model, gap_s), _kinds(model, gap_s)
+    except ParameterError as exc:
+        raise _Close("bad_format", f"policy: {exc}", 1003) from None
+    names = frame_feature_names(model.features)
+    wanted = start.get("features", [])
+    if not isinstance(wanted, list) or not all(isinstance(n, str) and n in names for n in wanted):
+        raise _Close("bad_format", f"features {wanted!r}: expected a list of frame features of {names}", 1003)
+    session_id = start.get("session_id", "")
+    if not isinstance(session_id, str):
+        raise _Close("bad_format", f"session_id {session_id!r}: expected a string", 1003)
+    return _Settings(
+        rate=rate,
+        emit=_choice(start.get("emit", "all"), "emit", ("all", "changes")),
+        pace=_choice(start.get("pace", "realtime"), "pace", ("realtime", "free")),
+        threshold=threshold,
+        seed=seed,
+        actions=actions,
+        kinds=kinds,
+        features=tuple((n, names.index(n)) for n in wanted),
+        session_id=session_id[:100],
+    )
+
+
+class _Session:
+    """One session of a connection: its checked settings, its stream and its batcher row."""
+
+    def __init__(self, settings: _Settings, model: AgentModel, batcher: Batcher, config: ServerConfig) -> None:
+        s = settings
+        self.emit, self.pace, self.features, self.id, self.rate = s.emit, s.pace, s.features, s.session_id, s.rate
+        self.frame_bytes = 2 * s.rate // 100  # 10 ms of 16-bit samples
         self.max_bytes = int(config.max_frame_s * 100) * self.frame_bytes
         self.batcher, self.config = batcher, config
         self.row = batcher.take_row()
-        self.stream = Stream(model, actions, threshold=threshold, seed=seed, input_rate=rate, row=self.row, kinds=kinds)
+        try:
+            self.stream = Stream(
+                model, s.actions, threshold=s.threshold, seed=s.seed, input_rate=s.rate, row=self.row, kinds=s.kinds
+            )
+        except BaseException:
+            batcher.give_back(self.row)  # whatever failed, the row is not lost with it
+            raise
         self.names = model.action_names
-        self.id = str(start.get("session_id", ""))[:100]
         self.samples = 0
         self.frames = 0
         self.decisions = 0
@@ -392,8 +541,25 @@ class ServerState:
             self._batcher = Batcher(self.model)
         return self._batcher
 
-    def http(self, path: str) -> HttpReply:
-        """The reply to ``GET path`` (the query left out): ``/health``, ``/metrics``, the demo's pages."""
+    def warm_up(self, rows: int = 4) -> None:
+        """Step the features and the network past the first state, for one row and for ``rows`` at once,
+        before any client is admitted: the first sessions do not pay for first calls (compiled kernels,
+        the run-time's first runs). The rows are given back clean and the batch counters start at 0."""
+        batcher = self.batcher
+        c = self.model.features
+        noise = np.random.default_rng(0).normal(0, 1e-3, (c.window_frames + 2, c.hop_length)).astype(np.float32)
+        taken = [batcher.take_row() for _ in range(rows)]
+        for width in (1, rows):
+            batcher.step_now([(row, noise) for row in taken[:width]])
+        for row in taken:
+            batcher.give_back(row)
+        batcher.batches = batcher.batched_rows = 0
+
+    def http(self, path: str, *, authorised: bool = True) -> HttpReply:
+        """The reply to ``GET path`` (the query left out): ``/health``, ``/metrics`` (to a client that gave
+        the token, when one is set), the demo's pages."""
+        if path == "/metrics" and not authorised:
+            return HttpReply(401, "text/plain; charset=utf-8", b"a missing or wrong token")
         if path == "/health":
             # the pid tells a server's --workers apart (each answers for itself)
             health = {"status": "ok", "sessions": self.metrics.sessions, "protocol": PROTOCOL, "pid": os.getpid()}
@@ -441,8 +607,34 @@ class Connection:
         self.closed = False
         """closed by either side: nothing more is handled or sent"""
         self._paused = False
+        self._counted = False
+        """this connection is one of the ``max_sessions`` held (with a session or not)"""
+        self._timer: asyncio.TimerHandle | None = None
+        c, metrics = state.config, state.metrics
         if not authorised:
             self._fail(_Close("unauthorized", "a missing or wrong token", 1008))
+        elif metrics.connections >= c.max_sessions:
+            self._fail(_Close("busy", f"the server holds its maximum of {c.max_sessions} connections", 1013))
+        else:
+            metrics.connections += 1
+            self._counted = True
+            self._timer = asyncio.get_running_loop().call_later(c.start_timeout_s, self._start_timed_out)
+
+    def _start_timed_out(self) -> None:
+        self._timer = None
+        if self.session is None and not self.closed:
+            self._fail(_Close("start_timeout", f"no session.start within {self.state.config.start_timeout_s} s", 1008))
+
+    def _closing(self) -> None:
+        """Closed, by either side: nothing more is handled, and the connection no longer counts."""
+        self.closed = True
+        self.inbox.clear()
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self._counted:
+            self._counted = False
+            self.state.metrics.connections -= 1
 
     @property
     def idle(self) -> bool:
@@ -477,8 +669,7 @@ class Connection:
 
     def disconnected(self) -> None:
         """The client went away (mid-frame or not), or the server is shutting down: this session only."""
-        self.closed = True
-        self.inbox.clear()
+        self._closing()
         if not self.busy:
             self._release()
 
@@ -498,6 +689,8 @@ class Connection:
             self._fail(exc)
         except BackchannelError as exc:  # e.g. non-finite audio after decoding: that session only
             self._fail(_Close("bad_audio", str(exc), 1003))
+        except Exception as exc:  # a bug: that session ends with a code (its row given back), the server goes on
+            self._fail(_Close("internal", f"the server failed ({type(exc).__name__}: {exc})", 1011))
 
     def _error(self, code: str, message: str) -> None:
         self.state.metrics.errors[code] += 1
@@ -508,8 +701,7 @@ class Connection:
         self._end(exc.close)
 
     def _end(self, code: int) -> None:
-        self.closed = True
-        self.inbox.clear()
+        self._closing()
         self.transport.close(code)
         if not self.busy:
             self._release()
@@ -578,9 +770,9 @@ class Connection:
 
     def _text(self, text: str) -> None:
         try:
-            event = json.loads(text)
-        except json.JSONDecodeError as exc:
-            self._error("bad_json", f"not JSON ({exc.msg} at character {exc.pos})")
+            event = _parse_json(text)
+        except _BadJson as exc:
+            self._error("bad_json", str(exc))
             return
         if not isinstance(event, dict) or not isinstance(event.get("type"), str):
             self._error("bad_message", "expected a JSON object with a string 'type'")
@@ -591,7 +783,11 @@ class Connection:
         elif kind == "agent.state":
             if self.session is None:
                 raise _Close("no_session", "agent.state before session.start", 1008)
-            self.session.stream.speaking = bool(event.get("speaking", False))
+            speaking = event.get("speaking", False)
+            if not isinstance(speaking, bool):
+                self._error("bad_message", f"agent.state speaking {speaking!r}: expected true or false")
+                return
+            self.session.stream.speaking = speaking
         elif kind == "ping":
             self.transport.send(json.dumps({"type": "pong", "t": event.get("t")}))
         elif kind == "session.end":
@@ -613,9 +809,11 @@ class Connection:
         state, model = self.state, self.state.model
         if self.session is not None:
             raise _Close("session_exists", "session.start twice on one connection", 1008)
-        if state.metrics.sessions >= state.config.max_sessions:
-            raise _Close("busy", f"the server holds its maximum of {state.config.max_sessions} sessions", 1013)
-        self.session = session = _Session(event, model, state.batcher, state.config)
+        settings = _settings(event, model, state.config)
+        self.session = session = _Session(settings, model, state.batcher, state.config)
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
         state.metrics.sessions += 1
         state.metrics.sessions_total += 1
         started = {

@@ -24,6 +24,7 @@ import soundfile as sf
 
 from backchannel._io import atomic_path, atomic_text
 from backchannel.agent._agent import Agent, Decision
+from backchannel.errors import DataError
 from backchannel.features import read_audio
 
 __all__ = ["MMHMM_S", "laugh_sound", "mmhmm_sound", "run_recording"]
@@ -97,6 +98,12 @@ def run_recording(
     rate = agent.model.features.sample_rate
     audio = read_audio(audio_path, channel=channel, sample_rate=rate)
     x = audio.samples
+    hop = agent.model.features.hop_length
+    if len(x) < hop:
+        raise DataError(
+            f"{audio_path}: audio is {len(x)} samples ({len(x) / rate:.3f} s) long; a decision needs one step "
+            f"of {hop} ({hop / rate:.3f} s)"
+        )
     agent.reset()
     chunk = int(round(CHUNK_S * rate))
     decisions: list[Decision] = []

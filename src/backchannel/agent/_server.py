@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import itertools
 import multiprocessing
 import os
 import signal
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -33,6 +35,7 @@ from backchannel.agent._protocol import (
     LATENCY_BUCKETS_MS,
     PROTOCOL,
     Connection,
+    HttpReply,
     ServerConfig,
     ServerState,
     authorised,
@@ -55,8 +58,8 @@ def _listener_class() -> type:
     class Listener(WSListener):
         """One client's WebSocket: whole messages to its :class:`Connection`, which answers through it."""
 
-        def __init__(self, state: ServerState, live: set[Any], allowed: bool) -> None:
-            self.state, self.live, self.allowed = state, live, allowed
+        def __init__(self, state: ServerState, live: set[Any], allowed: bool, handover: _Handover | None) -> None:
+            self.state, self.live, self.allowed, self.handover = state, live, allowed, handover
             self.ws: WSTransport | None = None
             self.connection: Connection | None = None
             self.fragments: tuple[WSMsgType, list[bytes], int] | None = None
@@ -65,10 +68,14 @@ def _listener_class() -> type:
         def on_ws_connected(self, transport: WSTransport) -> None:
             self.ws = transport
             self.live.add(self)
+            if self.handover is not None:
+                self.handover.hold(self, transport.underlying_transport.get_extra_info("socket").fileno())
             self.connection = Connection(self.state, self, authorised=self.allowed)
 
         def on_ws_disconnected(self, transport: WSTransport) -> None:
             self.live.discard(self)
+            if self.handover is not None:
+                self.handover.release(self)
             if self.connection is not None:
                 self.connection.disconnected()
 
@@ -81,6 +88,9 @@ def _listener_class() -> type:
                 return
             if kind in (WSMsgType.PING, WSMsgType.PONG):
                 return  # pings are answered by picows itself
+            if frame.rsv1 or frame.rsv2 or frame.rsv3:  # no extension was negotiated (RFC 6455 5.2)
+                self.close(WSCloseCode.PROTOCOL_ERROR.value)
+                return
             payload = frame.get_payload_as_bytes()
             if kind == WSMsgType.CONTINUATION:
                 if self.fragments is None:
@@ -120,6 +130,8 @@ def _listener_class() -> type:
             if self.ws is not None and not self.ws.is_close_frame_sent:
                 self.ws.send_close(WSCloseCode(code))
                 self.ws.disconnect()
+                if self.handover is not None:  # closed by this worker: nothing for the supervisor to say
+                    self.handover.release(self)
 
         def pause_reading(self) -> None:
             self._hold(+1)
@@ -155,7 +167,7 @@ def _listener_class() -> type:
     return Listener
 
 
-def _router(state: ServerState, live: set[Any]) -> Callable[[Any], Any]:
+def _router(state: ServerState, live: set[Any], handover: _Handover | None) -> Callable[[Any], Any]:
     """picows's listener factory: ``/ws`` upgrades to the protocol, GET elsewhere gets its HTTP reply."""
     from picows import WSUpgradeResponse, WSUpgradeResponseWithListener
 
@@ -163,12 +175,17 @@ def _router(state: ServerState, live: set[Any]) -> Callable[[Any], Any]:
 
     def route(request: Any) -> Any:
         path, _, query = request.path.decode("latin-1").partition("?")
-        if path == "/ws":
-            token = parse_qs(query).get("token", [None])[0]
-            allowed = authorised(state.config.token, token, request.headers.get("authorization", ""))
-            return listener(state, live, allowed)
-        reply = state.http(path)
-        headers = {"Content-Type": reply.content_type}
+        token = parse_qs(query).get("token", [None])[0]
+        allowed = authorised(state.config.token, token, request.headers.get("authorization", ""))
+        if path == "/ws" and request.headers.get("sec-websocket-version") == "13":
+            return listener(state, live, allowed, handover)
+        headers = {}
+        if path == "/ws":  # RFC 6455 4.4: a version this server does not speak is answered 426, naming its own
+            reply = HttpReply(426, "text/plain; charset=utf-8", b"this server speaks WebSocket version 13")
+            headers["Sec-WebSocket-Version"] = "13"
+        else:
+            reply = state.http(path, authorised=allowed)
+        headers["Content-Type"] = reply.content_type
         if reply.status == 200:
             response = WSUpgradeResponse.create_ok_response(reply.body, headers)
         else:
@@ -186,11 +203,13 @@ async def _serve_here(
     sock: socket.socket | None,
     lifetime_s: float | None,
     ready: Any,
+    handover: _Handover | None = None,
 ) -> None:
     """One server process: listen (or take ``sock``), then serve until stopped, signalled or out of time."""
     from picows import WSCloseCode, ws_create_server
 
     loop = asyncio.get_running_loop()
+    state.warm_up()  # before the server listens (or accepts from a shared socket) and says it is ready
     stopped = asyncio.Event()
     live: set[Any] = set()
     state.unsent = lambda: sum(
@@ -198,7 +217,7 @@ async def _serve_here(
     )
     where: dict[str, Any] = {"sock": sock} if sock is not None else {"host": host, "port": port}
     server = await ws_create_server(
-        _router(state, live),
+        _router(state, live, handover),
         max_frame_size=_MAX_MESSAGE,
         websocket_handshake_timeout=10,
         use_aiofastnet=True,  # its transport, not uvloop's: 200 streams p99 5 ms against 168 ms (benchmarks/agent.py)
@@ -253,9 +272,9 @@ def serve(
     uvloop.run(_serve_here(state, host=host, port=port, sock=None, lifetime_s=lifetime_s, ready=ready))
 
 
-def _worker(job: dict[str, Any], sock: socket.socket, parent: int, ready: Any) -> None:
+def _worker(job: dict[str, Any], sock: socket.socket, parent: int, ready: Any, channel: socket.socket) -> None:
     """One ``--workers`` process: the model and config of ``job``, serving on the shared ``sock``;
-    it sets the event ``ready`` once its model is loaded, and ends with its parent."""
+    it sets the event ``ready`` once its model is loaded and warmed up, and ends with its parent."""
     import uvloop
 
     from backchannel._workers import pool_worker
@@ -264,8 +283,12 @@ def _worker(job: dict[str, Any], sock: socket.socket, parent: int, ready: Any) -
     pool_worker(parent)
     config = dict(job["config"], sample_rates=tuple(job["config"]["sample_rates"]))
     state = ServerState(load_agent_model(job["source"], backend=job["backend"]), ServerConfig(**config))
-    ready.set()
-    uvloop.run(_serve_here(state, host=None, port=None, sock=sock, lifetime_s=None, ready=None))
+
+    def warm(*_: object) -> None:
+        ready.set()
+
+    handover = _Handover(channel)
+    uvloop.run(_serve_here(state, host=None, port=None, sock=sock, lifetime_s=None, ready=warm, handover=handover))
 
 
 def _serve_workers(
@@ -278,11 +301,16 @@ def _serve_workers(
     sock = socket.create_server((host, port), backlog=2048)  # listening at once: early clients wait in the backlog
     context = multiprocessing.get_context("spawn")
     stop = threading.Event()
+    guardian = _Guardian()
 
     def start() -> tuple[Any, Any]:
         ready = context.Event()
-        process = context.Process(target=_worker, args=(job, sock, os.getpid(), ready), name="backchannel-agent-worker")
+        mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        args = (job, sock, os.getpid(), ready, theirs)
+        process = context.Process(target=_worker, args=args, name="backchannel-agent-worker")
         process.start()
+        theirs.close()  # the worker holds it: its end of the channel closes when the worker does
+        guardian.watch(mine)
         return process, ready
 
     started = [start() for _ in range(workers)]
@@ -292,10 +320,11 @@ def _serve_workers(
         for number in (signal.SIGINT, signal.SIGTERM):
             signal.signal(number, lambda *_: stop.set())
     try:
-        if ready is not None:
-            ready(sock.getsockname()[1], stop.set)
         deadline = None if lifetime_s is None else time.monotonic() + lifetime_s
         while not stop.wait(_SUPERVISE_S) and (deadline is None or time.monotonic() < deadline):
+            if ready is not None and all(r.is_set() for r in readies):  # every worker warm: say so, once
+                ready(sock.getsockname()[1], stop.set)
+                ready = None
             for i, process in enumerate(processes):
                 if process.is_alive():
                     continue
@@ -314,4 +343,146 @@ def _serve_workers(
             process.join(10)
             if process.is_alive():
                 process.kill()
+        guardian.stop()
+        sock.close()
+
+
+_SERVER_FRAME = struct.Struct("!BB")
+_LOST = ("worker_lost", "the server process serving this session ended; reconnect", 1012)
+"""what a dead worker's clients are told by the supervisor: the error code, its message, the close code"""
+
+
+def _server_frame(opcode: int, payload: bytes) -> bytes:
+    """An unmasked WebSocket frame, FIN set (RFC 6455 5.2): what a server sends."""
+    if len(payload) < 126:
+        return _SERVER_FRAME.pack(0x80 | opcode, len(payload)) + payload
+    return _SERVER_FRAME.pack(0x80 | opcode, 126) + struct.pack("!H", len(payload)) + payload
+
+
+class _Handover:
+    """A worker's side of its channel to the supervisor: each upgraded client's socket is lent to the
+    supervisor (a duplicate of its descriptor) while this worker serves it, so that if the worker dies
+    the supervisor can still close it with a coded reason (:class:`_Guardian`)."""
+
+    def __init__(self, channel: socket.socket) -> None:
+        self.channel = channel
+        self.held: dict[int, bytes] = {}
+        self.count = itertools.count()
+
+    def hold(self, listener: object, fd: int) -> None:
+        ident = struct.pack("!Q", next(self.count))
+        try:
+            socket.send_fds(self.channel, [b"+" + ident], [fd])
+        except OSError:  # the supervisor is gone or refused it: this client is simply not covered
+            return
+        self.held[id(listener)] = ident
+
+    def release(self, listener: object) -> None:
+        ident = self.held.pop(id(listener), None)
+        if ident is not None:
+            try:
+                self.channel.send(b"-" + ident)
+            except OSError:
+                pass
+
+
+class _Guardian:
+    """The supervisor's side of every worker's channel, on a thread: it keeps the duplicated sockets a
+    worker lends (closing each when the worker gives it back) and, when a worker's channel ends (the
+    worker died: SIGKILL, a crash), sends each of its clients an ``error`` message and a close frame
+    (``worker_lost``, 1012: the service restarts, reconnect) instead of a bare TCP close."""
+
+    def __init__(self) -> None:
+        import selectors
+
+        self.selector = selectors.DefaultSelector()
+        self.held: dict[socket.socket, dict[bytes, int]] = {}
+        """per worker's channel, its clients' duplicated descriptors by the worker's name for each"""
+        self.new: list[socket.socket] = []
+        self.wake_r, self.wake_w = socket.socketpair()
+        self.selector.register(self.wake_r, selectors.EVENT_READ)
+        self.stopping = False
+        self.thread = threading.Thread(target=self._run, name="backchannel-agent-guardian", daemon=True)
+        self.thread.start()
+
+    def watch(self, channel: socket.socket) -> None:
+        """Keep what the worker at the other end of ``channel`` lends (registered by the guardian's thread)."""
+        self.new.append(channel)
+        self.wake_w.send(b"w")
+
+    def stop(self) -> None:
+        self.stopping = True
+        self.wake_w.send(b"s")
+        self.thread.join(30)
+
+    def _run(self) -> None:
+        import selectors
+
+        while not self.stopping:
+            for key, _ in self.selector.select():
+                if key.fileobj is self.wake_r:
+                    self.wake_r.recv(64)
+                    while self.new:
+                        added = self.new.pop()
+                        self.held[added] = {}
+                        self.selector.register(added, selectors.EVENT_READ)
+                    continue
+                channel = key.fileobj
+                assert isinstance(channel, socket.socket)
+                try:
+                    message, fds, _, _ = socket.recv_fds(channel, 64, 1)
+                except OSError:
+                    message, fds = b"", []
+                held = self.held[channel]
+                if message[:1] == b"+" and fds:
+                    held[message[1:]] = fds[0]
+                elif message[:1] == b"-":
+                    fd = held.pop(message[1:], None)
+                    if fd is not None:
+                        os.close(fd)
+                elif not message:  # the worker is gone: its clients hear why (on a thread: it waits for them)
+                    self.selector.unregister(channel)
+                    del self.held[channel]
+                    channel.close()
+                    threading.Thread(target=_tell_lost, args=(list(held.values()),), daemon=True).start()
+        for channel, held in self.held.items():
+            channel.close()
+            for fd in held.values():
+                os.close(fd)
+        self.selector.close()
+        self.wake_r.close()
+        self.wake_w.close()
+
+
+def _tell_lost(fds: list[int], grace_s: float = 5.0) -> None:
+    """A dead worker's clients: an ``error`` message and a close frame each, then (their reply read, or
+    ``grace_s`` passed) the socket closed; unread input is drained first, so the close is no reset."""
+    import json
+    import select
+
+    code, message, close = _LOST
+    frames = _server_frame(0x1, json.dumps({"type": "error", "code": code, "message": message}).encode())
+    frames += _server_frame(0x8, struct.pack("!H", close))
+    open_ = []
+    for fd in fds:
+        sock = socket.socket(fileno=fd)
+        sock.setblocking(False)
+        try:
+            sock.send(frames)  # a few dozen bytes: the socket's buffer takes them
+            sock.shutdown(socket.SHUT_WR)
+            open_.append(sock)
+        except OSError:
+            sock.close()
+    deadline = time.monotonic() + grace_s
+    while open_ and time.monotonic() < deadline:
+        readable, _, _ = select.select(open_, [], [], max(0.0, deadline - time.monotonic()))
+        for sock in readable:
+            try:
+                more = sock.recv(65536)
+            except OSError:
+                more = b""
+            if not more:
+                open_.remove(sock)
+                sock.close()
+    for sock in open_:
         sock.close()

@@ -105,10 +105,18 @@ def _audio_sources(
                 raise DataError(f'{where}: no audio for speaker {s!r} (audio.{s} = "file" or {{file, channel}})')
     else:
         raise DataError(f"{where}: audio must be a file name or a table of speaker -> file")
+    chosen = set(channels) if isinstance(channels, Mapping) else set()
+    if isinstance(audio, Mapping):
+        chosen |= {s for s, spec in audio.items() if isinstance(spec, Mapping) and "channel" in spec}
     for s, src in sources.items():
         if not src.path.is_file():
             raise DataError(f"{where}: audio of {s}: no such file {src.path}")
         info = src.info()
+        if s not in chosen and info.channels > 1:  # which of its channels is this speaker's is not ours to guess
+            raise DataError(
+                f"{where}: audio of {s}: {src.path.name} has {info.channels} channels; say which is {s}'s "
+                f'(audio.{s} = {{file = "{src.path.name}", channel = N}})'
+            )
         if not 0 <= src.channel < info.channels:
             raise DataError(
                 f"{where}: audio of {s}: channel {src.channel} of {src.path.name} does not exist "

@@ -302,6 +302,16 @@ def build_dataset(
     root = Path(out)
     check_store_folder(root)  # before any work: a dataset is only ever written into a folder of its own
     source = read_corpus(Path(corpus), strict=strict)
+    plan = _plan(source)
+    if not plan:
+        raise DataError(f"{corpus}: no readable dialogs to build a dataset from")
+    held_out = {p["session" if config.folds == "session" else "environment"] for p in plan}
+    if len(held_out) < 2:  # a fold's training split would be empty: no leave-one-out fold can exist
+        by = "session" if config.folds == "session" else "speaker"
+        raise DataError(
+            f"{corpus}: one {by} ({', '.join(sorted(held_out))}); leave-one-{by}-out folds need at least two"
+            + ('; build with folds = "speaker" to leave one speaker out instead' if by == "session" else "")
+        )
     lacking = missing_kinds(source, config.reward)
     if lacking:
         message = "the reward counts connection events that dialogs lack: " + ", ".join(
@@ -310,9 +320,6 @@ def build_dataset(
         if strict:
             raise DataError(f"{corpus}: {message}")
         warn(f"warning: {corpus}: {message}")
-    plan = _plan(source)
-    if not plan:
-        raise DataError(f"{corpus}: no readable dialogs to build a dataset from")
     identity = {"config_hash": config.hash(), "corpus_fingerprint": corpus_fingerprint(source)}
     if _built_before(root, identity, force=force):
         return root
