@@ -839,7 +839,9 @@ def _(m: Materials, tmp: Path) -> Setup:
 
     c = tmp / "short"
     y = (0.05 * np.random.default_rng(1).standard_normal(8000)).astype(np.float32)
-    FolderCorpusWriter(c, name="short").write(DialogRecord("d1", "s1", ("A", "B"), {"A": y, "B": y}, 16000))
+    writer = FolderCorpusWriter(c, name="short")
+    for dialog, session in (("d1", "s1"), ("d2", "s2")):  # two sessions: folds could exist
+        writer.write(DialogRecord(dialog, session, ("A", "B"), {"A": y, "B": y}, 16000))
     return Setup(build(m, tmp, corpus=c), c)
 
 
@@ -1501,6 +1503,67 @@ def _(m: Materials, tmp: Path) -> Setup:
 
     run = _damaged_model(m, tmp, change)
     return Setup(_agent_run(m, run, tmp), run / "model" / "model.json", tmp / "decisions.csv")
+
+
+# ---------------------------------------------------------------- what once slipped through (issue 31)
+
+
+@case("agent-run-negative-seed", "agent run", "--seed -1 (a seed is an integer >= 0)", "expected an integer 0..2**64-1")
+def _(m: Materials, tmp: Path) -> Setup:
+    return Setup([*_agent_run(m, m.run, tmp), "--seed", "-1"], "--seed -1", tmp / "decisions.csv")
+
+
+@case("agent-run-out-is-folder", "agent run", "--out is a folder", "must be a file to write, found a folder")
+def _(m: Materials, tmp: Path) -> Setup:
+    (tmp / "d").mkdir()
+    args = _agent_run(m, m.run, tmp)
+    return Setup([*args[:-1], str(tmp / "d")], tmp / "d")
+
+
+@case("agent-run-mix-is-folder", "agent run", "--mix is a folder", "must be a file to write, found a folder")
+def _(m: Materials, tmp: Path) -> Setup:
+    (tmp / "d").mkdir()
+    return Setup([*_agent_run(m, m.run, tmp), "--mix", str(tmp / "d")], tmp / "d", tmp / "decisions.csv")
+
+
+@case("agent-run-audio-too-short", "agent run", "audio shorter than one 25 ms step", "a decision needs one step")
+def _(m: Materials, tmp: Path) -> Setup:
+    short = wav(tmp, "short.wav", seconds=0.01)
+    return Setup(["agent", "run", str(m.run), "--audio", str(short), "--out", str(tmp / "d.csv")], short, tmp / "d.csv")
+
+
+@case("agent-run-empty-onnx", "agent run", "an empty .onnx file", "an empty file (0 bytes), not an ONNX model")
+def _(m: Materials, tmp: Path) -> Setup:
+    empty = tmp / "model.onnx"
+    empty.write_bytes(b"")
+    return Setup(_agent_run(m, empty, tmp), empty, tmp / "decisions.csv")
+
+
+@case("export-out-is-folder", "export", "--out names a folder", "must be a file to write, found a folder")
+def _(m: Materials, tmp: Path) -> Setup:
+    (tmp / "model.onnx").mkdir()
+    return Setup(["export", str(m.run), "--out", str(tmp / "model.onnx")], tmp / "model.onnx")
+
+
+@case("reproduce-out-is-file", "reproduce", "--out is a file", "--out must be a folder, found a file")
+def _(m: Materials, tmp: Path) -> Setup:
+    (tmp / "report").write_text("notes\n")
+    return Setup(["reproduce", "--quick", "--out", str(tmp / "report")], tmp / "report")
+
+
+@problem("inspect-stereo-speaker-file", "a speaker's own file is stereo, no channel given", "has 2 channels; say which")
+def _(m: Materials, tmp: Path) -> Setup:
+    c = copy(m.corpus, tmp)
+    audio, rate = sf.read(c / "sim1_000" / "S1_A.wav", dtype="float32")
+    sf.write(c / "sim1_000" / "S1_A.wav", np.stack([audio, audio], axis=1), rate, subtype="PCM_16")
+    return Setup(inspect(c), c / "corpus.toml")
+
+
+@case("build-one-session", "dataset build", "a corpus of one session", "leave-one-session-out folds need at least two")
+def _(m: Materials, tmp: Path) -> Setup:
+    corpus = tmp / "corpus"
+    simulate_corpus(corpus, config=SimConfig(dialogs=1, sessions=1, minutes=0.25), seed=1, workers=1)
+    return Setup(["dataset", "build", str(corpus), "--out", str(tmp / "ds"), "--workers", "1"], corpus, tmp / "ds")
 
 
 # ------------------------------------------------------------------------------------------- report

@@ -306,7 +306,7 @@ def build_dataset(
     if not plan:
         raise DataError(f"{corpus}: no readable dialogs to build a dataset from")
     held_out = {p["session" if config.folds == "session" else "environment"] for p in plan}
-    if len(held_out) < 2:  # a fold's training split would be empty: no leave-one-out fold can exist
+    if len(held_out) < 2 and not source.problems:  # the corpus itself, not what reading it dropped: no fold can exist
         by = "session" if config.folds == "session" else "speaker"
         raise DataError(
             f"{corpus}: one {by} ({', '.join(sorted(held_out))}); leave-one-{by}-out folds need at least two"
