@@ -24,9 +24,11 @@ never by unbounded buffers.
 
 Errors are JSON ``{"type": "error", "code": ..., "message": ...}``. Codes that leave the stream
 usable (``bad_json``, ``unknown_type``, ``bad_message``) keep the session open; the others
-(``unauthorized``, ``no_session``, ``bad_protocol``, ``bad_format``, ``bad_frame``,
+(``unauthorized``, ``no_session``, ``start_timeout``, ``bad_protocol``, ``bad_format``, ``bad_frame``,
 ``frame_too_large``, ``session_exists``, ``busy``, ``bad_audio``, ``internal``) close it (1008
-policy, 1003 data, 1013 busy, 1011 internal).
+policy, 1003 data, 1013 busy, 1011 internal); ``worker_lost`` (1012) comes from the supervisor of
+``--workers`` (``_server.py``). Every field of ``session.start`` is checked before a session takes
+anything, so a refused start holds nothing.
 """
 
 from __future__ import annotations
@@ -73,7 +75,6 @@ SHARE_STEPS = 4
 pending waits for the next round, so one client's backlog never delays the others' decisions"""
 SEED_LIMIT = 2**64
 """``policy.seed`` is an integer 0 .. SEED_LIMIT - 1 (``agent run --seed`` the same)"""
-"""messages a connection holds while busy before its transport stops reading that client"""
 
 
 @dataclass(frozen=True)
