@@ -19,7 +19,7 @@ import numpy as np
 
 from backchannel.actions import ACTION_KINDS
 from backchannel.errors import ParameterError
-from backchannel.reward import CE_KINDS
+from backchannel.reward import CE_KINDS, MUTUAL_KINDS
 from backchannel.sim._config import SimConfig
 
 __all__ = ["EventLog", "PersonParams", "StepOut", "World", "behavior_laugh_propensity", "response_hazard"]
@@ -36,6 +36,9 @@ _KIND = {kind: k for k, kind in enumerate(CE_KINDS)}
 WORLD_CODE = {kind: i + 1 for i, kind in enumerate(ACTION_KINDS)}
 LAUGH, NOD, SHAKE, SMILE, VERBAL = (WORLD_CODE[k] for k in ("laugh", "nod", "head_shake", "smile", "verbal"))
 _PRIORITY = (LAUGH, VERBAL, SHAKE, NOD, SMILE)  # what a person "does" when several bouts overlap
+_LISTENER_KINDS = (("nod", 0.5), ("head_shake", 0.6), ("smile", 1.5), ("backchannel", 0.4))  # and their lengths (s)
+_MUTUAL = [_KIND[k] for k in MUTUAL_KINDS]  # counted once per step, though they stand in both persons' columns
+_SINGLE = [_KIND[k] for k in CE_KINDS if k not in MUTUAL_KINDS]
 
 
 def response_hazard(config: SimConfig) -> np.ndarray:
@@ -188,7 +191,6 @@ class World:
                 self.log.cue.append([])
                 self.log.ce.append([])
         self._open: dict[tuple[int, int, str], int] = {}  # (row, person, kind) -> start step
-        self._ce_pending = np.zeros(n, np.int64)  # adjacency pairs found while starting turns
 
     @property
     def multi(self) -> bool:
@@ -287,20 +289,42 @@ class World:
     # -------------------------------------------------------------------------------- the step
 
     def step(self, actions: np.ndarray | None = None) -> StepOut:
-        """Advance every row by one step; ``actions[i]`` (0/1) drives row i's controlled person."""
-        c, dt, t = self.c, self.dt, self.t
-        n = self.n
-        rows = np.arange(n)
+        """Advance every row by one step; ``actions[i]`` (world codes) drives row i's controlled person."""
+        n, t = self.n, self.t
         u = self._uniforms()
-        ce = np.zeros(n, np.int64)
+        codes = np.zeros(n, np.int64) if actions is None else np.asarray(actions, np.int64).reshape(n)
         events = np.zeros((n, len(CE_KINDS), 2), np.int64)
+        self._end_turns()
+        events[:, _KIND["adjacency_pair"], :] += self._start_turns(u)[:, None]
+        self._close_opportunities()
+        if self.multi:
+            self._open_pauses()
+        voiced = self.speaking & ~((t[:, None] >= self.pause_start) & (t[:, None] < self.pause_end))
+        laughing = self._laughs_now(u, codes, acted=actions is not None)
+        events[:, _KIND["laugh"], :] += self._laugh_onsets(laughing)
+        self._relax()
+        events += self._listener_backchannels(u, codes, self.speaking[:, ::-1] & ~voiced, laughing)
+        events[:, _KIND["mutual_gaze"], :] += self._gaze(u)[:, None]
+        ce = events[:, _MUTUAL, 0].sum(axis=1) + events[:, _SINGLE, :].sum(axis=(1, 2))
+        out = self._out(ce, events, voiced, laughing)
+        if self.log is not None:
+            for i in range(n):
+                self.log.engagement[i].append(self.E[i].astype(np.float32))
+                self.log.cue[i].append(out.cue[i].astype(np.float32))
+                self.log.ce[i].append(int(ce[i]))
+        self.last_code = codes
+        self.t = t + 1
+        return out
 
-        # turns that end now
+    def _end_turns(self) -> None:
+        """Turns that end now: a humorous one opens the partner's laugh opportunity, a plain one (several
+        kinds) a nod's or, after a negative statement, a head shake's opening."""
+        c, t = self.c, self.t
         ending = self.speaking & (t[:, None] >= self.turn_end)
         for i, p in zip(*np.nonzero(ending), strict=True):
             self.speaking[i, p] = False
             self._emit(i, p, "utterance", self.turn_start[i, p], t[i])
-            if self.multi and not self.humor[i, p]:  # a nod (plain) or a head shake (negative) is welcome now
+            if self.multi and not self.humor[i, p]:
                 self._open_kind(int(i), int(p), SHAKE if self.negative[i, p] else NOD, c.steps(c.opening_s))
                 self.negative[i, p] = False
             if self.humor[i, p]:
@@ -310,14 +334,16 @@ class World:
                 self.opp_open[i, p] = t[i]
                 self.responded[i, 1 - p] = False
 
-        # turns that start now
-        self._ce_pending[:] = 0
-        for i in np.flatnonzero(t >= self.next_start):
-            self._start_turn(int(i), int(self.next_speaker[i]), u[i])
-        ce += self._ce_pending
-        events[:, _KIND["adjacency_pair"], :] += self._ce_pending[:, None]
+    def _start_turns(self, u: np.ndarray) -> np.ndarray:
+        """Turns that start now; (N,) int: the adjacency pairs they make."""
+        pairs = np.zeros(self.n, np.int64)
+        for i in np.flatnonzero(self.t >= self.next_start):
+            pairs[i] = self._start_turn(int(i), int(self.next_speaker[i]), u[i])
+        return pairs
 
-        # opportunities that close unanswered
+    def _close_opportunities(self) -> None:
+        """Opportunities that close now; one left unanswered costs its owner engagement."""
+        c, t = self.c, self.t
         closing = (self.opp_end >= 0) & (t[:, None] >= self.opp_end)
         for i, p in zip(*np.nonzero(closing), strict=True):
             if not self.opp_hit[i, p]:
@@ -328,18 +354,22 @@ class World:
                 )
             self.opp_start[i, p] = self.opp_end[i, p] = -1
 
-        if self.multi:  # a turn-internal pause opens the floor for an "mm-hmm"
-            pausing = t[:, None] == self.pause_start
-            for i, p in zip(*np.nonzero(pausing & self.speaking), strict=True):
-                self._open_kind(int(i), int(p), VERBAL, c.steps(c.pause_s + 0.25))
-            closing_kind = (self.open_end >= 0) & (t[:, None] >= self.open_end)
-            self.open_kind[closing_kind] = 0
-            self.open_start[closing_kind] = self.open_end[closing_kind] = -1
-        voiced = self.speaking & ~((t[:, None] >= self.pause_start) & (t[:, None] < self.pause_end))
+    def _open_pauses(self) -> None:
+        """Several kinds: a turn-internal pause opens the floor for an "mm-hmm"; openings that end close."""
+        c, t = self.c, self.t
+        pausing = t[:, None] == self.pause_start
+        for i, p in zip(*np.nonzero(pausing & self.speaking), strict=True):
+            self._open_kind(int(i), int(p), VERBAL, c.steps(c.pause_s + 0.25))
+        closing = (self.open_end >= 0) & (t[:, None] >= self.open_end)
+        self.open_kind[closing] = 0
+        self.open_start[closing] = self.open_end[closing] = -1
 
-        # laughs: controlled persons follow the actions, the others the behaviour's hazard
+    def _laughs_now(self, u: np.ndarray, codes: np.ndarray, *, acted: bool) -> np.ndarray:
+        """(N, 2) who laughs now: controlled persons as their actions say, the others by the behaviour's
+        hazard (the response to the partner's latest opportunity and the spontaneous rate)."""
+        c, t = self.c, self.t
         merge = c.steps(c.laugh_merge_s)
-        spont = c.spontaneous_rate * dt
+        spont = c.spontaneous_rate * self.dt
         for p in (0, 1):
             k = t - self.opp_open[:, 1 - p]
             pending = ~self.responded[:, p] & (k >= 0) & (k < len(self._hazard))
@@ -351,26 +381,29 @@ class World:
                 drawn = self._lognormal_steps(np.array(c.laugh_median_s), 0.35, u[:, U_LLEN if p == 0 else U_WHEN])
                 self.laugh_until[:, p] = np.where(go, t + drawn, self.laugh_until[:, p])
         laughing = t[:, None] < self.laugh_until
-        codes = np.zeros(n, np.int64) if actions is None else np.asarray(actions, np.int64).reshape(n)
-        if actions is not None:
+        if acted:
             a = codes == LAUGH if self.multi else codes > 0
             laughing = np.where(self.controlled, a[:, None], laughing)
+        return laughing
+
+    def _laugh_onsets(self, laughing: np.ndarray) -> np.ndarray:
+        """Laughs that start and end now, and what they do to the partner; (N, 2) int: the new laughs.
+
+        A laugh resumed within the merge gap is the same laugh after a breath: no new event, but annoying."""
+        c, t = self.c, self.t
+        merge = c.steps(c.laugh_merge_s)
         onset = laughing & ~self.laughing
         self.responded |= onset
+        new = np.zeros((self.n, 2), np.int64)
         for i, p in zip(*np.nonzero(onset), strict=True):
             q = 1 - p
             if t[i] - self.laugh_end[i, p] < merge:
-                # the same laugh resumed after a breath: no new connection event, but flickering annoys
                 self.A[i, q] += 0.5
                 self._reopen_laugh(int(i), int(p))
                 continue
-            ce[i] += 1
-            events[i, _KIND["laugh"], p] += 1
-            if (
-                self.opp_start[i, q] >= 0
-                and self.opp_start[i, q] <= t[i] < self.opp_end[i, q]
-                and not self.opp_hit[i, q]
-            ):
+            new[i, p] = 1
+            in_window = self.opp_start[i, q] >= 0 and self.opp_start[i, q] <= t[i] < self.opp_end[i, q]
+            if in_window and not self.opp_hit[i, q]:
                 self.E[i, q] += c.hit_gain * (1 - self.E[i, q])
                 self.opp_hit[i, q] = True
             else:
@@ -379,78 +412,71 @@ class World:
                 self.E[i, q] -= c.wrong_kind_loss * self.E[i, q]
             self.A[i, q] += 1.0
             self._open[(int(i), int(p), "laugh")] = int(t[i])
-        ended = self.laughing & ~laughing
-        for i, p in zip(*np.nonzero(ended), strict=True):
+        for i, p in zip(*np.nonzero(self.laughing & ~laughing), strict=True):
             self._emit(i, p, "laugh", self._open.pop((int(i), int(p), "laugh"), t[i] - 1), t[i])
             self.laugh_end[i, p] = t[i]
         self.laughing = laughing
+        return new
 
-        # engagement relaxes, annoyance decays and wears it down
+    def _relax(self) -> None:
+        """Engagement relaxes to the baseline; annoyance decays and, above its threshold, wears it down."""
+        c, dt = self.c, self.dt
         self.E += (self.baseline - self.E) * (dt / c.drift_tau_s)
         self.A *= math.exp(-dt / c.annoyance_tau_s)
         self.E -= c.annoyance_rate * np.maximum(0.0, self.A - c.annoyance_threshold) * dt
         np.clip(self.E, 0.0, 1.0, out=self.E)
 
-        # the listeners' connection events and backchannels
-        listening = self.speaking[:, ::-1] & ~voiced
+    def _listener_backchannels(
+        self, u: np.ndarray, codes: np.ndarray, listening: np.ndarray, laughing: np.ndarray
+    ) -> np.ndarray:
+        """Nods, head shakes, smiles and "mm-hmm"s that start now; (N, len(CE_KINDS), 2) their events.
+
+        A bout lasts its kind's length; in the world of several kinds a controlled person's bout lasts
+        while its action does, and every onset acts on the partner (:meth:`_kind_effects`)."""
+        c, t = self.c, self.t
         kind_codes = {WORLD_CODE[x] for x in c.kinds}
-        e = self.E
+        events = np.zeros((self.n, len(CE_KINDS), 2), np.int64)
         for p in (0, 1):
-            lp = listening[:, p]
-            if self.multi:
-                nod, shake, smile, bc = self._kinds_of(p, lp, laughing, u, codes, kind_codes)
-            else:
-                nod = (
-                    lp & (t >= self.nod_until[:, p]) & (u[:, U_NOD + p] < (c.nod_base + c.nod_gain * e[:, p] ** 2) * dt)
-                )
-                shake = lp & (t >= self.shake_until[:, p]) & (u[:, U_SHAKE + p] < c.shake_rate * (1.5 - e[:, p]) * dt)
-                smile = (t >= self.smile_until[:, p]) & (
-                    u[:, U_SMILE + p] < (c.smile_base + c.smile_gain * e[:, p]) * dt
-                )
-                bc = (
-                    lp
-                    & (t >= self.bc_until[:, p])
-                    & ~laughing[:, p]
-                    & (u[:, U_BC + p] < c.listener_backchannel_rate * e[:, p] * dt)
-                )
-            for mask, until, kind, length in (
-                (nod, self.nod_until, "nod", 0.5),
-                (shake, self.shake_until, "head_shake", 0.6),
-                (smile, self.smile_until, "smile", 1.5),
-                (bc, self.bc_until, "backchannel", 0.4),
-            ):
+            onsets = self._listener_onsets(p, listening[:, p], laughing, u, codes, kind_codes)
+            for mask, until, (kind, length) in zip(onsets, self._untils(), _LISTENER_KINDS, strict=True):
                 steps = c.steps(length)
-                if self.multi:  # a controlled person's bout lasts while its action does
-                    code = WORLD_CODE["verbal" if kind == "backchannel" else kind]
-                    own = self.controlled[:, p] & (code in kind_codes)
-                    held = own & (codes == code)
-                    until[held, p] = t[held] + 1
-                    fresh = mask & ~own
-                    until[fresh, p] = t[fresh] + steps
+                code = WORLD_CODE["verbal" if kind == "backchannel" else kind]
+                own = self.controlled[:, p] & (code in kind_codes)
+                held = own & (codes == code)
+                until[held, p] = t[held] + 1
+                fresh = mask & ~own
+                until[fresh, p] = t[fresh] + steps
+                if self.multi:
                     self._kind_effects(p, mask, code)
-                else:
-                    until[mask, p] = t[mask] + steps
                 if kind != "backchannel":
-                    ce += mask
                     events[:, _KIND[kind], p] += mask
                 for i in np.flatnonzero(mask):
                     self._emit(i, p, kind, t[i], t[i] + steps)
-        # gaze toggles; a mutual-gaze onset is the moment both look at each other
+        return events
+
+    def _untils(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The step each person's nod, head shake, smile and "mm-hmm" ends (the order of _LISTENER_KINDS)."""
+        return self.nod_until, self.shake_until, self.smile_until, self.bc_until
+
+    def _gaze(self, u: np.ndarray) -> np.ndarray:
+        """Gaze toggles; (N,) bool: a mutual-gaze onset, the moment both look at each other."""
+        c, t, e = self.c, self.t, self.E
         mutual_before = self.gaze[:, 0] & self.gaze[:, 1]
         for p in (0, 1):
             stop_rate = 1.0 / (c.gaze_on_s + c.gaze_on_gain_s * e[:, p])
             start_rate = 1.0 / np.maximum(0.3, c.gaze_off_s - c.gaze_off_gain_s * e[:, p])
-            flip = u[:, U_GAZE + p] < np.where(self.gaze[:, p], stop_rate, start_rate) * dt
+            flip = u[:, U_GAZE + p] < np.where(self.gaze[:, p], stop_rate, start_rate) * self.dt
             for i in np.flatnonzero(flip & self.gaze[:, p]):
                 self._emit(i, p, "gaze", self._open.pop((int(i), p, "gaze"), t[i]), t[i])
             for i in np.flatnonzero(flip & ~self.gaze[:, p]):
                 self._open[(int(i), p, "gaze")] = int(t[i])
             self.gaze[:, p] ^= flip
-        mutual = (self.gaze[:, 0] & self.gaze[:, 1]) & ~mutual_before
-        ce += mutual
-        events[:, _KIND["mutual_gaze"], :] += mutual[:, None]
+        return np.asarray((self.gaze[:, 0] & self.gaze[:, 1]) & ~mutual_before)
 
-        cue = np.zeros((n, 2))
+    def _out(self, ce: np.ndarray, events: np.ndarray, voiced: np.ndarray, laughing: np.ndarray) -> StepOut:
+        """What this step produced: the events, what each person does and the cue in their voice."""
+        c, t = self.c, self.t
+        cue = np.zeros((self.n, 2))
         for p in (0, 1):
             s = self.speaking[:, p] & self.humor[:, p]
             cue[:, p] = np.where(s & (t < self.cue_end[:, p]), 1.0, np.where(s, self.residue[:, p], 0.0))
@@ -459,18 +485,16 @@ class World:
         doing = opening = None
         if self.multi:
             active = {
-                LAUGH: laughing,
-                VERBAL: t[:, None] < self.bc_until,
-                SHAKE: t[:, None] < self.shake_until,
-                NOD: t[:, None] < self.nod_until,
-                SMILE: t[:, None] < self.smile_until,
+                code: t[:, None] < until
+                for code, until in zip((NOD, SHAKE, SMILE, VERBAL), self._untils(), strict=True)
             }
-            doing = np.zeros((n, 2), np.int64)
+            active[LAUGH] = laughing
+            doing = np.zeros((self.n, 2), np.int64)
             for code in _PRIORITY[::-1]:
                 doing = np.where(active[code], code, doing)
             opening = np.where((self.open_start >= 0) & (t[:, None] >= self.open_start), self.open_kind, 0)
         opportunity = (self.opp_start >= 0) & (t[:, None] >= self.opp_start) & (t[:, None] < self.opp_end)
-        out = StepOut(
+        return StepOut(
             ce=ce,
             events=events,
             speaking=voiced.copy(),
@@ -482,14 +506,6 @@ class World:
             doing=doing,
             opening=opening,
         )
-        if self.log is not None:
-            for i in rows:
-                self.log.engagement[i].append(self.E[i].astype(np.float32))
-                self.log.cue[i].append(cue[i].astype(np.float32))
-                self.log.ce[i].append(int(ce[i]))
-        self.last_code = codes
-        self.t = t + 1
-        return out
 
     def finish(self) -> None:
         """Close the events still open at the end (turns, laughs, gaze) in the log."""
@@ -509,12 +525,12 @@ class World:
 
     # -------------------------------------------------------------------------------- helpers
 
-    def _start_turn(self, i: int, p: int, u: np.ndarray) -> None:
+    def _start_turn(self, i: int, p: int, u: np.ndarray) -> int:
+        """Person ``p`` of row ``i`` starts a turn; 1 where it answers the partner's (an adjacency pair), else 0."""
         c = self.c
         t = int(self.t[i])
         q = 1 - p
-        if self.last_turn_by[i] == q and t - self.turn_end[i, q] <= c.steps(c.adjacency_gap_s):
-            self._ce_pending[i] += 1
+        adjacency = int(self.last_turn_by[i] == q and t - self.turn_end[i, q] <= c.steps(c.adjacency_gap_s))
         e = self.E[i, p]
         median = c.turn_log_median_s * self.talk[i, p] * (1 + c.turn_engagement_gain * (e - 0.5))
         length = int(self._lognormal_steps(np.array(median), c.turn_log_sigma, np.array(u[U_LEN])))
@@ -553,6 +569,7 @@ class World:
         self.next_speaker[i] = nxt
         self.next_start[i] = t + length + int(round(gap / c.step_s))
         self.next_start[i] = max(self.next_start[i], t + 1)
+        return adjacency
 
     def _open_kind(self, i: int, p: int, kind: int, steps: int, *, start: int | None = None) -> None:
         """Open person ``p``'s opening of ``kind`` (WORLD_CODE) for ``steps`` from now (or ``start``)."""
@@ -567,41 +584,36 @@ class World:
         """Whether ``q`` is telling, or has just told, a negative statement."""
         return bool((self.speaking[i, q] and self.negative[i, q]) or self.open_kind[i, q] == SHAKE)
 
-    def _kinds_of(
+    def _listener_onsets(
         self, p: int, lp: np.ndarray, laughing: np.ndarray, u: np.ndarray, codes: np.ndarray, kind_codes: set[int]
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Onsets of person ``p``'s nods, shakes, smiles and "mm-hmm"s in the world of several kinds.
+        """Onsets of person ``p``'s nods, shakes, smiles and "mm-hmm"s (``lp``: p listens now).
 
-        The recorded behaviour adds, to its spontaneous rates, an answer to the partner's opening of
-        each kind (:func:`_opening_hazard`); a controlled person's kinds of the world follow its action
-        codes instead (an onset where its code turns to the kind), the others stay the behaviour's.
+        The recorded behaviour has spontaneous rates; in the world of several kinds it adds an answer to
+        the partner's opening of each kind (:func:`_opening_hazard`), and a controlled person's kinds of
+        the world follow its action codes instead (an onset where its code turns to the kind).
         """
         c, dt, t, e = self.c, self.dt, self.t, self.E[:, p]
         q = 1 - p
-        k = t - self.open_start[:, q]
-        live = (self.open_start[:, q] >= 0) & (k >= 0) & (k < len(self._kind_hazard)) & ~self.kind_responded[:, p]
-        h = np.where(live, self._kind_hazard[np.clip(k, 0, len(self._kind_hazard) - 1)], 0.0)
-        opened = self.open_kind[:, q]
+        if self.multi:
+            k = t - self.open_start[:, q]
+            live = (self.open_start[:, q] >= 0) & (k >= 0) & (k < len(self._kind_hazard)) & ~self.kind_responded[:, p]
+            h = np.where(live, self._kind_hazard[np.clip(k, 0, len(self._kind_hazard) - 1)], 0.0)
+            opened = self.open_kind[:, q]
 
-        def combined(spont: np.ndarray, kind: int) -> np.ndarray:
-            return 1.0 - (1.0 - spont) * (1.0 - np.where(opened == kind, h, 0.0))
+        def rate(spont: np.ndarray, kind: int) -> np.ndarray:
+            return 1.0 - (1.0 - spont) * (1.0 - np.where(opened == kind, h, 0.0)) if self.multi else spont
 
-        free_talk = ~self.speaking[:, p] | (t >= self.pause_start[:, p]) & (t < self.pause_end[:, p])
-        nod = (
-            lp & (t >= self.nod_until[:, p]) & (u[:, U_NOD + p] < combined((c.nod_base + c.nod_gain * e**2) * dt, NOD))
-        )
-        shake = (
-            lp & (t >= self.shake_until[:, p]) & (u[:, U_SHAKE + p] < combined(c.shake_rate * (1.5 - e) * dt, SHAKE))
-        )
+        nod = lp & (t >= self.nod_until[:, p]) & (u[:, U_NOD + p] < rate((c.nod_base + c.nod_gain * e**2) * dt, NOD))
+        shake = lp & (t >= self.shake_until[:, p]) & (u[:, U_SHAKE + p] < rate(c.shake_rate * (1.5 - e) * dt, SHAKE))
         smile = (t >= self.smile_until[:, p]) & (
-            u[:, U_SMILE + p] < combined((c.smile_base + c.smile_gain * e) * dt, SMILE)
+            u[:, U_SMILE + p] < rate((c.smile_base + c.smile_gain * e) * dt, SMILE)
         )
         bc = (
-            free_talk
-            & self.speaking[:, q]
+            lp
             & (t >= self.bc_until[:, p])
             & ~laughing[:, p]
-            & (u[:, U_BC + p] < combined(c.listener_backchannel_rate * e * dt, VERBAL))
+            & (u[:, U_BC + p] < rate(c.listener_backchannel_rate * e * dt, VERBAL))
         )
         controlled = self.controlled[:, p]
         out = []
