@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,6 +144,84 @@ def deployed_values(
     return values
 
 
+@dataclass
+class _Streams:
+    """The rows of one world that rollouts run on, rollout r on row ``slot[r]``, with their observations.
+
+    Rollouts fed the same actions from the same state are the same row of the world, its microphone and
+    its observations; :meth:`split` forks a row where its rollouts' actions part. The microphone (None:
+    no policy listens) hears rows ``heard`` of the world (None: all of them).
+    """
+
+    world: World
+    microphone: UserMicrophone | None
+    obs: np.ndarray
+    """(rows, state width) what the user's microphone gave each row at the last step"""
+    users: np.ndarray
+    """(rows,) the user's person in each row"""
+    slot: np.ndarray
+    heard: np.ndarray | None = None
+    hidden: StepOut | None = None
+
+    def act(
+        self, policies: Sequence[SimPolicy | None], groups: Sequence[np.ndarray], uniforms: np.ndarray | None
+    ) -> np.ndarray:
+        """(rollouts,) each policy's actions on its rollouts ``groups[i]``, drawn with ``uniforms`` (one per
+        rollout); with None the policies only watch (recurrent memory, the gate) and the actions are 0."""
+        assert self.hidden is not None
+        t = self.world.t[self.slot]
+        actions = np.zeros(len(self.slot), np.int64)
+        for policy, g in zip(policies, groups, strict=True):
+            if policy is None:
+                continue
+            at = self.slot[g]
+            seen = self.obs[at] if policy.needs_observation else None
+            view = PolicyView(seen, _rows(self.hidden, at), self.users[at], t[g])
+            if uniforms is None:
+                policy(view)
+            else:
+                actions[g] = draw_actions(policy, view, uniforms[g])
+        return actions
+
+    def advance(self, actions: np.ndarray, reward: RewardConfig, *, hear: bool) -> np.ndarray:
+        """One step of the world with each rollout's action; (rollouts,) the user's events that ``reward``
+        counts (0 past the dialog's end). ``hear``: the microphone hears the step."""
+        t = self.world.t[self.slot]
+        by_row = np.zeros(self.world.n, np.int64)
+        by_row[self.slot] = actions
+        self.hidden = out = self.world.step(by_row)
+        if hear and self.microphone is not None:
+            rows = np.arange(self.world.n) if self.heard is None else self.heard
+            states, ready = self.microphone.hear(out if self.heard is None else _rows(out, rows))
+            self.obs[rows[ready]] = states[ready]
+        return np.where(t < self.world.c.n_steps, user_events(out, self.users, reward)[self.slot], 0)
+
+    def split(self, by: np.ndarray) -> None:
+        """Fork every row whose rollouts now differ in ``by`` (small non-negative ints per rollout)."""
+        width = int(by.max()) + 1
+        pairs, inverse = np.unique(self.slot * width + by, return_inverse=True)
+        parent = pairs // width
+        keeps = np.r_[True, parent[1:] != parent[:-1]]  # a row's first value keeps it
+        if keeps.all():
+            return
+        forks = parent[~keeps]
+        target = parent.copy()
+        target[~keeps] = self.world.n + np.arange(len(forks))
+        self.world.fork(forks)
+        if self.microphone is not None:
+            self.microphone.fork(forks)
+        self.obs = np.concatenate([self.obs, self.obs[forks]])
+        self.users = np.concatenate([self.users, self.users[forks]])
+        if self.hidden is not None:
+            self.hidden = _rows(self.hidden, np.r_[np.arange(len(self.hidden.ce)), forks])
+        self.slot = target[inverse]
+
+
+def _rows(out: StepOut, rows: np.ndarray) -> StepOut:
+    fields = (getattr(out, f.name) for f in dataclasses.fields(StepOut))
+    return StepOut(*(None if x is None else x[rows] for x in fields))  # type: ignore[arg-type]
+
+
 def deployed_values_many(
     policies: Sequence[SimPolicy | object | None],
     *,
@@ -181,68 +259,84 @@ def deployed_values_many(
     if not np.isin(agents, (0, 1)).all():
         raise ValueError(f"agent must be 0 or 1 (per dialog), found {agent!r}")
     chosen = [as_policy(p) for p in policies]
-    n_pol = len(chosen)
-    rows = n_pol * dialogs
+    groups = [np.arange(i * dialogs, (i + 1) * dialogs) for i in range(len(chosen))]
+    _reset(chosen, groups)
     of_session = list(sessions) if sessions is not None else list(range(c.sessions))
+    streams = _deployed_streams(c, chosen, agents, seed, first_dialog, of_session, features)
+    draws = _deployed_draws(chosen, agents, seed, first_dialog)
+    ce = np.zeros((c.n_steps, streams.world.n), np.int64)
+    for k in tqdm(range(c.n_steps), desc="truth: deployed", unit="step", disable=not progress):
+        actions = streams.act(chosen, groups, next(draws)) if k else np.zeros(streams.world.n, np.int64)
+        ce[k] = streams.advance(actions, rw, hear=k < c.n_steps - 1)
+    values = [
+        window_values(ce[:, r], config=c, horizon=horizon, gamma=gamma, reward=rw).mean() for r in range(len(ce.T))
+    ]
+    return np.array(values, np.float64).reshape(len(chosen), dialogs)
+
+
+def _deployed_streams(
+    c: SimConfig,
+    chosen: Sequence[SimPolicy | None],
+    agents: np.ndarray,
+    seed: int,
+    first_dialog: int,
+    of_session: Sequence[int],
+    features: FeatureConfig | None,
+) -> _Streams:
+    """One world of every policy's copy of the dialogs (policy-major), and the microphone of the rows of
+    the policies that listen."""
     from backchannel.sim._people import session_persons
 
+    dialogs, n_pol = len(agents), len(chosen)
     pair_of = [session_persons(c, seed, of_session[i % len(of_session)]) for i in range(dialogs)]
-    persons = pair_of * n_pol
     one: list[np.random.SeedSequence | int] = [
         np.random.SeedSequence([seed, 7, first_dialog + i]) for i in range(dialogs)
     ]
-    seeds = one * n_pol
-    groups = [np.arange(i * dialogs, (i + 1) * dialogs) for i in range(n_pol)]
     agent_of = np.tile(agents, n_pol)  # per row
-    users = 1 - agent_of
-    controlled = np.zeros((rows, 2), bool)
-    for i, p in enumerate(chosen):
-        if p is not None:
-            controlled[groups[i], agent_of[groups[i]]] = True
-            p.reset(dialogs)
-    world = World(c, persons, seeds, controlled=controlled)
-    # each policy its own action draws, the same as alone, per run of dialogs of one agent (a run's
-    # first dialog number 0 keeps the earlier seeds' values)
-    runs = np.flatnonzero(np.r_[True, agents[1:] != agents[:-1]])
-    bounds = list(zip(runs, [*runs[1:], dialogs], strict=True))
-    samplers = [
-        [np.random.default_rng([seed, 8] + ([first_dialog + a] if first_dialog + a else [])) for a, _ in bounds]
-        for _ in chosen
-    ]
-    ce = np.zeros((c.n_steps, rows), np.int64)
+    controlled = np.zeros((n_pol * dialogs, 2), bool)
+    acting = np.repeat([p is not None for p in chosen], dialogs)
+    controlled[acting, agent_of[acting]] = True
+    world = World(c, pair_of * n_pol, one * n_pol, controlled=controlled)
     listening = [i for i, p in enumerate(chosen) if p is not None and p.needs_observation]
-    heard = np.concatenate([groups[i] for i in listening]) if listening else np.zeros(0, np.int64)
+    heard = (np.arange(dialogs) + np.array(listening, np.int64)[:, None] * dialogs).ravel()
     microphone = None
     if listening:  # the policies hear the user's microphone through the streaming extractor
         render_seeds = np.stack(
             [np.random.SeedSequence([seed, 9, first_dialog + i]).generate_state(2, np.uint64) for i in range(dialogs)]
         )
+        users = 1 - agent_of[heard]
         microphone = UserMicrophone.fresh(
-            c, pair_of * len(listening), np.tile(render_seeds, (len(listening), 1)), users[heard], features
+            c, pair_of * len(listening), np.tile(render_seeds, (len(listening), 1)), users, features
         )
-    obs = np.zeros((rows, (features or FeatureConfig()).n_state_features), np.float32)
-    hidden = world.step(np.zeros(rows, np.int64))
-    ce[0] = user_events(hidden, users, rw)
-    for k in tqdm(range(1, c.n_steps), desc="truth: deployed", unit="step", disable=not progress):
-        if microphone is not None:
-            states, ready = microphone.hear(_rows(hidden, heard))
-            obs[heard[ready]] = states[ready]
-        actions = np.zeros(rows, np.int64)
-        t = world.t.copy()
-        for i, p in enumerate(chosen):
-            if p is None:
-                continue
-            g = groups[i]
-            view = PolicyView(obs[g] if p.needs_observation else None, _rows(hidden, g), users[g], t[g])
-            draws = np.concatenate([sampler.random(b - a) for sampler, (a, b) in zip(samplers[i], bounds, strict=True)])
-            actions[g] = draw_actions(p, view, draws)
-        hidden = world.step(actions)
-        ce[k] = user_events(hidden, users, rw)
-    values = np.array(
-        [window_values(ce[:, r], config=c, horizon=horizon, gamma=gamma, reward=rw).mean() for r in range(rows)],
-        np.float64,
-    )
-    return values.reshape(n_pol, dialogs)
+    obs = np.zeros((world.n, (features or FeatureConfig()).n_state_features), np.float32)
+    return _Streams(world, microphone, obs, 1 - agent_of, np.arange(world.n), heard)
+
+
+def _deployed_draws(
+    chosen: Sequence[SimPolicy | None], agents: np.ndarray, seed: int, first_dialog: int
+) -> Iterator[np.ndarray]:
+    """Each step's uniforms of every policy's rows: each policy its own, the same as alone, from one generator
+    per run of dialogs of one agent (a run's first dialog number 0 keeps the earlier seeds' values)."""
+    runs = np.flatnonzero(np.r_[True, agents[1:] != agents[:-1]]).tolist()
+    bounds = list(zip(runs, [*runs[1:], len(agents)], strict=True))
+    seeds = [[seed, 8] + ([first_dialog + a] if first_dialog + a else []) for a, _ in bounds]
+    samplers = [[np.random.default_rng(s) for s in seeds] for _ in chosen]
+    while True:
+        yield np.concatenate(
+            [
+                np.concatenate([rng.random(b - a) for rng, (a, b) in zip(mine, bounds, strict=True)])
+                if p is not None
+                else np.zeros(len(agents))
+                for p, mine in zip(chosen, samplers, strict=True)
+            ]
+        )
+
+
+def _reset(policies: Sequence[SimPolicy | None], groups: Sequence[np.ndarray]) -> None:
+    """Each policy starts as many dialogs as it has rows."""
+    for p, g in zip(policies, groups, strict=True):
+        if p is not None:
+            p.reset(len(g))
 
 
 @dataclass(frozen=True)
@@ -327,11 +421,6 @@ def branch_values(
     )[0]
 
 
-def _rows(out: StepOut, rows: np.ndarray) -> StepOut:
-    fields = (getattr(out, f.name) for f in dataclasses.fields(StepOut))
-    return StepOut(*(None if x is None else x[rows] for x in fields))  # type: ignore[arg-type]
-
-
 def branch_values_many(
     policies: Sequence[SimPolicy | object | None],
     *,
@@ -359,176 +448,211 @@ def branch_values_many(
     times the cost; the tests compare the two). ``features``: how the policies hear the user (the
     ``FeatureConfig`` of the dataset they learnt from; default: the default one).
     """
+    c = config or SimConfig()
+    rw = reward_of(c, reward)
+    chosen = [as_policy(p) for p in policies]
+    starts_sorted = [np.asarray(sorted(int(x) for x in st), np.int64) for st in starts]
+    for st in starts_sorted:
+        if len(st) == 0 or st[0] < warm_up + c.steps(1.0) or st[-1] >= c.n_steps:
+            raise ValueError(f"starts must lie in [{warm_up + c.steps(1.0)}, {c.n_steps}), found {st[:1]}..{st[-1:]}")
+    watch = any(p is not None and p.needs_observation for p in chosen)
+    span = _Span(warm_up, horizon, rw.window_steps(c.step_s))
+    ears = (features or FeatureConfig()) if watch else None
+    recording, snapshots = _record(c, seed, dialogs, agent, starts_sorted, span, rw, ears, progress)
+    branches = _Branches.of(chosen, starts_sorted, rollouts)
+    streams = _branch_streams(c, branches, snapshots, span, agent, share_streams, ears)
+    del snapshots
+    _reset(chosen, branches.groups)
+    row_ce = _roll_out(streams, branches, chosen, recording, span, seed, dialogs, agent, rw, progress)
+    # returns from each start; before the branch the rollouts retrace the recording exactly
+    values = np.array(
+        [_truncated_return(row_ce[r, warm_up:], s, c, horizon, gamma, rw) for r, (_, s, _) in enumerate(branches.order)]
+    )
+    recorded = [
+        np.array([_truncated_return(recording.ce[row, t:], int(t), c, horizon, gamma, rw) for t in st])
+        for row, st in enumerate(starts_sorted)
+    ]
+    cuts = np.cumsum([0] + [len(st) * rollouts for st in starts_sorted])
+    return [
+        [
+            BranchResult(st, values[g][a:b].reshape(len(st), rollouts), rec)
+            for st, rec, a, b in zip(starts_sorted, recorded, cuts[:-1], cuts[1:], strict=True)
+        ]
+        for g in branches.groups
+    ]
 
+
+@dataclass(frozen=True)
+class _Span:
+    """The steps of a rollout: the recorded behaviour's warm-up, the policy's horizon, the reward window's tail."""
+
+    warm_up: int
+    horizon: int
+    tail: int
+
+    @property
+    def steps(self) -> int:
+        return self.warm_up + self.horizon + self.tail
+
+
+@dataclass(frozen=True)
+class _Recording:
+    """The recorded dialogs the branches leave: per dialog and step, the user's counted events and the
+    agent's action (its world code)."""
+
+    ce: np.ndarray
+    actions: np.ndarray
+
+
+def _record(
+    c: SimConfig,
+    seed: int,
+    dialogs: Sequence[int],
+    agent: int,
+    starts: Sequence[np.ndarray],
+    span: _Span,
+    reward: RewardConfig,
+    ears: FeatureConfig | None,
+    progress: bool,
+) -> tuple[_Recording, dict[tuple[int, int], tuple[World, MicrophoneSnapshot | None]]]:
+    """The recordings (all dialogs together), and copies of their world and microphone (None where no
+    policy listens: ``ears`` None) at every (dialog row, step) where a branch's warm-up begins."""
     from tqdm import tqdm
 
     from backchannel.sim._corpus import dialog_ids, render_seeds, world_seed
     from backchannel.sim._people import session_persons
 
-    c = config or SimConfig()
-    rw = reward_of(c, reward)
-    chosen = [as_policy(p) for p in policies]
-    user = 1 - agent
     ids = dialog_ids(c)
-    starts_sorted = [np.asarray(sorted(int(x) for x in st), np.int64) for st in starts]
-    for st in starts_sorted:
-        if len(st) == 0 or st[0] < warm_up + c.steps(1.0) or st[-1] >= c.n_steps:
-            raise ValueError(f"starts must lie in [{warm_up + c.steps(1.0)}, {c.n_steps}), found {st[:1]}..{st[-1:]}")
-    n_dialogs = len(dialogs)
     pairs = [session_persons(c, seed, ids[d][1]) for d in dialogs]
-    watch = any(p is not None and p.needs_observation for p in chosen)
-    tail = rw.window_steps(c.step_s)
-
-    # 1. the recordings (all dialogs together), with snapshots where the branches begin
     recorder = World(c, pairs, [world_seed(seed, d) for d in dialogs])
     seeds = np.stack([render_seeds(seed, d) for d in dialogs])
-    listening = UserMicrophone.fresh(c, pairs, seeds, user, features) if watch else None
+    listening = UserMicrophone.fresh(c, pairs, seeds, 1 - agent, ears) if ears is not None else None
     wanted: dict[int, list[int]] = {}
-    for row, st in enumerate(starts_sorted):
-        for s in set((st - warm_up).tolist()):
+    for row, st in enumerate(starts):
+        for s in set((st - span.warm_up).tolist()):
             wanted.setdefault(s, []).append(row)
-    snapshots: dict[tuple[int, int], World] = {}
-    heard: dict[tuple[int, int], MicrophoneSnapshot] = {}
-    last = min(c.n_steps, max(int(st[-1]) for st in starts_sorted) + horizon + tail)
-    ce = np.zeros((n_dialogs, c.n_steps), np.int64)
-    laughing = np.zeros((n_dialogs, c.n_steps), np.int64)  # the agent's recorded action codes
+    snapshots: dict[tuple[int, int], tuple[World, MicrophoneSnapshot | None]] = {}
+    last = min(c.n_steps, max(int(st[-1]) for st in starts) + span.horizon + span.tail)
+    ce = np.zeros((len(dialogs), c.n_steps), np.int64)
+    actions = np.zeros((len(dialogs), c.n_steps), np.int64)
     for k in tqdm(range(last), desc="truth: recordings", unit="step", disable=not progress):
         for row in wanted.get(k, []):
-            snapshots[(row, k)] = recorder.copy_rows([row])
-            if listening is not None:
-                heard[(row, k)] = listening.snapshot(row)
+            snapshots[(row, k)] = (recorder.copy_rows([row]), None if listening is None else listening.snapshot(row))
         out = recorder.step()
-        ce[:, k] = user_events(out, user, rw)
-        laughing[:, k] = out.laughing[:, agent] if out.doing is None else out.doing[:, agent]
+        ce[:, k] = user_events(out, 1 - agent, reward)
+        actions[:, k] = out.laughing[:, agent] if out.doing is None else out.doing[:, agent]
         if listening is not None:
             listening.hear(out)
+    return _Recording(ce, actions), snapshots
 
-    # 2. all rollouts of all branches of all dialogs at once. A *rollout* is a (policy, start, rollout)
-    # row; the world, the voices and the extractor hold one *stream* row per distinct history instead:
-    # rows fed the same actions from the same state are the same row, so a start's rollouts share one
-    # stream through the warm-up, and the policies' copies of a rollout share it until their actions
-    # part (most rollouts of policies that seldom laugh never do). ``slot`` maps rollouts to streams.
-    one_policy = [(row, int(s), k) for row, st in enumerate(starts_sorted) for s in st for k in range(rollouts)]
-    order = one_policy * len(chosen)
-    policy_of = np.repeat(np.arange(len(chosen)), len(one_policy))
-    groups = [np.flatnonzero(policy_of == i) for i in range(len(chosen))]
-    # rows of the behaviour (policy None) stay with the behaviour model, which alone retraces the recording
-    acting = np.array([chosen[i] is not None for i in policy_of], bool)
-    start_of = {key: i for i, key in enumerate(sorted({(row, s) for row, s, _ in one_policy}))}
-    # a stream's first key: its start and whether a policy acts (2 x start + acting), then which rollout
-    first = np.array([start_of[(row, s)] * 2 + int(a) for (row, s, _), a in zip(order, acting, strict=True)])
+
+@dataclass(frozen=True)
+class _Branches:
+    """Who the rollouts are: rollout r is ``order[r]`` (dialog row, start, rollout number) of the policy whose
+    ``groups`` holds it (policy-major: every policy the same order); ``acting[r]``: a policy, not the
+    recorded behaviour, acts on it."""
+
+    order: list[tuple[int, int, int]]
+    groups: list[np.ndarray]
+    acting: np.ndarray
+
+    @staticmethod
+    def of(chosen: Sequence[SimPolicy | None], starts: Sequence[np.ndarray], rollouts: int) -> _Branches:
+        one = [(row, int(s), k) for row, st in enumerate(starts) for s in st for k in range(rollouts)]
+        groups = [np.arange(i * len(one), (i + 1) * len(one)) for i in range(len(chosen))]
+        return _Branches(one * len(chosen), groups, np.repeat([p is not None for p in chosen], len(one)))
+
+
+def _branch_streams(
+    c: SimConfig,
+    branches: _Branches,
+    snapshots: dict[tuple[int, int], tuple[World, MicrophoneSnapshot | None]],
+    span: _Span,
+    agent: int,
+    share_streams: bool,
+    ears: FeatureConfig | None,
+) -> _Streams:
+    """The rollouts' world: one row per distinct history, not per rollout. A start's rollouts share one row
+    through the warm-up (the behaviour's, policy None, apart: the behaviour model alone retraces the
+    recording), and the policies' copies of a rollout share it until their actions part (most rollouts
+    of policies that seldom laugh never do); ``share_streams=False``: every rollout its own row. The
+    microphone (``ears`` None: none) continues every row's copy of its recording's microphone."""
+    order = branches.order
+    start_of = {key: i for i, key in enumerate(sorted({(row, s) for row, s, _ in order}))}
+    # a row's first key: its start and whether a policy acts (2 x start + acting), then which rollout
+    first = np.array([start_of[(row, s)] * 2 + int(a) for (row, s, _), a in zip(order, branches.acting, strict=True)])
     if not share_streams:
-        first = first + 2 * len(start_of) * np.arange(len(order))  # every rollout its own stream
-    streams, slot = np.unique(first, return_inverse=True)
+        first = first + 2 * len(start_of) * np.arange(len(order))
+    rows, slot = np.unique(first, return_inverse=True)
     starts_of = sorted(start_of, key=start_of.__getitem__)
-    keys = [(row, s - warm_up) for row, s in (starts_of[v % (2 * len(start_of)) // 2] for v in streams)]
-    one = [np.array([0])] * len(streams)
-    world = World.concat([snapshots[key] for key in keys], one)
-    world.controlled = np.zeros((len(streams), 2), bool)
-    world.controlled[:, agent] = streams % 2 == 1
-    # one microphone continues every stream's copy of its recording's microphone
-    microphone = UserMicrophone.resume(c, [heard[key] for key in keys], listening.features) if listening else None
-    del snapshots, heard
-    obs = np.zeros((len(streams), (features or FeatureConfig()).n_state_features), np.float32)
-    hidden: StepOut | None = None
+    keys = [(row, s - span.warm_up) for row, s in (starts_of[v % (2 * len(start_of)) // 2] for v in rows)]
+    world = World.concat([snapshots[key][0] for key in keys], [np.array([0])] * len(rows))
+    world.controlled = np.zeros((len(rows), 2), bool)
+    world.controlled[:, agent] = rows % 2 == 1
+    heard = [m for _, m in (snapshots[key] for key in keys) if m is not None]
+    microphone = UserMicrophone.resume(c, heard, ears) if ears is not None else None
+    obs = np.zeros((len(rows), ears.n_state_features if ears is not None else 0), np.float32)
+    return _Streams(world, microphone, obs, np.full(len(rows), 1 - agent), slot)
 
-    def split(by: np.ndarray) -> None:
-        """Fork every stream whose rollouts now differ in ``by`` (small non-negative ints per rollout)."""
-        nonlocal slot, obs, hidden
-        width = int(by.max()) + 1
-        pairs, inverse = np.unique(slot * width + by, return_inverse=True)
-        parent = pairs // width
-        keeps = np.r_[True, parent[1:] != parent[:-1]]  # a stream's first value keeps its row
-        if keeps.all():
-            return
-        forks = parent[~keeps]
-        target = parent.copy()
-        target[~keeps] = world.n + np.arange(len(forks))
-        world.fork(forks)
-        if microphone is not None:
-            microphone.fork(forks)
-        obs = np.concatenate([obs, obs[forks]])
-        if hidden is not None:
-            hidden = _rows(hidden, np.r_[np.arange(len(hidden.ce)), forks])
-        slot = target[inverse]
 
-    for i, p in enumerate(chosen):
-        if p is not None:
-            p.reset(len(groups[i]))
+def _roll_out(
+    streams: _Streams,
+    branches: _Branches,
+    chosen: Sequence[SimPolicy | None],
+    recording: _Recording,
+    span: _Span,
+    seed: int,
+    dialogs: Sequence[int],
+    agent: int,
+    reward: RewardConfig,
+    progress: bool,
+) -> np.ndarray:
+    """(rollouts, span steps) the user's counted events of every rollout: the agent replays its recorded
+    actions through the warm-up while the policies watch, then the policies act for the horizon with
+    each rollout's fresh randomness, then the recorded behaviour takes over again."""
+    from tqdm import tqdm
+
+    order, groups = branches.order, branches.groups
     dialog_of = np.array([row for row, _, _ in order])
+    n_steps = recording.actions.shape[1]
     samplers = [np.random.default_rng([seed, 6, d, agent]) for d in dialogs]
-    row_ce = np.zeros((len(order), warm_up + horizon + tail), np.int64)
-    users = np.full(len(order), user)
-    for j in tqdm(range(warm_up + horizon + tail), desc="truth: rollouts", unit="step", disable=not progress):
-        if j == warm_up:  # each rollout's fresh randomness from here on
-            split(np.array([k for _, _, k in order]))
-            representative = np.zeros(world.n, np.int64)
-            representative[slot] = np.arange(len(order))
+    row_ce = np.zeros((len(order), span.steps), np.int64)
+    for j in tqdm(range(span.steps), desc="truth: rollouts", unit="step", disable=not progress):
+        if j == span.warm_up:  # each rollout's fresh randomness from here on
+            streams.split(np.array([k for _, _, k in order]))
+            representative = np.zeros(streams.world.n, np.int64)
+            representative[streams.slot] = np.arange(len(order))
             fresh: list[np.random.SeedSequence | int] = [
                 np.random.SeedSequence([seed, 5, dialogs[order[r][0]], order[r][1], order[r][2]])
                 for r in representative
             ]
-            world.reseed(np.arange(world.n), fresh)
-        step_index = world.t[slot]
-        if j < warm_up:
-            actions = laughing[dialog_of, np.minimum(step_index, c.n_steps - 1)].astype(np.int64)
-            if hidden is not None:
-                for i, p in enumerate(chosen):  # policies watch the prefix (recurrent memory, the laugh gate)
-                    if p is not None:
-                        g, at = groups[i], slot[groups[i]]
-                        seen = obs[at] if p.needs_observation else None
-                        p(PolicyView(seen, _rows(hidden, at), users[g], step_index[g]))
-        elif j < warm_up + horizon:
-            u = np.empty(len(order))
-            for row, rng in enumerate(samplers):  # the same draws for every policy's copy of a rollout
-                draws = rng.random(int((dialog_of[groups[0]] == row).sum()))
-                for g in groups:
-                    u[g[dialog_of[g] == row]] = draws
-            actions = np.zeros(len(order), np.int64)
-            for i, p in enumerate(chosen):
-                if p is None:
-                    continue
-                g, at = groups[i], slot[groups[i]]
-                assert hidden is not None
-                view = PolicyView(obs[at] if p.needs_observation else None, _rows(hidden, at), users[g], step_index[g])
-                actions[g] = draw_actions(p, view, u[g])
-            split(actions)
+            streams.world.reseed(np.arange(streams.world.n), fresh)
+        if j < span.warm_up:
+            step_index = streams.world.t[streams.slot]
+            actions = recording.actions[dialog_of, np.minimum(step_index, n_steps - 1)]
+            if streams.hidden is not None:
+                streams.act(chosen, groups, None)
+        elif j < span.warm_up + span.horizon:
+            actions = streams.act(chosen, groups, _same_draws(samplers, groups, dialog_of))
+            streams.split(actions)
         else:
-            if j == warm_up + horizon:
-                world.release(agent)  # the recorded behaviour takes over again
+            if j == span.warm_up + span.horizon:
+                streams.world.release(agent)  # the recorded behaviour takes over again
             actions = np.zeros(len(order), np.int64)
-        stream_actions = np.zeros(world.n, np.int64)
-        stream_actions[slot] = actions
-        out = world.step(stream_actions)
-        hidden = out
-        row_ce[:, j] = np.where(step_index < c.n_steps, user_events(out, user, rw)[slot], 0)
-        if microphone is not None and j < warm_up + horizon:
-            states, ready = microphone.hear(out)
-            obs[ready] = states[ready]
+        row_ce[:, j] = streams.advance(actions, reward, hear=j < span.warm_up + span.horizon)
+    return row_ce
 
-    # 3. returns from each start; before the branch the rollouts retrace the recording exactly
-    values = np.array(
-        [_truncated_return(row_ce[r, warm_up:], s, c, horizon, gamma, rw) for r, (_, s, _) in enumerate(order)]
-    )
-    recorded = [
-        np.array([_truncated_return(ce[row, t:], int(t), c, horizon, gamma, rw) for t in st])
-        for row, st in enumerate(starts_sorted)
-    ]
-    everything = []
-    for i in range(len(chosen)):
-        mine = values[groups[i]]
-        results = []
-        offset = 0
-        for row, st in enumerate(starts_sorted):
-            n = len(st) * rollouts
-            results.append(
-                BranchResult(
-                    starts=st, values=mine[offset : offset + n].reshape(len(st), rollouts), recorded=recorded[row]
-                )
-            )
-            offset += n
-        everything.append(results)
-    return everything
+
+def _same_draws(
+    samplers: Sequence[np.random.Generator], groups: Sequence[np.ndarray], dialog_of: np.ndarray
+) -> np.ndarray:
+    """(rollouts,) one step's uniforms: each dialog's own, the same for every policy's copy of a rollout."""
+    u = np.empty(len(dialog_of))
+    for row, rng in enumerate(samplers):
+        draws = rng.random(int((dialog_of[groups[0]] == row).sum()))
+        for g in groups:
+            u[g[dialog_of[g] == row]] = draws
+    return u
 
 
 def _truncated_return(
