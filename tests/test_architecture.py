@@ -41,9 +41,6 @@ ALLOWED_PRIVATE: dict[tuple[str, str, tuple[str, ...]], str] = {
     ("report/_reproduce.py", "backchannel.sim._corpus", ("_complete",)): (
         "whether a killed run had finished its simulated corpus (the simulator's own rule)"
     ),
-    ("sim/_corpus.py", "backchannel.corpus._folder", ("CORPUS_FILE", "write_dialog_folder")): (
-        "the simulator writes the corpus folder format that corpus reads"
-    ),
 }
 """Every private cross-box import statement there is, with its reason: a new one fails the test."""
 

@@ -6,7 +6,14 @@ and the tests use it).
 """
 
 from backchannel.corpus._annotations import TierRule
-from backchannel.corpus._folder import DialogRecord, EventRecord, FolderCorpusWriter, read_folder_corpus
+from backchannel.corpus._folder import (
+    CORPUS_FILE,
+    DialogRecord,
+    EventRecord,
+    FolderCorpusWriter,
+    read_folder_corpus,
+    write_dialog_folder,
+)
 from backchannel.corpus._head import HeadGestureConfig, detect_head_gestures
 from backchannel.corpus._iemocap import IemocapConfig, decide_channels, read_iemocap
 from backchannel.corpus._inspect import CONNECTION_EVENT_KINDS, SCHEMA, format_summary, laugh_steps, summarize
@@ -27,6 +34,7 @@ from backchannel.corpus._read import detect_format, read_corpus
 
 __all__ = [
     "CONNECTION_EVENT_KINDS",
+    "CORPUS_FILE",
     "EVENT_KINDS",
     "SCHEMA",
     "AudioSource",
@@ -54,4 +62,5 @@ __all__ = [
     "read_folder_corpus",
     "read_iemocap",
     "summarize",
+    "write_dialog_folder",
 ]

@@ -262,9 +262,12 @@ def _parse_wdseg(path: Path, offset_frames: int) -> tuple[list[tuple[float, floa
     return laughs, problems
 
 
-def _parse_emotions(path: Path) -> tuple[dict[str, dict[str, Any]], list[Problem]]:
+def _parse_emotions(path: Path, problems: list[Problem]) -> dict[str, dict[str, Any]]:
+    """The EmoEvaluation summary of each utterance ({} where the file is missing, which ``problems`` says)."""
     emotions: dict[str, dict[str, Any]] = {}
-    problems = []
+    if not path.is_file():
+        problems.append(Problem(str(path), "no EmoEvaluation file; no emotion labels"))
+        return emotions
     for number, line in enumerate(_read_lines(path), start=1):
         if line.startswith("["):
             m = EMO_RE.match(line)
@@ -279,7 +282,7 @@ def _parse_emotions(path: Path) -> tuple[dict[str, dict[str, Any]], list[Problem
                 problems.append(
                     Problem(f"{path}:{number}", f"expected an EmoEvaluation summary line, found {line[:60]!r}")
                 )
-    return emotions, problems
+    return emotions
 
 
 def _parse_mocap_head(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -299,119 +302,70 @@ def _parse_mocap_head(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return data[:, 0], data[:, 1], data[:, 2]
 
 
-def _read_dialog(
-    session_dir: Path,
-    dialog_id: str,
-    config: IemocapConfig,
-    override: Mapping[str, int] | None,
-) -> Dialog:
-    m = DIALOG_RE.match(dialog_id)
-    problems: list[Problem] = []
-    if m is None:
-        raise DataError(f"{dialog_id}: not an IEMOCAP dialog name (Ses0N[FM]_impro.. or _script..)")
-    session_number, wearer = m.group("session"), m.group("wearer")
-    dialog_dir = session_dir / "dialog"
-    wav = dialog_dir / "wav" / f"{dialog_id}.wav"
-    try:
-        info = sf.info(str(wav))
-    except (sf.SoundFileError, RuntimeError) as exc:
-        raise DataError(f"{wav}: unreadable audio ({exc})") from None
-    duration = info.frames / info.samplerate
+@dataclass(frozen=True)
+class _DialogFiles:
+    """Where one dialog's files are, and what its name and audio say."""
 
-    transcript = dialog_dir / "transcriptions" / f"{dialog_id}.txt"
+    id: str
+    session: str
+    """the session number, 1 to 5"""
+    wearer: str
+    """F or M: the marker wearer"""
+    session_dir: Path
+    wav: Path
+    duration: float
+    """seconds of audio"""
+
+    @staticmethod
+    def of(session_dir: Path, dialog_id: str) -> _DialogFiles:
+        m = DIALOG_RE.match(dialog_id)
+        if m is None:
+            raise DataError(f"{dialog_id}: not an IEMOCAP dialog name (Ses0N[FM]_impro.. or _script..)")
+        wav = session_dir / "dialog" / "wav" / f"{dialog_id}.wav"
+        try:
+            info = sf.info(str(wav))
+        except (sf.SoundFileError, RuntimeError) as exc:
+            raise DataError(f"{wav}: unreadable audio ({exc})") from None
+        return _DialogFiles(dialog_id, m["session"], m["wearer"], session_dir, wav, info.frames / info.samplerate)
+
+    def file(self, folder: str) -> Path:
+        """The dialog's text file in ``dialog/<folder>``."""
+        return self.session_dir / "dialog" / folder / f"{self.id}.txt"
+
+    def speaker(self, letter: str) -> str:
+        return f"Ses0{self.session}_{letter}"
+
+
+def _read_dialog(
+    session_dir: Path, dialog_id: str, config: IemocapConfig, override: Mapping[str, int] | None
+) -> Dialog:
+    """One dialog: its speakers' events on their channels, the problems found, the metadata (``iemocap.md``)."""
+    files = _DialogFiles.of(session_dir, dialog_id)
+    transcript = files.file("transcriptions")
     if not transcript.is_file():
         raise DataError(f"{transcript}: no transcription for this dialog")
-    utterances, untimed, found = _parse_transcription(transcript, dialog_id)
-    problems += found
-
-    events: dict[str, list[Event]] = {"F": [], "M": []}
-    laughs_missing_alignment = 0
-    for u in utterances:
-        events[u.speaker].append(Event("utterance", u.start, u.end, u.source, text=u.text, label=u.utt))
-        if _is_backchannel(u.text, u.end - u.start, config):
-            events[u.speaker].append(Event("backchannel", u.start, u.end, u.source, text=u.text, label=u.utt))
-        wdseg = session_dir / "sentences" / "ForcedAlignment" / dialog_id / f"{u.utt}.wdseg"
-        if not u.xx and wdseg.is_file():
-            spans, found = _parse_wdseg(wdseg, config.wdseg_offset_frames)
-            problems += found
-            for a, b, number in spans:
-                events[u.speaker].append(Event("laugh", u.start + a, u.start + b, f"{wdseg}:{number}", label=u.utt))
-        elif LAUGH_TAG_RE.search(u.text):
-            if _laughter_only(u.text):
-                events[u.speaker].append(Event("laugh", u.start, u.end, u.source, text=u.text, label=u.utt))
-            else:
-                laughs_missing_alignment += 1
-                problems.append(
-                    Problem(
-                        u.source,
-                        "laughter tag inside speech but no forced alignment to place it; not counted as a laugh",
-                    )
-                )
+    utterances, untimed, problems = _parse_transcription(transcript, dialog_id)
+    events, without_alignment = _utterance_events(files, utterances, config, problems)
     if not utterances:
         problems.append(Problem(str(transcript), "no timed utterances", "error"))
-
-    emo_path = dialog_dir / "EmoEvaluation" / f"{dialog_id}.txt"
-    emotions: dict[str, dict[str, Any]] = {}
-    if emo_path.is_file():
-        emotions, found = _parse_emotions(emo_path)
-        problems += found
-    else:
-        problems.append(Problem(str(emo_path), "no EmoEvaluation file; no emotion labels"))
-
-    head_path = dialog_dir / "MOCAP_head" / f"{dialog_id}.txt"
-    head_events = 0
-    if head_path.is_file():
-        try:
-            t, pitch_deg, yaw_deg = _parse_mocap_head(head_path)
-            for kind, a, b in detect_head_gestures(t, pitch_deg, yaw_deg, config.head):
-                events[wearer].append(Event(kind, a, b, f"{head_path}", label="detected"))  # type: ignore[arg-type]
-                head_events += 1
-        except DataError as exc:
-            problems.append(Problem(str(head_path), f"{exc}; no nods or head shakes for this dialog", "error"))
-    else:
-        problems.append(Problem(str(head_path), "no MOCAP_head file; no nods or head shakes"))
-
-    intervals = {s: [(e.start, e.end) for e in events[s] if e.kind == "utterance"] for s in ("F", "M")}
-    if override is not None:
-        decision = ChannelDecision(dict(override), 0.0, 0.0, "override")
-    else:
-        decision = decide_channels(wav, intervals, probe_s=config.channel_probe_s)
-        if decision.how == "mono":
-            problems.append(Problem(str(wav), "mono dialog wav: both speakers share channel 0"))
-        elif decision.how == "default":
-            problems.append(Problem(str(wav), "no solo speech to decide the channel map; F=0, M=1 assumed"))
-        elif decision.score < 1.0:
-            problems.append(Problem(str(wav), f"channel map uncertain (log energy ratio {decision.score:.2f})"))
-
-    speakers = []
-    for letter in ("F", "M"):
-        kept = []
-        for e in events[letter]:
-            if e.start > duration + config.event_tolerance_s:
-                problems.append(
-                    Problem(
-                        e.source,
-                        f"{e.kind} at {e.start:.2f} s starts after the audio ends ({duration:.2f} s); dropped",
-                        "error",
-                    )
-                )
-                continue
-            if e.end > duration:
-                e = Event(e.kind, e.start, duration, e.source, e.text, e.label)
-            kept.append(e)
-        speakers.append(
-            Speaker(
-                f"Ses0{session_number}_{letter}",
-                AudioSource(wav, decision.channels[letter]),
-                sorted_events(kept),
-                tuple(u for s, u in untimed if s == letter),
-            )
+    emotions = _parse_emotions(files.file("EmoEvaluation"), problems)
+    head = _head_events(files, config, problems)
+    events[files.wearer] += head
+    decision = _channels(files, events, override, config, problems)
+    speakers = [
+        Speaker(
+            files.speaker(letter),
+            AudioSource(files.wav, decision.channels[letter]),
+            sorted_events(_within_audio(events[letter], files.duration, config, problems)),
+            tuple(u for s, u in untimed if s == letter),
         )
+        for letter in ("F", "M")
+    ]
     metadata = {
-        "marker_wearer": f"Ses0{session_number}_{wearer}",
-        "head_data": f"Ses0{session_number}_{wearer} only (the partner wore no markers)",
-        "head_events": head_events,
-        "channels": {f"Ses0{session_number}_{s}": c for s, c in decision.channels.items()},
+        "marker_wearer": files.speaker(files.wearer),
+        "head_data": f"{files.speaker(files.wearer)} only (the partner wore no markers)",
+        "head_events": len(head),
+        "channels": {files.speaker(s): c for s, c in decision.channels.items()},
         "channel_decision": {
             "how": decision.how,
             "score": round(decision.score, 3),
@@ -420,15 +374,86 @@ def _read_dialog(
         "emotions": emotions,
         "xx_utterances": sum(u.xx for u in utterances),
         "untimed_lines": len(untimed),
-        "laughs_without_alignment": laughs_missing_alignment,
+        "laughs_without_alignment": without_alignment,
     }
-    return Dialog(
-        id=dialog_id,
-        session=f"Session{session_number}",
-        speakers=(speakers[0], speakers[1]),
-        metadata=metadata,
-        problems=tuple(problems),
-    )
+    session = f"Session{files.session}"
+    return Dialog(dialog_id, session, (speakers[0], speakers[1]), metadata=metadata, problems=tuple(problems))
+
+
+def _utterance_events(
+    files: _DialogFiles, utterances: Sequence[_Utterance], config: IemocapConfig, problems: list[Problem]
+) -> tuple[dict[str, list[Event]], int]:
+    """Each speaker's utterances, verbal backchannels and laughs; and the laughter tags inside speech that
+    no forced alignment places (reported in ``problems``, not counted as laughs)."""
+    events: dict[str, list[Event]] = {"F": [], "M": []}
+    without_alignment = 0
+    for u in utterances:
+        mine = events[u.speaker]
+        mine.append(Event("utterance", u.start, u.end, u.source, text=u.text, label=u.utt))
+        if _is_backchannel(u.text, u.end - u.start, config):
+            mine.append(Event("backchannel", u.start, u.end, u.source, text=u.text, label=u.utt))
+        wdseg = files.session_dir / "sentences" / "ForcedAlignment" / files.id / f"{u.utt}.wdseg"
+        if not u.xx and wdseg.is_file():
+            spans, found = _parse_wdseg(wdseg, config.wdseg_offset_frames)
+            problems += found
+            mine += [Event("laugh", u.start + a, u.start + b, f"{wdseg}:{n}", label=u.utt) for a, b, n in spans]
+        elif LAUGH_TAG_RE.search(u.text):
+            if _laughter_only(u.text):
+                mine.append(Event("laugh", u.start, u.end, u.source, text=u.text, label=u.utt))
+            else:
+                without_alignment += 1
+                message = "laughter tag inside speech but no forced alignment to place it; not counted as a laugh"
+                problems.append(Problem(u.source, message))
+    return events, without_alignment
+
+
+def _head_events(files: _DialogFiles, config: IemocapConfig, problems: list[Problem]) -> list[Event]:
+    """The marker wearer's nods and head shakes, detected in ``dialog/MOCAP_head``."""
+    path = files.file("MOCAP_head")
+    if not path.is_file():
+        problems.append(Problem(str(path), "no MOCAP_head file; no nods or head shakes"))
+        return []
+    try:
+        gestures = detect_head_gestures(*_parse_mocap_head(path), config.head)
+    except DataError as exc:
+        problems.append(Problem(str(path), f"{exc}; no nods or head shakes for this dialog", "error"))
+        return []
+    return [Event(kind, a, b, f"{path}", label="detected") for kind, a, b in gestures]  # type: ignore[arg-type]
+
+
+def _channels(
+    files: _DialogFiles,
+    events: Mapping[str, Sequence[Event]],
+    override: Mapping[str, int] | None,
+    config: IemocapConfig,
+    problems: list[Problem],
+) -> ChannelDecision:
+    """Which channel holds which speaker: ``override``, or decided from the speakers' solo speech."""
+    if override is not None:
+        return ChannelDecision(dict(override), 0.0, 0.0, "override")
+    intervals = {s: [(e.start, e.end) for e in events[s] if e.kind == "utterance"] for s in ("F", "M")}
+    decision = decide_channels(files.wav, intervals, probe_s=config.channel_probe_s)
+    if decision.how == "mono":
+        problems.append(Problem(str(files.wav), "mono dialog wav: both speakers share channel 0"))
+    elif decision.how == "default":
+        problems.append(Problem(str(files.wav), "no solo speech to decide the channel map; F=0, M=1 assumed"))
+    elif decision.score < 1.0:
+        problems.append(Problem(str(files.wav), f"channel map uncertain (log energy ratio {decision.score:.2f})"))
+    return decision
+
+
+def _within_audio(
+    events: Sequence[Event], duration: float, config: IemocapConfig, problems: list[Problem]
+) -> list[Event]:
+    """The events clipped to the audio's end; those that start past it (beyond the tolerance) dropped."""
+    kept = []
+    for e in events:
+        if e.start > duration + config.event_tolerance_s:
+            message = f"{e.kind} at {e.start:.2f} s starts after the audio ends ({duration:.2f} s); dropped"
+            problems.append(Problem(e.source, message, "error"))
+        else:
+            kept.append(e if e.end <= duration else Event(e.kind, e.start, duration, e.source, e.text, e.label))
+    return kept
 
 
 def read_iemocap(

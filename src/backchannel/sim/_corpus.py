@@ -24,8 +24,7 @@ import numpy as np
 
 from backchannel._io import atomic_binary, remove_temporaries
 from backchannel._workers import default_workers, in_parallel, worker_pool
-from backchannel.corpus import DialogRecord, EventRecord, FolderCorpusWriter
-from backchannel.corpus._folder import CORPUS_FILE, write_dialog_folder
+from backchannel.corpus import CORPUS_FILE, DialogRecord, EventRecord, FolderCorpusWriter, write_dialog_folder
 from backchannel.errors import DataError, ParameterError
 from backchannel.sim._config import SimConfig
 from backchannel.sim._people import session_persons

@@ -456,14 +456,14 @@ def branch_values_many(
         if len(st) == 0 or st[0] < warm_up + c.steps(1.0) or st[-1] >= c.n_steps:
             raise ValueError(f"starts must lie in [{warm_up + c.steps(1.0)}, {c.n_steps}), found {st[:1]}..{st[-1:]}")
     watch = any(p is not None and p.needs_observation for p in chosen)
-    span = _Span(warm_up, horizon, rw.window_steps(c.step_s))
+    case = _Case(c, seed, dialogs, agent, rw, warm_up, horizon, progress)
     ears = (features or FeatureConfig()) if watch else None
-    recording, snapshots = _record(c, seed, dialogs, agent, starts_sorted, span, rw, ears, progress)
+    recording, snapshots = _record(case, starts_sorted, ears)
     branches = _Branches.of(chosen, starts_sorted, rollouts)
-    streams = _branch_streams(c, branches, snapshots, span, agent, share_streams, ears)
+    streams = _branch_streams(case, branches, snapshots, share_streams, ears)
     del snapshots
     _reset(chosen, branches.groups)
-    row_ce = _roll_out(streams, branches, chosen, recording, span, seed, dialogs, agent, rw, progress)
+    row_ce = _roll_out(case, streams, branches, chosen, recording)
     # returns from each start; before the branch the rollouts retrace the recording exactly
     values = np.array(
         [_truncated_return(row_ce[r, warm_up:], s, c, horizon, gamma, rw) for r, (_, s, _) in enumerate(branches.order)]
@@ -483,16 +483,22 @@ def branch_values_many(
 
 
 @dataclass(frozen=True)
-class _Span:
-    """The steps of a rollout: the recorded behaviour's warm-up, the policy's horizon, the reward window's tail."""
+class _Case:
+    """What the stages of the branch truth share: the corpus and its dialogs, the agent, what counts, and the
+    steps of a rollout (the recorded warm-up, the policy's horizon, the tail its last reward window reaches)."""
 
+    c: SimConfig
+    seed: int
+    dialogs: Sequence[int]
+    agent: int
+    reward: RewardConfig
     warm_up: int
     horizon: int
-    tail: int
+    progress: bool
 
     @property
     def steps(self) -> int:
-        return self.warm_up + self.horizon + self.tail
+        return self.warm_up + self.horizon + self.reward.window_steps(self.c.step_s)
 
 
 @dataclass(frozen=True)
@@ -505,15 +511,7 @@ class _Recording:
 
 
 def _record(
-    c: SimConfig,
-    seed: int,
-    dialogs: Sequence[int],
-    agent: int,
-    starts: Sequence[np.ndarray],
-    span: _Span,
-    reward: RewardConfig,
-    ears: FeatureConfig | None,
-    progress: bool,
+    case: _Case, starts: Sequence[np.ndarray], ears: FeatureConfig | None
 ) -> tuple[_Recording, dict[tuple[int, int], tuple[World, MicrophoneSnapshot | None]]]:
     """The recordings (all dialogs together), and copies of their world and microphone (None where no
     policy listens: ``ears`` None) at every (dialog row, step) where a branch's warm-up begins."""
@@ -522,6 +520,7 @@ def _record(
     from backchannel.sim._corpus import dialog_ids, render_seeds, world_seed
     from backchannel.sim._people import session_persons
 
+    c, seed, dialogs, agent = case.c, case.seed, case.dialogs, case.agent
     ids = dialog_ids(c)
     pairs = [session_persons(c, seed, ids[d][1]) for d in dialogs]
     recorder = World(c, pairs, [world_seed(seed, d) for d in dialogs])
@@ -529,17 +528,17 @@ def _record(
     listening = UserMicrophone.fresh(c, pairs, seeds, 1 - agent, ears) if ears is not None else None
     wanted: dict[int, list[int]] = {}
     for row, st in enumerate(starts):
-        for s in set((st - span.warm_up).tolist()):
+        for s in set((st - case.warm_up).tolist()):
             wanted.setdefault(s, []).append(row)
     snapshots: dict[tuple[int, int], tuple[World, MicrophoneSnapshot | None]] = {}
-    last = min(c.n_steps, max(int(st[-1]) for st in starts) + span.horizon + span.tail)
+    last = min(c.n_steps, max(int(st[-1]) for st in starts) - case.warm_up + case.steps)
     ce = np.zeros((len(dialogs), c.n_steps), np.int64)
     actions = np.zeros((len(dialogs), c.n_steps), np.int64)
-    for k in tqdm(range(last), desc="truth: recordings", unit="step", disable=not progress):
+    for k in tqdm(range(last), desc="truth: recordings", unit="step", disable=not case.progress):
         for row in wanted.get(k, []):
             snapshots[(row, k)] = (recorder.copy_rows([row]), None if listening is None else listening.snapshot(row))
         out = recorder.step()
-        ce[:, k] = user_events(out, 1 - agent, reward)
+        ce[:, k] = user_events(out, 1 - agent, case.reward)
         actions[:, k] = out.laughing[:, agent] if out.doing is None else out.doing[:, agent]
         if listening is not None:
             listening.hear(out)
@@ -564,11 +563,9 @@ class _Branches:
 
 
 def _branch_streams(
-    c: SimConfig,
+    case: _Case,
     branches: _Branches,
     snapshots: dict[tuple[int, int], tuple[World, MicrophoneSnapshot | None]],
-    span: _Span,
-    agent: int,
     share_streams: bool,
     ears: FeatureConfig | None,
 ) -> _Streams:
@@ -585,29 +582,20 @@ def _branch_streams(
         first = first + 2 * len(start_of) * np.arange(len(order))
     rows, slot = np.unique(first, return_inverse=True)
     starts_of = sorted(start_of, key=start_of.__getitem__)
-    keys = [(row, s - span.warm_up) for row, s in (starts_of[v % (2 * len(start_of)) // 2] for v in rows)]
+    keys = [(row, s - case.warm_up) for row, s in (starts_of[v % (2 * len(start_of)) // 2] for v in rows)]
     world = World.concat([snapshots[key][0] for key in keys], [np.array([0])] * len(rows))
     world.controlled = np.zeros((len(rows), 2), bool)
-    world.controlled[:, agent] = rows % 2 == 1
+    world.controlled[:, case.agent] = rows % 2 == 1
     heard = [m for _, m in (snapshots[key] for key in keys) if m is not None]
-    microphone = UserMicrophone.resume(c, heard, ears) if ears is not None else None
+    microphone = UserMicrophone.resume(case.c, heard, ears) if ears is not None else None
     obs = np.zeros((len(rows), ears.n_state_features if ears is not None else 0), np.float32)
-    return _Streams(world, microphone, obs, np.full(len(rows), 1 - agent), slot)
+    return _Streams(world, microphone, obs, np.full(len(rows), 1 - case.agent), slot)
 
 
 def _roll_out(
-    streams: _Streams,
-    branches: _Branches,
-    chosen: Sequence[SimPolicy | None],
-    recording: _Recording,
-    span: _Span,
-    seed: int,
-    dialogs: Sequence[int],
-    agent: int,
-    reward: RewardConfig,
-    progress: bool,
+    case: _Case, streams: _Streams, branches: _Branches, chosen: Sequence[SimPolicy | None], recording: _Recording
 ) -> np.ndarray:
-    """(rollouts, span steps) the user's counted events of every rollout: the agent replays its recorded
+    """(rollouts, rollout steps) the user's counted events of every rollout: the agent replays its recorded
     actions through the warm-up while the policies watch, then the policies act for the horizon with
     each rollout's fresh randomness, then the recorded behaviour takes over again."""
     from tqdm import tqdm
@@ -615,10 +603,11 @@ def _roll_out(
     order, groups = branches.order, branches.groups
     dialog_of = np.array([row for row, _, _ in order])
     n_steps = recording.actions.shape[1]
+    seed, dialogs, agent, warm_up, horizon = case.seed, case.dialogs, case.agent, case.warm_up, case.horizon
     samplers = [np.random.default_rng([seed, 6, d, agent]) for d in dialogs]
-    row_ce = np.zeros((len(order), span.steps), np.int64)
-    for j in tqdm(range(span.steps), desc="truth: rollouts", unit="step", disable=not progress):
-        if j == span.warm_up:  # each rollout's fresh randomness from here on
+    row_ce = np.zeros((len(order), case.steps), np.int64)
+    for j in tqdm(range(case.steps), desc="truth: rollouts", unit="step", disable=not case.progress):
+        if j == warm_up:  # each rollout's fresh randomness from here on
             streams.split(np.array([k for _, _, k in order]))
             representative = np.zeros(streams.world.n, np.int64)
             representative[streams.slot] = np.arange(len(order))
@@ -627,19 +616,19 @@ def _roll_out(
                 for r in representative
             ]
             streams.world.reseed(np.arange(streams.world.n), fresh)
-        if j < span.warm_up:
+        if j < warm_up:
             step_index = streams.world.t[streams.slot]
             actions = recording.actions[dialog_of, np.minimum(step_index, n_steps - 1)]
             if streams.hidden is not None:
                 streams.act(chosen, groups, None)
-        elif j < span.warm_up + span.horizon:
+        elif j < warm_up + horizon:
             actions = streams.act(chosen, groups, _same_draws(samplers, groups, dialog_of))
             streams.split(actions)
         else:
-            if j == span.warm_up + span.horizon:
+            if j == warm_up + horizon:
                 streams.world.release(agent)  # the recorded behaviour takes over again
             actions = np.zeros(len(order), np.int64)
-        row_ce[:, j] = streams.advance(actions, reward, hear=j < span.warm_up + span.horizon)
+        row_ce[:, j] = streams.advance(actions, case.reward, hear=j < warm_up + horizon)
     return row_ce
 
 

@@ -11,6 +11,7 @@ behaviour model (laughs at some opportunities, late at others, now and then spon
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ _KIND = {kind: k for k, kind in enumerate(CE_KINDS)}
 # the codes of the backchannel kinds (their place in backchannel.actions.ACTION_KINDS + 1; 0 is none)
 WORLD_CODE = {kind: i + 1 for i, kind in enumerate(ACTION_KINDS)}
 LAUGH, NOD, SHAKE, SMILE, VERBAL = (WORLD_CODE[k] for k in ("laugh", "nod", "head_shake", "smile", "verbal"))
+_SHARED = ("_hazard", "_kind_hazard")  # arrays every row shares (of any length, the row count included)
 _PRIORITY = (LAUGH, VERBAL, SHAKE, NOD, SMILE)  # what a person "does" when several bouts overlap
 _LISTENER_KINDS = (("nod", 0.5), ("head_shake", 0.6), ("smile", 1.5), ("backchannel", 0.4))  # and their lengths (s)
 _MUTUAL = [_KIND[k] for k in MUTUAL_KINDS]  # counted once per step, though they stand in both persons' columns
@@ -184,12 +186,8 @@ class World:
         self._u_at = np.full(n, -1, np.int64)  # first step of each row's current block
         self.log = EventLog() if log else None
         if self.log is not None:
-            for _ in range(n):
-                self.log.events.append([])
-                self.log.opportunities.append([])
-                self.log.engagement.append([])
-                self.log.cue.append([])
-                self.log.ce.append([])
+            for per_row in vars(self.log).values():
+                per_row.extend([] for _ in range(n))
         self._open: dict[tuple[int, int, str], int] = {}  # (row, person, kind) -> start step
 
     @property
@@ -212,11 +210,9 @@ class World:
         """Give ``rows`` new generators from now on (branch rollouts diverge from the recording here)."""
         for i, s in zip(rows, seeds, strict=True):
             self.generators[i] = np.random.default_rng(s)
-            self._u_at[i] = -1
             # the rest of the current block is redrawn so that the future is the new generator's
-            block_start = self.t[i] - self.t[i] % _BLOCK
             self._u[i] = self.generators[i].random((_BLOCK, _K))
-            self._u_at[i] = block_start // _BLOCK
+            self._u_at[i] = self.t[i] // _BLOCK
 
     def copy_rows(self, rows: np.ndarray | list[int]) -> World:
         """A new World whose rows are copies of ``rows`` of this one: states *and* generators, so a
@@ -226,8 +222,6 @@ class World:
     @staticmethod
     def concat(worlds: list[World], rows: list[np.ndarray] | None = None) -> World:
         """Stack rows of several worlds (all of them, or ``rows[k]`` of ``worlds[k]``) into one."""
-        import copy
-
         rows = rows or [np.arange(w.n) for w in worlds]
         first = worlds[0]
         new = World.__new__(World)
@@ -238,8 +232,8 @@ class World:
         for name, value in vars(first).items():
             if isinstance(value, np.ndarray) and value.shape[:1] == (first.n,):
                 setattr(new, name, np.concatenate([getattr(w, name)[r] for w, r in zip(worlds, rows, strict=True)]))
-        new._hazard = first._hazard  # shared by every row
-        new._kind_hazard = first._kind_hazard
+        for name in _SHARED:
+            setattr(new, name, getattr(first, name))
         new.log = None
         new._open = {}
         return new
@@ -250,16 +244,12 @@ class World:
         Rows that have been fed the same actions from the same state are the same row; the truth's
         rollouts are kept as one row until their actions differ, then forked (``sim._truth``).
         """
-        import copy
-
         if self.log is not None:
             raise ParameterError("World.fork: a world that keeps an event log cannot fork")
         parents = np.asarray(parents, np.int64)
         n = self.n
         for name, value in list(vars(self).items()):
-            if (
-                name not in ("_hazard", "_kind_hazard") and isinstance(value, np.ndarray) and value.shape[:1] == (n,)
-            ):  # shared by all rows
+            if name not in _SHARED and isinstance(value, np.ndarray) and value.shape[:1] == (n,):
                 setattr(self, name, np.concatenate([value, value[parents]]))
         self.persons = self.persons + [self.persons[i] for i in parents]
         self.generators = self.generators + [copy.deepcopy(self.generators[i]) for i in parents]
