@@ -289,6 +289,11 @@ def simulate_corpus_command(
 @click.option("--dialogs", type=int, default=40, show_default=True, help="New dialogs of new persons.")
 @click.option("--seed", type=int, default=1000, show_default=True, help="The world's seed: its persons and dialogs.")
 @click.option("--minutes", type=float, default=None, help="Minutes per dialog (default: the run's world's).")
+@click.option(
+    "--ceilings",
+    is_flag=True,
+    help="Also deploy the fold's ceilings (classifiers of the hidden opportunities; fitting takes minutes).",
+)
 @click.option("--json", "as_json", is_flag=True, help="One JSON object on stdout instead of the text.")
 def simulate_deploy_command(
     run: Path,
@@ -298,6 +303,7 @@ def simulate_deploy_command(
     dialogs: int,
     seed: int,
     minutes: float | None,
+    ceilings: bool,
     as_json: bool,
 ) -> None:
     """A trained policy deployed in the simulated world over new dialogs of new persons, paired with the
@@ -316,6 +322,7 @@ def simulate_deploy_command(
         dialogs=dialogs,
         seed=seed,
         minutes=minutes,
+        ceilings=ceilings,
         progress=not as_json,
     )
     click.echo(json.dumps(found.to_dict(), indent=1) if as_json else found.text())

@@ -6,7 +6,8 @@ hearing the user's microphone; the recorded behaviour (the world's own agent) me
 dialogs in the same call, so the gain is paired and its interval narrow. The world is the one the
 run's dataset was simulated from (its config), with the persons of another seed: persons no
 experiment met. Counted beside the value: the policy's laughs (onsets) per minute and the share of
-them that fell inside one of the user's opportunities.
+them that fell inside one of the user's opportunities. With ``ceilings`` the privileged ceilings of the
+run's fold (:mod:`backchannel.evaluate._ceiling`) meet the same dialogs too: how far a policy could get.
 """
 
 from __future__ import annotations
@@ -25,12 +26,13 @@ from backchannel.actions import ActionModel
 from backchannel.config import FeatureConfig
 from backchannel.dataset import Dataset
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
+from backchannel.evaluate._ceiling import Ceiling, fit_ceilings
 from backchannel.evaluate._results import Evaluation
 from backchannel.evaluate._truth import dataset_features, simulated_origin
 from backchannel.learn import KindChoice, KindNetworkPolicy, NetworkPolicy, QNetwork, TargetPolicy, load_policy
 from backchannel.sim import CallablePolicy, Estimate, SimConfig, deployed_values_many
 
-__all__ = ["Deployment", "deploy"]
+__all__ = ["CeilingGain", "Deployment", "deploy"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,8 @@ class Deployment:
     laughs_per_minute: float
     onsets_in_opportunity: float
     """the share of its onsets that fell inside an opportunity of the user (nan without onsets)"""
+    ceilings: dict[str, CeilingGain] = dataclasses.field(default_factory=dict)
+    """the fold's ceilings over the same dialogs, by name (empty unless asked for)"""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -69,8 +73,25 @@ class Deployment:
                 f"  behaviour  {self.behaviour_value:.2f}",
                 f"  gain       {self.gain:+.2f} [{self.gain_low:+.2f}, {self.gain_high:+.2f}] (95 % interval)",
                 f"  laughs     {self.laughs_per_minute:.2f} a minute, {share} of them inside an opportunity",
+                *(
+                    f"  {name:<15}{c.value:.2f}, gain {c.gain:+.2f} [{c.gain_low:+.2f}, {c.gain_high:+.2f}] "
+                    f"(held-out AUC {c.auc:.3f})"
+                    for name, c in self.ceilings.items()
+                ),
             ]
         )
+
+
+@dataclass(frozen=True)
+class CeilingGain:
+    """A ceiling deployed over the same dialogs: its value and its paired gain over the behaviour."""
+
+    value: float
+    gain: float
+    gain_low: float
+    gain_high: float
+    auc: float
+    """its held-out AUC of the hidden opportunity labels (the fold's test rows)"""
 
 
 class _Counted:
@@ -160,9 +181,11 @@ def deploy(
     dialogs: int = 40,
     seed: int = 1000,
     minutes: float | None = None,
+    ceilings: bool = False,
     progress: bool = False,
 ) -> Deployment:
-    """Deploy ``run``'s ``policy`` (``greedy``, or a rate policy with its ``evaluation`` or ``threshold``)."""
+    """Deploy ``run``'s ``policy`` (``greedy``, or a rate policy with its ``evaluation`` or ``threshold``);
+    with ``ceilings``, the run's fold's ceilings beside it (fitted on its dataset's training dialogs)."""
     root = Path(run)
     if dialogs < 2:
         raise ParameterError(f"--dialogs {dialogs}: expected at least 2 (an interval needs two dialogs)")
@@ -175,10 +198,20 @@ def deploy(
     world, features = _world(meta)
     if minutes is not None:
         world = dataclasses.replace(world, minutes=minutes)
+    fitted = _ceilings(root, meta, net.config.actions > 2) if ceilings else ()
     values = deployed_values_many(
-        [None, counted], config=world, dialogs=dialogs, seed=seed, progress=progress, features=features
+        [None, counted, *(c.sim_policy() for c in fitted)],
+        config=world,
+        dialogs=dialogs,
+        seed=seed,
+        progress=progress,
+        features=features,
     )
     mine, gain = Estimate.of(values[1]), Estimate.of(values[1] - values[0])
+    beside = {}
+    for c, v in zip(fitted, values[2:], strict=True):
+        g = Estimate.of(v - values[0])
+        beside[c.name] = CeilingGain(float(v.mean()), g.mean, g.low, g.high, c.auc)
     onsets = int(counted.onsets.sum())
     return Deployment(
         root.name,
@@ -196,4 +229,17 @@ def deploy(
         gain.high,
         onsets / (dialogs * world.minutes),
         counted.hits.sum() / onsets if onsets else float("nan"),
+        beside,
     )
+
+
+def _ceilings(run: Path, meta: dict[str, Any], kinds: bool) -> tuple[Ceiling, ...]:
+    """The ceilings of the run's fold, acting through its action model (``meta``: model.json)."""
+    where = run / "model" / "model.json"
+    try:
+        ds = Dataset(meta["dataset"])
+        origin = simulated_origin(ds)
+    except (KeyError, BackchannelError) as exc:
+        raise ParameterError(f"--ceilings: {where}: the run's simulated dataset is needed ({exc})") from None
+    model = ActionModel.from_dict(meta["agent"]["kind_model" if kinds else "action_model"])
+    return fit_ceilings(ds, int(meta["fold"]), origin, model)
