@@ -7,6 +7,7 @@ decision at the logged rows; the same ceiling deployed alone.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,22 +99,45 @@ def test_memory_ranks_the_held_out_opportunities_better_than_the_state_alone(fit
 
 
 class _Recording(CeilingPolicy):
-    """A ceiling policy that keeps, per call, the step, what it heard, the agent's last action and the
-    laugh's onset probability it gave."""
+    """A ceiling policy that keeps, per call, the step, what each row heard, the agent's last action and
+    the laugh's onset probability it gave."""
 
     def reset(self, n: int) -> None:
         super().reset(n)
-        self.seen: list[tuple[int, np.ndarray, int, float]] = []
+        self.seen: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
     def onset(self, view: PolicyView) -> np.ndarray:
         assert view.observation is not None
         out = super().onset(view)
-        laugh = float(out[0, self.ceiling.code - 1])
-        self.seen.append((int(view.t[0]), view.observation[0].copy(), int(view.agent_doing[0]), laugh))
+        laugh = out[:, self.ceiling.code - 1].copy()
+        self.seen.append((view.t.copy(), view.observation.copy(), self.model.own_codes(view.agent_doing), laugh))
         return out
 
+    def arrays(self, row: int) -> tuple[np.ndarray, ...]:
+        """(steps, heard, codes, onset) of one row, call by call."""
+        return tuple(np.array([s[k][row] for s in self.seen]) for k in range(4))
 
-def test_the_policy_in_the_simulator_decides_as_the_logged_rows_say(fitted: Fitted) -> None:
+
+def test_the_policy_in_the_simulator_decides_as_its_batch_choices_over_what_it_heard(fitted: Fitted) -> None:
+    model = fitted.model
+    ceiling = dataclasses.replace(fitted.memory, logit_threshold=-3.0)  # eager (P > 0.05): it laughs often
+    policy = _Recording(ceiling)
+    config = SimConfig(**{**WORLD.__dict__, "minutes": 0.75})
+    deployed_values_many([policy], config=config, dialogs=2, seed=5, features=dataset_features(fitted.ds))
+    refractory_bound = False
+    for row in range(2):
+        _, heard, codes, streamed = policy.arrays(row)
+        first = int(np.flatnonzero(heard.any(axis=1))[0])  # the first call that hears a state (of step 39)
+        heard, codes, streamed = heard[first:], codes[first:], streamed[first:]
+        batch = ceiling.choices(heard, codes)  # call k decides the row after the k-th state heard
+        np.testing.assert_array_equal(streamed[:-1], model.target_onset(batch[1:])[:, ceiling.code - 1])
+        assert 0 < np.mean(batch > 0) < 0.5 and (np.diff(codes) > 0).sum() > 1  # it chose, and laughed
+        eager = dataclasses.replace(ceiling, refractory=0).choices(heard, codes)
+        refractory_bound |= bool((eager > batch).any())
+    assert refractory_bound  # its own laughs' refractory period is at work in these dialogs
+
+
+def test_replaying_a_logged_dialog_the_policy_decides_as_the_logged_rows_say(fitted: Fitted) -> None:
     ds, ceiling, model = fitted.ds, fitted.memory, fitted.model
     t = ds.split(0, "test")[0]
     place = _places([t], fitted.origin.config)[0]
@@ -124,23 +148,16 @@ def test_the_policy_in_the_simulator_decides_as_the_logged_rows_say(fitted: Fitt
         [policy], config=fitted.origin.config, seed=fitted.origin.seed, dialogs=[place.dialog], agent=place.agent,
         starts=[[start]], rollouts=1, horizon=1, warm_up=start - 40, features=dataset_features(ds),
     )  # fmt: skip
-    steps = np.array([s[0] for s in policy.seen])
+    steps, _, codes, streamed = policy.arrays(0)
     assert steps[0] == 41 and np.all(np.diff(steps) == 1)  # step 41 hears the state of step 40 (row 1)
-    heard = np.array([s[1] for s in policy.seen])  # the state of the row before each call's
-    codes = model.own_codes(np.array([s[2] for s in policy.seen]))  # the action of the step before
-    streamed = np.array([s[3] for s in policy.seen])
-    # the batch over what the stream heard and did (from row 1 on): call k decides row k + 2
-    batch = ceiling.choices(heard, codes)
-    np.testing.assert_array_equal(streamed[:-1], model.target_onset(batch[1:])[:, ceiling.code - 1])
-    assert 0 < np.mean(batch > 0) < 0.5
-    # the logged rows (the dataset's states, from the corpus's stored audio): the same decisions but
-    # for a few rows at the threshold, once the stream's history (from step 40) reaches as far back
     rows = steps - t.first_step
-    late = (rows >= 400) & (rows < t.length)
-    logged = model.target_onset(ceiling.choice_at(ds, [t]))[:, ceiling.code - 1]
-    assert late.sum() > t.length - 500
-    assert np.mean(streamed[late] == logged[rows[late]]) > 0.99
+    late = (rows >= 400) & (rows < t.length)  # once the stream's history (from step 40) reaches as far back
     np.testing.assert_array_equal(codes[late], np.asarray(ds.actions[t.rows])[rows[late] - 1])
+    # the dataset's states come from the corpus's stored audio: the same decisions but for a few rows
+    # at the threshold
+    logged = model.target_onset(ceiling.choice_at(ds, [t]))[:, ceiling.code - 1]
+    assert late.sum() > t.length - 500 and (logged[rows[late]] > model.target_onset(np.zeros(1))[0, 0]).any()
+    assert np.mean(streamed[late] == logged[rows[late]]) > 0.99
 
 
 def test_the_references_are_the_ceilings_choices_and_policies(fitted: Fitted) -> None:
