@@ -163,10 +163,12 @@ def test_replaying_a_logged_dialog_the_policy_decides_as_the_logged_rows_say(fit
 def test_the_references_are_the_ceilings_choices_and_policies(fitted: Fitted) -> None:
     test = fitted.ds.split(0, "test")
     refs = ceiling_references(fitted.ds, 0, fitted.origin, fitted.model, test)
-    assert [name for name, _, _ in refs] == ["ceiling-now", "ceiling-memory"]
-    np.testing.assert_array_equal(refs[1][1], fitted.memory.choice_at(fitted.ds, test))
-    assert len(refs[0][1]) == sum(t.length for t in test)
-    assert isinstance(refs[1][2](), CeilingPolicy) and refs[1][2]() is not refs[1][2]()
+    assert [r.name for r in refs] == ["ceiling-now", "ceiling-memory"]
+    np.testing.assert_array_equal(refs[1].choice, fitted.memory.choice_at(fitted.ds, test))
+    assert len(refs[0].choice) == sum(t.length for t in test) and refs[1].auc == fitted.memory.auc
+    assert isinstance(refs[1].sim_policy(), CeilingPolicy) and refs[1].sim_policy() is not refs[1].sim_policy()
+    assert refs[0].digest != refs[1].digest
+    assert ceiling_references(fitted.ds, 0, fitted.origin, fitted.model, test[:1])[1].digest == refs[1].digest
 
 
 def test_deploy_shows_the_ceilings_on_the_same_dialogs(fitted: Fitted, capsys: pytest.CaptureFixture[str]) -> None:

@@ -27,7 +27,7 @@ from backchannel.errors import ParameterError
 from backchannel.evaluate._truth import SimulatedOrigin, opportunity_open
 from backchannel.sim import BoutPolicy, PolicyView, SimPolicy
 
-__all__ = ["Ceiling", "CeilingPolicy", "ceiling_references", "fit_ceilings", "logistic_regression"]
+__all__ = ["Ceiling", "CeilingPolicy", "CeilingReference", "ceiling_references", "fit_ceilings", "logistic_regression"]
 
 _NO_STATE = -np.inf  # the logit of a row that has heard no state yet
 
@@ -238,9 +238,30 @@ def fit_ceilings(
     return out[0], out[1]
 
 
+@dataclass(frozen=True, eq=False)
+class CeilingReference:
+    """A ceiling as a reference policy of an evaluation: its choice at the test rows and its simulator policy."""
+
+    name: str
+    choice: np.ndarray
+    """(rows,) int: the choice (0 none, else the laugh's code) at every test row, concatenated in order"""
+    sim_policy: Callable[[], SimPolicy]
+    """makes a fresh simulator policy of it"""
+    auc: float
+    digest: str
+    """what its decisions depend on (its weights, lags, threshold and refractory period): a truth cache's key"""
+
+
 def ceiling_references(
     ds: Dataset, fold: int, origin: SimulatedOrigin, model: ActionModel, test: Sequence[Trajectory]
-) -> list[tuple[str, np.ndarray, Callable[[], SimPolicy]]]:
-    """(name, choice at every row of ``test`` (concatenated), a maker of its simulator policy) per ceiling:
-    the reference policies ``ceiling-now`` and ``ceiling-memory`` beside never, random bouts and the oracle."""
-    return [(ce.name, ce.choice_at(ds, test), ce.sim_policy) for ce in fit_ceilings(ds, fold, origin, model)]
+) -> list[CeilingReference]:
+    """``ceiling-now`` and ``ceiling-memory`` of ``fold`` as references beside never, random bouts and the
+    oracle: each one's choice at every row of ``test`` and a maker of its simulator policy."""
+    import hashlib
+
+    out = []
+    for ce in fit_ceilings(ds, fold, origin, model):
+        key = hashlib.sha256(ce.weights.tobytes())
+        key.update(repr((ce.bias, ce.lags, ce.logit_threshold, ce.refractory)).encode())
+        out.append(CeilingReference(ce.name, ce.choice_at(ds, test), ce.sim_policy, ce.auc, key.hexdigest()[:16]))
+    return out
