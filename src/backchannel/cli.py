@@ -457,8 +457,8 @@ def dataset_export(path: Path, fmt: str, out: Path, dataset_id: str) -> None:
         click.echo(f"wrote {target} (d3rlpy.dataset.ReplayBuffer.load(open(..., 'rb'), InfiniteBuffer()))", err=True)
 
 
-_MODELS = ("mlp", "fc-lstm", "lstm2", "linear", "supervised")
-_LEARNERS = ("dqn", "double-dqn", "cql", "bcq")
+_MODELS = ("mlp", "fc-lstm", "lstm2", "linear", "supervised", "history")
+_LEARNERS = ("dqn", "double-dqn", "cql", "bcq", "onestep")
 
 
 def _values(choices: tuple[str, ...] | None = None) -> Any:

@@ -1,6 +1,7 @@
 """Export a trained network to ONNX: one graph, state in / state out, normalisation inside, the spec inside.
 
-Recurrent graphs take ``x`` (batch, time, 209) raw states and ``h0``, ``c0`` (1, batch, hidden) and
+Recurrent graphs take ``x`` (batch, time, 209) raw states and ``h0``, ``c0`` (1, batch, ...: an LSTM's
+(1, batch, hidden), the history network's register (1, batch, depth, 209) and flag (1, batch, 1)) and
 give ``q`` (batch, time, A) and ``h1``, ``c1``; feed-forward graphs take ``x`` and give ``q``. A is the
 network's actions: 2 (none, laugh) or K + 1 (none and K backchannel kinds). Batch and time are
 dynamic, so a server can step every session as one batch of time 1. The metadata entry
@@ -60,8 +61,7 @@ def export_onnx(run: str | os.PathLike[str], out: str | os.PathLike[str], *, che
     graph = _Graph(net, recurrent).eval()
     x = torch.zeros(1, 2, net.config.inputs)
     if recurrent:
-        h = torch.zeros(1, 1, backend.hidden)
-        args: tuple[torch.Tensor, ...] = (x, h, h.clone())
+        args: tuple[torch.Tensor, ...] = (x, *backend.zero_state(1))
         names_in, names_out = ["x", "h0", "c0"], ["q", "h1", "c1"]
         axes = {
             "x": {0: "batch", 1: "time"},

@@ -64,17 +64,21 @@ class TorchBackend:
         self.net = net.eval()
         self.recurrent = net.recurrent
         self.actions = net.config.actions
-        self.hidden = net.config.hidden1 if net.config.kind == "fc-lstm" else net.config.hidden2
+        self.shapes = net.config.state_shapes()  # per stream; the streams on axis 1
         self.reset(1)
 
+    def zero_state(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The zero state of n streams."""
+        (h, *hs), (c, *cs) = self.shapes
+        return torch.zeros(h, n, *hs), torch.zeros(c, n, *cs)
+
     def reset(self, n: int) -> None:
-        self.h = torch.zeros(1, n, self.hidden)
-        self.c = torch.zeros(1, n, self.hidden)
+        self.h, self.c = self.zero_state(n)
 
     def ensure(self, n: int) -> None:
         if n > self.h.shape[1]:
-            grow = torch.zeros(1, n - self.h.shape[1], self.hidden)
-            self.h, self.c = torch.cat([self.h, grow], 1), torch.cat([self.c, grow.clone()], 1)
+            h, c = self.zero_state(n - self.h.shape[1])
+            self.h, self.c = torch.cat([self.h, h], 1), torch.cat([self.c, c], 1)
 
     def clear(self, row: int) -> None:
         self.h[:, row] = 0
@@ -113,21 +117,24 @@ class OnnxBackend:
         outputs = {o.name: o.shape for o in self.session.get_outputs()}
         width = outputs.get("q", [None])[-1]
         self.actions = int(width) if isinstance(width, int) else 2  # a static last axis in every exported graph
-        if self.recurrent:
-            self.hidden = int(self.session.get_inputs()[names.index("h0")].shape[2])
+        if self.recurrent:  # per stream (the streams on axis 1): h0's and c0's static axes
+            inputs = self.session.get_inputs()
+            self.shapes = [[int(d) for d in inputs[names.index(k)].shape[2:]] for k in ("h0", "c0")]
         self.reset(1)
+
+    def zero_state(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros((1, n, *self.shapes[0]), np.float32), np.zeros((1, n, *self.shapes[1]), np.float32)
 
     def reset(self, n: int) -> None:
         self.rows = n
         if self.recurrent:
-            self.h = np.zeros((1, n, self.hidden), np.float32)
-            self.c = np.zeros((1, n, self.hidden), np.float32)
+            self.h, self.c = self.zero_state(n)
 
     def ensure(self, n: int) -> None:
         if n > self.rows:
             if self.recurrent:
-                grow = np.zeros((1, n - self.rows, self.hidden), np.float32)
-                self.h, self.c = np.concatenate([self.h, grow], 1), np.concatenate([self.c, grow], 1)
+                h, c = self.zero_state(n - self.rows)
+                self.h, self.c = np.concatenate([self.h, h], 1), np.concatenate([self.c, c], 1)
             self.rows = n
 
     def clear(self, row: int) -> None:

@@ -17,8 +17,9 @@ __all__ = ["TrainConfig"]
 class TrainConfig:
     """One training run: the model, the learner, the fold and the budget."""
 
-    model: Literal["linear", "mlp", "fc-lstm", "lstm2", "supervised"] = "mlp"
-    """a Q-network, or the supervised baseline (the MLP with softmax and cross-entropy)"""
+    model: Literal["linear", "mlp", "fc-lstm", "lstm2", "supervised", "history"] = "mlp"
+    """a Q-network, or the supervised baseline (the MLP with softmax and cross-entropy), or the history
+    network the onestep learner fits (the two go together)"""
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     fold: int = 0
     samples: int = 1_000_000
@@ -53,8 +54,15 @@ class TrainConfig:
     and discount accumulate over its length; feed-forward networks, trained alone: docs/kinds.md)"""
 
     def __post_init__(self) -> None:
-        if self.model not in ("linear", "mlp", "fc-lstm", "lstm2", "supervised"):
-            raise ParameterError(f"TrainConfig.model={self.model!r} must be linear|mlp|fc-lstm|lstm2|supervised")
+        if self.model not in ("linear", "mlp", "fc-lstm", "lstm2", "supervised", "history"):
+            raise ParameterError(
+                f"TrainConfig.model={self.model!r} must be linear|mlp|fc-lstm|lstm2|supervised|history"
+            )
+        if (self.model == "history") != (self.learner.kind == "onestep"):
+            raise ParameterError(
+                f"TrainConfig: model={self.model!r} with learner {self.learner.kind!r}: the onestep learner "
+                "fits the history model and nothing else fits it (--model history --learner onestep)"
+            )
         for name in ("samples", "batch", "sequences", "seq_len", "target_update", "eval_every", "eval_rows"):
             if getattr(self, name) < 1:
                 raise ParameterError(f"TrainConfig.{name}={getattr(self, name)!r} must be >= 1")

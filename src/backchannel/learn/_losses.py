@@ -36,15 +36,16 @@ from backchannel.errors import ParameterError
 
 __all__ = ["LEARNERS", "LearnerConfig", "Losses", "StackedLosses", "q_loss", "supervised_loss", "td_target"]
 
-LEARNERS = ("dqn", "double-dqn", "cql", "bcq")
+LEARNERS = ("dqn", "double-dqn", "cql", "bcq", "onestep")
 
 
 @dataclass(frozen=True)
 class LearnerConfig:
     """The learner: which target, which TD loss, and the conservative learners' weights."""
 
-    kind: Literal["dqn", "double-dqn", "cql", "bcq"] = "double-dqn"
-    """dqn, double-dqn, cql (discrete, on the double-DQN target) or bcq (discrete)"""
+    kind: Literal["dqn", "double-dqn", "cql", "bcq", "onestep"] = "double-dqn"
+    """dqn, double-dqn, cql (discrete, on the double-DQN target), bcq (discrete), or onestep (the history
+    model's closed-form fit, ``learn/_onestep.py``)"""
     gamma: float = 0.99
     """discount"""
     td_loss: Literal["mse", "huber"] = "huber"

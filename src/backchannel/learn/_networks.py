@@ -1,8 +1,15 @@
-"""The Q-networks of docs/design.md: Linear, MLP 209-100-25-2, FC-LSTM and LSTM-2.
+"""The Q-networks of docs/design.md: Linear, MLP 209-100-25-2, FC-LSTM and LSTM-2, and the history net.
 
 Every network normalises its raw input with the fold's training-split statistics, held as buffers,
 so a saved model takes raw states. Feed-forward networks map (..., 209) to (..., 2); recurrent ones
 map (B, L, 209) and an optional state to (B, L, 2) and the new state (zero state when none).
+
+The *history* network (``learn/_onestep.py`` fits it) is linear in the normalised states
+:data:`HISTORY_LAGS` steps back: one step and 1, 2, 3, 4 s before, never the current state (a
+dataset row's state already hears the step's own action). Its state, batch on axis 1 as an LSTM's,
+is a shift register of the last :data:`HISTORY_DEPTH` normalised inputs (1, B, depth, inputs) and a
+flag (1, B, 1) that a stream has begun; a stream's first input fills the register, so a lag
+further back than the stream reaches reads its first state.
 """
 
 from __future__ import annotations
@@ -15,9 +22,12 @@ from torch import nn
 
 from backchannel.errors import ParameterError
 
-__all__ = ["NETWORKS", "NetworkConfig", "QNetwork", "make_network"]
+__all__ = ["HISTORY_DEPTH", "HISTORY_LAGS", "NETWORKS", "NetworkConfig", "QNetwork", "make_network"]
 
-NETWORKS = ("linear", "mlp", "fc-lstm", "lstm2")
+NETWORKS = ("linear", "mlp", "fc-lstm", "lstm2", "history")
+HISTORY_LAGS = (1, 41, 81, 121, 161)
+"""the history network's inputs, in steps back: the step before and 1, 2, 3, 4 s (40 steps) before it"""
+HISTORY_DEPTH = HISTORY_LAGS[-1]
 State = tuple[torch.Tensor, torch.Tensor]
 
 
@@ -25,9 +35,9 @@ State = tuple[torch.Tensor, torch.Tensor]
 class NetworkConfig:
     """Which network, and its sizes (the paper's by default)."""
 
-    kind: Literal["linear", "mlp", "fc-lstm", "lstm2"] = "mlp"
+    kind: Literal["linear", "mlp", "fc-lstm", "lstm2", "history"] = "mlp"
     """linear (209-2), mlp (209-100-25-2, ReLU), fc-lstm (LSTM 100 in place of the first FC layer),
-    lstm2 (LSTM 25 in place of the second)"""
+    lstm2 (LSTM 25 in place of the second), history (linear in the states of :data:`HISTORY_LAGS`)"""
     inputs: int = 209
     hidden1: int = 100
     hidden2: int = 25
@@ -41,7 +51,14 @@ class NetworkConfig:
 
     @property
     def recurrent(self) -> bool:
-        return self.kind in ("fc-lstm", "lstm2")
+        return self.kind in ("fc-lstm", "lstm2", "history")
+
+    def state_shapes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The shapes of a recurrent network's two state tensors per stream (the axis of batch left out)."""
+        if self.kind == "history":
+            return (1, HISTORY_DEPTH, self.inputs), (1, 1)
+        hidden = self.hidden1 if self.kind == "fc-lstm" else self.hidden2
+        return (1, hidden), (1, hidden)
 
 
 class QNetwork(nn.Module):
@@ -60,6 +77,8 @@ class QNetwork(nn.Module):
         c = config
         if c.kind == "linear":
             self.body = nn.Linear(c.inputs, c.actions)
+        elif c.kind == "history":
+            self.body = nn.Linear(len(HISTORY_LAGS) * c.inputs, c.actions)
         elif c.kind == "mlp":
             self.body = nn.Sequential(
                 nn.Linear(c.inputs, c.hidden1),
@@ -96,9 +115,24 @@ class QNetwork(nn.Module):
             raise ParameterError(
                 f"a recurrent network takes (batch, length, {self.config.inputs}), found {tuple(x.shape)}"
             )
+        if self.config.kind == "history":
+            return self._history(z, state)
         h, new = self.lstm(z if self.config.kind == "fc-lstm" else self.pre(z), state)
         out: torch.Tensor = self.head(h)
         return out, new
+
+    def _history(self, z: torch.Tensor, state: State | None) -> tuple[torch.Tensor, State]:
+        """The history network over normalised (B, L, inputs): every lag read from the register, then z."""
+        if state is None:
+            register = z.new_zeros(z.shape[0], HISTORY_DEPTH, z.shape[2])
+            begun = z.new_zeros(z.shape[0], 1, 1)
+        else:
+            register, begun = state[0][0], state[1][0][:, :, None]
+        register = torch.where(begun > 0, register, z[:, :1].expand_as(register))
+        seq = torch.cat([register, z], dim=1)  # (B, depth + L, inputs): position depth + p is z[:, p]
+        lagged = torch.cat([seq[:, HISTORY_DEPTH - lag : -lag] for lag in HISTORY_LAGS], dim=2)
+        q: torch.Tensor = self.body(lagged)
+        return q, (seq[None, :, -HISTORY_DEPTH:], torch.ones_like(begun[None, :, :, 0]))
 
 
 def make_network(config: NetworkConfig | str) -> QNetwork:

@@ -5,8 +5,8 @@ hundred rows, for thousands of steps. For inputs that small, a PyTorch module's 
 than its arithmetic (an ``nn.LSTM`` step of 8 rows: about 250 µs, the same step here: about 60 µs),
 so :class:`NetworkStep` runs the network's own weights as NumPy float32 matrix products instead. It
 computes the function :class:`~backchannel.learn.QNetwork` computes (the normalisation inside, the
-layers, PyTorch's LSTM gate order i, f, g, o), equal to it to float32 rounding (a test steps it
-against the network's forward over whole sequences).
+layers, PyTorch's LSTM gate order i, f, g, o; the history network's shift register), equal to it to
+float32 rounding (a test steps it against the network's forward over whole sequences).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from backchannel.errors import ParameterError
-from backchannel.learn._networks import QNetwork
+from backchannel.learn._networks import HISTORY_DEPTH, HISTORY_LAGS, QNetwork
 
 __all__ = ["NetworkStep"]
 
@@ -36,7 +36,7 @@ class NetworkStep:
         def dense(prefix: str) -> tuple[np.ndarray, np.ndarray]:
             return np.ascontiguousarray(weights[f"{prefix}.weight"].T), weights[f"{prefix}.bias"]
 
-        if self.kind == "linear":
+        if self.kind in ("linear", "history"):
             self.layers = [dense("body")]
         elif self.kind == "mlp":
             self.layers = [dense("body.0"), dense("body.2"), dense("body.4")]
@@ -46,24 +46,42 @@ class NetworkStep:
             self.w_hh = np.ascontiguousarray(weights["lstm.weight_hh_l0"].T)
             self.b = weights["lstm.bias_ih_l0"] + weights["lstm.bias_hh_l0"]
             self.layers = [dense("head.0"), dense("head.2")] if self.kind == "fc-lstm" else [dense("head")]
-        self.h = np.zeros((0, self.hidden), np.float32)
-        self.c = np.zeros((0, self.hidden), np.float32)
+        self.width = len(self.mean)
+        self.reset(0)
 
     @property
     def recurrent(self) -> bool:
-        return self.kind in ("fc-lstm", "lstm2")
+        return self.kind in ("fc-lstm", "lstm2", "history")
 
     def reset(self, n: int) -> None:
-        """N streams from a zero state."""
+        """N streams from a zero state (the history network: an empty register, a ring of its depth)."""
+        if self.kind == "history":
+            self.h = np.zeros((n, HISTORY_DEPTH, self.width), np.float32)
+            self.at = 0  # the ring's slot of the input one step back
+            self.begun = False
+            return
         self.h = np.zeros((n, self.hidden), np.float32)
         self.c = np.zeros((n, self.hidden), np.float32)
+
+    def _history(self, z: np.ndarray) -> np.ndarray:
+        """The history network's inputs of this step (N, lags * inputs); the ring then takes ``z``."""
+        if not self.begun:
+            self.h[:] = z[:, None]
+            self.begun = True
+        slots = [(self.at - lag + 1) % HISTORY_DEPTH for lag in HISTORY_LAGS]
+        lagged = self.h[:, slots].reshape(len(z), -1)
+        self.at = (self.at + 1) % HISTORY_DEPTH
+        self.h[:, self.at] = z
+        return lagged
 
     def step(self, states: np.ndarray) -> np.ndarray:
         """Q-values (N, actions) of one step's raw states (N, inputs); a recurrent network's memory advances."""
         x = (np.asarray(states, np.float32) - self.mean) / self.std
-        if self.recurrent:
-            if len(self.h) != len(x):
-                raise ParameterError(f"NetworkStep holds {len(self.h)} streams, stepped with {len(x)} rows")
+        if self.recurrent and len(self.h) != len(x):
+            raise ParameterError(f"NetworkStep holds {len(self.h)} streams, stepped with {len(x)} rows")
+        if self.kind == "history":
+            x = self._history(x)
+        elif self.recurrent:
             for w, b in self.pre:
                 x = np.maximum(x @ w + b, 0.0)
             gates = x @ self.w_ih + self.h @ self.w_hh + self.b

@@ -107,6 +107,8 @@ def train(
     config = config or TrainConfig()
     dev = set_up_torch(device, threads)
     root = Path(run)
+    if config.learner.kind == "onestep":
+        return _onestep_run(dataset_path, root, config, resume=resume)
     checkpoint_state = resumable(root, config) if resume else None
     if resume:
         remove_temporaries(root)  # a checked run of ours: what its killed writes left behind
@@ -176,6 +178,35 @@ def train(
         if checkpoint_state is None and not (root / "checkpoint").exists():
             remove_unstarted(root, fresh)  # a run that failed before its first checkpoint leaves nothing behind
         raise
+
+
+def _onestep_run(
+    dataset_path: str | os.PathLike[str], root: Path, config: TrainConfig, *, resume: bool
+) -> dict[str, Any]:
+    """The onestep learner's RUN (``learn/_onestep.py``), fitted in one go: ``fit.json`` holds what the fit
+    measured, ``metrics.csv`` one row, the checkpoint the fitted network. A resumed finished RUN of the same
+    config stays as it is; any other resume fits afresh (the fit is deterministic)."""
+    from backchannel.learn._onestep import fit_onestep
+
+    if resume and (root / "status.json").is_file() and (root / "config.json").is_file():
+        if json.loads((root / "config.json").read_text()) == json.loads(json.dumps(config.to_dict())):
+            status: dict[str, Any] = json.loads((root / "status.json").read_text())
+            return status
+    if not resume and root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")
+    started = time.perf_counter()
+    ds = Dataset(dataset_path)
+    train_split, test_split = checked_splits(ds, config)
+    fit = fit_onestep(ds, train_split, test_split, config.fold, seed=config.seed)
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(root / "config.json", json.dumps(config.to_dict(), indent=1, sort_keys=True) + "\n")
+    atomic_write_text(root / "fit.json", json.dumps(fit.measured, indent=1, sort_keys=True) + "\n")
+    samples = fit.measured["rows"]
+    row = metrics_row(fit.net, ds, train_split, test_split, config, samples, 1, 0.0, started)
+    tensors = {f"online.{k}": v for k, v in fit.net.state_dict().items()}
+    save_checkpoint(root, config, (samples, 1, "finished"), 0.0, np.random.default_rng(config.seed), [row], tensors)
+    extra = model_extra(config, dataset_path, ds, "finished", samples, agent_spec(ds, train_split))
+    return finish_run(root, fit.net, extra | {"fit": fit.measured}, samples, 1, "finished")
 
 
 def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any]:
