@@ -165,16 +165,10 @@ def linear(coef: np.ndarray) -> Scorer:
 
 
 def grouped_cv_ridge(z: np.ndarray, y: np.ndarray, group: np.ndarray, lams: tuple[float, ...]) -> float:
-    """The ridge penalty of least held-out squared error over 5 folds of whole trajectories."""
-    fold_of = np.random.default_rng(0).permutation(int(group.max()) + 1)[group] % 5
-    errors = []
-    for lam in lams:
-        err = 0.0
-        for k in range(5):
-            fit, held = fold_of != k, fold_of == k
-            err += float(((linear(ridge(z[fit], y[fit], lam))(z[held]) - y[held]) ** 2).sum())
-        errors.append(err)
-    return lams[int(np.argmin(errors))]
+    """The ridge penalty of least held-out squared error over 5 folds of whole trajectories (the toolkit's)."""
+    from backchannel.learn._onestep import grouped_lambda
+
+    return grouped_lambda(z, y, group, lams)
 
 
 def logistic(z: np.ndarray, y: np.ndarray, *, c: float = 0.05, weights: np.ndarray | None = None) -> Scorer:

@@ -34,7 +34,17 @@ from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
 from backchannel.learn._networks import HISTORY_LAGS, NetworkConfig, QNetwork
 
-__all__ = ["OnestepConfig", "OnestepFit", "Rows", "auc", "fit_onestep", "logistic", "ready_rows", "ridge"]
+__all__ = [
+    "OnestepConfig",
+    "OnestepFit",
+    "Rows",
+    "auc",
+    "fit_onestep",
+    "grouped_lambda",
+    "logistic",
+    "ready_rows",
+    "ridge",
+]
 
 
 @dataclass(frozen=True)
@@ -116,7 +126,7 @@ def _linear(coef: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.asarray(z @ coef[:-1].astype(np.float32) + coef[-1], np.float64)
 
 
-def _grouped_lambda(z: np.ndarray, y: np.ndarray, group: np.ndarray, lams: Sequence[float]) -> float:
+def grouped_lambda(z: np.ndarray, y: np.ndarray, group: np.ndarray, lams: Sequence[float]) -> float:
     """The ridge penalty of least held-out squared error over 5 folds of whole trajectories."""
     fold_of = np.random.default_rng(0).permutation(int(group.max()) + 1)[group] % 5
     errors = []
@@ -202,7 +212,7 @@ def fit_onestep(
     behaviour = logistic(train.z, on, c.c)
     baseline = ridge(train.z[off], train.outcome[off], c.baseline_lambda)
     advantage = train.outcome - _linear(baseline, train.z)
-    lam = _grouped_lambda(train.z[on], advantage[on], train.group[on], c.lambdas)
+    lam = grouped_lambda(train.z[on], advantage[on], train.group[on], c.lambdas)
     uplift = ridge(train.z[on], advantage[on], lam)
     spread = float(np.std(_linear(uplift, train.z[off])))
     score = behaviour + uplift / (c.beta * max(spread, 1e-12))

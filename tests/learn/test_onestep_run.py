@@ -1,0 +1,129 @@
+"""`train --model history --learner onestep` end to end on a dataset with a planted cue: the fit finds the cue
+a second back from the reward, and its RUN is evaluated, stepped, exported and served like any other run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from backchannel import ParameterError
+from backchannel.cli import cli
+from backchannel.config import FeatureConfig
+from backchannel.dataset import ArrayTrajectory, Dataset, dataset_from_arrays
+from backchannel.learn import LearnerConfig, TrainConfig, load_policy
+from backchannel.learn._networks import HISTORY_LAGS
+from backchannel.learn._step import NetworkStep
+
+STEPS, INPUTS, CUE = 6000, 209, 3  # 2.5 min a trajectory; the cue sounds in state column 3
+
+
+def trajectory(rng: np.random.Generator, session: str) -> ArrayTrajectory:
+    """Laughs (40 steps) at random, more often in the second after a 1 s cue; such an onset brings 4 events."""
+    states = rng.normal(size=(STEPS, INPUTS)).astype(np.float32)
+    cues = np.flatnonzero(rng.random(STEPS - 100) < 1 / 500)
+    cued = np.zeros(STEPS, bool)
+    for c in cues:
+        states[c : c + 40, CUE] += 3.0
+        cued[c + 41 : c + 81] = True  # 41 steps back lies inside the cue
+    actions = np.zeros(STEPS, np.int64)
+    events = np.zeros((STEPS, 6, 2), np.int64)
+    events[rng.random(STEPS) < 1 / 80, 0, 0] = 1  # mutual gaze, counted by the default reward
+    t = 0
+    while t < STEPS - 40:
+        if rng.random() < (0.05 if cued[t] else 0.004):
+            actions[t : t + 40] = 1
+            if cued[t]:
+                events[t + 5 : t + 9, 0, 0] = 1
+            t += 80
+        else:
+            t += 1
+    return ArrayTrajectory(states, actions, np.zeros(STEPS, np.float32), session, events=events)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    rng = np.random.default_rng(0)
+    trajectories = [trajectory(rng, f"S{s}") for s in (1, 2) for _ in range(4)]
+    # the toolkit's feature config, recorded so that the agent may load the run (its states are planted here)
+    return dataset_from_arrays(tmp_path_factory.mktemp("onestep") / "d", trajectories, features=FeatureConfig())
+
+
+@pytest.fixture(scope="module")
+def run(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("onestep-run") / "run"
+    args = ["train", str(dataset), "--model", "history", "--learner", "onestep", "--out", str(out)]
+    result = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_the_fit_hears_the_cue_a_second_back_and_records_what_it_measured(run: Path) -> None:
+    fit = json.loads((run / "fit.json").read_text())
+    assert fit["onsets"] > 20 and 0.5 < fit["behaviour_auc_test"] <= 1.0
+    assert json.loads((run / "status.json").read_text())["status"] == "finished"
+    weight = load_policy(run).body.weight.detach().numpy()  # type: ignore[union-attr]
+    assert np.all(weight[0] == 0)  # Q(none) = 0: the advantage is the score
+    per_lag = np.abs(weight[1].reshape(len(HISTORY_LAGS), INPUTS))
+    assert np.unravel_index(per_lag.argmax(), per_lag.shape) == (1, CUE)  # 41 steps back, the cue's column
+
+
+def test_greedy_acts_at_the_share_of_the_fitted_ready_rows(run: Path, dataset: Path) -> None:
+    from backchannel.actions import ActionModel
+    from backchannel.learn._onestep import OnestepConfig, ready_rows
+
+    ds, split = Dataset(dataset), Dataset(dataset).split(0, "train")
+    model = ActionModel.fit(np.asarray(ds.actions[Dataset.rows(split)]), np.array([t.length for t in split]))
+    mean, std = (np.asarray(v, np.float32) for v in ds.normalization(0))
+    rows = ready_rows(ds, split, model, mean, std, OnestepConfig(), np.random.default_rng(0))  # the fit's rows
+    with torch.no_grad():
+        q = load_policy(run).body(torch.from_numpy(rows.z)).numpy()  # type: ignore[operator]
+    share = json.loads((run / "fit.json").read_text())["config"]["share"]
+    assert abs(np.mean(q[~rows.onset, 1] > 0) - share) <= 1.5 / (~rows.onset).sum()
+
+
+def test_stepped_one_step_at_a_time_it_equals_the_stateful_pass(run: Path, dataset: Path) -> None:
+    from backchannel.evaluate._targets import q_values
+
+    ds = Dataset(dataset)
+    split = ds.split(0, "test")
+    net = load_policy(run)
+    whole = q_values(net, ds, split[:2])
+    x = np.stack([np.asarray(ds.states[t.rows]) for t in split[:2]], axis=1)  # (T, 2 streams, inputs)
+    stepper = NetworkStep(net)
+    stepper.reset(2)
+    stepped = np.stack([stepper.step(x[t]) for t in range(len(x))], axis=1)  # (2, T, 2)
+    assert np.abs(stepped.reshape(-1, 2) - whole).max() < 1e-4
+
+
+def test_evaluate_and_export_take_the_run(run: Path, dataset: Path, tmp_path: Path) -> None:
+    from backchannel.agent import export_onnx, load_agent_model
+
+    evaluation = tmp_path / "eval"
+    args = ["evaluate", str(run), "--dataset", str(dataset), "--fold", "0", "--out", str(evaluation)]
+    args += ["--fractions", "0.02", "--bootstrap", "20", "--fqe-updates", "0", "--onset-model", "constant"]
+    result = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    results = json.loads((evaluation / "results.json").read_text())
+    assert set(results["runs"]["run"]["policies"]) == {"greedy", "rate-0.02"}
+    assert results["selected"]["run"] == "run"
+    report = export_onnx(run, tmp_path / "m.onnx", check_steps=200)  # stepped with state against PyTorch
+    assert report["recurrent"] and report["max_abs_difference"] <= 1e-5
+    onnx_side = load_agent_model(tmp_path / "m.onnx").backend
+    onnx_side.reset(1)
+    x = np.array(Dataset(dataset).states[:300], np.float32)
+    with torch.no_grad():
+        batch = load_policy(run)(torch.from_numpy(x)[None])[0][0].numpy()
+    stepped = np.concatenate([onnx_side.step(x[t : t + 1]) for t in range(300)])
+    assert np.abs(stepped - batch).max() < 1e-4
+
+
+def test_the_history_model_and_the_onestep_learner_go_together() -> None:
+    with pytest.raises(ParameterError, match="--model history --learner onestep"):
+        TrainConfig(model="mlp", learner=LearnerConfig(kind="onestep"))
+    with pytest.raises(ParameterError, match="--model history --learner onestep"):
+        TrainConfig(model="history")
