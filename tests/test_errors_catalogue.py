@@ -1512,17 +1512,19 @@ def _(m: Materials, tmp: Path) -> Setup:
     return Setup(["beyond-laughs", "--out", str(tmp / "f")], tmp / "f")
 
 
-@case("beyond-laughs-out-other", "beyond-laughs", "--out holds something else", "holds no beyond-laughs")
+@case("beyond-laughs-out-other", "beyond-laughs", "--out holds something else", "holds no reproduce experiment")
 def _(m: Materials, tmp: Path) -> Setup:
     (tmp / "other").mkdir()
     (tmp / "other" / "notes.txt").write_text("keep\n")
     return Setup(["beyond-laughs", "--out", str(tmp / "other")], tmp / "other", tmp / "other")
 
 
-@case("reproduce-kinds-not-sim", "reproduce", "--kinds with a corpus of files", "built-in simulated world only")
+@case(
+    "reproduce-kinds-not-sim", "reproduce", "--experiment kinds with a corpus of files", "built-in simulated world only"
+)
 def _(m: Materials, tmp: Path) -> Setup:
-    args = ["reproduce", "--corpus", str(m.corpus), "--kinds", "--out", str(tmp / "r")]
-    return Setup(args, "--kinds", tmp / "r")
+    args = ["reproduce", "--corpus", str(m.corpus), "--experiment", "kinds", "--out", str(tmp / "r")]
+    return Setup(args, "--experiment kinds", tmp / "r")
 
 
 @case("report-not-a-report", "report", "REPORT is no report folder", "")

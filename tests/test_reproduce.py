@@ -1,5 +1,6 @@
 """``reproduce`` end to end on a tiny simulated corpus: every stage, the report, resuming, and
-resuming after kill -9 to the same bytes."""
+resuming after kill -9 to the same bytes; the experiment of several kinds the same way, its laugh-only
+policies and oracles replayed beside, its picks deployed, every command of both reports run as printed."""
 
 from __future__ import annotations
 
@@ -9,12 +10,12 @@ import os
 import re
 import shlex
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
 
-from backchannel.report import MODELS, ReproduceConfig, reproduce
+from backchannel.report import KIND_MODELS, MODELS, KindsExperiment, ReproduceConfig, reproduce
 
 from cli_runner import run
 from tree import kill_when, python, snapshot
@@ -31,6 +32,16 @@ CONFIG = ReproduceConfig(
     deployed_dialogs=1,
     models=tuple(m for m in MODELS if m.name in ("mlp", "fc-lstm-80", "supervised", "mlp-cql")),
 )
+
+KIND_RUNS = tuple(m for m in KIND_MODELS if m.name in ("double-dqn", "supervised-decision"))
+KINDS = replace(
+    CONFIG,
+    experiments=("kinds",),
+    kinds=KindsExperiment(
+        dialogs=10, minutes=1.0, folds=(0,), samples=2048, models=KIND_RUNS, truth_per_trajectory=2, deployed_dialogs=3
+    ),
+)
+"""the experiment of several kinds alone: a step and a decision-transition learner on both datasets"""
 
 _COMPUTE_TIME = re.compile(r" Wall time per stage, summed over .*? in all [0-9.]+ min\.")
 
@@ -125,7 +136,7 @@ def test_reproduce_runs_end_to_end_and_resumes(finished: Finished, capsys: pytes
     evaluations = stages - {"corpus", "dataset", "training"}
     assert {"corpus", "dataset", "training"} <= stages
     side_by_side = {"evaluation (folds side by side)"}  # on more than one core
-    assert evaluations in (side_by_side, {"evaluation (with ground truth)", "evaluation, paper's protocol"})
+    assert evaluations in (side_by_side, {"evaluation eval (with ground truth)", "evaluation eval-paper"})
     assert set(timings["cpu"]) == stages and timings["cpu"]["training"] > 0  # the cores kept busy, per stage
     assert "summed over 2 invocations" in (root / "report.md").read_text()
     with pytest.raises(Exception, match="another experiment"):
@@ -163,6 +174,32 @@ def test_killed_reproduce_resumes_to_the_same_bytes(finished: Finished) -> None:
     assert _outputs(root) == finished.outputs
 
 
+def _run_every_command(root: Path, capsys: pytest.CaptureFixture[str]) -> list[str]:
+    """Each "Recompute" line of report.md and the intro's reproduce line, with REPORT replaced by the
+    report's folder, run as printed; returns them."""
+    blocks = re.findall(r"Recompute:\n\n```\n(.*?)\n```", (root / "report.md").read_text(), flags=re.S)
+    lines = list(dict.fromkeys(line for block in blocks for line in block.splitlines()))
+    intro = (root / "report.md").read_text().split("\n")[2]
+    lines.append(re.search(r"`(backchannel reproduce [^`]*)`", intro).group(1))  # type: ignore[union-attr]
+    for line in lines:
+        assert "REPORT" in line or line.startswith("backchannel report"), line
+        code, _, err = run(capsys, *shlex.split(line.replace("REPORT", str(root)))[1:])
+        assert code == 0, f"{line}\n{err}"
+    return lines
+
+
+def _same_json(a: Path, b: Path) -> bool:
+    return json.dumps(json.loads(a.read_text()), sort_keys=True) == json.dumps(
+        json.loads(b.read_text()), sort_keys=True
+    )
+
+
+def _same_metrics(ours: Path, theirs: Path) -> bool:
+    """The same metrics.csv rows, all but the clock."""
+    rows = [[r.split(",")[:7] for r in p.read_text().splitlines()] for p in (ours, theirs)]
+    return rows[0] == rows[1]
+
+
 @pytest.mark.slow
 def test_every_command_the_report_prints_runs_as_printed_and_gives_its_numbers(
     finished: Finished, capsys: pytest.CaptureFixture[str]
@@ -172,21 +209,92 @@ def test_every_command_the_report_prints_runs_as_printed_and_gives_its_numbers(
     root = finished.base  # where the experiment ran: its dataset knows its corpus there
     if not (root / "index.html").exists():
         shutil.copytree(finished.whole, root)
-    blocks = re.findall(r"Recompute:\n\n```\n(.*?)\n```", (root / "report.md").read_text(), flags=re.S)
-    lines = list(dict.fromkeys(line for block in blocks for line in block.splitlines()))
+    lines = _run_every_command(root, capsys)
     assert any(line.startswith("backchannel train ") for line in lines)
     assert any(line.startswith("backchannel evaluate ") and "--truth" in line for line in lines)
-    intro = (root / "report.md").read_text().split("\n")[2]
-    lines.append(re.search(r"`(backchannel reproduce [^`]*)`", intro).group(1))  # type: ignore[union-attr]
-    for line in lines:
-        assert "REPORT" in line or line.startswith("backchannel report"), line
-        code, _, err = run(capsys, *shlex.split(line.replace("REPORT", str(root)))[1:])
-        assert code == 0, f"{line}\n{err}"
-    original = json.loads((root / "work" / "eval" / "fold0" / "results.json").read_text())
-    again = json.loads((root / "recomputed" / "eval" / "fold0" / "results.json").read_text())
-    assert json.dumps(again, sort_keys=True) == json.dumps(original, sort_keys=True)
+    assert _same_json(root / "recomputed" / "eval" / "fold0" / "results.json", root / "work/eval/fold0/results.json")
     for spec in CONFIG.models:  # trained alone as printed, as in the experiment's stacks
-        ours = (root / "recomputed" / "runs" / "fold0" / spec.name / "metrics.csv").read_text().splitlines()
-        theirs = (root / "work" / "runs" / "fold0" / spec.name / "metrics.csv").read_text().splitlines()
-        assert [r.split(",")[:7] for r in ours] == [r.split(",")[:7] for r in theirs], spec.name  # all but the clock
+        ours, theirs = (root / part / "runs" / "fold0" / spec.name / "metrics.csv" for part in ("recomputed", "work"))
+        assert _same_metrics(ours, theirs), spec.name
     shutil.rmtree(root / "recomputed")
+
+
+@pytest.fixture(scope="module")
+def kinds(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("kinds") / "r"
+    reproduce(root, config=KINDS)
+    return root
+
+
+def _gain(truth: dict[str, float], behaviour: dict[str, float]) -> str:
+    """The report's cell of a true gain on the same windows, from results.json (a reference written here)."""
+    gain, half = truth["value"] - behaviour["value"], 1.96 * truth["sem"]
+    return f"{gain:+.2f} [{gain - half:+.2f}, {gain + half:+.2f}]"
+
+
+@pytest.mark.slow
+def test_the_experiment_of_several_kinds_is_the_same_pipeline(kinds: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Its stages in REPORT/work/kinds: both datasets, both learners on each, the laugh-only candidates (each
+    laugh run's greedy and best rate policy) and the oracles replayed beside the policies of several kinds,
+    the picks deployed; the report's table from those records; a rerun recomputes nothing."""
+    home = kinds / "work" / "kinds"
+    results = json.loads((home / "eval" / "fold0" / "results.json").read_text())
+    laughs = json.loads((home / "eval-laugh" / "fold0" / "results.json").read_text())
+    names = {m.name for m in KINDS.kinds.models}
+    assert set(results["runs"]) == names | {"reference"} and set(laughs["runs"]) == names
+    assert results["actions"] == ["none", "laugh", "nod", "head_shake", "smile", "verbal"]
+    assert laughs["actions"] == ["none", "laugh"] and not (kinds / "work" / "eval").exists()  # no paper's
+    assert all("truth" in p for r in results["runs"].values() for p in r["policies"].values())
+    expected = set()
+    for name, entry in laughs["runs"].items():
+        rates = [(p["estimates"]["causal_wis"], k) for k, p in entry["policies"].items() if p["kind"] == "rate"]
+        supported = [x for x in rates if x[0].get("supported", True)] or rates
+        expected |= {
+            f"laughs only: {name} greedy",
+            f"laughs only: {name} {max(supported, key=lambda x: x[0]['value'])[1]}",
+        }
+    extra = results["extra_truth"]
+    assert {k for k in extra if k.startswith("laughs only: ")} == expected
+    assert {"oracle: 5 kinds", "oracle: laughs only", "oracle timing, wrong kind"} <= set(extra)
+    best = max(expected, key=lambda k: extra[k]["value"])
+    deployed = json.loads((home / "deploy" / "fold0.json").read_text())
+    assert deployed["laughs only"]["run"] == best and deployed["oracle"]["dialogs"] == KINDS.kinds.deployed_dialogs
+    for d in deployed.values():  # paired with the behaviour on the same dialogs: one behaviour value
+        assert d["behaviour_value"] == deployed["oracle"]["behaviour_value"]
+        assert (
+            abs(d["gain"] - (d["value"] - d["behaviour_value"])) < 1e-9 and d["gain_low"] < d["gain"] < d["gain_high"]
+        )
+    report = (kinds / "report.md").read_text()
+    assert "## Beyond laughs: the selected policy of several kinds" in report and "figures/kinds_truth.png" in report
+    row = next(line for line in report.splitlines() if line.startswith("| 0 |"))
+    b = results["behavior"]["truth"]
+    assert _gain(extra[best], b) in row and best.removeprefix("laughs only: ") in row
+    if results["selected"] is not None:
+        s = results["selected"]
+        assert (
+            f"{s['run']} / {s['policy']}" in row
+            and _gain(results["runs"][s["run"]]["policies"][s["policy"]]["truth"], b) in row
+        )
+    before = (home / "eval" / "fold0" / "results.json").stat().st_mtime_ns
+    reproduce(kinds, config=KINDS)
+    assert (home / "eval" / "fold0" / "results.json").stat().st_mtime_ns == before
+
+
+@pytest.mark.slow
+def test_every_command_of_the_kinds_report_runs_as_printed(kinds: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The kinds report's commands run as printed: the step learners retrain to the same metrics, the
+    laugh-only evaluation to the same numbers; the one of several kinds runs (its replays beside are the
+    experiment's own: only ``reproduce`` recomputes them)."""
+    lines = _run_every_command(kinds, capsys)
+    assert "--experiment kinds" in lines[-1] and any(" --truth " in line for line in lines)
+    fold = ("eval-laugh", "fold0", "results.json")
+    assert _same_json(kinds / "recomputed" / "kinds" / Path(*fold), kinds / "work" / "kinds" / Path(*fold))
+    trained = [line for line in lines if line.startswith("backchannel train ")]
+    assert len(trained) == 2  # double-dqn on both datasets; supervised-decision has no train option
+    for folder in ("runs/fold0/double-dqn", "runs-laugh/fold0/double-dqn"):
+        assert _same_metrics(
+            kinds / "recomputed" / "kinds" / folder / "metrics.csv", kinds / "work" / "kinds" / folder / "metrics.csv"
+        )
+    again = json.loads((kinds / "recomputed" / "kinds" / "eval" / "fold0" / "results.json").read_text())
+    assert set(again["runs"]) == {m.name for m in KINDS.kinds.models} | {"reference"}
+    shutil.rmtree(kinds / "recomputed")

@@ -927,7 +927,13 @@ def export_command(run: Path, fmt: str, out: Path) -> None:
 @click.option(
     "--workers", type=int, default=None, help="Processes (default: all cores); the report does not depend on it."
 )
-@click.option("--kinds", is_flag=True, help="Add the experiment of five backchannel kinds (beyond laughs).")
+@click.option(
+    "--experiment",
+    type=click.Choice(["paper", "kinds", "all"]),
+    default=None,
+    help="paper: laughs, the paper's models (the default); kinds: five backchannel kinds beside laughs alone; all.",
+)
+@click.option("--kinds", is_flag=True, hidden=True, help="Deprecated: --experiment all.")
 @click.option(
     "--config",
     "config_file",
@@ -937,9 +943,17 @@ def export_command(run: Path, fmt: str, out: Path) -> None:
 )
 @_ray_option
 def reproduce_command(
-    corpus: str, quick: bool, out: Path, workers: int | None, kinds: bool, config_file: Path | None
+    corpus: str,
+    quick: bool,
+    out: Path,
+    workers: int | None,
+    experiment: str | None,
+    kinds: bool,
+    config_file: Path | None,
 ) -> None:
-    """The paper's whole experiment: dataset, 5 folds x every model, evaluation, ground truth, the report."""
+    """The experiments, end to end: dataset, 5 folds x every model, evaluation, ground truth, the report."""
+    import dataclasses
+
     from backchannel.report import ReproduceConfig, reproduce
 
     if config_file is not None and quick:
@@ -948,39 +962,36 @@ def reproduce_command(
         config = ReproduceConfig.from_toml(config_file)
     else:
         config = ReproduceConfig.quick(corpus) if quick else ReproduceConfig.full()
+    chosen = experiment or ("all" if kinds else None)
+    if chosen is not None:
+        named = {"paper": ("paper",), "kinds": ("kinds",), "all": ("paper", "kinds")}[chosen]
+        config = dataclasses.replace(config, experiments=named)
     _check_workers(workers)
     index = reproduce(
-        out,
-        corpus=corpus,
-        config=config,
-        log=lambda m: click.echo(m, err=True),
-        progress=True,
-        workers=workers,
-        kinds=kinds,
+        out, corpus=corpus, config=config, log=lambda m: click.echo(m, err=True), progress=True, workers=workers
     )
     click.echo(f"wrote {index} and {out / 'report.md'}", err=True)
 
 
 @cli.command("beyond-laughs")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="Folder (rerun to resume).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="REPORT folder (rerun to resume).")
 @click.option("--quick", is_flag=True, help="A small world and short runs, 2 folds: the whole section in minutes.")
 @click.option("--workers", type=int, default=None, help="Processes (default: all cores).")
 @_ray_option
 def beyond_laughs_command(out: Path, quick: bool, workers: int | None) -> None:
-    """More than laughs: policies choosing among laugh, nod, head shake, smile and "mm-hmm", end to end.
+    """Deprecated (kept for one release): ``reproduce --experiment kinds``, the same experiment.
 
-    The simulated world of five kinds, datasets of five kinds and of laughs alone, the same learners on
-    both, every K-kind policy estimated off-policy with its truth on the same windows beside the
-    laugh-only policies and the oracles, the headline policies deployed; writes OUT/beyond_laughs.md.
+    Policies choosing among laugh, nod, head shake, smile and "mm-hmm" in the simulated world of five
+    kinds, beside laughs alone; writes OUT/report.md and OUT/index.html.
     """
     import dataclasses
 
-    from backchannel.report._kinds import QUICK_KINDS, BeyondLaughsConfig, beyond_laughs
+    from backchannel.report import ReproduceConfig, reproduce
 
     _check_workers(workers)
-    config = dataclasses.replace(QUICK_KINDS if quick else BeyondLaughsConfig(), workers=workers)
-    path = beyond_laughs(out, config, log=lambda m: click.echo(m, err=True), progress=True)
-    click.echo(f"wrote {path}", err=True)
+    config = dataclasses.replace(ReproduceConfig.quick() if quick else ReproduceConfig.full(), experiments=("kinds",))
+    index = reproduce(out, config=config, log=lambda m: click.echo(m, err=True), progress=True, workers=workers)
+    click.echo(f"wrote {index} and {out / 'report.md'}", err=True)
 
 
 @cli.command("report")

@@ -1,7 +1,9 @@
-"""The paper's experiment as data: its runs, its size, and the settings and commands of each stage.
+"""The experiments as data: the paper's (laughs) and the one of several kinds, their runs, sizes, stages.
 
-``reproduce`` runs what this module describes and ``render_report`` prints the commands it gives, so
-a report's "Recompute" lines are the very settings its numbers were made with.
+``ReproduceConfig.plan`` gives each chosen experiment as an :class:`Experiment` (a world, the datasets
+built from its corpus, the runs trained on each, their evaluations); ``reproduce`` runs its stages once
+per experiment and ``render_report`` prints the commands it gives, so a report's "Recompute" lines are
+the very settings its numbers were made with.
 """
 
 from __future__ import annotations
@@ -12,11 +14,23 @@ from dataclasses import dataclass
 from typing import Any
 
 from backchannel._records import read_toml, to_toml
-from backchannel.actions import ActionsConfig
+from backchannel.actions import ACTION_KINDS, ActionsConfig
+from backchannel.dataset import DatasetConfig
+from backchannel.errors import ParameterError
 from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig
 from backchannel.learn import LearnerConfig, TrainConfig
+from backchannel.sim import SimConfig
 
-__all__ = ["MODELS", "ReproduceConfig", "RunSpec", "train_command"]
+__all__ = [
+    "KIND_MODELS",
+    "MODELS",
+    "Experiment",
+    "KindsExperiment",
+    "ReproduceConfig",
+    "RunSpec",
+    "Stage",
+    "train_command",
+]
 
 
 @dataclass(frozen=True)
@@ -28,7 +42,9 @@ class RunSpec:
     learner: str
     seq_len: int = 80
     section: str = "paper"
-    """paper: the paper's models; conservative: the learners the paper did not have"""
+    """paper: the paper's models; conservative: the learners the paper did not have; kinds: several kinds"""
+    transitions: str = "step"
+    """step, or decision: the decision transitions of bouts (the semi-MDP; feed-forward networks)"""
 
     @property
     def recurrent(self) -> bool:
@@ -52,6 +68,82 @@ MODELS = (
     RunSpec("fc-lstm-80-cql", "fc-lstm", "cql", 80, section="conservative"),
     RunSpec("fc-lstm-80-bcq", "fc-lstm", "bcq", 80, section="conservative"),
 )
+
+KIND_MODELS = (
+    RunSpec("supervised", "supervised", "dqn", section="kinds"),
+    RunSpec("double-dqn", "mlp", "double-dqn", section="kinds"),
+    RunSpec("cql", "mlp", "cql", section="kinds"),
+    RunSpec("supervised-decision", "supervised", "dqn", section="kinds", transitions="decision"),
+    RunSpec("double-dqn-decision", "mlp", "double-dqn", section="kinds", transitions="decision"),
+)
+
+
+@dataclass(frozen=True)
+class KindsExperiment:
+    """The size of the experiment of several kinds: the simulated world of five kinds (docs/kinds.md),
+    a dataset of the five and one of laughs alone from its corpus, the same learners on both."""
+
+    dialogs: int = 60
+    minutes: float = 3.0
+    folds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    samples: int = 1_000_000
+    models: tuple[RunSpec, ...] = KIND_MODELS
+    truth_per_trajectory: int = 8
+    deployed_dialogs: int = 20
+    """new dialogs of new persons over which the selected policy and the best laugh-only one are deployed"""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One evaluation of every fold of an experiment: ``folder``/foldK of the runs trained on ``dataset``."""
+
+    folder: str
+    dataset: str
+    config: EvaluateConfig
+    truth_folds: tuple[int, ...] = ()
+    baseline: str = ""
+    """the stage (its folder) whose laugh-only policies are replayed beside these, with the oracles"""
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One experiment as ``reproduce`` runs it, in ``REPORT/work/<folder>``: a world (None: a corpus of
+    one's own), the datasets built from its corpus, the runs trained on each, their evaluations."""
+
+    name: str
+    folder: str
+    world: SimConfig | None
+    datasets: tuple[tuple[str, DatasetConfig], ...]
+    models: tuple[RunSpec, ...]
+    folds: tuple[int, ...]
+    samples: int
+    eval_every: int
+    stages: tuple[Stage, ...]
+    deployed_dialogs: int = 0
+    """several kinds: the selected policy and the best laugh-only one deployed over this many new dialogs"""
+    lr: float = 3e-4
+    target_sync_samples: int = 25_600
+    seed: int = 0
+
+    @staticmethod
+    def runs(dataset: str) -> str:
+        """The folder of the runs trained on ``dataset``: ``runs``, or ``runs-laugh`` for ``dataset-laugh``."""
+        return "runs" + dataset.removeprefix("dataset")
+
+    def train_config(self, spec: RunSpec, fold: int) -> TrainConfig:
+        """How ``spec`` is trained on ``fold``."""
+        return TrainConfig(
+            model=spec.model,  # type: ignore[arg-type]
+            learner=LearnerConfig(kind=spec.learner),  # type: ignore[arg-type]
+            fold=fold,
+            samples=self.samples,
+            seq_len=spec.seq_len,
+            lr=self.lr,
+            target_update=spec.target_update(self.target_sync_samples),
+            eval_every=self.eval_every,
+            transitions=spec.transitions,  # type: ignore[arg-type]
+            seed=self.seed,
+        )
 
 
 @dataclass(frozen=True)
@@ -80,6 +172,9 @@ class ReproduceConfig:
     """fitted-Q evaluation of each greedy policy, for the doubly robust estimator"""
     models: tuple[RunSpec, ...] = MODELS
     seed: int = 0
+    experiments: tuple[str, ...] = ("paper",)
+    """paper (laughs, the paper's models) and/or kinds (five kinds beside laughs alone: ``kinds``)"""
+    kinds: KindsExperiment = KindsExperiment()
 
     @classmethod
     def full(cls) -> ReproduceConfig:
@@ -102,17 +197,23 @@ class ReproduceConfig:
             truth_folds=(0,),
             deployed_dialogs=1,
             fqe_updates=800,
+            kinds=KindsExperiment(
+                dialogs=20, minutes=1.5, folds=(0, 1), samples=100_000, truth_per_trajectory=4, deployed_dialogs=8
+            ),
         )
 
     def command(self, corpus: str, out: str) -> str:
         """The ``backchannel reproduce`` line of this experiment (``--config`` for a size of one's own)."""
-        if self == ReproduceConfig.quick(corpus):
+        sized = dataclasses.replace(self, experiments=("paper",))
+        if sized == ReproduceConfig.quick(corpus):
             size = " --quick"
-        elif self == ReproduceConfig.full():
+        elif sized == ReproduceConfig.full():
             size = ""
         else:
-            size = f" --config {out}/work/reproduce.toml"
-        return f"backchannel reproduce --corpus {corpus}{size} --out {out}"
+            return f"backchannel reproduce --corpus {corpus} --config {out}/work/reproduce.toml --out {out}"
+        named: dict[tuple[str, ...], str] = {("paper",): "", ("kinds",): " --experiment kinds"}
+        chosen = named.get(self.experiments, " --experiment all")
+        return f"backchannel reproduce --corpus {corpus}{size}{chosen} --out {out}"
 
     def to_toml(self) -> str:
         return to_toml(self)
@@ -124,18 +225,71 @@ class ReproduceConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
-    def train_config(self, spec: RunSpec, fold: int) -> TrainConfig:
-        """How ``spec`` is trained on ``fold``."""
-        return TrainConfig(
-            model=spec.model,  # type: ignore[arg-type]
-            learner=LearnerConfig(kind=spec.learner),  # type: ignore[arg-type]
-            fold=fold,
-            samples=self.samples,
-            seq_len=spec.seq_len,
-            lr=self.lr,
-            target_update=spec.target_update(self.target_sync_samples),
-            eval_every=self.eval_every,
-            seed=self.seed,
+    def plan(self, corpus: str = "sim") -> tuple[Experiment, ...]:
+        """The chosen experiments, in order (the one of several kinds runs on the simulated world only)."""
+        if "kinds" in self.experiments and corpus != "sim":
+            raise ParameterError(
+                f"--experiment kinds: runs on the built-in simulated world only (--corpus sim), not {corpus}"
+            )
+        unknown = sorted(set(self.experiments) - {"paper", "kinds"})
+        if unknown:
+            raise ParameterError(f"ReproduceConfig.experiments: unknown {unknown}; known: paper, kinds")
+        common: dict[str, Any] = {"lr": self.lr, "target_sync_samples": self.target_sync_samples, "seed": self.seed}
+        found = []
+        if "paper" in self.experiments:
+            protocol = Stage("eval-paper", "dataset", self.paper_protocol())
+            stage = Stage("eval", "dataset", self.evaluation(), self.truth_folds if corpus == "sim" else ())
+            world = SimConfig(dialogs=self.dialogs, minutes=self.minutes) if corpus == "sim" else None
+            stages = (stage, protocol)
+            paper = Experiment(
+                "paper",
+                "",
+                world,
+                (("dataset", DatasetConfig()),),
+                self.models,
+                self.folds,
+                self.samples,
+                self.eval_every,
+                stages,
+                **common,
+            )
+            found.append(paper)
+        if "kinds" in self.experiments:
+            k = self.kinds
+            many = DatasetConfig(kinds=ActionsConfig(actions=ACTION_KINDS))
+            laughs = Stage("eval-laugh", "dataset-laugh", self.kinds_evaluation(truth=False))
+            stage = Stage("eval", "dataset", self.kinds_evaluation(truth=True), k.folds, baseline="eval-laugh")
+            world = SimConfig(kinds=ACTION_KINDS, dialogs=k.dialogs, minutes=k.minutes)
+            datasets = (("dataset", many), ("dataset-laugh", DatasetConfig()))
+            found.append(
+                Experiment(
+                    "kinds",
+                    "kinds",
+                    world,
+                    datasets,
+                    k.models,
+                    k.folds,
+                    k.samples,
+                    k.samples,
+                    (laughs, stage),
+                    k.deployed_dialogs,
+                    **common,
+                )
+            )
+        return tuple(found)
+
+    def kinds_evaluation(self, *, truth: bool) -> EvaluateConfig:
+        """Several kinds: the shares swept and replayed, no doubly robust estimator; laughs alone (no
+        truth): the candidates, estimated only."""
+        shares = (0.02, 0.05, 0.1, 0.3)
+        return EvaluateConfig(
+            fractions=shares,
+            estimators=("causal_wis", "trajectory_wis", "step_wis", "behavior_value"),
+            references=truth,
+            compare_oracle=False,
+            truth_per_trajectory=self.kinds.truth_per_trajectory,
+            truth_fractions=shares if truth else (),
+            deployed_dialogs=0,
         )
 
     def evaluation(self) -> EvaluateConfig:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from backchannel._io import atomic_write_text
 
-__all__ = ["Commands", "Figure", "Section", "Table", "write_page"]
+__all__ = ["Commands", "Figure", "Section", "Table", "columns", "write_page"]
 
 
 @dataclass(frozen=True)
@@ -25,6 +25,11 @@ class Table:
         head = "".join(f"<th>{html.escape(h)}</th>" for h in self.header)
         body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in self.rows)
         return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def columns(header: str) -> tuple[str, ...]:
+    """A table's header from its column names written as one line, ``"fold | policy | ..."``."""
+    return tuple(name.strip() for name in header.split(" | "))
 
 
 @dataclass(frozen=True)

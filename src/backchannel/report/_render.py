@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import shutil
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,9 @@ from backchannel._io import atomic_write
 from backchannel.config import config_from_dict
 from backchannel.errors import CheckpointError
 from backchannel.evaluate import (
+    Deployment,
     Evaluation,
+    OPEResult,
     PolicyResult,
     TruthResult,
     load_results,
@@ -32,9 +35,12 @@ from backchannel.evaluate import (
     spearman_ceiling,
     truth_table,
 )
-from backchannel.report._experiment import ReproduceConfig, RunSpec, train_command
+from backchannel.learn import TrainConfig
+from backchannel.report._baselines import LAUGHS, best_laugh_only
+from backchannel.report._experiment import Experiment, ReproduceConfig, RunSpec, train_command
 from backchannel.report._figures import curves, line_figure, plot_truth
-from backchannel.report._page import Commands, Figure, Section, Table, write_page
+from backchannel.report._page import Commands, Figure, Section, Table, columns, write_page
+from backchannel.sim import SimConfig
 
 __all__ = ["PAPER", "render_report"]
 
@@ -44,9 +50,23 @@ PAPER = {"fc-lstm-80": 30.7, "mlp": 24.8, "batch data": 21.47}
 TITLE = "Batch recurrent Q-learning for backchannel generation: reproduction"
 
 
+def _stamp(root: Path) -> tuple[ReproduceConfig, str]:
+    """The config and corpus that ``reproduce`` stamped into ``REPORT/work/experiment.json``."""
+    stamp = root / "work" / "experiment.json"
+    if not stamp.exists():
+        raise CheckpointError(f"{root}: no experiment here (work/experiment.json is missing)")
+    experiment = json.loads(stamp.read_text())
+    return config_from_dict(ReproduceConfig, experiment["config"], f"{stamp}: config"), str(experiment["corpus"])
+
+
+def _folds(folder: Path) -> tuple[int, ...]:
+    """The folds evaluated in ``folder`` (its foldK/results.json)."""
+    return tuple(sorted(int(p.name[4:]) for p in folder.glob("fold*") if (p / "results.json").exists()))
+
+
 @dataclass(frozen=True)
 class _Experiment:
-    """What one REPORT holds: the experiment's config and corpus, and every fold's evaluation."""
+    """The paper's experiment in a REPORT: its config and corpus, and every fold's evaluation."""
 
     root: Path
     config: ReproduceConfig
@@ -57,20 +77,16 @@ class _Experiment:
     """the same folds under the paper's own protocol (None when not all were evaluated)"""
 
     @classmethod
-    def read(cls, root: Path) -> _Experiment:
+    def read(cls, root: Path, config: ReproduceConfig, corpus: str) -> _Experiment | None:
         work = root / "work"
-        if not (work / "experiment.json").exists():
-            raise CheckpointError(f"{root}: no experiment here (work/experiment.json is missing)")
-        experiment = json.loads((work / "experiment.json").read_text())
-        config = config_from_dict(ReproduceConfig, experiment["config"], f"{work / 'experiment.json'}: config")
-        folds = tuple(sorted(int(p.name[4:]) for p in (work / "eval").glob("fold*") if (p / "results.json").exists()))
+        folds = _folds(work / "eval")
         if not folds:
-            raise CheckpointError(f"{root}: no fold has been evaluated yet; run reproduce first")
+            return None
         paper = [work / "eval-paper" / f"fold{k}" for k in folds]
         return cls(
             root,
             config,
-            str(experiment.get("corpus", "sim")),
+            corpus,
             folds,
             tuple(load_results(work / "eval" / f"fold{k}") for k in folds),
             tuple(load_results(p) for p in paper) if all((p / "results.json").exists() for p in paper) else None,
@@ -86,22 +102,61 @@ class _Experiment:
     def has_truth(self, fold: int) -> bool:
         return self.corpus == "sim" and fold in self.config.truth_folds
 
+    def train_config(self, spec: RunSpec, fold: int) -> TrainConfig:
+        return dataclasses.replace(self.config, experiments=("paper",)).plan(self.corpus)[0].train_config(spec, fold)
+
+
+@dataclass(frozen=True)
+class _Kinds:
+    """The experiment of several kinds in a REPORT (``work/kinds``): per fold, the evaluation of several
+    kinds (with the laugh-only policies and the oracles replayed beside), the one of laughs alone, and the
+    deployments of the selected policy, the best laugh-only one and the oracle."""
+
+    root: Path
+    experiment: Experiment
+    folds: tuple[int, ...]
+    evaluations: tuple[Evaluation, ...]
+    deployed: tuple[Mapping[str, Deployment], ...]
+
+    @classmethod
+    def read(cls, root: Path, config: ReproduceConfig) -> _Kinds | None:
+        home = root / "work" / "kinds"
+        folds = _folds(home / "eval")
+        if not folds:
+            return None
+        deployed = []
+        for k in folds:
+            path = home / "deploy" / f"fold{k}.json"
+            found = json.loads(path.read_text()) if path.exists() else {}
+            deployed.append({role: Deployment(**d) for role, d in found.items()})
+        experiment = dataclasses.replace(config, experiments=("kinds",)).plan()[0]
+        evaluations = tuple(load_results(home / "eval" / f"fold{k}") for k in folds)
+        return cls(root, experiment, folds, evaluations, tuple(deployed))
+
 
 def render_report(out: str | os.PathLike[str]) -> Path:
-    """Write ``report.md``, ``index.html`` and the PNGs of the experiment in ``out/work``; returns index.html."""
-    exp = _Experiment.read(Path(out))
-    figures = exp.root / "figures"
+    """Write ``report.md``, ``index.html`` and the PNGs of the experiments in ``out/work``; returns index.html."""
+    root = Path(out)
+    config, corpus = _stamp(root)
+    exp, kinds = _Experiment.read(root, config, corpus), _Kinds.read(root, config)
+    if exp is None and kinds is None:
+        raise CheckpointError(f"{root}: no fold has been evaluated yet; run reproduce first")
+    figures = root / "figures"
     figures.mkdir(exist_ok=True)
-    sections = [
-        _recommended(exp),
-        _paper_values(exp, figures),
-        _training_curves(exp, figures),
-        *_conservative(exp, figures),
-        *_ground_truth(exp, figures),
-        *_behaviour(exp, figures),
-        *_beyond_laughs(exp, figures),
-    ]
-    return write_page(exp.root, TITLE, _intro(exp), sections)
+    sections = []
+    if exp is not None:
+        sections += [
+            _recommended(exp),
+            _paper_values(exp, figures),
+            _training_curves(exp, figures),
+            *_conservative(exp, figures),
+            *_ground_truth(exp, figures),
+            *_behaviour(exp, figures),
+        ]
+    if kinds is not None:
+        sections += [_kinds_selected(kinds), _kinds_truth(kinds, figures)]
+    folds = exp.folds if exp is not None else kinds.folds if kinds is not None else ()
+    return write_page(root, TITLE, _intro(root, config, corpus, folds), sections)
 
 
 def _recommended(exp: _Experiment) -> Section:
@@ -113,25 +168,17 @@ def _recommended(exp: _Experiment) -> Section:
             rows.append((str(e.fold), "none supported", "", "", "", "", ""))
             continue
         est = s.estimate
-        interval = (
-            f"{est.value:.2f} [{est.ci_low:.2f}, {est.ci_high:.2f}]" if np.isfinite(est.ci_low) else f"{est.value:.2f}"
-        )
         gain = "" if s.gain is None else f"{s.gain:+.2f} [{s.gain_low:+.2f}, {s.gain_high:+.2f}]"
         if s.gain is None and e.truth_table is not None:
             gain = "not replayed (the truth replays the greedy and the truth_fractions rate policies)"
         regret = "" if s.regret is None else f"{100 * s.regret:.0f} % ({s.best}, {s.best_gain:+.2f})"
         support = f"{est.ess_last:.0f} of {est.n_windows} windows"
         rows.append(
-            (str(e.fold), f"{s.run} / {s.policy}", interval, support, f"{s.behaviour_estimate:.2f}", gain, regret)
+            (str(e.fold), f"{s.run} / {s.policy}", _interval(est), support, f"{s.behaviour_estimate:.2f}", gain, regret)
         )
-    header = (
-        "fold",
-        "recommended policy",
-        f"{exp.head} [95 % CI]",
-        "effective windows",
-        "recorded behaviour, estimated",
-        "true gain over the behaviour [95 % CI]",
-        "regret (best candidate)",
+    header = columns(
+        f"fold | recommended policy | {exp.head} [95 % CI] | effective windows | recorded behaviour, estimated | "
+        "true gain over the behaviour [95 % CI] | regret (best candidate)"
     )
     first = exp.evaluations[0]
     text = (
@@ -153,6 +200,10 @@ def _recommended(exp: _Experiment) -> Section:
     return Section("The recommended policy", text, items)
 
 
+def _interval(est: OPEResult) -> str:
+    return f"{est.value:.2f} [{est.ci_low:.2f}, {est.ci_high:.2f}]" if np.isfinite(est.ci_low) else f"{est.value:.2f}"
+
+
 def _report_path(path: str) -> str:
     """A run's folder as REPORT/work/runs/... (the report may be redrawn from another place than it ran)."""
     head, sep, tail = path.rpartition("work/runs/")
@@ -167,19 +218,27 @@ def _only(evaluations: tuple[Evaluation, ...], names: list[str]) -> list[Evaluat
 def _train_lines(exp: _Experiment, specs: tuple[RunSpec, ...]) -> tuple[str, ...]:
     k = exp.folds[0]
     return tuple(
-        train_command(exp.config.train_config(s, k), "REPORT/work/dataset", f"REPORT/recomputed/runs/fold{k}/{s.name}")
+        train_command(exp.train_config(s, k), "REPORT/work/dataset", f"REPORT/recomputed/runs/fold{k}/{s.name}")
         for s in specs
     )
 
 
-def _evaluate_line(exp: _Experiment, folder: str = "eval") -> str:
-    """The evaluation of the first fold's runs with the settings it was made with, into REPORT/recomputed."""
+def _evaluate_line(root: Path, folder: str, runs: list[str], dataset: str, fold: int, truth: bool) -> str:
+    """The evaluation ``folder``/foldK (under REPORT) of ``runs`` with the settings it was made with (its
+    evaluate.toml, where it wrote one), into REPORT/recomputed."""
+    where = f"{folder}/fold{fold}"
+    settings = f" --config REPORT/{where}/evaluate.toml" if (root / where / "evaluate.toml").exists() else ""
+    listed = " ".join(f"REPORT/{run}" for run in runs)
+    out = where.replace("work/", "recomputed/", 1)
+    line = f"backchannel evaluate {listed} --dataset REPORT/{dataset} --fold {fold}{settings}"
+    return f"{line}{' --truth' if truth else ''} --out REPORT/{out}"
+
+
+def _paper_evaluate(exp: _Experiment, folder: str = "eval") -> str:
+    """The evaluation of the first fold's runs (``eval``, or ``eval-paper``: the paper's protocol)."""
     k = exp.folds[0]
-    runs = " ".join(f"REPORT/work/runs/fold{k}/{s.name}" for s in exp.config.models)
-    truth = " --truth" if folder == "eval" and exp.has_truth(k) else ""
-    settings = f"--config REPORT/work/{folder}/fold{k}/evaluate.toml"
-    out = f"REPORT/recomputed/{folder}/fold{k}"
-    return f"backchannel evaluate {runs} --dataset REPORT/work/dataset --fold {k} {settings}{truth} --out {out}"
+    runs = [f"work/runs/fold{k}/{s.name}" for s in exp.config.models]
+    return _evaluate_line(exp.root, f"work/{folder}", runs, "work/dataset", k, folder == "eval" and exp.has_truth(k))
 
 
 _REDRAW = "backchannel report REPORT"
@@ -247,9 +306,9 @@ def _paper_values(exp: _Experiment, figures: Path) -> Section:
             " Beside it, the same runs under the paper's own protocol (per-step policies, kNN pi_b, step-wise "
             "WIS), the one its figures come from."
         )
-    lines = (*_train_lines(exp, exp.config.models), _evaluate_line(exp))
+    lines = (*_train_lines(exp, exp.config.models), _paper_evaluate(exp))
     if exp.protocol is not None:
-        lines += (_evaluate_line(exp, "eval-paper"),)
+        lines += (_paper_evaluate(exp, "eval-paper"),)
     return Section(
         "Off-policy values beside the paper's",
         text,
@@ -298,7 +357,7 @@ def _conservative(exp: _Experiment, figures: Path) -> list[Section]:
             f"policies by {exp.head} against their laugh fraction.",
             (
                 Figure("figures/ope_conservative.png"),
-                Commands((*_train_lines(exp, specs), _evaluate_line(exp), _REDRAW)),
+                Commands((*_train_lines(exp, specs), _paper_evaluate(exp), _REDRAW)),
             ),
         )
     ]
@@ -306,6 +365,12 @@ def _conservative(exp: _Experiment, figures: Path) -> list[Section]:
 
 def _pm(truth: TruthResult | None) -> str:
     return "" if truth is None else f"{truth.value:.2f} ± {truth.sem:.2f}"
+
+
+_ESTIMATORS = columns(
+    "estimator | fold | policies | bias | bias / mean truth | RMSE | Spearman | supported | Spearman, supported | "
+    "pairs the truth resolves | ordered right | bootstrap SE / spread | RMSE / spread | test data needed"
+)
 
 
 def _estimator_rows(evaluation: Evaluation) -> list[tuple[str, ...]]:
@@ -398,38 +463,13 @@ def _ground_truth(exp: _Experiment, figures: Path) -> list[Section]:
         return []
     plot_truth(refereed, figures / "truth.png")
     quality = Table(
-        (
-            "fold",
-            "windows",
-            "rollouts",
-            "policies",
-            "spread of true values",
-            "median SE",
-            "SE / spread",
-            "split-half Spearman",
-            "Spearman ceiling",
+        columns(
+            "fold | windows | rollouts | policies | spread of true values | median SE | SE / spread | "
+            "split-half Spearman | Spearman ceiling"
         ),
         tuple(_quality_row(e) for e in refereed if e.truth_quality),
     )
-    estimators = Table(
-        (
-            "estimator",
-            "fold",
-            "policies",
-            "bias",
-            "bias / mean truth",
-            "RMSE",
-            "Spearman",
-            "supported",
-            "Spearman, supported",
-            "pairs the truth resolves",
-            "ordered right",
-            "bootstrap SE / spread",
-            "RMSE / spread",
-            "test data needed",
-        ),
-        tuple(row for e in refereed for row in _estimator_rows(e)),
-    )
+    estimators = Table(_ESTIMATORS, tuple(row for e in refereed for row in _estimator_rows(e)))
     rows, missed = [], []
     for e in refereed:
         r, m = _policy_rows(e)
@@ -437,15 +477,9 @@ def _ground_truth(exp: _Experiment, figures: Path) -> list[Section]:
         missed += m
     counted = sum(_with_truth(list(e.policies())) for e in refereed)
     policies = Table(
-        (
-            "run",
-            "policy",
-            "laughs",
-            f"{exp.head} [95 % CI]",
-            "true, same windows",
-            "inside the CI?",
-            "true, deployed",
-            "deployed, acting on its choice",
+        columns(
+            f"run | policy | laughs | {exp.head} [95 % CI] | true, same windows | inside the CI? | true, deployed | "
+            "deployed, acting on its choice"
         ),
         tuple(rows),
     )
@@ -470,7 +504,7 @@ def _ground_truth(exp: _Experiment, figures: Path) -> list[Section]:
         Section(
             "Ground truth: the estimates against the simulated world",
             text,
-            (Figure("figures/truth.png"), quality, estimators, policies, Commands((_evaluate_line(exp), _REDRAW))),
+            (Figure("figures/truth.png"), quality, estimators, policies, Commands((_paper_evaluate(exp), _REDRAW))),
         )
     ]
 
@@ -496,16 +530,16 @@ def _behaviour(exp: _Experiment, figures: Path) -> list[Section]:
             f"pi_b(laugh | s): {how.format(onset=onset)}; its calibration on the test steps of fold {k}: "
             f"Brier score {float(cal.get('brier', float('nan'))):.4f} (a constant at the base rate: "
             f"{float(cal.get('base_rate_brier', float('nan'))):.4f}).",
-            (Figure("figures/calibration.png"), Commands((_evaluate_line(exp), _REDRAW))),
+            (Figure("figures/calibration.png"), Commands((_paper_evaluate(exp), _REDRAW))),
         )
     ]
 
 
-def _intro(exp: _Experiment) -> str:
-    work = exp.root / "work"
+def _intro(root: Path, config: ReproduceConfig, corpus: str, folds: tuple[int, ...]) -> str:
+    work = root / "work"
     text = (
-        f"Reproduced with `{exp.config.command(exp.corpus, 'REPORT')}`, where REPORT is this report's folder "
-        f"(folds {','.join(map(str, exp.folds))}; {exp.config.samples:,} training samples per run). Each section's "
+        f"Reproduced with `{config.command(corpus, 'REPORT')}`, where REPORT is this report's folder "
+        f"(folds {','.join(map(str, folds))}). Each section's "
         "commands recompute its numbers into REPORT/recomputed; `backchannel report REPORT` redraws it."
     )
     timings = json.loads((work / "timings.json").read_text()) if (work / "timings.json").exists() else {}
@@ -528,56 +562,119 @@ def _intro(exp: _Experiment) -> str:
     )
 
 
-def _beyond_laughs(exp: _Experiment, figures: Path) -> list[Section]:
-    folder = exp.root / "beyond-laughs"
-    if not (folder / "beyond_laughs.json").is_file():
-        return []
-    return [beyond_laughs_section(folder, figures, quick=exp.config == ReproduceConfig.quick())]
+def _gain(truth: TruthResult | None, behaviour: TruthResult | None) -> str:
+    """A true value on the same windows as the gain over the behaviour's, with its 95 % interval."""
+    if truth is None or behaviour is None:
+        return ""
+    gain, half = truth.value - behaviour.value, 1.96 * truth.sem
+    return f"{gain:+.2f} [{gain - half:+.2f}, {gain + half:+.2f}]"
 
 
-def beyond_laughs_section(folder: Path, figures: Path, *, quick: bool = False) -> Section:
-    """The section "Beyond laughs" from what ``backchannel beyond-laughs`` (or ``reproduce --kinds``) wrote."""
-    summary = json.loads((folder / "beyond_laughs.json").read_text())
-    if (folder / "beyond_laughs.png").is_file():
-        atomic_write(figures / "beyond_laughs.png", lambda tmp: shutil.copyfile(folder / "beyond_laughs.png", tmp))
-    header = (
-        "fold",
-        "headline Spearman: all / supported (ceiling)",
-        "bias",
-        "K-kind policy ranked first",
-        "its realised shares",
-        "its truth",
-        "best laugh-only learned (truth)",
-        "behaviour (truth)",
-        "beats both",
-    )
+def _deployed(d: Deployment | None) -> str:
+    return "" if d is None else f"{d.gain:+.2f} [{d.gain_low:+.2f}, {d.gain_high:+.2f}]"
+
+
+def _shares(shares: Mapping[str, float] | None, kinds: tuple[str, ...]) -> str:
+    return "" if shares is None else " / ".join(f"{100 * shares.get(k, float('nan')):.1f} %" for k in kinds)
+
+
+def _kinds_selected(kinds: _Kinds) -> Section:
+    """Per fold, the policy of several kinds that off-policy evaluation selects, against the best laugh-only
+    one and the recorded behaviour: on the same windows and deployed over new dialogs."""
     rows = []
-    for f in summary["folds"]:
-        shares = f.get("ope_pick_shares", {})
+    for e, deployed in zip(kinds.evaluations, kinds.deployed, strict=True):
+        s, b = e.selected, e.behavior.truth
+        pick = None if s is None else e.runs[s.run].policies[s.policy]
+        best = best_laugh_only(e)
+        laugh = None if best is None or e.extra_truth is None else e.extra_truth[best]
+        mine, theirs = deployed.get("selected"), deployed.get("laughs only")
+        beats = mine is not None and theirs is not None and mine.gain_low > 0 and mine.gain > theirs.gain
         rows.append(
             (
-                str(f["fold"]),
-                f"{f['spearman']:+.2f} / {f.get('spearman_supported', float('nan')):+.2f} ({f['ceiling']:.2f})",
-                f"{f['bias_percent']:+.1f} %",
-                " ".join(f["ope_pick"]),
-                ", ".join(f"{k} {v:.1%}" for k, v in shares.items() if k != "none"),
-                f"{f['ope_pick_truth']:.2f}",
-                f"{f['best_laugh_only_truth']:.2f} ({f['best_laugh_only']})",
-                f"{f['behaviour_truth']:.2f}",
-                "yes" if f["beats_laughs_and_behaviour"] else "no",
+                str(e.fold),
+                "none supported" if s is None else f"{s.run} / {s.policy}",
+                "" if s is None else _interval(s.estimate),
+                "" if pick is None else _shares(pick.realised_share, e.kinds),
+                _gain(None if pick is None else pick.truth, b),
+                _deployed(mine),
+                (best or "").removeprefix(LAUGHS),
+                _gain(laugh, b),
+                _deployed(theirs),
+                _deployed(deployed.get("oracle")),
+                "yes" if beats else "no",
             )
         )
+    e = kinds.evaluations[0]
+    header = columns(
+        f"fold | selected policy of several kinds | {e.headline_estimator} [95 % CI] | its shares "
+        f"({' / '.join(e.kinds)}) | true gain, same windows [95 % CI] | deployed gain [95 % CI] | best laugh-only "
+        "policy (by the truth) | its true gain, same windows | its deployed gain | oracle of five kinds, deployed "
+        "gain | beats both, deployed"
+    )
+    w = kinds.experiment.world or SimConfig()
     text = (
-        'Policies that choose among laugh, nod, head shake, smile and "mm-hmm" in the simulated world of five '
-        "kinds (its own corpus; docs/kinds.md): every K-kind policy estimated off-policy and replayed on the "
-        "same windows, beside the laugh-only learned policies and the oracles; every policy's per-kind rates, "
-        "estimates and truth are in beyond-laughs/beyond_laughs.md."
+        'Policies that choose among laugh, nod, head shake, smile and "mm-hmm" (docs/kinds.md), in the simulated '
+        f"world of five kinds ({w.dialogs} dialogs of {w.minutes:g} min), with a dataset "
+        "of the five kinds and one of laughs alone built from its corpus and the same learners on both. Per fold, "
+        "the policy of several kinds selected by off-policy evaluation alone (the highest lower end of the "
+        "headline interval among the supported estimates), and the best laugh-only learned policy by the truth on "
+        "the same windows (each laugh run's greedy and best rate policy, replayed in the world of five kinds). "
+        "Gains are over the recorded behaviour: on the same windows, and deployed over "
+        f"{kinds.experiment.deployed_dialogs} new dialogs of new persons, acting on their own choice, paired "
+        "with the behaviour on the same dialogs. "
+        "It beats both where its deployed gain's interval lies above 0 and its gain exceeds the laugh-only one's."
     )
-    items: tuple[Figure | Table | Commands, ...] = ()
-    if (figures / "beyond_laughs.png").is_file():
-        items += (Figure("figures/beyond_laughs.png"),)
-    items += (
-        Table(header, tuple(rows)),
-        Commands((f"backchannel beyond-laughs{' --quick' if quick else ''} --out REPORT/beyond-laughs",)),
+    return Section("Beyond laughs: the selected policy of several kinds", text, (Table(header, tuple(rows)),))
+
+
+def _kinds_lines(kinds: _Kinds) -> tuple[str, ...]:
+    """The first fold's trainings and evaluations, as made (``backchannel train`` has no option for
+    decision transitions: those runs are recomputed by the experiment's own command)."""
+    e, k = kinds.experiment, kinds.folds[0]
+    lines = []
+    for dataset, _ in e.datasets:
+        for s in e.models:
+            if s.transitions == "step":
+                out = f"REPORT/recomputed/kinds/{e.runs(dataset)}/fold{k}/{s.name}"
+                lines.append(train_command(e.train_config(s, k), f"REPORT/work/kinds/{dataset}", out))
+    for stage in e.stages:
+        runs = [f"work/kinds/{e.runs(stage.dataset)}/fold{k}/{s.name}" for s in e.models]
+        where = f"work/kinds/{stage.folder}"
+        lines.append(_evaluate_line(kinds.root, where, runs, f"work/kinds/{stage.dataset}", k, k in stage.truth_folds))
+    return (*lines, _REDRAW)
+
+
+def _kinds_truth(kinds: _Kinds, figures: Path) -> Section:
+    """Every estimator against the truth over the policies of several kinds; the data's and the pick's
+    shares of each kind; the oracles, the laugh-only policies and the references on the same windows."""
+    plot_truth(list(kinds.evaluations), figures / "kinds_truth.png")
+    estimators = Table(_ESTIMATORS, tuple(row for e in kinds.evaluations for row in _estimator_rows(e)))
+    kinds_of = kinds.evaluations[0].kinds
+    shares, beside = [], []
+    for e in kinds.evaluations:
+        shares.append((str(e.fold), "recorded behaviour", _shares(e.data_action_share, kinds_of)))
+        if e.selected is not None:
+            pick = e.runs[e.selected.run].policies[e.selected.policy]
+            shares.append((str(e.fold), f"{e.selected.run} / {pick.name}", _shares(pick.realised_share, kinds_of)))
+        b = e.behavior.truth
+        references = [(p.name, p.truth) for run, p in e.policies() if run.is_reference]
+        for name, t in [*(e.extra_truth or {}).items(), *references]:
+            beside.append((str(e.fold), name, _pm(t), _gain(t, b)))
+    text = (
+        "The headline estimate of every policy of several kinds (greedy, at a share of the ready steps, each kind "
+        "alone) against its truth on the same windows, and each estimator's agreement with the truth. Beside "
+        "them, without estimates, the oracles that see the user's openings (of five kinds, of laughs only, and "
+        "timing right with the wrong kind), the laugh-only learned policies and the references, replayed on the "
+        "same windows."
     )
-    return Section("Beyond laughs", text, items)
+    return Section(
+        "Beyond laughs: the estimates against the truth, the kinds, the oracles",
+        text,
+        (
+            Figure("figures/kinds_truth.png"),
+            estimators,
+            Table(("fold", "policy", f"share of the steps ({' / '.join(kinds_of)})"), tuple(shares)),
+            Table(("fold", "beside", "true, same windows", "gain over the behaviour [95 % CI]"), tuple(beside)),
+            Commands(_kinds_lines(kinds)),
+        ),
+    )

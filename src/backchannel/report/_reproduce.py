@@ -1,12 +1,13 @@
-"""``backchannel reproduce``: the paper's whole experiment, resumable, written as a report.
+"""``backchannel reproduce``: the experiments, resumable, written as one report.
 
-Reads top to bottom: corpus (simulated, or a path) -> dataset -> per fold, every model of the paper
-(MLP, FC-LSTM L = 80, FC-LSTM L = 240, LSTM-2, linear, supervised) and the conservative learners
-(CQL, BCQ on the MLP and the FC-LSTM), the runs of one architecture trained as one stacked model
-(:func:`~backchannel.learn.train_many`) -> per fold, ``evaluate`` of all of them (ground truth on the
-simulated corpus) -> the report (``report.md``, ``index.html``, PNGs). Every stage leaves a
-finished marker in ``REPORT/work``; a rerun skips what is finished and resumes a killed training
-run from its checkpoint.
+Each experiment of the config (:meth:`ReproduceConfig.plan`: the paper's, of laughs, and the one of
+several kinds) runs the same stages in ``REPORT/work/<its folder>``: simulate its world (or read a
+corpus of one's own) -> build its datasets -> train every run on each (per fold, those of one
+architecture stacked as one model: :func:`~backchannel.learn.train_many`) -> evaluate every fold of
+each dataset (ground truth on the simulated world; several kinds: the laugh-only policies and the oracles
+replayed beside, then the selected policy deployed) -> the report (``report.md``, ``index.html``, PNGs).
+Every stage leaves a finished marker; a rerun skips what is finished and resumes a killed training run
+from its checkpoint.
 """
 
 from __future__ import annotations
@@ -18,18 +19,35 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from backchannel._io import atomic_write_text, remove_temporaries
-from backchannel.errors import CheckpointError, ParameterError
-from backchannel.report._experiment import MODELS, ReproduceConfig, RunSpec
+from backchannel._workers import default_workers, in_parallel, worker_pool
+from backchannel.config import config_from_dict
+from backchannel.dataset import Dataset, build_dataset
+from backchannel.errors import BackchannelError, CheckpointError, ParameterError
+from backchannel.evaluate import EvaluateConfig, evaluate_runs, load_results
+from backchannel.learn import train_many
+from backchannel.report._baselines import baselines, deploy_picks
+from backchannel.report._experiment import MODELS, Experiment, ReproduceConfig, RunSpec
+from backchannel.report._render import render_report
+from backchannel.sim import simulate_corpus, simulated_corpus_complete
 
 __all__ = ["MODELS", "ReproduceConfig", "RunSpec", "reproduce"]
 
 
 def _marker(path: Path, content: dict[str, Any]) -> None:
     atomic_write_text(path, json.dumps(content, indent=1, sort_keys=True) + "\n")
+
+
+@dataclass(frozen=True)
+class _Context:
+    clock: _Clock
+    workers: int
+    log: Callable[[str], None]
+    progress: bool
 
 
 def reproduce(
@@ -40,131 +58,160 @@ def reproduce(
     log: Callable[[str], None] = lambda message: None,
     progress: bool = False,
     workers: int | None = None,
-    kinds: bool = False,
 ) -> Path:
-    """Run (or resume) the experiment into ``out``; returns the path of ``out/index.html``.
+    """Run (or resume) the experiments of ``config`` into ``out``; returns the path of ``out/index.html``.
 
     ``workers`` processes (None: every core) share the independent work: the corpus's dialogs, the
-    training's stacks and lone runs, the truth's replays. The report does not depend on the number.
-    ``kinds`` adds the experiment of five backchannel kinds (:mod:`backchannel.report._kinds`, its
-    quick size with a quick config) into ``out/beyond-laughs`` and its section to the report.
+    training's stacks and lone runs, the evaluations, the truth's replays. The report does not depend on
+    the number.
     """
-    from backchannel._workers import default_workers
-
-    n_workers = workers or default_workers()
-    from backchannel.dataset import Dataset, build_dataset
-    from backchannel.learn import train_many
-    from backchannel.report._render import render_report
-    from backchannel.sim import SimConfig, simulate_corpus
-    from backchannel.sim._corpus import _complete
-
     c = config or ReproduceConfig.full()
-    if kinds and corpus != "sim":  # refused before any work, not after the laugh experiment
-        raise ParameterError(f"--kinds: runs on the built-in simulated world only (--corpus sim), not {corpus}")
+    plan = c.plan(corpus)  # a bad choice is refused before any work
     root = Path(out)
     work = root / "work"
-    work.mkdir(parents=True, exist_ok=True)
-    identity = {"corpus": corpus, "config": c.to_dict()}
-    stamp = work / "experiment.json"
-    if stamp.exists():
-        if json.loads(stamp.read_text()) != json.loads(json.dumps(identity)):
-            raise CheckpointError(f"{root}: holds another experiment (other corpus or config); choose another REPORT")
-        # our experiment, resumed: what its killed writes left half-written in the folders only it writes
-        # (the corpus, the dataset and every run clean their own when they resume)
-        for folder in (root, root / "figures", work, *work.glob("eval*/fold*")):
-            remove_temporaries(folder)
-    else:
-        _marker(stamp, identity)
+    _claim(work, corpus, c, plan)
     atomic_write_text(work / "reproduce.toml", c.to_toml())  # what the report's command reads back
-    clock = _Clock(work / "timings.json")
-
-    # 1. corpus and dataset
-    simulated = corpus == "sim"
-    corpus_path = work / "corpus" if simulated else Path(corpus)
-    if simulated:
-        sim = SimConfig(dialogs=c.dialogs, minutes=c.minutes)
-        if not (work / "corpus.done").exists():
-            if not _complete(corpus_path, sim, c.seed):  # else killed after simulating, before the marker
-                log(f"simulating {c.dialogs} dialogs x {c.minutes} min")
-                with clock("corpus"):
-                    simulate_corpus(corpus_path, config=sim, seed=c.seed, progress=progress, workers=n_workers)
-            _marker(work / "corpus.done", {"dialogs": c.dialogs})
-    elif not corpus_path.exists():
-        raise ParameterError(f"{corpus_path}: no such corpus")
-    dataset_path = work / "dataset"
-    log("building the dataset")
-    with clock("dataset"):  # a finished dataset is only checked (well under a second)
-        build_dataset(corpus_path, dataset_path, progress=progress, warn=log)
-    ds = Dataset(dataset_path)
-    folds = [k for k in c.folds if k < len(ds.folds)]
-    if not folds:
-        raise ParameterError(f"{dataset_path}: none of folds {c.folds} exists (it has {len(ds.folds)})")
-
-    # 2. training: every unfinished run, those of one architecture stacked as one model
-    pending = []
-    for k in folds:
-        for spec in c.models:
-            run = work / "runs" / f"fold{k}" / spec.name
-            if (run / "status.json").exists():
-                continue
-            pending.append((run, c.train_config(spec, k)))
-    if pending:
-        log(f"training {len(pending)} runs ({c.samples:,} samples each), those of one architecture stacked")
-        with clock("training"):
-            train_many(dataset_path, pending, resume=True, progress=progress, device="auto", workers=n_workers, log=log)
-
-    # 3. evaluation of every fold, and 4. the paper's protocol beside it (per-step 0.95 / 0.05 policies,
-    # per-step kNN, step-wise WIS; no truth): independent jobs, the ones with ground truth first
-    from backchannel.evaluate import EvaluateConfig
-
-    jobs: list[tuple[str, str, list[Path], int, Path, EvaluateConfig, bool]] = []
-    for k in folds:
-        runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
-        truth = simulated and k in c.truth_folds
-        settings = dataclasses.replace(c.evaluation(), progress=progress, truth_workers=n_workers)
-        stage = "evaluation (with ground truth)" if truth else "evaluation"
-        what = f"fold {k}: evaluating {len(runs)} runs{' with ground truth' if truth else ''}"
-        jobs.append((stage, what, runs, k, work / "eval" / f"fold{k}", settings, truth))
-    for k in folds:
-        runs = [work / "runs" / f"fold{k}" / spec.name for spec in c.models]
-        settings = dataclasses.replace(c.paper_protocol(), progress=progress)
-        what = f"fold {k}: the paper's protocol (per-step policies, per-step kNN, step-wise WIS)"
-        jobs.append(("evaluation, paper's protocol", what, runs, k, work / "eval-paper" / f"fold{k}", settings, False))
-    jobs = [job for job in jobs if not _evaluated(job[4] / "results.json", job[2])]
-    jobs.sort(key=lambda job: not job[6])  # the longest (with truth) start first
-    from backchannel._workers import default_workers, in_parallel, worker_pool
-
-    if not jobs or not in_parallel(n_workers if len(jobs) > 1 else 1):
-        for stage, what, runs, k, target, settings, truth in jobs:
-            log(what)
-            with clock(stage):
-                _evaluate_job(runs, dataset_path, k, target, settings, truth, log)
-    else:  # the folds' evaluations side by side, one process (of one thread) each
-        log(f"evaluating {len(jobs)} folds and protocols on {n_workers} processes")
-        with clock("evaluation (folds side by side)"):
-            with worker_pool(n_workers) as pool:
-                futures = []
-                for _, what, runs, k, target, settings, truth in jobs:
-                    # a truth replays in a process beside its job's (the longest jobs are the truth's: the
-                    # other jobs fill the cores around them)
-                    quiet = dataclasses.replace(settings, progress=False, truth_workers=2)
-                    futures.append(pool.submit(_evaluate_job, runs, dataset_path, k, target, quiet, truth, _say))
-                    log(f"{what} (in a worker process)")
-                for future in futures:
-                    future.result()
-    # 5. beyond laughs: the world of five kinds, its own corpus, datasets, runs and truth
-    if kinds:
-        from backchannel.report._kinds import QUICK_KINDS, BeyondLaughsConfig, beyond_laughs
-
-        quick = c == ReproduceConfig.quick()
-        kinds_config = dataclasses.replace(QUICK_KINDS if quick else BeyondLaughsConfig(), workers=n_workers)
-        with clock("beyond laughs"):
-            beyond_laughs(root / "beyond-laughs", kinds_config, log=log, progress=progress)
-    clock.invocation_done()
+    ctx = _Context(_Clock(work / "timings.json"), workers or default_workers(), log, progress)
+    for e in plan:
+        home = work / e.folder
+        datasets = _build(e, home, _simulate(e, home, corpus, ctx), ctx)
+        _train(e, home, datasets, ctx)
+        _evaluate(e, home, datasets, ctx)
+    ctx.clock.invocation_done()
     log("writing the report")
     index = render_report(root)
-    log(f"timings (work/timings.json): {clock.summary()}")
+    log(f"timings (work/timings.json): {ctx.clock.summary()}")
     return index
+
+
+def _claim(work: Path, corpus: str, c: ReproduceConfig, plan: tuple[Experiment, ...]) -> None:
+    """Make ``work`` this experiment's, or refuse another's; clean what killed writes left half-written."""
+    root, stamp = work.parent, work / "experiment.json"
+    if root.exists() and not root.is_dir():
+        raise ParameterError(f"{root}: --out must be a folder, found a file")
+    if not stamp.exists() and root.is_dir() and any(p != work or any(work.iterdir()) for p in root.iterdir()):
+        raise CheckpointError(f"{root}: exists and holds no reproduce experiment; choose another --out")
+    work.mkdir(parents=True, exist_ok=True)
+    if not stamp.exists():
+        _marker(stamp, {"corpus": corpus, "config": c.to_dict()})
+        return
+    try:
+        stored = json.loads(stamp.read_text())
+        same = stored["corpus"] == corpus and config_from_dict(ReproduceConfig, stored["config"]) == c
+    except (BackchannelError, KeyError, TypeError, ValueError):
+        same = False
+    if not same:
+        raise CheckpointError(
+            f"{work.parent}: holds another experiment (other corpus or config); choose another REPORT"
+        )
+    # ours, resumed: the folders only it writes (the corpus, the datasets and the runs clean their own)
+    for e in plan:
+        home = work / e.folder
+        for folder in (root, root / "figures", home, home / "deploy", *home.glob("eval*/fold*")):
+            remove_temporaries(folder)
+
+
+def _stage(e: Experiment, name: str) -> str:
+    """A stage's name in timings.json (the paper's plain, as it always was)."""
+    return name if e.name == "paper" else f"{e.name}: {name}"
+
+
+def _simulate(e: Experiment, home: Path, corpus: str, ctx: _Context) -> Path:
+    if e.world is None:
+        if not Path(corpus).exists():
+            raise ParameterError(f"{corpus}: no such corpus")
+        return Path(corpus)
+    path, w = home / "corpus", e.world
+    if not (home / "corpus.done").exists():
+        if not simulated_corpus_complete(path, w, e.seed):  # else killed after simulating, before the marker
+            ctx.log(f"simulating {w.dialogs} dialogs x {w.minutes} min{'' if e.name == 'paper' else ' of ' + e.name}")
+            with ctx.clock(_stage(e, "corpus")):
+                simulate_corpus(path, config=w, seed=e.seed, progress=ctx.progress, workers=ctx.workers)
+        _marker(home / "corpus.done", {"dialogs": w.dialogs})
+    return path
+
+
+def _build(e: Experiment, home: Path, corpus: Path, ctx: _Context) -> dict[str, tuple[Path, list[int]]]:
+    """Each dataset's path and the experiment's folds it has."""
+    found = {}
+    for name, config in e.datasets:
+        ctx.log(f"building the dataset {home / name}")
+        with ctx.clock(_stage(e, "dataset")):  # a finished dataset is only checked (well under a second)
+            path = build_dataset(corpus, home / name, config=config, progress=ctx.progress, warn=ctx.log)
+        folds = [k for k in e.folds if k < len(Dataset(path).folds)]
+        if not folds:
+            raise ParameterError(f"{path}: none of folds {e.folds} exists (it has {len(Dataset(path).folds)})")
+        found[name] = (path, folds)
+    return found
+
+
+def _train(e: Experiment, home: Path, datasets: dict[str, tuple[Path, list[int]]], ctx: _Context) -> None:
+    """Every unfinished run on each dataset, those of one architecture stacked as one model."""
+    for name, (path, folds) in datasets.items():
+        runs = [(home / e.runs(name) / f"fold{k}" / s.name, e.train_config(s, k)) for k in folds for s in e.models]
+        pending = [(run, config) for run, config in runs if not (run / "status.json").exists()]
+        if pending:
+            ctx.log(
+                f"training {len(pending)} runs on {path.name} ({e.samples:,} samples each), stacked by architecture"
+            )
+            with ctx.clock(_stage(e, "training")):
+                train_many(
+                    path, pending, resume=True, progress=ctx.progress, device="auto", workers=ctx.workers, log=ctx.log
+                )
+
+
+def _evaluate(e: Experiment, home: Path, datasets: dict[str, tuple[Path, list[int]]], ctx: _Context) -> None:
+    """Every fold of every stage: those replaying another stage's policies beside after it, the ones with
+    ground truth first; independent jobs, side by side where there are cores. Then the deployments."""
+    waves: list[list[tuple[str, str, _Job]]] = [[], []]
+    for stage in e.stages:
+        path, folds = datasets[stage.dataset]
+        for k in folds:
+            runs = [home / e.runs(stage.dataset) / f"fold{k}" / s.name for s in e.models]
+            truth = k in stage.truth_folds
+            settings = dataclasses.replace(stage.config, progress=ctx.progress, truth_workers=ctx.workers)
+            beside = home / stage.baseline / f"fold{k}" if stage.baseline else None
+            job = _Job(runs, path, k, home / stage.folder / f"fold{k}", settings, truth, beside)
+            name = _stage(e, f"evaluation {stage.folder}{' (with ground truth)' if truth else ''}")
+            what = f"fold {k}: {stage.folder} of {len(runs)} runs{' with ground truth' if truth else ''}"
+            if not _evaluated(job.target, runs):
+                waves[bool(beside)].append((name, what, job))
+    for jobs in waves:
+        jobs.sort(key=lambda job: not job[2].truth)  # the longest (with truth) start first
+        if not jobs or not in_parallel(ctx.workers if len(jobs) > 1 else 1):
+            for name, what, job in jobs:
+                ctx.log(what)
+                with ctx.clock(name):
+                    job(ctx.log)
+            continue
+        ctx.log(f"evaluating {len(jobs)} folds and stages on {ctx.workers} processes")
+        with ctx.clock(_stage(e, "evaluation (folds side by side)")), worker_pool(ctx.workers) as pool:
+            futures = []
+            for _, what, job in jobs:
+                # a truth replays in a process beside its job's: the other jobs fill the cores around them
+                quiet = dataclasses.replace(job.config, progress=False, truth_workers=2)
+                futures.append(pool.submit(dataclasses.replace(job, config=quiet), _say))
+                ctx.log(f"{what} (in a worker process)")
+            for future in futures:
+                future.result()
+    _deploy(e, home, datasets, ctx)
+
+
+def _deploy(e: Experiment, home: Path, datasets: dict[str, tuple[Path, list[int]]], ctx: _Context) -> None:
+    """Several kinds: per fold, the selected policy, the best laugh-only one and the oracle deployed."""
+    for stage in (s for s in e.stages if s.baseline):
+        for k in datasets[stage.dataset][1]:
+            target = home / "deploy" / f"fold{k}.json"
+            if target.exists() or not e.deployed_dialogs or e.world is None:
+                continue
+            ctx.log(f"fold {k}: deploying the selected policy, the best laugh-only one and the oracle")
+            with ctx.clock(_stage(e, "deployed")):
+                kinds = load_results(home / stage.folder / f"fold{k}")
+                laughs = load_results(home / stage.baseline / f"fold{k}")
+                seed, n = e.seed + 1000 + k, e.deployed_dialogs
+                found = deploy_picks(kinds, laughs, e.world, dialogs=n, seed=seed, progress=ctx.progress)
+                target.parent.mkdir(exist_ok=True)
+                _marker(target, {role: d.to_dict() for role, d in found.items()})
 
 
 def _say(message: str) -> None:
@@ -172,20 +219,32 @@ def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def _evaluate_job(
-    runs: list[Path], dataset: Path, fold: int, target: Path, config: Any, truth: bool, log: Callable[[str], None]
-) -> None:
-    """One fold's evaluation (a top-level function: it runs in a worker process too)."""
-    from backchannel.evaluate import evaluate_runs
+@dataclass(frozen=True)
+class _Job:
+    """One fold's evaluation (it runs in a worker process too); ``beside``: the evaluation whose laugh-only
+    policies are replayed beside, with the oracles."""
 
-    evaluate_runs(runs, dataset, fold, target, config, truth=truth, log=log)
+    runs: list[Path]
+    dataset: Path
+    fold: int
+    target: Path
+    config: EvaluateConfig
+    truth: bool
+    beside: Path | None
+
+    def __call__(self, log: Callable[[str], None]) -> None:
+        extra = None if self.beside is None else baselines(load_results(self.beside), self.dataset, self.fold)
+        evaluate_runs(
+            self.runs, self.dataset, self.fold, self.target, self.config, truth=self.truth, extra=extra, log=log
+        )
 
 
-def _evaluated(results: Path, runs: list[Path]) -> bool:
-    """Whether ``results`` (an evaluation's results.json) holds exactly these runs (its reference policies aside)."""
-    if not results.exists():
+def _evaluated(folder: Path, runs: list[Path]) -> bool:
+    """Whether ``folder`` holds an evaluation of exactly these runs (its reference policies aside)."""
+    if not (folder / "results.json").exists():
         return False
-    return sorted(set(json.loads(results.read_text())["runs"]) - {"reference"}) == sorted(r.name for r in runs)
+    found = load_results(folder).runs.values()
+    return sorted(r.name for r in found if not r.is_reference) == sorted(r.name for r in runs)
 
 
 class _Clock:

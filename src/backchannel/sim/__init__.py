@@ -8,6 +8,7 @@ user through one ``UserMicrophone``, with the feature config of the policy's dat
 
 from backchannel.sim._config import SimConfig
 from backchannel.sim._corpus import HIDDEN, dialog_ids, simulate_corpus, simulate_dialogs
+from backchannel.sim._corpus import _complete as simulated_corpus_complete
 from backchannel.sim._env import ENV_ID, BackchannelEnv, BackchannelVectorEnv, register_envs
 from backchannel.sim._microphone import UserMicrophone
 from backchannel.sim._policies import (
@@ -74,6 +75,7 @@ __all__ = [
     "dialog_ids",
     "register_envs",
     "simulate_corpus",
+    "simulated_corpus_complete",
     "simulate_dialogs",
     "window_values",
 ]
