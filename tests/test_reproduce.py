@@ -158,7 +158,7 @@ def test_killed_reproduce_resumes_to_the_same_bytes(finished: Finished) -> None:
     root = finished.base
     work = root / "work"
     argv = python(
-        "from backchannel.report import ReproduceConfig, RunSpec, reproduce\n"
+        "from backchannel.report import KindsExperiment, ReproduceConfig, RunSpec, reproduce\n"
         f"reproduce({str(root)!r}, config={CONFIG!r})\n"
     )
     kill_when(argv, lambda: (work / "corpus.done").exists())
@@ -286,7 +286,7 @@ def test_every_command_of_the_kinds_report_runs_as_printed(kinds: Path, capsys: 
     laugh-only evaluation to the same numbers; the one of several kinds runs (its replays beside are the
     experiment's own: only ``reproduce`` recomputes them)."""
     lines = _run_every_command(kinds, capsys)
-    assert "--experiment kinds" in lines[-1] and any(" --truth " in line for line in lines)
+    assert lines[-1].startswith("backchannel reproduce ") and any(" --truth " in line for line in lines)
     fold = ("eval-laugh", "fold0", "results.json")
     assert _same_json(kinds / "recomputed" / "kinds" / Path(*fold), kinds / "work" / "kinds" / Path(*fold))
     trained = [line for line in lines if line.startswith("backchannel train ")]

@@ -954,7 +954,7 @@ def reproduce_command(
     """The experiments, end to end: dataset, 5 folds x every model, evaluation, ground truth, the report."""
     import dataclasses
 
-    from backchannel.report import ReproduceConfig, reproduce
+    from backchannel.report import EXPERIMENTS, ReproduceConfig, reproduce
 
     if config_file is not None and quick:
         raise ParameterError(f"--config {config_file}: its file sets the size; leave out --quick")
@@ -964,8 +964,7 @@ def reproduce_command(
         config = ReproduceConfig.quick(corpus) if quick else ReproduceConfig.full()
     chosen = experiment or ("all" if kinds else None)
     if chosen is not None:
-        named = {"paper": ("paper",), "kinds": ("kinds",), "all": ("paper", "kinds")}[chosen]
-        config = dataclasses.replace(config, experiments=named)
+        config = dataclasses.replace(config, experiments=EXPERIMENTS[chosen])
     _check_workers(workers)
     index = reproduce(
         out, corpus=corpus, config=config, log=lambda m: click.echo(m, err=True), progress=True, workers=workers

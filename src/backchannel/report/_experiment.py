@@ -146,6 +146,10 @@ class Experiment:
         )
 
 
+EXPERIMENTS: dict[str, tuple[str, ...]] = {"paper": ("paper",), "kinds": ("kinds",), "all": ("paper", "kinds")}
+"""``reproduce --experiment``'s choices, as ``ReproduceConfig.experiments``"""
+
+
 @dataclass(frozen=True)
 class ReproduceConfig:
     """The experiment's size. ``full()`` is the paper's (on 2 cores in under 2 hours); ``quick()`` the demo."""
@@ -211,9 +215,9 @@ class ReproduceConfig:
             size = ""
         else:
             return f"backchannel reproduce --corpus {corpus} --config {out}/work/reproduce.toml --out {out}"
-        named: dict[tuple[str, ...], str] = {("paper",): "", ("kinds",): " --experiment kinds"}
-        chosen = named.get(self.experiments, " --experiment all")
-        return f"backchannel reproduce --corpus {corpus}{size}{chosen} --out {out}"
+        chosen = next(name for name, named in EXPERIMENTS.items() if set(named) == set(self.experiments))
+        option = "" if chosen == "paper" else f" --experiment {chosen}"
+        return f"backchannel reproduce --corpus {corpus}{size}{option} --out {out}"
 
     def to_toml(self) -> str:
         return to_toml(self)

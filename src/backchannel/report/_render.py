@@ -537,9 +537,11 @@ def _behaviour(exp: _Experiment, figures: Path) -> list[Section]:
 
 def _intro(root: Path, config: ReproduceConfig, corpus: str, folds: tuple[int, ...]) -> str:
     work = root / "work"
+    sizes = {"paper": config.samples, "kinds": config.kinds.samples}
+    samples = ", ".join(f"{sizes[name]:,} ({name})" for name in config.experiments)
     text = (
         f"Reproduced with `{config.command(corpus, 'REPORT')}`, where REPORT is this report's folder "
-        f"(folds {','.join(map(str, folds))}). Each section's "
+        f"(folds {','.join(map(str, folds))}; training samples per run: {samples}). Each section's "
         "commands recompute its numbers into REPORT/recomputed; `backchannel report REPORT` redraws it."
     )
     timings = json.loads((work / "timings.json").read_text()) if (work / "timings.json").exists() else {}
