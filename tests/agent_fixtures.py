@@ -45,8 +45,7 @@ def kind_model_folder(folder: Path, kind: str, audio: np.ndarray, *, seed: int =
     Its normalisation is the states of ``audio``, its last layer scaled so that Q moves with the user
     and its biases set so that each kind's advantage Q(k) - Q(none) is 0.2 on average over ``audio``:
     every kind is the best one somewhere, and most states have a kind worth acting on. The agent spec
-    is what ``learn._train.agent_spec`` writes for a dataset of several kinds (a ``kind_model`` and the
-    action names besides the laugh's placeholder action model).
+    is what ``learn._train.agent_spec`` writes (the one action model, of five kinds, and the action names).
     """
     import torch
 
@@ -73,8 +72,7 @@ def kind_model_folder(folder: Path, kind: str, audio: np.ndarray, *, seed: int =
         "features": config_to_dict(FeatureConfig()),
         "feature_config_hash": config_hash(FeatureConfig()),
         "step_s": 0.025,
-        "action_model": ActionModel().to_dict(),
-        "kind_model": model.to_dict(),
+        "action_model": model.to_dict(),
         "actions": list(model.names),
     }
     save_network(net, folder / "model", extra={"status": "finished", "agent": spec})

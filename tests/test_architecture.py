@@ -22,9 +22,7 @@ ALLOWED_PRIVATE: dict[tuple[str, str, tuple[str, ...]], str] = {
     ("actions.py", "backchannel.corpus._model", ("EventKind",)): (
         "a type only (TYPE_CHECKING): the corpus's event names; the package itself would be an import circle"
     ),
-    ("agent/_agent.py", "backchannel.actions", ("_NEVER",)): "the gate's no-gap sentinel, for the agent's scalar gate",
     ("agent/_model.py", "backchannel.learn._train", ("agent_spec",)): "a checkpoint's model spec, not in learn's API",
-    ("cli.py", "backchannel.agent._run", ("run_recording",)): "the CLI's replay of a recording through the agent",
     ("cli.py", "backchannel.report._kinds", ("BeyondLaughsConfig", "QUICK_KINDS", "beyond_laughs")): _KINDS_TWIN,
     ("evaluate/_kinds.py", "backchannel.learn._policy", ("KindChoice", "KindNetworkPolicy")): _KINDS_TWIN,
     ("evaluate/_truth.py", "backchannel.sim._corpus", ("dialog_ids", "speaker_ids")): (

@@ -801,9 +801,9 @@ def agent() -> None:
     type=float,
     default=0.5,
     show_default=True,
-    help="Score to choose to act: sigmoid(Q(laugh) - Q(none)); several kinds: of the best kind's advantage.",
+    help="Act on the best ready kind where sigmoid(Q(kind) - Q(none)) exceeds this (0.5: greedy).",
 )
-@click.option("--min-gap", "min_gap_s", type=float, default=None, help="Seconds after a laugh (default: model's).")
+@click.option("--min-gap", "min_gap_s", type=float, default=None, help="Seconds after a bout (default: model's).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the onset and length draws.")
 @click.option(
     "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True, help="Run-time."
@@ -821,20 +821,11 @@ def agent_run_command(
     backend: str,
 ) -> None:
     """Process a recording as if live: one decision per 25 ms step, written to --out (CSV)."""
-    from backchannel.agent import Agent
-    from backchannel.agent._run import run_recording
+    from backchannel.agent import Agent, run_recording
 
     live = Agent(model, threshold=threshold, min_gap_s=min_gap_s, seed=seed, backend=backend)
-    summary = run_recording(live, audio, out, channel=channel, realtime=realtime, mix=mix, progress=True)
-    kinds = summary.get("onsets_by_kind") or {}
-    several = len(kinds) > 1
-    click.echo(
-        f"{out}: {summary['steps']:,} decisions over {summary['seconds']:.1f} s, laughing "
-        f"{100 * summary['laughing_fraction']:.1f} % of the steps in {summary['onsets']} laughs"
-        + (" (onsets by kind: " + ", ".join(f"{k} {v}" for k, v in kinds.items()) + ")" if several else "")
-        + f"; p99 compute per 10 ms chunk {summary['compute_per_chunk_ms_p99']:.2f} ms",
-        err=True,
-    )
+    replay = run_recording(live, audio, out, channel=channel, realtime=realtime, mix=mix, progress=True)
+    click.echo(replay.text(), err=True)
 
 
 @agent.command("serve")

@@ -77,7 +77,7 @@ def test_the_model_folder_travels_without_the_dataset(runs: dict[str, Path], tmp
     meta["dataset"] = str(tmp_path / "gone")
     (moved / "model" / "model.json").write_text(json.dumps(meta))
     model = load_agent_model(moved)
-    assert model.features.sample_rate == 16000 and model.action_model.gap > 0
+    assert model.features.sample_rate == 16000 and model.actions.gap > 0
     # an older folder without the agent spec and without its dataset: a clear error
     del meta["agent"]
     (moved / "model" / "model.json").write_text(json.dumps(meta))
@@ -165,27 +165,3 @@ def test_agent_run_and_export_on_the_command_line(
         capsys, "agent", "run", str(runs["mlp"]), "--audio", str(stereo), "--out", str(tmp_path / "s.csv")
     )
     assert code == 2 and "stereo.wav: has 2 channels; choose one" in err and not (tmp_path / "s.csv").exists()
-
-
-def test_the_streams_scalar_gate_is_the_bout_gate(runs: dict[str, Path]) -> None:
-    """Stream.act steps the bout model as scalars; it must act as Gate (the simulator's) does, draw for draw."""
-    from backchannel.actions import Gate
-    from backchannel.learn import laugh_scores
-
-    agent = Agent(runs["mlp"], threshold=0.4, min_gap_s=0.2, seed=3)
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=(3000, 2)) + np.array([0.0, 0.6])
-    speaking = rng.random(3000) < 0.1
-    got = []
-    for t in range(3000):
-        agent.stream.speaking = bool(speaking[t])
-        got.append(agent.stream.act(None if t < 5 else q[t]).laughing)
-    gate, draws, laughing, want = Gate(agent.actions), np.random.default_rng(3), False, []
-    gate.reset(1)
-    for t in range(3000):
-        chosen = t >= 5 and not speaking[t] and bool(laugh_scores(q[t][None])[0] > 0.4)
-        gate.observe(np.array([laughing]))
-        p = float(gate.laugh_probability(agent.actions.chosen_onset(np.array([chosen])))[0])
-        laughing = bool(draws.random() < p)
-        want.append(laughing)
-    assert sum(want) > 100 and got == want

@@ -16,7 +16,7 @@ from starlette.testclient import TestClient
 
 from agent_fixtures import serve, user_audio
 from backchannel import CheckpointError
-from backchannel.actions import ACTION_KINDS, ActionModel, Gate
+from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig, Gate
 from backchannel.agent import Agent, Client, create_app, export_onnx, load_agent_model
 from backchannel.features import extract_states
 from backchannel.learn import load_network
@@ -104,12 +104,12 @@ def test_the_agent_acts_as_the_kind_gate_steps_the_batch_features(
     assert [d.speaking for d in a] == speaking.tolist()
     # the reference: the batch states of the whole recording through the model's own backend, row by row
     model = load_agent_model(kind_runs[kind])
-    assert model.kind_model is not None and list(model.action_names) == NAMES
+    assert list(model.action_names) == NAMES
     states = extract_states(audio)
     model.backend.reset(1)
     q = [model.backend.step(s[None])[0] for s in states]
     first = len(speaking) - len(states)  # the steps before 1 s of history have no state
-    assert codes(a) == reference(model.kind_model, [None] * first + q, speaking, seed=1)
+    assert codes(a) == reference(model.actions, [None] * first + q, speaking, seed=1)
     assert len({d.action for d in a}) >= 4  # three kinds or more acted
     # the Q-values are the network's over the batch features, state carried, one per action name
     net = load_network(kind_runs[kind] / "model")
@@ -126,10 +126,10 @@ def test_the_agent_acts_as_the_kind_gate_steps_the_batch_features(
         assert d.chosen == (d.choice == "laugh") and d.q_laugh == d.q["laugh"] or np.isnan(d.q_laugh)
 
 
-def test_the_streams_scalar_kind_gate_is_the_kind_gate(kind_runs: dict[str, Path]) -> None:
-    """Stream.act steps the K-kind gate as scalars; it must act as Gate does, draw for draw."""
+def test_the_streams_gate_step_is_the_kind_gate(kind_runs: dict[str, Path]) -> None:
+    """Stream.act steps the gate one row at a time (``gate_step``); it must act as Gate does, draw for draw."""
     agent = Agent(kind_runs["mlp"], min_gap_s=0.2, seed=3)
-    assert agent.kinds is not None and list(agent.kinds.gaps) == [8] * 5
+    assert list(agent.actions.gaps) == [8] * 5
     rng = np.random.default_rng(0)
     q = rng.normal(size=(5000, 6)) * 0.5 + np.array([0.0, 0.2, 0.1, 0.0, 0.1, 0.2])
     speaking = talking(5000, seed=1)
@@ -137,7 +137,7 @@ def test_the_streams_scalar_kind_gate_is_the_kind_gate(kind_runs: dict[str, Path
     for t in range(5000):
         agent.stream.speaking = bool(speaking[t])
         got.append(NAMES.index(agent.stream.act(None if t < 5 else q[t]).action))
-    want = reference(agent.kinds, [None] * 5 + list(q[5:]), speaking, seed=3)
+    want = reference(agent.actions, [None] * 5 + list(q[5:]), speaking, seed=3)
     assert got == want
     assert all(got.count(k) > 20 for k in range(6))  # every action acted (a few bouts of the rarest)
     onsets = [(NAMES[c], bool(speaking[t])) for t, c in enumerate(got) if c and (t == 0 or got[t - 1] != c)]
@@ -155,8 +155,7 @@ def test_listening_kinds_never_start_while_the_agent_speaks(runs: dict[str, Path
     assert while_speaking and while_speaking <= {"laugh", "smile"}  # nods, head shakes, mm-hmms: listening only
     assert {k for k, talk in onsets if not talk} & set(LISTENING)
     # one thing at a time, and no onset within its kind's gap after the last bout
-    assert agent.kinds is not None
-    gaps = dict(zip(ACTION_KINDS, agent.kinds.gaps.tolist(), strict=True))
+    gaps = dict(zip(ACTION_KINDS, agent.actions.gaps.tolist(), strict=True))
     found = bouts(decisions)
     assert len(found) > 10
     for (_, end, _), (start, _, kind) in zip(found, found[1:], strict=False):
@@ -172,17 +171,23 @@ def test_a_laugh_only_model_fills_the_new_fields_as_it_always_acted(runs: dict[s
         assert d.choice == ("laugh" if d.chosen else "none") and not d.speaking
         assert list(d.q) == ["none", "laugh"]
         assert np.isnan(d.q_silent) or (d.q["none"], d.q["laugh"]) == (d.q_silent, d.q_laugh)
+    # laughs may start while the agent speaks (the action model's while_speaking), as in the simulator
     speaking = Agent(runs["mlp"], threshold=0.0, seed=2).push(audio, agent_speaking=True)
-    assert not any(d.onset for d in speaking) and all(d.speaking for d in speaking)  # no laugh starts meanwhile
+    assert [d.action for d in speaking] == [d.action for d in listening] and all(d.speaking for d in speaking)
 
 
 def test_a_spec_that_does_not_fit_the_network_is_refused(kind_runs: dict[str, Path], tmp_path: Path) -> None:
     moved = tmp_path / "run"
     shutil.copytree(kind_runs["mlp"] / "model", moved / "model")
     meta = json.loads((moved / "model" / "model.json").read_text())
-    del meta["agent"]["kind_model"]
+    meta["agent"]["action_model"] = ActionModel().to_dict()  # laughs alone beside a network of six outputs
     (moved / "model" / "model.json").write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="6 outputs but the agent spec no kind_model"):
+    with pytest.raises(CheckpointError, match="the network has 6 outputs, the action_model 2"):
+        load_agent_model(moved)
+    order = ActionsConfig(actions=("nod", "laugh", "smile", "verbal", "head_shake"))
+    meta["agent"]["kind_model"] = ActionModel(order).to_dict()  # an older spec's, its kinds in another order
+    (moved / "model" / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="are not the kind_model's"):
         load_agent_model(moved)
 
 
@@ -197,9 +202,7 @@ def test_onnx_carries_every_kind(runs: dict[str, Path], kind_runs: dict[str, Pat
     assert q.shape[-1] == 6  # none and the five kinds
     model = load_agent_model(tmp_path / "m.onnx")
     assert model.backend.actions == 6 and list(model.action_names) == NAMES
-    folder_kinds = load_agent_model(kind_runs[kind]).kind_model
-    assert model.kind_model is not None and folder_kinds is not None
-    assert model.kind_model.to_dict() == folder_kinds.to_dict()
+    assert model.actions.to_dict() == load_agent_model(kind_runs[kind]).actions.to_dict()
     audio = user_audio(runs["wav"], 10.0)
     speaking = talking(len(audio) // HOP)
     torch_side = stream(Agent(kind_runs[kind], seed=3, threshold=0.0), audio, speaking, seed=0)

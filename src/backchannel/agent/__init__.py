@@ -11,6 +11,7 @@ from backchannel.agent._client import AsyncClient, Client, ServerError
 from backchannel.agent._export import export_onnx
 from backchannel.agent._model import METADATA_KEY, AgentModel, OnnxBackend, TorchBackend, load_agent_model
 from backchannel.agent._protocol import PROTOCOL, ServerConfig
+from backchannel.agent._run import Replay, run_recording
 from backchannel.agent._server import serve
 
 __all__ = [
@@ -21,6 +22,7 @@ __all__ = [
     "AsyncClient",
     "Client",
     "Decision",
+    "Replay",
     "ServerConfig",
     "ServerError",
     "Stream",
@@ -30,4 +32,5 @@ __all__ = [
     "TorchBackend",
     "export_onnx",
     "load_agent_model",
+    "run_recording",
 ]

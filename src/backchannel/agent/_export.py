@@ -4,9 +4,9 @@ Recurrent graphs take ``x`` (batch, time, 209) raw states and ``h0``, ``c0`` (1,
 give ``q`` (batch, time, A) and ``h1``, ``c1``; feed-forward graphs take ``x`` and give ``q``. A is the
 network's actions: 2 (none, laugh) or K + 1 (none and K backchannel kinds). Batch and time are
 dynamic, so a server can step every session as one batch of time 1. The metadata entry
-``backchannel.agent`` holds the feature config and its hash, the step, the action model (and, for
-several kinds, the kind model and the action names), the network config, the state names and the
-source run: the ONNX file is all a run-time needs.
+``backchannel.agent`` holds the feature config and its hash, the step, the action model and the
+action names, the network config, the state names and the source run: the ONNX file is all a
+run-time needs.
 """
 
 from __future__ import annotations
@@ -89,7 +89,8 @@ def export_onnx(run: str | os.PathLike[str], out: str | os.PathLike[str], *, che
         import onnx
 
         proto = onnx.load(tmp)
-        spec = dict(model.spec)
+        spec = {k: v for k, v in model.spec.items() if k != "kind_model"}  # an older spec: its one action model
+        spec.update({"action_model": model.actions.to_dict(), "actions": list(model.action_names)})
         spec.update({"inputs": names_in, "outputs": names_out, "source": str(run), "opset": OPSET})
         entry = proto.metadata_props.add()
         entry.key, entry.value = METADATA_KEY, json.dumps(spec, sort_keys=True)

@@ -2,15 +2,15 @@
 
 A model folder written by ``train`` carries what the agent needs besides the weights in its
 ``model.json`` (``agent``: the feature config and its hash, the step, the action model fitted on the
-training split and, for a dataset of several backchannel kinds, the kind model and the action
-names; ``learn._train.agent_spec``), so the agent never needs the dataset on disk. Models
-trained before that section existed fall back to the dataset named in ``model.json``, with a clear
-error when it is gone. An ONNX file written by ``backchannel export`` carries the same in its
-metadata (``backchannel.agent``).
+training split and the action names; ``learn._train.agent_spec``), so the agent never needs the
+dataset on disk. Models trained before that section existed fall back to the dataset named in
+``model.json``, with a clear error when it is gone; older specs (a laugh-only action model, or a
+``kind_model`` beside a laugh placeholder) read as the one action model. An ONNX file written by
+``backchannel export`` carries the same in its metadata (``backchannel.agent``).
 
 Two backends step N rows at once, keeping each row's recurrent state: :class:`TorchBackend` and
 :class:`OnnxBackend` (ONNX Runtime, the run-time default where installed). A network has one output
-per action: none and laugh (2), or none and each of the K kinds of its kind model (K + 1).
+per action: none and each of the K kinds of its action model (K + 1; laughs alone: 2).
 """
 
 from __future__ import annotations
@@ -24,17 +24,15 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from backchannel.actions import ActionModel
+from backchannel.actions import GATE_START, ActionModel, gate_step
 from backchannel.config import FeatureConfig, config_from_dict, config_hash
 from backchannel.errors import CheckpointError, ParameterError
 from backchannel.learn import QNetwork, load_network
 
-__all__ = ["LAUGH_ACTIONS", "METADATA_KEY", "AgentModel", "Backend", "OnnxBackend", "TorchBackend", "load_agent_model"]
+__all__ = ["METADATA_KEY", "AgentModel", "Backend", "OnnxBackend", "TorchBackend", "load_agent_model"]
 
 METADATA_KEY = "backchannel.agent"
 """the ONNX metadata entry holding the agent spec (JSON)"""
-LAUGH_ACTIONS = ("none", "laugh")
-"""the action names of a laugh-only model (codes 0 and 1)"""
 
 
 class Backend(Protocol):
@@ -155,27 +153,23 @@ class AgentModel:
 
     backend: Backend
     features: FeatureConfig
-    action_model: ActionModel
-    """the laugh's bout model (a K-kind model's is a placeholder: it acts by ``kind_model``)"""
+    actions: ActionModel
+    """the action model: each kind's lengths, gap, speaking rule (laughs alone: one kind)"""
     source: str
     """the RUN folder or ONNX file it came from"""
     spec: dict[str, Any]
-    """the agent spec as stored (features, feature_config_hash, step_s, action_model, network; and, for
-    several kinds, kind_model and actions)"""
-    kind_model: ActionModel | None = None
-    """the K-kind action model (each kind's lengths, gap, speaking rule), None for a laugh-only model"""
-    action_names: tuple[str, ...] = LAUGH_ACTIONS
-    """the action of each network output, by code: ("none", "laugh") or ("none", *kinds)"""
+    """the agent spec as stored (features, feature_config_hash, step_s, action_model, actions, network)"""
+
+    def __post_init__(self) -> None:
+        """Step the gate once, so that it is compiled (or loaded from numba's cache) when the model loads, not
+        in a stream's first decision (a second in a fresh process)."""
+        a = self.actions
+        gate_step(GATE_START, 0, np.zeros(a.k + 1), False, 0.0, 0.5, a.gaps, a.speaking_allowed, a.continuations, 0.1)
 
     @property
-    def multi(self) -> bool:
-        """The model chooses among several backchannel kinds (not only laughs)."""
-        return self.kind_model is not None
-
-    @property
-    def actions(self) -> ActionModel:
-        """The one action model the agent acts by: the model of several kinds, or the laugh's (K = 1)."""
-        return self.kind_model if self.kind_model is not None else self.action_model
+    def action_names(self) -> tuple[str, ...]:
+        """The action of each network output, by code: ("none", *kinds)."""
+        return self.actions.names
 
 
 def _spec_of_folder(folder: Path, meta: dict[str, Any]) -> dict[str, Any]:
@@ -214,36 +208,24 @@ def _features(spec: dict[str, Any], where: str) -> FeatureConfig:
     return features
 
 
-def _action_model(raw: object, where: str, key: str) -> ActionModel:
-    """One action model of the spec: today's dict, or an older laugh-only ``ActionModel``'s or ``KindModel``'s."""
+def _actions(spec: dict[str, Any], where: str, outputs: int) -> ActionModel:
+    """The spec's one action model, checked against the network's ``outputs`` and the spec's action names:
+    ``action_model`` (K kinds; laughs K = 1), or an older spec's ``kind_model`` (its ``action_model`` then
+    the laugh's placeholder); an older laugh-only dict is read by :meth:`ActionModel.from_dict`."""
+    key = "kind_model" if "kind_model" in spec else "action_model"
+    raw = spec.get(key)
     if not isinstance(raw, dict):
         raise CheckpointError(f"{where}: the agent spec has no {key}")
     try:
-        return ActionModel.from_dict(raw)
+        model = ActionModel.from_dict(raw)
     except (ParameterError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{where}: the agent spec's {key}: {type(exc).__name__}: {exc}") from None
-
-
-def _actions(spec: dict[str, Any], where: str, outputs: int) -> tuple[ActionModel, ActionModel | None, tuple[str, ...]]:
-    """The spec's laugh model, its model of several kinds (None: laughs, K = 1) and the action names,
-    checked against the network's ``outputs``."""
-    laugh = _action_model(spec.get("action_model"), where, "action_model")
-    raw = spec.get("kind_model")
-    kinds = _action_model(raw, where, "kind_model") if raw is not None else (laugh if laugh.k > 1 else None)
-    if kinds is None:
-        if outputs != len(LAUGH_ACTIONS):
-            raise CheckpointError(
-                f"{where}: the network has {outputs} outputs but the agent spec no kind_model (laugh-only is 2)"
-            )
-        return laugh, None, LAUGH_ACTIONS
-    if laugh.k > 1:  # one action_model of several kinds: the laugh gate's is a placeholder
-        laugh = ActionModel(step_s=kinds.step_s)
-    names = tuple(str(n) for n in spec.get("actions") or kinds.names)
-    if names != kinds.names:
-        raise CheckpointError(f"{where}: the actions {list(names)} are not the kind model's {list(kinds.names)}")
-    if outputs != len(names):
-        raise CheckpointError(f"{where}: the network has {outputs} outputs, the actions are {len(names)}: {names}")
-    return laugh, kinds, names
+    if outputs != model.k + 1:
+        raise CheckpointError(f"{where}: the network has {outputs} outputs, the {key} {model.k + 1}: {model.names}")
+    names = tuple(str(n) for n in spec.get("actions") or model.names)
+    if names != model.names:
+        raise CheckpointError(f"{where}: the actions {list(names)} are not the {key}'s {list(model.names)}")
+    return model
 
 
 def load_agent_model(source: str | os.PathLike[str], *, backend: str = "auto") -> AgentModel:
@@ -274,8 +256,7 @@ def load_agent_model(source: str | os.PathLike[str], *, backend: str = "auto") -
         except Exception as exc:  # onnx's and onnxruntime's own errors for a file that is not a model
             raise CheckpointError(f"{path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
         where = str(path)
-        actions, kinds, names = _actions(spec, where, session.actions)
-        return AgentModel(session, _features(spec, where), actions, where, spec, kinds, names)
+        return AgentModel(session, _features(spec, where), _actions(spec, where, session.actions), where, spec)
     folder = path / "model" if (path / "model" / "model.json").is_file() else path
     if backend == "onnx":
         raise ParameterError(f"{path}: the onnx backend needs an exported .onnx file (backchannel export)")
@@ -287,5 +268,5 @@ def load_agent_model(source: str | os.PathLike[str], *, backend: str = "auto") -
     spec = dict(_spec_of_folder(folder, meta))
     spec["network"] = meta.get("network")
     where = str(folder / "model.json")
-    actions, kinds, names = _actions(spec, where, net.config.actions)
-    return AgentModel(TorchBackend(net), _features(spec, where), actions, str(path), spec, kinds, names)
+    actions = _actions(spec, where, net.config.actions)
+    return AgentModel(TorchBackend(net), _features(spec, where), actions, str(path), spec)

@@ -46,7 +46,7 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
-from backchannel.agent._agent import Decision, Stream, _actions, _kinds, _threshold
+from backchannel.agent._agent import Decision, Stream, _actions, _threshold
 from backchannel.agent._model import AgentModel
 from backchannel.errors import BackchannelError, ParameterError
 from backchannel.features import BatchStreamingExtractor, frame_feature_names
@@ -269,7 +269,6 @@ class _Session:
             threshold = _threshold(float(policy.get("threshold", 0.5)))
             gap = policy.get("min_gap_ms")
             actions = _actions(model, None if gap is None else float(gap) / 1000)
-            kinds = _kinds(model, None if gap is None else float(gap) / 1000)
             seed = int(policy.get("seed", 0))
         except (ParameterError, TypeError, ValueError, AttributeError) as exc:
             raise _Close("bad_format", f"policy: {exc}", 1003) from None
@@ -283,7 +282,7 @@ class _Session:
         self.max_bytes = int(config.max_frame_s * 100) * self.frame_bytes
         self.batcher, self.config = batcher, config
         self.row = batcher.take_row()
-        self.stream = Stream(model, actions, threshold=threshold, seed=seed, input_rate=rate, row=self.row, kinds=kinds)
+        self.stream = Stream(model, actions, threshold=threshold, seed=seed, input_rate=rate, row=self.row)
         self.names = model.action_names
         self.id = str(start.get("session_id", ""))[:100]
         self.samples = 0

@@ -16,8 +16,8 @@ import csv
 import math
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import soundfile as sf
@@ -26,7 +26,7 @@ from backchannel._io import atomic_path, atomic_text
 from backchannel.agent._agent import Agent, Decision
 from backchannel.features import read_audio
 
-__all__ = ["MMHMM_S", "laugh_sound", "mmhmm_sound", "run_recording"]
+__all__ = ["MMHMM_S", "Replay", "laugh_sound", "mmhmm_sound", "run_recording"]
 
 CHUNK_S = 0.010
 MMHMM_S = 0.4
@@ -78,6 +78,29 @@ def mmhmm_sound(n: int, rate: int, *, f0: tuple[float, float] = (115.0, 175.0)) 
     return np.asarray(0.15 * out / (np.abs(out).max() + 1e-9), np.float32)
 
 
+@dataclass(frozen=True)
+class Replay:
+    """What ``agent run`` did with a recording."""
+
+    out: Path
+    """the decisions' CSV"""
+    steps: int
+    seconds: float
+    acting: float
+    """the share of steps the agent spent in a bout (of any kind)"""
+    onsets: dict[str, int]
+    """the bouts started, per kind"""
+    compute_ms_p99: float
+    """p99 of the compute per 10 ms chunk"""
+
+    def text(self) -> str:
+        onsets = ", ".join(f"{kind} {n}" for kind, n in self.onsets.items())
+        return (
+            f"{self.out}: {self.steps:,} decisions over {self.seconds:.1f} s, acting {100 * self.acting:.1f} % "
+            f"of the steps; onsets: {onsets}; p99 compute per 10 ms chunk {self.compute_ms_p99:.2f} ms"
+        )
+
+
 def run_recording(
     agent: Agent,
     audio_path: str | os.PathLike[str],
@@ -87,7 +110,7 @@ def run_recording(
     realtime: bool = False,
     mix: str | os.PathLike[str] | None = None,
     progress: bool = False,
-) -> dict[str, Any]:
+) -> Replay:
     """Stream one channel of ``audio_path`` through ``agent``; write the decisions to ``out_csv``.
 
     ``progress`` shows a bar over the recording's seconds (stderr).
@@ -116,16 +139,14 @@ def run_recording(
     _write_csv(Path(out_csv), decisions, agent.action_names)
     if mix is not None:
         _write_mix(Path(mix), x, decisions, rate, agent.step_s)
-    onsets = sum(d.onset for d in decisions)
-    kinds = agent.action_names[1:]
-    return {
-        "steps": len(decisions),
-        "seconds": len(x) / rate,
-        "laughing_fraction": float(np.mean([d.laughing for d in decisions])) if decisions else 0.0,
-        "onsets": int(onsets),
-        "onsets_by_kind": {k: sum(d.kind_onset == k for d in decisions) for k in kinds},
-        "compute_per_chunk_ms_p99": float(np.percentile(compute, 99) * 1e3) if compute else 0.0,
-    }
+    return Replay(
+        out=Path(out_csv),
+        steps=len(decisions),
+        seconds=len(x) / rate,
+        acting=float(np.mean([d.action != "none" for d in decisions])) if decisions else 0.0,
+        onsets={k: sum(d.kind_onset == k for d in decisions) for k in agent.action_names[1:]},
+        compute_ms_p99=float(np.percentile(compute, 99) * 1e3) if compute else 0.0,
+    )
 
 
 def _q(value: float) -> str:

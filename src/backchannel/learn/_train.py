@@ -181,30 +181,25 @@ def train(
 def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any]:
     """What a live agent needs besides the weights, so that a model folder does without the dataset.
 
-    The feature config (and its hash) that made the states, the step length, and the action model
-    fitted on the training split (its agent speakers' laugh lengths and onset rate; with several
-    kinds, each kind's, and the action names, beside the laugh model's defaults).
+    The feature config (and its hash) that made the states, the step length, the action names and
+    the one action model of the dataset's kinds fitted on the training split (its agent speakers'
+    lengths and onset rate of each kind; laughs alone are one kind).
     """
     from backchannel.actions import ActionModel
 
     step_s = trajectories[0].step_s if trajectories else 0.025
-    model = ActionModel(step_s=step_s)
-    spec: dict[str, Any] = {
-        "features": (ds.manifest.config or {}).get("features"),  # None for an array-built dataset
-        "feature_config_hash": ds.manifest.feature_config_hash,
-        "step_s": step_s,
-    }
+    model = ActionModel(ds.kinds, step_s)
     if trajectories:
         rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
         codes, lengths = np.asarray(ds.actions[rows]), np.array([t.length for t in trajectories])
-        if ds.kinds.multi:
-            kinds = ActionModel.fit(codes, lengths, ds.agent_speaking(rows), config=ds.kinds, step_s=step_s)
-            spec["kind_model"] = kinds.to_dict()
-            spec["actions"] = list(ds.action_names)
-        else:
-            model = ActionModel.fit(codes, lengths, step_s=step_s)
-    spec["action_model"] = model.to_dict()
-    return spec
+        model = ActionModel.fit(codes, lengths, ds.agent_speaking(rows), config=ds.kinds, step_s=step_s)
+    return {
+        "features": (ds.manifest.config or {}).get("features"),  # None for an array-built dataset
+        "feature_config_hash": ds.manifest.feature_config_hash,
+        "step_s": step_s,
+        "action_model": model.to_dict(),
+        "actions": list(model.names),
+    }
 
 
 def load_policy(run: str | os.PathLike[str]) -> QNetwork:
