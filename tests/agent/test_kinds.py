@@ -182,7 +182,7 @@ def test_a_spec_that_does_not_fit_the_network_is_refused(kind_runs: dict[str, Pa
     meta = json.loads((moved / "model" / "model.json").read_text())
     meta["agent"]["action_model"] = ActionModel().to_dict()  # laughs alone beside a network of six outputs
     (moved / "model" / "model.json").write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="the network has 6 outputs, the action_model 2"):
+    with pytest.raises(CheckpointError, match="the network has 6 outputs, the action_model 2 actions"):
         load_agent_model(moved)
     order = ActionsConfig(actions=("nod", "laugh", "smile", "verbal", "head_shake"))
     meta["agent"]["kind_model"] = ActionModel(order).to_dict()  # an older spec's, its kinds in another order

@@ -221,7 +221,8 @@ def _actions(spec: dict[str, Any], where: str, outputs: int) -> ActionModel:
     except (ParameterError, KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{where}: the agent spec's {key}: {type(exc).__name__}: {exc}") from None
     if outputs != model.k + 1:
-        raise CheckpointError(f"{where}: the network has {outputs} outputs, the {key} {model.k + 1}: {model.names}")
+        found = f"the {key} {model.k + 1} actions: {model.names}"
+        raise CheckpointError(f"{where}: the network has {outputs} outputs, {found}")
     names = tuple(str(n) for n in spec.get("actions") or model.names)
     if names != model.names:
         raise CheckpointError(f"{where}: the actions {list(names)} are not the {key}'s {list(model.names)}")
