@@ -37,8 +37,9 @@ of a configured kind is a bout; a listening-only bout that begins while the agen
 backchannel and is dropped; of overlapping bouts (or bouts closer than the later one's gap) the kind
 earlier in :attr:`ActionsConfig.priority` is kept whole, so the logged sequence is one the gate can
 produce. :class:`Gate` is the vectorised state for acting step by step (``reset(n)``,
-``observe(codes)``, :meth:`Gate.probabilities`); :func:`gate_trace` gives the same state for every
-row of logged trajectories at once; :func:`draw` turns probabilities into codes.
+``observe(codes)``, :meth:`Gate.probabilities`), :func:`gate_step` one row of it acting on its own
+choice (the live agent's stream); :func:`gate_trace` gives the same state for every row of logged
+trajectories at once; :func:`draw` turns probabilities into codes.
 """
 
 from __future__ import annotations
@@ -353,62 +354,42 @@ def _advance(k: int, e: int, s: int, a: int) -> tuple[int, int, int]:  # pragma:
     return 0, 0, min(s + 1, _NEVER)  # s is 0 while a bout lasts
 
 
-@numba.njit(cache=True)
-def _draw_row(k: int, e: int, onset: np.ndarray, u: float, cont: np.ndarray) -> int:  # pragma: no cover - compiled
-    """One row's code drawn with uniform ``u``: the bout of code ``k`` under way (``e`` steps so far) goes on
-    with its hazard; at a free row, the inverse CDF of the onset probabilities (K,) (scaled to at most 1 in
-    all), the kinds first and none last, as :func:`draw`."""
-    if k > 0:
-        return k if u < cont[k, min(e, cont.shape[1] - 1)] else 0
-    total = onset.sum()
-    scale = 1.0 / total if total > 1.0 else 1.0
-    c = 0.0
-    for j in range(len(onset)):
-        c += onset[j] * scale
-        if u < c:
-            return j + 1
-    return 0
-
-
 GATE_START = (0, 0, _NEVER)
 """(current, elapsed, silent) of a row before its first step: no bout, the gap long passed"""
 
 
-@numba.njit(cache=True)
 def gate_step(
     state: tuple[int, int, int],
     taken: int,
-    q: np.ndarray,
+    q: Sequence[float],
     speaking: bool,
     margin: float,
     u: float,
-    gaps: np.ndarray,
-    while_speaking: np.ndarray,
-    cont: np.ndarray,
+    gaps: Sequence[int],
+    while_speaking: Sequence[bool],
+    cont: Sequence[Sequence[float]],
     onset_rate: float,
-) -> tuple[tuple[int, int, int], int, int]:  # pragma: no cover - compiled
-    """One row of the gate acting on its own choice, compiled: what :class:`Gate` and a deterministic policy
-    do for N rows (observe the code ``taken``; among the kinds ready now, :meth:`ActionModel.ready`, the first
-    of largest advantage Q(k) - Q(none), where it exceeds ``margin``; lambda on it, or the bout's hazard;
-    one draw), for one stream at the cost of a function call (the live agent steps each stream with it).
+) -> tuple[tuple[int, int, int], int, int]:
+    """One row of the gate acting on its own choice: what :class:`Gate` and a deterministic policy do for N
+    rows (observe the code ``taken``, as the compiled gate's own transition; among the kinds ready now,
+    :meth:`ActionModel.ready`, the first of largest advantage Q(k) - Q(none), where it exceeds ``margin``;
+    lambda on it, or the bout's hazard; one draw, :func:`draw`'s CDF), for one stream in Python scalars
+    (the live agent steps each stream with it: a NumPy call per step would cost more than the whole step).
 
     ``q`` (K + 1,) holds Q(none), Q(1..K), NaN where there is no state yet (nothing is chosen); ``gaps``,
-    ``while_speaking``, ``cont`` are :attr:`ActionModel.gaps`, :attr:`~ActionModel.speaking_allowed`,
-    :attr:`~ActionModel.continuations`.
-    Returns (the state after ``taken``, the choice, the code acted now).
+    ``while_speaking``, ``cont`` are :attr:`ActionModel.gaps`, :attr:`~ActionModel.speaking_allowed` and
+    :attr:`~ActionModel.continuations` as lists. Returns (the state after ``taken``, the choice, the code now).
     """
-    k, e, s = _advance(state[0], state[1], state[2], taken)
-    choice, top = 0, -np.inf
+    k, e, s = _advance.py_func(state[0], state[1], state[2], taken)
+    choice, top = 0, -math.inf
     if k == 0:
-        for i in range(len(gaps)):
-            if s >= gaps[i] and (while_speaking[i] or not speaking) and q[i + 1] - q[0] > top:
+        for i, gap in enumerate(gaps):
+            if s >= gap and (while_speaking[i] or not speaking) and q[i + 1] - q[0] > top:
                 choice, top = i + 1, q[i + 1] - q[0]
         if not top > margin:
             choice = 0
-    onset = np.zeros(len(gaps))
-    if choice:
-        onset[choice - 1] = onset_rate
-    return (k, e, s), choice, _draw_row(k, e, onset, u, cont)
+    j, p = (k, cont[k][min(e, len(cont[k]) - 1)]) if k else (choice, onset_rate if choice else 0.0)
+    return (k, e, s), choice, j if u < p else 0
 
 
 @numba.njit(cache=True)
@@ -434,15 +415,29 @@ def _act(
     out: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
     """Act through the gate: ``onset`` (N, L, K) at each row for the ready level l (silent >= levels[l])."""
+    width = cont.shape[1]
     row = 0
     for n in lengths:
         k, e, s = 0, 0, _NEVER
         for _ in range(n):
-            level = -1
-            for i in range(len(levels)):
-                if s >= levels[i]:
-                    level = i
-            a = _draw_row(k, e, onset[row, level], u[row], cont) if k > 0 or level >= 0 else 0
+            a = 0
+            if k > 0:
+                if u[row] < cont[k, min(e, width - 1)]:
+                    a = k
+            else:
+                level = -1
+                for i in range(len(levels)):
+                    if s >= levels[i]:
+                        level = i
+                if level >= 0:
+                    total = onset[row, level].sum()
+                    scale = 1.0 / total if total > 1.0 else 1.0
+                    c = 0.0
+                    for j in range(onset.shape[2]):
+                        c += onset[row, level, j] * scale
+                        if u[row] < c:
+                            a = j + 1
+                            break
             out[row] = a
             k, e, s = _advance(k, e, s, a)
             row += 1
@@ -759,7 +754,7 @@ class ActionModel:
 
 
 class Gate:
-    """The action model's state for N rows acting step by step (the simulator, the live agent).
+    """The action model's state for N rows acting step by step (the simulator; :func:`gate_step` is one row).
 
     Each step: :meth:`observe` the codes just taken (0: none), then :meth:`probabilities` of the next
     action from the onset probabilities at ready rows.

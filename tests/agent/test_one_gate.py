@@ -190,3 +190,19 @@ def test_older_specs_load_as_the_one_action_model(
     export_onnx(moved, tmp_path / "again.onnx", check_steps=10)
     again = load_agent_model(tmp_path / "again.onnx").spec
     assert "kind_model" not in again and ActionModel.from_dict(again["action_model"]).k == kinds
+
+
+def test_the_spec_writes_one_action_model(runs: dict[str, Path]) -> None:
+    """``agent_spec`` writes one ``action_model`` and the action names; on a laugh dataset the model is the one
+    the laugh spec fitted (its kinds' config, the agent's speech ignored: laughs may start while it speaks)."""
+    from backchannel.dataset import Dataset
+    from backchannel.learn._train import agent_spec
+
+    ds = Dataset(runs["dataset"])
+    train = ds.split(0, "train")
+    spec = agent_spec(ds, train)
+    assert "kind_model" not in spec and spec["actions"] == ["none", "laugh"]
+    rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train])
+    laugh = ActionModel.fit(np.asarray(ds.actions[rows]), np.array([t.length for t in train]), step_s=train[0].step_s)
+    written = json.loads((runs["mlp"] / "model" / "model.json").read_text())["agent"]["action_model"]
+    assert spec["action_model"] == laugh.to_dict() and written == json.loads(json.dumps(laugh.to_dict()))

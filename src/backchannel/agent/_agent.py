@@ -104,9 +104,10 @@ class Stream:
     ) -> None:
         self.model, self.actions, self.threshold, self.seed, self.row = model, actions, threshold, seed, row
         self.names = actions.names
-        self._gate = (actions.gaps, actions.speaking_allowed, actions.continuations, float(actions.config.onset_rate))
+        tables = (actions.gaps, actions.speaking_allowed, actions.continuations)
+        self._gate = (*(t.tolist() for t in tables), float(actions.config.onset_rate))
         self._margin = _margin(threshold)
-        self._none = np.full(actions.k + 1, np.nan)
+        self._none = [math.nan] * (actions.k + 1)
         c = model.features
         rate = input_rate or c.sample_rate
         if rate <= 0:
@@ -158,7 +159,7 @@ class Stream:
     def act(self, q: np.ndarray | None) -> Decision:
         """The decision of the next step, given its Q-values (None: no state yet): one step of the gate,
         :func:`backchannel.actions.gate_step`, with one uniform drawn."""
-        values = self._none if q is None else np.asarray(q, np.float64)
+        values = self._none if q is None else np.asarray(q, np.float64).tolist()
         taken = self._code
         self._state, choice, code = gate_step(
             self._state, taken, values, self.speaking, self._margin, self._rng.random(), *self._gate
@@ -169,7 +170,7 @@ class Stream:
             action=self.names[code],
             kind_onset=self.names[code] if code and code != taken else None,
             choice=self.names[choice],
-            q=dict(zip(self.names, values.tolist())),  # noqa: B905 (the widths are checked when the model loads)
+            q=dict(zip(self.names, values)),  # noqa: B905 (the widths are checked when the model loads)
             speaking=self.speaking,
         )
         self._code = code

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from backchannel.actions import GATE_START, ActionModel, gate_step
+from backchannel.actions import ActionModel
 from backchannel.config import FeatureConfig, config_from_dict, config_hash
 from backchannel.errors import CheckpointError, ParameterError
 from backchannel.learn import QNetwork, load_network
@@ -159,12 +159,6 @@ class AgentModel:
     """the RUN folder or ONNX file it came from"""
     spec: dict[str, Any]
     """the agent spec as stored (features, feature_config_hash, step_s, action_model, actions, network)"""
-
-    def __post_init__(self) -> None:
-        """Step the gate once, so that it is compiled (or loaded from numba's cache) when the model loads, not
-        in a stream's first decision (a second in a fresh process)."""
-        a = self.actions
-        gate_step(GATE_START, 0, np.zeros(a.k + 1), False, 0.0, 0.5, a.gaps, a.speaking_allowed, a.continuations, 0.1)
 
     @property
     def action_names(self) -> tuple[str, ...]:
