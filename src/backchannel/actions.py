@@ -37,8 +37,9 @@ of a configured kind is a bout; a listening-only bout that begins while the agen
 backchannel and is dropped; of overlapping bouts (or bouts closer than the later one's gap) the kind
 earlier in :attr:`ActionsConfig.priority` is kept whole, so the logged sequence is one the gate can
 produce. :class:`Gate` is the vectorised state for acting step by step (``reset(n)``,
-``observe(codes)``, :meth:`Gate.probabilities`); :func:`gate_trace` gives the same state for every
-row of logged trajectories at once; :func:`draw` turns probabilities into codes.
+``observe(codes)``, :meth:`Gate.probabilities`), :func:`gate_step` one row of it acting on its own
+choice (the live agent's stream); :func:`gate_trace` gives the same state for every row of logged
+trajectories at once; :func:`draw` turns probabilities into codes.
 """
 
 from __future__ import annotations
@@ -64,10 +65,12 @@ __all__ = [
     "CORPUS_EVENT",
     "ActionModel",
     "ActionsConfig",
+    "GATE_START",
     "Gate",
     "LaughLengths",
     "bouts",
     "draw",
+    "gate_step",
     "gate_trace",
     "logged_actions",
     "lognormal_length_pmf",
@@ -349,6 +352,44 @@ def _advance(k: int, e: int, s: int, a: int) -> tuple[int, int, int]:  # pragma:
     if a != 0:
         return a, 1, 0
     return 0, 0, min(s + 1, _NEVER)  # s is 0 while a bout lasts
+
+
+GATE_START = (0, 0, _NEVER)
+"""(current, elapsed, silent) of a row before its first step: no bout, the gap long passed"""
+
+
+def gate_step(
+    state: tuple[int, int, int],
+    taken: int,
+    q: Sequence[float],
+    speaking: bool,
+    margin: float,
+    u: float,
+    gaps: Sequence[int],
+    while_speaking: Sequence[bool],
+    cont: Sequence[Sequence[float]],
+    onset_rate: float,
+) -> tuple[tuple[int, int, int], int, int]:
+    """One row of the gate acting on its own choice: what :class:`Gate` and a deterministic policy do for N
+    rows (observe the code ``taken``, as the compiled gate's own transition; among the kinds ready now,
+    :meth:`ActionModel.ready`, the first of largest advantage Q(k) - Q(none), where it exceeds ``margin``;
+    lambda on it, or the bout's hazard; one draw, :func:`draw`'s CDF), for one stream in Python scalars
+    (the live agent steps each stream with it: a NumPy call per step would cost more than the whole step).
+
+    ``q`` (K + 1,) holds Q(none), Q(1..K), NaN where there is no state yet (nothing is chosen); ``gaps``,
+    ``while_speaking``, ``cont`` are :attr:`ActionModel.gaps`, :attr:`~ActionModel.speaking_allowed` and
+    :attr:`~ActionModel.continuations` as lists. Returns (the state after ``taken``, the choice, the code now).
+    """
+    k, e, s = _advance.py_func(state[0], state[1], state[2], taken)
+    choice, top = 0, -math.inf
+    if k == 0:
+        for i, gap in enumerate(gaps):
+            if s >= gap and (while_speaking[i] or not speaking) and q[i + 1] - q[0] > top:
+                choice, top = i + 1, q[i + 1] - q[0]
+        if not top > margin:
+            choice = 0
+    j, p = (k, cont[k][min(e, len(cont[k]) - 1)]) if k else (choice, onset_rate if choice else 0.0)
+    return (k, e, s), choice, j if u < p else 0
 
 
 @numba.njit(cache=True)
@@ -713,7 +754,7 @@ class ActionModel:
 
 
 class Gate:
-    """The action model's state for N rows acting step by step (the simulator, the live agent).
+    """The action model's state for N rows acting step by step (the simulator; :func:`gate_step` is one row).
 
     Each step: :meth:`observe` the codes just taken (0: none), then :meth:`probabilities` of the next
     action from the onset probabilities at ready rows.

@@ -50,7 +50,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from backchannel.actions import ActionModel
-from backchannel.agent._agent import Decision, Stream, _actions, _kinds, _threshold
+from backchannel.agent._agent import Decision, Stream, _actions, _threshold
 from backchannel.agent._model import AgentModel
 from backchannel.errors import BackchannelError, ParameterError
 from backchannel.features import BatchStreamingExtractor, frame_feature_names
@@ -364,7 +364,6 @@ class _Settings:
     threshold: float
     seed: int
     actions: ActionModel
-    kinds: ActionModel | None
     features: tuple[tuple[str, int], ...]
     session_id: str
 
@@ -395,7 +394,7 @@ def _settings(start: dict[str, Any], model: AgentModel, config: ServerConfig) ->
     gap_s = None if gap is None else _strict_number(gap, "policy.min_gap_ms") / 1000
     try:
         threshold = _threshold(_strict_number(policy.get("threshold", 0.5), "policy.threshold"))
-        actions, kinds = _actions(model, gap_s), _kinds(model, gap_s)
+        actions = _actions(model, gap_s)
     except ParameterError as exc:
         raise _Close("bad_format", f"policy: {exc}", 1003) from None
     names = frame_feature_names(model.features)
@@ -412,7 +411,6 @@ def _settings(start: dict[str, Any], model: AgentModel, config: ServerConfig) ->
         threshold=threshold,
         seed=seed,
         actions=actions,
-        kinds=kinds,
         features=tuple((n, names.index(n)) for n in wanted),
         session_id=session_id[:100],
     )
@@ -430,7 +428,7 @@ class _Session:
         self.row = batcher.take_row()
         try:
             self.stream = Stream(
-                model, s.actions, threshold=s.threshold, seed=s.seed, input_rate=s.rate, row=self.row, kinds=s.kinds
+                model, s.actions, threshold=s.threshold, seed=s.seed, input_rate=s.rate, row=self.row
             )
         except BaseException:
             batcher.give_back(self.row)  # whatever failed, the row is not lost with it
