@@ -427,9 +427,7 @@ class _Session:
         self.batcher, self.config = batcher, config
         self.row = batcher.take_row()
         try:
-            self.stream = Stream(
-                model, s.actions, threshold=s.threshold, seed=s.seed, input_rate=s.rate, row=self.row
-            )
+            self.stream = Stream(model, s.actions, threshold=s.threshold, seed=s.seed, input_rate=s.rate, row=self.row)
         except BaseException:
             batcher.give_back(self.row)  # whatever failed, the row is not lost with it
             raise
