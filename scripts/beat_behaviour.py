@@ -342,7 +342,7 @@ class Counted:
         rows = np.arange(len(laughing))
         self.onsets += started
         self.hits += started & view.hidden.opportunity[rows, view.user]  # type: ignore[attr-defined]
-        return self.policy(view)
+        return self.policy(view)[:, 1]  # P(laugh): the gated policy gives (N, 2) over none and laugh
 
 
 def auc(positive: np.ndarray, score: np.ndarray) -> float:

@@ -26,16 +26,10 @@ ALLOWED_PRIVATE: dict[tuple[str, str, tuple[str, ...]], str] = {
     ("agent/_model.py", "backchannel.learn._train", ("agent_spec",)): "a checkpoint's model spec, not in learn's API",
     ("cli.py", "backchannel.agent._run", ("run_recording",)): "the CLI's replay of a recording through the agent",
     ("cli.py", "backchannel.report._kinds", ("BeyondLaughsConfig", "QUICK_KINDS", "beyond_laughs")): _KINDS_TWIN,
-    ("evaluate/_kinds.py", "backchannel.learn._policy", ("KindChoice", "KindNetworkPolicy")): _KINDS_TWIN,
     ("evaluate/_truth.py", "backchannel.sim._corpus", ("dialog_ids", "speaker_ids")): (
         "the simulated corpus's dialog and speaker names, which the truth replays"
     ),
-    ("report/_kinds.py", "backchannel.evaluate._targets", ("q_values", "target_policies")): _KINDS_TWIN,
-    ("report/_kinds.py", "backchannel.evaluate._kinds", ("KindEvalConfig", "evaluate_kinds", "fit_kind_model")): (
-        _KINDS_TWIN
-    ),
     ("report/_kinds.py", "backchannel.evaluate._truth", ("_places", "simulated_origin")): _KINDS_TWIN,
-    ("report/_kinds.py", "backchannel.learn._policy", ("KindChoice", "KindNetworkPolicy")): _KINDS_TWIN,
     ("report/_kinds.py", "backchannel.sim._truth", ("deployed_values_many",)): _KINDS_TWIN,
     ("report/_kinds.py", "backchannel.sim._corpus", ("_complete",)): _KINDS_TWIN,
     ("report/_reproduce.py", "backchannel.sim._corpus", ("_complete",)): (

@@ -700,24 +700,9 @@ def evaluate_command(
     **settings: Any,
 ) -> None:
     """Off-policy evaluation of trained RUNs on a fold's test split (and, with --truth, the true values)."""
-    from backchannel.dataset import Dataset
-    from backchannel.evaluate import (
-        EvaluateConfig,
-        KindEvalConfig,
-        OPEConfig,
-        evaluate_kinds,
-        evaluate_runs,
-        recommendation,
-    )
+    from backchannel.evaluate import EvaluateConfig, evaluate_runs, recommendation
 
     log = functools.partial(click.echo, err=True)
-    if Dataset(dataset_path).kinds.multi:  # several backchannel kinds: the K-action evaluation
-        config = KindEvalConfig(ope=OPEConfig(horizon=settings["horizon"], n_bootstrap=settings["bootstrap"]))
-        kinds = evaluate_kinds(runs, dataset_path, fold, out, config, truth=truth, log=log, progress=True)
-        click.echo(kinds.table())
-        click.echo("\n".join(["", *recommendation(kinds)]))
-        click.echo(f"wrote {out}/results.json", err=True)
-        return
     if config_file is None:
         evaluation = _evaluate_config(**settings)
     else:

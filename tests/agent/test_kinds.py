@@ -19,8 +19,7 @@ from backchannel import CheckpointError
 from backchannel.actions import ACTION_KINDS, ActionModel, Gate
 from backchannel.agent import Agent, Client, create_app, export_onnx, load_agent_model
 from backchannel.features import extract_states
-from backchannel.learn import load_network
-from backchannel.learn._policy import KindChoice
+from backchannel.learn import Choice, load_network
 
 HOP = 400  # samples of one 25 ms step at 16 kHz
 NAMES = ["none", *ACTION_KINDS]
@@ -61,9 +60,9 @@ def q_values(decisions: list[Any]) -> np.ndarray:
 
 
 def reference(kinds: ActionModel, q: list[np.ndarray | None], speaking: np.ndarray, seed: int) -> list[int]:
-    """The codes of ``KindNetworkPolicy``'s stepping, deterministic, by hand: observe the last code, the
+    """The codes of ``NetworkPolicy``'s stepping, deterministic, by hand: observe the last code, the
     greedy choice among the ready kinds, its onset, the gate's probabilities, one uniform per step."""
-    gate, choose, draws = Gate(kinds), KindChoice("greedy"), np.random.default_rng(seed)
+    gate, choose, draws = Gate(kinds), Choice("greedy"), np.random.default_rng(seed)
     gate.reset(1)
     code, out = np.zeros(1, np.int64), []
     for t, values in enumerate(q):
@@ -71,7 +70,7 @@ def reference(kinds: ActionModel, q: list[np.ndarray | None], speaking: np.ndarr
         talk = np.array([speaking[t]])
         choice = np.zeros(1, np.int64)
         if values is not None:
-            choice = choose.choice(values[None], kinds.ready(gate.current, gate.silent, talk))
+            choice = choose.choose(values[None], kinds.ready(gate.current, gate.silent, talk))
         code = kinds.act(gate.probabilities(kinds.chosen_onset(choice), talk), np.array([draws.random()]))
         out.append(int(code[0]))
     return out
@@ -94,7 +93,7 @@ def bouts(decisions: list[Any]) -> list[tuple[int, int, str]]:
 def test_the_agent_acts_as_the_kind_gate_steps_the_batch_features(
     runs: dict[str, Path], kind_runs: dict[str, Path], kind: str
 ) -> None:
-    """Any chunking acts the same, and as Gate + KindChoice stepped by hand over the batch features."""
+    """Any chunking acts the same, and as Gate + Choice stepped by hand over the batch features."""
     audio = user_audio(runs["wav"], 30.0)
     speaking = talking(len(audio) // HOP)
     a = stream(Agent(kind_runs[kind], seed=1), audio, speaking, seed=0)

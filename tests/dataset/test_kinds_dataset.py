@@ -20,8 +20,7 @@ from backchannel.dataset import (
     format_dataset_summary,
     kind_shares,
 )
-from backchannel.learn import LearnerConfig, TrainConfig, load_policy, train
-from backchannel.learn._policy import KindNetworkPolicy
+from backchannel.learn import LearnerConfig, NetworkPolicy, TrainConfig, load_policy, train
 from backchannel.sim import SimConfig, simulate_corpus
 from backchannel.sim._truth import deployed_values_many
 
@@ -146,6 +145,6 @@ def test_a_network_learns_k_actions_and_acts_in_the_world(kinds_dataset: tuple[P
     assert net.config.actions == 6
     lengths = np.array([t.length for t in ds.trajectories])
     model = ActionModel.fit(np.asarray(ds.actions), lengths, ds.agent_speaking(slice(None)), config=ds.kinds)
-    policy = KindNetworkPolicy(net, model)
+    policy = NetworkPolicy(net, model)
     values = deployed_values_many([policy], config=SimConfig(kinds=ACTION_KINDS, minutes=0.5), dialogs=2, seed=0)
     assert values.shape == (1, 2) and np.isfinite(values).all()

@@ -1,4 +1,4 @@
-"""Target policies (greedy, laugh rate) and fitted-Q evaluation against a closed-form Q^pi."""
+"""Fitted-Q evaluation against a closed-form Q^pi (the target policies: tests/learn/test_policy.py)."""
 
 from __future__ import annotations
 
@@ -11,63 +11,7 @@ import torch
 from backchannel import ParameterError
 from backchannel.dataset import ArrayTrajectory, Dataset, dataset_from_arrays
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe, fit_fqe_many
-from backchannel.evaluate._targets import NetworkPolicy, laugh_scores, q_values, target_policies
-from backchannel.learn import NetworkConfig, QNetwork
-
-
-def test_laugh_score_is_the_softmax_of_q() -> None:
-    q = np.array([[0.0, 0.0], [1.0, 3.0], [800.0, -800.0]])
-    expected = np.exp(q[:, 1] - q.max(1)) / np.exp(q - q.max(1, keepdims=True)).sum(1)
-    assert np.allclose(laugh_scores(q), expected)
-
-
-def test_rate_policies_laugh_the_fraction_asked_for() -> None:
-    scores = np.random.default_rng(0).random(20000)
-    policies = target_policies(scores, fractions=(0.005, 0.05, 0.5))
-    greedy = policies[0]
-    assert greedy.kind == "greedy" and abs(greedy.fraction - np.mean(scores > 0.5)) < 1e-12
-    for p, f in zip(policies[1:], (0.005, 0.05, 0.5), strict=True):
-        chosen = p.chooses_laugh(scores)
-        assert chosen.sum() == round(f * len(scores))
-        prob = p.laugh_probability(scores)
-        assert np.allclose(np.unique(prob), [0.05, 0.95])
-        assert np.all(prob[chosen] == 0.95)
-    with pytest.raises(ParameterError, match="must be in \\(0, 1\\)"):
-        target_policies(scores, fractions=(1.5,))
-
-
-def test_a_recurrent_policy_in_the_simulator_sees_what_it_sees_offline() -> None:
-    """Stepping NetworkPolicy row by row gives the probabilities of running the whole sequence at once.
-
-    The policy steps the network in NumPy (equal to PyTorch's forward to float32 rounding), so only a
-    score within rounding of the threshold may be decided otherwise: a rate policy's threshold is one
-    of the offline scores themselves.
-    """
-    torch.manual_seed(0)
-    net = QNetwork(NetworkConfig(kind="fc-lstm", inputs=6)).eval()
-    x = np.random.default_rng(1).normal(size=(3, 50, 6)).astype(np.float32)
-    with torch.no_grad():
-        whole = laugh_scores(net(torch.from_numpy(x))[0].reshape(-1, 2).numpy().astype(np.float64)).reshape(3, 50)
-    policy = target_policies(whole.ravel(), fractions=(0.2,))[1]
-    sim = NetworkPolicy(net, policy)
-    sim.reset(3)
-
-    class View:
-        observation: np.ndarray
-
-    stepped = []
-    for t in range(50):
-        view = View()
-        view.observation = x[:, t]
-        stepped.append(sim(view))
-    tie = np.abs(whole - policy.threshold) < 1e-6
-    assert tie.sum() <= 2
-    assert np.array_equal(np.stack(stepped, axis=1)[~tie], policy.laugh_probability(whole)[~tie])
-    acting = NetworkPolicy(net, policy, deterministic=True)  # as deployed: the choice, not 0.95 / 0.05
-    acting.reset(3)
-    view = View()
-    view.observation = x[:, 0]
-    assert np.array_equal(acting(view), policy.chooses_laugh(whole[:, 0]).astype(float))
+from backchannel.learn import NetworkConfig, QNetwork, q_values
 
 
 def chain(rng: np.random.Generator, n: int, p_laugh: float) -> ArrayTrajectory:

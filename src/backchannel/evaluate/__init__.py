@@ -1,7 +1,7 @@
 """Evaluation without a human: behaviour policy, target policies, off-policy estimators, FQE, ground truth.
 
-``evaluate_runs`` (``backchannel evaluate``) ties them together for trained runs on one fold;
-``evaluate_kinds`` is its twin for a dataset of several backchannel kinds.
+``evaluate_runs`` (``backchannel evaluate``) ties them together for trained runs on one fold, for
+every action set (the paper's laugh is the one-kind case).
 """
 
 from backchannel.evaluate._behavior import (
@@ -30,8 +30,7 @@ from backchannel.evaluate._evaluate import (
 )
 from backchannel.evaluate._figures import plot_ope_protocols, plot_ope_sweep
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe, fit_fqe_many
-from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_onsets, kind_policies
-from backchannel.evaluate._onset import OnsetConfig, OnsetHazard, fit_onset_hazard
+from backchannel.evaluate._onset import OnsetConfig, OnsetHazard, fit_onset_hazard, fit_onset_model
 from backchannel.evaluate._ope import (
     DOUBLY_ROBUST,
     ESTIMATORS,
@@ -47,14 +46,7 @@ from backchannel.evaluate._ope import (
 )
 from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, Selection, TruthResult
 from backchannel.evaluate._selection import recommendation, select_policy
-from backchannel.evaluate._targets import (
-    DEFAULT_FRACTIONS,
-    NetworkPolicy,
-    TargetPolicy,
-    laugh_scores,
-    q_values,
-    target_policies,
-)
+from backchannel.learn import DEFAULT_FRACTIONS, NetworkPolicy, laugh_scores, q_values, target_policies
 
 __all__ = [
     "DEFAULT_FRACTIONS",
@@ -73,27 +65,23 @@ __all__ = [
     "EvaluateConfig",
     "FQEConfig",
     "FoldBehavior",
-    "KindEvalConfig",
     "NetworkPolicy",
     "OPEConfig",
     "OnsetConfig",
     "OnsetHazard",
     "OPEData",
     "OPEResult",
-    "TargetPolicy",
     "behavior_for_fold",
     "behavior_value",
     "calibration",
     "deploy",
-    "evaluate_kinds",
     "evaluate_runs",
     "exact_neighbours",
     "fit_behavior",
     "fit_fqe",
     "fit_fqe_many",
-    "fit_kind_onsets",
     "fit_onset_hazard",
-    "kind_policies",
+    "fit_onset_model",
     "laugh_scores",
     "load_results",
     "per_decision_dr",

@@ -317,6 +317,24 @@ class BehaviorModel:
         laughs, found = self.neighbour_counts(states, rows=rows)
         return smoothed_probability(laughs, found, base_rate=self.base_rate, prior_strength=self.config.prior_strength)
 
+    def action_probabilities(
+        self, states: np.ndarray | ShardedRows, *, rows: np.ndarray | None = None, kinds: int = 1
+    ) -> np.ndarray:
+        """(n, kinds) pi_b(kind k | s): each kind's share of the neighbours, shrunk towards its training
+        share (Laplace-smoothed over none and the kinds); for one kind :meth:`laugh_probability`."""
+        ids, _ = self.neighbours(states, rows=rows)
+        valid = ids >= 0
+        codes = np.where(valid, self.actions[np.where(valid, ids, 0)], 0)
+        found = valid.sum(axis=1, dtype=np.int64)
+        out = np.empty((len(ids), kinds))
+        for code in range(1, kinds + 1):
+            base = (int(np.count_nonzero(self.actions == code)) + 1) / (len(self.actions) + kinds + 1)
+            count = (codes == code).sum(axis=1, dtype=np.int64)
+            out[:, code - 1] = smoothed_probability(
+                count, found, base_rate=base, prior_strength=self.config.prior_strength
+            )
+        return out
+
     def _check_states(
         self, states: np.ndarray | ShardedRows, rows: np.ndarray | None = None
     ) -> tuple[np.ndarray | ShardedRows, np.ndarray | None]:
@@ -396,7 +414,7 @@ def fit_behavior(
     ----------
     states : np.ndarray [shape=(M, d)], float
         raw states; the training set is ``states[rows]`` (all of them when ``rows`` is None)
-    actions : np.ndarray [shape=(N,)], 0/1
+    actions : np.ndarray [shape=(N,)], codes (0 none, 1 .. K the kinds; 0/1 for laughs)
         the action at each training state, aligned with ``rows`` (or with ``states``)
     mean, std : np.ndarray [shape=(d,)]
         the fold's training-split normalisation (``Dataset.normalization(fold)``); std > 0
@@ -415,8 +433,8 @@ def fit_behavior(
     actions = np.asarray(actions)
     if actions.shape != (n,):
         raise ParameterError(f"actions {actions.shape} must be ({n},), one per training state")
-    if np.any((actions != 0) & (actions != 1)):
-        raise ParameterError("actions must be 0 (no laugh) or 1 (laugh)")
+    if np.any((actions < 0) | (actions > 255) | (actions != np.round(actions))):
+        raise ParameterError("actions must be action codes 0 (none), 1 (laugh) ... 255")
     if config.k > n:
         raise ParameterError(f"BehaviorConfig.k={config.k} exceeds the {n} training states")
     mean, std = _check_normalization(mean, std, states.shape[1])

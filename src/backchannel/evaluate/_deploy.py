@@ -27,7 +27,7 @@ from backchannel.dataset import Dataset
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._results import Evaluation
 from backchannel.evaluate._truth import dataset_features, simulated_origin
-from backchannel.learn import KindChoice, KindNetworkPolicy, NetworkPolicy, QNetwork, TargetPolicy, load_policy
+from backchannel.learn import Choice, NetworkPolicy, QNetwork, load_policy
 from backchannel.sim import CallablePolicy, Estimate, SimConfig, deployed_values_many
 
 __all__ = ["Deployment", "deploy"]
@@ -121,18 +121,13 @@ def _threshold(run: Path, policy: str, threshold: float | None, evaluation: Eval
 def _sim_policy(run: Path, net: QNetwork, meta: dict[str, Any], policy: str, threshold: float) -> Any:
     """The run's network acting on its own choice through its model folder's action model (``meta``: model.json)."""
     spec = meta.get("agent") or {}
-    kind = "greedy" if threshold == 0.5 else "rate"
-    if net.config.actions > 2:
-        if "kind_model" not in spec:
-            raise CheckpointError(f"{run / 'model' / 'model.json'}: a network of several kinds without its kind model")
-        model = ActionModel.from_dict(spec["kind_model"])
-        choice = KindChoice(policy, kind, math.log(threshold / (1 - threshold)))
-        return KindNetworkPolicy(net, model, choice=choice, deterministic=True)
-    if "action_model" not in spec:
+    key = "kind_model" if net.config.actions > 2 else "action_model"
+    if key not in spec:
         raise CheckpointError(f"{run / 'model' / 'model.json'}: no action model in its agent spec; retrain the run")
-    model = ActionModel.from_dict(spec["action_model"])
-    choice_of = TargetPolicy(policy, kind, threshold, float("nan"))
-    return NetworkPolicy(net, choice_of, deterministic=True, model=model)
+    model = ActionModel.from_dict(spec[key])
+    return NetworkPolicy(
+        net, model, choice=Choice(policy, "greedy" if threshold == 0.5 else "rate", threshold), deterministic=True
+    )
 
 
 def _world(meta: dict[str, Any]) -> tuple[SimConfig, FeatureConfig | None]:

@@ -1,11 +1,13 @@
 """``backchannel evaluate``: trained runs on one fold's test split, estimated and (simulated corpus) checked.
 
-Reads top to bottom: the behaviour policy (k nearest neighbours over the training states, cached in
-EVAL) -> per run, the laugh scores of the test steps -> the target policies (greedy, the laugh-rate
-sweep) -> every estimator over the windows -> optionally the ground truth of the same policies on
-the same windows, and of the greedy policies deployed over whole new dialogs -> ``EVAL/results.json``,
-``results.csv``, ``steps.csv.gz`` (every step's pi, pi_b, action, reward and trajectory, so anyone
-can recompute each estimate) and the figures.
+One pipeline for every action set (the paper's laugh is the one-kind case), in stages that hand frozen
+records on: the action model of the training split (:class:`backchannel.actions.ActionModel`, the
+dataset's kinds) -> the behaviour's propensity pi_b(a | h) at the test rows -> per run, Q at the test
+rows and its target policies (:func:`backchannel.learn.target_policies`: greedy, the rate sweep, each
+kind alone) and the reference policies -> every estimator -> optionally the ground truth of the same
+policies on the same windows, of the greedy ones deployed over whole new dialogs, and of the policy
+the selection picks -> ``EVAL/results.json``, ``results.csv``, ``steps.csv.gz`` (every step's pi, pi_b,
+action, reward and trajectory, so anyone can recompute each estimate) and the figures.
 """
 
 from __future__ import annotations
@@ -26,28 +28,26 @@ import numpy as np
 
 from backchannel._io import atomic_binary, atomic_text, atomic_write_text
 from backchannel._records import read_toml, to_toml
-from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
-from backchannel.dataset import Dataset
+from backchannel.actions import ActionModel, ActionsConfig, gate_trace
+from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import BackchannelError, CheckpointError, ParameterError
 from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_behavior, plot_calibration
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
-from backchannel.evaluate._onset import OnsetConfig, fit_onset_hazard, onset_features
+from backchannel.evaluate._onset import OnsetConfig, fit_onset_model
 from backchannel.evaluate._ope import DOUBLY_ROBUST, ESTIMATORS, OPEConfig, OPEData, OPEResult, estimate_many
-from backchannel.evaluate._results import Evaluation, TruthResult
-from backchannel.evaluate._selection import with_selection
-from backchannel.evaluate._targets import (
-    DEFAULT_FRACTIONS,
-    GatedPolicy,
-    NetworkPolicy,
-    ReferenceOnset,
-    laugh_scores,
-    q_values,
-    target_policies,
+from backchannel.evaluate._results import (
+    BehaviorResult,
+    Evaluation,
+    PolicyResult,
+    RunResult,
+    TruthResult,
 )
-from backchannel.learn import load_policy
+from backchannel.evaluate._selection import with_selection
+from backchannel.evaluate._targets import GatedPolicy, Reference, ReferenceOnset
+from backchannel.learn import DEFAULT_FRACTIONS, Choice, NetworkPolicy, load_policy, q_values, target_policies
 
 if TYPE_CHECKING:
-    from backchannel.evaluate._truth import TruthJob
+    from backchannel.evaluate._truth import SimulatedOrigin, TruthJob, TruthPoints
 
 __all__ = [
     "EvaluateConfig",
@@ -68,7 +68,7 @@ class EvaluateConfig:
     ope: OPEConfig = field(default_factory=OPEConfig)
     behavior: BehaviorConfig = field(default_factory=BehaviorConfig)
     fractions: tuple[float, ...] = DEFAULT_FRACTIONS
-    """the laugh-rate sweep"""
+    """the rate sweep: each a rate policy that keeps this share of the steps in a bout"""
     confidence: float = 0.95
     """probability of the chosen action (the paper's 0.95)"""
     estimators: tuple[str, ...] = (
@@ -81,7 +81,7 @@ class EvaluateConfig:
     )
     headline: str = "causal_wis"
     """the estimator the report leads with (results.json ``headline_estimator``)"""
-    action_model: ActionModelConfig = field(default_factory=ActionModelConfig)
+    action_model: ActionsConfig = field(default_factory=ActionsConfig)
     """how the target policies act: ``bout`` (onsets, human lengths; the default) or ``step`` (the paper's)"""
     behavior_source: str = "bout"
     """pi_b: ``bout`` (an onset hazard at ready steps, the laughs' continuation), ``knn`` (the paper's
@@ -89,8 +89,10 @@ class EvaluateConfig:
     onset: OnsetConfig = field(default_factory=OnsetConfig)
     """``bout``: the onset hazard's model (default: chosen by held-out log-loss; ``knn``: neighbours)"""
     references: bool = True
-    """also evaluate reference policies: never laughing, random bouts at the data's rate, and (simulated
+    """also evaluate reference policies: never acting, random bouts at the data's rates, and (simulated
     corpus) the oracle that sees the user's opportunities"""
+    per_kind: bool = True
+    """several kinds: also each kind alone (greedy over that kind only): does the choice of kind matter?"""
     compare_oracle: bool = True
     """simulated corpus, bout model: also the headline estimate with the simulator's true pi_b, so that the
     error of estimating pi_b and the error of the estimator can be told apart"""
@@ -110,7 +112,8 @@ class EvaluateConfig:
     """ground truth: window starts replayed per test trajectory"""
     truth_rollouts: int = 2
     truth_fractions: tuple[float, ...] = (0.015, 0.05, 0.2)
-    """ground truth for the greedy policy and these rate policies of every run (each costs a replay)"""
+    """ground truth for the greedy policy and these rate policies of every run (each costs a replay); the
+    policy the selection picks is replayed too"""
     deployed_dialogs: int = 4
     """ground truth deployed: new dialogs per test session and role for each greedy policy (0: none),
     both as evaluated (``deployed``: 0.95 on the choice) and acting on its choice alone (``deployed_acting``)"""
@@ -172,99 +175,6 @@ def spearman(x: Sequence[float], y: Sequence[float]) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
-def _behavior(
-    ds: Dataset,
-    fold: int,
-    config: BehaviorConfig,
-    out: Path,
-    log: Callable[[str], None],
-    *,
-    onsets_at: float | None = None,
-    onset: OnsetConfig | None = None,
-) -> tuple[np.ndarray, dict[str, Any]]:
-    """pi_b(laugh | s) at the test rows (cached in EVAL keyed by dataset, fold and config) and its calibration.
-
-    ``onsets_at`` (the bout model's gap in steps) fits the onset hazard instead, on the training rows where
-    the agent was ready (not laughing, the gap passed) with an onset as the label: by ``onset`` (a
-    classifier chosen by held-out log-loss, ``_onset``) or, with ``onset.model == "knn"``, the neighbours.
-    """
-    identity = [ds.manifest.config_hash, ds.manifest.corpus_fingerprint, len(ds)]
-    onset = onset or OnsetConfig()
-    classifier = onsets_at is not None and onset.model != "knn"
-    spec: list[Any] = [str(ds.path.resolve()), identity, fold, dataclasses.asdict(config), onsets_at]
-    if classifier:
-        spec = [str(ds.path.resolve()), identity, fold, onset.to_dict(), onsets_at]
-    key = hashlib.sha1(json.dumps(spec).encode()).hexdigest()[:16]
-    cache = out / f"behavior-fold{fold}-{key}.npz"
-    test = ds.split(fold, "test")
-    rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
-    report: dict[str, Any] = {}
-    if cache.exists():
-        with np.load(cache) as data:
-            p = data["laugh"]
-            if "report" in data.files:
-                report = json.loads(str(data["report"]))
-        log(f"behavior policy: cached {cache.name}")
-    elif classifier:
-        assert onsets_at is not None
-        p, report = _onset_hazard(ds, fold, onset, onsets_at, log)
-        _save_behavior(cache, p, report)
-    else:
-        train = ds.split(fold, "train")
-        train_rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train])
-        mean, std = ds.normalization(fold)
-        actions = np.asarray(ds.actions[train_rows])
-        if onsets_at is not None:
-            _, elapsed, silent = gate_trace(actions, np.array([t.length for t in train]))
-            ready = (elapsed == 0) & (silent >= onsets_at)
-            train_rows, actions = train_rows[ready], actions[ready]
-        what = "onsets at ready" if onsets_at is not None else "training"
-        log(f"behavior policy: {config.k} nearest neighbours over {len(train_rows):,} {what} states")
-        # rows= reads the memory map in chunks instead of copying the training split first
-        model = fit_behavior(ds.states, actions, mean=mean, std=std, config=config, rows=train_rows)
-        p = np.asarray(model.laugh_probability(ds.states, rows=rows), np.float64)
-        report = {"kind": "knn"} if onsets_at is not None else {}
-        _save_behavior(cache, p, report)
-    if onsets_at is not None:
-        return p, report
-    cal = calibration(p, np.asarray(ds.actions[rows]))
-    plot_calibration(cal, out / "calibration.png")
-    return p, cal.to_dict()
-
-
-def _save_behavior(cache: Path, p: np.ndarray, report: dict[str, Any]) -> None:
-    with atomic_binary(cache) as f:
-        np.savez(f, laugh=p, report=np.array(json.dumps(report)))
-
-
-def _onset_hazard(
-    ds: Dataset, fold: int, config: OnsetConfig, gap: float, log: Callable[[str], None]
-) -> tuple[np.ndarray, dict[str, Any]]:
-    """The onset hazard (``_onset``) fitted on the training split's ready steps, at every test row."""
-    train, test = ds.split(fold, "train"), ds.split(fold, "test")
-    mean, std = ds.normalization(fold)
-
-    def ready_rows(trajectories: Sequence[Any]) -> tuple[np.ndarray, ...]:
-        """Rows, logged actions, steps since the last laugh, ready steps, trajectory index."""
-        rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
-        actions = np.asarray(ds.actions[rows])
-        _, elapsed, silent = gate_trace(actions, np.array([t.length for t in trajectories]))
-        which = np.repeat(np.arange(len(trajectories)), [t.length for t in trajectories])
-        return rows, actions, silent, (elapsed == 0) & (silent >= gap), which
-
-    rows, actions, silent, ready, which = ready_rows(train)
-    held = which[ready] >= len(train) - max(1, round(config.validation_share * len(train)))
-    onsets = int(actions[ready].sum())
-    log(f"behavior policy: onset hazard over {int(ready.sum()):,} ready training steps ({onsets} onsets)")
-    features = onset_features(ds.states, silent[ready], mean, std, rows=rows[ready])
-    hazard = fit_onset_hazard(features, actions[ready], held, config, log=log)
-    del features
-    test_rows, _, test_silent, _, _ = ready_rows(test)
-    p = hazard.predict(onset_features(ds.states, test_silent, mean, std, rows=test_rows))
-    log(f"behavior policy: onset hazard {hazard.kind} (lowest held-out log-loss)")
-    return np.clip(p, 1e-9, 1 - 1e-9), hazard.report()
-
-
 def _foreign(run: str | os.PathLike[str], ds: Dataset, fold: int) -> str:
     """Why ``run`` was not trained on this dataset's fold ``fold`` ('' when it was, or when it cannot tell)."""
     path = Path(run) / "model" / "model.json"
@@ -280,13 +190,6 @@ def _foreign(run: str | os.PathLike[str], ds: Dataset, fold: int) -> str:
             if value is not None and ds.manifest.identity.get(key) not in (None, value):
                 return f"trained on another dataset ({key} {value}, this one {ds.manifest.identity.get(key)})"
     return ""
-
-
-def _laughing(model: ActionModel, choose: np.ndarray, lengths: np.ndarray, bout: bool) -> float:
-    """The share of steps a policy would laugh, acting with its choices through the gate (bout), or chosen (step)."""
-    if not bout:
-        return float(np.mean(choose))
-    return float(np.mean(model.realised_laughing(model.target_onset(choose), lengths)))
 
 
 def spearman_ceiling(split_half: float) -> float:
@@ -311,6 +214,446 @@ def _split_half(values: np.ndarray) -> float:
     return spearman(values[..., :half].mean(axis=(1, 2)), values[..., half:].mean(axis=(1, 2)))
 
 
+def _rows(trajectories: Sequence[Trajectory]) -> np.ndarray:
+    return np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
+
+
+@dataclass(frozen=True)
+class _Split:
+    """The fold's test split as every stage reads it: the logged rows, and the gate's state at each."""
+
+    ds: Dataset
+    fold: int
+    test: list[Trajectory]
+    rows: np.ndarray
+    lengths: np.ndarray
+    codes: np.ndarray
+    rewards: np.ndarray
+    events: np.ndarray | None
+    speaking: np.ndarray
+    current: np.ndarray
+    elapsed: np.ndarray
+    silent: np.ndarray
+    opc: OPEConfig
+    """the estimators' config with the dataset's reward window"""
+    origin: SimulatedOrigin | None
+    """the simulated world of the corpus (None: a recorded corpus)"""
+
+    @property
+    def step_s(self) -> float:
+        return self.test[0].step_s if self.test else 0.025
+
+
+def _split(ds: Dataset, fold: int, c: EvaluateConfig, truth: bool) -> _Split:
+    test = ds.split(fold, "test")
+    rows = _rows(test)
+    lengths = np.array([t.length for t in test])
+    codes = np.asarray(ds.actions[rows], np.int64)
+    causal = any(e.startswith("causal") for e in c.estimators)
+    events = ds.connection_events(rows).astype(np.float64) if (causal or ds.events is not None) else None
+    step_s = test[0].step_s if test else 0.025
+    opc = dataclasses.replace(c.ope, window=ds.reward_config.window_steps(step_s), window_s=ds.reward_config.window_s)
+    origin = None
+    if truth or c.behavior_source == "oracle" or c.references:
+        from backchannel.evaluate._truth import simulated_origin
+
+        try:
+            origin = simulated_origin(ds)
+        except BackchannelError:
+            if truth or c.behavior_source == "oracle":
+                raise
+    current, elapsed, silent = gate_trace(codes, lengths)
+    rewards = np.asarray(ds.rewards[rows], np.float64)
+    speaking = ds.agent_speaking(rows)
+    return _Split(
+        ds, fold, test, rows, lengths, codes, rewards, events, speaking, current, elapsed, silent, opc, origin
+    )
+
+
+def _action_model(s: _Split, config: ActionsConfig) -> ActionModel:
+    """The action model of the training split (the test split when there is none): each kind's lengths and
+    onset rate, with the dataset's kinds and logging rules (and its gaps and medians, unless ``config`` sets them)."""
+    kinds = s.ds.kinds
+    parts: dict[str, Any] = {p: getattr(kinds, p) for p in ("actions", "priority", "while_speaking")}
+    parts |= {p: getattr(kinds, p) for p in ("min_gap_s", "median_s") if getattr(config, p) == ()}
+    train = s.ds.split(s.fold, "train") or s.test
+    rows = _rows(train)
+    return ActionModel.fit(
+        np.asarray(s.ds.actions[rows]),
+        np.array([t.length for t in train]),
+        s.ds.agent_speaking(rows),
+        config=dataclasses.replace(config, **parts),
+        step_s=s.step_s,
+    )
+
+
+@dataclass(frozen=True)
+class _Behaviour:
+    """pi_b(a | h_t) (N, K + 1) at the test rows, how it was had, and the OPE rows it makes."""
+
+    probabilities: np.ndarray
+    result: BehaviorResult
+    base: OPEData
+    oracle_base: OPEData | None
+    """the same rows with the simulator's true pi_b (``compare_oracle``), else None"""
+
+
+def _propensity(s: _Split, model: ActionModel, c: EvaluateConfig, root: Path, log: Callable[[str], None]) -> Any:
+    """(pi_b of each kind (N, K) at the test rows, the onset calibration, the onset model's report)."""
+    if c.behavior_source == "oracle":
+        from backchannel.evaluate._truth import oracle_behavior
+
+        if s.origin is None or model.k != 1:
+            raise ParameterError("--behavior oracle: the simulator's propensity is known for laughs only")
+        log("behavior policy: the simulator's true propensity (oracle)")
+        return oracle_behavior(s.test, s.codes, s.origin)[:, None], None, None
+    identity = [s.ds.manifest.config_hash, s.ds.manifest.corpus_fingerprint, len(s.ds)]
+    knn = c.behavior_source == "knn" or c.onset.model == "knn"
+    what = c.behavior.to_dict() if knn else c.onset.to_dict()
+    spec = [str(s.ds.path.resolve()), identity, s.fold, c.behavior_source, what, model.to_dict()]
+    cache = root / f"behavior-fold{s.fold}-{hashlib.sha1(json.dumps(spec).encode()).hexdigest()[:16]}.npz"
+    if cache.exists():
+        with np.load(cache) as data:
+            onset, report = np.asarray(data["onset"]), json.loads(str(data["report"]))
+        log(f"behavior policy: cached {cache.name}")
+    elif c.behavior_source == "knn":  # the paper's: pi_b of each kind at every step, over every training state
+        train = s.ds.split(s.fold, "train")
+        train_rows = _rows(train)
+        mean, std = s.ds.normalization(s.fold)
+        log(f"behavior policy: {c.behavior.k} nearest neighbours over {len(train_rows):,} training states")
+        codes = np.asarray(s.ds.actions[train_rows])
+        neighbours = fit_behavior(s.ds.states, codes, mean=mean, std=std, config=c.behavior, rows=train_rows)
+        onset, report = neighbours.action_probabilities(s.ds.states, rows=s.rows, kinds=model.k), {}
+    else:
+        onset, report = fit_onset_model(s.ds, s.fold, model, c.onset, c.behavior, log=log)
+    if not cache.exists():
+        with atomic_binary(cache) as f:
+            np.savez(f, onset=onset, report=np.array(json.dumps(report)))
+    if c.behavior_source == "knn":
+        return onset, None, None
+    ready = model.ready(s.current, s.silent, s.speaking).any(axis=1)
+    onset_calibration = calibration(onset.sum(axis=1)[ready], s.codes[ready] > 0).to_dict()
+    # inside a bout the data's own length hazard; elsewhere (the gap too) the onset propensity, of the
+    # kinds that may start while the agent does what it does
+    cont = model.continuations[s.current, np.minimum(s.elapsed, model.continuations.shape[1] - 1)]
+    inside = (s.current[:, None] == np.arange(1, model.k + 1)[None, :]) * cont[:, None]
+    allowed = ~s.speaking[:, None] | model.speaking_allowed[None, :]
+    return np.where(s.current[:, None] > 0, inside, onset * allowed), onset_calibration, report
+
+
+def _behaviour(s: _Split, model: ActionModel, c: EvaluateConfig, root: Path, log: Callable[[str], None]) -> _Behaviour:
+    kinds, onset_calibration, onset_model = _propensity(s, model, c, root, log)
+    kinds = np.clip(kinds, 1e-9, 1 - 1e-9)
+    pb = np.concatenate([1.0 - kinds.sum(axis=1, keepdims=True), kinds], axis=1)
+    fitted = calibration(kinds.sum(axis=1), s.codes > 0)
+    plot_calibration(fitted, root / "calibration.png")
+    taken = np.clip(pb[np.arange(len(pb)), s.codes], 1e-9, 1 - 1e-9)
+    base = OPEData(s.rewards, taken, taken, s.lengths, actions=s.codes, events=s.events)
+    oracle_base = None
+    bout = model.config.model == "bout"
+    if (
+        c.compare_oracle
+        and bout
+        and s.origin
+        and c.behavior_source != "oracle"
+        and s.events is not None
+        and model.k == 1
+    ):
+        from backchannel.evaluate._truth import oracle_behavior
+
+        true_pb = np.clip(oracle_behavior(s.test, s.codes, s.origin), 1e-9, 1 - 1e-9)
+        true_taken = np.where(s.codes == 1, true_pb, 1.0 - true_pb)
+        oracle_base = OPEData(s.rewards, true_taken, true_taken, s.lengths, actions=s.codes, events=s.events)
+    result = BehaviorResult(
+        value=ESTIMATORS["behavior_value"](base, s.opc),
+        source=c.behavior_source,
+        calibration=fitted.to_dict(),
+        onset_calibration=onset_calibration,
+        onset_model=onset_model,
+    )
+    return _Behaviour(pb, result, base, oracle_base)
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """A policy to estimate and perhaps replay: its record (no estimates yet), pi (N, K + 1) at the test rows."""
+
+    run: str
+    record: PolicyResult
+    pi: np.ndarray
+    fqe: bool
+    """the doubly robust estimators get a fitted-Q evaluation of it"""
+    sim_policy: Callable[[bool], Any]
+    """``deterministic -> SimPolicy``: the policy as the simulator runs it"""
+    identity: list[Any]
+    """what its truth depends on (the truth cache's key)"""
+    replay: bool
+    """its truth is replayed on the windows with the others (greedy, ``truth_fractions``, references)"""
+
+    @property
+    def label(self) -> str:
+        return f"{self.run}:{self.record.name}"
+
+
+def _acting(model: ActionModel, choice: Choice, q: np.ndarray, s: _Split) -> dict[str, Any]:
+    """How often ``choice`` acts: its share of the steps in each action acting through the gate (bout) or chosen
+    (step), the share of the steps its choice acts, and of the ready steps."""
+    chosen = choice.choose(q)
+    if model.config.model == "bout":
+        codes = model.realised_actions(lambda rows, allowed: choice.choose(q[rows], allowed), s.lengths, s.speaking)
+    else:
+        codes = chosen
+    share = model.shares_of(codes)
+    ready = model.ready(s.current, s.silent, s.speaking).any(axis=1)
+    return {
+        "fraction": float(np.sum(share[1:])),
+        "realised_share": {name: float(v) for name, v in zip(model.names, share, strict=True)},
+        "chosen_fraction": float(np.mean(chosen > 0)),
+        "onsets_per_ready_step": float(np.mean(chosen[ready] > 0)) if ready.any() else float("nan"),
+    }
+
+
+def _run_candidates(
+    run: str | os.PathLike[str], s: _Split, model: ActionModel, c: EvaluateConfig, foreign: str
+) -> tuple[RunResult, list[_Candidate]]:
+    """A run's target policies: their records (how often each acts, its threshold) and pi at the test rows."""
+    name = Path(run).name
+    net = load_policy(run)
+    if net.config.actions != model.k + 1:
+        raise ParameterError(f"{run}: the network has {net.config.actions} actions, the dataset {model.k + 1}")
+    q = q_values(net, s.ds, s.test)
+    bout = model.config.model == "bout"
+    allowed = model.ready(s.current, s.silent, s.speaking)
+    digest = _model_digest(run)
+    out = []
+    for choice in target_policies(q, allowed, model, fractions=c.fractions, per_kind=c.per_kind):
+        pi = model.target_probabilities(choice.choose(q, allowed if bout else None), s.codes, s.lengths, s.speaking)
+        kind = "only" if choice.only else choice.kind
+        acting = _acting(model, choice, q, s)
+        requested = acting["chosen_fraction"] if choice.kind == "greedy" else choice.fraction  # greedy: as chosen
+        record = PolicyResult(choice.name, kind, {}, requested_fraction=requested, threshold=choice.threshold, **acting)
+        out.append(
+            _Candidate(
+                name,
+                record,
+                pi,
+                fqe=c.dr_policies == "all" or kind == "greedy",
+                sim_policy=lambda det, choice=choice: NetworkPolicy(net, model, choice=choice, deterministic=det),  # type: ignore[misc]
+                identity=[name, choice.name, digest, float(choice.threshold)],
+                replay=choice.kind == "greedy" or choice.fraction in c.truth_fractions,
+            )
+        )
+    run_result = RunResult(name, net.config.kind, {}, path=str(run), other_fold=foreign or None)
+    return run_result, out
+
+
+def _references(s: _Split, model: ActionModel) -> list[Reference]:
+    """Never (exploration alone), random bouts at the data's rates, and on a simulated corpus the oracle
+    (its pi at the test rows known where the corpus keeps the openings it sees: laughs' opportunities)."""
+    n = len(s.rows)
+    onsets: dict[str, np.ndarray | None] = {
+        "never": model.target_onset(np.zeros(n, np.int64)),
+        "random-bouts": np.broadcast_to(model.h0, (n, model.k)).copy(),
+    }
+    if s.origin is not None:
+        from backchannel.evaluate._truth import opportunity_open
+
+        onsets["oracle"] = (
+            model.target_onset(opportunity_open(s.test, s.origin).astype(np.int64)) if model.k == 1 else None
+        )
+    kinds = {"never": "never", "random-bouts": "random", "oracle": "oracle"}
+    return [
+        Reference(
+            name,
+            None if onset is None else model.probabilities(onset, s.current, s.elapsed, s.silent, s.speaking),
+            onset,
+            lambda deterministic=False, kind=kinds[name]: GatedPolicy(model, ReferenceOnset(model, kind)),  # type: ignore[misc]
+        )
+        for name, onset in onsets.items()
+    ]
+
+
+def _reference_candidates(references: Sequence[Reference], s: _Split, model: ActionModel) -> list[_Candidate]:
+    out = []
+    for ref in references:
+        if ref.pi is None:
+            continue
+        fraction = (
+            float(np.mean(model.realised_laughing(ref.onset, s.lengths)))
+            if model.k == 1 and ref.onset is not None
+            else float("nan")
+        )
+        record = PolicyResult(ref.name, "reference", {}, fraction=fraction, threshold=float("nan"))
+        out.append(_Candidate("reference", record, ref.pi, False, ref.sim_policy, ["reference", ref.name], True))
+    return out
+
+
+def _estimates(
+    candidates: Sequence[_Candidate], b: _Behaviour, s: _Split, c: EvaluateConfig, log: Callable[[str], None]
+) -> list[dict[str, OPEResult]]:
+    """Every estimator of every candidate; the doubly robust ones with a fitted-Q evaluation of each, stacked."""
+    dr = [e for e in c.estimators if e in DOUBLY_ROBUST]
+    with_fqe = [i for i, x in enumerate(candidates) if x.fqe and dr]
+    q_hats: dict[int, np.ndarray] = {}
+    if with_fqe:
+        log(f"fitted-Q evaluation of {len(with_fqe)} policies, stacked")
+        probs = np.stack([candidates[i].pi for i in with_fqe]).astype(np.float32)
+        probs[..., 0] = 1 - probs[..., 1:].sum(axis=-1)  # rows summing to 1 in float32
+        q_hats = dict(zip(with_fqe, fit_fqe_many(s.ds, s.test, probs, c.fqe), strict=True))
+    out = []
+    for i, x in enumerate(candidates):
+        data = b.base.with_target(x.pi, q_hats.pop(i, None))
+        names = [e for e in c.estimators if not (e in dr and data.q_hat is None)]
+        names = [e for e in names if not (e.startswith("causal") and data.events is None)]
+        estimates = dict(estimate_many(data, s.opc, names))
+        if b.oracle_base is not None and not c.headline.endswith("_dr"):
+            estimates[f"{c.headline}@oracle_pi_b"] = ESTIMATORS[c.headline](b.oracle_base.with_target(x.pi), s.opc)
+        out.append(estimates)
+    return out
+
+
+@dataclass(frozen=True)
+class _Replay:
+    """What the truth replays: on the windows (the behaviour first), deployed (the behaviour first, as
+    evaluated and acting), and the cache of the window truth (no key: not cached)."""
+
+    window: list[_Candidate]
+    deployed: list[_Candidate]
+    extra: dict[str, Any]
+    points: TruthPoints
+    key: str
+    cached: np.ndarray | None
+
+
+def _start_truth(
+    s: _Split,
+    model: ActionModel,
+    replay: _Replay,
+    c: EvaluateConfig,
+    *,
+    background: bool,
+) -> TruthJob:
+    from backchannel.evaluate._truth import TruthJob, dataset_features
+
+    assert s.origin is not None
+    window = [None] + [x.sim_policy(False) for x in replay.window] + list(replay.extra.values())
+    deployed = [[None] + [x.sim_policy(det) for x in replay.deployed] for det in (False, True)]
+    return TruthJob(
+        None if replay.cached is not None else window,
+        deployed if c.deployed_dialogs > 0 and replay.deployed else [],
+        s.test,
+        replay.points,
+        s.origin,
+        rollouts=c.truth_rollouts,
+        dialogs=c.deployed_dialogs,
+        horizon=s.opc.horizon,
+        gamma=s.opc.gamma,
+        reward=s.ds.reward_config,
+        features=dataset_features(s.ds),
+        progress=c.progress,
+        background=background,
+    )
+
+
+def _plan_truth(
+    s: _Split,
+    model: ActionModel,
+    window: list[_Candidate],
+    deployed: list[_Candidate],
+    extra: Mapping[str, Any],
+    c: EvaluateConfig,
+    root: Path,
+    cache: str,
+    log: Callable[[str], None],
+) -> _Replay:
+    """What to replay, and the window truth when ``root / cache`` holds it for exactly these policies and windows."""
+    from backchannel.evaluate._truth import truth_points
+
+    assert s.origin is not None
+    if model.k > 1 and not s.origin.config.multi:
+        raise ParameterError(f"{s.origin.corpus}: simulated without kinds; its truth cannot replay {model.names[1:]}")
+    points = truth_points(
+        s.test, s.origin, per_trajectory=c.truth_per_trajectory, horizon=s.opc.horizon, seed=s.opc.seed
+    )
+    names = ["behavior"] + [x.label for x in window] + list(extra)
+    key = "" if extra else _truth_key(s.ds, s.origin, points, [x.identity for x in window], model, c, s.opc)
+    cached = _cached_truth(root / cache, key, names) if key else None
+    where = "cached" if cached is not None else "replayed"
+    log(f"ground truth: {len(points.step)} windows x {c.truth_rollouts} rollouts x {len(names)} policies, {where}")
+    if c.deployed_dialogs > 0 and deployed:
+        log(f"ground truth deployed: {len(deployed)} policies, {2 * c.deployed_dialogs} new dialogs per test session")
+    return _Replay(window, deployed, dict(extra), points, key, cached)
+
+
+def _truths(
+    job: TruthJob, replay: _Replay, behaviour: float, root: Path, cache: str
+) -> tuple[dict[str, dict[str, TruthResult]], np.ndarray]:
+    """Each replayed policy's truths by label (``truth``, ``deployed``, ``deployed_acting``), and the window values.
+
+    The behaviour's value over *every* window is known (the data's mean window return), and each policy's
+    rollouts share the behaviour replay's windows and fresh random numbers: so a policy's truth over every
+    window is that value plus its mean paired gain over the replayed windows, whose noise is far below that
+    of the replayed values themselves (the windows' and rollouts' own noise is common to all and cancels).
+    """
+    replayed, deployed = job.result()
+    v = replay.cached if replayed is None else replayed
+    assert v is not None
+    if replayed is not None and replay.key:
+        names = ["behavior"] + [x.label for x in replay.window]
+        _save_truth(root / cache, v, names, replay.points, replay.key)
+    behaviour_replay = v[0].mean(axis=-1)
+
+    def summary(values: np.ndarray, unit: str = "windows") -> TruthResult:
+        per = values.mean(axis=-1) if values.ndim > 1 else values
+        sem = float(per.std(ddof=1) / np.sqrt(len(per))) if len(per) > 1 else float("nan")
+        if unit == "dialogs":
+            return TruthResult(float(per.mean()), sem, len(per), unit)
+        gain = per - behaviour_replay
+        gain_sem = float(gain.std(ddof=1) / np.sqrt(len(gain))) if len(gain) > 1 else float("nan")
+        return TruthResult(
+            float(behaviour + gain.mean()), gain_sem, len(per), unit, float(gain.mean()), float(per.mean()), sem
+        )
+
+    labels = ["behavior"] + [x.label for x in replay.window] + list(replay.extra)
+    out: dict[str, dict[str, TruthResult]] = {label: {"truth": summary(x)} for label, x in zip(labels, v, strict=True)}
+    for key, d in zip(("deployed", "deployed_acting"), deployed, strict=False):
+        for label, values in zip(["behavior"] + [x.label for x in replay.deployed], d, strict=True):
+            out.setdefault(label, {})[key] = summary(values, "dialogs")
+    return out, v[: 1 + len(replay.window)]
+
+
+def _truth_quality(v: np.ndarray, truths: Sequence[TruthResult]) -> dict[str, Any]:
+    means = v.mean(axis=(1, 2))
+    sems = np.array([t.sem for t in truths]) if truths else np.array([np.nan])
+    spread = float(means.std(ddof=1)) if len(means) > 1 else float("nan")
+    return {
+        "windows": int(v.shape[1]),
+        "rollouts": int(v.shape[2]),
+        "policies": int(v.shape[0]),
+        "spread": spread,
+        "median_sem": float(np.median(sems)),
+        "sem_over_spread": float(np.median(sems) / spread) if len(means) > 1 else float("nan"),
+        "split_half_spearman": _split_half(v),
+        "spearman_ceiling": spearman_ceiling(_split_half(v)),
+    }
+
+
+def _truthed(p: PolicyResult, truths: Mapping[str, TruthResult]) -> PolicyResult:
+    keys = ("truth", "deployed", "deployed_acting")
+    return dataclasses.replace(p, **{k: truths.get(k, getattr(p, k)) for k in keys})
+
+
+def _with_truths(evaluation: Evaluation, truths: Mapping[str, Mapping[str, TruthResult]]) -> Evaluation:
+    """``evaluation`` with the truths (by ``run:policy`` label) of the policies replayed."""
+    runs = {}
+    for run in evaluation.runs.values():
+        policies = {name: _truthed(p, truths.get(f"{run.name}:{name}", {})) for name, p in run.policies.items()}
+        runs[run.name] = dataclasses.replace(run, policies=policies)
+    b = truths.get("behavior", {})
+    behavior = dataclasses.replace(evaluation.behavior, truth=b.get("truth"), deployed=b.get("deployed"))
+    return dataclasses.replace(evaluation, runs=runs, behavior=behavior)
+
+
 def evaluate_runs(
     runs: Sequence[str | os.PathLike[str]],
     dataset_path: str | os.PathLike[str],
@@ -325,358 +668,167 @@ def evaluate_runs(
     """Evaluate ``runs`` on fold ``fold``'s test split of the dataset; write EVAL; return what results.json holds.
 
     ``extra`` names further simulator policies whose truth is replayed on the same windows beside the
-    evaluated ones (``Evaluation.extra_truth``; no estimates). With ``truth`` and ``truth_workers > 1``
-    the replays run in a spawned process, so a script that calls this needs the usual
-    ``if __name__ == "__main__":`` guard (the CLI has it).
+    evaluated ones (``Evaluation.extra_truth``; no estimates: they need not act over the dataset's
+    actions). With ``truth`` and ``truth_workers > 1`` the replays run in a spawned process, so a script
+    that calls this needs the usual ``if __name__ == "__main__":`` guard (the CLI has it).
     """
-    c = config or EvaluateConfig()
-    if Dataset(dataset_path).kinds.multi:  # transitional: the K-kind twin until it folds in here
-        from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds
-
-        kinds = KindEvalConfig(
-            ope=c.ope,
-            estimators=tuple(e for e in c.estimators if e in KindEvalConfig().estimators or e in DOUBLY_ROBUST),
-            headline=c.headline,
-            shares=c.fractions,
-            action_model=c.action_model,
-            truth_per_trajectory=c.truth_per_trajectory,
-            truth_rollouts=c.truth_rollouts,
-            fqe=c.fqe,
-            dr_policies=c.dr_policies,
-        )
-        return evaluate_kinds(runs, dataset_path, fold, out, kinds, truth=truth, extra=dict(extra or {}), log=log)
-    if extra:
-        raise ParameterError("evaluate_runs: extra truth policies are replayed for datasets of several kinds only")
     import torch
 
+    c = config or EvaluateConfig()
     before = torch.get_num_threads()
     torch.set_num_threads(max(1, c.threads))
     try:
         with contextlib.ExitStack() as cleanup:  # a truth replaying beside is stopped if the evaluation fails
-            return _evaluate(runs, dataset_path, fold, out, c, truth=truth, log=log, cleanup=cleanup)
+            return _evaluate(runs, dataset_path, fold, Path(out), c, truth, dict(extra or {}), log, cleanup)
     finally:
         torch.set_num_threads(before)
 
 
-def _evaluate(
-    runs: Sequence[str | os.PathLike[str]],
-    dataset_path: str | os.PathLike[str],
-    fold: int,
-    out: str | os.PathLike[str],
-    c: EvaluateConfig,
-    *,
-    truth: bool,
-    log: Callable[[str], None],
-    cleanup: contextlib.ExitStack,
-) -> Evaluation:
-    root = Path(out)
-    ds = Dataset(dataset_path)
-    test = ds.split(fold, "test")
-    train = ds.split(fold, "train")
-    # every run checked before any work or any folder: its own fold and dataset, unless allowed
+def _checked_runs(runs: Sequence[str | os.PathLike[str]], ds: Dataset, fold: int, c: EvaluateConfig) -> dict[str, str]:
+    """Every run checked before any work or any folder: a distinct name, its own fold and dataset (unless allowed)."""
+    names = [Path(run).name for run in runs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ParameterError(f"two runs are named {twice[0]!r}; give each RUN a distinct folder name")
     foreign_of = {str(run): _foreign(run, ds, fold) for run in runs}
     for where, foreign in foreign_of.items():
         if foreign and not c.allow_other_fold:
             raise ParameterError(
                 f"{Path(where) / 'model' / 'model.json'}: {foreign}; pass --allow-other-fold to evaluate it"
             )
+    return foreign_of
+
+
+def _evaluate(
+    runs: Sequence[str | os.PathLike[str]],
+    dataset_path: str | os.PathLike[str],
+    fold: int,
+    root: Path,
+    c: EvaluateConfig,
+    truth: bool,
+    extra: dict[str, Any],
+    log: Callable[[str], None],
+    cleanup: contextlib.ExitStack,
+) -> Evaluation:
+    ds = Dataset(dataset_path)
+    foreign_of = _checked_runs(runs, ds, fold, c)
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "evaluate.toml", c.to_toml())
-    rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
-    lengths = np.array([t.length for t in test])
-    actions = np.asarray(ds.actions[rows], np.int64)
-    rewards = np.asarray(ds.rewards[rows], np.float64)
-    causal = [e for e in c.estimators if e.startswith("causal")]
-    events = ds.connection_events(rows).astype(np.float64) if (causal or ds.events is not None) else None
-    step_s = test[0].step_s if test else 0.025
-
-    # the action model: the agent speakers' laugh lengths and onset rate in the training split
-    train_rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train]) if train else rows
-    train_lengths = np.array([t.length for t in train]) if train else lengths
-    model = ActionModel.fit(np.asarray(ds.actions[train_rows]), train_lengths, config=c.action_model, step_s=step_s)
-    bout = c.action_model.kind == "bout"
-    _, elapsed, silent = gate_trace(actions, lengths)
-    ready = (elapsed == 0) & (silent >= model.gap)
-
-    origin = None
-    if truth or c.behavior_source == "oracle" or c.references:
-        from backchannel.evaluate._truth import simulated_origin
-
-        try:
-            origin = simulated_origin(ds)
-        except BackchannelError:
-            if truth or c.behavior_source == "oracle":
-                raise
-    opc = dataclasses.replace(c.ope, window=ds.reward_config.window_steps(step_s), window_s=ds.reward_config.window_s)
-
-    points = None
-    if truth:
-        from backchannel.evaluate._truth import truth_points
-
-        assert origin is not None
-        points = truth_points(test, origin, per_trajectory=c.truth_per_trajectory, horizon=opc.horizon, seed=opc.seed)
-        log(f"ground truth: {len(points.step)} windows x {c.truth_rollouts} rollouts per policy")
-
-    results: dict[str, Any] = {
-        "dataset": str(dataset_path),
-        "fold": fold,
-        "test_steps": int(len(rows)),
-        "test_trajectories": len(test),
-        "actions": list(ds.action_names),
-        "data_action_share": {name: float(np.mean(actions == code)) for code, name in enumerate(ds.action_names)},
-        "headline_estimator": c.headline,
-        "action_model": model.to_dict(),
-        "config": {k: v for k, v in c.to_dict().items() if k not in _HOW},
-        "runs": {},
-    }
-    wanted: list[tuple[str, str, Callable[[bool], Any]]] = []  # (run, policy name, make its sim policy)
-    identities: list[Any] = []  # what each wanted policy's truth depends on (the truth cache's key)
-    columns: dict[str, np.ndarray] = {}
-
-    # 1. every run's policies (what the truth replays needs: it starts before the estimators' work)
-    pending: list[tuple[dict[str, Any], np.ndarray, bool]] = []  # (record, pi, with FQE): estimated below
-    dr_estimators = [e for e in c.estimators if e in DOUBLY_ROBUST]
+    s = _split(ds, fold, c, truth)
+    model = _action_model(s, c.action_model)
+    # 1. every policy (what the truth replays needs: it starts before the estimators' work)
+    results, candidates = [], []
     for run in runs:
-        name = Path(run).name
-        if name in results["runs"]:
-            raise ParameterError(f"two runs are named {name!r}; give each RUN a distinct folder name")
-        foreign = foreign_of[str(run)]
-        log(f"{name}: scoring {len(rows):,} test steps")
-        net = load_policy(run)
-        scores = laugh_scores(q_values(net, ds, test))
-        entry: dict[str, Any] = {"path": str(run), "model": net.config.kind, "policies": {}}
-        if foreign:
-            entry["other_fold"] = foreign
-        confidence = 1 - c.action_model.explore
-        for policy in target_policies(scores, fractions=c.fractions, confidence=confidence, model=model, ready=ready):
-            choose = policy.chooses_laugh(scores)
-            pi = model.target_laugh(choose, actions, lengths)
-            want_dr = c.dr_policies == "all" or policy.kind == "greedy"
-            record: dict[str, Any] = {
-                "kind": policy.kind,
-                "fraction": _laughing(model, choose, lengths, bout),
-                "chosen_fraction": float(np.mean(choose)),
-                "requested_fraction": policy.fraction,
-                "onsets_per_ready_step": float(np.mean(choose[ready])) if ready.any() else float("nan"),
-                "threshold": policy.threshold,
-            }
-            pending.append((record, pi, want_dr and bool(dr_estimators)))
-            if truth and (policy.kind == "greedy" or policy.fraction in c.truth_fractions):
-                identities.append([name, policy.name, _model_digest(run), float(policy.threshold)])
-                wanted.append(
-                    (
-                        name,
-                        policy.name,
-                        lambda det, net=net, policy=policy: NetworkPolicy(  # type: ignore[misc]
-                            net, policy, deterministic=det, model=model
-                        ),
-                    )
-                )
-            entry["policies"][policy.name] = record
-            columns[f"{name}:{policy.name}"] = pi
-        results["runs"][name] = entry
-    references: list[tuple[dict[str, Any], np.ndarray]] = []  # (record, pi): estimated below, without FQE
-    if c.references and bout:
-        refs: dict[str, tuple[np.ndarray, Callable[[Any], np.ndarray]]] = {
-            "never": (np.zeros(len(rows)), ReferenceOnset(model, "never")),
-            "random-bouts": (np.full(len(rows), np.nan), ReferenceOnset(model, "random")),
-        }
-        if origin is not None:
-            from backchannel.evaluate._truth import opportunity_open
-
-            refs["oracle"] = (opportunity_open(test, origin).astype(np.float64), ReferenceOnset(model, "oracle"))
-        entry = {"path": None, "model": "reference", "policies": {}}
-        for ref, (choice, onset_fn) in refs.items():
-            if ref == "random-bouts":
-                pi = model.laugh_probability(np.full(len(rows), model.base_onset), elapsed, silent)
-            else:
-                pi = model.target_laugh(choice, actions, lengths)
-            onset = np.full(len(rows), model.base_onset) if ref == "random-bouts" else model.target_onset(choice)
-            record = {
-                "kind": "reference",
-                "fraction": float(np.mean(model.realised_laughing(onset, lengths))),
-                "threshold": float("nan"),
-            }
-            entry["policies"][ref] = record
-            references.append((record, pi))
-            columns[f"reference:{ref}"] = pi
-            if truth:
-                identities.append(["reference", ref])
-                wanted.append(("reference", ref, lambda det, fn=onset_fn: GatedPolicy(model, fn)))  # type: ignore[misc]
-        results["runs"]["reference"] = entry
-
-    # 2. the ground truth: cached, or replayed beside the estimators' work (in a process of its own when
-    # truth_workers > 1; the values are the same wherever they are computed)
-    truth_job: TruthJob | None = None
-    cached_v: np.ndarray | None = None
-    truth_names = ["behavior"] + [f"{w[0]}:{w[1]}" for w in wanted]
-    truth_key = ""
-    greedy = [w for w in wanted if w[1] == "greedy"]
+        log(f"{Path(run).name}: Q over {len(s.rows):,} test steps")
+        run_result, mine = _run_candidates(run, s, model, c, foreign_of[str(run)])
+        results.append(run_result)
+        candidates += mine
+    references = _references(s, model) if c.references and model.config.model == "bout" else []
+    if references:
+        results.append(RunResult("reference", "reference", {}))
+        candidates += _reference_candidates(references, s, model)
+    # 2. the ground truth: cached, or replayed beside the estimators' work
+    job = replay = None
     if truth:
-        assert origin is not None and points is not None
-        truth_key = _truth_key(ds, origin, points, identities, model, c, opc)
-        cached_v = _cached_truth(root / "truth_windows.npz", truth_key, truth_names)
-        if cached_v is not None:
-            log(f"ground truth: {len(wanted)} policies, cached in truth_windows.npz (same policies, windows and world)")
-        else:
-            log(f"ground truth: {len(wanted)} policies and the batch data, replayed together")
-        if c.deployed_dialogs > 0:
-            log(
-                f"ground truth deployed: {len(greedy)} greedy policies and the batch data over "
-                f"{2 * c.deployed_dialogs} new dialogs per test session"
-            )
-        from backchannel.evaluate._truth import TruthJob, dataset_features
-
-        truth_job = TruthJob(
-            None if cached_v is not None else [None] + [w[2](False) for w in wanted],
-            [[None] + [w[2](det) for w in greedy] for det in (False, True)] if c.deployed_dialogs > 0 else [],
-            test,
-            points,
-            origin,
-            rollouts=c.truth_rollouts,
-            dialogs=c.deployed_dialogs,
-            horizon=opc.horizon,
-            gamma=opc.gamma,
-            reward=ds.reward_config,
-            features=dataset_features(ds),
-            progress=c.progress,
-            background=c.truth_workers > 1,
-        )
-        cleanup.callback(truth_job.close)
-
-    # 3. the behaviour policy
-    onset_calibration: dict[str, Any] | None = None
-    onset_model: dict[str, Any] | None = None
-    if c.behavior_source == "oracle":
-        from backchannel.evaluate._truth import oracle_behavior
-
-        assert origin is not None
-        log("behavior policy: the simulator's true propensity (oracle)")
-        behavior_laugh = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
-        fitted = calibration(behavior_laugh, actions)
-        plot_calibration(fitted, root / "calibration.png")
-        cal = fitted.to_dict()
-    elif c.behavior_source == "bout":
-        hazard, onset_model = _behavior(ds, fold, c.behavior, root, log, onsets_at=model.gap, onset=c.onset)
-        onset_calibration = calibration(hazard[ready], actions[ready]).to_dict()  # where the weights come from
-        # inside a laugh the data's own length hazard; elsewhere (the gap too) the onset hazard
-        cont = model.continuation[np.minimum(elapsed, model.max_steps)]
-        behavior_laugh = np.clip(np.where(elapsed > 0, cont, hazard), 1e-9, 1 - 1e-9)
-        fitted = calibration(behavior_laugh, actions)
-        plot_calibration(fitted, root / "calibration.png")
-        cal = fitted.to_dict()
-    else:
-        behavior_laugh, cal = _behavior(ds, fold, c.behavior, root, log)
-    base = OPEData.binary(rewards, actions, behavior_laugh, behavior_laugh, lengths, events=events)
-    oracle_base = None
-    if c.compare_oracle and bout and origin is not None and c.behavior_source != "oracle" and events is not None:
-        from backchannel.evaluate._truth import oracle_behavior
-
-        true_pb = np.clip(oracle_behavior(test, actions, origin), 1e-9, 1 - 1e-9)
-        oracle_base = OPEData.binary(rewards, actions, true_pb, true_pb, lengths, events=events)
-    behavior = ESTIMATORS["behavior_value"](base, opc).to_dict()
-    results["behavior"] = {
-        "source": c.behavior_source,
-        "calibration": cal,
-        "onset_calibration": onset_calibration,
-        "onset_model": onset_model,
-        "value": behavior,
-    }
-
-    # 4. the estimates of every policy
-    def estimate(pi: np.ndarray, q_hat: np.ndarray | None) -> dict[str, Any]:
-        data = base.with_target(np.stack([1 - pi, pi], axis=1), q_hat)
-        names = [
-            e
-            for e in c.estimators
-            if not (e in dr_estimators and q_hat is None) and not (e.startswith("causal") and data.events is None)
-        ]
-        estimates: dict[str, Any] = {k: v.to_dict() for k, v in estimate_many(data, opc, names).items()}
-        if oracle_base is not None and c.headline in ESTIMATORS and not c.headline.endswith("_dr"):
-            with_truth = oracle_base.with_target(np.stack([1 - pi, pi], axis=1))
-            estimates[f"{c.headline}@oracle_pi_b"] = ESTIMATORS[c.headline](with_truth, opc).to_dict()
-        return estimates
-
-    # the doubly robust estimators' models: every policy's fitted-Q evaluation at once, stacked
-    with_fqe = [i for i, (_, _, dr) in enumerate(pending) if dr]
-    q_hats: dict[int, np.ndarray] = {}
-    if with_fqe:
-        log(f"fitted-Q evaluation of {len(with_fqe)} policies, stacked")
-        laugh = np.stack([pending[i][1] for i in with_fqe]).astype(np.float32)
-        q_fitted = fit_fqe_many(ds, test, np.stack([1 - laugh, laugh], axis=2), c.fqe)
-        q_hats = dict(zip(with_fqe, q_fitted, strict=True))
-    for i, (record, pi, _) in enumerate(pending):
-        record["estimates"] = estimate(pi, q_hats.get(i))
-    del q_hats
-    for record, pi in references:
-        record["estimates"] = estimate(pi, None)
-
-    # 5. the truth's summaries
-    if truth:
-        assert truth_job is not None and points is not None
-        replayed, deployed = truth_job.result()
-        if replayed is None:
-            assert cached_v is not None
-            v = cached_v
-        else:
-            v = replayed
-            _save_truth(root / "truth_windows.npz", v, truth_names, points, truth_key)
-
-        # The behaviour's value over *every* window is known (the data's mean window return), and each
-        # policy's rollouts share the behaviour replay's windows and fresh random numbers: so a policy's
-        # truth over every window is that value plus its mean paired gain over the replayed windows, whose
-        # noise is far below that of the replayed values themselves (the windows' and rollouts' own noise
-        # is common to all rows and cancels).
-        everywhere = behavior["value"]
-        replayed_behavior = v[0].mean(axis=-1)
-
-        def summary(values: np.ndarray, unit: str = "windows") -> dict[str, float]:
-            per = values.mean(axis=-1) if values.ndim > 1 else values
-            sem = float(per.std(ddof=1) / np.sqrt(len(per))) if len(per) > 1 else float("nan")
-            out = {"value": float(per.mean()), "sem": sem, unit: len(per)}
-            if unit == "windows":
-                gain = per - replayed_behavior
-                out["sampled_windows_value"] = out["value"]
-                out["sampled_windows_sem"] = sem
-                out["gain"] = float(gain.mean())
-                out["value"] = float(everywhere + gain.mean())
-                out["sem"] = float(gain.std(ddof=1) / np.sqrt(len(gain))) if len(gain) > 1 else float("nan")
-            return out
-
-        results["behavior"]["truth"] = summary(v[0])
-        for (run_name, policy_name, _), values in zip(wanted, v[1:], strict=True):
-            results["runs"][run_name]["policies"][policy_name]["truth"] = summary(values)
-        means = v.mean(axis=(1, 2))
-        sems = np.array([summary(x)["sem"] for x in v[1:]]) if len(v) > 1 else np.array([np.nan])
-        results["truth_quality"] = {
-            "windows": int(v.shape[1]),
-            "rollouts": int(v.shape[2]),
-            "policies": int(v.shape[0]),
-            "spread": float(means.std(ddof=1)) if len(means) > 1 else float("nan"),
-            "median_sem": float(np.median(sems)),
-            "sem_over_spread": float(np.median(sems) / means.std(ddof=1)) if len(means) > 1 else float("nan"),
-            "split_half_spearman": _split_half(v),
-            "spearman_ceiling": spearman_ceiling(_split_half(v)),
-        }
-        for key, d in zip(("deployed", "deployed_acting"), deployed, strict=False):
-            # every policy met the same dialogs both times; the behaviour (None) is the same too
-            if key == "deployed":
-                results["behavior"]["deployed"] = summary(d[0], "dialogs")
-            for (run_name, policy_name, _), values in zip(greedy, d[1:], strict=True):
-                results["runs"][run_name]["policies"][policy_name][key] = summary(values, "dialogs")
-    evaluation = Evaluation.from_dict(results)
-    if truth:
-        evaluation = dataclasses.replace(evaluation, truth_table=truth_table(evaluation))
+        extra |= {ref.name: ref.sim_policy(False) for ref in references if ref.pi is None}
+        window = [x for x in candidates if x.replay]
+        deployed = [x for x in candidates if x.record.kind == "greedy"]
+        replay = _plan_truth(s, model, window, deployed, extra, c, root, "truth_windows.npz", log)
+        job = _start_truth(s, model, replay, c, background=c.truth_workers > 1)
+        cleanup.callback(job.close)
+    # 3. the behaviour, 4. the estimates
+    b = _behaviour(s, model, c, root, log)
+    estimates = _estimates(candidates, b, s, c, log)
+    evaluation = dataclasses.replace(
+        _assemble(s, model, c, b, results, candidates, estimates), dataset=str(dataset_path)
+    )
+    # 5. the truth's summaries, and the pick's replay where it was not among them
+    if job is not None and replay is not None:
+        evaluation = _refereed(evaluation, job, replay, s, model, candidates, c, root, log)
     evaluation = with_selection(evaluation)
-    _write_results_csv(root / "results.csv", evaluation)
-    counted = events if events is not None else np.full(len(rows), np.nan)
-    _write_steps(root / "steps.csv.gz", test, rows, actions, rewards, counted, behavior_laugh, columns)
+    _write(root, evaluation, s, b, candidates)
+    return evaluation
+
+
+def _assemble(
+    s: _Split,
+    model: ActionModel,
+    c: EvaluateConfig,
+    b: _Behaviour,
+    results: Sequence[RunResult],
+    candidates: Sequence[_Candidate],
+    estimates: Sequence[Mapping[str, OPEResult]],
+) -> Evaluation:
+    """The evaluation's records: every run with its policies and their estimates (no truth yet)."""
+    policies: dict[str, dict[str, PolicyResult]] = {run.name: {} for run in results}
+    for x, e in zip(candidates, estimates, strict=True):
+        policies[x.run][x.record.name] = dataclasses.replace(x.record, estimates=e)
+    return Evaluation(
+        dataset=str(s.ds.path),
+        fold=s.fold,
+        actions=tuple(model.names),
+        data_action_share={name: float(np.mean(s.codes == code)) for code, name in enumerate(model.names)},
+        test_steps=int(len(s.rows)),
+        headline_estimator=c.headline,
+        behavior=b.result,
+        runs={run.name: dataclasses.replace(run, policies=policies[run.name]) for run in results},
+        action_model=model.to_dict(),
+        test_trajectories=len(s.test),
+        config={k: v for k, v in c.to_dict().items() if k not in _HOW},
+    )
+
+
+def _refereed(
+    evaluation: Evaluation,
+    job: TruthJob,
+    replay: _Replay,
+    s: _Split,
+    model: ActionModel,
+    candidates: Sequence[_Candidate],
+    c: EvaluateConfig,
+    root: Path,
+    log: Callable[[str], None],
+) -> Evaluation:
+    """``evaluation`` with the truths, its truth table and quality; the selection's pick replayed (on the
+    same windows, and deployed) where it was not among the replayed policies, so that the truth scores it."""
+    truths, v = _truths(job, replay, evaluation.behavior.value.value, root, "truth_windows.npz")
+    pick = with_selection(_with_truths(evaluation, truths)).selected
+    label = "" if pick is None else f"{pick.run}:{pick.policy}"
+    if pick is not None and label not in truths:
+        log(f"ground truth: the selection's pick {pick.run} / {pick.policy} (not among the replayed), replayed")
+        mine = [x for x in candidates if x.label == label]
+        again = _plan_truth(s, model, mine, mine, {}, c, root, "truth_pick.npz", log)
+        pick_truths, _ = _truths(
+            _start_truth(s, model, again, c, background=False),
+            again,
+            evaluation.behavior.value.value,
+            root,
+            "truth_pick.npz",
+        )
+        truths[label] = pick_truths[label]
+    evaluation = _with_truths(evaluation, truths)
+    extra = {name: truths[name]["truth"] for name in replay.extra}
+    window = [truths[x.label]["truth"] for x in replay.window]
+    return dataclasses.replace(
+        evaluation,
+        truth_quality=_truth_quality(v, window),
+        truth_table=truth_table(evaluation),
+        extra_truth=extra or None,
+    )
+
+
+def _write(root: Path, evaluation: Evaluation, s: _Split, b: _Behaviour, candidates: Sequence[_Candidate]) -> None:
     from backchannel.evaluate._figures import plot_ope_sweep
 
-    plot_ope_sweep(evaluation, root / "ope.png", estimator=c.headline)
+    _write_results_csv(root / "results.csv", evaluation)
+    events = s.events if s.events is not None else np.full(len(s.rows), np.nan)
+    acting = "laugh" if evaluation.kinds == ("laugh",) else "act"  # P(any backchannel): for one kind its own
+    columns = {x.label: x.pi[:, 1:].sum(axis=1) for x in candidates}
+    behaviour = b.probabilities[:, 1:].sum(axis=1)
+    _write_steps(root / "steps.csv.gz", s.test, s.rows, s.codes, s.rewards, events, behaviour, columns, acting)
+    plot_ope_sweep(evaluation, root / "ope.png", estimator=evaluation.headline_estimator)
     # last: an evaluation with its results.json is finished (reproduce skips it), every other file written
     write_results(root, evaluation)
-    return evaluation
 
 
 # Bump when the simulator's truth changes what it computes for the same policies and windows.
@@ -871,8 +1023,10 @@ def _write_steps(
     events: np.ndarray,
     behavior: np.ndarray,
     columns: dict[str, np.ndarray],
+    acting: str = "laugh",
 ) -> None:
-    """Every test step: trajectory, row, action, reward, counted CEs, pi_b(laugh) and each policy's pi(laugh)."""
+    """Every test step: trajectory, row, action, reward, counted CEs, pi_b(act) and each policy's pi(act), where
+    ``act`` is any backchannel (``acting``: its name in the header, ``laugh`` for the paper's one kind)."""
     trajectory = np.concatenate([np.full(t.length, t.index) for t in test])
     step = np.concatenate([np.arange(t.length) for t in test])
 
@@ -898,7 +1052,8 @@ def _write_steps(
     with atomic_binary(path) as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, compresslevel=3, mtime=0) as f:
         f.write(
             (
-                ",".join(["trajectory", "step", "row", "action", "reward", "events", "behavior_laugh", *columns]) + "\n"
+                ",".join(["trajectory", "step", "row", "action", "reward", "events", f"behavior_{acting}", *columns])
+                + "\n"
             ).encode()
         )
         for lo in range(0, len(rows), 100_000):

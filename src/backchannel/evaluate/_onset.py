@@ -25,19 +25,22 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+import torch
 
 from backchannel._standardize import standardize
+from backchannel.actions import ActionModel, gate_trace
 from backchannel.errors import ParameterError
+from backchannel.evaluate._behavior import BehaviorConfig, fit_behavior
 
 if TYPE_CHECKING:
-    from backchannel.dataset import ShardedRows
+    from backchannel.dataset import Dataset, ShardedRows, Trajectory
 
-__all__ = ["ONSET_MODELS", "OnsetConfig", "OnsetHazard", "fit_onset_hazard", "onset_features"]
+__all__ = ["ONSET_MODELS", "OnsetConfig", "OnsetHazard", "fit_onset_hazard", "fit_onset_model", "onset_features"]
 
 ONSET_MODELS = ("auto", "logistic", "mlp", "constant", "knn")
 _CANDIDATES = ("constant", "logistic", "mlp")
@@ -91,24 +94,49 @@ def onset_features(
     std: np.ndarray,
     *,
     rows: np.ndarray | None = None,
+    speaking: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The standardised state and the agent's own history: log(1 + seconds since its last laugh), and its square.
+    """The standardised state and the agent's own history: log(1 + seconds since its last bout), its square
+    and (``speaking`` given: some kind may not start while the agent speaks) whether it speaks.
 
-    ``silent`` counts the steps since the agent's last laugh (``backchannel.actions.gate_trace``); it is
-    capped at 100 s so that the start of a dialog (no laugh yet) is not an outlier. ``states`` may be
+    ``silent`` counts the steps since the agent's last bout (``backchannel.actions.gate_trace``); it is
+    capped at 100 s so that the start of a dialog (no bout yet) is not an outlier. ``states`` may be
     a memory map and ``rows`` the rows of it to use (read block by block, never copied whole).
     """
-    x = standardize(states, mean, std, rows=rows, columns=2)
+    x = standardize(states, mean, std, rows=rows, columns=2 if speaking is None else 3)
     g = np.log1p(np.minimum(np.asarray(silent, np.float64), 4000) / 40.0).astype(np.float32)
     d = states.shape[1]
     x[:, d] = g
     x[:, d + 1] = g * g
+    if speaking is not None:
+        x[:, d + 2] = np.asarray(speaking, np.float32)
     return x
 
 
 def _log_loss(p: np.ndarray, y: np.ndarray) -> float:
+    """The mean log-loss of onset probabilities ``p`` (N, K) for the codes ``y`` (0: no onset)."""
     p = np.clip(p, 1e-9, 1 - 1e-9)
-    return float(-np.mean(y * np.log(p) + (1 - y) * np.log1p(-p)))
+    none = np.clip(p.sum(axis=1), 1e-9, 1 - 1e-9)
+    y = np.asarray(y, np.int64)
+    taken = np.where(y > 0, np.log(p[np.arange(len(y)), np.maximum(y, 1) - 1]), np.log1p(-none))
+    return float(-np.mean(taken))
+
+
+def _onset_probabilities(logits: torch.Tensor) -> np.ndarray:
+    """(N, K) P(onset of kind k) of the K logits against none's 0: the sigmoid for one kind (its stable
+    form), the softmax over none and the kinds for several."""
+    if logits.shape[1] == 1:
+        return np.asarray(torch.sigmoid(logits).numpy(), np.float64)
+    full = torch.cat([torch.zeros_like(logits[:, :1]), logits], dim=1)
+    return np.asarray(torch.softmax(full.double(), dim=1)[:, 1:].numpy())
+
+
+def _nll(logits: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The mean negative log-likelihood of codes ``y`` (as :func:`_onset_probabilities`)."""
+    if logits.shape[1] == 1:
+        return torch.nn.functional.binary_cross_entropy_with_logits(logits[:, 0], (y > 0).float())
+    full = torch.cat([torch.zeros_like(logits[:, :1]), logits], dim=1)
+    return torch.nn.functional.cross_entropy(full, y)
 
 
 @dataclass
@@ -134,34 +162,33 @@ def _fit_torch(
     kind: str,
     x: np.ndarray,
     y: np.ndarray,
+    k: int,
     config: OnsetConfig,
     x_val: np.ndarray | None,
     y_val: np.ndarray | None,
     l2: float = 0.0,
 ) -> Callable[[np.ndarray], np.ndarray]:
-    import torch
-
+    """A logistic regression (L-BFGS) or a one-layer MLP (AdamW, the best held-out epoch) over K logits."""
     torch.manual_seed(config.seed)
-    rate = float(np.clip(y.mean(), 1e-6, 1 - 1e-6))
-    prior = math.log(rate / (1 - rate))
-    xt, yt = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(y.astype(np.float32))
+    rates = np.clip([np.mean(y == code) for code in range(1, k + 1)], 1e-6, 1 - 1e-6)
+    prior = torch.from_numpy(np.log(rates / (1 - rates.sum())).astype(np.float32))
+    xt, yt = torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(y.astype(np.int64))
     net: torch.nn.Module
     if kind == "logistic":
-        linear = net = torch.nn.Linear(x.shape[1], 1)
+        linear = net = torch.nn.Linear(x.shape[1], k)
         torch.nn.init.zeros_(linear.weight)
         linear.bias.data[:] = prior
         opt = torch.optim.LBFGS(net.parameters(), lr=1, max_iter=300, history_size=20, line_search_fn="strong_wolfe")
 
         def closure() -> Any:
             opt.zero_grad()
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(net(xt)[:, 0], yt)
-            loss = loss + l2 * (linear.weight**2).sum() / 2
+            loss = _nll(net(xt), yt) + l2 * (linear.weight**2).sum() / 2
             loss.backward()  # type: ignore[no-untyped-call]
             return loss
 
         opt.step(closure)  # type: ignore[no-untyped-call]
     else:
-        out = torch.nn.Linear(config.mlp_hidden, 1)
+        out = torch.nn.Linear(config.mlp_hidden, k)
         out.bias.data[:] = prior
         net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], config.mlp_hidden), torch.nn.ReLU(), out)
         adam = torch.optim.AdamW(net.parameters(), lr=config.mlp_lr, weight_decay=config.mlp_weight_decay)
@@ -172,24 +199,24 @@ def _fit_torch(
             for i in range(0, len(order), config.batch):
                 b = order[i : i + config.batch]
                 adam.zero_grad()
-                loss = torch.nn.functional.binary_cross_entropy_with_logits(net(xt[b])[:, 0], yt[b])
+                loss = _nll(net(xt[b]), yt[b])
                 loss.backward()  # type: ignore[no-untyped-call]
                 adam.step()
             if x_val is not None and y_val is not None:
                 with torch.no_grad():
-                    held = _log_loss(torch.sigmoid(net(torch.from_numpy(x_val))[:, 0]).numpy(), y_val)
+                    held = _log_loss(_onset_probabilities(net(torch.from_numpy(x_val))), y_val)
                 if held < best[0]:
-                    best = (held, {k: v.clone() for k, v in net.state_dict().items()})
+                    best = (held, {name: v.clone() for name, v in net.state_dict().items()})
         if best[1] is not None:
             net.load_state_dict(best[1])
 
     def predict(features: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             out = [
-                torch.sigmoid(net(torch.from_numpy(np.ascontiguousarray(features[i : i + 262_144])))[:, 0]).numpy()
+                _onset_probabilities(net(torch.from_numpy(np.ascontiguousarray(features[i : i + 262_144]))))
                 for i in range(0, len(features), 262_144)
             ]
-        return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
+        return np.concatenate(out) if out else np.zeros((0, k))
 
     return predict
 
@@ -198,15 +225,16 @@ def _fit(
     kind: str,
     x: np.ndarray,
     y: np.ndarray,
+    k: int,
     config: OnsetConfig,
     x_val: np.ndarray | None = None,
     y_val: np.ndarray | None = None,
     l2: float = 0.0,
 ) -> Callable[[np.ndarray], np.ndarray]:
-    if kind == "constant":
-        rate = float((y.sum() + 1) / (len(y) + 2))
-        return lambda features: np.full(len(features), rate)
-    return _fit_torch(kind, x, y, config, x_val, y_val, l2)
+    if kind == "constant":  # each kind's Laplace-smoothed share of the steps
+        rate = (np.bincount(y.astype(np.int64), minlength=k + 1)[1:] + 1) / (len(y) + k + 1)
+        return lambda features: np.broadcast_to(rate, (len(features), k)).astype(np.float64)
+    return _fit_torch(kind, x, y, k, config, x_val, y_val, l2)
 
 
 def fit_onset_hazard(
@@ -215,9 +243,11 @@ def fit_onset_hazard(
     validation: np.ndarray,
     config: OnsetConfig = OnsetConfig(),
     *,
+    kinds: int = 1,
     log: Callable[[str], None] = lambda message: None,
 ) -> OnsetHazard:
-    """Fit the onset hazard on ready training steps (``features``, 0/1 ``onsets``); ``validation``: held out.
+    """Fit the onset propensity on ready training steps (``features``; ``onsets``, the code started, 0 none,
+    among ``kinds`` kinds); ``validation``: held out. ``predict`` gives (N, kinds) P(onset of each kind).
 
     Every candidate (``auto``: constant, logistic, mlp; else the one named) is fitted on the other steps
     and scored on the held-out ones; the winner is refitted on all of them, except the MLP, which keeps
@@ -225,7 +255,7 @@ def fit_onset_hazard(
     """
     if config.model == "knn":
         raise ParameterError("OnsetConfig.model='knn' is fitted by the nearest-neighbour index, not here")
-    y = np.asarray(onsets, np.float64)
+    y = np.asarray(onsets, np.int64)
     held = np.asarray(validation, bool)
     if len(y) != len(features) or len(held) != len(y):
         raise ParameterError(
@@ -240,7 +270,7 @@ def fit_onset_hazard(
     penalty: dict[str, float] = {}
     for kind in candidates:
         for l2 in config.logistic_l2 if kind == "logistic" else (0.0,):
-            predict = _fit(kind, x_fit, y_fit, config, x_val, y_val, l2)
+            predict = _fit(kind, x_fit, y_fit, kinds, config, x_val, y_val, l2)
             loss = _log_loss(predict(x_val), y_val)
             label = f"{kind} (l2 {l2:g})" if kind == "logistic" else kind
             log(f"behavior policy: onset hazard {label}: held-out log-loss {loss:.6f}")
@@ -248,5 +278,64 @@ def fit_onset_hazard(
                 losses[kind], fitted[kind], penalty[kind] = loss, predict, l2
     chosen = min(losses, key=losses.__getitem__)
     # the MLP keeps the epoch that did best on the held-out steps, so it is not refitted on them
-    final = fitted[chosen] if chosen == "mlp" else _fit(chosen, features, y, config, l2=penalty[chosen])
+    final = fitted[chosen] if chosen == "mlp" else _fit(chosen, features, y, kinds, config, l2=penalty[chosen])
     return OnsetHazard(chosen, final, losses, penalty.get("logistic"))
+
+
+@dataclass(frozen=True)
+class _Trace:
+    """Trajectories' logged rows and the gate's state at each: what the onset propensity is fitted on."""
+
+    rows: np.ndarray
+    codes: np.ndarray
+    silent: np.ndarray
+    speaking: np.ndarray
+    ready: np.ndarray
+    """(N,) some kind may start here"""
+    trajectory: np.ndarray
+    """(N,) the trajectory's index among those traced"""
+
+
+def _trace(ds: Dataset, trajectories: Sequence[Trajectory], model: ActionModel) -> _Trace:
+    rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
+    codes = np.asarray(ds.actions[rows], np.int64)
+    current, _, silent = gate_trace(codes, np.array([t.length for t in trajectories]))
+    speaking = ds.agent_speaking(rows)
+    ready = np.asarray(model.ready(current, silent, speaking).any(axis=1))
+    which = np.repeat(np.arange(len(trajectories)), [t.length for t in trajectories])
+    return _Trace(rows, codes, silent, speaking, ready, which)
+
+
+def fit_onset_model(
+    ds: Dataset,
+    fold: int,
+    model: ActionModel,
+    config: OnsetConfig,
+    knn: BehaviorConfig,
+    *,
+    log: Callable[[str], None] = lambda message: None,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The recorded behaviour's onset propensity (N, K) at every test row of fold ``fold``, and its report.
+
+    Fitted on the training split's ready rows (no bout under way, the shortest gap passed, some kind
+    allowed), with the code started there as the label: by ``config`` (the classifier of lowest held-out
+    log-loss, :func:`fit_onset_hazard`) or, with ``config.model == "knn"``, the neighbours (``knn``).
+    """
+    train, test = _trace(ds, ds.split(fold, "train"), model), _trace(ds, ds.split(fold, "test"), model)
+    mean, std = ds.normalization(fold)
+    rows, codes = train.rows[train.ready], train.codes[train.ready]
+    if config.model == "knn":
+        log(f"behavior policy: {knn.k} nearest neighbours over {len(rows):,} onsets at ready states")
+        neighbours = fit_behavior(ds.states, codes, mean=mean, std=std, config=knn, rows=rows)
+        return neighbours.action_probabilities(ds.states, rows=test.rows, kinds=model.k), {"kind": "knn"}
+    n_train = int(train.trajectory[-1]) + 1
+    held = train.trajectory[train.ready] >= n_train - max(1, round(config.validation_share * n_train))
+    log(f"behavior policy: onset hazard over {len(rows):,} ready training steps ({int((codes > 0).sum())} onsets)")
+    talk = None if model.speaking_allowed.all() else train.speaking[train.ready]
+    features = onset_features(ds.states, train.silent[train.ready], mean, std, rows=rows, speaking=talk)
+    hazard = fit_onset_hazard(features, codes, held, config, kinds=model.k, log=log)
+    del features
+    talk = None if model.speaking_allowed.all() else test.speaking
+    p = hazard.predict(onset_features(ds.states, test.silent, mean, std, rows=test.rows, speaking=talk))
+    log(f"behavior policy: onset hazard {hazard.kind} (lowest held-out log-loss)")
+    return np.clip(p, 1e-9, 1 - 1e-9), hazard.report()

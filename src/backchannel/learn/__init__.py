@@ -4,18 +4,32 @@ stacked as one), checkpoints."""
 from backchannel.learn._checkpoint import load_network, save_network
 from backchannel.learn._losses import LEARNERS, LearnerConfig, Losses, q_loss, supervised_loss, td_target
 from backchannel.learn._networks import NETWORKS, NetworkConfig, QNetwork, make_network
-from backchannel.learn._policy import KindChoice, KindNetworkPolicy, NetworkPolicy, TargetPolicy, laugh_scores
+from backchannel.learn._policy import (
+    DEFAULT_FRACTIONS,
+    Choice,
+    NetworkPolicy,
+    greedy_kind,
+    laugh_scores,
+    onset_fraction,
+    q_values,
+    scores,
+    target_policies,
+)
 from backchannel.learn._samplers import Batch, SequenceSampler, TupleSampler
 from backchannel.learn._stacked import StackedQNetwork, run_name, stack_groups, train_many
 from backchannel.learn._train import METRICS, TrainConfig, bellman_residual, load_policy, resolve_device, train
 
 __all__ = [
     "METRICS",
-    "KindChoice",
-    "KindNetworkPolicy",
+    "DEFAULT_FRACTIONS",
+    "Choice",
     "NetworkPolicy",
-    "TargetPolicy",
+    "greedy_kind",
     "laugh_scores",
+    "onset_fraction",
+    "q_values",
+    "scores",
+    "target_policies",
     "Batch",
     "SequenceSampler",
     "TrainConfig",

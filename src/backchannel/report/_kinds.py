@@ -77,8 +77,7 @@ def _laugh_candidates(runs: list[Path], dataset: Path, fold: int) -> dict[str, A
     """The laugh-only learned policies of each laugh run: greedy and at 1x and 2x the data's laugh rate."""
     from backchannel.actions import ActionModel, gate_trace
     from backchannel.dataset import Dataset
-    from backchannel.evaluate._targets import q_values, target_policies
-    from backchannel.learn import NetworkPolicy, laugh_scores, load_policy
+    from backchannel.learn import NetworkPolicy, load_policy, q_values, target_policies
 
     ds = Dataset(dataset)
     test, train = ds.split(fold, "test"), ds.split(fold, "train")
@@ -87,16 +86,15 @@ def _laugh_candidates(runs: list[Path], dataset: Path, fold: int) -> dict[str, A
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in test])
     lengths = np.array([t.length for t in test])
     actions = np.asarray(ds.actions[rows])
-    _, elapsed, silent = gate_trace(actions, lengths)
-    ready = (elapsed == 0) & (silent >= model.gap)
+    current, _, silent = gate_trace(actions, lengths)
+    ready = model.ready(current, silent)
     rate = float(np.mean(actions))
     out: dict[str, Any] = {}
     for run in runs:
         net = load_policy(run)
-        scores = laugh_scores(q_values(net, ds, test))
-        for policy in target_policies(scores, fractions=(rate, 2 * rate), model=model, ready=ready):
+        for policy in target_policies(q_values(net, ds, test), ready, model, fractions=(rate, 2 * rate)):
             label = "greedy" if policy.kind == "greedy" else ("rate x1" if policy.fraction == rate else "rate x2")
-            out[f"laughs only: {run.name.split('-fold')[0]} {label}"] = NetworkPolicy(net, policy, model=model)
+            out[f"laughs only: {run.name.split('-fold')[0]} {label}"] = NetworkPolicy(net, model, choice=policy)
     return out
 
 
@@ -109,10 +107,9 @@ def _fold(
     log: Callable[[str], None],
     progress: bool,
 ) -> dict[str, Any]:
-    from backchannel.actions import KindModel, KindsConfig
+    from backchannel.actions import ActionsConfig, KindModel, KindsConfig
     from backchannel.dataset import Dataset
-    from backchannel.evaluate import load_results
-    from backchannel.evaluate._kinds import KindEvalConfig, evaluate_kinds, fit_kind_model
+    from backchannel.evaluate import EvaluateConfig, evaluate_runs, load_results
     from backchannel.learn import train_many
     from backchannel.sim import Oracle
 
@@ -132,7 +129,17 @@ def _fold(
     if (eval_dir / "results.json").is_file():
         results: dict[str, Any] = load_results(eval_dir).to_dict()
     else:
-        model = fit_kind_model(Dataset(kinds_ds), fold)
+        ds = Dataset(kinds_ds)
+        train = ds.split(fold, "train")
+        rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train])
+        codes, lengths, speaking = (
+            np.asarray(ds.actions[rows]),
+            np.array([t.length for t in train]),
+            ds.agent_speaking(rows),
+        )
+        model = KindModel.fit(
+            codes, lengths, speaking, config=ActionsConfig().with_kinds(ds.kinds), step_s=train[0].step_s
+        )
         laugh = model.kinds.actions.index("laugh")
         laugh_model = KindModel(KindsConfig(), base_onset=(model.base_onset[laugh],), lengths=(model.lengths[laugh],))
         laughs = _laugh_candidates(runs["laugh"], laugh_ds, fold)
@@ -142,9 +149,18 @@ def _fold(
             "oracle timing, wrong kind": Oracle(model=model, onset=4 * model.config.onset_rate, wrong=True),
             **laughs,
         }
-        evaluation = KindEvalConfig(truth_per_trajectory=config.truth_per_trajectory)
-        results = evaluate_kinds(
-            runs["kinds"], kinds_ds, fold, eval_dir, evaluation, truth=True, extra=extra, log=log, progress=progress
+        shares = (0.02, 0.05, 0.1, 0.3)
+        evaluation = EvaluateConfig(
+            estimators=("causal_wis", "trajectory_wis", "step_wis", "behavior_value"),
+            fractions=shares,
+            truth_fractions=shares,
+            truth_per_trajectory=config.truth_per_trajectory,
+            deployed_dialogs=0,
+            truth_workers=1,
+            progress=progress,
+        )
+        results = evaluate_runs(
+            runs["kinds"], kinds_ds, fold, eval_dir, evaluation, truth=True, extra=extra, log=log
         ).to_dict()
     deployed_path = eval_dir / "deployed.json"
     if not deployed_path.is_file():
@@ -183,6 +199,13 @@ def _picks(results: dict[str, Any]) -> _Picks:
     return _Picks((by_estimate[0], by_estimate[1]), (by_truth[0], by_truth[1]), best_laugh)
 
 
+def _headline_vs_truth(t: dict[str, Any]) -> dict[str, Any]:
+    """The headline's row of the truth table under the names this report reads."""
+    keys = {"spearman": "spearman", "spearman_supported": "spearman_supported", "supported_policies": "supported"}
+    keys |= {"rmse": "rmse", "resolved_pairs": "resolved_pairs", "resolved_ordered_right": "resolved_concordance"}
+    return {mine: t[theirs] for mine, theirs in keys.items()} | {"bias_percent": 100 * t["relative_bias"]}
+
+
 def _supported_spearman(results: dict[str, Any]) -> dict[str, Any]:
     """Spearman of the headline against the truth over the supported K-kind policies (flagged ones aside)."""
     from backchannel.evaluate import spearman
@@ -208,8 +231,7 @@ def _deploy(
     from backchannel.actions import KindModel
     from backchannel.dataset import Dataset
     from backchannel.evaluate._truth import _places, simulated_origin
-    from backchannel.learn import load_policy
-    from backchannel.learn._policy import KindChoice, KindNetworkPolicy
+    from backchannel.learn import Choice, NetworkPolicy, load_policy
     from backchannel.sim import Oracle
     from backchannel.sim._truth import deployed_values_many
 
@@ -220,9 +242,11 @@ def _deploy(
     by_run = {p.name: p for p in kind_runs}
     policies: dict[str, Any] = {"behaviour": None}
     for label, (run, name) in (("ope", picks.ope), ("truth", picks.truth)):
-        choice = KindChoice(**results["runs"][run]["policies"][name]["choice"])
+        rec = results["runs"][run]["policies"][name]
+        only = model.names.index(name[len("only-") :]) if name.startswith("only-") else 0
+        choice = Choice(name, "rate" if rec["kind"] == "rate" else "greedy", rec["threshold"], only)
         net = load_policy(by_run[run])
-        policies[f"5 kinds: {run} {name} (first by {label})"] = KindNetworkPolicy(
+        policies[f"5 kinds: {run} {name} (first by {label})"] = NetworkPolicy(
             net, model, choice=choice, deterministic=True
         )
     if picks.laugh:
@@ -295,7 +319,7 @@ def _section(folds: list[dict[str, Any]], config: BeyondLaughsConfig) -> tuple[s
         lines.append(f"| behaviour (the data) | | {r['behavior']['value']['value']:.2f} | | {behaviour:.2f} |")
         for name, t in r.get("extra_truth", {}).items():
             lines.append(f"| {name} | | | | {t['value']:.2f} ± {t['sem']:.2f} |")
-        q, hv = r["truth_quality"], r["headline_vs_truth"]
+        q, hv = r["truth_quality"], r.get("headline_vs_truth") or _headline_vs_truth(r["truth_table"][h])
         if "spearman_supported" not in hv:  # an evaluation from before the supported-only figure
             hv = {**hv, **_supported_spearman(r)}
         ope_pick = r["runs"][picks.ope[0]]["policies"][picks.ope[1]]
