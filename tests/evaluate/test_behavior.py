@@ -217,8 +217,8 @@ def test_bad_inputs_are_named(world):
         fit(x, a, mean=mean, std=np.where(np.arange(30) == 3, 0.0, std), config=BehaviorConfig(k=5, progress=False))
     with pytest.raises(ParameterError, match=r"actions \(1999,\) must be \(2000,\)"):
         fit(x, a[:-1], mean=mean, std=std)
-    with pytest.raises(ParameterError, match=r"actions must be 0 \(no laugh\) or 1"):
-        fit(x, np.full(2000, 2, np.uint8), mean=mean, std=std)
+    with pytest.raises(ParameterError, match=r"actions must be action codes 0 \(none\)"):
+        fit(x, np.full(2000, -1), mean=mean, std=std)
     with pytest.raises(ParameterError, match=r"pq_m=7 must divide the 16 searched dimensions"):
         fit(x, a, mean=mean, std=std, config=BehaviorConfig(k=5, pca_dims=16, pq_m=7, progress=False))
     with pytest.raises(ParameterError, match=r"nlist=4096 needs at least as many training states; there are 2000"):
@@ -232,3 +232,19 @@ def test_bad_inputs_are_named(world):
         calibration(np.array([0.5]), np.array([1]), bins=0)
     with pytest.raises(ParameterError, match=r"p must be probabilities in \[0, 1\]"):
         calibration(np.array([1.5]), np.array([1]))
+
+
+def test_each_kinds_share_of_the_neighbours_and_one_kind_is_the_laugh_probability() -> None:
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(3000, 3)).astype(np.float32)
+    codes = np.where(x[:, 0] > 1, 1, np.where(x[:, 1] > 1, 2, 0)).astype(np.uint8)
+    config = BehaviorConfig(k=20, prior_strength=2.0, index="flat", progress=False)
+    model = fit_behavior(x, codes, mean=np.zeros(3), std=np.ones(3), config=config)
+    p = model.action_probabilities(x[:500], kinds=2)
+    ids = exact_neighbours(model, x[:500])
+    for code in (1, 2):
+        base = (np.sum(codes == code) + 1) / (len(codes) + 3)
+        expected = ((codes[ids] == code).sum(axis=1) + 2.0 * base) / (20 + 2.0)
+        np.testing.assert_allclose(p[:, code - 1], expected, rtol=1e-12)
+    laughs = fit_behavior(x, (codes == 1).astype(np.uint8), mean=np.zeros(3), std=np.ones(3), config=config)
+    assert np.array_equal(laughs.action_probabilities(x[:500])[:, 0], laughs.laugh_probability(x[:500]))

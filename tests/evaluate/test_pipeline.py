@@ -71,7 +71,9 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     policies = results.runs["mlp"].policies
     assert set(policies) == {"greedy", "rate-0.02", "rate-0.2"}
     assert "weighted_dr" in policies["greedy"].estimates  # FQE for the greedy policy
-    assert policies["greedy"].truth and policies["rate-0.2"].truth and policies["rate-0.02"].truth is None
+    assert policies["greedy"].truth and policies["rate-0.2"].truth
+    assert results.selected is not None and policies[results.selected.policy].truth  # the pick, replayed if need be
+    assert (policies["rate-0.02"].truth is None) == (results.selected.policy != "rate-0.02")
     assert results.behavior.truth is not None and np.isfinite(results.behavior.truth.value)
     assert results.truth_table is not None and set(results.truth_table) >= {"step_wis", "trajectory_wis"}
     # deployed: the greedy policies only, over 1 new dialog per test session and role
@@ -116,7 +118,9 @@ def test_the_truth_is_reused_when_only_the_estimation_changes(
 
     dataset, runs = trained
     # in this process (truth_workers=1), where the replay below is replaced
+    # (every policy replayed in the first place: whatever the selection picks, nothing is left to replay)
     config = dataclasses.replace(small_config(), deployed_dialogs=0, estimators=("causal_wis",), truth_workers=1)
+    config = dataclasses.replace(config, truth_fractions=config.fractions)
     first = evaluate_runs(runs, dataset, 0, tmp_path / "eval", config, truth=True)
 
     def replay(*args: object, **kwargs: object) -> None:

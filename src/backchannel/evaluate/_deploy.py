@@ -125,9 +125,9 @@ def _sim_policy(run: Path, net: QNetwork, meta: dict[str, Any], policy: str, thr
     if key not in spec:
         raise CheckpointError(f"{run / 'model' / 'model.json'}: no action model in its agent spec; retrain the run")
     model = ActionModel.from_dict(spec[key])
-    return NetworkPolicy(
-        net, model, choice=Choice(policy, "greedy" if threshold == 0.5 else "rate", threshold), deterministic=True
-    )
+    only = model.names.index(policy[len("only-") :]) if policy.removeprefix("only-") in model.names[1:] else 0
+    choice = Choice(policy, "greedy" if threshold == 0.5 else "rate", threshold, only)
+    return NetworkPolicy(net, model, choice=choice, deterministic=True)
 
 
 def _world(meta: dict[str, Any]) -> tuple[SimConfig, FeatureConfig | None]:

@@ -578,7 +578,7 @@ def _plan_truth(
     names = ["behavior"] + [x.label for x in window] + list(extra)
     key = "" if extra else _truth_key(s.ds, s.origin, points, [x.identity for x in window], model, c, s.opc)
     cached = _cached_truth(root / cache, key, names) if key else None
-    where = "cached" if cached is not None else "replayed"
+    where = f"cached in {cache} (same policies, windows and world)" if cached is not None else "replayed"
     log(f"ground truth: {len(points.step)} windows x {c.truth_rollouts} rollouts x {len(names)} policies, {where}")
     if c.deployed_dialogs > 0 and deployed:
         log(f"ground truth deployed: {len(deployed)} policies, {2 * c.deployed_dialogs} new dialogs per test session")
