@@ -23,7 +23,6 @@ ALLOWED_PRIVATE: dict[tuple[str, str, tuple[str, ...]], str] = {
         "a type only (TYPE_CHECKING): the corpus's event names; the package itself would be an import circle"
     ),
     ("agent/_model.py", "backchannel.learn._train", ("agent_spec",)): "a checkpoint's model spec, not in learn's API",
-    ("evaluate/_kinds.py", "backchannel.learn._policy", ("KindChoice", "KindNetworkPolicy")): _KINDS_TWIN,
     ("evaluate/_truth.py", "backchannel.sim._corpus", ("dialog_ids", "speaker_ids")): (
         "the simulated corpus's dialog and speaker names, which the truth replays"
     ),

@@ -17,8 +17,7 @@ from agent_fixtures import user_audio
 from backchannel.actions import ActionModel, draw
 from backchannel.agent import Agent, AgentModel, export_onnx, load_agent_model
 from backchannel.features import extract_states
-from backchannel.learn import KindNetworkPolicy, NetworkPolicy, TargetPolicy, load_network
-from backchannel.learn._policy import KindChoice
+from backchannel.learn import Choice, NetworkPolicy, load_network
 
 HOP = 400  # samples of one 25 ms step at 16 kHz
 NEVER = 1 << 30
@@ -90,17 +89,12 @@ class View:
 
 
 def as_the_simulator(run: Path, audio: np.ndarray, speaking: np.ndarray, threshold: float, seed: int) -> list[str]:
-    """The actions of the run's network deployed by the simulator (``NetworkPolicy`` for laughs,
-    ``KindNetworkPolicy`` for several kinds, deterministic, its model folder's action model) over the batch
+    """The actions of the run's network deployed by the simulator (``NetworkPolicy``, for one kind
+    and for several, deterministic, its model folder's action model) over the batch
     states of ``audio``, the agent's speech ``speaking``, drawn with the agent's uniforms."""
     model = load_agent_model(run).actions
     net = load_network(run / "model")
-    if model.k == 1:
-        policy = TargetPolicy("greedy", "greedy", threshold, math.nan)
-        sim = NetworkPolicy(net, policy, deterministic=True, model=model)
-    else:
-        choice = KindChoice("greedy", "rate", math.log(threshold / (1 - threshold)))
-        sim = KindNetworkPolicy(net, model, choice=choice, deterministic=True)
+    sim = NetworkPolicy(net, model, choice=Choice("greedy", "greedy", threshold), deterministic=True)
     states = extract_states(audio)
     first = len(speaking) - len(states)  # no state before 1 s of history: nothing acts
     u = np.random.default_rng(seed).random(len(speaking))

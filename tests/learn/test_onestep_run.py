@@ -87,7 +87,7 @@ def test_greedy_acts_at_the_share_of_the_fitted_ready_rows(run: Path, dataset: P
 
 
 def test_stepped_one_step_at_a_time_it_equals_the_stateful_pass(run: Path, dataset: Path) -> None:
-    from backchannel.evaluate._targets import q_values
+    from backchannel.learn import q_values
 
     ds = Dataset(dataset)
     split = ds.split(0, "test")

@@ -19,7 +19,7 @@ import numpy as np
 from backchannel.actions import ActionModel
 from backchannel.dataset import Dataset
 from backchannel.evaluate import Deployment, Evaluation
-from backchannel.learn import KindChoice, KindNetworkPolicy, NetworkPolicy, TargetPolicy, load_policy
+from backchannel.learn import Choice, NetworkPolicy, load_policy
 from backchannel.sim import Estimate, Oracle, SimConfig, deployed_values_many
 
 __all__ = ["LAUGHS", "ORACLE", "baselines", "best_laugh_only", "deploy_picks"]
@@ -36,12 +36,18 @@ def _candidates(laughs: Evaluation, *, deterministic: bool = False) -> dict[str,
         best = None if run.is_reference else laughs.best_rate(run.name)
         for p in run.policies.values():
             if not run.is_reference and (p.kind == "greedy" or p is best):
-                choice = TargetPolicy(p.name, p.kind, 0.5 if p.threshold is None else p.threshold, p.fraction)
+                choice = _choice(p.name, p.kind, p.threshold, model)
                 net = load_policy(run.path or run.name)
                 found[f"{LAUGHS}{run.name} {p.name}"] = NetworkPolicy(
-                    net, choice, deterministic=deterministic, model=model
+                    net, model, choice=choice, deterministic=deterministic
                 )
     return found
+
+
+def _choice(name: str, kind: str, threshold: float | None, model: ActionModel) -> Choice:
+    """The evaluated policy ``name`` of ``kind`` (greedy, rate, only) at its score ``threshold``."""
+    only = model.names.index(name.removeprefix("only-")) if kind == "only" else 0
+    return Choice(name, "rate" if kind == "rate" else "greedy", 0.5 if threshold is None else threshold, only)
 
 
 def _action_model(ds: Dataset, fold: int) -> ActionModel:
@@ -82,9 +88,10 @@ def deploy_picks(
     policies: dict[str, tuple[str, Any]] = {}  # role: (name, policy)
     if kinds.selected is not None:
         s = kinds.selected
-        choice = KindChoice(**(kinds.runs[s.run].policies[s.policy].choice or {"name": s.policy}))
+        picked = kinds.runs[s.run].policies[s.policy]
+        choice = _choice(s.policy, picked.kind, picked.threshold, model)
         net = load_policy(s.path or s.run)
-        policies["selected"] = (f"{s.run} {s.policy}", KindNetworkPolicy(net, model, choice=choice, deterministic=True))
+        policies["selected"] = (f"{s.run} {s.policy}", NetworkPolicy(net, model, choice=choice, deterministic=True))
     best = best_laugh_only(kinds)
     if best is not None:
         policies["laughs only"] = (best, _candidates(laughs, deterministic=True)[best])
