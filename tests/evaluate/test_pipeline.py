@@ -82,8 +82,12 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert acting is not None and acting.count == 2 and acting.unit == "dialogs"  # and acting on its choice alone
     assert deployed.count == 2 and results.behavior.deployed and np.isfinite(results.behavior.deployed.value)
     assert results.headline_estimator == "causal_wis"
-    assert set(results.runs["reference"].policies) == {"never", "random-bouts", "oracle"}
-    assert results.runs["reference"].policies["oracle"].truth is not None
+    references = results.runs["reference"].policies
+    assert set(references) == {"never", "random-bouts", "oracle", "ceiling-now", "ceiling-memory"}
+    assert references["oracle"].truth is not None
+    for ceiling in ("ceiling-now", "ceiling-memory"):  # the ceilings: estimated, replayed and deployed
+        assert references[ceiling].truth is not None and references[ceiling].deployed is not None
+        assert np.isfinite(references[ceiling].estimates["causal_wis"].value)
     saved = np.load(tmp_path / "eval" / "truth_windows.npz")
     assert saved["values"].shape[0] == len(saved["names"]) and saved["values"].shape[2] == 1  # per window, rollout
     assert results.truth_quality is not None and results.truth_quality["windows"] == saved["values"].shape[1]
@@ -242,7 +246,7 @@ def test_evaluate_cli(trained, tmp_path: Path, capsys: pytest.CaptureFixture[str
     code, _, err = run(
         capsys, "evaluate", str(runs[0]), "--dataset", str(dataset), "--out", str(tmp_path / "x"), "--fractions", "a,b"
     )
-    assert code == 2 and "expected numbers" in err
+    assert code == 2 and "expected float values" in err
     code, _, err = run(
         capsys, "evaluate", str(runs[0]), "--dataset", str(dataset), "--fold", "1", "--out", str(tmp_path / "y")
     )

@@ -91,6 +91,11 @@ class EvaluateConfig:
     references: bool = True
     """also evaluate reference policies: never acting, random bouts at the data's rates, and (simulated
     corpus) the oracle that sees the user's opportunities"""
+    ceilings: bool = True
+    """with the truth, on a simulated corpus whose action set has laughs: also the ceilings of what the
+    state allows (classifiers of the user's open opportunities trained on the fold's training dialogs with
+    the hidden labels, from the state alone and with the states of the last 4 s; privileged, so
+    references only), estimated, replayed on the windows and deployed"""
     per_kind: bool = True
     """several kinds: also each kind alone (greedy over that kind only): does the choice of kind matter?"""
     compare_oracle: bool = True
@@ -447,9 +452,10 @@ def _run_candidates(
     return run_result, out
 
 
-def _references(s: _Split, model: ActionModel) -> list[Reference]:
+def _references(s: _Split, model: ActionModel, *, ceilings: bool) -> list[Reference]:
     """Never (exploration alone), random bouts at the data's rates, and on a simulated corpus the oracle
-    (its pi at the test rows known where the corpus keeps the openings it sees: laughs' opportunities)."""
+    (its pi at the test rows known where the corpus keeps the openings it sees: laughs' opportunities)
+    and, with ``ceilings``, the ceilings."""
     n = len(s.rows)
     onsets: dict[str, np.ndarray | None] = {
         "never": model.target_onset(np.zeros(n, np.int64)),
@@ -470,7 +476,21 @@ def _references(s: _Split, model: ActionModel) -> list[Reference]:
             lambda deterministic=False, kind=kinds[name]: GatedPolicy(model, ReferenceOnset(model, kind)),  # type: ignore[misc]
         )
         for name, onset in onsets.items()
-    ]
+    ] + (_ceilings(s, model) if ceilings else [])
+
+
+def _ceilings(s: _Split, model: ActionModel) -> list[Reference]:
+    """The ceilings of what the state allows (:mod:`backchannel.evaluate._ceiling`), as references."""
+    if s.origin is None or "laugh" not in model.names:
+        return []
+    from backchannel.evaluate._ceiling import ceiling_references
+
+    out = []
+    for ce in ceiling_references(s.ds, s.fold, s.origin, model, s.test):
+        onset = model.target_onset(ce.choice)
+        pi = model.probabilities(onset, s.current, s.elapsed, s.silent, s.speaking)
+        out.append(Reference(ce.name, pi, onset, lambda deterministic=False, ce=ce: ce.sim_policy(), ce.digest))  # type: ignore[misc]
+    return out
 
 
 def _reference_candidates(references: Sequence[Reference], s: _Split, model: ActionModel) -> list[_Candidate]:
@@ -484,7 +504,8 @@ def _reference_candidates(references: Sequence[Reference], s: _Split, model: Act
             else float("nan")
         )
         record = PolicyResult(ref.name, "reference", {}, fraction=fraction, threshold=float("nan"))
-        out.append(_Candidate("reference", record, ref.pi, False, ref.sim_policy, ["reference", ref.name], True))
+        identity = ["reference", ref.name] + ([ref.digest] if ref.digest else [])
+        out.append(_Candidate("reference", record, ref.pi, False, ref.sim_policy, identity, True))
     return out
 
 
@@ -723,7 +744,8 @@ def _evaluate(
         run_result, mine = _run_candidates(run, s, model, c, foreign_of[str(run)])
         results.append(run_result)
         candidates += mine
-    references = _references(s, model) if c.references and model.config.model == "bout" else []
+    bout = c.references and model.config.model == "bout"
+    references = _references(s, model, ceilings=truth and c.ceilings) if bout else []
     if references:
         results.append(RunResult("reference", "reference", {}))
         candidates += _reference_candidates(references, s, model)
@@ -732,7 +754,7 @@ def _evaluate(
     if truth:
         extra |= {ref.name: ref.sim_policy(False) for ref in references if ref.pi is None}
         window = [x for x in candidates if x.replay]
-        deployed = [x for x in candidates if x.record.kind == "greedy"]
+        deployed = [x for x in candidates if x.record.kind == "greedy" or x.record.name.startswith("ceiling-")]
         replay = _plan_truth(s, model, window, deployed, extra, c, root, "truth_windows.npz", log)
         job = _start_truth(s, model, replay, c, background=c.truth_workers > 1)
         cleanup.callback(job.close)

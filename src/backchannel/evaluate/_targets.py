@@ -81,3 +81,5 @@ class Reference:
     """(N, K) its onset probabilities at the test rows (how often it would act)"""
     sim_policy: Callable[[bool], object]
     """``deterministic -> SimPolicy`` (a reference acts the same either way)"""
+    digest: str = ""
+    """what its decisions depend on beyond its name (a fitted reference's weights): the truth cache's key"""
