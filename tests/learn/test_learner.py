@@ -78,11 +78,11 @@ def test_the_checkpoint_layout_is_read_and_written_back() -> None:
     for n in nets:
         n.set_normalization(torch.from_numpy(MEAN), torch.from_numpy(STD))
     stack = StackedLearner([config(), config()], nets[:2], nets[2:], [torch.get_rng_state()] * 2, CPU)
-    stack.load_state_dict(1, tensors, lr)
+    stack.load_state_dict(tensors, lr, run=1)
     assert_same_tensors(stack.state_dict(1), tensors)
     assert stack.lr == lr
     with pytest.raises(ValueError, match="expected the shape"):
-        stack.load_state_dict(0, tensors | {"online.body.0.bias": torch.zeros(1)}, lr)
+        stack.load_state_dict(tensors | {"online.body.0.bias": torch.zeros(1)}, lr, run=0)
 
 
 @pytest.mark.parametrize(
@@ -96,7 +96,7 @@ def test_a_restored_learner_goes_on_as_the_original(model: str, kind: str) -> No
         original.sync_target(step + 1)
     restored = learner(c, seed=1)  # other initial weights: all of them must come from the state
     restored.load_state_dict(original.state_dict(), original.lr)
-    a, b = (x.update(batch(9, recurrent=c.recurrent)) for x in (original, restored))
+    (a,), (b,) = (x.update(batch(9, recurrent=c.recurrent)) for x in (original, restored))
     assert a == b and np.isfinite(a.loss)
     assert_same_tensors(original.state_dict(), restored.state_dict())
 
@@ -108,6 +108,8 @@ def test_the_target_sync_hard_every_c_updates_or_polyak() -> None:
     for updates in (1, 2):
         hard.sync_target(updates)
         assert_same_tensors(hard.target.state_dict(), before)
+    hard.sync_target(3, runs=())  # a run that stopped syncs no more
+    assert_same_tensors(hard.target.state_dict(), before)
     hard.sync_target(3)
     assert_same_tensors(hard.target.state_dict(), hard.net.state_dict())
     soft = learner(config(polyak=0.25))

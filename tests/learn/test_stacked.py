@@ -264,7 +264,7 @@ def test_the_runs_do_not_depend_on_the_number_of_processes(dataset: Path, tmp_pa
 def test_a_piece_run_again_resumes_its_runs_as_they_were_trained(dataset: Path, tmp_path: Path) -> None:
     """A piece that Ray runs again after its node died finds the folders of its first attempt: a run
     trained alone resumes alone, and ends in the bytes of an uninterrupted run (not of a stack of one)."""
-    from backchannel.learn._stacked import _train_unit
+    from backchannel.learn._train import _train_unit
 
     config = small("mlp", "dqn", samples=9600)
     train(dataset, tmp_path / "whole", config, tensorboard=False)

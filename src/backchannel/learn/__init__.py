@@ -6,8 +6,16 @@ from backchannel.learn._losses import LEARNERS, LearnerConfig, Losses, q_loss, s
 from backchannel.learn._networks import NETWORKS, NetworkConfig, QNetwork, make_network
 from backchannel.learn._policy import KindChoice, KindNetworkPolicy, NetworkPolicy, TargetPolicy, laugh_scores
 from backchannel.learn._samplers import Batch, SequenceSampler, TupleSampler
-from backchannel.learn._stacked import StackedQNetwork, run_name, stack_groups, train_many
-from backchannel.learn._train import METRICS, TrainConfig, bellman_residual, load_policy, resolve_device, train
+from backchannel.learn._stacked import StackedQNetwork, run_name, stack_groups
+from backchannel.learn._train import (
+    METRICS,
+    TrainConfig,
+    bellman_residual,
+    load_policy,
+    resolve_device,
+    train,
+    train_many,
+)
 
 __all__ = [
     "METRICS",

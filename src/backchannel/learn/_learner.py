@@ -1,5 +1,9 @@
 """The learner of one run (d3rlpy's impl): its networks and Adam, one update, the target sync, its state.
 
+A learner is a stack of one (run 0) for the one training loop (``learn/_train.py``), which drives it and
+the stacked learner (``learn/_stacked.py``) alike: :meth:`~Learner.update` gives each run's
+:class:`Update`, and the other methods take the run they concern.
+
 :class:`Learner` holds the online network, the target network, BCQ's imitation network when the
 learner is BCQ, and one fused Adam over the trained ones. :meth:`Learner.update` is the one loss
 computation of a run trained alone (DQN, Double DQN, CQL, BCQ or the supervised baseline, feed-forward
@@ -150,8 +154,8 @@ class Learner:
         # fused Adam: one kernel for all parameters instead of a dozen small ops per tensor
         self.opt = torch.optim.Adam(self.params, lr=config.lr, fused=True)
 
-    def update(self, batch: Batch) -> Update:
-        """One gradient step of the configured loss on ``batch``; gradients flow only through Q(s, .)."""
+    def update(self, batch: Batch) -> list[Update]:
+        """The run's one gradient step of the configured loss on ``batch``; gradients flow only through Q(s, .)."""
         config, bc = self.config, self.bc
         q, q_next_online, q_next_target = q_values(
             lambda x: self.net(x)[0],
@@ -188,13 +192,15 @@ class Learner:
         self.opt.zero_grad()
         loss.backward()  # type: ignore[no-untyped-call]
         self.opt.step()
-        return Update(float(loss.detach()), float(q.detach().mean()))
+        return [Update(float(loss.detach()), float(q.detach().mean()))]
 
     @torch.no_grad()
-    def sync_target(self, updates: int) -> None:
+    def sync_target(self, updates: int, runs: Sequence[int] = (0,)) -> None:
         """After update number ``updates``: Polyak averaging at rate ``polyak`` every update, or else the
-        hard copy every ``target_update`` updates."""
+        hard copy every ``target_update`` updates (none when ``runs`` is empty: the run has stopped)."""
         tau = self.config.polyak
+        if not runs:
+            return
         if tau > 0:
             for pt, po in zip(self.target.parameters(), self.net.parameters(), strict=True):
                 pt.mul_(1 - tau).add_(tau * po)
@@ -205,7 +211,11 @@ class Learner:
     def lr(self) -> float:
         return float(self.opt.param_groups[0]["lr"])
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
+    def network(self, run: int = 0) -> QNetwork:
+        """The run's online network."""
+        return self.net
+
+    def state_dict(self, run: int = 0) -> dict[str, torch.Tensor]:
         """The tensors of the run's checkpoint: the networks, Adam's moments and PyTorch's RNG."""
         tensors = {f"online.{k}": v for k, v in self.net.state_dict().items()}
         tensors |= {f"target.{k}": v for k, v in self.target.state_dict().items()}
@@ -215,7 +225,7 @@ class Learner:
         tensors["torch_rng"] = torch.get_rng_state()
         return tensors
 
-    def load_state_dict(self, tensors: dict[str, torch.Tensor], lr: float) -> None:
+    def load_state_dict(self, tensors: dict[str, torch.Tensor], lr: float, run: int = 0) -> None:
         """Take back :meth:`state_dict`'s tensors (and the learning rate the checkpoint's JSON holds)."""
         self.net.load_state_dict(_under(tensors, "online."))
         self.target.load_state_dict(_under(tensors, "target."))

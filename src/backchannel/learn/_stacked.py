@@ -1,4 +1,5 @@
-"""Many runs trained as one: the runs of one architecture as a single stacked model (issue 15).
+"""Many runs trained as one: the runs of one architecture as a single stacked model (issue 15), which the
+one training loop (``learn/_train.py``) drives as it drives a run's own learner.
 
 A small Q-network's update is a few dozen small tensor operations, and on a CPU the cost of
 dispatching them rivals their arithmetic. Runs that share a network shape (folds, seeds, and the
@@ -17,43 +18,21 @@ a second, imitation network), train one at a time.
 
 from __future__ import annotations
 
-import copy
-import functools
-import json
-import os
-import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
 import torch
 
-from backchannel._io import atomic_write_text, remove_temporaries
-from backchannel.dataset import Dataset, Trajectory
-from backchannel.errors import CheckpointError, ParameterError
-from backchannel.learn._learner import Update, adam_tensors, load_adam, network, q_values
+from backchannel.dataset import Dataset
+from backchannel.errors import ParameterError
+from backchannel.learn._config import TrainConfig
+from backchannel.learn._learner import Update, adam_tensors, load_adam, q_values
 from backchannel.learn._losses import StackedLosses
 from backchannel.learn._networks import QNetwork
-from backchannel.learn._run import (
-    Board,
-    diverged_row,
-    finish_run,
-    load_checkpoint,
-    metrics_row,
-    model_extra,
-    read_metrics,
-    remove_unstarted,
-    resolve_device,
-    resumable,
-    save_checkpoint,
-    set_up_torch,
-)
 from backchannel.learn._samplers import Batch, DecisionSampler, SequenceSampler, TupleSampler, gather_tuples
-from backchannel.learn._train import TrainConfig, agent_spec, train, training_data
 
-__all__ = ["StackedLearner", "StackedQNetwork", "run_name", "stack_groups", "train_many"]
+__all__ = ["StackedBatches", "StackedLearner", "StackedQNetwork", "run_name", "stack_family", "stack_groups"]
 
 STACKED_NETWORKS = ("linear", "mlp", "fc-lstm")
 
@@ -202,7 +181,7 @@ def run_name(model: str, learner: str, fold: int, seed: int) -> str:
     return f"{model}-{learner}-fold{fold}-seed{seed}"
 
 
-def _family(config: TrainConfig) -> str | None:
+def stack_family(config: TrainConfig) -> str | None:
     """Runs stack with the runs of their family: Q-learners (DQN, Double DQN, CQL) or supervised; None: alone."""
     if config.transitions != "step":  # the stacked sampler draws per-step tuples
         return None
@@ -215,7 +194,7 @@ def _family(config: TrainConfig) -> str | None:
 
 def _stack_key(config: TrainConfig) -> tuple[Any, ...] | None:
     """What runs must share to train as one: network, loss family, batch shape, learning rate and budget."""
-    family = _family(config)
+    family = stack_family(config)
     if family is None:
         return None
     shape = (config.sequences, config.seq_len, config.burn_in) if config.recurrent else (config.batch,)
@@ -237,182 +216,6 @@ def stack_groups(configs: Sequence[TrainConfig]) -> list[list[int]]:
     return list(groups.values())
 
 
-@dataclass
-class _Member:
-    """One run of a stack: its folder, data stream and bookkeeping (what :func:`train` keeps in locals)."""
-
-    root: Path
-    config: TrainConfig
-    net: QNetwork
-    """the run's network alone: built and seeded as :func:`train` builds it, then its weights for metrics"""
-    target: QNetwork
-    rng: np.random.Generator
-    sampler: TupleSampler | SequenceSampler
-    per_update: int
-    train_split: list[Trajectory]
-    test_split: list[Trajectory]
-    torch_rng: torch.Tensor
-    checkpoint_state: dict[str, Any] | None
-    samples: int = 0
-    updates: int = 0
-    status: str = "running"
-    rows: list[dict[str, Any]] = field(default_factory=list)
-    step: Update = Update(float("nan"), float("nan"))
-    fresh: bool = True
-    live: bool = True
-    board: Board | None = None
-    next_eval: int = 0
-    next_checkpoint: int = 0
-
-
-def _position(root: Path, config: TrainConfig, resume: bool) -> tuple[int, int, str]:
-    """Where a run stands: (samples, updates, status) of its checkpoint, or the start."""
-    state = resumable(root, config) if resume else None
-    if state is None:
-        return 0, 0, "running"
-    return int(state["samples"]), int(state["updates"]), str(state["status"])
-
-
-def train_many(
-    dataset_path: str | os.PathLike[str],
-    runs: Sequence[tuple[str | os.PathLike[str], TrainConfig]],
-    *,
-    resume: bool = False,
-    progress: bool = False,
-    device: str = "cpu",
-    tensorboard: bool = True,
-    threads: int | None = 1,
-    stack: bool = True,
-    workers: int | None = 1,
-    log: Callable[[str], None] = lambda message: None,
-) -> list[dict[str, Any]]:
-    """Train every (RUN, config) of ``runs`` on the dataset, the runs of one architecture stacked.
-
-    Each RUN folder ends as :func:`~backchannel.learn.train` would leave it for that config alone.
-    With ``resume``, a RUN that exists continues from its checkpoint (:func:`train`'s rules) and one
-    that does not starts afresh, so a killed product of runs is resumed by the same call; runs whose
-    checkpoints stand at different points train in separate stacks. ``stack=False`` trains every run
-    alone (the reference the stacked runs are checked against); ``log`` hears which runs train
-    together. ``workers`` > 1 (None: every core) trains the independent pieces (a stack, or a run
-    alone) on that many spawned processes of ``threads`` threads each; every RUN folder ends the same
-    whatever the number. Returns each run's final status, in the order of ``runs``.
-    """
-    roots = [Path(r) for r, _ in runs]
-    if len(set(map(os.path.abspath, roots))) != len(roots):
-        raise ParameterError("train_many: two runs share a RUN folder")
-    resumes = [resume and root.exists() for root in roots]
-    for root, (_, config), again in zip(roots, runs, resumes, strict=True):  # refuse before training any
-        if again:
-            resumable(root, config)
-        elif root.exists() and (not root.is_dir() or any(root.iterdir())):
-            raise CheckpointError(f"{root}: exists; pass --resume to continue it, or choose another RUN")
-    configs = [config for _, config in runs]
-    if runs:  # the data each run needs, checked before any trains (a product fails whole or not at all)
-        resolve_device(device)
-        ds = Dataset(dataset_path)
-        for config in configs:
-            training_data(ds, config)  # its sampler too: it refuses windows longer than the dialogs
-    results: list[dict[str, Any] | None] = [None] * len(runs)
-    options = {"progress": progress, "device": device, "tensorboard": tensorboard, "threads": threads}
-    units: list[tuple[bool, list[int]]] = []  # (stacked, members): independent pieces of work
-    for group in stack_groups(configs) if stack else [[i] for i in range(len(runs))]:
-        by_position: dict[tuple[int, int, str], list[int]] = {}
-        for i in group:
-            by_position.setdefault(_position(roots[i], configs[i], resumes[i]), []).append(i)
-        for (samples, _, status), members in by_position.items():
-            # a stackable run trains stacked even when alone (R = 1): its numbers then do not depend on
-            # which runs share its stack, so a resumed product ends in the same bytes as an uninterrupted one
-            alone = not stack or _family(configs[members[0]]) is None
-            if alone or status != "running" or samples >= configs[members[0]].samples:
-                units += [(False, [i]) for i in members]
-            else:
-                units.append((True, members))
-    jobs = [
-        (str(dataset_path), [(str(roots[i]), configs[i], resumes[i]) for i in members], stacked)
-        for stacked, members in units
-    ]
-    from backchannel._workers import default_workers, in_parallel, worker_pool
-
-    n = max(1, min(workers or default_workers(), len(jobs)))
-    if not in_parallel(n) or not jobs:
-        for (stacked, members), job in zip(units, jobs, strict=True):
-            names = ", ".join(str(roots[i]) for i in members)
-            log(f"training {len(members)} runs stacked: {names}" if stacked else f"training {names}")
-            for i, result in zip(members, _train_unit(*job, options), strict=True):
-                results[i] = result
-    else:  # one thread each in `n` spawned processes, the costliest pieces first; the bytes do not depend on n
-        order = sorted(range(len(jobs)), key=lambda u: -sum(_cost(configs[i]) for i in units[u][1]))
-        quiet = {**options, "progress": False}
-        log(f"training {len(runs)} runs as {len(jobs)} pieces on {n} processes")
-        from concurrent.futures import as_completed
-
-        from tqdm import tqdm
-
-        with (
-            worker_pool(n) as pool,
-            tqdm(total=len(runs), unit="run", disable=not progress, desc="runs finished") as bar,
-        ):  # the workers train without bars of their own: this one counts the runs they finish
-            futures = {pool.submit(_train_unit, *jobs[u], quiet): u for u in order}
-            for future in as_completed(futures):
-                members = units[futures[future]][1]
-                for i, result in zip(members, future.result(), strict=True):
-                    results[i] = result
-                bar.update(len(members))
-    return [r for r in results if r is not None]
-
-
-def _cost(config: TrainConfig) -> float:
-    """A rough relative cost of a run, to start the longest pieces first: a recurrent net's transition
-    costs several feed-forward ones (measured: about 5x on this CPU), LSTM-2's twice that."""
-    return float(config.samples) * (5.0 if config.recurrent else 1.0) * (2.0 if config.model == "lstm2" else 1.0)
-
-
-def _train_unit(
-    dataset_path: str, members: list[tuple[str, TrainConfig, bool]], stacked: bool, options: dict[str, Any]
-) -> list[dict[str, Any]]:
-    """One independent piece of :func:`train_many`: a stack of runs, or one run alone.
-
-    A run folder that :func:`train_many` found empty but that holds files now was begun by an earlier
-    attempt of this very piece (a Ray task rerun after its node died, killed at any moment, even between
-    two members' checkpoints): the piece then resumes its runs as ``train_many --resume`` would, grouped
-    by where each stopped, and they end in the bytes of an uninterrupted run.
-    """
-    if any(not again and Path(r).is_dir() and any(Path(r).iterdir()) for r, _, again in members):
-        runs = [(r, c) for r, c, _ in members]
-        return train_many(dataset_path, runs, resume=True, stack=stacked, workers=1, **options)
-    if stacked:
-        return _train_stacked(dataset_path, [(Path(r), c, again) for r, c, again in members], **options)
-    return [train(dataset_path, Path(r), c, resume=again, **options) for r, c, again in members]
-
-
-def _member(ds: Dataset, root: Path, config: TrainConfig, resume: bool, dev: torch.device) -> _Member:
-    """A run set up as :func:`train` sets it up: seeded, its networks and sampler, its resumed position."""
-    checkpoint_state = resumable(root, config) if resume else None
-    if resume:
-        remove_temporaries(root)
-    torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
-    train_split, test_split, sampler, per_update = training_data(ds, config)
-    assert not isinstance(sampler, DecisionSampler)  # a stack takes step transitions only (_family)
-    net = network(config, int(ds.states.shape[1]), ds.n_actions)
-    mean, std = ds.normalization(config.fold)
-    net.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
-    target = copy.deepcopy(net)
-    net.to(dev)
-    target.to(dev)
-    m = _Member(
-        root, config, net, target, rng, sampler, per_update, train_split, test_split, torch.get_rng_state(), None
-    )
-    m.checkpoint_state = checkpoint_state
-    if checkpoint_state is not None:
-        rng.bit_generator.state = checkpoint_state["numpy_rng"]
-        m.samples, m.updates = checkpoint_state["samples"], checkpoint_state["updates"]
-        m.rows = read_metrics(root / "metrics.csv", m.samples)
-        m.status = checkpoint_state["status"]
-    m.fresh = not root.exists()
-    return m
-
-
 class StackedLearner:
     """The learners of R runs as one: :class:`~backchannel.learn._learner.Learner`'s stacked form.
 
@@ -432,7 +235,7 @@ class StackedLearner:
         device: torch.device,
     ) -> None:
         first = configs[0]
-        self.configs = list(configs)
+        self.configs, self.nets = list(configs), list(nets)
         self.recurrent = first.recurrent
         self.family: Literal["q", "supervised"] = "supervised" if first.model == "supervised" else "q"
         self.online = StackedQNetwork(nets, requires_grad=True)
@@ -484,10 +287,10 @@ class StackedLearner:
     def lr(self) -> float:
         return float(self.opt.param_groups[0]["lr"])
 
-    def network(self, r: int, net: QNetwork) -> QNetwork:
-        """``net`` (run r's network alone) holding run r's weights now."""
-        net.load_state_dict(self.online.state_dict(r))
-        return net
+    def network(self, r: int) -> QNetwork:
+        """Run r's network alone (the one it was built from) holding run r's weights now."""
+        self.nets[r].load_state_dict(self.online.state_dict(r))
+        return self.nets[r]
 
     def state_dict(self, r: int) -> dict[str, torch.Tensor]:
         """Run r's checkpoint tensors, those :meth:`Learner.state_dict` gives for it trained alone."""
@@ -497,151 +300,44 @@ class StackedLearner:
         tensors["torch_rng"] = self.torch_rngs[r]
         return tensors
 
-    def load_state_dict(self, r: int, tensors: dict[str, torch.Tensor], lr: float) -> None:
-        """Take back run r's :meth:`state_dict` (or :meth:`Learner.state_dict`'s of the run alone)."""
-        self.online.load_run(r, {k[7:]: v for k, v in tensors.items() if k.startswith("online.")})
-        self.target.load_run(r, {k[7:]: v for k, v in tensors.items() if k.startswith("target.")})
-        load_adam(self.opt, [self.online.flats[r]], self.online.split, tensors)
-        self.torch_rngs[r] = tensors["torch_rng"].cpu()
+    def load_state_dict(self, tensors: dict[str, torch.Tensor], lr: float, run: int) -> None:
+        """Take back run ``run``'s :meth:`state_dict` (or :meth:`Learner.state_dict`'s of the run alone)."""
+        self.online.load_run(run, {k[7:]: v for k, v in tensors.items() if k.startswith("online.")})
+        self.target.load_run(run, {k[7:]: v for k, v in tensors.items() if k.startswith("target.")})
+        load_adam(self.opt, [self.online.flats[run]], self.online.split, tensors)
+        self.torch_rngs[run] = tensors["torch_rng"].cpu()
         self.opt.param_groups[0]["lr"] = lr
 
 
-class _Batches:
-    """One buffer for every run's batch, each sampler writing its slice: (R, 2, B, D) s then s',
-    recurrent time-major (R, L + 1, B, D), so that each step of the recurrence reads contiguous rows."""
+class StackedBatches:
+    """One buffer for every run's batch, each run's sampler (with its generator) writing its slice: (R, 2,
+    B, D) s then s', recurrent time-major (R, L + 1, B, D), so that each step of the recurrence reads
+    contiguous rows."""
 
-    def __init__(self, ds: Dataset, members: list[_Member]) -> None:
-        first = members[0].config
-        self.ds, self.members, self.recurrent = ds, members, first.recurrent
+    def __init__(
+        self,
+        ds: Dataset,
+        first: TrainConfig,
+        streams: Sequence[tuple[TupleSampler | SequenceSampler | DecisionSampler, np.random.Generator]],
+    ) -> None:
+        self.ds, self.streams, self.recurrent = ds, streams, first.recurrent
         shape = (first.seq_len + 1, first.sequences) if first.recurrent else (2, first.batch)
-        self.buffer = torch.empty((len(members), *shape, int(ds.states.shape[1])), dtype=torch.float32)
+        self.buffer = torch.empty((len(streams), *shape, int(ds.states.shape[1])), dtype=torch.float32)
         # samplers write (B, L + 1)
         self.slices = self.buffer.numpy().transpose(0, 2, 1, 3) if first.recurrent else self.buffer.numpy()
         self.mask = torch.ones(
-            (len(members), first.sequences, first.seq_len) if first.recurrent else (len(members), first.batch),
+            (len(streams), first.sequences, first.seq_len) if first.recurrent else (len(streams), first.batch),
             dtype=torch.bool,
         )
         if first.recurrent:
             self.mask[:, :, : first.burn_in] = False
 
-    def draw(self, dev: torch.device) -> Batch:
+    def draw(self) -> Batch:
         """Every run's next batch (a run that stopped draws on, unused: the others' batches stay theirs)."""
         if self.recurrent:
-            drawn = [m.sampler.sample_into(m.rng, self.slices[r]) for r, m in enumerate(self.members)]  # type: ignore[union-attr]
+            drawn = [sampler.sample_into(rng, self.slices[r]) for r, (sampler, rng) in enumerate(self.streams)]  # type: ignore[union-attr]
             actions, rewards = np.stack([a for a, _ in drawn]), np.stack([w for _, w in drawn])
         else:
-            rows = np.stack([m.sampler.draw(m.rng) for m in self.members])  # type: ignore[union-attr]
+            rows = np.stack([sampler.draw(rng) for sampler, rng in self.streams])  # type: ignore[union-attr]
             actions, rewards = gather_tuples(self.ds, rows, self.slices)
-        return Batch(self.buffer, torch.from_numpy(actions), torch.from_numpy(rewards), self.mask).to(dev)
-
-
-def _checkpoint(m: _Member, learner: StackedLearner, r: int) -> None:
-    """Run r's checkpoint, the same files as :func:`train` writes."""
-    position = (m.samples, m.updates, m.status)
-    save_checkpoint(m.root, m.config, position, learner.lr, m.rng, m.rows, learner.state_dict(r))
-
-
-def _finish(m: _Member, learner: StackedLearner, r: int, ds: Dataset, dataset_path: Any) -> dict[str, Any]:
-    """Run r's last checkpoint, model and status, as :func:`train` ends."""
-    if m.status == "running":
-        m.status = "finished"
-    _checkpoint(m, learner, r)
-    extra = model_extra(m.config, dataset_path, ds, m.status, m.samples, agent_spec(ds, m.train_split))
-    result = finish_run(m.root, learner.network(r, m.net), extra, m.samples, m.updates, m.status)
-    if m.board is not None:
-        m.board.close()
-    m.live = False
-    return result
-
-
-def _train_stacked(
-    dataset_path: str | os.PathLike[str],
-    runs: Sequence[tuple[Path, TrainConfig, bool]],
-    *,
-    progress: bool,
-    device: str,
-    tensorboard: bool,
-    threads: int | None,
-) -> list[dict[str, Any]]:
-    """Train runs of one stack key standing at the same point as one stacked model (see the module)."""
-    dev = set_up_torch(device, threads)
-    ds = Dataset(dataset_path)
-    members = [_member(ds, root, config, resume, dev) for root, config, resume in runs]
-    learner = StackedLearner(
-        [m.config for m in members],
-        [m.net for m in members],
-        [m.target for m in members],
-        [m.torch_rng for m in members],
-        dev,
-    )
-    for r, m in enumerate(members):
-        if m.checkpoint_state is not None:
-            lr = m.checkpoint_state["optimizer"]["lr"]
-            load_checkpoint(m.root, dev, functools.partial(learner.load_state_dict, r, lr=lr))
-    first = members[0]
-    for m in members:
-        m.root.mkdir(parents=True, exist_ok=True)
-    try:
-        for m in members:
-            atomic_write_text(m.root / "config.json", json.dumps(m.config.to_dict(), indent=1, sort_keys=True) + "\n")
-            m.board = Board(m.root, tensorboard, m.samples)
-            m.next_eval = (m.samples // m.config.eval_every + 1) * m.config.eval_every
-            m.next_checkpoint = (m.samples // m.config.checkpoint_interval + 1) * m.config.checkpoint_interval
-        started = time.perf_counter()
-        from tqdm import tqdm
-
-        samples, updates, total = first.samples, first.updates, first.config.samples
-        bar = tqdm(
-            total=total * len(members),
-            initial=samples * len(members),
-            unit="sample",
-            unit_scale=True,
-            disable=not progress,
-        )
-        results: dict[int, dict[str, Any]] = {}
-        batches = _Batches(ds, members)
-
-        # the loop: one update of every run
-        while any(m.live for m in members) and samples < total:
-            steps = learner.update(batches.draw(dev))
-            updates += 1
-            samples += first.per_update
-            bar.update(first.per_update * len(members))
-            live = []
-            for r, m in enumerate(members):
-                if not m.live:
-                    continue
-                m.samples, m.updates, m.step = samples, updates, steps[r]
-                if m.step.diverged(m.config.diverge_at):
-                    m.status = f"diverged at sample {samples}"
-                    m.rows.append(diverged_row(samples, updates, m.step, m.status, started))
-                    assert m.board is not None
-                    m.board.row(m.rows[-1])
-                    results[r] = _finish(m, learner, r, ds, dataset_path)  # its slice trains on, unused
-                else:
-                    live.append(r)
-            learner.sync_target(updates, live)
-            for r in live:
-                m = members[r]
-                if samples >= m.next_eval:
-                    net = learner.network(r, m.net)
-                    c = m.config
-                    m.rows.append(
-                        metrics_row(net, ds, m.train_split, m.test_split, c, samples, updates, m.step.loss, started)
-                    )
-                    assert m.board is not None
-                    m.board.row(m.rows[-1])
-                    m.next_eval += c.eval_every
-                if samples >= m.next_checkpoint:
-                    _checkpoint(m, learner, r)
-                    m.next_checkpoint += m.config.checkpoint_interval
-        bar.close()
-        for r, m in enumerate(members):
-            if m.live:
-                results[r] = _finish(m, learner, r, ds, dataset_path)
-        return [results[r] for r in range(len(members))]
-    except BaseException:
-        for m in members:
-            if m.checkpoint_state is None and not (m.root / "checkpoint").exists():
-                remove_unstarted(m.root, m.fresh)
-        raise
+        return Batch(self.buffer, torch.from_numpy(actions), torch.from_numpy(rewards), self.mask)
