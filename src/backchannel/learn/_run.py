@@ -41,7 +41,6 @@ __all__ = [
     "finish_run",
     "load_checkpoint",
     "metrics_row",
-    "model_extra",
     "read_metrics",
     "remove_unstarted",
     "resolve_device",
@@ -162,24 +161,21 @@ def metrics_row(
     tr, trq = bellman_residual(net, ds, train_split, gamma=gamma, limit=limit)
     te, teq = bellman_residual(net, ds, test_split, gamma=gamma, limit=limit)
     net.train()
-    return {
-        "samples": samples,
-        "updates": updates,
-        "loss": f"{loss_value:.6g}",
-        "train_bellman_residual": f"{tr:.6g}",
-        "test_bellman_residual": f"{te:.6g}",
-        "train_mean_q": f"{trq:.6g}",
-        "test_mean_q": f"{teq:.6g}",
-        "seconds": f"{time.perf_counter() - started:.1f}",
-        "status": "ok",
-    }
+    return _row(samples, updates, loss_value, (tr, te, trq, teq), "ok", started)
 
 
-def _save_state(root: Path, state: dict[str, Any], tensors: dict[str, torch.Tensor]) -> None:
-    """Replace ``root/checkpoint`` (weights and state) as a whole: a kill leaves the old one or the new one."""
-    with atomic_folder(root / "checkpoint") as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
-        (tmp / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True, default=int))
+def diverged_row(samples: int, updates: int, update: Update, status: str, started: float) -> dict[str, Any]:
+    """The last row of ``metrics.csv`` of a run that diverged: its loss and mean Q, no residuals."""
+    return _row(samples, updates, update.loss, (None, None, update.mean_q, None), status, started)
+
+
+def _row(
+    samples: int, updates: int, loss: float, values: tuple[float | None, ...], status: str, started: float
+) -> dict[str, Any]:
+    """A row of ``metrics.csv``, as printed: ``values`` the residuals and mean Qs (None: left blank)."""
+    row: dict[str, Any] = {"samples": samples, "updates": updates, "loss": f"{loss:.6g}"}
+    row |= {key: "" if v is None else f"{v:.6g}" for key, v in zip(METRICS[3:7], values, strict=True)}
+    return row | {"seconds": f"{time.perf_counter() - started:.1f}", "status": status}
 
 
 def load_checkpoint(root: Path, device: torch.device, take: Callable[[dict[str, torch.Tensor]], None]) -> None:
@@ -280,48 +276,6 @@ def remove_unstarted(root: Path, fresh: bool) -> None:
         root.rmdir()
 
 
-def _write_metrics(path: Path, rows: list[dict[str, Any]]) -> None:
-    with atomic_text(path) as f:
-        w = csv.DictWriter(f, fieldnames=METRICS, lineterminator="\n")
-        w.writeheader()
-        for row in rows:
-            w.writerow(row)
-
-
-def _checkpoint_state(
-    config: TrainConfig, samples: int, updates: int, status: str, lr: float, rng: np.random.Generator
-) -> dict[str, Any]:
-    """The JSON half of a run's checkpoint (its tensors are the other half)."""
-    return {
-        "config": config.to_dict(),
-        "samples": samples,
-        "updates": updates,
-        "status": status,
-        "optimizer": {"lr": lr},
-        "numpy_rng": rng.bit_generator.state,
-    }
-
-
-def model_extra(
-    config: TrainConfig,
-    dataset_path: str | os.PathLike[str],
-    ds: Dataset,
-    status: str,
-    samples: int,
-    agent: dict[str, Any],
-) -> dict[str, Any]:
-    """What ``RUN/model/model.json`` holds besides the network: the run's outcome, data and ``agent`` spec."""
-    return {
-        "status": status,
-        "samples": samples,
-        "fold": config.fold,
-        "dataset": str(dataset_path),
-        "dataset_identity": ds.manifest.identity,
-        "train_config": config.to_dict(),
-        "agent": agent,
-    }
-
-
 def set_up_torch(device: str, threads: int | None) -> torch.device:
     """The device of :func:`resolve_device`, with PyTorch's CPU threads capped at ``threads`` (None: its choice)."""
     dev = resolve_device(device)
@@ -330,21 +284,6 @@ def set_up_torch(device: str, threads: int | None) -> torch.device:
     if threads is not None:
         torch.set_num_threads(threads)
     return dev
-
-
-def diverged_row(samples: int, updates: int, update: Update, status: str, started: float) -> dict[str, Any]:
-    """The last row of ``metrics.csv`` of a run that diverged: its loss and mean Q, no residuals."""
-    return {
-        "samples": samples,
-        "updates": updates,
-        "loss": f"{update.loss:.6g}",
-        "train_bellman_residual": "",
-        "test_bellman_residual": "",
-        "train_mean_q": f"{update.mean_q:.6g}",
-        "test_mean_q": "",
-        "seconds": f"{time.perf_counter() - started:.1f}",
-        "status": status,
-    }
 
 
 def save_checkpoint(
@@ -362,14 +301,32 @@ def save_checkpoint(
     rows (it keeps rows up to its samples); the other order would lose rows it needs.
     """
     samples, updates, status = position
-    _write_metrics(root / "metrics.csv", rows)
-    _save_state(root, _checkpoint_state(config, samples, updates, status, lr, rng), tensors)
+    with atomic_text(root / "metrics.csv") as f:
+        w = csv.DictWriter(f, fieldnames=METRICS, lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    state = {"config": config.to_dict(), "samples": samples, "updates": updates, "status": status}
+    state |= {"optimizer": {"lr": lr}, "numpy_rng": rng.bit_generator.state}
+    with atomic_folder(root / "checkpoint") as tmp:  # replaced whole: a kill leaves the old one or the new one
+        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
+        (tmp / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True, default=int))
 
 
 def finish_run(
-    root: Path, net: QNetwork, extra: dict[str, Any], samples: int, updates: int, status: str
+    root: Path,
+    net: QNetwork,
+    config: TrainConfig,
+    dataset_path: str | os.PathLike[str],
+    ds: Dataset,
+    agent: dict[str, Any],
+    position: tuple[int, int, str],
+    **more: Any,
 ) -> dict[str, Any]:
-    """Write ``RUN/model`` and, last, ``status.json`` (whole or absent: reproduce skips a run that has it)."""
+    """Write ``RUN/model`` (the network, the run's outcome, its data, the ``agent`` spec and ``more``) and,
+    last, ``status.json`` (whole or absent: reproduce skips a run that has it)."""
+    samples, updates, status = position
+    extra = {"status": status, "samples": samples, "fold": config.fold, "dataset": str(dataset_path)}
+    extra |= {"dataset_identity": ds.manifest.identity, "train_config": config.to_dict(), "agent": agent} | more
     save_network(net, root / "model", extra=extra)
     result = {"status": status, "samples": samples, "updates": updates}
     atomic_write_text(root / "status.json", json.dumps(result, indent=1) + "\n")

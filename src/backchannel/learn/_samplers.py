@@ -48,24 +48,29 @@ class TupleSampler:
         self.rows = np.concatenate([np.arange(t.offset, t.offset + t.length - 1) for t in trajectories])
         self.batch = batch
 
-    def _draw(self, rng: np.random.Generator) -> np.ndarray:
+    def draw(self, rng: np.random.Generator) -> np.ndarray:
+        """The rows (B,) of the tuples :meth:`sample` draws with ``rng`` (s at a row, s' at the next);
+        a stack gathers the rows of all its runs at once (:func:`gather_tuples`)."""
         return np.sort(self.rows[rng.integers(len(self.rows), size=self.batch)])
 
     def sample(self, rng: np.random.Generator) -> Batch:
-        rows = self._draw(rng)
-        both = np.stack([rows, rows + 1], axis=1)
-        states = np.asarray(self.dataset.states[both.ravel()]).reshape(self.batch, 2, -1)
-        return Batch(
-            torch.from_numpy(states),
-            torch.from_numpy(np.asarray(self.dataset.actions[rows], np.int64)),
-            torch.from_numpy(np.asarray(self.dataset.rewards[rows], np.float32)),
-            torch.ones(self.batch, dtype=torch.bool),
-        )
+        rows = self.draw(rng)
+        return _tuples(self.dataset, rows, rows + 1, np.asarray(self.dataset.rewards[rows], np.float32))
 
-    def draw(self, rng: np.random.Generator) -> np.ndarray:
-        """The rows (B,) of the tuples :meth:`sample` would draw with ``rng`` (s at a row, s' at the next);
-        a stack gathers the rows of all its runs at once (:func:`gather_tuples`)."""
-        return self._draw(rng)
+
+def _tuples(
+    dataset: Dataset, rows: np.ndarray, next_rows: np.ndarray, rewards: np.ndarray, discount: np.ndarray | None = None
+) -> Batch:
+    """The batch of tuples (s at ``rows``, s' at ``next_rows``) with their ``rewards`` (and ``discount``)."""
+    both = np.stack([rows, next_rows], axis=1)
+    states = np.asarray(dataset.states[both.ravel()]).reshape(len(rows), 2, -1)
+    return Batch(
+        torch.from_numpy(states),
+        torch.from_numpy(np.asarray(dataset.actions[rows], np.int64)),
+        torch.from_numpy(rewards),
+        torch.ones(len(rows), dtype=torch.bool),
+        None if discount is None else torch.from_numpy(discount),
+    )
 
 
 def gather_tuples(dataset: Dataset, rows: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -123,19 +128,11 @@ class SequenceSampler:
         )
 
     def sample(self, rng: np.random.Generator) -> Batch:
-        rows = self._draw(rng)
-        order = np.argsort(rows.ravel())
-        flat = np.empty((rows.size, self.dataset.states.shape[1]), np.float32)
-        flat[order] = np.asarray(self.dataset.states[rows.ravel()[order]])
-        states = flat.reshape(self.batch, self.length + 1, -1)
+        states = np.empty((self.batch, self.length + 1, self.dataset.states.shape[1]), np.float32)
+        actions, rewards = self.sample_into(rng, states)
         mask = torch.ones(self.batch, self.length, dtype=torch.bool)
         mask[:, : self.burn_in] = False
-        return Batch(
-            torch.from_numpy(states),
-            torch.from_numpy(np.asarray(self.dataset.actions[rows[:, :-1]], np.int64)),
-            torch.from_numpy(np.asarray(self.dataset.rewards[rows[:, :-1]], np.float32)),
-            mask,
-        )
+        return Batch(torch.from_numpy(states), torch.from_numpy(actions), torch.from_numpy(rewards), mask)
 
 
 def decision_transitions(
@@ -200,12 +197,4 @@ class DecisionSampler:
 
     def sample(self, rng: np.random.Generator) -> Batch:
         pick = np.sort(rng.integers(len(self.rows), size=self.batch))
-        both = np.stack([self.rows[pick], self.next_rows[pick]], axis=1)
-        states = np.asarray(self.dataset.states[both.ravel()]).reshape(self.batch, 2, -1)
-        return Batch(
-            torch.from_numpy(states),
-            torch.from_numpy(np.asarray(self.dataset.actions[self.rows[pick]], np.int64)),
-            torch.from_numpy(self.returns[pick]),
-            torch.ones(self.batch, dtype=torch.bool),
-            discount=torch.from_numpy(self.discounts[pick]),
-        )
+        return _tuples(self.dataset, self.rows[pick], self.next_rows[pick], self.returns[pick], self.discounts[pick])

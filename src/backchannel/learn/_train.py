@@ -38,7 +38,6 @@ from backchannel.learn._run import (
     finish_run,
     load_checkpoint,
     metrics_row,
-    model_extra,
     read_metrics,
     remove_unstarted,
     resolve_device,
@@ -276,8 +275,8 @@ def _finish(
     if m.status == "running":
         m.status = "finished"
     _checkpoint(m, learner, r)
-    extra = model_extra(m.config, dataset_path, ds, m.status, m.samples, agent_spec(ds, m.train_split))
-    return finish_run(m.root, learner.network(r), extra, m.samples, m.updates, m.status)
+    agent = agent_spec(ds, m.train_split)
+    return finish_run(m.root, learner.network(r), m.config, dataset_path, ds, agent, (m.samples, m.updates, m.status))
 
 
 def _position(root: Path, config: TrainConfig, resume: bool) -> tuple[int, int, str]:
@@ -423,8 +422,8 @@ def _onestep_run(
     row = metrics_row(fit.net, ds, train_split, test_split, config, samples, 1, 0.0, started)
     tensors = {f"online.{k}": v for k, v in fit.net.state_dict().items()}
     save_checkpoint(root, config, (samples, 1, "finished"), 0.0, np.random.default_rng(config.seed), [row], tensors)
-    extra = model_extra(config, dataset_path, ds, "finished", samples, agent_spec(ds, train_split))
-    return finish_run(root, fit.net, extra | {"fit": fit.measured}, samples, 1, "finished")
+    agent = agent_spec(ds, train_split)
+    return finish_run(root, fit.net, config, dataset_path, ds, agent, (samples, 1, "finished"), fit=fit.measured)
 
 
 def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any]:
