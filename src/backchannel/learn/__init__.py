@@ -16,8 +16,16 @@ from backchannel.learn._policy import (
     target_policies,
 )
 from backchannel.learn._samplers import Batch, SequenceSampler, TupleSampler
-from backchannel.learn._stacked import StackedQNetwork, run_name, stack_groups, train_many
-from backchannel.learn._train import METRICS, TrainConfig, bellman_residual, load_policy, resolve_device, train
+from backchannel.learn._stacked import StackedQNetwork, run_name, stack_groups
+from backchannel.learn._train import (
+    METRICS,
+    TrainConfig,
+    bellman_residual,
+    load_policy,
+    resolve_device,
+    train,
+    train_many,
+)
 
 __all__ = [
     "METRICS",
