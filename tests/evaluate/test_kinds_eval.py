@@ -120,7 +120,8 @@ def test_one_evaluation_for_every_action_set(trained: tuple[Path, Path, Path, Pa
     assert "causal_wdr" not in policies["rate-0.05"].estimates  # dr_policies = greedy
     assert policies["greedy"].deployed is not None and policies["greedy"].deployed_acting is not None
     refs = results.runs["reference"].policies
-    assert set(refs) == ({"never", "random-bouts", "oracle"} if k == 1 else {"never", "random-bouts"})
+    ceilings = {"ceiling-now", "ceiling-memory"}  # of what the state allows (laughs): with the truth
+    assert set(refs) == {"never", "random-bouts", *ceilings} | ({"oracle"} if k == 1 else set())
     assert (results.extra_truth is None) if k == 1 else ("oracle" in (results.extra_truth or {}))
     quality, table = results.truth_quality, results.truth_table
     assert quality is not None and quality["windows"] > 0 and quality["rollouts"] == 2
