@@ -25,6 +25,7 @@ from backchannel.actions import ActionModel, gate_trace
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
 from backchannel.evaluate._truth import SimulatedOrigin, opportunity_open
+from backchannel.learn import auc as roc_auc
 from backchannel.sim import BoutPolicy, PolicyView, SimPolicy
 
 __all__ = ["Ceiling", "CeilingPolicy", "CeilingReference", "ceiling_references", "fit_ceilings", "logistic_regression"]
@@ -154,17 +155,6 @@ def logistic_regression(x: np.ndarray, y: np.ndarray, *, c: float = 0.05) -> np.
     return np.asarray(minimize(loss, np.zeros(d + 1), jac=True, method="L-BFGS-B", options=options).x)
 
 
-def _auc(positive: np.ndarray, score: np.ndarray) -> float:
-    """ROC AUC by the rank-sum identity, ties counted half (nan without both classes)."""
-    from scipy.stats import rankdata
-
-    n_pos = int(positive.sum())
-    if n_pos == 0 or n_pos == len(positive):
-        return float("nan")
-    ranks = rankdata(score)
-    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * (len(positive) - n_pos)))
-
-
 def _decision_rows(
     ds: Dataset,
     trajectories: Sequence[Trajectory],
@@ -222,7 +212,7 @@ def fit_ceilings(
         theta = logistic_regression(x[:, : width * d], y, c=c)
         w = theta[:-1] / std[: width * d]
         bias = float(theta[-1] - w @ mean[: width * d])
-        auc = _auc(test_y, test_x[:, : width * d].astype(np.float64) @ w + bias) if len(test_y) else float("nan")
+        auc = roc_auc(test_y, test_x[:, : width * d].astype(np.float64) @ w + bias) if len(test_y) else float("nan")
         out.append(
             Ceiling(
                 name,
