@@ -533,6 +533,12 @@ class ActionModel:
         """(K,) minimum gap of each kind in steps."""
         return np.array([int(round(self.config.gap_s(k) / self.step_s)) for k in self.config.actions], np.int64)
 
+    def with_min_gap(self, min_gap_s: float | tuple[float, ...]) -> ActionModel:
+        """This model with ``min_gap_s`` as its kinds' minimum gaps (one value, or one per kind), all else kept:
+        a policy's own longer gap after its bouts (a refractory period) acts through it."""
+        config = dataclasses.replace(self.config, min_gap_s=min_gap_s)
+        return ActionModel(config, self.step_s, self.lengths, self.base_onset)
+
     @property
     def speaking_allowed(self) -> np.ndarray:
         """(K,) bool: kinds that may start while the agent speaks."""

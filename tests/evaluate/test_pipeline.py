@@ -12,7 +12,15 @@ import numpy as np
 import pytest
 
 from backchannel.dataset import Dataset, build_dataset
-from backchannel.evaluate import BehaviorConfig, EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs, load_results
+from backchannel.evaluate import (
+    BehaviorConfig,
+    EvaluateConfig,
+    FQEConfig,
+    OPEConfig,
+    evaluate_runs,
+    load_results,
+    run_selections,
+)
 from backchannel.evaluate._ope import OPEData, causal_wis, step_wis
 from backchannel.evaluate._truth import simulated_origin
 from backchannel.learn import LearnerConfig, TrainConfig, train
@@ -76,11 +84,20 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert (policies["rate-0.02"].truth is None) == (results.selected.policy != "rate-0.02")
     assert results.behavior.truth is not None and np.isfinite(results.behavior.truth.value)
     assert results.truth_table is not None and set(results.truth_table) >= {"step_wis", "trajectory_wis"}
-    # deployed: the greedy policies only, over 1 new dialog per test session and role
+    # deployed over 1 new dialog per test session and role: the greedy policies and each run's own pick
     deployed, acting = policies["greedy"].deployed, policies["greedy"].deployed_acting
-    assert deployed is not None and policies["rate-0.2"].deployed is None
+    picked = {run: pick.policy for run, pick in run_selections(results).items()}
+    for run_name in ("mlp", "fc-lstm"):
+        for name, p in results.runs[run_name].policies.items():
+            assert (p.deployed is not None) == (name in ("greedy", picked.get(run_name))), (run_name, name)
     assert acting is not None and acting.count == 2 and acting.unit == "dialogs"  # and acting on its choice alone
     assert deployed.count == 2 and results.behavior.deployed and np.isfinite(results.behavior.deployed.value)
+    # each deployed gain is paired with the behaviour over the same dialogs: the difference of the two means
+    assert acting.gain == pytest.approx(acting.value - results.behavior.deployed.value, abs=1e-9)
+    pick = results.runs[results.selected.run].policies[results.selected.policy].deployed_acting
+    assert pick is not None and results.selected.deployed_gain == pick.gain and results.selected.deployed_dialogs == 2
+    assert pick.gain == pytest.approx(pick.value - results.behavior.deployed.value, abs=1e-9)
+    assert results.selected.onsets_per_minute is not None and results.selected.onsets_per_minute >= 0
     assert results.headline_estimator == "causal_wis"
     references = results.runs["reference"].policies
     assert set(references) == {"never", "random-bouts", "oracle", "ceiling-now", "ceiling-memory"}

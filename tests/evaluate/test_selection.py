@@ -3,6 +3,7 @@ estimate's interval), scored by the truth where it was replayed, and kept in res
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -15,6 +16,7 @@ from backchannel.evaluate import (
     PolicyResult,
     RunResult,
     TruthResult,
+    run_selections,
     select_policy,
 )
 from backchannel.evaluate._selection import recommendation, with_selection
@@ -81,3 +83,27 @@ def test_a_greedy_pick_runs_at_the_agents_default_threshold_and_the_record_round
     lines = recommendation(chosen)
     assert lines[0].startswith("Recommended: a / greedy") and "--threshold 0.5 " in lines[3]
     assert "backchannel export runs/a --to onnx" in lines[2]
+
+
+def test_each_run_has_its_own_pick_and_the_deployed_gain_is_the_picks_acting_one() -> None:
+    acting = TruthResult(21.5, 0.8, 8, "dialogs", gain=1.5, gain_sem=0.5)
+    mlp = RunResult(
+        "mlp",
+        "mlp",
+        {"greedy": policy("greedy", 22.0, 1.0, gain=1.0), "rate-0.05": policy("rate-0.05", 21.0, 1.0, gain=0.5)},
+    )
+    lstm = RunResult("lstm", "fc-lstm", {"greedy": policy("greedy", 19.0, 0.5, gain=-1.0)})
+    lstm = dataclasses.replace(
+        lstm, policies={"greedy": dataclasses.replace(lstm.policies["greedy"], deployed_acting=acting)}
+    )
+    unsupported = RunResult("bad", "mlp", {"greedy": policy("greedy", 40.0, 1.0, supported=False)})
+    ev = evaluation(mlp, lstm, unsupported)
+    picks = run_selections(ev)
+    assert {name: p.policy for name, p in picks.items()} == {"mlp": "greedy", "lstm": "greedy"}  # "bad": none
+    assert select_policy(ev).run == "mlp" and picks["mlp"].regret == 0.0
+    assert picks["lstm"].best == "lstm/greedy" and picks["lstm"].regret is None  # within the run; no gain to share
+    d = picks["lstm"]
+    assert (d.deployed_gain, d.deployed_dialogs) == (1.5, 8)
+    assert d.deployed_gain_low == pytest.approx(1.5 - 1.959964 * 0.5, abs=1e-6)
+    assert select_policy(ev).deployed_gain is None  # mlp/greedy was not deployed
+    assert "Deployed over 8 new dialogs" in recommendation(dataclasses.replace(ev, selected=d))[2]

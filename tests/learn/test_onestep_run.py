@@ -127,3 +127,44 @@ def test_the_history_model_and_the_onestep_learner_go_together() -> None:
         TrainConfig(model="mlp", learner=LearnerConfig(kind="onestep"))
     with pytest.raises(ParameterError, match="--model history --learner onestep"):
         TrainConfig(model="history")
+
+
+def _silences(laughing: np.ndarray) -> np.ndarray:
+    """The steps from each bout's end (its first silent step) to the next bout's start."""
+    before = np.r_[False, laughing[:-1]]
+    starts, ends = np.flatnonzero(laughing & ~before), np.flatnonzero(~laughing & before)
+    return np.array([s - ends[ends < s].max() for s in starts if (ends < s).any()])
+
+
+def test_its_policy_keeps_the_refractory_period_evaluated_and_live(run: Path, dataset: Path, tmp_path: Path) -> None:
+    import csv
+    import gzip
+
+    from backchannel.actions import ActionModel, gate_trace
+    from backchannel.agent import Agent
+    from backchannel.learn._onestep import OnestepConfig
+
+    model = ActionModel.from_dict(json.loads((run / "model" / "model.json").read_text())["agent"]["action_model"])
+    gap = int(round(OnestepConfig().refractory_s / model.step_s))
+    assert model.gaps.tolist() == [gap]  # the run's own gap: 4 s, not the data's 0.75 s
+    # live: choosing wherever it may (threshold 0), it still starts no laugh within the gap of its last one
+    agent = Agent(run, threshold=0.0, seed=0)
+    audio = np.random.default_rng(0).normal(scale=0.1, size=agent.model.features.sample_rate * 60)
+    laughing = np.array([d.action == "laugh" for d in agent.push(audio.astype(np.float32))])
+    silences = _silences(laughing)
+    assert len(silences) >= 3 and silences.min() >= gap
+    # evaluated: its targets put no onset within the gap after a logged bout, and some beyond it
+    evaluation = tmp_path / "eval"
+    args = ["evaluate", str(run), "--dataset", str(dataset), "--fold", "0", "--out", str(evaluation)]
+    args += ["--fractions", "0.02", "--bootstrap", "0", "--fqe-updates", "0", "--onset-model", "constant"]
+    result = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    with gzip.open(evaluation / "steps.csv.gz", "rt") as f:
+        rows = list(csv.DictReader(f))
+    codes = np.array([int(r["action"]) for r in rows])
+    trajectory = np.array([int(r["trajectory"]) for r in rows])
+    lengths = np.diff(np.flatnonzero(np.diff(trajectory, prepend=-1, append=-2) != 0))
+    current, _, silent = gate_trace(codes, lengths)
+    onset = np.array([float(r["run:rate-0.02"]) for r in rows])
+    free = current == 0
+    assert np.all(onset[free & (silent < gap)] == 0) and np.any(onset[free & (silent >= gap)] > 0)

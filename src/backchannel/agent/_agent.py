@@ -185,8 +185,7 @@ def _actions(model: AgentModel, min_gap_s: float | None) -> ActionModel:
         return actions
     if not min_gap_s >= 0:
         raise ParameterError(f"min_gap_s={min_gap_s!r} must be >= 0")
-    config = dataclasses.replace(actions.config, min_gap_s=float(min_gap_s))
-    return ActionModel(config, actions.step_s, actions.lengths, actions.base_onset)
+    return actions.with_min_gap(float(min_gap_s))
 
 
 def _threshold(threshold: float) -> float:

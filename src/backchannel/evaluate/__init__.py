@@ -45,7 +45,7 @@ from backchannel.evaluate._ope import (
     weighted_dr,
 )
 from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, Selection, TruthResult
-from backchannel.evaluate._selection import recommendation, select_policy
+from backchannel.evaluate._selection import recommendation, run_selections, select_policy
 from backchannel.learn import DEFAULT_FRACTIONS, NetworkPolicy, laugh_scores, q_values, target_policies
 
 __all__ = [
@@ -92,6 +92,7 @@ __all__ = [
     "q_values",
     "recall_at_k",
     "recommendation",
+    "run_selections",
     "select_policy",
     "resolved_concordance",
     "smoothed_probability",

@@ -42,7 +42,7 @@ from backchannel.evaluate._results import (
     RunResult,
     TruthResult,
 )
-from backchannel.evaluate._selection import with_selection
+from backchannel.evaluate._selection import run_selections, select_policy, with_selection
 from backchannel.evaluate._targets import GatedPolicy, Reference, ReferenceOnset
 from backchannel.learn import DEFAULT_FRACTIONS, Choice, NetworkPolicy, load_policy, q_values, target_policies
 
@@ -410,7 +410,11 @@ def _acting(model: ActionModel, choice: Choice, q: np.ndarray, s: _Split) -> dic
         codes = chosen
     share = model.shares_of(codes)
     ready = model.ready(s.current, s.silent, s.speaking).any(axis=1)
+    before = np.concatenate([[0], codes[:-1]])
+    before[np.cumsum(s.lengths)[:-1]] = 0  # each trajectory starts outside a bout
+    minutes = len(codes) * model.step_s / 60.0
     return {
+        "onsets_per_minute": float(np.sum((codes > 0) & (codes != before)) / minutes) if minutes else float("nan"),
         "fraction": float(np.sum(share[1:])),
         "realised_share": {name: float(v) for name, v in zip(model.names, share, strict=True)},
         "chosen_fraction": float(np.mean(chosen > 0)),
@@ -426,6 +430,7 @@ def _run_candidates(
     net = load_policy(run)
     if net.config.actions != model.k + 1:
         raise ParameterError(f"{run}: the network has {net.config.actions} actions, the dataset {model.k + 1}")
+    model = _own_gaps(run, model)
     q = q_values(net, s.ds, s.test)
     bout = model.config.model == "bout"
     allowed = model.ready(s.current, s.silent, s.speaking)
@@ -450,6 +455,19 @@ def _run_candidates(
         )
     run_result = RunResult(name, net.config.kind, {}, path=str(run), other_fold=foreign or None)
     return run_result, out
+
+
+def _own_gaps(run: str | os.PathLike[str], model: ActionModel) -> ActionModel:
+    """``model`` with the run's own minimum gaps where they are longer (a refractory period its policy keeps,
+    in its model folder's action model), so that its targets act here as they do deployed."""
+    spec = json.loads((Path(run) / "model" / "model.json").read_text()).get("agent") or {}
+    raw = spec.get("action_model")
+    if raw is None or ActionModel.from_dict(raw).names != model.names:
+        return model
+    own = ActionModel.from_dict(raw)
+    if not (own.gaps > model.gaps).any():
+        return model
+    return model.with_min_gap(tuple(max(own.config.gap_s(k), model.config.gap_s(k)) for k in model.names[1:]))
 
 
 def _references(s: _Split, model: ActionModel, *, ceilings: bool) -> list[Reference]:
@@ -624,13 +642,19 @@ def _truths(
         _save_truth(root / cache, v, names, replay.points, replay.key)
     behaviour_replay = v[0].mean(axis=-1)
 
-    def summary(values: np.ndarray, unit: str = "windows") -> TruthResult:
+    def sem_of(x: np.ndarray) -> float:
+        return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+    def summary(values: np.ndarray, unit: str = "windows", behaviour_dialogs: np.ndarray | None = None) -> TruthResult:
         per = values.mean(axis=-1) if values.ndim > 1 else values
-        sem = float(per.std(ddof=1) / np.sqrt(len(per))) if len(per) > 1 else float("nan")
+        sem = sem_of(per)
         if unit == "dialogs":
-            return TruthResult(float(per.mean()), sem, len(per), unit)
+            paired = None if behaviour_dialogs is None else per - behaviour_dialogs
+            if paired is None:
+                return TruthResult(float(per.mean()), sem, len(per), unit)
+            return TruthResult(float(per.mean()), sem, len(per), unit, float(paired.mean()), gain_sem=sem_of(paired))
         gain = per - behaviour_replay
-        gain_sem = float(gain.std(ddof=1) / np.sqrt(len(gain))) if len(gain) > 1 else float("nan")
+        gain_sem = sem_of(gain)
         return TruthResult(
             float(behaviour + gain.mean()), gain_sem, len(per), unit, float(gain.mean()), float(per.mean()), sem
         )
@@ -638,8 +662,9 @@ def _truths(
     labels = ["behavior"] + [x.label for x in replay.window] + list(replay.extra)
     out: dict[str, dict[str, TruthResult]] = {label: {"truth": summary(x)} for label, x in zip(labels, v, strict=True)}
     for key, d in zip(("deployed", "deployed_acting"), deployed, strict=False):
-        for label, values in zip(["behavior"] + [x.label for x in replay.deployed], d, strict=True):
-            out.setdefault(label, {})[key] = summary(values, "dialogs")
+        out.setdefault("behavior", {})[key] = summary(d[0], "dialogs")
+        for x, values in zip(replay.deployed, d[1:], strict=True):  # each paired with the behaviour's dialogs
+            out.setdefault(x.label, {})[key] = summary(values, "dialogs", d[0])
     return out, v[: 1 + len(replay.window)]
 
 
@@ -814,20 +839,7 @@ def _refereed(
     """``evaluation`` with the truths, its truth table and quality; the selection's pick replayed (on the
     same windows, and deployed) where it was not among the replayed policies, so that the truth scores it."""
     truths, v = _truths(job, replay, evaluation.behavior.value.value, root, "truth_windows.npz")
-    pick = with_selection(_with_truths(evaluation, truths)).selected
-    label = "" if pick is None else f"{pick.run}:{pick.policy}"
-    if pick is not None and label not in truths:
-        log(f"ground truth: the selection's pick {pick.run} / {pick.policy} (not among the replayed), replayed")
-        mine = [x for x in candidates if x.label == label]
-        again = _plan_truth(s, model, mine, mine, {}, c, root, "truth_pick.npz", log)
-        pick_truths, _ = _truths(
-            _start_truth(s, model, again, c, background=False),
-            again,
-            evaluation.behavior.value.value,
-            root,
-            "truth_pick.npz",
-        )
-        truths[label] = pick_truths[label]
+    _referee_picks(truths, _with_truths(evaluation, truths), s, model, candidates, c, root, log)
     evaluation = _with_truths(evaluation, truths)
     extra = {name: truths[name]["truth"] for name in replay.extra}
     window = [truths[x.label]["truth"] for x in replay.window]
@@ -837,6 +849,33 @@ def _refereed(
         truth_table=truth_table(evaluation),
         extra_truth=extra or None,
     )
+
+
+def _referee_picks(
+    truths: dict[str, dict[str, TruthResult]],
+    evaluation: Evaluation,
+    s: _Split,
+    model: ActionModel,
+    candidates: Sequence[_Candidate],
+    c: EvaluateConfig,
+    root: Path,
+    log: Callable[[str], None],
+) -> None:
+    """Add to ``truths`` the replays (on the same windows, and deployed) that the picks lack: the evaluation's
+    pick and each run's own (:func:`run_selections`), so that the truth scores every recommendation."""
+    picks = [select_policy(evaluation), *run_selections(evaluation).values()]
+    labels = {f"{p.run}:{p.policy}" for p in picks if p is not None}
+    window = [x for x in candidates if x.label in labels and "truth" not in truths.get(x.label, {})]
+    deployed = [x for x in candidates if x.label in labels and "deployed_acting" not in truths.get(x.label, {})]
+    if not window and not (deployed and c.deployed_dialogs > 0):
+        return
+    log(f"ground truth: {len(labels)} picks by off-policy evaluation, {len(window)} replayed, {len(deployed)} deployed")
+    again = _plan_truth(s, model, window, deployed, {}, c, root, "truth_pick.npz", log)
+    job = _start_truth(s, model, again, c, background=False)
+    found, _ = _truths(job, again, evaluation.behavior.value.value, root, "truth_pick.npz")
+    for label in {x.label for x in window + deployed}:
+        mine = truths.setdefault(label, {})
+        mine.update({k: t for k, t in found[label].items() if k not in mine})
 
 
 def _write(root: Path, evaluation: Evaluation, s: _Split, b: _Behaviour, candidates: Sequence[_Candidate]) -> None:

@@ -70,14 +70,17 @@ class TruthResult:
     unit: str = "windows"
     """``windows`` (the evaluation's windows, replayed) or ``dialogs`` (deployed over new dialogs)"""
     gain: float | None = None
+    """the mean paired gain over the recorded behaviour (windows: ``sem`` is its standard error)"""
     sampled_windows_value: float | None = None
     sampled_windows_sem: float | None = None
+    gain_sem: float | None = None
+    """dialogs: the standard error of ``gain``, paired with the behaviour deployed over the same dialogs"""
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"value": self.value, "sem": self.sem}
         if self.count is not None:
             out[self.unit] = self.count
-        for key in ("gain", "sampled_windows_value", "sampled_windows_sem"):
+        for key in ("gain", "sampled_windows_value", "sampled_windows_sem", "gain_sem"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         return out
@@ -93,6 +96,7 @@ class TruthResult:
             gain=data.get("gain"),
             sampled_windows_value=data.get("sampled_windows_value"),
             sampled_windows_sem=data.get("sampled_windows_sem"),
+            gain_sem=data.get("gain_sem"),
         )
 
 
@@ -113,6 +117,8 @@ class PolicyResult:
     chosen_fraction: float | None = None
     requested_fraction: float | None = None
     onsets_per_ready_step: float | None = None
+    onsets_per_minute: float | None = None
+    """the bouts it starts a minute on the test split, acting through the gate (with one kind: laughs a minute)"""
     threshold: float | None = None
     realised_share: Mapping[str, float] | None = None
     """several kinds: the share of the steps each kind takes"""
@@ -128,7 +134,7 @@ class PolicyResult:
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"kind": self.kind, "fraction": self.fraction}
         out["estimates"] = {k: v.to_dict() for k, v in self.estimates.items()}
-        for key in ("chosen_fraction", "requested_fraction", "onsets_per_ready_step", "threshold"):
+        for key in ("chosen_fraction", "requested_fraction", "onsets_per_ready_step", "onsets_per_minute", "threshold"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         if self.realised_share is not None:
@@ -157,6 +163,7 @@ class PolicyResult:
             chosen_fraction=data.get("chosen_fraction"),
             requested_fraction=data.get("requested_fraction"),
             onsets_per_ready_step=data.get("onsets_per_ready_step"),
+            onsets_per_minute=data.get("onsets_per_minute"),
             threshold=data.get("threshold"),
             realised_share=share,
             choice=choice,
@@ -272,12 +279,21 @@ class Selection:
     """the candidate of the highest true value (run/policy), where the truth was replayed"""
     best_gain: float | None = None
     regret: float | None = None
+    deployed_gain: float | None = None
+    """the pick acting on its own choice over whole new dialogs (as the agent acts), paired with the
+    recorded behaviour over the same dialogs, with its 95 % interval"""
+    deployed_gain_low: float | None = None
+    deployed_gain_high: float | None = None
+    deployed_dialogs: int | None = None
+    onsets_per_minute: float | None = None
+    """the bouts it starts a minute on the test split (with one kind: laughs a minute)"""
 
     def to_dict(self) -> dict[str, Any]:
         keys = ("run", "policy", "estimator", "threshold", "path", "criterion", "candidates")
         out = {k: getattr(self, k) for k in keys}
         out |= {"estimate": self.estimate.to_dict(), "behaviour_estimate": self.behaviour_estimate}
-        for key in ("gain", "gain_low", "gain_high", "best", "best_gain", "regret"):
+        deployed = ("deployed_gain", "deployed_gain_low", "deployed_gain_high", "deployed_dialogs")
+        for key in ("gain", "gain_low", "gain_high", "best", "best_gain", "regret", *deployed, "onsets_per_minute"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         return out

@@ -8,7 +8,8 @@ what the data can vouch for, not for a high estimate with a wide interval. Witho
 
 Where the simulated world replayed the candidates on the same windows, the truth says how good the
 choice was: the pick's paired gain over the recorded behaviour with a 95 % interval, and its regret
-against the best candidate, as a share of that candidate's gain (regret@1).
+against the best candidate, as a share of that candidate's gain (regret@1); and, deployed over whole new
+dialogs acting on its own choice as the agent acts, its gain paired with the behaviour's on the same dialogs.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import math
 
 from backchannel.evaluate._results import Evaluation, PolicyResult, RunResult, Selection
 
-__all__ = ["recommendation", "select_policy", "with_selection"]
+__all__ = ["recommendation", "run_selections", "select_policy", "with_selection"]
 
 _Z95 = 1.959963984540054
 
@@ -28,28 +29,37 @@ def _score(p: PolicyResult, estimator: str) -> float:
     return e.ci_low if math.isfinite(e.ci_low) else e.value
 
 
-def select_policy(evaluation: Evaluation) -> Selection | None:
-    """The recommended policy of ``evaluation`` (None when no learned policy has a supported estimate)."""
+def select_policy(evaluation: Evaluation, run: str | None = None) -> Selection | None:
+    """The recommended policy of ``evaluation``, or of the one ``run`` alone (None when no learned policy has a
+    supported estimate)."""
     head = evaluation.headline_estimator
     candidates = [
-        (run, p)
-        for run, p in evaluation.policies(references=False)
-        if p.supported(head) and math.isfinite(p.estimates[head].value)
+        (r, p)
+        for r, p in evaluation.policies(references=False)
+        if (run is None or r.name == run) and p.supported(head) and math.isfinite(p.estimates[head].value)
     ]
     if not candidates:
         return None
-    run, pick = max(candidates, key=lambda c: _score(c[1], head))
+    best_run, pick = max(candidates, key=lambda c: _score(c[1], head))
     chosen = Selection(
-        run.name,
+        best_run.name,
         pick.name,
         head,
         pick.estimates[head],
         threshold=_agent_threshold(pick),
-        path=run.path,
+        path=best_run.path,
         candidates=len(candidates),
         behaviour_estimate=evaluation.behavior.value.value,
+        onsets_per_minute=pick.onsets_per_minute,
     )
     return _scored(chosen, pick, candidates)
+
+
+def run_selections(evaluation: Evaluation) -> dict[str, Selection]:
+    """Each learned run's own pick by off-policy evaluation (the runs without a supported estimate left out):
+    how the model families compare when each is used as the toolkit recommends."""
+    picks = {name: select_policy(evaluation, name) for name in evaluation.runs if name != "reference"}
+    return {name: pick for name, pick in picks.items() if pick is not None}
 
 
 def _agent_threshold(p: PolicyResult) -> float:
@@ -73,6 +83,15 @@ def _scored(chosen: Selection, pick: PolicyResult, candidates: list[tuple[RunRes
         return chosen
     best_run, best, best_gain = max(refereed, key=lambda c: c[2])
     sem = pick.truth.sem
+    acting = pick.deployed_acting
+    if acting is not None and acting.gain is not None and acting.gain_sem is not None:
+        chosen = dataclasses.replace(
+            chosen,
+            deployed_gain=acting.gain,
+            deployed_gain_low=acting.gain - _Z95 * acting.gain_sem,
+            deployed_gain_high=acting.gain + _Z95 * acting.gain_sem,
+            deployed_dialogs=acting.count,
+        )
     return dataclasses.replace(
         chosen,
         gain=gain,
@@ -102,6 +121,11 @@ def recommendation(evaluation: Evaluation) -> list[str]:
             f"The simulated world's verdict: a true gain over the behaviour of {s.gain:+.2f} "
             f"[{s.gain_low:+.2f}, {s.gain_high:+.2f}] on the same windows (best candidate {s.best}: "
             f"{s.best_gain:+.2f}){regret}."
+        )
+    if s.deployed_gain is not None:
+        lines.append(
+            f"Deployed over {s.deployed_dialogs} new dialogs, acting on its own choice as the agent does: a gain "
+            f"over the behaviour of {s.deployed_gain:+.2f} [{s.deployed_gain_low:+.2f}, {s.deployed_gain_high:+.2f}]."
         )
     run = s.path or s.run
     lines += [

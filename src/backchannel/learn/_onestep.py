@@ -22,6 +22,7 @@ ready rows) makes the greedy choice the top ``share`` of them, the research's po
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -64,6 +65,13 @@ class OnestepConfig:
     stride: int = 16
     """every stride-th ready row without an onset enters the fit"""
     lookahead_s: float = 30.0
+    refractory_s: float = 4.0
+    """no laugh starts within this long after the policy's own last one ended: the run's minimum gap (its
+    action model's ``min_gap_s``, where longer than the data's), through which evaluation, the simulator and
+    the agent act alike"""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
 
 @dataclass(frozen=True)
@@ -175,10 +183,11 @@ def auc(positive: np.ndarray, score: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class OnestepFit:
-    """The fitted history network and what the fit measured (``RUN/fit.json``)."""
+    """The fitted history network, what the fit measured (``RUN/fit.json``) and its settings."""
 
     net: QNetwork
     measured: dict[str, Any]
+    config: OnestepConfig
 
 
 def fit_onestep(
@@ -238,6 +247,6 @@ def fit_onestep(
         "behaviour_auc_train": auc(on, _linear(behaviour, train.z)),
         "behaviour_auc_test": auc(test.onset, _linear(behaviour, test.z)),
         "chosen_share_test": float(np.mean(_linear(score, test.z[~test.onset]) >= offset)),
-        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in c.__dict__.items()},
+        "config": c.to_dict(),
     }
-    return OnestepFit(net.eval(), measured)
+    return OnestepFit(net.eval(), measured, c)

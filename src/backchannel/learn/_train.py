@@ -405,10 +405,11 @@ def _onestep_run(
     """The onestep learner's RUN (``learn/_onestep.py``), fitted in one go: ``fit.json`` holds what the fit
     measured, ``metrics.csv`` one row, the checkpoint the fitted network. A resumed finished RUN of the same
     config stays as it is; any other resume fits afresh (the fit is deterministic)."""
-    from backchannel.learn._onestep import fit_onestep
+    from backchannel.learn._onestep import OnestepConfig, fit_onestep
 
-    if resume and (root / "status.json").is_file() and (root / "config.json").is_file():
-        if json.loads((root / "config.json").read_text()) == json.loads(json.dumps(config.to_dict())):
+    if resume and all((root / name).is_file() for name in ("status.json", "config.json", "fit.json")):
+        same_fit = json.loads((root / "fit.json").read_text()).get("config") == OnestepConfig().to_dict()
+        if same_fit and json.loads((root / "config.json").read_text()) == json.loads(json.dumps(config.to_dict())):
             status: dict[str, Any] = json.loads((root / "status.json").read_text())
             return status
     started = time.perf_counter()
@@ -422,16 +423,17 @@ def _onestep_run(
     row = metrics_row(fit.net, ds, train_split, test_split, config, samples, 1, 0.0, started)
     tensors = {f"online.{k}": v for k, v in fit.net.state_dict().items()}
     save_checkpoint(root, config, (samples, 1, "finished"), 0.0, np.random.default_rng(config.seed), [row], tensors)
-    agent = agent_spec(ds, train_split)
+    agent = agent_spec(ds, train_split, min_gap_s=fit.config.refractory_s)
     return finish_run(root, fit.net, config, dataset_path, ds, agent, (samples, 1, "finished"), fit=fit.measured)
 
 
-def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any]:
+def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory], *, min_gap_s: float = 0.0) -> dict[str, Any]:
     """What a live agent needs besides the weights, so that a model folder does without the dataset.
 
     The feature config (and its hash) that made the states, the step length, the action names and
     the one action model of the dataset's kinds fitted on the training split (its agent speakers'
-    lengths and onset rate of each kind; laughs alone are one kind).
+    lengths and onset rate of each kind; laughs alone are one kind), each kind's gap at least
+    ``min_gap_s`` (the policy's refractory period).
     """
     from backchannel.actions import ActionModel
 
@@ -441,6 +443,8 @@ def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory]) -> dict[str, Any
         rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
         codes, lengths = np.asarray(ds.actions[rows]), np.array([t.length for t in trajectories])
         model = ActionModel.fit(codes, lengths, ds.agent_speaking(rows), config=ds.kinds, step_s=step_s)
+    if min_gap_s > 0:
+        model = model.with_min_gap(tuple(max(min_gap_s, model.config.gap_s(k)) for k in model.config.actions))
     return {
         "features": (ds.manifest.config or {}).get("features"),  # None for an array-built dataset
         "feature_config_hash": ds.manifest.feature_config_hash,

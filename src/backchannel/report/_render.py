@@ -13,7 +13,7 @@ import dataclasses
 import json
 import os
 import shutil
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +32,7 @@ from backchannel.evaluate import (
     load_results,
     plot_ope_protocols,
     plot_ope_sweep,
+    run_selections,
     spearman_ceiling,
     truth_table,
 )
@@ -147,6 +148,7 @@ def render_report(out: str | os.PathLike[str]) -> Path:
     if exp is not None:
         sections += [
             _recommended(exp),
+            _memory_question(exp),
             _paper_values(exp, figures),
             _training_curves(exp, figures),
             *_conservative(exp, figures),
@@ -165,7 +167,7 @@ def _recommended(exp: _Experiment) -> Section:
     for e in exp.evaluations:
         s = e.selected
         if s is None:
-            rows.append((str(e.fold), "none supported", "", "", "", "", ""))
+            rows.append((str(e.fold), "none supported", "", "", "", "", "", "", "", ""))
             continue
         est = s.estimate
         gain = "" if s.gain is None else f"{s.gain:+.2f} [{s.gain_low:+.2f}, {s.gain_high:+.2f}]"
@@ -173,19 +175,35 @@ def _recommended(exp: _Experiment) -> Section:
             gain = "not replayed (the truth replays the greedy and the truth_fractions rate policies)"
         regret = "" if s.regret is None else f"{100 * s.regret:.0f} % ({s.best}, {s.best_gain:+.2f})"
         support = f"{est.ess_last:.0f} of {est.n_windows} windows"
+        rate = "" if s.onsets_per_minute is None else f"{s.onsets_per_minute:.2f}"
         rows.append(
-            (str(e.fold), f"{s.run} / {s.policy}", _interval(est), support, f"{s.behaviour_estimate:.2f}", gain, regret)
+            (
+                str(e.fold),
+                f"{s.run} / {s.policy}",
+                _interval(est),
+                support,
+                rate,
+                f"{s.behaviour_estimate:.2f}",
+                gain,
+                regret,
+                *_deployed_against_ceiling(e),
+            )
         )
     header = columns(
-        f"fold | recommended policy | {exp.head} [95 % CI] | effective windows | recorded behaviour, estimated | "
-        "true gain over the behaviour [95 % CI] | regret (best candidate)"
+        f"fold | recommended policy | {exp.head} [95 % CI] | effective windows | laughs / min | recorded behaviour, "
+        "estimated | true gain over the behaviour [95 % CI] | regret (best candidate) | deployed gain [95 % CI] | "
+        "memory ceiling deployed (share)"
     )
     first = exp.evaluations[0]
     text = (
         "The product of the pipeline: per fold, the learned policy chosen by off-policy evaluation alone, "
         "the highest lower end of the headline estimate's interval among the supported estimates. Where the "
         "simulated world replayed the candidates, its truth scores the choice: the pick's gain over the "
-        "recorded behaviour on the same windows, and the share of the best candidate's gain it leaves."
+        "recorded behaviour on the same windows, and the share of the best candidate's gain it leaves; then "
+        "deployed over whole new dialogs of the fold's held-out persons, acting on its own choice as the agent "
+        "does, its gain paired with the recorded behaviour's on the same dialogs, beside the memory ceiling's "
+        "(what a classifier of the hidden opportunities from the last 5 s of states gains)."
+        + _deployed_summary(exp.evaluations)
     )
     items: tuple[Figure | Table | Commands, ...] = (Table(header, tuple(rows)),)
     s = first.selected
@@ -198,6 +216,94 @@ def _recommended(exp: _Experiment) -> Section:
         )
         items += (Commands((f"backchannel export {run} --to onnx --out REPORT/recommended-fold{first.fold}.onnx",)),)
     return Section("The recommended policy", text, items)
+
+
+def _ceiling_deployed(e: Evaluation) -> TruthResult | None:
+    ref = e.runs.get("reference")
+    ceiling = None if ref is None else ref.policies.get("ceiling-memory")
+    return None if ceiling is None else ceiling.deployed_acting
+
+
+def _deployed_against_ceiling(e: Evaluation) -> tuple[str, str]:
+    """(the pick's deployed gain with its interval, the memory ceiling's and the pick's share of it)."""
+    s, ceiling = e.selected, _ceiling_deployed(e)
+    if s is None or s.deployed_gain is None:
+        return "", ""
+    low, high = s.deployed_gain_low, s.deployed_gain_high
+    mine = f"{s.deployed_gain:+.2f} [{low:+.2f}, {high:+.2f}] ({s.deployed_dialogs} dialogs)"
+    if ceiling is None or ceiling.gain is None:
+        return mine, ""
+    share = f" ({100 * s.deployed_gain / ceiling.gain:.0f} %)" if ceiling.gain > 0 else ""
+    return mine, f"{ceiling.gain:+.2f}{share}"
+
+
+def _deployed_summary(evaluations: Sequence[Evaluation]) -> str:
+    """One sentence over the folds: on how many the pick's deployed gain is above 0, its mean against the ceiling's."""
+    picks = [(e.selected, _ceiling_deployed(e)) for e in evaluations if e.selected is not None]
+    deployed = [(s, c) for s, c in picks if s.deployed_gain is not None and s.deployed_gain_low is not None]
+    if not deployed:
+        return ""
+    above = sum(1 for s, _ in deployed if s.deployed_gain_low is not None and s.deployed_gain_low > 0)
+    mean = float(np.mean([s.deployed_gain for s, _ in deployed]))
+    text = f" Deployed, the pick gains more than the behaviour (95 %) on {above} of {len(deployed)} folds"
+    text += f", {mean:+.2f} on average"
+    ceilings = [c.gain for _, c in deployed if c is not None and c.gain is not None]
+    if len(ceilings) == len(deployed) and np.mean(ceilings) > 0:
+        text += f", {100 * mean / float(np.mean(ceilings)):.0f} % of the memory ceiling's mean {np.mean(ceilings):+.2f}"
+    return text + "."
+
+
+_Z95 = 1.959963984540054
+_MEMORY = {
+    "fc-lstm": "recurrent",
+    "lstm2": "recurrent",
+    "history": "4 s of past states",
+    "mlp": "none",
+    "linear": "none",
+    "supervised": "none",
+}
+
+
+def _memory_question(exp: _Experiment) -> Section:
+    """The paper's question, as a user meets it: each run's own pick by off-policy evaluation, deployed."""
+    gains: dict[str, list[TruthResult]] = {}
+    rows = []
+    for e in exp.evaluations:
+        for name, pick in run_selections(e).items():
+            acting = e.runs[name].policies[pick.policy].deployed_acting
+            if acting is None or acting.gain is None or acting.gain_sem is None:
+                continue
+            gains.setdefault(name, []).append(acting)
+            kind = e.runs[name].model
+            rows.append((str(e.fold), name, kind, _MEMORY.get(kind, ""), pick.policy, _paired(acting)))
+    header = columns("fold | run | network | memory | its pick by off-policy evaluation | deployed gain [95 % CI]")
+    text = (
+        "Does memory help, as the paper argues? Each run's own pick (the highest lower end of the headline "
+        "estimate's interval among its supported policies), deployed over whole new dialogs of the fold's "
+        "held-out persons acting on its own choice, its gain paired with the recorded behaviour's."
+    )
+    means = {name: _mean_gain(g) for name, g in gains.items() if len(g) == len(exp.evaluations)}
+    kind_of = {spec.name: spec.model for spec in exp.config.models}
+    for label, kinds in (("recurrent", ("fc-lstm", "lstm2")), ("memoryless", ("mlp", "linear", "supervised"))):
+        mine = {n: m for n, m in means.items() if kind_of.get(n) in kinds}
+        if mine:
+            best = max(mine, key=lambda n: mine[n][0])
+            mean, low, high = mine[best]
+            text += f" The best {label} run over the folds: {best}, {mean:+.2f} [{low:+.2f}, {high:+.2f}]."
+    return Section("The paper's question: does memory help?", text, (Table(header, tuple(rows)),))
+
+
+def _paired(t: TruthResult) -> str:
+    assert t.gain is not None and t.gain_sem is not None
+    return f"{t.gain:+.2f} [{t.gain - _Z95 * t.gain_sem:+.2f}, {t.gain + _Z95 * t.gain_sem:+.2f}] ({t.count} dialogs)"
+
+
+def _mean_gain(truths: Sequence[TruthResult]) -> tuple[float, float, float]:
+    """The mean of the folds' deployed gains and its 95 % interval (the folds' dialogs independent)."""
+    gain = np.array([t.gain for t in truths], np.float64)
+    sem = float(np.sqrt(np.sum(np.array([t.gain_sem for t in truths], np.float64) ** 2))) / len(truths)
+    mean = float(gain.mean())
+    return mean, mean - _Z95 * sem, mean + _Z95 * sem
 
 
 def _interval(est: OPEResult) -> str:
