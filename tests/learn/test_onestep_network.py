@@ -131,14 +131,47 @@ def rare_onsets(seed: int = 4) -> tuple[np.ndarray, np.ndarray]:
 def test_the_logistic_fit_equals_newtons_method() -> None:
     z, y = rare_onsets()
     for c in (0.05, 1.0):
-        assert np.abs(logistic(z, y, c) - newton_logistic(z, y.astype(float), c)).max() < 1e-3
+        assert np.abs(logistic(z, y, c)[0] - newton_logistic(z, y.astype(float), c)).max() < 1e-3
 
 
 def test_the_logistic_fit_equals_scikit_learn() -> None:
     linear_model = pytest.importorskip("sklearn.linear_model")
     z, y = rare_onsets(5)
     fit = linear_model.LogisticRegression(C=0.05, tol=1e-10, max_iter=10_000).fit(z, y)
-    assert np.abs(logistic(z, y, 0.05) - np.r_[fit.coef_[0], fit.intercept_[0]]).max() < 1e-3
+    assert np.abs(logistic(z, y, 0.05)[0] - np.r_[fit.coef_[0], fit.intercept_[0]]).max() < 1e-3
+
+
+def newton_multinomial(z: np.ndarray, codes: np.ndarray, c: float, k: int) -> np.ndarray:
+    """min 1/2 |W|^2 + c * sum log-loss of softmax over (0, z W_1 + b_1, ..., z W_k + b_k), by Newton's method."""
+    x = np.c_[z.astype(np.float64), np.ones(len(z))]
+    d = x.shape[1]
+    onehot = (codes[:, None] == np.arange(1, k + 1)[None, :]).astype(float)
+    theta = np.zeros(k * d)
+    penal = np.tile(np.r_[np.ones(d - 1), 0.0], k)
+    for _ in range(50):
+        s = x @ theta.reshape(k, d).T
+        e = np.exp(s - s.max(1, keepdims=True))
+        p = e / (np.exp(-s.max(1, keepdims=True)) + e.sum(1, keepdims=True))
+        grad = c * ((p - onehot).T @ x).ravel() + penal * theta
+        hess = np.diag(penal)
+        for j in range(k):
+            for m in range(k):
+                w = p[:, j] * ((j == m) - p[:, m])
+                hess[j * d : (j + 1) * d, m * d : (m + 1) * d] += c * (x * w[:, None]).T @ x
+        theta -= np.linalg.solve(hess, grad)
+    return theta.reshape(k, d)
+
+
+def test_with_several_kinds_the_logistic_fit_equals_newtons_method_and_one_kind_is_the_binary_fit() -> None:
+    rng = np.random.default_rng(7)
+    z = rng.normal(size=(4000, 10)).astype(np.float32)
+    logits = np.c_[np.zeros(4000), 1.2 * z[:, 0] - 3.0, -z[:, 2] + 0.8 * z[:, 4] - 3.5]
+    u = rng.random((4000, 1))
+    codes = (u > np.cumsum(np.exp(logits) / np.exp(logits).sum(1, keepdims=True), axis=1)).sum(1)
+    assert set(codes) == {0, 1, 2}
+    assert np.abs(logistic(z, codes, 0.05) - newton_multinomial(z, codes, 0.05, 2)).max() < 1e-3
+    binary = codes == 1
+    assert np.abs(logistic(z, binary, 0.05) - logistic(z, binary.astype(np.int64), 0.05)).max() == 0
 
 
 def test_ridge_equals_the_normal_equations_and_leaves_the_intercept_free() -> None:

@@ -168,3 +168,60 @@ def test_its_policy_keeps_the_refractory_period_evaluated_and_live(run: Path, da
     onset = np.array([float(r["run:rate-0.02"]) for r in rows])
     free = current == 0
     assert np.all(onset[free & (silent < gap)] == 0) and np.any(onset[free & (silent >= gap)] > 0)
+
+
+KIND_CUES = {1: 3, 2: 7}  # a laugh's cue sounds in state column 3, a nod's in column 7
+
+
+def kinds_trajectory(rng: np.random.Generator, session: str) -> ArrayTrajectory:
+    """Laughs (40 steps) and nods (20 steps), each more often in the second after its own 1 s cue, where it
+    brings 4 events; elsewhere either kind now and then, for nothing."""
+    states = rng.normal(size=(STEPS, INPUTS)).astype(np.float32)
+    cued = np.zeros((3, STEPS), bool)
+    for code, column in KIND_CUES.items():
+        for c in np.flatnonzero(rng.random(STEPS - 100) < 1 / 600):
+            states[c : c + 40, column] += 3.0
+            cued[code, c + 41 : c + 81] = True
+    actions = np.zeros(STEPS, np.int64)
+    events = np.zeros((STEPS, 6, 2), np.int64)
+    events[rng.random(STEPS) < 1 / 80, 0, 0] = 1
+    t = 0
+    while t < STEPS - 40:
+        code = next((k for k in (1, 2) if cued[k, t] and rng.random() < 0.05), 0)
+        if not code and rng.random() < 0.004:
+            code = int(rng.integers(1, 3))
+        if code:
+            actions[t : t + (40 if code == 1 else 20)] = code
+            if cued[code, t]:
+                events[t + 5 : t + 9, 0, 0] = 1
+            t += 80
+        else:
+            t += 1
+    return ArrayTrajectory(states, actions, np.zeros(STEPS, np.float32), session, events=events)
+
+
+def test_with_several_kinds_each_kind_hears_its_own_cue_and_the_run_is_evaluated(tmp_path: Path) -> None:
+    from backchannel.actions import ActionsConfig
+
+    rng = np.random.default_rng(1)
+    trajectories = [kinds_trajectory(rng, f"S{s}") for s in (1, 2) for _ in range(5)]
+    kinds = ActionsConfig(actions=("laugh", "nod"))
+    dataset = dataset_from_arrays(tmp_path / "d", trajectories, kinds=kinds, features=FeatureConfig())
+    run = tmp_path / "run"
+    args = ["train", str(dataset), "--model", "history", "--learner", "onestep", "--out", str(run)]
+    result = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    fit = json.loads((run / "fit.json").read_text())
+    assert set(fit["onsets_per_kind"]) == {"laugh", "nod"} and len(fit["advantage_lambda"]) == 2
+    weight = load_policy(run).body.weight.detach().numpy()  # type: ignore[union-attr]
+    assert weight.shape[0] == 3 and np.all(weight[0] == 0)  # Q(none) = 0; Q(laugh), Q(nod)
+    for code, column in KIND_CUES.items():
+        per_lag = np.abs(weight[code].reshape(len(HISTORY_LAGS), INPUTS))
+        assert np.unravel_index(per_lag.argmax(), per_lag.shape) == (1, column), code  # its own cue, 41 steps back
+    evaluation = tmp_path / "eval"
+    args = ["evaluate", str(run), "--dataset", str(dataset), "--fold", "0", "--out", str(evaluation)]
+    args += ["--fractions", "0.02", "--bootstrap", "0", "--fqe-updates", "0", "--onset-model", "constant"]
+    result = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    policies = json.loads((evaluation / "results.json").read_text())["runs"]["run"]["policies"]
+    assert {"greedy", "rate-0.02", "only-laugh", "only-nod"} <= set(policies)

@@ -3,26 +3,29 @@ r"""The one-step learner (``--model history --learner onestep``): the behaviour 
 Fitted in closed form on one fold's training split, reward only (no hidden label is read), as
 ``docs/learning.md`` ("Learning to beat the recorded behaviour") measured it:
 
-- **rows**: the *ready* rows of the bout gate over the logged laughs (not laughing, the gap passed)
-  that have a full look-ahead: every logged onset and every ``stride``-th other one;
+- **rows**: the *ready* rows of the bout gate over the logged actions (no bout under way, some kind's
+  gap passed) that have a full look-ahead: every logged onset and every ``stride``-th other one;
 - **inputs** :math:`h`: the states :data:`~backchannel.learn._networks.HISTORY_LAGS` steps back
   (one step and 1-4 s before it), normalised by the fold's statistics;
 - **outcome**: the user's connection events in the ``lookahead_s`` from the row (``events.npy``);
-- **behaviour** :math:`\hat\pi_b`: L2 logistic regression of the onsets (scikit-learn's objective,
-  :math:`\tfrac12\lVert w\rVert^2 + C \sum \text{logloss}`, intercept free);
-- **advantage** :math:`\hat A`: ridge of outcome - V(h) on the onsets, V a ridge on the other rows,
-  the onsets' penalty by 5-fold cross-validation over whole trajectories;
-- **score** :math:`\operatorname{logit}\hat\pi_b(h) + \hat A(h) / (\beta\,\operatorname{sd}\hat A)`: the
-  advantage-weighted behaviour policy :math:`\pi \propto \pi_b e^{A/\beta}` (Brandfonbrener et al. 2021).
+- **behaviour** :math:`\hat\pi_b`: L2 logistic regression of the kind started (none the reference class;
+  for laughs alone scikit-learn's binary objective, :math:`\tfrac12\lVert w\rVert^2 + C \sum
+  \text{logloss}`, intercepts free);
+- **advantage** :math:`\hat A_k`: per kind, ridge of outcome - V(h) on its onsets, V a ridge on the rows
+  without one, the penalty by 5-fold cross-validation over whole trajectories (a kind with fewer than
+  10 onsets is never chosen);
+- **score** :math:`\log\hat\pi_b(k)/\hat\pi_b(\text{none}) + \hat A_k(h) / (\beta\,\operatorname{sd}\hat A_k)`:
+  the advantage-weighted behaviour policy :math:`\pi \propto \pi_b e^{A/\beta}` (Brandfonbrener et al. 2021).
 
-Both parts are linear in :math:`h`, so the fit is one history network whose Q is (0, score - offset):
-the advantage Q1 - Q0 is the score, and the offset (the score's ``share`` quantile over the training
-ready rows) makes the greedy choice the top ``share`` of them, the research's policy.
+Every part is linear in :math:`h`, so the fit is one history network whose Q is (0, score_1 - offset,
+…): the advantage Q(k) - Q(none) is kind k's score, and the offset (the ``share`` quantile of the best
+allowed score over the training ready rows) makes the greedy choice the top ``share`` of them.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -76,12 +79,17 @@ class OnestepConfig:
 
 @dataclass(frozen=True)
 class Rows:
-    """Ready rows of a split: normalised history inputs, onset, outcome and trajectory."""
+    """Ready rows of a split: normalised history inputs, the code started there (0: none), outcome, trajectory."""
 
     z: np.ndarray  # (N, lags * 209) float32
-    onset: np.ndarray  # (N,) bool
+    code: np.ndarray  # (N,) int: the kind whose bout the behaviour started there, 0 none
+    allowed: np.ndarray  # (N, K) bool: the kinds the gate allowed there
     outcome: np.ndarray  # (N,) float64
     group: np.ndarray  # (N,) int
+
+    @property
+    def onset(self) -> np.ndarray:
+        return np.asarray(self.code > 0)
 
 
 def ready_rows(
@@ -94,20 +102,22 @@ def ready_rows(
     rng: np.random.Generator,
 ) -> Rows:
     """The rows of ``trajectories`` that enter the fit (see the module docstring)."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("z", "onset", "outcome", "group")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("z", "code", "allowed", "outcome", "group")}
     for k, t in enumerate(trajectories):
         horizon = int(round(config.lookahead_s / t.step_s))
-        a = np.asarray(ds.actions[t.rows])
-        _, elapsed, silent = gate_trace(a, np.array([t.length]))
-        ready = (elapsed == 0) & (silent >= model.gap)
-        onset = ready & (a > 0)
+        a = np.asarray(ds.actions[t.rows], np.int64)
+        current, _, silent = gate_trace(a, np.array([t.length]))
+        allowed = model.ready(current, silent, ds.agent_speaking(t.rows) if model.k > 1 else None)
+        ready = allowed.any(axis=1)
+        code = np.where(ready & (a > 0) & allowed[np.arange(t.length), np.maximum(a - 1, 0)], a, 0)
         events = np.concatenate([[0.0], np.cumsum(ds.connection_events(np.arange(t.offset, t.offset + t.length)))])
         i = np.arange(t.length)
-        usable = ready & (i >= 1) & (i + horizon <= t.length)
-        idx = np.flatnonzero(usable & (onset | ((i + rng.integers(config.stride)) % config.stride == 0)))
+        usable = ready & (i >= 1) & (i + horizon <= t.length) & ((a == 0) | (code > 0))
+        idx = np.flatnonzero(usable & ((code > 0) | ((i + rng.integers(config.stride)) % config.stride == 0)))
         z = (np.asarray(ds.states[t.rows], np.float32) - mean) / std
         parts["z"].append(np.concatenate([z[np.maximum(idx - lag, 0)] for lag in HISTORY_LAGS], axis=1))
-        parts["onset"].append(onset[idx])
+        parts["code"].append(code[idx])
+        parts["allowed"].append(allowed[idx])
         parts["outcome"].append(events[idx + horizon] - events[idx])
         parts["group"].append(np.full(len(idx), k))
     return Rows(**{k: np.concatenate(v) for k, v in parts.items()})
@@ -149,25 +159,36 @@ def grouped_lambda(z: np.ndarray, y: np.ndarray, group: np.ndarray, lams: Sequen
 
 
 def logistic(z: np.ndarray, y: np.ndarray, c: float, *, tol: float = 1e-6, max_iter: int = 500) -> np.ndarray:
-    """L2 logistic regression (weights, then the free intercept): min 1/2 |w|^2 + c * sum logloss, by L-BFGS."""
+    """L2 logistic regression of the codes ``y`` (0: none, the reference; 1..K; bool: K = 1) on ``z``:
+    min 1/2 |W|^2 + c * sum log-loss (intercepts free) by L-BFGS. (K, D + 1): each kind's weights, then its
+    intercept, its logit against none; with one kind the binary regression."""
     from scipy.optimize import minimize
 
-    target = np.asarray(y, np.float64)
+    codes = np.asarray(y, np.int64)
+    k, d = max(1, int(codes.max(initial=0))), z.shape[1]
+    onehot = (codes[:, None] == np.arange(1, k + 1)[None, :]).astype(np.float64)
 
     def loss(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        s = _linear(theta, z)
-        log_one_plus = np.logaddexp(0.0, s)
-        p = np.exp(s - log_one_plus)
-        residual = (p - target).astype(np.float32)
-        grad = np.append(np.asarray(z.T @ residual, np.float64), residual.sum(dtype=np.float64)) * c
-        grad[:-1] += theta[:-1]
-        return float(c * (log_one_plus - target * s).sum() + 0.5 * theta[:-1] @ theta[:-1]), grad
+        w = theta.reshape(k, d + 1)
+        s = np.stack([_linear(row, z) for row in w], axis=1)  # (N, K) logits against none
+        lse = np.logaddexp(0.0, s[:, 0]) if k == 1 else np.logaddexp(0.0, _logsumexp(s))
+        residual = (np.exp(s - lse[:, None]) - onehot).astype(np.float32)
+        grad = np.concatenate([np.asarray(residual.T @ z, np.float64), residual.sum(0, dtype=np.float64)[:, None]], 1)
+        grad = grad * c
+        grad[:, :-1] += w[:, :-1]
+        value = c * float((lse - (onehot * s).sum(axis=1)).sum()) + 0.5 * float((w[:, :-1] ** 2).sum())
+        return value, grad.ravel()
 
-    start = np.zeros(z.shape[1] + 1)
-    rate = float(np.clip(target.mean(), 1e-6, 1 - 1e-6))
-    start[-1] = np.log(rate / (1 - rate))
-    result = minimize(loss, start, jac=True, method="L-BFGS-B", options={"maxiter": max_iter, "gtol": tol})
-    return np.asarray(result.x)
+    start = np.zeros((k, d + 1))
+    none = max(float(np.mean(codes == 0)), 1e-6)
+    start[:, -1] = np.log(np.clip(onehot.mean(axis=0), 1e-6, 1.0) / none)
+    result = minimize(loss, start.ravel(), jac=True, method="L-BFGS-B", options={"maxiter": max_iter, "gtol": tol})
+    return np.asarray(result.x).reshape(k, d + 1)
+
+
+def _logsumexp(s: np.ndarray) -> np.ndarray:
+    top = s.max(axis=1)
+    return np.asarray(top + np.log(np.exp(s - top[:, None]).sum(axis=1)))
 
 
 def auc(positive: np.ndarray, score: np.ndarray) -> float:
@@ -201,52 +222,100 @@ def fit_onestep(
 ) -> OnestepFit:
     """Fit the one-step learner on ``train_split``; measure its behaviour model on ``test_split``."""
     c = config or OnestepConfig()
-    if ds.kinds.multi:
-        raise ParameterError(f"{ds.path}: the onestep learner fits laughs alone; this dataset has several kinds")
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train_split])
+    lengths = np.array([t.length for t in train_split])
     model = ActionModel.fit(
-        np.asarray(ds.actions[rows]), np.array([t.length for t in train_split]), step_s=train_split[0].step_s
+        np.asarray(ds.actions[rows]), lengths, ds.agent_speaking(rows), config=ds.kinds, step_s=train_split[0].step_s
     )
     mean, std = ds.normalization(fold)
     mean, std = np.asarray(mean, np.float32), np.maximum(np.asarray(std, np.float32), 1e-6)
-    rng = np.random.default_rng(seed)
-    train = ready_rows(ds, train_split, model, mean, std, c, rng)
-    if train.onset.sum() < 10 or (~train.onset).sum() < 10:
+    train = ready_rows(ds, train_split, model, mean, std, c, np.random.default_rng(seed))
+    counts = np.bincount(train.code, minlength=model.k + 1)
+    if counts[1:].sum() < 10 or counts[0] < 10:
         raise ParameterError(
             f"{ds.path}: fold {fold}: the onestep learner needs at least 10 logged onsets and 10 other ready "
-            f"rows with a full {c.lookahead_s:g} s look-ahead, found {int(train.onset.sum())} and "
-            f"{int((~train.onset).sum())}"
+            f"rows with a full {c.lookahead_s:g} s look-ahead, found {int(counts[1:].sum())} and {int(counts[0])}"
         )
-    on, off = train.onset, ~train.onset
-    behaviour = logistic(train.z, on, c.c)
+    score, fitted = _scores(train, c)
+    offset = float(np.quantile(_best(score, train)[~train.onset], 1 - c.share))
+    net = _network(score, offset, mean, std)
+    test = ready_rows(ds, test_split, model, mean, std, c, np.random.default_rng(seed + 1))
+    behaviour = fitted.pop("behaviour")
+    measured = {
+        "rows": int(len(train.code)),
+        "onsets": int(train.onset.sum()),
+        **fitted,
+        "offset": offset,
+        "behaviour_auc_train": auc(train.onset, -_none_logit(behaviour, train.z)),
+        "behaviour_auc_test": auc(test.onset, -_none_logit(behaviour, test.z)),
+        "chosen_share_test": float(np.mean(_best(score, test)[~test.onset] >= offset)),
+        "config": c.to_dict(),
+    }
+    if model.k > 1:
+        measured["onsets_per_kind"] = {name: int(n) for name, n in zip(model.names[1:], counts[1:], strict=True)}
+    return OnestepFit(net.eval(), measured, c)
+
+
+_MIN_ONSETS = 10
+"""a kind with fewer logged onsets in the fit is never chosen"""
+_NEVER_CHOSEN = -1e4
+
+
+def _scores(train: Rows, c: OnestepConfig) -> tuple[np.ndarray, dict[str, Any]]:
+    """(K, D + 1) each kind's score, logit pi_b(k) / pi_b(none) + A_k / (beta sd A_k), and what the fit chose."""
+    behaviour = logistic(train.z, train.code, c.c)
+    off = ~train.onset
     baseline = ridge(train.z[off], train.outcome[off], c.baseline_lambda)
     advantage = train.outcome - _linear(baseline, train.z)
-    lam = grouped_lambda(train.z[on], advantage[on], train.group[on], c.lambdas)
-    uplift = ridge(train.z[on], advantage[on], lam)
-    spread = float(np.std(_linear(uplift, train.z[off])))
-    score = behaviour + uplift / (c.beta * max(spread, 1e-12))
-    offset = float(np.quantile(_linear(score, train.z[off]), 1 - c.share))
-    net = QNetwork(NetworkConfig(kind="history", inputs=len(mean), actions=2))
+    score = behaviour.copy()
+    per_kind: dict[str, list[float]] = {k: [] for k in ("lambda", "spread", "mean", "sd")}
+    for k in range(len(behaviour)):
+        on = train.code == k + 1
+        if on.sum() < _MIN_ONSETS:  # too few to learn from: never chosen
+            score[k] = 0.0
+            score[k, -1] = _NEVER_CHOSEN
+            for key in per_kind:
+                per_kind[key].append(math.nan)
+            continue
+        lam = grouped_lambda(train.z[on], advantage[on], train.group[on], c.lambdas)
+        uplift = ridge(train.z[on], advantage[on], lam)
+        spread = float(np.std(_linear(uplift, train.z[off])))
+        score[k] += uplift / (c.beta * max(spread, 1e-12))
+        for key, value in zip(per_kind, (lam, spread, advantage[on].mean(), advantage[on].std()), strict=True):
+            per_kind[key].append(float(value))
+
+    def one(values: list[float]) -> float | list[float]:
+        return values[0] if len(values) == 1 else values
+
+    fitted = {
+        "behaviour": behaviour,
+        "advantage_lambda": one(per_kind["lambda"]),
+        "advantage_mean_onsets": one(per_kind["mean"]),
+        "advantage_sd_onsets": one(per_kind["sd"]),
+        "uplift_sd_ready": one(per_kind["spread"]),
+    }
+    return score, fitted
+
+
+def _none_logit(behaviour: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """log pi_b(none) - log of the rest: low where the behaviour starts some bout."""
+    s = np.stack([_linear(w, z) for w in behaviour], axis=1)
+    return np.asarray(-_logsumexp(s))
+
+
+def _best(score: np.ndarray, rows: Rows) -> np.ndarray:
+    return np.asarray(np.where(rows.allowed, np.stack([_linear(w, rows.z) for w in score], 1), -np.inf).max(1))
+
+
+def _network(score: np.ndarray, offset: float, mean: np.ndarray, std: np.ndarray) -> QNetwork:
+    """The history network whose Q is (0, score_1 - offset, ..., score_K - offset)."""
+    net = QNetwork(NetworkConfig(kind="history", inputs=len(mean), actions=len(score) + 1))
     net.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
     body = net.body
     assert isinstance(body, torch.nn.Linear)
-    with torch.no_grad():  # Q(none) = 0, Q(laugh) = score - offset
+    with torch.no_grad():
         body.weight.zero_()
         body.bias.zero_()
-        body.weight[1] = torch.from_numpy(score[:-1].astype(np.float32))
-        body.bias[1] = float(score[-1] - offset)
-    test = ready_rows(ds, test_split, model, mean, std, c, np.random.default_rng(seed + 1))
-    measured = {
-        "rows": int(len(train.onset)),
-        "onsets": int(on.sum()),
-        "advantage_lambda": lam,
-        "advantage_mean_onsets": float(advantage[on].mean()),
-        "advantage_sd_onsets": float(advantage[on].std()),
-        "uplift_sd_ready": spread,
-        "offset": offset,
-        "behaviour_auc_train": auc(on, _linear(behaviour, train.z)),
-        "behaviour_auc_test": auc(test.onset, _linear(behaviour, test.z)),
-        "chosen_share_test": float(np.mean(_linear(score, test.z[~test.onset]) >= offset)),
-        "config": c.to_dict(),
-    }
-    return OnestepFit(net.eval(), measured, c)
+        body.weight[1:] = torch.from_numpy(score[:, :-1].astype(np.float32))
+        body.bias[1:] = torch.from_numpy((score[:, -1] - offset).astype(np.float32))
+    return net

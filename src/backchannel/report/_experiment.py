@@ -76,6 +76,7 @@ KIND_MODELS = (
     RunSpec("cql", "mlp", "cql", section="kinds"),
     RunSpec("supervised-decision", "supervised", "dqn", section="kinds", transitions="decision"),
     RunSpec("double-dqn-decision", "mlp", "double-dqn", section="kinds", transitions="decision"),
+    RunSpec("onestep", "history", "onestep", section="kinds"),
 )
 
 
