@@ -267,22 +267,27 @@ def _scores(train: Rows, c: OnestepConfig) -> tuple[np.ndarray, dict[str, Any]]:
     off = ~train.onset
     baseline = ridge(train.z[off], train.outcome[off], c.baseline_lambda)
     advantage = train.outcome - _linear(baseline, train.z)
-    score = behaviour.copy()
     per_kind: dict[str, list[float]] = {k: [] for k in ("lambda", "spread", "mean", "sd")}
+    uplifts = np.zeros_like(behaviour)
     for k in range(len(behaviour)):
         on = train.code == k + 1
         if on.sum() < _MIN_ONSETS:  # too few to learn from: never chosen
-            score[k] = 0.0
-            score[k, -1] = _NEVER_CHOSEN
             for key in per_kind:
                 per_kind[key].append(math.nan)
             continue
         lam = grouped_lambda(train.z[on], advantage[on], train.group[on], c.lambdas)
-        uplift = ridge(train.z[on], advantage[on], lam)
-        spread = float(np.std(_linear(uplift, train.z[off])))
-        score[k] += uplift / (c.beta * max(spread, 1e-12))
+        uplifts[k] = ridge(train.z[on], advantage[on], lam)
+        spread = float(np.std(_linear(uplifts[k], train.z[off])))
         for key, value in zip(per_kind, (lam, spread, advantage[on].mean(), advantage[on].std()), strict=True):
             per_kind[key].append(float(value))
+    # one temperature for every kind, in the advantage's units (events): the largest kind's sd of its uplift
+    # over the ready rows; so a kind whose advantage the ridge shrank to nothing keeps its behaviour's logit
+    spread = max((x for x in per_kind["spread"] if not math.isnan(x)), default=0.0)
+    score = behaviour + uplifts / (c.beta * max(spread, 1e-12))
+    for k, lam in enumerate(per_kind["lambda"]):
+        if math.isnan(lam):
+            score[k] = 0.0
+            score[k, -1] = _NEVER_CHOSEN
 
     def one(values: list[float]) -> float | list[float]:
         return values[0] if len(values) == 1 else values
