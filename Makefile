@@ -9,7 +9,7 @@ RUN_STAMP := $(VENV)/.installed-run-$(HASH)
 STAMP  := $(VENV)/.installed-dev-$(HASH)
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test test-fast bench lint format typecheck system-deps browser-deps cluster-deps peers clean
+.PHONY: demo test test-fast bench lint format typecheck system-deps browser-deps cluster-deps peers pipecat clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,21 @@ $(PEERS_STAMP):
 	touch $(PEERS_STAMP)
 
 peers: $(PEERS_STAMP)
+
+# The extra backchannel[pipecat] (agent/pipecat.py: its tests, benchmark and example): its own environment,
+# as pipecat-ai pins protobuf < 7 and soundfile 0.13, below what .venv holds. Remade when the pins change.
+PIPECAT       := .venv-pipecat
+PIPECAT_STAMP := $(PIPECAT)/.installed-pipecat-$(HASH)
+
+$(PIPECAT_STAMP): pyproject.toml Makefile
+	$(PYTHON) -m venv $(PIPECAT)
+	$(PIPECAT)/bin/python -m pip install --quiet --upgrade pip
+	$(PIPECAT)/bin/pip install --quiet torch==2.13.0
+	$(PIPECAT)/bin/pip install --quiet -e ".[pipecat]" pytest==9.2.0
+	rm -f $(PIPECAT)/.installed-pipecat-*
+	touch $(PIPECAT_STAMP)
+
+pipecat: $(PIPECAT_STAMP)
 
 # SCOPE-RL (for benchmarks/ope.py only; it also pins gymnasium 1.0): its own environment, made by `make bench`.
 SCOPE       := .venv-scope
@@ -86,13 +101,13 @@ demo: $(RUN_STAMP) system-deps
 # in one process so that its module fixtures are built once; 27 min serial, 16 min on 2 cores (README)
 PARALLEL := -n logical --maxprocesses=4 --dist loadfile
 
-test: $(STAMP) $(PEERS_STAMP) system-deps browser-deps cluster-deps
+test: $(STAMP) $(PEERS_STAMP) $(PIPECAT_STAMP) system-deps browser-deps cluster-deps
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 	$(BIN)/pytest $(PARALLEL)
 
-test-fast: $(STAMP) system-deps browser-deps cluster-deps
+test-fast: $(STAMP) $(PIPECAT_STAMP) system-deps browser-deps cluster-deps
 	$(BIN)/pytest $(PARALLEL) -m "not slow" -x -q
 
 bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps cluster-deps
@@ -122,5 +137,5 @@ typecheck: $(STAMP)
 	$(BIN)/mypy
 
 clean:
-	rm -rf $(VENV) $(PEERS) demo-output benchmarks/.cache .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(PEERS) $(PIPECAT) demo-output benchmarks/.cache .pytest_cache .mypy_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

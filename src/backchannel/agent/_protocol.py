@@ -529,7 +529,7 @@ class ServerState:
             for path in static.iterdir():
                 if path.suffix in _DEMO_TYPES:
                     self._demo[path.name] = HttpReply(200, _DEMO_TYPES[path.suffix], path.read_bytes())
-            for name, sound in (("laugh.wav", _laugh_wav(rate)), ("mmhmm.wav", _mmhmm_wav(rate))):
+            for name, sound in (("laugh.wav", _sound_wav("laugh", rate)), ("mmhmm.wav", _sound_wav("verbal", rate))):
                 self._demo[name] = HttpReply(200, "audio/wav", sound)  # synthesised once
 
     @property
@@ -825,29 +825,14 @@ class Connection:
         self.transport.send(json.dumps(started))
 
 
-def _laugh_wav(rate: int, seconds: float = 0.9) -> bytes:
-    """The sound the demo page plays at each onset: :func:`laugh_sound` as a 16-bit WAV."""
+def _sound_wav(kind: str, rate: int) -> bytes:
+    """The sound the demo page plays at each onset of ``kind``: :func:`onset_sound` as a 16-bit WAV."""
     import io
 
     import soundfile as sf
 
-    from backchannel.agent._run import laugh_sound
-
-    n = int(seconds * rate)
-    fade = np.minimum(1.0, np.minimum(np.arange(n), n - 1 - np.arange(n)) / (0.02 * rate))
-    buffer = io.BytesIO()
-    sf.write(buffer, (laugh_sound(n, rate) * fade * 2.5).astype(np.float32), rate, subtype="PCM_16", format="WAV")
-    return buffer.getvalue()
-
-
-def _mmhmm_wav(rate: int) -> bytes:
-    """The sound the demo page plays at each "mm-hmm" (``verbal``) onset: :func:`mmhmm_sound` as a 16-bit WAV."""
-    import io
-
-    import soundfile as sf
-
-    from backchannel.agent._run import MMHMM_S, mmhmm_sound
+    from backchannel.agent._run import onset_sound
 
     buffer = io.BytesIO()
-    sf.write(buffer, mmhmm_sound(int(MMHMM_S * rate), rate), rate, subtype="PCM_16", format="WAV")
+    sf.write(buffer, onset_sound(kind, rate), rate, subtype="PCM_16", format="WAV")
     return buffer.getvalue()

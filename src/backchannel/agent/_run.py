@@ -27,11 +27,15 @@ from backchannel.agent._agent import Agent, Decision
 from backchannel.errors import DataError
 from backchannel.features import read_audio
 
-__all__ = ["MMHMM_S", "Replay", "laugh_sound", "mmhmm_sound", "run_recording"]
+__all__ = ["MMHMM_S", "SOUNDED", "Replay", "laugh_sound", "mmhmm_sound", "onset_sound", "run_recording"]
 
 CHUNK_S = 0.010
 MMHMM_S = 0.4
 """the length of the demo page's "mm-hmm" (a verbal bout's median length)"""
+LAUGH_S = 0.9
+"""the length of the demo page's laugh"""
+SOUNDED = ("laugh", "verbal")
+"""the kinds with a sound of their own (nods, head shakes and smiles are silent)"""
 
 
 def laugh_sound(n: int, rate: int, *, f0: float = 220.0, seed: int = 0) -> np.ndarray:
@@ -77,6 +81,16 @@ def mmhmm_sound(n: int, rate: int, *, f0: tuple[float, float] = (115.0, 175.0)) 
     envelope += np.sin(np.pi * np.clip((x - 0.5) / 0.5, 0, 1)) ** 2 * (x >= 0.5)  # "hmm"
     out = hum * envelope
     return np.asarray(0.15 * out / (np.abs(out).max() + 1e-9), np.float32)
+
+
+def onset_sound(kind: str, rate: int) -> np.ndarray:
+    """The sound played at an onset of ``kind`` (one of :data:`SOUNDED`) by the demo page and the Pipecat
+    processor: a :data:`LAUGH_S` laugh faded in and out over 20 ms, or an :data:`MMHMM_S` "mm-hmm"."""
+    if kind == "verbal":
+        return mmhmm_sound(int(MMHMM_S * rate), rate)
+    n = int(LAUGH_S * rate)
+    fade = np.minimum(1.0, np.minimum(np.arange(n), n - 1 - np.arange(n)) / (0.02 * rate))
+    return (laugh_sound(n, rate) * fade * 2.5).astype(np.float32)
 
 
 @dataclass(frozen=True)
