@@ -130,6 +130,8 @@ class BackchannelProcessor(FrameProcessor):
         self._options: dict[str, Any] = {"threshold": threshold, "min_gap_s": min_gap_s, "seed": seed}
         self.agent = Agent(self.model, **self._options)
         """the agent of the current stream (its rate the input frames')"""
+        self.agent.push(np.zeros(2 * self.model.features.sample_rate, np.float32))  # compiled and warm before the
+        self.agent.reset()  # first frame, so that the worker thread never holds the interpreter for a compile
         if sound_rate is not None and sound_rate <= 0:
             raise ParameterError(f"sound_rate={sound_rate} must be > 0")
         self._sound_rate = sound_rate
