@@ -110,7 +110,7 @@ test: $(STAMP) $(PEERS_STAMP) $(PIPECAT_STAMP) system-deps browser-deps cluster-
 test-fast: $(STAMP) $(PIPECAT_STAMP) system-deps browser-deps cluster-deps
 	$(BIN)/pytest $(PARALLEL) -m "not slow" -x -q
 
-bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps cluster-deps
+bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) $(PIPECAT_STAMP) system-deps cluster-deps
 	$(BIN)/python benchmarks/features.py
 	$(BIN)/python benchmarks/corpus.py
 	$(BIN)/python benchmarks/sim.py
@@ -123,6 +123,7 @@ bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) system-deps cluster-deps
 	$(BIN)/python benchmarks/agent.py
 	$(BIN)/python benchmarks/websocket.py
 	$(BIN)/python benchmarks/agent_kinds.py
+	$(PIPECAT)/bin/python benchmarks/pipecat_processor.py
 	$(BIN)/python benchmarks/scale.py
 
 lint: $(STAMP)

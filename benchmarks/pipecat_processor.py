@@ -1,0 +1,144 @@
+"""The Pipecat processor's cost on the audio path: the time per input audio frame through a Pipecat pipeline,
+with and without ``BackchannelProcessor``, side by side in one run.
+
+Speech is queued into Pipecat's pipeline worker at real-time pace in 20 ms frames (16 kHz mono, as a
+transport delivers them), and the last processor of the pipeline notes when each frame reaches it:
+the time from queueing to arrival is the frame's time through the pipeline. The pipeline is
+``[probe]`` without the processor and ``[BackchannelProcessor, probe]`` with it, in alternating rounds;
+the processor steps the agent (features + the FC-LSTM + the gate) beside the audio path while the
+frames flow. The issue's goal: the p99 added per frame under 1 ms. Also shown: that the decisions kept
+up (every step decided by the end) and how far behind the audio the last decision came.
+
+Run it in the Pipecat environment: ``.venv-pipecat/bin/python benchmarks/pipecat_processor.py``
+(``make pipecat`` makes it). The network is an untrained FC-LSTM of the paper's size (the cost does not
+depend on the weights). ``--json PATH`` also writes the figures.
+"""
+
+from __future__ import annotations
+
+import os
+
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ[var] = "1"
+
+import argparse  # noqa: E402
+import asyncio  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from agent import model_folder  # noqa: E402
+
+from _speech import speech  # noqa: E402
+
+FRAME_S = 0.020
+
+
+def _probe() -> object:
+    """The pipeline's last processor: the time each input audio frame took from queueing to reaching it."""
+    from pipecat.frames.frames import Frame, InputAudioRawFrame, StartFrame
+    from pipecat.processors.frame_processor import FrameDirection, FrameProcessor
+
+    class Probe(FrameProcessor):  # type: ignore[misc]
+        def __init__(self) -> None:
+            super().__init__()
+            self.started = asyncio.Event()
+            self.latency_s: list[float] = []
+
+        async def process_frame(self, frame: Frame, direction: FrameDirection) -> None:
+            await super().process_frame(frame, direction)
+            if isinstance(frame, InputAudioRawFrame):
+                self.latency_s.append(time.perf_counter() - frame.metadata["queued"])
+            elif isinstance(frame, StartFrame):
+                self.started.set()
+            await self.push_frame(frame, direction)
+
+    return Probe()
+
+
+async def one_round(pcm: np.ndarray, model: Path | None) -> dict[str, float]:
+    """One pass of ``pcm`` at real-time pace; with the processor if ``model`` is given."""
+    from pipecat.frames.frames import EndFrame, InputAudioRawFrame
+    from pipecat.pipeline.pipeline import Pipeline
+    from pipecat.pipeline.worker import PipelineWorker
+    from pipecat.workers.runner import WorkerRunner
+
+    from backchannel.agent.pipecat import BackchannelProcessor
+
+    probe = _probe()
+    processor = BackchannelProcessor(model) if model is not None else None
+    worker = PipelineWorker(
+        Pipeline([p for p in (processor, probe) if p is not None]), enable_rtvi=False, idle_timeout_secs=None
+    )
+    runner = WorkerRunner(handle_sigint=False)
+    await runner.add_workers(worker)
+    n = int(FRAME_S * 16000)
+    ended = {}
+
+    async def feed() -> None:
+        await probe.started.wait()  # type: ignore[attr-defined]
+        start = time.perf_counter()
+        for k, at in enumerate(range(0, len(pcm) - n + 1, n)):
+            wait = start + k * FRAME_S - time.perf_counter()
+            if wait > 0:
+                await asyncio.sleep(wait)
+            frame = InputAudioRawFrame(audio=pcm[at : at + n].tobytes(), sample_rate=16000, num_channels=1)
+            frame.metadata["queued"] = time.perf_counter()
+            await worker.queue_frame(frame)
+        ended["audio"] = time.perf_counter()
+        await worker.queue_frame(EndFrame())
+
+    await asyncio.gather(runner.run(), feed())
+    latency = np.array(probe.latency_s) * 1e3  # type: ignore[attr-defined]
+    out = {"frames": len(latency), "p50_ms": float(np.median(latency)), "p99_ms": float(np.percentile(latency, 99))}
+    out["max_ms"] = float(latency.max())
+    if processor is not None:
+        out["steps"] = processor.agent.steps
+        out["last_decision_lag_ms"] = (time.perf_counter() - ended["audio"]) * 1e3
+    return out
+
+
+def main() -> None:
+    from loguru import logger
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=30.0, help="speech per round")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of each (alternating)")
+    parser.add_argument("--json", type=Path, help="also write the figures here")
+    args = parser.parse_args()
+    logger.remove()
+    logger.add(sys.stderr, level="WARNING")
+    pcm = (np.clip(speech(1.0)[: int(args.seconds * 16000)], -1, 1) * 32767).astype(np.int16)
+    with tempfile.TemporaryDirectory() as tmp:
+        model = model_folder(Path(tmp))
+        rounds: dict[str, list[dict[str, float]]] = {"without": [], "with": []}
+        for _ in range(args.rounds):
+            rounds["without"].append(asyncio.run(one_round(pcm, None)))
+            rounds["with"].append(asyncio.run(one_round(pcm, model)))
+    figures = {}
+    print(f"{args.rounds} x {args.seconds:g} s of speech in {FRAME_S * 1e3:g} ms frames, at real-time pace")
+    print(f"{'pipeline':<34} {'frames':>7} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8}")
+    for name, runs in rounds.items():
+        frames = sum(r["frames"] for r in runs)
+        p50, p99, top = (max(r[k] for r in runs) for k in ("p50_ms", "p99_ms", "max_ms"))
+        figures[name] = {"frames": frames, "p50_ms": p50, "p99_ms": p99, "max_ms": top}
+        label = "[probe]" if name == "without" else "[BackchannelProcessor, probe]"
+        print(f"{label:<34} {frames:>7} {p50:>8.3f} {p99:>8.3f} {top:>8.3f}")
+    added = figures["with"]["p99_ms"] - figures["without"]["p99_ms"]
+    steps = [r["steps"] for r in rounds["with"]]
+    lag = max(r["last_decision_lag_ms"] for r in rounds["with"])
+    print(f"added at the p99 (the worst round of each): {added:.3f} ms per frame (goal: < 1 ms)")
+    print(f"steps decided per round: {steps} of {int(args.seconds / 0.025)}")
+    print(f"the pipeline ended (every step decided first) at most {lag:.0f} ms after the last audio frame")
+    figures["added_p99_ms"] = added
+    if args.json:
+        args.json.write_text(json.dumps(figures, indent=2))
+
+
+if __name__ == "__main__":
+    main()
