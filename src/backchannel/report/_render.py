@@ -254,6 +254,7 @@ def _deployed_summary(evaluations: Sequence[Evaluation]) -> str:
 
 
 _Z95 = 1.959963984540054
+_MEMORYLESS = ("mlp", "linear", "supervised")
 _MEMORY = {
     "fc-lstm": "recurrent",
     "lstm2": "recurrent",
@@ -284,7 +285,8 @@ def _memory_question(exp: _Experiment) -> Section:
     )
     means = {name: _mean_gain(g) for name, g in gains.items() if len(g) == len(exp.evaluations)}
     kind_of = {spec.name: spec.model for spec in exp.config.models}
-    for label, kinds in (("recurrent", ("fc-lstm", "lstm2")), ("memoryless", ("mlp", "linear", "supervised"))):
+    families = (("recurrent", ("fc-lstm", "lstm2")), ("4 s history", ("history",)), ("memoryless", _MEMORYLESS))
+    for label, kinds in families:
         mine = {n: m for n, m in means.items() if kind_of.get(n) in kinds}
         if mine:
             best = max(mine, key=lambda n: mine[n][0])
