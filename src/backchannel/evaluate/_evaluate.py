@@ -42,7 +42,7 @@ from backchannel.evaluate._results import (
     RunResult,
     TruthResult,
 )
-from backchannel.evaluate._selection import run_selections, select_policy, with_selection
+from backchannel.evaluate._selection import run_selections, with_selection
 from backchannel.evaluate._targets import GatedPolicy, Reference, ReferenceOnset
 from backchannel.learn import DEFAULT_FRACTIONS, Choice, NetworkPolicy, load_policy, q_values, target_policies
 
@@ -461,11 +461,8 @@ def _own_gaps(run: str | os.PathLike[str], model: ActionModel) -> ActionModel:
     """``model`` with the run's own minimum gaps where they are longer (a refractory period its policy keeps,
     in its model folder's action model), so that its targets act here as they do deployed."""
     spec = json.loads((Path(run) / "model" / "model.json").read_text()).get("agent") or {}
-    raw = spec.get("action_model")
-    if raw is None or ActionModel.from_dict(raw).names != model.names:
-        return model
-    own = ActionModel.from_dict(raw)
-    if not (own.gaps > model.gaps).any():
+    own = ActionModel.from_dict(spec["action_model"]) if "action_model" in spec else None
+    if own is None or own.names != model.names or not (own.gaps > model.gaps).any():
         return model
     return model.with_min_gap(tuple(max(own.config.gap_s(k), model.config.gap_s(k)) for k in model.names[1:]))
 
@@ -649,9 +646,9 @@ def _truths(
         per = values.mean(axis=-1) if values.ndim > 1 else values
         sem = sem_of(per)
         if unit == "dialogs":
-            paired = None if behaviour_dialogs is None else per - behaviour_dialogs
-            if paired is None:
+            if behaviour_dialogs is None:
                 return TruthResult(float(per.mean()), sem, len(per), unit)
+            paired = per - behaviour_dialogs
             return TruthResult(float(per.mean()), sem, len(per), unit, float(paired.mean()), gain_sem=sem_of(paired))
         gain = per - behaviour_replay
         gain_sem = sem_of(gain)
@@ -862,9 +859,9 @@ def _referee_picks(
     log: Callable[[str], None],
 ) -> None:
     """Add to ``truths`` the replays (on the same windows, and deployed) that the picks lack: the evaluation's
-    pick and each run's own (:func:`run_selections`), so that the truth scores every recommendation."""
-    picks = [select_policy(evaluation), *run_selections(evaluation).values()]
-    labels = {f"{p.run}:{p.policy}" for p in picks if p is not None}
+    pick (the best of the runs' own) and each run's own (:func:`run_selections`), so that the truth scores every
+    recommendation."""
+    labels = {f"{p.run}:{p.policy}" for p in run_selections(evaluation).values()}
     window = [x for x in candidates if x.label in labels and "truth" not in truths.get(x.label, {})]
     deployed = [x for x in candidates if x.label in labels and "deployed_acting" not in truths.get(x.label, {})]
     if not window and not (deployed and c.deployed_dialogs > 0):
