@@ -3,14 +3,18 @@
 1. **One stream**: a minute of speech pushed 25 ms at a time through ``Agent`` (features + the FC-LSTM
    stepping statefully + the action model), on the ONNX Runtime path and on the PyTorch path, and the
    streaming extractor alone: median and p99 per step.
-2. **The server** (``agent serve`` in its own process, loopback): N streams sent at real-time pace in
-   20 ms frames by one load process (uvloop), N ramped up. Per N: the decision latency as the issue
-   defines it, measured by the server (the frame holding a step's last sample received → its decision
-   sent; from the histogram of ``/metrics``, one worker) and as the client sees it (that frame sent →
-   the decision received: it includes the load generator's own scheduling on the shared cores); the
-   steps dropped (decisions missing at the end); how far the client fell behind real-time pace (if
-   it did, the load was lighter than N streams); the server's resident memory per session. The
-   largest N with p99 <= 10 ms and nothing dropped is the figure of the issue.
+2. **The servers** (``agent serve`` in its own process, loopback), side by side in one run: ONNX Runtime
+   and PyTorch, one worker and two (``--servers``), one after the other on the same speech. For each, N
+   streams sent at real-time pace in 20 ms frames by one load process (uvloop), N ramped up. Per N: the
+   decision latency as the issue defines it, measured by the server (the frame holding a step's last
+   sample received → its decision sent; the histograms of every worker's ``/metrics``, summed) and as
+   the client sees it (that frame sent → the decision received: it includes the load generator's own
+   scheduling on the shared cores); the steps dropped (decisions missing at the end); how far the load
+   generator fell behind real-time pace (if it did, the load was lighter than N streams); the server's
+   resident memory per session. The largest N with a server p99 <= 10 ms and nothing dropped is the
+   figure of the issue.
+3. **Fair shares** (``--fair 20,4``): on each server, 20 real-time streams alone, then beside 4
+   free-paced clients that send 200 ms frames as fast as the server takes them and read every answer.
 
 The network is an untrained FC-LSTM of the paper's size (the cost does not depend on the weights).
 Prints a table; ``--json PATH`` also writes the figures; ``--plot PATH`` the ramp figure.
@@ -31,6 +35,7 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -88,8 +93,12 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
-async def load(url: str, n: int, seconds: float, audio: np.ndarray, emit: str = "all") -> dict[str, float]:
-    """N streams at real-time pace for ``seconds``; latency from the step-completing frame sent to its decision."""
+async def load(
+    url: str, n: int, seconds: float, audio: np.ndarray, emit: str = "all", free: int = 0
+) -> dict[str, float]:
+    """N streams at real-time pace for ``seconds`` (latency: the step-completing frame sent -> its decision),
+    and beside them ``free`` free-paced streams that send 200 ms frames as fast as the server takes them and
+    read every answer as it comes (their latencies are not counted: they are the load)."""
     from websockets.asyncio.client import connect
 
     pcm = (np.clip(audio, -1, 1) * 32767).astype("<i2")
@@ -98,16 +107,23 @@ async def load(url: str, n: int, seconds: float, audio: np.ndarray, emit: str = 
     latencies: list[float] = []
     missing = 0
     behind = 0.0
+    free_steps = 0
+
+    async def started(ws: Any, pace: str) -> None:
+        start_message = {"type": "session.start", "protocol": "bc/1", "pace": pace, "emit": emit}
+        await ws.send(json.dumps(start_message))
+        await ws.recv()
+
+    everyone = asyncio.Barrier(n + free)  # every session started before any sends: no handshake storm measured
 
     async def stream(k: int) -> None:
         nonlocal missing, behind
         sent: dict[int, float] = {}
         got = 0
         offset = (k * 7919) % (len(pcm) - frames * frame - 1)
-        async with connect(url, compression=None, max_size=2**20) as ws:
-            start_message = {"type": "session.start", "protocol": "bc/1", "pace": "realtime", "emit": emit}
-            await ws.send(json.dumps(start_message))
-            await ws.recv()
+        async with connect(url, compression=None, max_size=2**20, open_timeout=None) as ws:
+            await started(ws, "realtime")
+            await everyone.wait()
 
             async def reader() -> None:
                 nonlocal got
@@ -141,28 +157,57 @@ async def load(url: str, n: int, seconds: float, audio: np.ndarray, emit: str = 
             await asyncio.wait_for(task, 60)
             missing += samples // 400 - got
 
-    await asyncio.gather(*(stream(k) for k in range(n)))
+    async def greedy(k: int) -> None:
+        nonlocal free_steps
+        chunk = 3200  # 200 ms
+        async with connect(url, compression=None, max_size=2**20, open_timeout=None) as ws:
+            await started(ws, "free")
+            await everyone.wait()
+            until = time.perf_counter() + seconds
+
+            async def reader() -> None:
+                nonlocal free_steps
+                async for raw in ws:
+                    if raw.startswith('{"type": "decision"'):
+                        free_steps += 1
+                    elif '"session.ended"' in raw[:40]:
+                        return
+
+            task = asyncio.create_task(reader())
+            at = (k * 104729) % (len(pcm) - chunk - 1)
+            while time.perf_counter() < until:
+                await ws.send(pcm[at : at + chunk].tobytes())  # waits while the server holds back reading
+                at = (at + chunk) % (len(pcm) - chunk - 1)
+            await ws.send(json.dumps({"type": "session.end"}))
+            await asyncio.wait_for(task, 120)
+
+    await asyncio.gather(*(stream(k) for k in range(n)), *(greedy(k) for k in range(free)))
     lat = np.array(latencies) * 1e3 if latencies else np.array([np.nan])
     return {
         "client_p50_ms": float(np.median(lat)),
         "client_p99_ms": float(np.percentile(lat, 99)),
         "dropped": missing,
         "client_behind_ms": 1000 * behind,
+        "free_steps_per_s": free_steps / seconds,
     }
 
 
-def histogram(port: int) -> np.ndarray:
-    """The server's cumulative decision-latency histogram (received -> sent), from /metrics."""
+def histogram(port: int, workers: int) -> np.ndarray:
+    """The server's cumulative decision-latency histogram (received -> sent), summed over its workers'
+    ``/metrics`` (each worker answers for itself: asked until every worker's pid has answered)."""
     import urllib.request
 
-    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=30).read().decode()
-    return np.array(
-        [
-            float(line.rsplit(" ", 1)[1])
-            for line in text.splitlines()
-            if line.startswith("backchannel_decision_latency_hist_ms_bucket")
-        ]
-    )
+    seen: dict[str, np.ndarray] = {}
+    for _ in range(200 * workers):
+        text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=30).read().decode()
+        lines = text.splitlines()
+        pid = next(line.split()[1] for line in lines if line.startswith("backchannel_worker_pid"))
+        seen[pid] = np.array(
+            [float(line.rsplit(" ", 1)[1]) for line in lines if line.startswith("backchannel_decision_latency_hist")]
+        )[:-2]  # the buckets (the sum and count follow)
+        if len(seen) == workers:
+            return sum(seen.values())
+    raise RuntimeError(f"only {len(seen)} of {workers} workers answered /metrics")
 
 
 def quantile(cumulative: np.ndarray, q: float) -> float:
@@ -182,75 +227,101 @@ def quantile(cumulative: np.ndarray, q: float) -> float:
     return float(edges[i] + (edges[i + 1] - edges[i]) * (rank - below) / max(inside, 1))
 
 
-def ramp(
-    run: Path, audio: np.ndarray, counts: list[int], seconds: float, workers: int, emit: str
-) -> list[dict[str, float]]:
+class Server:
+    """``agent serve MODEL --workers N`` in its own process on a free port, for ``lifetime`` seconds at most."""
+
+    def __init__(self, model: Path, workers: int, lifetime: float, tmp: Path) -> None:
+        ready = tmp / f"port-{time.monotonic_ns()}"
+        self.workers = workers
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "backchannel", "agent", "serve", str(model), "--port", "0"]
+            + ["--port-file", str(ready), "--lifetime", str(lifetime), "--workers", str(workers)]
+        )
+        deadline = time.time() + 120
+        while not (ready.exists() and ready.read_text()):  # the server writes its port once it listens
+            if self.process.poll() is not None or time.time() > deadline:
+                raise RuntimeError("the server did not start")
+            time.sleep(0.05)
+        self.port = int(ready.read_text())
+        self.url = f"ws://127.0.0.1:{self.port}/ws"
+
+    def rss_kib(self) -> int:
+        """The server's resident memory: its own and its workers' (children)."""
+        pids = [self.process.pid]
+        children = Path(f"/proc/{self.process.pid}/task/{self.process.pid}/children")
+        if children.exists():
+            pids += [int(x) for x in children.read_text().split()]
+        return sum(rss_kib(pid) for pid in pids)
+
+    def measure(self, n: int, seconds: float, audio: np.ndarray, emit: str, free: int = 0) -> dict[str, float]:
+        import uvloop
+
+        from backchannel.agent._server import LATENCY_BUCKETS_MS
+
+        before = histogram(self.port, self.workers)
+        result = uvloop.run(load(self.url, n, seconds, audio, emit, free))
+        h = histogram(self.port, self.workers) - before
+        result |= {"streams": n, "free": free, "server_p50_ms": quantile(h, 0.5), "server_p99_ms": quantile(h, 0.99)}
+        result["server_within_10ms"] = float(h[LATENCY_BUCKETS_MS.index(10.0)] / max(h[-1], 1))
+        return result
+
+    def close(self) -> None:
+        self.process.terminate()
+        self.process.wait(30)
+
+
+def _line(r: dict[str, float]) -> str:
+    return (
+        f"server p50 {r['server_p50_ms']:.2f} ms, p99 {r['server_p99_ms']:.2f} ms; client p50 "
+        f"{r['client_p50_ms']:.2f} ms, p99 {r['client_p99_ms']:.2f} ms; dropped {r['dropped']}; "
+        f"load generator behind its pace by up to {r['client_behind_ms']:.0f} ms"
+    )
+
+
+def ramp(server: Server, audio: np.ndarray, counts: list[int], seconds: float, emit: str) -> list[dict[str, float]]:
     import uvloop
 
-    from backchannel.agent._server import LATENCY_BUCKETS_MS
-
+    uvloop.run(load(server.url, 4, 3.0, audio))  # warm-up beyond the server's own
+    base = server.rss_kib()
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        ready = Path(tmp) / "port"
-        lifetime = 120 + len(counts) * (seconds + 30)
-        server = subprocess.Popen(
-            [sys.executable, "-m", "backchannel", "agent", "serve", str(run), "--port", "0", "--port-file", str(ready)]
-            + ["--lifetime", str(lifetime), "--workers", str(workers)]
-        )
-        try:
-            deadline = time.time() + 60
-            while not (ready.exists() and ready.read_text()):  # the server writes its port once it listens
-                if server.poll() is not None or time.time() > deadline:
-                    raise RuntimeError("the server did not start")
-                time.sleep(0.05)
-            port = int(ready.read_text())
-            url = f"ws://127.0.0.1:{port}/ws"
-            uvloop.run(load(url, 4, 3.0, audio))  # warm-up: the first sessions compile the extractor's kernels
-            base = rss_kib(server.pid)
-            within = LATENCY_BUCKETS_MS.index(10.0)
-            for n in counts:
-                before = histogram(port) if workers == 1 else None
-                result = uvloop.run(load(url, n, seconds, audio, emit))
-                result["streams"] = n
-                if before is not None:  # one worker: its /metrics are the server's
-                    h = histogram(port) - before
-                    result["server_p50_ms"] = quantile(h, 0.5)
-                    result["server_p99_ms"] = quantile(h, 0.99)
-                    result["server_within_10ms"] = float(h[within] / max(h[-1], 1))
-                result["server_rss_mib"] = rss_kib(server.pid) / 1024
-                result["kib_per_session"] = (rss_kib(server.pid) - base) / n
-                rows.append(result)
-                server_part = (
-                    f"server p50 {result['server_p50_ms']:.2f} ms, p99 {result['server_p99_ms']:.2f} ms; "
-                    if before is not None
-                    else ""
-                )
-                print(
-                    f"  {n:4d} streams: {server_part}client p50 {result['client_p50_ms']:.2f} ms, "
-                    f"p99 {result['client_p99_ms']:.2f} ms; dropped {result['dropped']}; "
-                    f"client behind its pace by up to {result['client_behind_ms']:.0f} ms; "
-                    f"{result['kib_per_session']:.0f} KiB per session",
-                    flush=True,
-                )
-        finally:
-            server.terminate()
-            server.wait(30)
+    for n in counts:
+        result = server.measure(n, seconds, audio, emit)
+        result["kib_per_session"] = (server.rss_kib() - base) / n
+        rows.append(result)
+        print(f"  {n:4d} streams: {_line(result)}; {result['kib_per_session']:.0f} KiB per session", flush=True)
     return rows
+
+
+def fairness(server: Server, audio: np.ndarray, seconds: float, realtime: int, free: int) -> dict[str, dict]:
+    """``realtime`` real-time streams alone, then beside ``free`` free-paced ones, on the same server."""
+    out = {}
+    for label, greedy in (("alone", 0), (f"beside {free} free-paced", free)):
+        r = server.measure(realtime, seconds, audio, "all", greedy)
+        out[label] = r
+        extra = f"; the free-paced took {r['free_steps_per_s']:.0f} steps/s" if greedy else ""
+        print(f"  {realtime} real-time streams {label}: {_line(r)}{extra}", flush=True)
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--streams", default="10,25,50,100,150,200,300", help="the ramp, comma-separated")
+    parser.add_argument("--streams", default="50,100,150,200,250,300", help="the ramp, comma-separated")
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds of audio per stream per step of the ramp")
+    parser.add_argument(
+        "--servers", default="onnx:1,torch:1,onnx:2,torch:2", help="backend:workers of each server, in turn"
+    )
+    parser.add_argument("--fair", default="20,4", help="REALTIME,FREE: real-time streams alone, then beside free")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--plot", type=Path, default=None)
-    parser.add_argument("--workers", type=int, default=1, help="agent serve --workers")
     parser.add_argument("--emit", choices=["all", "changes"], default="all", help="what the sessions ask to be sent")
-    parser.add_argument("--skip-single", action="store_true", help="only the server's ramp")
+    parser.add_argument("--skip-single", action="store_true", help="only the servers")
     args = parser.parse_args()
     from backchannel.agent import export_onnx
 
     audio = speech(1.0)
+    counts = [int(x) for x in args.streams.split(",")]
+    realtime, free = (int(x) for x in args.fair.split(","))
+    servers: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         run = model_folder(Path(tmp))
         onnx = Path(tmp) / "m.onnx"
@@ -263,30 +334,49 @@ def main() -> None:
                 print(f"  {name:22s} p50 {r['p50_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  ({r['steps']} steps)")
             ratio = single["agent, PyTorch"]["p99_ms"] / single["agent, ONNX Runtime"]["p99_ms"]
             print(f"  PyTorch p99 / ONNX Runtime p99: {ratio:.1f}x")
-        print(f"the server ({args.workers} worker(s), emit {args.emit}), streams at real-time pace, decision latency:")
-        rows = ramp(onnx, audio, [int(x) for x in args.streams.split(",")], args.seconds, args.workers, args.emit)
-    key = "server_p99_ms" if args.workers == 1 else "client_p99_ms"
-    held = [r["streams"] for r in rows if r[key] <= 10 and r["dropped"] == 0]
-    print(f"most streams with {key.replace('_', ' ')} <= 10 ms and nothing dropped: {max(held) if held else 0}")
+        for spec in args.servers.split(","):
+            backend, workers = spec.split(":")
+            print(f"the server ({backend}, {workers} worker(s), emit {args.emit}), real-time streams:", flush=True)
+            lifetime = 300 + len(counts) * (args.seconds + 60)
+            server = Server(onnx if backend == "onnx" else run, int(workers), lifetime, Path(tmp))
+            try:
+                rows = ramp(server, audio, counts, args.seconds, args.emit)
+                fair = fairness(server, audio, args.seconds, realtime, free) if free else {}
+            finally:
+                server.close()
+            held = [r["streams"] for r in rows if r["server_p99_ms"] <= 10 and r["dropped"] == 0]
+            print(f"  most streams with server p99 <= 10 ms and nothing dropped: {max(held) if held else 0}")
+            servers[spec] = {"ramp": rows, "fairness": fair, "held": max(held) if held else 0}
+    print("side by side: most real-time streams at server p99 <= 10 ms; 20 real-time clients' p99 beside free-paced")
+    for spec, r in servers.items():
+        beside = next((v for k, v in r["fairness"].items() if k != "alone"), None)
+        fair = (
+            f"; beside free-paced: server p99 {beside['server_p99_ms']:.2f} ms, client {beside['client_p99_ms']:.2f} ms"
+            if beside
+            else ""
+        )
+        print(f"  {spec:8s} {r['held']:4d} streams{fair}")
     if args.json:
-        args.json.write_text(json.dumps({"one_stream": single, "ramp": rows}, indent=1) + "\n")
+        args.json.write_text(json.dumps({"one_stream": single, "servers": servers}, indent=1) + "\n")
     if args.plot:
-        import matplotlib
+        plot(servers, args.plot)
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
 
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        for field, style in (("server_p99_ms", "o-"), ("server_p50_ms", "s-"), ("client_p99_ms", "^--")):
-            if field in rows[0]:
-                ax.plot(
-                    [r["streams"] for r in rows], [r[field] for r in rows], style, label=field[:-3].replace("_", " ")
-                )
-        ax.axhline(10, color="grey", lw=0.8, ls="--")
-        ax.set(xlabel="concurrent streams (real-time pace)", ylabel="decision latency (ms)", yscale="log")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(args.plot, dpi=120)
+def plot(servers: dict[str, dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for spec, r in servers.items():
+        rows = r["ramp"]
+        ax.plot([x["streams"] for x in rows], [x["server_p99_ms"] for x in rows], "o-", label=f"{spec} server p99")
+    ax.axhline(10, color="grey", lw=0.8, ls="--")
+    ax.set(xlabel="concurrent streams (real-time pace)", ylabel="decision latency p99 (ms)", yscale="log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 if __name__ == "__main__":

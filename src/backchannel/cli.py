@@ -503,6 +503,7 @@ _EVALUATE = {
     "allow_other_fold": "--allow-other-fold",
     "fqe.updates": "--fqe-updates",
     "deployed_dialogs": "--deployed",
+    "selected_dialogs": "--deployed-selected",
 }
 """EvaluateConfig's fields that evaluate takes as options, and their names (the rest: --config)"""
 
@@ -660,9 +661,11 @@ def agent_serve_command(
     workers: int,
 ) -> None:
     """Serve the agent over WebSocket, protocol bc/1 (docs/agent.md): /ws, /health, /metrics (and, --demo, /)."""
+    from backchannel._threads import one_thread
     from backchannel.agent import ServerConfig, load_agent_model, serve
 
     _agent_model(model)
+    one_thread()  # the server's process: one compute thread per library (PyTorch's pool took a second core)
     loaded = load_agent_model(model, backend=backend)
 
     def ready(bound: int, stop: object) -> None:

@@ -214,6 +214,8 @@ def test_a_client_that_never_reads_is_held_back_not_buffered(runs: dict[str, Pat
         assert pusher.is_alive() and sent["frames"] < 4000, "the flood was not held back"
         metrics = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=30).text
         unsent = int(metrics.split("backchannel_unsent_bytes ")[1].split()[0])
+        # the model and the libraries were put out of the collector's sight before the server listened
+        assert int(metrics.split("backchannel_gc_frozen_objects ")[1].split()[0]) > 10_000
         assert unsent < 2**18, f"{unsent} bytes of replies wait for the client that does not read: they pile up"
         grown = rss_mib(process.pid) - before
         assert grown < 64, f"the server's memory grew {grown:.0f} MiB under a client that does not read"

@@ -132,6 +132,25 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert causal == pytest.approx(reported, rel=1e-5)
 
 
+def test_the_recommended_policy_is_deployed_over_its_own_dialogs_as_the_others_are(trained, tmp_path: Path) -> None:
+    dataset, runs = trained
+    lean = dataclasses.replace(
+        small_config(), estimators=("causal_wis", "per_decision_is"), truth_fractions=(), references=False
+    )
+    # the pick deployed over 2 dialogs per session and role by selected_dialogs, the others over 1 ...
+    more = evaluate_runs(runs, dataset, 0, tmp_path / "a", dataclasses.replace(lean, selected_dialogs=2), truth=True)
+    # ... is what deploying every policy over 2 gives it (the same dialogs, the same behaviour beside it)
+    every = evaluate_runs(runs, dataset, 0, tmp_path / "b", dataclasses.replace(lean, deployed_dialogs=2), truth=True)
+    assert more.selected is not None and (more.selected.run, more.selected.policy) == (
+        every.selected.run,
+        every.selected.policy,
+    )
+    pick = more.runs[more.selected.run].policies[more.selected.policy].deployed_acting
+    assert pick == every.runs[every.selected.run].policies[every.selected.policy].deployed_acting
+    assert pick is not None and pick.count == 4 and more.selected.deployed_dialogs == 4
+    assert more.behavior.deployed is not None and more.behavior.deployed.count == 2  # the others: as configured
+
+
 def test_the_truth_is_reused_when_only_the_estimation_changes(
     trained, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -107,3 +107,25 @@ def test_each_run_has_its_own_pick_and_the_deployed_gain_is_the_picks_acting_one
     assert d.deployed_gain_low == pytest.approx(1.5 - 1.959964 * 0.5, abs=1e-6)
     assert select_policy(ev).deployed_gain is None  # mlp/greedy was not deployed
     assert "Deployed over 8 new dialogs" in recommendation(dataclasses.replace(ev, selected=d))[2]
+
+
+def with_check(p: PolicyResult, value: float, half: float) -> PolicyResult:
+    """``p`` with a per-decision IS estimate beside its headline one."""
+    check = dataclasses.replace(estimate(value, half), estimator="per_decision_is")
+    return dataclasses.replace(p, estimates={**p.estimates, "per_decision_is": check})
+
+
+def test_a_pick_needs_a_high_lower_end_from_per_decision_is_too() -> None:
+    # the headline vouches most for "inflated" (lower end 21.5); per-decision IS does not (lower end 19)
+    inflated = with_check(policy("rate-0.1", 23.0, 1.5, gain=-0.3), 21.0, 2.0)
+    sound = with_check(policy("rate-0.03", 22.0, 1.0, gain=0.1), 23.0, 2.0)  # lower of the two: 21.0
+    ev = evaluation(RunResult("cql", "fc-lstm", {"rate-0.1": inflated}), RunResult("os", "mlp", {"rate-0.03": sound}))
+    chosen = select_policy(ev)
+    assert chosen is not None and (chosen.run, chosen.policy, chosen.regret) == ("os", "rate-0.03", 0.0)
+    assert "per_decision_is" in chosen.criterion
+    # without the check estimator the headline's lower end alone decides
+    alone = evaluation(
+        RunResult("cql", "fc-lstm", {"rate-0.1": policy("rate-0.1", 23.0, 1.5, gain=-0.3)}),
+        RunResult("os", "mlp", {"rate-0.03": policy("rate-0.03", 22.0, 1.0, gain=0.1)}),
+    )
+    assert select_policy(alone).run == "cql"

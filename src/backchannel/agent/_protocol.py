@@ -36,6 +36,7 @@ from __future__ import annotations
 import asyncio
 import bisect
 import collections
+import gc
 import hmac
 import json
 import math
@@ -229,9 +230,9 @@ class Metrics:
     decisions: int = 0
     errors: collections.Counter[str] = field(default_factory=collections.Counter)
     latency_ms: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=20000))
-    """received -> sent of the last decisions (the quantiles' window)"""
+    """received -> sent of the last decisions of real-time-paced sessions (the quantiles' window)"""
     histogram: list[int] = field(default_factory=lambda: [0] * (len(LATENCY_BUCKETS_MS) + 1))
-    """every decision's received -> sent, counted in LATENCY_BUCKETS_MS (the last: beyond them)"""
+    """every real-time-paced decision's received -> sent, counted in LATENCY_BUCKETS_MS (the last: beyond them)"""
     latency_sum_ms: float = 0.0
     paused: collections.Counter[str] = field(default_factory=collections.Counter)
     """times a client's reading was stopped, by why: ``inbox`` (it sent faster than its steps were
@@ -562,7 +563,8 @@ class ServerState:
             health = {"status": "ok", "sessions": self.metrics.sessions, "protocol": PROTOCOL, "pid": os.getpid()}
             return HttpReply(200, "application/json", json.dumps(health).encode())
         if path == "/metrics":
-            text = self.metrics.text(self.batcher)
+            text = self.metrics.text(self.batcher) + f"backchannel_worker_pid {os.getpid()}\n"
+            text += f"backchannel_gc_frozen_objects {gc.get_freeze_count()}\n"  # out of the collector's sight
             if self.unsent is not None:
                 text += f"backchannel_unsent_bytes {self.unsent()}\n"
             return HttpReply(200, "text/plain; version=0.0.4", text.encode())
@@ -725,9 +727,11 @@ class Connection:
                 raise result
             before = session.decisions
             metrics = self.state.metrics
+            timed = session.pace == "realtime"  # a free-paced client's frames wait behind its own, by design
             for text in session.decide(*result):
                 self.transport.send(text)
-                metrics.decided(1000 * (time.perf_counter() - session.received))
+                if timed:
+                    metrics.decided(1000 * (time.perf_counter() - session.received))
             self._framed(session, session.decisions - before)
         except _Close as exc:
             self._fail(exc)

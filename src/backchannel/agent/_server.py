@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import itertools
 import multiprocessing
 import os
@@ -210,6 +211,11 @@ async def _serve_here(
 
     loop = asyncio.get_running_loop()
     state.warm_up()  # before the server listens (or accepts from a shared socket) and says it is ready
+    # The model, its run-time and the libraries are millions of objects that live as long as the server: out of
+    # the collector's sight, a full collection no longer stops every session for 100+ ms (p99 at 150 streams:
+    # 64-242 ms with them in sight, under 10 ms without; docs/agent.md)
+    gc.collect()
+    gc.freeze()
     stopped = asyncio.Event()
     live: set[Any] = set()
     state.unsent = lambda: sum(

@@ -42,7 +42,7 @@ from backchannel.evaluate._results import (
     RunResult,
     TruthResult,
 )
-from backchannel.evaluate._selection import run_selections, with_selection
+from backchannel.evaluate._selection import run_selections, select_policy, with_selection
 from backchannel.evaluate._targets import GatedPolicy, Reference, ReferenceOnset
 from backchannel.learn import DEFAULT_FRACTIONS, Choice, NetworkPolicy, load_policy, q_values, target_policies
 
@@ -122,6 +122,10 @@ class EvaluateConfig:
     deployed_dialogs: int = 4
     """ground truth deployed: new dialogs per test session and role for each greedy policy (0: none),
     both as evaluated (``deployed``: 0.95 on the choice) and acting on its choice alone (``deployed_acting``)"""
+    selected_dialogs: int = 0
+    """ground truth deployed: new dialogs per test session and role for the recommended policy, acting on its
+    choice alone (its ``deployed_acting``, the deployed gain of ``selected``; ``reproduce``: 20); where this is
+    no more than ``deployed_dialogs``, it is deployed as the others are"""
 
     progress: bool = True
     """progress bars over the ground truth's replays"""
@@ -131,8 +135,9 @@ class EvaluateConfig:
             raise ParameterError(f"EvaluateConfig.behavior_source={self.behavior_source!r} must be bout|knn|oracle")
         if self.headline not in self.estimators:
             raise ParameterError(f"EvaluateConfig.headline={self.headline!r} is not among the estimators")
-        if self.deployed_dialogs < 0:
-            raise ParameterError(f"EvaluateConfig.deployed_dialogs={self.deployed_dialogs!r} must be >= 0")
+        for name in ("deployed_dialogs", "selected_dialogs"):
+            if getattr(self, name) < 0:
+                raise ParameterError(f"EvaluateConfig.{name}={getattr(self, name)!r} must be >= 0")
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
         if unknown:
             raise ParameterError(f"unknown estimator(s) {unknown}; known: {', '.join(ESTIMATORS)}")
@@ -569,19 +574,42 @@ def _start_truth(
     *,
     background: bool,
 ) -> TruthJob:
+    window = [None] + [x.sim_policy(False) for x in replay.window] + list(replay.extra.values())
+    deployed = [[None] + [x.sim_policy(det) for x in replay.deployed] for det in (False, True)]
+    return _truth_job(
+        s,
+        c,
+        None if replay.cached is not None else window,
+        deployed if c.deployed_dialogs > 0 and replay.deployed else [],
+        replay.points,
+        dialogs=c.deployed_dialogs,
+        background=background,
+    )
+
+
+def _truth_job(
+    s: _Split,
+    c: EvaluateConfig,
+    window: list[Any] | None,
+    deployed: list[list[Any]],
+    points: TruthPoints,
+    *,
+    dialogs: int,
+    background: bool = False,
+) -> TruthJob:
+    """The truth of ``window`` (replayed on ``points``) and ``deployed`` (over ``dialogs`` new dialogs per test
+    session and role), as the simulator of the split's corpus gives it."""
     from backchannel.evaluate._truth import TruthJob, dataset_features
 
     assert s.origin is not None
-    window = [None] + [x.sim_policy(False) for x in replay.window] + list(replay.extra.values())
-    deployed = [[None] + [x.sim_policy(det) for x in replay.deployed] for det in (False, True)]
     return TruthJob(
-        None if replay.cached is not None else window,
-        deployed if c.deployed_dialogs > 0 and replay.deployed else [],
+        window,
+        deployed,
         s.test,
-        replay.points,
+        points,
         s.origin,
         rollouts=c.truth_rollouts,
-        dialogs=c.deployed_dialogs,
+        dialogs=dialogs,
         horizon=s.opc.horizon,
         gamma=s.opc.gamma,
         reward=s.ds.reward_config,
@@ -639,19 +667,13 @@ def _truths(
         _save_truth(root / cache, v, names, replay.points, replay.key)
     behaviour_replay = v[0].mean(axis=-1)
 
-    def sem_of(x: np.ndarray) -> float:
-        return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
-
     def summary(values: np.ndarray, unit: str = "windows", behaviour_dialogs: np.ndarray | None = None) -> TruthResult:
-        per = values.mean(axis=-1) if values.ndim > 1 else values
-        sem = sem_of(per)
         if unit == "dialogs":
-            if behaviour_dialogs is None:
-                return TruthResult(float(per.mean()), sem, len(per), unit)
-            paired = per - behaviour_dialogs
-            return TruthResult(float(per.mean()), sem, len(per), unit, float(paired.mean()), gain_sem=sem_of(paired))
+            return _deployed_truth(values, behaviour_dialogs)
+        per = values.mean(axis=-1) if values.ndim > 1 else values
+        sem = _sem(per)
         gain = per - behaviour_replay
-        gain_sem = sem_of(gain)
+        gain_sem = _sem(gain)
         return TruthResult(
             float(behaviour + gain.mean()), gain_sem, len(per), unit, float(gain.mean()), float(per.mean()), sem
         )
@@ -663,6 +685,20 @@ def _truths(
         for x, values in zip(replay.deployed, d[1:], strict=True):  # each paired with the behaviour's dialogs
             out.setdefault(x.label, {})[key] = summary(values, "dialogs", d[0])
     return out, v[: 1 + len(replay.window)]
+
+
+def _sem(x: np.ndarray) -> float:
+    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
+def _deployed_truth(values: np.ndarray, behaviour_dialogs: np.ndarray | None) -> TruthResult:
+    """A policy deployed over new dialogs (one value per dialog, or per dialog and speaker), paired with the
+    behaviour's over the same dialogs where given."""
+    per = values.mean(axis=-1) if values.ndim > 1 else values
+    if behaviour_dialogs is None:
+        return TruthResult(float(per.mean()), _sem(per), len(per), "dialogs")
+    paired = per - behaviour_dialogs
+    return TruthResult(float(per.mean()), _sem(per), len(per), "dialogs", float(paired.mean()), gain_sem=_sem(paired))
 
 
 def _truth_quality(v: np.ndarray, truths: Sequence[TruthResult]) -> dict[str, Any]:
@@ -837,6 +873,7 @@ def _refereed(
     same windows, and deployed) where it was not among the replayed policies, so that the truth scores it."""
     truths, v = _truths(job, replay, evaluation.behavior.value.value, root, "truth_windows.npz")
     _referee_picks(truths, _with_truths(evaluation, truths), s, model, candidates, c, root, log)
+    _deploy_selected(truths, _with_truths(evaluation, truths), s, candidates, c, log)
     evaluation = _with_truths(evaluation, truths)
     extra = {name: truths[name]["truth"] for name in replay.extra}
     window = [truths[x.label]["truth"] for x in replay.window]
@@ -873,6 +910,31 @@ def _referee_picks(
     for label in {x.label for x in window + deployed}:
         mine = truths.setdefault(label, {})
         mine.update({k: t for k, t in found[label].items() if k not in mine})
+
+
+def _deploy_selected(
+    truths: dict[str, dict[str, TruthResult]],
+    evaluation: Evaluation,
+    s: _Split,
+    candidates: Sequence[_Candidate],
+    c: EvaluateConfig,
+    log: Callable[[str], None],
+) -> None:
+    """The recommended policy deployed again over ``selected_dialogs`` new dialogs per test session and role,
+    acting on its own choice, paired with the behaviour over the same dialogs: its ``deployed_acting`` in
+    ``truths``. The recommendation is what a user puts on a robot, so its deployed gain gets the dialogs."""
+    from backchannel.evaluate._truth import truth_points
+
+    pick = select_policy(evaluation)
+    if pick is None or c.selected_dialogs <= c.deployed_dialogs or s.origin is None:
+        return
+    label = f"{pick.run}:{pick.policy}"
+    x = next(x for x in candidates if x.label == label)
+    log(f"ground truth deployed: the recommended {label}, {2 * c.selected_dialogs} new dialogs per test session")
+    points = truth_points(s.test, s.origin, per_trajectory=1, horizon=s.opc.horizon, seed=s.opc.seed)
+    job = _truth_job(s, c, None, [[None, x.sim_policy(True)]], points, dialogs=c.selected_dialogs)
+    (values,) = job.result()[1]
+    truths.setdefault(label, {})["deployed_acting"] = _deployed_truth(values[1], values[0])
 
 
 def _write(root: Path, evaluation: Evaluation, s: _Split, b: _Behaviour, candidates: Sequence[_Candidate]) -> None:

@@ -254,7 +254,7 @@ class Selection:
     """The policy an evaluation recommends, chosen by off-policy evaluation alone (never by the truth).
 
     ``run`` is the run's folder name and ``policy`` the policy's name (``greedy``, ``rate-0.05``, …);
-    ``estimate`` is its headline estimate, whose interval's lower end chose it. Where the simulated world
+    ``estimate`` is its headline estimate (``criterion`` says what chose it). Where the simulated world
     refereed the candidates, ``gain`` is the pick's true gain over the recorded behaviour on the same
     windows with its 95 % interval, and ``regret`` the share of the best candidate's true gain that the
     pick leaves (0: it was the best; regret@1, Fu et al. 2021).
@@ -268,7 +268,7 @@ class Selection:
     """the live agent's ``--threshold`` (a session's ``policy.threshold``) that acts as this policy does"""
     path: str | None = None
     """the run's folder, as evaluated"""
-    criterion: str = "lower end of the headline estimate's interval, among supported estimates"
+    criterion: str = "lower end of the headline interval, among supported estimates"
     candidates: int = 0
     """learned policies with a supported estimate"""
     behaviour_estimate: float = math.nan

@@ -2,9 +2,15 @@
 
 The candidates are the learned policies (every run's greedy and rate policies, not the references)
 whose headline estimate is supported (enough effective windows, no few windows carrying the weight).
-The pick has the highest lower end of the estimate's bootstrap interval: a policy is recommended for
-what the data can vouch for, not for a high estimate with a wide interval. Without intervals
-(``--bootstrap 0``) the estimate itself decides.
+The pick has the highest lower end of the bootstrap interval, the lower of two: the headline estimate's
+and per-decision importance sampling's (where the evaluation ran it). A policy is recommended for what
+the data can vouch for, not for a high estimate with a wide interval, and only for what two estimators
+with different failures vouch for: the headline (causal WIS) is self-normalised, so an estimated pi_b
+that under-predicts the logged onsets somewhere inflates the policies that act there; per-decision IS is
+not normalised (unbiased where pi_b is right) and pays in variance instead. In the full ``reproduce``
+of the built-in corpus the headline's lower end alone picked a DQN policy on one fold of five (true gain
+-0.33, regret 391 %); the lower of the two picked within 14 % of the best candidate on every fold
+(``docs/learning.md``). Without intervals (``--bootstrap 0``) the estimates themselves decide.
 
 Where the simulated world replayed the candidates on the same windows, the truth says how good the
 choice was: the pick's paired gain over the recorded behaviour with a 95 % interval, and its regret
@@ -17,16 +23,24 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from backchannel.evaluate._ope import OPEResult
 from backchannel.evaluate._results import Evaluation, PolicyResult, RunResult, Selection
 
 __all__ = ["recommendation", "run_selections", "select_policy", "with_selection"]
 
 _Z95 = 1.959963984540054
+CHECK_ESTIMATOR = "per_decision_is"
+"""the second estimator whose lower end a pick must also have high (where the evaluation ran it)"""
+
+
+def _lower(e: OPEResult) -> float:
+    return e.ci_low if math.isfinite(e.ci_low) else e.value
 
 
 def _score(p: PolicyResult, estimator: str) -> float:
-    e = p.estimates[estimator]
-    return e.ci_low if math.isfinite(e.ci_low) else e.value
+    check = p.estimates.get(CHECK_ESTIMATOR)
+    head = _lower(p.estimates[estimator])
+    return head if check is None or not math.isfinite(check.value) else min(head, _lower(check))
 
 
 def select_policy(evaluation: Evaluation, run: str | None = None) -> Selection | None:
@@ -51,8 +65,15 @@ def select_policy(evaluation: Evaluation, run: str | None = None) -> Selection |
         candidates=len(candidates),
         behaviour_estimate=evaluation.behavior.value.value,
         onsets_per_minute=pick.onsets_per_minute,
+        criterion=_criterion(head, pick),
     )
     return _scored(chosen, pick, candidates)
+
+
+def _criterion(head: str, pick: PolicyResult) -> str:
+    if CHECK_ESTIMATOR in pick.estimates and CHECK_ESTIMATOR != head:
+        return f"the lower of the lower ends of {head} and {CHECK_ESTIMATOR}, among supported estimates"
+    return f"lower end of the {head} interval, among supported estimates"
 
 
 def run_selections(evaluation: Evaluation) -> dict[str, Selection]:

@@ -174,6 +174,8 @@ class ReproduceConfig:
     """the rate policies (besides greedy and the references) that get ground truth (each costs a replay)"""
     deployed_dialogs: int = 4
     """ground truth deployed: new dialogs per test session and role for each greedy policy"""
+    selected_dialogs: int = 20
+    """ground truth deployed: new dialogs per test session and role for each fold's recommended policy"""
     fqe_updates: int = 3000
     """fitted-Q evaluation of each greedy policy, for the doubly robust estimator"""
     models: tuple[RunSpec, ...] = MODELS
@@ -202,6 +204,7 @@ class ReproduceConfig:
             truth_fractions=(0.05, 0.2),
             truth_folds=(0,),
             deployed_dialogs=1,
+            selected_dialogs=0,
             fqe_updates=800,
             kinds=KindsExperiment(
                 dialogs=20, minutes=1.5, folds=(0, 1), samples=100_000, truth_per_trajectory=4, deployed_dialogs=8
@@ -305,6 +308,7 @@ class ReproduceConfig:
             truth_per_trajectory=self.truth_per_trajectory,
             truth_fractions=self.truth_fractions,
             deployed_dialogs=self.deployed_dialogs,
+            selected_dialogs=self.selected_dialogs,
             fqe=FQEConfig(updates=self.fqe_updates),
         )
 

@@ -197,7 +197,8 @@ def _recommended(exp: _Experiment) -> Section:
     first = exp.evaluations[0]
     text = (
         "The product of the pipeline: per fold, the learned policy chosen by off-policy evaluation alone, "
-        "the highest lower end of the headline estimate's interval among the supported estimates. Where the "
+        "the highest lower end of the interval (the lower of the headline estimate's and per-decision IS's) among "
+        "the supported estimates. Where the "
         "simulated world replayed the candidates, its truth scores the choice: the pick's gain over the "
         "recorded behaviour on the same windows, and the share of the best candidate's gain it leaves; then "
         "deployed over whole new dialogs of the fold's held-out persons, acting on its own choice as the agent "
@@ -279,8 +280,8 @@ def _memory_question(exp: _Experiment) -> Section:
             rows.append((str(e.fold), name, kind, _MEMORY.get(kind, ""), pick.policy, _paired(acting)))
     header = columns("fold | run | network | memory | its pick by off-policy evaluation | deployed gain [95 % CI]")
     text = (
-        "Does memory help, as the paper argues? Each run's own pick (the highest lower end of the headline "
-        "estimate's interval among its supported policies), deployed over whole new dialogs of the fold's "
+        "Does memory help, as the paper argues? Each run's own pick (chosen as the recommended policy is, among "
+        "its supported policies), deployed over whole new dialogs of the fold's "
         "held-out persons acting on its own choice, its gain paired with the recorded behaviour's."
     )
     means = {name: _mean_gain(g) for name, g in gains.items() if len(g) == len(exp.evaluations)}
@@ -726,8 +727,8 @@ def _kinds_selected(kinds: _Kinds) -> Section:
         'Policies that choose among laugh, nod, head shake, smile and "mm-hmm" (docs/kinds.md), in the simulated '
         f"world of five kinds ({w.dialogs} dialogs of {w.minutes:g} min), with a dataset "
         "of the five kinds and one of laughs alone built from its corpus and the same learners on both. Per fold, "
-        "the policy of several kinds selected by off-policy evaluation alone (the highest lower end of the "
-        "headline interval among the supported estimates), and the best laugh-only learned policy by the truth on "
+        "the policy of several kinds selected by off-policy evaluation alone (as the recommended policy is "
+        "chosen), and the best laugh-only learned policy by the truth on "
         "the same windows (each laugh run's greedy and best rate policy, replayed in the world of five kinds). "
         "Gains are over the recorded behaviour: on the same windows, and deployed over "
         f"{kinds.experiment.deployed_dialogs} new dialogs of new persons, acting on their own choice, paired "
