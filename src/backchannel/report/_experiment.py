@@ -293,7 +293,7 @@ class ReproduceConfig:
         shares = (0.02, 0.05, 0.1, 0.3)
         return EvaluateConfig(
             fractions=shares,
-            estimators=("causal_wis", "trajectory_wis", "step_wis", "behavior_value"),
+            estimators=("causal_wis", "per_decision_is", "trajectory_wis", "step_wis", "behavior_value"),
             references=truth,
             compare_oracle=False,
             truth_per_trajectory=self.kinds.truth_per_trajectory,
