@@ -9,7 +9,7 @@ with different failures vouch for: the headline (causal WIS) is self-normalised,
 that under-predicts the logged onsets somewhere inflates the policies that act there; per-decision IS is
 not normalised (unbiased where pi_b is right) and pays in variance instead. In the full ``reproduce``
 of the built-in corpus the headline's lower end alone picked a DQN policy on one fold of five (true gain
--0.33, regret 391 %); the lower of the two picked within 14 % of the best candidate on every fold
+-0.33, regret 391 %); the lower of the two picked within 12 % of the best candidate on every fold
 (``docs/learning.md``). Without intervals (``--bootstrap 0``) the estimates themselves decide.
 
 Where the simulated world replayed the candidates on the same windows, the truth says how good the
