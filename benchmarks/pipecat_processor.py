@@ -23,7 +23,6 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
-import json  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -32,6 +31,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _frame_latency import report, round_figures  # noqa: E402
 from agent import model_folder  # noqa: E402
 
 from _speech import speech  # noqa: E402
@@ -94,9 +94,7 @@ async def one_round(pcm: np.ndarray, model: Path | None) -> dict[str, float]:
         await worker.queue_frame(EndFrame())
 
     await asyncio.gather(runner.run(), feed())
-    latency = np.array(probe.latency_s) * 1e3  # type: ignore[attr-defined]
-    out = {"frames": len(latency), "p50_ms": float(np.median(latency)), "p99_ms": float(np.percentile(latency, 99))}
-    out["max_ms"] = float(latency.max())
+    out = round_figures(probe.latency_s)  # type: ignore[attr-defined]
     if processor is not None:
         out["steps"] = processor.agent.steps
         out["last_decision_lag_ms"] = (time.perf_counter() - ended["audio"]) * 1e3
@@ -120,24 +118,9 @@ def main() -> None:
         for _ in range(args.rounds):
             rounds["without"].append(asyncio.run(one_round(pcm, None)))
             rounds["with"].append(asyncio.run(one_round(pcm, model)))
-    figures = {}
     print(f"{args.rounds} x {args.seconds:g} s of speech in {FRAME_S * 1e3:g} ms frames, at real-time pace")
-    print(f"{'pipeline':<34} {'frames':>7} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8}")
-    for name, runs in rounds.items():
-        frames = sum(r["frames"] for r in runs)
-        p50, p99, top = (max(r[k] for r in runs) for k in ("p50_ms", "p99_ms", "max_ms"))
-        figures[name] = {"frames": frames, "p50_ms": p50, "p99_ms": p99, "max_ms": top}
-        label = "[probe]" if name == "without" else "[BackchannelProcessor, probe]"
-        print(f"{label:<34} {frames:>7} {p50:>8.3f} {p99:>8.3f} {top:>8.3f}")
-    added = figures["with"]["p99_ms"] - figures["without"]["p99_ms"]
-    steps = [r["steps"] for r in rounds["with"]]
-    lag = max(r["last_decision_lag_ms"] for r in rounds["with"])
-    print(f"added at the p99 (the worst round of each): {added:.3f} ms per frame (goal: < 1 ms)")
-    print(f"steps decided per round: {steps} of {int(args.seconds / 0.025)}")
-    print(f"the pipeline ended (every step decided first) at most {lag:.0f} ms after the last audio frame")
-    figures["added_p99_ms"] = added
-    if args.json:
-        args.json.write_text(json.dumps(figures, indent=2))
+    labels = {"without": "[probe]", "with": "[BackchannelProcessor, probe]"}
+    report(rounds, labels, args.seconds, args.json)
 
 
 if __name__ == "__main__":

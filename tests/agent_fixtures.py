@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import csv
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 import soundfile as sf
 
 PAGE_RECORD = """() => {
@@ -115,3 +117,23 @@ def assert_page_decided_as_agent(page: dict[str, Any], run: Path, sent: np.ndarr
     np.testing.assert_allclose(got_q, want_q, atol=2e-6)  # the messages round Q to 6 decimals
     onsets = [round(1000 * d.time_s) for d in expected if d.onset]
     assert onsets and page["listed"][::-1] == onsets  # the page lists every laugh it started, newest first
+
+
+def agent_run_onsets(capsys: pytest.CaptureFixture[str], model: Path, wav: Path, out: Path) -> list[dict[str, str]]:
+    """The rows of ``backchannel agent run`` (threshold 0: wherever a kind is ready) where a kind starts."""
+    from cli_runner import run
+
+    code, _, err = run(capsys, "agent", "run", str(model), "--audio", str(wav), "--out", str(out), "--threshold", "0")
+    assert code == 0, err
+    with out.open() as f:
+        return [row for row in csv.DictReader(f) if row["kind_onset"]]
+
+
+def assert_same_onsets(got: Sequence[Any], rows: list[dict[str, str]]) -> None:
+    """The onsets an adapter gave (records with step, kind, time_s, q) are ``agent run``'s rows."""
+    assert [(f.step, f.kind, f"{f.time_s:.3f}") for f in got] == [
+        (int(r["step"]), r["kind_onset"], r["time_s"]) for r in rows
+    ]
+    for f, r in zip(got, rows, strict=True):  # the CSV writes Q to 6 significant digits
+        want = {k: float(r["q_silent" if k == "none" else f"q_{k}"]) for k in f.q}
+        assert f.q == pytest.approx(want, rel=1e-5, abs=1e-6)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
+import soundfile as sf
 
 from agent_fixtures import kind_model_folder, user_audio
 from backchannel.dataset import build_dataset
@@ -51,3 +53,25 @@ def kind_runs(runs: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -
 def transport(request: pytest.FixtureRequest) -> str:
     """The server tests' transports: the ASGI app in process, or ``serve`` (picows) over loopback."""
     return str(request.param)
+
+
+@pytest.fixture(scope="session")
+def kinds_model(speech: np.ndarray, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An untrained FC-LSTM over none and the five kinds (every kind acts somewhere on speech): the adapters' tests'."""
+    return kind_model_folder(tmp_path_factory.mktemp("adapters") / "kinds", "fc-lstm", speech)
+
+
+@pytest.fixture(scope="session")
+def speech_wav(speech: np.ndarray, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """10 s of the espeak-ng speech at 16 kHz, 16-bit."""
+    path = tmp_path_factory.mktemp("speech16") / "speech.wav"
+    sf.write(path, speech[: 10 * 16000], 16000, subtype="PCM_16")
+    return path
+
+
+@pytest.fixture(scope="session")
+def dialog_user(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The user's channel (speaker A) of a 12 s simulated dialog."""
+    root = tmp_path_factory.mktemp("dialog")
+    simulate_corpus(root, config=SimConfig(dialogs=1, sessions=1, minutes=0.2), seed=11, workers=1)
+    return next(root.glob("*/*_A.wav"))

@@ -8,7 +8,6 @@ test_pipecat_env.py)."""
 from __future__ import annotations
 
 import asyncio
-import csv
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -32,12 +31,11 @@ from pipecat.pipeline.worker import PipelineParams, PipelineWorker  # noqa: E402
 from pipecat.processors.frame_processor import FrameDirection, FrameProcessor  # noqa: E402
 from pipecat.workers.runner import WorkerRunner  # noqa: E402
 
-from agent_fixtures import kind_model_folder  # noqa: E402
+from agent_fixtures import agent_run_onsets, assert_same_onsets  # noqa: E402
 from backchannel import CheckpointError, DataError, ParameterError  # noqa: E402
 from backchannel.agent import Agent  # noqa: E402
 from backchannel.agent._run import onset_sound  # noqa: E402
 from backchannel.agent.pipecat import BackchannelFrame, BackchannelProcessor  # noqa: E402
-from backchannel.sim import SimConfig, simulate_corpus  # noqa: E402
 
 LISTENING = {"nod", "head_shake", "verbal"}  # the kinds that start only while the bot listens
 OUT_RATE = 24000  # Pipecat's default output rate: the sounds' frames are at it
@@ -90,25 +88,6 @@ def onsets(frames: list[Frame]) -> list[BackchannelFrame]:
     return [f for f in frames if isinstance(f, BackchannelFrame)]
 
 
-def agent_run_onsets(capsys: pytest.CaptureFixture[str], model: Path, wav: Path, out: Path) -> list[dict[str, str]]:
-    """The rows of ``backchannel agent run`` (threshold 0: wherever a kind is ready) where a kind starts."""
-    from cli_runner import run
-
-    code, _, err = run(capsys, "agent", "run", str(model), "--audio", str(wav), "--out", str(out), "--threshold", "0")
-    assert code == 0, err
-    with out.open() as f:
-        return [row for row in csv.DictReader(f) if row["kind_onset"]]
-
-
-def assert_same_onsets(got: list[BackchannelFrame], rows: list[dict[str, str]]) -> None:
-    assert [(f.step, f.kind, f"{f.time_s:.3f}") for f in got] == [
-        (int(r["step"]), r["kind_onset"], r["time_s"]) for r in rows
-    ]
-    for f, r in zip(got, rows, strict=True):  # the CSV writes Q to 6 significant digits
-        want = {k: float(r["q_silent" if k == "none" else f"q_{k}"]) for k in f.q}
-        assert f.q == pytest.approx(want, rel=1e-5, abs=1e-6)
-
-
 def assert_passed_unchanged(frames: list[Frame], sent: list[InputAudioRawFrame]) -> None:
     passed = [f for f in frames if isinstance(f, InputAudioRawFrame)]
     assert len(passed) == len(sent) and all(a is b for a, b in zip(passed, sent, strict=True))
@@ -131,64 +110,42 @@ def assert_sounds_follow_onsets(frames: list[Frame]) -> None:
         assert len(got) == len(want) and np.allclose(got, want, atol=1 / 32767)
 
 
-@pytest.fixture(scope="module")
-def model(speech: np.ndarray, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An untrained FC-LSTM over none and the five kinds (every kind acts somewhere on speech)."""
-    return kind_model_folder(tmp_path_factory.mktemp("pipecat") / "kinds", "fc-lstm", speech)
-
-
-@pytest.fixture(scope="module")
-def speech_wav(speech: np.ndarray, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """10 s of the espeak-ng speech at 16 kHz, 16-bit."""
-    path = tmp_path_factory.mktemp("speech16") / "speech.wav"
-    sf.write(path, speech[: 10 * 16000], 16000, subtype="PCM_16")
-    return path
-
-
-@pytest.fixture(scope="module")
-def dialog_user(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The user's channel (speaker A) of a 12 s simulated dialog."""
-    root = tmp_path_factory.mktemp("dialog")
-    simulate_corpus(root, config=SimConfig(dialogs=1, sessions=1, minutes=0.2), seed=11, workers=1)
-    return next(root.glob("*/*_A.wav"))
-
-
 @pytest.mark.parametrize(("source", "size"), [("espeak", 160), ("dialog", 320)])
 def test_the_onsets_through_pipecat_are_agent_runs_whatever_the_frame_size(
     source: str,
     size: int,
     request: pytest.FixtureRequest,
-    model: Path,
+    kinds_model: Path,
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     wav = request.getfixturevalue("speech_wav" if source == "espeak" else "dialog_user")
-    rows = agent_run_onsets(capsys, model, wav, tmp_path / "decisions.csv")
+    rows = agent_run_onsets(capsys, kinds_model, wav, tmp_path / "decisions.csv")
     assert len(rows) >= 5 and len({r["kind_onset"] for r in rows}) >= 3
     pcm, rate = sf.read(wav, dtype="int16", always_2d=True)
     irregular = np.random.default_rng(size).integers(1, 2000, 64).tolist()
     for sizes in ([size], irregular):  # 10 or 20 ms (Pipecat's transports), and any size
         sent = audio_frames(pcm, rate, sizes)
-        frames = through_pipecat(BackchannelProcessor(model, threshold=0.0, sounds=True), sent)
+        frames = through_pipecat(BackchannelProcessor(kinds_model, threshold=0.0, sounds=True), sent)
         assert_same_onsets(onsets(frames), rows)
         assert_passed_unchanged(frames, sent)
         assert_sounds_follow_onsets(frames)
 
 
-def test_other_rates_and_channels_are_heard_as_the_agent_hears_them(speech_path: Path, model: Path) -> None:
+def test_other_rates_and_channels_are_heard_as_the_agent_hears_them(speech_path: Path, kinds_model: Path) -> None:
     voice, rate = sf.read(speech_path, dtype="int16")
     assert rate == 22050
     voice = voice[: 8 * rate]
     pcm = np.stack([voice, voice[::-1] // 2], axis=1)  # stereo: the speech and a quieter other voice
-    want = Agent(model, threshold=0.0, input_rate=rate).push(pcm.mean(axis=1, dtype=np.float32) / 32768)
+    want = Agent(kinds_model, threshold=0.0, input_rate=rate).push(pcm.mean(axis=1, dtype=np.float32) / 32768)
     want_onsets = [(d.step, d.kind_onset, d.q) for d in want if d.kind_onset]
     assert len(want_onsets) > 5
     for sizes in ([441], [882, 37]):
-        frames = through_pipecat(BackchannelProcessor(model, threshold=0.0), audio_frames(pcm, rate, sizes))
+        frames = through_pipecat(BackchannelProcessor(kinds_model, threshold=0.0), audio_frames(pcm, rate, sizes))
         assert [(f.step, f.kind, f.q) for f in onsets(frames)] == want_onsets
 
 
-def test_bot_speaking_frames_hold_the_listening_kinds_back(speech_wav: Path, model: Path) -> None:
+def test_bot_speaking_frames_hold_the_listening_kinds_back(speech_wav: Path, kinds_model: Path) -> None:
     pcm, rate = sf.read(speech_wav, dtype="int16", always_2d=True)
     sent = audio_frames(pcm, rate, [320])
     speaking = [(k // 60) % 2 == 1 for k in range(len(sent))]  # the bot speaks every other 1.2 s
@@ -197,10 +154,10 @@ def test_bot_speaking_frames_hold_the_listening_kinds_back(speech_wav: Path, mod
         if speaking[k] != (k > 0 and speaking[k - 1]):
             frames.append(BotStartedSpeakingFrame() if speaking[k] else BotStoppedSpeakingFrame())
         frames.append(frame)
-    agent = Agent(model, threshold=0.0)
+    agent = Agent(kinds_model, threshold=0.0)
     want = [d for f, talk in zip(sent, speaking, strict=True) for d in agent.push(_pcm(f), agent_speaking=talk)]
     want_onsets = [(d.step, d.kind_onset, d.speaking) for d in want if d.kind_onset]
-    heard = through_pipecat(BackchannelProcessor(model, threshold=0.0), frames)
+    heard = through_pipecat(BackchannelProcessor(kinds_model, threshold=0.0), frames)
     got = [(f.step, f.kind, f.speaking) for f in onsets(heard)]
     assert got == want_onsets
     while_speaking = {kind for _, kind, talk in got if talk}
@@ -212,7 +169,7 @@ def _pcm(frame: InputAudioRawFrame) -> np.ndarray:
     return np.frombuffer(frame.audio, np.int16)
 
 
-def test_a_missing_or_broken_model_fails_at_construction(model: Path, tmp_path: Path) -> None:
+def test_a_missing_or_broken_model_fails_at_construction(kinds_model: Path, tmp_path: Path) -> None:
     broken = tmp_path / "broken" / "model"
     broken.mkdir(parents=True)
     (broken / "model.json").write_text("{not json")
@@ -221,20 +178,21 @@ def test_a_missing_or_broken_model_fails_at_construction(model: Path, tmp_path: 
             BackchannelProcessor(source)
         assert "\n" not in str(caught.value) and str(source) in str(caught.value)
     with pytest.raises(ParameterError, match="threshold"):
-        BackchannelProcessor(model, threshold=1.5)
+        BackchannelProcessor(kinds_model, threshold=1.5)
     with pytest.raises(ParameterError, match="'hum'"):
-        BackchannelProcessor(model, sounds={"hum": tmp_path / "x.wav"})
+        BackchannelProcessor(kinds_model, sounds={"hum": tmp_path / "x.wav"})
     with pytest.raises(DataError, match="no such file"):
-        BackchannelProcessor(model, sounds={"laugh": tmp_path / "x.wav"})
+        BackchannelProcessor(kinds_model, sounds={"laugh": tmp_path / "x.wav"})
 
 
-def test_a_sound_file_is_played_at_the_output_rate(speech_wav: Path, model: Path, tmp_path: Path) -> None:
+def test_a_sound_file_is_played_at_the_output_rate(speech_wav: Path, kinds_model: Path, tmp_path: Path) -> None:
     hum = tmp_path / "hum.wav"
     tone = 0.25 * np.sin(2 * math.pi * 200 * np.arange(8000) / 16000)
     sf.write(hum, tone, 16000, subtype="PCM_16")
     pcm, rate = sf.read(speech_wav, dtype="int16", always_2d=True)
     frames = through_pipecat(
-        BackchannelProcessor(model, threshold=0.0, sounds={"nod": hum}, sound_rate=8000), audio_frames(pcm, rate, [320])
+        BackchannelProcessor(kinds_model, threshold=0.0, sounds={"nod": hum}, sound_rate=8000),
+        audio_frames(pcm, rate, [320]),
     )
     played: dict[int, int] = {}
     last, kind = -1, ""

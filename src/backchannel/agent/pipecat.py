@@ -12,12 +12,9 @@ from __future__ import annotations
 
 import asyncio
 import os
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-import soxr
 from pipecat.frames.frames import (
     BotStartedSpeakingFrame,
     BotStoppedSpeakingFrame,
@@ -33,17 +30,10 @@ from pipecat.frames.frames import (
 from pipecat.processors.frame_processor import FrameDirection, FrameProcessor, FrameProcessorSetup
 
 from backchannel.agent._agent import Agent, Decision
-from backchannel.agent._model import AgentModel, load_agent_model
-from backchannel.agent._run import SOUNDED, onset_sound
-from backchannel.errors import ParameterError
-from backchannel.features import read_audio
+from backchannel.agent._listen import Listener, Sounds
+from backchannel.agent._model import AgentModel
 
 __all__ = ["BackchannelFrame", "BackchannelProcessor"]
-
-_FILE_RATE = 48000
-"""the rate a sound file is read at when the processor is built (resampled to the pipeline's at its start)"""
-_SOUND_FRAME_S = 0.020
-"""the length of each output audio frame of a sound"""
 
 
 @dataclass
@@ -63,27 +53,6 @@ class BackchannelFrame(DataFrame):
 
     def __str__(self) -> str:
         return f"{self.name}(kind: {self.kind}, time_s: {self.time_s:.3f}, step: {self.step})"
-
-
-def _mono(frame: InputAudioRawFrame) -> np.ndarray:
-    """The frame's 16-bit PCM as one channel: as it is for mono, else the mean of the channels in [-1, 1]."""
-    pcm = np.frombuffer(frame.audio, np.int16)
-    channels = int(frame.num_channels)
-    if channels == 1:
-        return pcm
-    return np.asarray(pcm.reshape(-1, channels).mean(axis=1, dtype=np.float32) / np.float32(32768.0))
-
-
-def _sound_files(sounds: bool | Mapping[str, str | os.PathLike[str]], names: tuple[str, ...]) -> dict[str, Any]:
-    """Each sounded kind's source: a mono file's samples at :data:`_FILE_RATE`, or None for the built-in sound."""
-    if sounds is True:
-        return {kind: None for kind in SOUNDED if kind in names}
-    if sounds is False:
-        return {}
-    unknown = sorted(set(sounds) - set(names[1:]))
-    if unknown:
-        raise ParameterError(f"sounds: {unknown} are not kinds of the model (its kinds: {list(names[1:])})")
-    return {kind: read_audio(path, sample_rate=_FILE_RATE).samples for kind, path in sounds.items()}
 
 
 class BackchannelProcessor(FrameProcessor):
@@ -121,21 +90,21 @@ class BackchannelProcessor(FrameProcessor):
         min_gap_s: float | None = None,
         seed: int = 0,
         backend: str = "auto",
-        sounds: bool | Mapping[str, str | os.PathLike[str]] = False,
+        sounds: Sounds = False,
         sound_rate: int | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
-        self.model = model if isinstance(model, AgentModel) else load_agent_model(model, backend=backend)
-        self._options: dict[str, Any] = {"threshold": threshold, "min_gap_s": min_gap_s, "seed": seed}
-        self.agent = Agent(self.model, **self._options)
-        """the agent of the current stream (its rate the input frames')"""
-        self.agent.push(np.zeros(2 * self.model.features.sample_rate, np.float32))  # compiled and warm before the
-        self.agent.reset()  # first frame, so that the worker thread never holds the interpreter for a compile
-        if sound_rate is not None and sound_rate <= 0:
-            raise ParameterError(f"sound_rate={sound_rate} must be > 0")
-        self._sound_rate = sound_rate
-        self._sound_files = _sound_files(sounds, self.model.action_names)
+        self._listener = Listener(
+            model,
+            threshold=threshold,
+            min_gap_s=min_gap_s,
+            seed=seed,
+            backend=backend,
+            sounds=sounds,
+            sound_rate=sound_rate,
+        )
+        self.model = self._listener.model
         self._sounds: dict[str, list[bytes]] = {}
         self._heard: asyncio.Queue[tuple[InputAudioRawFrame, bool]] = asyncio.Queue()
         self._deciding: asyncio.Task[None] | None = None
@@ -145,9 +114,13 @@ class BackchannelProcessor(FrameProcessor):
 
     async def setup(self, setup: FrameProcessorSetup) -> None:
         await super().setup(setup)
-        rate = self._sound_rate or setup.audio_out_sample_rate
-        self._sounds = {kind: _chunks(_sound(kind, x, rate), rate) for kind, x in self._sound_files.items()}
-        self._sound_rate = rate
+        self._listener.sound_rate = self._listener.sound_rate or setup.audio_out_sample_rate
+        self._sounds = self._listener.sound_chunks()
+
+    @property
+    def agent(self) -> Agent:
+        """the agent of the current stream (its rate the input frames')"""
+        return self._listener.agent
 
     async def cleanup(self) -> None:
         await self._stop_deciding()
@@ -191,12 +164,11 @@ class BackchannelProcessor(FrameProcessor):
 
     def _hear(self, batch: list[tuple[InputAudioRawFrame, bool]]) -> list[Decision]:
         """The onsets of the steps these frames complete (in the worker thread)."""
-        onsets = []
-        for frame, speaking in batch:
-            if frame.sample_rate != self.agent.stream.input_rate:
-                self.agent = Agent(self.model, input_rate=frame.sample_rate, **self._options)
-            onsets += [d for d in self.agent.push(_mono(frame), agent_speaking=speaking) if d.kind_onset]
-        return onsets
+        return [
+            onset
+            for frame, speaking in batch
+            for onset in self._listener.onsets(frame.audio, frame.sample_rate, frame.num_channels, speaking=speaking)
+        ]
 
     async def _push_onset(self, decision: Decision) -> None:
         kind = str(decision.kind_onset)
@@ -204,18 +176,6 @@ class BackchannelProcessor(FrameProcessor):
         await self._call_event_handler("on_backchannel", frame)
         await self.push_frame(frame)
         for chunk in self._sounds.get(kind, ()):
-            await self.push_frame(OutputAudioRawFrame(audio=chunk, sample_rate=self._sound_rate, num_channels=1))
-
-
-def _sound(kind: str, samples: np.ndarray | None, rate: int) -> np.ndarray:
-    """The sound of ``kind`` at ``rate``: the built-in one (None) or a file's samples, resampled."""
-    if samples is None:
-        return onset_sound(kind, rate)
-    return np.asarray(soxr.resample(samples, _FILE_RATE, rate, quality="HQ"), np.float32)
-
-
-def _chunks(sound: np.ndarray, rate: int) -> list[bytes]:
-    """16-bit PCM of ``sound`` in output frames of :data:`_SOUND_FRAME_S`."""
-    pcm = (np.clip(sound, -1.0, 1.0) * 32767).astype("<i2")
-    n = max(1, int(round(_SOUND_FRAME_S * rate)))
-    return [pcm[at : at + n].tobytes() for at in range(0, len(pcm), n)]
+            await self.push_frame(
+                OutputAudioRawFrame(audio=chunk, sample_rate=self._listener.sound_rate, num_channels=1)
+            )
