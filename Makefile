@@ -23,8 +23,9 @@ $(RUN_STAMP): pyproject.toml Makefile | $(BIN)/python
 	rm -f $(VENV)/.installed-run-*
 	touch $(RUN_STAMP)
 
+# livekit-agents (the extra backchannel[livekit]) sits beside every pin of .venv, so its tests run there.
 $(STAMP): $(RUN_STAMP)
-	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 $(BIN)/pip install --quiet -e ".[dev,ray]"
+	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 $(BIN)/pip install --quiet -e ".[dev,ray,livekit]"
 	rm -f $(VENV)/.installed-dev-*
 	touch $(STAMP)
 
@@ -124,6 +125,7 @@ bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) $(PIPECAT_STAMP) system-deps clust
 	$(BIN)/python benchmarks/websocket.py
 	$(BIN)/python benchmarks/agent_kinds.py
 	$(PIPECAT)/bin/python benchmarks/pipecat_processor.py
+	$(BIN)/python benchmarks/livekit_adapter.py
 	$(BIN)/python benchmarks/scale.py
 
 lint: $(STAMP)

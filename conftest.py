@@ -1,5 +1,9 @@
-"""Collection of the whole tree: the Pipecat processor's module is imported (doctests) only where pipecat-ai is."""
+"""Collection of the whole tree: an adapter's module is imported (doctests) only where its framework is."""
 
 import importlib.util
 
-collect_ignore = [] if importlib.util.find_spec("pipecat") else ["src/backchannel/agent/pipecat.py"]
+collect_ignore = [
+    f"src/backchannel/agent/{module}.py"
+    for module, framework in (("pipecat", "pipecat"), ("livekit", "livekit.agents"))
+    if importlib.util.find_spec(framework.split(".")[0]) is None or importlib.util.find_spec(framework) is None
+]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from agent_fixtures import kind_model_folder, user_audio
+from agent_fixtures import agent_run_onsets, kind_model_folder, user_audio
 from backchannel.dataset import build_dataset
 from backchannel.learn import LearnerConfig, TrainConfig, train
 from backchannel.sim import SimConfig, simulate_corpus
@@ -75,3 +75,16 @@ def dialog_user(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("dialog")
     simulate_corpus(root, config=SimConfig(dialogs=1, sessions=1, minutes=0.2), seed=11, workers=1)
     return next(root.glob("*/*_A.wav"))
+
+
+@pytest.fixture(params=["speech_wav", "dialog_user"])
+def agent_run_case(
+    request: pytest.FixtureRequest, kinds_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> tuple[list[dict[str, str]], np.ndarray, int]:
+    """``agent run``'s onset rows (threshold 0) on the espeak-ng speech or on a dialog's user channel, and that
+    audio's 16-bit PCM (samples, channels) and rate: what an adapter must give on the same audio."""
+    wav = request.getfixturevalue(request.param)
+    rows = agent_run_onsets(capsys, kinds_model, wav, tmp_path / "decisions.csv")
+    assert len(rows) >= 5 and len({r["kind_onset"] for r in rows}) >= 3
+    pcm, rate = sf.read(wav, dtype="int16", always_2d=True)
+    return rows, pcm, rate

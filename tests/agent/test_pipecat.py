@@ -31,7 +31,7 @@ from pipecat.pipeline.worker import PipelineParams, PipelineWorker  # noqa: E402
 from pipecat.processors.frame_processor import FrameDirection, FrameProcessor  # noqa: E402
 from pipecat.workers.runner import WorkerRunner  # noqa: E402
 
-from agent_fixtures import agent_run_onsets, assert_same_onsets  # noqa: E402
+from agent_fixtures import assert_same_onsets  # noqa: E402
 from backchannel import CheckpointError, DataError, ParameterError  # noqa: E402
 from backchannel.agent import Agent  # noqa: E402
 from backchannel.agent._run import onset_sound  # noqa: E402
@@ -110,21 +110,12 @@ def assert_sounds_follow_onsets(frames: list[Frame]) -> None:
         assert len(got) == len(want) and np.allclose(got, want, atol=1 / 32767)
 
 
-@pytest.mark.parametrize(("source", "size"), [("espeak", 160), ("dialog", 320)])
 def test_the_onsets_through_pipecat_are_agent_runs_whatever_the_frame_size(
-    source: str,
-    size: int,
-    request: pytest.FixtureRequest,
-    kinds_model: Path,
-    tmp_path: Path,
-    capsys: pytest.CaptureFixture[str],
+    agent_run_case: tuple[list[dict[str, str]], np.ndarray, int], kinds_model: Path
 ) -> None:
-    wav = request.getfixturevalue("speech_wav" if source == "espeak" else "dialog_user")
-    rows = agent_run_onsets(capsys, kinds_model, wav, tmp_path / "decisions.csv")
-    assert len(rows) >= 5 and len({r["kind_onset"] for r in rows}) >= 3
-    pcm, rate = sf.read(wav, dtype="int16", always_2d=True)
-    irregular = np.random.default_rng(size).integers(1, 2000, 64).tolist()
-    for sizes in ([size], irregular):  # 10 or 20 ms (Pipecat's transports), and any size
+    rows, pcm, rate = agent_run_case
+    irregular = np.random.default_rng(len(pcm)).integers(1, 2000, 64).tolist()
+    for sizes in ([160], [320], irregular):  # 10 or 20 ms (Pipecat's transports), and any size
         sent = audio_frames(pcm, rate, sizes)
         frames = through_pipecat(BackchannelProcessor(kinds_model, threshold=0.0, sounds=True), sent)
         assert_same_onsets(onsets(frames), rows)
