@@ -3,18 +3,33 @@ on the audio path, without and with the adapter, in alternating rounds of one ru
 
 from __future__ import annotations
 
+import argparse
 import json
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 
-def round_figures(latency_s: list[float]) -> dict[str, float]:
-    """One round's frames and their p50, p99 and max time on the audio path (ms)."""
+def arguments(doc: str | None) -> argparse.Namespace:
+    """The benchmark's options: seconds of speech per round, rounds of each, a JSON file for the figures."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=30.0, help="speech per round")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of each (alternating)")
+    parser.add_argument("--json", type=Path, help="also write the figures here")
+    return parser.parse_args()
+
+
+def round_figures(latency_s: list[float], adapter: Any | None, audio_ended: float) -> dict[str, float]:
+    """One round's frames and their p50, p99 and max time on the audio path (ms); with an adapter, the steps its
+    agent decided and how long after the audio's end (``time.perf_counter``) the round ended."""
     latency = np.array(latency_s) * 1e3
     out = {"frames": len(latency), "p50_ms": float(np.median(latency)), "p99_ms": float(np.percentile(latency, 99))}
     out["max_ms"] = float(latency.max())
+    if adapter is not None:
+        out["steps"] = adapter.agent.steps
+        out["last_decision_lag_ms"] = (time.perf_counter() - audio_ended) * 1e3
     return out
 
 

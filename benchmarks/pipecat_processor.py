@@ -21,7 +21,6 @@ import os
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
     os.environ[var] = "1"
 
-import argparse  # noqa: E402
 import asyncio  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -31,7 +30,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _frame_latency import report, round_figures  # noqa: E402
+from _frame_latency import arguments, report, round_figures  # noqa: E402
 from agent import model_folder  # noqa: E402
 
 from _speech import speech  # noqa: E402
@@ -94,21 +93,13 @@ async def one_round(pcm: np.ndarray, model: Path | None) -> dict[str, float]:
         await worker.queue_frame(EndFrame())
 
     await asyncio.gather(runner.run(), feed())
-    out = round_figures(probe.latency_s)  # type: ignore[attr-defined]
-    if processor is not None:
-        out["steps"] = processor.agent.steps
-        out["last_decision_lag_ms"] = (time.perf_counter() - ended["audio"]) * 1e3
-    return out
+    return round_figures(probe.latency_s, processor, ended["audio"])  # type: ignore[attr-defined]
 
 
 def main() -> None:
     from loguru import logger
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seconds", type=float, default=30.0, help="speech per round")
-    parser.add_argument("--rounds", type=int, default=2, help="rounds of each (alternating)")
-    parser.add_argument("--json", type=Path, help="also write the figures here")
-    args = parser.parse_args()
+    args = arguments(__doc__)
     logger.remove()
     logger.add(sys.stderr, level="WARNING")
     pcm = (np.clip(speech(1.0)[: int(args.seconds * 16000)], -1, 1) * 32767).astype(np.int16)
