@@ -873,7 +873,7 @@ def _refereed(
     same windows, and deployed) where it was not among the replayed policies, so that the truth scores it."""
     truths, v = _truths(job, replay, evaluation.behavior.value.value, root, "truth_windows.npz")
     _referee_picks(truths, _with_truths(evaluation, truths), s, model, candidates, c, root, log)
-    _deploy_selected(truths, _with_truths(evaluation, truths), s, candidates, c, log)
+    _deploy_selected(truths, evaluation, s, candidates, replay.points, c, log)  # the pick does not need the truth
     evaluation = _with_truths(evaluation, truths)
     extra = {name: truths[name]["truth"] for name in replay.extra}
     window = [truths[x.label]["truth"] for x in replay.window]
@@ -917,21 +917,19 @@ def _deploy_selected(
     evaluation: Evaluation,
     s: _Split,
     candidates: Sequence[_Candidate],
+    points: TruthPoints,
     c: EvaluateConfig,
     log: Callable[[str], None],
 ) -> None:
     """The recommended policy deployed again over ``selected_dialogs`` new dialogs per test session and role,
     acting on its own choice, paired with the behaviour over the same dialogs: its ``deployed_acting`` in
     ``truths``. The recommendation is what a user puts on a robot, so its deployed gain gets the dialogs."""
-    from backchannel.evaluate._truth import truth_points
-
     pick = select_policy(evaluation)
     if pick is None or c.selected_dialogs <= c.deployed_dialogs or s.origin is None:
         return
     label = f"{pick.run}:{pick.policy}"
     x = next(x for x in candidates if x.label == label)
     log(f"ground truth deployed: the recommended {label}, {2 * c.selected_dialogs} new dialogs per test session")
-    points = truth_points(s.test, s.origin, per_trajectory=1, horizon=s.opc.horizon, seed=s.opc.seed)
     job = _truth_job(s, c, None, [[None, x.sim_policy(True)]], points, dialogs=c.selected_dialogs)
     (values,) = job.result()[1]
     truths.setdefault(label, {})["deployed_acting"] = _deployed_truth(values[1], values[0])
