@@ -93,82 +93,94 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
+_DECISION = '{"type": "decision", "step": '
+
+
+def _realtime_client(latencies: list[float]) -> Any:
+    """A picows listener of one real-time stream: the decisions' step numbers read off the text (no JSON
+    parse per decision: the load generator must cost far less than the server it measures)."""
+    from picows import WSListener, WSMsgType
+
+    class Client(WSListener):
+        def __init__(self) -> None:
+            loop = asyncio.get_running_loop()
+            self.sent: dict[int, float] = {}
+            self.got = 0
+            self.steps = 0
+            self.started, self.ended = loop.create_future(), loop.create_future()
+
+        def on_ws_frame(self, transport: Any, frame: Any) -> None:
+            if frame.msg_type != WSMsgType.TEXT:
+                return
+            text = frame.get_payload_as_utf8_text()
+            if text.startswith(_DECISION):
+                at = len(_DECISION)
+                t = self.sent.pop(int(text[at : text.index(",", at)]), None)
+                if t is not None:
+                    latencies.append(time.perf_counter() - t)
+                self.got += 1
+                return
+            m = json.loads(text)
+            if m["type"] == "session.started" and not self.started.done():
+                self.started.set_result(None)
+            elif m["type"] == "session.ended" and not self.ended.done():
+                self.steps = m["steps"]
+                self.ended.set_result(None)
+
+        def on_ws_disconnected(self, transport: Any) -> None:
+            for f in (self.started, self.ended):
+                if not f.done():
+                    f.set_exception(ConnectionError("the server closed the stream"))
+
+    return Client
+
+
 async def load(
     url: str, n: int, seconds: float, audio: np.ndarray, emit: str = "all", free: int = 0
 ) -> dict[str, float]:
     """N streams at real-time pace for ``seconds`` (latency: the step-completing frame sent -> its decision),
     and beside them ``free`` free-paced streams that send 200 ms frames as fast as the server takes them and
-    read every answer as it comes (their latencies are not counted: they are the load)."""
+    read every answer as it comes (their latencies are not counted: they are the load).
+
+    The real-time streams are picows clients driven by one ticker: each millisecond, the twentieth of the
+    streams whose 20 ms frame is due send it (one timer for all, not one per stream), so the generator's
+    own lateness stays small beside the server's; it is reported ("behind")."""
+    from picows import WSMsgType, ws_connect
     from websockets.asyncio.client import connect
 
     pcm = (np.clip(audio, -1, 1) * 32767).astype("<i2")
     frame = 320  # 20 ms
     frames = int(seconds * 50)
     latencies: list[float] = []
-    missing = 0
-    behind = 0.0
     free_steps = 0
-
-    async def started(ws: Any, pace: str) -> None:
-        start_message = {"type": "session.start", "protocol": "bc/1", "pace": pace, "emit": emit}
-        await ws.send(json.dumps(start_message))
-        await ws.recv()
-
-    everyone = asyncio.Barrier(n + free)  # every session started before any sends: no handshake storm measured
-
-    async def stream(k: int) -> None:
-        nonlocal missing, behind
-        sent: dict[int, float] = {}
-        got = 0
-        offset = (k * 7919) % (len(pcm) - frames * frame - 1)
-        async with connect(url, compression=None, max_size=2**20, open_timeout=None) as ws:
-            await started(ws, "realtime")
-            await everyone.wait()
-
-            async def reader() -> None:
-                nonlocal got
-                async for raw in ws:
-                    m = json.loads(raw)
-                    if m["type"] == "decision":
-                        got += emit == "all"
-                        t = sent.pop(m["step"], None)
-                        if t is not None:
-                            latencies.append(time.perf_counter() - t)
-                    elif m["type"] == "session.ended":
-                        got += m["steps"] if emit == "changes" else 0  # every step decided, changes sent
-                        return
-
-            task = asyncio.create_task(reader())
-            start = time.perf_counter() + (k % 50) * 0.0004  # spread the streams' phases over the 20 ms
-            samples = 0
-            for i in range(frames):
-                wait = start + i * 0.02 - time.perf_counter()
-                if wait > 0:
-                    await asyncio.sleep(wait)
-                else:
-                    behind = max(behind, -wait)
-                samples += frame
-                now = time.perf_counter()
-                done_steps = samples // 400
-                if done_steps and (samples - frame) // 400 < done_steps:
-                    sent[done_steps - 1] = now  # this frame completes step done_steps - 1
-                await ws.send(pcm[offset + i * frame : offset + (i + 1) * frame].tobytes())
-            await ws.send(json.dumps({"type": "session.end"}))
-            await asyncio.wait_for(task, 60)
-            missing += samples // 400 - got
+    start_text = json.dumps({"type": "session.start", "protocol": "bc/1", "pace": "realtime", "emit": emit})
+    client = _realtime_client(latencies)
+    streams = []
+    for _ in range(n):
+        transport, listener = await ws_connect(client, url, websocket_handshake_timeout=None)
+        transport.send(WSMsgType.TEXT, start_text.encode())
+        streams.append((transport, listener))
+    await asyncio.gather(*(listener.started for _, listener in streams))
+    go = asyncio.Event()  # every session started before any sends: no handshake storm measured
+    free_ready: list[int] = []
+    all_free_ready = asyncio.Event()
 
     async def greedy(k: int) -> None:
         nonlocal free_steps
         chunk = 3200  # 200 ms
         async with connect(url, compression=None, max_size=2**20, open_timeout=None) as ws:
-            await started(ws, "free")
-            await everyone.wait()
+            await ws.send(json.dumps({"type": "session.start", "protocol": "bc/1", "pace": "free", "emit": emit}))
+            await ws.recv()
+            free_ready.append(k)
+            if len(free_ready) == free:
+                all_free_ready.set()
+            await go.wait()
             until = time.perf_counter() + seconds
 
             async def reader() -> None:
                 nonlocal free_steps
                 async for raw in ws:
-                    if raw.startswith('{"type": "decision"'):
+                    if raw.startswith(_DECISION):
                         free_steps += 1
                     elif '"session.ended"' in raw[:40]:
                         return
@@ -181,7 +193,42 @@ async def load(
             await ws.send(json.dumps({"type": "session.end"}))
             await asyncio.wait_for(task, 120)
 
-    await asyncio.gather(*(stream(k) for k in range(n)), *(greedy(k) for k in range(free)))
+    async def ticker() -> float:
+        offsets = [(k * 7919) % (len(pcm) - frames * frame - 1) for k in range(n)]
+        behind, t0 = 0.0, time.perf_counter() + 0.01
+        for tick in range(frames * 20):
+            wait = t0 + tick * 0.001 - time.perf_counter()
+            if wait > 0:
+                await asyncio.sleep(wait)
+            else:
+                behind = max(behind, -wait)
+            i, phase = divmod(tick, 20)
+            now = time.perf_counter()
+            done_steps = (i + 1) * frame // 400
+            completes = done_steps and i * frame // 400 < done_steps  # this frame completes step done_steps - 1
+            for k in range(phase, n, 20):
+                transport, listener = streams[k]
+                if completes:
+                    listener.sent[done_steps - 1] = now
+                at = offsets[k] + i * frame
+                transport.send(WSMsgType.BINARY, pcm[at : at + frame].tobytes())
+        end = json.dumps({"type": "session.end"}).encode()
+        for transport, _ in streams:
+            transport.send(WSMsgType.TEXT, end)
+        await asyncio.wait_for(asyncio.gather(*(listener.ended for _, listener in streams)), 60)
+        return behind
+
+    tasks = [asyncio.create_task(greedy(k)) for k in range(free)]
+    if free:
+        await all_free_ready.wait()
+    go.set()
+    behind = await ticker()
+    await asyncio.gather(*tasks)
+    for transport, _ in streams:
+        transport.disconnect()
+    missing = sum(
+        frames * frame // 400 - (listener.got if emit == "all" else listener.steps) for _, listener in streams
+    )
     lat = np.array(latencies) * 1e3 if latencies else np.array([np.nan])
     return {
         "client_p50_ms": float(np.median(lat)),
@@ -192,9 +239,10 @@ async def load(
     }
 
 
-def histogram(port: int, workers: int) -> np.ndarray:
-    """The server's cumulative decision-latency histogram (received -> sent), summed over its workers'
-    ``/metrics`` (each worker answers for itself: asked until every worker's pid has answered)."""
+def scrape(port: int, workers: int) -> np.ndarray:
+    """The server's cumulative decision-latency histogram (received -> sent), then its network batches and
+    the rows in them, summed over its workers' ``/metrics`` (each worker answers for itself: asked until
+    every worker's pid has answered)."""
     import urllib.request
 
     seen: dict[str, np.ndarray] = {}
@@ -202,9 +250,12 @@ def histogram(port: int, workers: int) -> np.ndarray:
         text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=30).read().decode()
         lines = text.splitlines()
         pid = next(line.split()[1] for line in lines if line.startswith("backchannel_worker_pid"))
-        seen[pid] = np.array(
-            [float(line.rsplit(" ", 1)[1]) for line in lines if line.startswith("backchannel_decision_latency_hist")]
-        )[:-2]  # the buckets (the sum and count follow)
+        buckets = [line for line in lines if line.startswith("backchannel_decision_latency_hist")][:-2]
+        counters = [
+            next(line for line in lines if line.startswith(name + " "))
+            for name in ("backchannel_network_batches_total", "backchannel_network_rows_total")
+        ]
+        seen[pid] = np.array([float(line.rsplit(" ", 1)[1]) for line in buckets + counters])
         if len(seen) == workers:
             return sum(seen.values())
     raise RuntimeError(f"only {len(seen)} of {workers} workers answered /metrics")
@@ -245,22 +296,41 @@ class Server:
         self.port = int(ready.read_text())
         self.url = f"ws://127.0.0.1:{self.port}/ws"
 
-    def rss_kib(self) -> int:
-        """The server's resident memory: its own and its workers' (children)."""
+    def pids(self) -> list[int]:
+        """The server's process and its workers (children)."""
         pids = [self.process.pid]
         children = Path(f"/proc/{self.process.pid}/task/{self.process.pid}/children")
         if children.exists():
             pids += [int(x) for x in children.read_text().split()]
-        return sum(rss_kib(pid) for pid in pids)
+        return pids
+
+    def rss_kib(self) -> int:
+        """The server's resident memory: its own and its workers'."""
+        return sum(rss_kib(pid) for pid in self.pids())
+
+    def cpu_s(self) -> float:
+        """CPU seconds the server and its workers have used (user + system, from /proc/PID/stat)."""
+        tick = os.sysconf("SC_CLK_TCK")
+        total = 0
+        for pid in self.pids():
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])  # utime, stime
+        return total / tick
 
     def measure(self, n: int, seconds: float, audio: np.ndarray, emit: str, free: int = 0) -> dict[str, float]:
         import uvloop
 
         from backchannel.agent._server import LATENCY_BUCKETS_MS
 
-        before = histogram(self.port, self.workers)
+        before = scrape(self.port, self.workers)
+        cpu, mine = self.cpu_s(), time.process_time()
         result = uvloop.run(load(self.url, n, seconds, audio, emit, free))
-        h = histogram(self.port, self.workers) - before
+        h = scrape(self.port, self.workers) - before
+        h, (batches, rows) = h[:-2], h[-2:]
+        result["rows_per_batch"] = float(rows / max(batches, 1))
+        # CPU per stream-second: what a stream costs, whoever else shares the cores (contention moves it little)
+        result["server_cpu_per_stream_pct"] = 100 * (self.cpu_s() - cpu) / ((n + free) * seconds)
+        result["load_cpu_pct"] = 100 * (time.process_time() - mine) / seconds
         result |= {"streams": n, "free": free, "server_p50_ms": quantile(h, 0.5), "server_p99_ms": quantile(h, 0.99)}
         result["server_within_10ms"] = float(h[LATENCY_BUCKETS_MS.index(10.0)] / max(h[-1], 1))
         return result
@@ -274,7 +344,9 @@ def _line(r: dict[str, float]) -> str:
     return (
         f"server p50 {r['server_p50_ms']:.2f} ms, p99 {r['server_p99_ms']:.2f} ms; client p50 "
         f"{r['client_p50_ms']:.2f} ms, p99 {r['client_p99_ms']:.2f} ms; dropped {r['dropped']}; "
-        f"load generator behind its pace by up to {r['client_behind_ms']:.0f} ms"
+        f"load generator behind its pace by up to {r['client_behind_ms']:.0f} ms; server CPU "
+        f"{r['server_cpu_per_stream_pct']:.2f} % of a core per stream, load generator {r['load_cpu_pct']:.0f} %; "
+        f"{r['rows_per_batch']:.1f} rows per network batch"
     )
 
 

@@ -55,6 +55,24 @@ def test_streaming_equals_batch_and_any_chunking_acts_the_same(runs: dict[str, P
     assert all(not d.laughing for d in a[:39])  # no state, no laugh, before 1 s of history
 
 
+def test_pcm_bytes_make_the_same_steps_as_arrays(runs: dict[str, Path]) -> None:
+    """What a server receives (PCM bytes, any frame size, arrays between them) makes the very steps that
+    int16 arrays make: the unfinished step kept as bytes, then taken up by an array push, and back."""
+    pcm = (np.clip(user_audio(runs["wav"])[:40000], -1, 1) * 32767).astype("<i2")
+    agent = Agent(runs["mlp"])
+    ours, theirs = agent.stream, Agent(runs["mlp"]).stream
+    rng = np.random.default_rng(0)
+    at, pushes = 0, 0
+    while at < len(pcm):
+        chunk = pcm[at : at + int(rng.integers(1, 1500))]
+        at += len(chunk)
+        mine = ours.hear_pcm(chunk.tobytes()) if rng.random() < 0.8 else ours.hear(chunk)
+        want = theirs.hear(chunk)
+        assert mine.dtype == np.float32 and mine.shape == want.shape and np.array_equal(mine, want)
+        pushes += len(want) > 0
+    assert pushes > 20 and ours.steps == 0  # steps made, none acted on
+
+
 def test_laughs_follow_the_action_model(runs: dict[str, Path]) -> None:
     audio = user_audio(runs["wav"], 30.0)
     agent = Agent(runs["mlp"], threshold=0.0, seed=2)  # chooses to laugh everywhere: only the gate limits it

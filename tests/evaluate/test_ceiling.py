@@ -24,10 +24,9 @@ from backchannel.evaluate._ceiling import (
     _decision_rows,
     ceiling_references,
     fit_ceilings,
-    logistic_regression,
 )
 from backchannel.evaluate._truth import SimulatedOrigin, _places, dataset_features, simulated_origin
-from backchannel.learn import LearnerConfig, TrainConfig, train
+from backchannel.learn import LearnerConfig, TrainConfig, logistic, train
 from backchannel.sim import PolicyView, SimConfig, branch_values_many, deployed_values_many, simulate_corpus
 
 from cli_runner import run
@@ -79,7 +78,9 @@ def test_the_fit_is_the_penalised_logistic_regression_newton_finds() -> None:
     x = rng.normal(size=(800, 5)) * [1, 2, 0.5, 1, 3]
     y = rng.random(800) < 1 / (1 + np.exp(-(x @ [1.0, -0.5, 2.0, 0.0, 0.3] - 1.0)))
     for c in (0.05, 10.0):
-        np.testing.assert_allclose(logistic_regression(x, y, c=c), _newton(x, y, c), atol=1e-6)
+        np.testing.assert_allclose(
+            logistic(x, y, c, tol=1e-10, ftol=1e-12, max_iter=1000)[0], _newton(x, y, c), atol=1e-6
+        )
 
 
 def test_the_ceilings_logit_is_newtons_fit_on_the_standardised_rows(fitted: Fitted) -> None:
@@ -87,9 +88,18 @@ def test_the_ceilings_logit_is_newtons_fit_on_the_standardised_rows(fitted: Fitt
     x, y = _decision_rows(ds, ds.split(0, "train"), fitted.origin, fitted.model, np.array([0]), 16)
     x = x.astype(np.float64)
     mean, std = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
-    theta = _newton((x - mean) / std, y, 0.05)
-    expected = (x - mean) / std @ theta[:-1] + theta[-1]
-    np.testing.assert_allclose(x @ now.weights[0] + now.bias, expected, atol=1e-3)
+    z = (x - mean) / std
+    theta = _newton(z, y, 0.05)
+    expected = z @ theta[:-1] + theta[-1]
+    ours = np.r_[now.weights[0] * std, now.bias + now.weights[0] @ mean]  # back on the standardised rows
+
+    def objective(t: np.ndarray) -> float:
+        s = z @ t[:-1] + t[-1]
+        return float((np.logaddexp(0.0, s) - y * s).sum() + t[:-1] @ t[:-1] / (2 * 0.05))
+
+    # the optimum to the precision of its float32 products (the fit does not copy the rows to float64)
+    assert objective(ours) - objective(theta) <= 1e-7 * objective(theta)
+    np.testing.assert_allclose(x @ now.weights[0] + now.bias, expected, atol=5e-3)
     assert now.lags == (0,) and fitted.memory.lags == (0, 40, 80, 120, 160)
     assert now.logit_threshold == 0.0 and now.refractory == 200  # P > 0.5, 5 s
 

@@ -81,6 +81,18 @@ class Decision:
         return dataclasses.asdict(self) | {name: getattr(self, name) for name in fields}
 
 
+_DRAWS = 256
+"""uniforms drawn at once per stream (a generator's block of n draws is its next n single draws)"""
+
+
+_PCM_SCALE = np.float32(1.0 / 32768.0)
+
+
+def _from_pcm(pcm: bytes | bytearray | memoryview) -> np.ndarray:
+    """16-bit little-endian PCM as float32 in [-1, 1), as :meth:`Stream.hear` scales it."""
+    return np.asarray(np.multiply(np.frombuffer(pcm, "<i2"), _PCM_SCALE, dtype=np.float32))  # exact: a power of 2
+
+
 def _margin(threshold: float) -> float:
     """The advantage Q(k) - Q(none) a kind must exceed: sigmoid(A) > threshold, so 0 at 0.5 (greedy)."""
     if threshold <= 0:
@@ -130,7 +142,9 @@ class Stream:
         if self._resampler is not None:
             self._resampler.clear()
         self._pending = np.zeros(0, np.float32)
+        self._pcm = bytearray()  # PCM bytes of an unfinished step (hear_pcm)
         self._rng = np.random.default_rng(self.seed)
+        self._draws: list[float] = []  # drawn ahead in blocks: the same numbers as one draw a step
         self._state = GATE_START
         self._code = 0  # the code acted at the last step
         self.steps = 0
@@ -151,31 +165,58 @@ class Stream:
             check_finite(x, sample_rate=self.input_rate, where="stream")
         if self._resampler is not None:
             x = self._resampler.resample_chunk(x)
+        if self._pcm:  # the rest of an unfinished step that hear_pcm kept
+            x = np.concatenate([_from_pcm(self._pcm), x])
+            self._pcm.clear()
         buf = np.concatenate([self._pending, x]) if self._pending.size else x
         k = len(buf) // self.hop
         self._pending = buf[k * self.hop :].copy()
         return buf[: k * self.hop].reshape(k, self.hop)
 
+    def hear_pcm(self, data: bytes) -> np.ndarray:
+        """:meth:`hear` for 16-bit little-endian PCM bytes, as a server receives them: the same steps,
+        with the bytes of an unfinished step kept as they came (no array made for a frame that
+        completes none)."""
+        if self._resampler is not None or self._pending.size:
+            return self.hear(np.frombuffer(data, "<i2"))
+        pcm = self._pcm
+        pcm += data
+        k = len(pcm) // (2 * self.hop)
+        if not k:
+            return np.zeros((0, self.hop), np.float32)
+        whole = _from_pcm(memoryview(pcm)[: 2 * k * self.hop])
+        del pcm[: 2 * k * self.hop]
+        return whole.reshape(k, self.hop)
+
     def act(self, q: np.ndarray | None) -> Decision:
         """The decision of the next step, given its Q-values (None: no state yet): one step of the gate,
         :func:`backchannel.actions.gate_step`, with one uniform drawn."""
-        values = self._none if q is None else np.asarray(q, np.float64).tolist()
-        taken = self._code
-        self._state, choice, code = gate_step(
-            self._state, taken, values, self.speaking, self._margin, self._rng.random(), *self._gate
-        )
-        decision = Decision(
-            step=self.steps,
-            time_s=(self.steps + 1) * self.step_s,
-            action=self.names[code],
-            kind_onset=self.names[code] if code and code != taken else None,
-            choice=self.names[choice],
-            q=dict(zip(self.names, values)),  # noqa: B905 (the widths are checked when the model loads)
+        step, time_s, code, onset, choice, values = self.step(q)
+        names = self.names
+        return Decision(
+            step=step,
+            time_s=time_s,
+            action=names[code],
+            kind_onset=names[code] if onset else None,
+            choice=names[choice],
+            q=dict(zip(names, values)),  # noqa: B905 (the widths are checked when the model loads)
             speaking=self.speaking,
         )
+
+    def step(self, q: np.ndarray | None) -> tuple[int, float, int, bool, int, list[float]]:
+        """:meth:`act` as plain values, for a server that formats them itself: (the step, its stream time,
+        the action's code, whether its bout starts here, the chosen code, the Q-values as floats)."""
+        values = self._none if q is None else np.asarray(q).tolist()
+        taken = self._code
+        if not self._draws:
+            self._draws = self._rng.random(_DRAWS).tolist()[::-1]
+        self._state, choice, code = gate_step(
+            self._state, taken, values, self.speaking, self._margin, self._draws.pop(), *self._gate
+        )
         self._code = code
+        step = self.steps
         self.steps += 1
-        return decision
+        return step, (step + 1) * self.step_s, code, bool(code and code != taken), choice, values
 
 
 def _actions(model: AgentModel, min_gap_s: float | None) -> ActionModel:

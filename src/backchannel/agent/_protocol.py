@@ -51,7 +51,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from backchannel.actions import ActionModel
-from backchannel.agent._agent import Decision, Stream, _actions, _threshold
+from backchannel.agent._agent import Stream, _actions, _threshold
 from backchannel.agent._model import AgentModel
 from backchannel.errors import BackchannelError, ParameterError
 from backchannel.features import BatchStreamingExtractor, frame_feature_names
@@ -317,24 +317,28 @@ class _Close(Exception):
 
 
 def _decision_message(
-    d: Decision, compute_ms: float, features: dict[str, float] | None, names: tuple[str, ...] = ("none", "laugh")
+    step: tuple[int, float, int, bool, int, list[float]],
+    compute_ms: float,
+    features: dict[str, float] | None,
+    names: tuple[str, ...] = ("none", "laugh"),
 ) -> str:
-    """The ``decision`` message as JSON text, written directly (the server sends 40 a second per session).
+    """The ``decision`` message of one :meth:`Stream.step` as JSON text, written directly (the server
+    sends 40 a second per session).
 
     ``action`` is the kind performed (``"none"``, ``"laugh"``, ...), ``onset`` whether its bout starts
     here, ``chosen`` whether the policy chose to act, ``q`` an object over ``names``. A model of several
     kinds also says which kind it chose (``choice``); a laugh-only model's message is as it always was.
     """
-    values = [d.q[n] for n in names]
+    index, time_s, code, onset, choice, values = step
     if all(math.isfinite(v) for v in values):
         q = "{" + ", ".join(f'"{n}": {round(v, 6)!r}' for n, v in zip(names, values, strict=True)) + "}"
     else:
         q = "null"
-    choice = "" if len(names) == 2 else f', "choice": "{d.choice}"'
+    chose = "" if len(names) == 2 else f', "choice": "{names[choice]}"'
     text = (
-        f'{{"type": "decision", "step": {d.step}, "t_ms": {int(round(d.time_s * 1000))}, '
-        f'"action": "{d.action}", "onset": {"false" if d.kind_onset is None else "true"}, '
-        f'"chosen": {"false" if d.choice == "none" else "true"}{choice}, "q": {q}, '
+        f'{{"type": "decision", "step": {index}, "t_ms": {int(round(time_s * 1000))}, '
+        f'"action": "{names[code]}", "onset": {"true" if onset else "false"}, '
+        f'"chosen": {"true" if choice else "false"}{chose}, "q": {q}, '
         f'"compute_ms": {round(compute_ms, 4)!r}'
     )
     if features is not None:
@@ -439,7 +443,8 @@ class _Session:
         self.started = time.perf_counter()
         self.received = self.started
         """when the last frame arrived (its last sample completes the steps it decides)"""
-        self.last_action = "none"
+        self.last_code = 0
+        """the action code of the last step decided (0: none)"""
 
     def close(self) -> None:
         self.batcher.give_back(self.row)
@@ -456,22 +461,23 @@ class _Session:
             )
         if len(data) > self.max_bytes:
             raise _Close("frame_too_large", f"a frame of {len(data)} bytes: at most {self.max_bytes}", 1003)
-        pcm = np.frombuffer(data, dtype="<i2")
-        self.samples += len(pcm)
+        self.samples += len(data) // 2
         self.frames += 1
-        return self.stream.hear(pcm)
+        return self.stream.hear_pcm(data)
 
     def decide(self, qs: list[np.ndarray | None], frames: np.ndarray) -> list[str]:
         """The decisions of the steps the last frame completed, given their Q-values: the messages to send."""
-        decisions = [self.stream.act(q) for q in qs]
+        steps = [self.stream.step(q) for q in qs]
         compute = (time.perf_counter() - self.received) * 1000
         out = []
-        for i, d in enumerate(decisions):
-            if self.emit == "all" or d.action != self.last_action:
+        every = self.emit == "all"
+        for i, step in enumerate(steps):
+            code = step[2]
+            if every or code != self.last_code:
                 shown = {n: round(float(frames[i, j]), 4) for n, j in self.features} if self.features else None
-                out.append(_decision_message(d, compute, shown, self.names))
-            self.last_action = d.action
-        self.decisions += len(decisions)
+                out.append(_decision_message(step, compute, shown, self.names))
+            self.last_code = code
+        self.decisions += len(steps)
         return out
 
     def hold_s(self) -> float:

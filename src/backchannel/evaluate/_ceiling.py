@@ -26,9 +26,10 @@ from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
 from backchannel.evaluate._truth import SimulatedOrigin, opportunity_open
 from backchannel.learn import auc as roc_auc
+from backchannel.learn import logistic
 from backchannel.sim import BoutPolicy, PolicyView, SimPolicy
 
-__all__ = ["Ceiling", "CeilingPolicy", "CeilingReference", "ceiling_references", "fit_ceilings", "logistic_regression"]
+__all__ = ["Ceiling", "CeilingPolicy", "CeilingReference", "ceiling_references", "fit_ceilings"]
 
 _NO_STATE = -np.inf  # the logit of a row that has heard no state yet
 
@@ -134,27 +135,6 @@ class CeilingPolicy(BoutPolicy):
         return self.model.target_onset(np.where(go, c.code, 0))
 
 
-def logistic_regression(x: np.ndarray, y: np.ndarray, *, c: float = 0.05) -> np.ndarray:
-    """(D + 1,) coefficients, intercept last, minimising sum log-loss + ||w||^2 / (2 c) (intercept free).
-
-    L-BFGS; its products in the precision of ``x`` (float32 rows, however many, are not copied).
-    """
-    from scipy.optimize import minimize
-
-    n, d = x.shape
-    target = np.asarray(y, np.float64)
-
-    def loss(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        w = theta[:d]
-        z = np.asarray(x @ w.astype(x.dtype), np.float64) + theta[d]
-        r = 1.0 / (1.0 + np.exp(-z)) - target
-        grad = np.r_[np.asarray(r.astype(x.dtype) @ x, np.float64) + w / c, r.sum()]
-        return (float((np.logaddexp(0.0, z) - target * z).sum()) + float(w @ w) / (2 * c)) / n, grad / n
-
-    options = {"maxiter": 1000, "ftol": 1e-12, "gtol": 1e-10}
-    return np.asarray(minimize(loss, np.zeros(d + 1), jac=True, method="L-BFGS-B", options=options).x)
-
-
 def _decision_rows(
     ds: Dataset,
     trajectories: Sequence[Trajectory],
@@ -209,7 +189,7 @@ def fit_ceilings(
     d = ds.states.shape[1]
     out = []
     for name, width in (("ceiling-now", 1), ("ceiling-memory", len(lags))):
-        theta = logistic_regression(x[:, : width * d], y, c=c)
+        theta = logistic(x[:, : width * d], y, c, tol=1e-10, ftol=1e-12, max_iter=1000)[0]
         w = theta[:-1] / std[: width * d]
         bias = float(theta[-1] - w @ mean[: width * d])
         auc = roc_auc(test_y, test_x[:, : width * d].astype(np.float64) @ w + bias) if len(test_y) else float("nan")

@@ -4,7 +4,7 @@ stacked as one), checkpoints."""
 from backchannel.learn._checkpoint import load_network, save_network
 from backchannel.learn._losses import LEARNERS, LearnerConfig, Losses, q_loss, supervised_loss, td_target
 from backchannel.learn._networks import NETWORKS, NetworkConfig, QNetwork, make_network
-from backchannel.learn._onestep import auc
+from backchannel.learn._onestep import auc, logistic
 from backchannel.learn._policy import (
     DEFAULT_FRACTIONS,
     Choice,
@@ -30,6 +30,7 @@ from backchannel.learn._train import (
 
 __all__ = [
     "auc",
+    "logistic",
     "METRICS",
     "DEFAULT_FRACTIONS",
     "Choice",

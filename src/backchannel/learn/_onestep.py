@@ -141,7 +141,8 @@ def ridge(z: np.ndarray, y: np.ndarray, lam: float, chunk: int = 20_000) -> np.n
 
 
 def _linear(coef: np.ndarray, z: np.ndarray) -> np.ndarray:
-    return np.asarray(z @ coef[:-1].astype(np.float32) + coef[-1], np.float64)
+    """z @ w + b in float64, the product in the precision of ``z`` (float32 rows, however many, not copied)."""
+    return np.asarray(z @ coef[:-1].astype(z.dtype) + coef[-1], np.float64)
 
 
 def grouped_lambda(z: np.ndarray, y: np.ndarray, group: np.ndarray, lams: Sequence[float]) -> float:
@@ -158,10 +159,13 @@ def grouped_lambda(z: np.ndarray, y: np.ndarray, group: np.ndarray, lams: Sequen
     return float(lams[int(np.argmin(errors))])
 
 
-def logistic(z: np.ndarray, y: np.ndarray, c: float, *, tol: float = 1e-6, max_iter: int = 500) -> np.ndarray:
+def logistic(
+    z: np.ndarray, y: np.ndarray, c: float, *, tol: float = 1e-6, max_iter: int = 500, ftol: float | None = None
+) -> np.ndarray:
     """L2 logistic regression of the codes ``y`` (0: none, the reference; 1..K; bool: K = 1) on ``z``:
-    min 1/2 |W|^2 + c * sum log-loss (intercepts free) by L-BFGS. (K, D + 1): each kind's weights, then its
-    intercept, its logit against none; with one kind the binary regression."""
+    min 1/2 |W|^2 + c * sum log-loss (intercepts free) by L-BFGS (``tol``: its gtol, ``ftol`` its ftol),
+    the products in the precision of ``z``. (K, D + 1): each kind's weights, then its intercept, its logit
+    against none; with one kind the binary regression (the ceilings' classifier too)."""
     from scipy.optimize import minimize
 
     codes = np.asarray(y, np.int64)
@@ -172,7 +176,7 @@ def logistic(z: np.ndarray, y: np.ndarray, c: float, *, tol: float = 1e-6, max_i
         w = theta.reshape(k, d + 1)
         s = np.stack([_linear(row, z) for row in w], axis=1)  # (N, K) logits against none
         lse = np.logaddexp(0.0, s[:, 0]) if k == 1 else np.logaddexp(0.0, _logsumexp(s))
-        residual = (np.exp(s - lse[:, None]) - onehot).astype(np.float32)
+        residual = (np.exp(s - lse[:, None]) - onehot).astype(z.dtype)
         grad = np.concatenate([np.asarray(residual.T @ z, np.float64), residual.sum(0, dtype=np.float64)[:, None]], 1)
         grad = grad * c
         grad[:, :-1] += w[:, :-1]
@@ -182,7 +186,8 @@ def logistic(z: np.ndarray, y: np.ndarray, c: float, *, tol: float = 1e-6, max_i
     start = np.zeros((k, d + 1))
     none = max(float(np.mean(codes == 0)), 1e-6)
     start[:, -1] = np.log(np.clip(onehot.mean(axis=0), 1e-6, 1.0) / none)
-    result = minimize(loss, start.ravel(), jac=True, method="L-BFGS-B", options={"maxiter": max_iter, "gtol": tol})
+    options = {"maxiter": max_iter, "gtol": tol} | ({} if ftol is None else {"ftol": ftol})
+    result = minimize(loss, start.ravel(), jac=True, method="L-BFGS-B", options=options)
     return np.asarray(result.x).reshape(k, d + 1)
 
 
