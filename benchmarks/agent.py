@@ -5,13 +5,15 @@
    streaming extractor alone: median and p99 per step.
 2. **The servers** (``agent serve`` in its own process, loopback), side by side in one run: ONNX Runtime
    and PyTorch, one worker and two (``--servers``), one after the other on the same speech. For each, N
-   streams sent at real-time pace in 20 ms frames by one load process (uvloop), N ramped up. Per N: the
+   streams sent at real-time pace in 20 ms frames by one load process (uvloop; picows clients driven by
+   one 1 ms ticker, so that the generator costs far less than the server), N ramped up. Per N: the
    decision latency as the issue defines it, measured by the server (the frame holding a step's last
    sample received → its decision sent; the histograms of every worker's ``/metrics``, summed) and as
    the client sees it (that frame sent → the decision received: it includes the load generator's own
    scheduling on the shared cores); the steps dropped (decisions missing at the end); how far the load
    generator fell behind real-time pace (if it did, the load was lighter than N streams); the server's
-   resident memory per session. The largest N with a server p99 <= 10 ms and nothing dropped is the
+   CPU per stream and the load generator's own CPU; the rows per network batch; the server's resident
+   memory per session. The largest N with a server p99 <= 10 ms and nothing dropped is the
    figure of the issue.
 3. **Fair shares** (``--fair 20,4``): on each server, 20 real-time streams alone, then beside 4
    free-paced clients that send 200 ms frames as fast as the server takes them and read every answer.
@@ -246,7 +248,9 @@ def scrape(port: int, workers: int) -> np.ndarray:
     import urllib.request
 
     seen: dict[str, np.ndarray] = {}
-    for _ in range(200 * workers):
+    for attempt in range(200 * workers):
+        if attempt:  # workers share one listening socket: the same idle one may win every accept, so vary when
+            time.sleep(0.001 * (attempt % 7))
         text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=30).read().decode()
         lines = text.splitlines()
         pid = next(line.split()[1] for line in lines if line.startswith("backchannel_worker_pid"))
