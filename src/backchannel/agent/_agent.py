@@ -20,6 +20,7 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import soxr
@@ -79,6 +80,22 @@ class Decision:
     def to_dict(self) -> dict[str, object]:
         fields = ("laughing", "onset", "chosen", "q_silent", "q_laugh")
         return dataclasses.asdict(self) | {name: getattr(self, name) for name in fields}
+
+
+class StepDecision(NamedTuple):
+    """One step's decision as plain values (:meth:`Stream.step`): what a server formats without a
+    :class:`Decision` record."""
+
+    step: int
+    time_s: float
+    code: int
+    """the action performed (0: none, else the kind's index in the names)"""
+    onset: bool
+    """its bout starts at this step"""
+    choice: int
+    """the code the policy chose among the ready kinds (0: none)"""
+    q: list[float]
+    """Q(s, a) per action, NaN before the first state"""
 
 
 _DRAWS = 256
@@ -191,21 +208,19 @@ class Stream:
     def act(self, q: np.ndarray | None) -> Decision:
         """The decision of the next step, given its Q-values (None: no state yet): one step of the gate,
         :func:`backchannel.actions.gate_step`, with one uniform drawn."""
-        step, time_s, code, onset, choice, values = self.step(q)
-        names = self.names
+        d, names = self.step(q), self.names
         return Decision(
-            step=step,
-            time_s=time_s,
-            action=names[code],
-            kind_onset=names[code] if onset else None,
-            choice=names[choice],
-            q=dict(zip(names, values)),  # noqa: B905 (the widths are checked when the model loads)
+            step=d.step,
+            time_s=d.time_s,
+            action=names[d.code],
+            kind_onset=names[d.code] if d.onset else None,
+            choice=names[d.choice],
+            q=dict(zip(names, d.q)),  # noqa: B905 (the widths are checked when the model loads)
             speaking=self.speaking,
         )
 
-    def step(self, q: np.ndarray | None) -> tuple[int, float, int, bool, int, list[float]]:
-        """:meth:`act` as plain values, for a server that formats them itself: (the step, its stream time,
-        the action's code, whether its bout starts here, the chosen code, the Q-values as floats)."""
+    def step(self, q: np.ndarray | None) -> StepDecision:
+        """:meth:`act` as plain values, for a server that formats them itself."""
         values = self._none if q is None else np.asarray(q).tolist()
         taken = self._code
         if not self._draws:
@@ -216,7 +231,7 @@ class Stream:
         self._code = code
         step = self.steps
         self.steps += 1
-        return step, (step + 1) * self.step_s, code, bool(code and code != taken), choice, values
+        return StepDecision(step, (step + 1) * self.step_s, code, bool(code and code != taken), choice, values)
 
 
 def _actions(model: AgentModel, min_gap_s: float | None) -> ActionModel:

@@ -51,7 +51,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from backchannel.actions import ActionModel
-from backchannel.agent._agent import Stream, _actions, _threshold
+from backchannel.agent._agent import StepDecision, Stream, _actions, _threshold
 from backchannel.agent._model import AgentModel
 from backchannel.errors import BackchannelError, ParameterError
 from backchannel.features import BatchStreamingExtractor, frame_feature_names
@@ -317,7 +317,7 @@ class _Close(Exception):
 
 
 def _decision_message(
-    step: tuple[int, float, int, bool, int, list[float]],
+    d: StepDecision,
     compute_ms: float,
     features: dict[str, float] | None,
     names: tuple[str, ...] = ("none", "laugh"),
@@ -329,16 +329,15 @@ def _decision_message(
     here, ``chosen`` whether the policy chose to act, ``q`` an object over ``names``. A model of several
     kinds also says which kind it chose (``choice``); a laugh-only model's message is as it always was.
     """
-    index, time_s, code, onset, choice, values = step
-    if all(math.isfinite(v) for v in values):
-        q = "{" + ", ".join(f'"{n}": {round(v, 6)!r}' for n, v in zip(names, values, strict=True)) + "}"
+    if all(math.isfinite(v) for v in d.q):
+        q = "{" + ", ".join(f'"{n}": {round(v, 6)!r}' for n, v in zip(names, d.q, strict=True)) + "}"
     else:
         q = "null"
-    chose = "" if len(names) == 2 else f', "choice": "{names[choice]}"'
+    choice = "" if len(names) == 2 else f', "choice": "{names[d.choice]}"'
     text = (
-        f'{{"type": "decision", "step": {index}, "t_ms": {int(round(time_s * 1000))}, '
-        f'"action": "{names[code]}", "onset": {"true" if onset else "false"}, '
-        f'"chosen": {"true" if choice else "false"}{chose}, "q": {q}, '
+        f'{{"type": "decision", "step": {d.step}, "t_ms": {int(round(d.time_s * 1000))}, '
+        f'"action": "{names[d.code]}", "onset": {"true" if d.onset else "false"}, '
+        f'"chosen": {"true" if d.choice else "false"}{choice}, "q": {q}, '
         f'"compute_ms": {round(compute_ms, 4)!r}'
     )
     if features is not None:
@@ -472,11 +471,10 @@ class _Session:
         out = []
         every = self.emit == "all"
         for i, step in enumerate(steps):
-            code = step[2]
-            if every or code != self.last_code:
+            if every or step.code != self.last_code:
                 shown = {n: round(float(frames[i, j]), 4) for n, j in self.features} if self.features else None
                 out.append(_decision_message(step, compute, shown, self.names))
-            self.last_code = code
+            self.last_code = step.code
         self.decisions += len(steps)
         return out
 
