@@ -1,4 +1,5 @@
-"""The history network streams as it runs in batch, and the onestep fit's regressions equal plain references."""
+"""The history and leaky networks stream as they run in batch, and the onestep fit's regressions equal plain
+references."""
 
 from __future__ import annotations
 
@@ -9,17 +10,17 @@ import pytest
 import torch
 
 from backchannel.learn import NetworkConfig, QNetwork
-from backchannel.learn._networks import HISTORY_LAGS
+from backchannel.learn._networks import HISTORY_LAGS, LEAKY_TIMES_S
 from backchannel.learn._onestep import auc, logistic, ridge
 from backchannel.learn._step import NetworkStep
 
 INPUTS = 7  # few inputs keep the register small; the lags are the real ones
 
 
-@pytest.fixture(scope="module")
-def net() -> QNetwork:
+@pytest.fixture(scope="module", params=["history", "leaky"])
+def net(request: pytest.FixtureRequest) -> QNetwork:
     torch.manual_seed(0)
-    net = QNetwork(NetworkConfig(kind="history", inputs=INPUTS)).eval()
+    net = QNetwork(NetworkConfig(kind=request.param, inputs=INPUTS)).eval()
     rng = np.random.default_rng(1)
     net.set_normalization(torch.from_numpy(rng.normal(size=INPUTS)), torch.from_numpy(rng.uniform(0.5, 2, INPUTS)))
     return net
@@ -30,12 +31,23 @@ def sequences(n: int, length: int, seed: int = 2) -> np.ndarray:
 
 
 def reference(net: QNetwork, x: np.ndarray) -> np.ndarray:
-    """Q by the definition: at step p the normalised inputs max(p - lag, 0) back, through the linear layer."""
-    z = (x - net.mean.numpy()) / net.std.numpy()
+    """Q by the definition, through the linear layer: for the history network the normalised inputs
+    max(p - lag, 0) back at step p; for the leaky one the input a step back and, a step back, each
+    integrator m_p = a m_(p-1) + (1 - a) z_p from m_(-1) = z_0 (a = exp(-25 ms / tau)), by a loop in float64."""
+    z = ((x - net.mean.numpy()) / net.std.numpy()).astype(np.float64)
     w, b = net.body.weight.detach().numpy().astype(np.float64), net.body.bias.detach().numpy()
     p = np.arange(x.shape[1])
-    lagged = np.concatenate([z[:, np.maximum(p - lag, 0)] for lag in HISTORY_LAGS], axis=2)
-    return np.asarray(lagged @ w.T + b)
+    if net.config.kind == "history":
+        lagged = np.concatenate([z[:, np.maximum(p - lag, 0)] for lag in HISTORY_LAGS], axis=2)
+        return np.asarray(lagged @ w.T + b)
+    blocks = [z[:, np.maximum(p - 1, 0)]]
+    for tau in LEAKY_TIMES_S:
+        a, m, means = np.exp(-0.025 / tau), z[:, 0].copy(), np.zeros_like(z)
+        for step in range(z.shape[1]):
+            means[:, step] = m  # through the step before (the first step: z_0)
+            m = a * m + (1 - a) * z[:, step]
+        blocks.append(means)
+    return np.asarray(np.concatenate(blocks, axis=2) @ w.T + b)
 
 
 def forward(net: QNetwork, x: np.ndarray, state: object = None) -> tuple[np.ndarray, object]:
@@ -52,7 +64,10 @@ def test_the_forward_is_the_lagged_linear_map_and_never_hears_the_current_step(n
     changed = x.copy()
     changed[:, 250] += 5.0  # only steps 251, 291, ... may move
     moved = np.abs(forward(net, changed)[0] - q).max(axis=(0, 2)) > 1e-6
-    assert set(np.flatnonzero(moved)) == {250 + lag for lag in HISTORY_LAGS}
+    if net.config.kind == "history":
+        assert set(np.flatnonzero(moved)) == {250 + lag for lag in HISTORY_LAGS}
+    else:  # every later step, through the integrators' memory
+        assert set(np.flatnonzero(moved)) == set(range(251, 450))
 
 
 def test_chunks_with_the_state_carried_equal_the_whole_sequence(net: QNetwork) -> None:
@@ -84,7 +99,7 @@ def test_agent_backends_carry_each_streams_register(net: QNetwork, tmp_path) -> 
     x = sequences(3, 200)
     whole, _ = forward(net, x)
     torch_side = TorchBackend(net)
-    path = tmp_path / "history.onnx"
+    path = tmp_path / f"{net.config.kind}.onnx"
     args = (torch.zeros(1, 2, INPUTS), *torch_side.zero_state(1))
     axes = {"x": {0: "batch", 1: "time"}, "q": {0: "batch", 1: "time"}}
     axes |= {k: {1: "batch"} for k in ("h0", "c0", "h1", "c1")}

@@ -1,9 +1,10 @@
-"""`train --model history --learner onestep` end to end on a dataset with a planted cue: the fit finds the cue
-a second back from the reward, and its RUN is evaluated, stepped, exported and served like any other run."""
+"""`train --model history|leaky --learner onestep` end to end on a dataset with a planted cue: the fit finds the
+cue a second back from the reward, and its RUN is evaluated, stepped, exported and served like any other run."""
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -53,10 +54,10 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return dataset_from_arrays(tmp_path_factory.mktemp("onestep") / "d", trajectories, features=FeatureConfig())
 
 
-@pytest.fixture(scope="module")
-def run(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("onestep-run") / "run"
-    args = ["train", str(dataset), "--model", "history", "--learner", "onestep", "--out", str(out)]
+@pytest.fixture(scope="module", params=["history", "leaky"])
+def run(dataset: Path, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest) -> Path:
+    out = tmp_path_factory.mktemp(f"onestep-{request.param}") / "run"
+    args = ["train", str(dataset), "--model", request.param, "--learner", "onestep", "--out", str(out)]
     result = CliRunner().invoke(cli, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output
     return out
@@ -68,8 +69,30 @@ def test_the_fit_hears_the_cue_a_second_back_and_records_what_it_measured(run: P
     assert json.loads((run / "status.json").read_text())["status"] == "finished"
     weight = load_policy(run).body.weight.detach().numpy()  # type: ignore[union-attr]
     assert np.all(weight[0] == 0)  # Q(none) = 0: the advantage is the score
-    per_lag = np.abs(weight[1].reshape(len(HISTORY_LAGS), INPUTS))
-    assert np.unravel_index(per_lag.argmax(), per_lag.shape) == (1, CUE)  # 41 steps back, the cue's column
+    per_input = np.abs(weight[1].reshape(-1, INPUTS))
+    block, column = np.unravel_index(per_input.argmax(), per_input.shape)
+    if _network(run) == "history":
+        assert (block, column) == (1, CUE)  # 41 steps back, the cue's column
+    else:  # the cue ended 2-41 steps before the window's rows: some integrator holds it, not the step before
+        assert column == CUE and block >= 1
+
+
+def _network(run: Path) -> str:
+    return str(json.loads((run / "config.json").read_text())["model"])
+
+
+def test_the_fits_inputs_are_what_the_network_computes_over_a_dialog(run: Path, dataset: Path) -> None:
+    from backchannel.learn import q_values
+    from backchannel.learn._onestep import decision_inputs
+
+    ds, net = Dataset(dataset), load_policy(run)
+    mean, std = (np.asarray(v, np.float32) for v in ds.normalization(0))
+    for t in ds.split(0, "test")[:2]:
+        idx = np.arange(1, t.length, 97)
+        z = (np.asarray(ds.states[t.rows], np.float32) - mean) / np.maximum(std, 1e-6)
+        with torch.no_grad():
+            fitted = net.body(torch.from_numpy(decision_inputs(z, idx, _network(run), t.step_s))).numpy()
+        assert np.abs(fitted - q_values(net, ds, [t])[idx]).max() < 1e-4
 
 
 def test_greedy_acts_at_the_share_of_the_fitted_ready_rows(run: Path, dataset: Path) -> None:
@@ -79,7 +102,7 @@ def test_greedy_acts_at_the_share_of_the_fitted_ready_rows(run: Path, dataset: P
     ds, split = Dataset(dataset), Dataset(dataset).split(0, "train")
     model = ActionModel.fit(np.asarray(ds.actions[Dataset.rows(split)]), np.array([t.length for t in split]))
     mean, std = (np.asarray(v, np.float32) for v in ds.normalization(0))
-    rows = ready_rows(ds, split, model, mean, std, OnestepConfig(), np.random.default_rng(0))  # the fit's rows
+    rows = ready_rows(ds, split, model, mean, std, OnestepConfig(), np.random.default_rng(0), _network(run))
     with torch.no_grad():
         q = load_policy(run).body(torch.from_numpy(rows.z)).numpy()  # type: ignore[operator]
     share = json.loads((run / "fit.json").read_text())["config"]["share"]
@@ -122,11 +145,12 @@ def test_evaluate_and_export_take_the_run(run: Path, dataset: Path, tmp_path: Pa
     assert np.abs(stepped - batch).max() < 1e-4
 
 
-def test_the_history_model_and_the_onestep_learner_go_together() -> None:
-    with pytest.raises(ParameterError, match="--model history --learner onestep"):
+def test_the_history_or_leaky_model_and_the_onestep_learner_go_together() -> None:
+    with pytest.raises(ParameterError, match=re.escape("--model history|leaky --learner onestep")):
         TrainConfig(model="mlp", learner=LearnerConfig(kind="onestep"))
-    with pytest.raises(ParameterError, match="--model history --learner onestep"):
-        TrainConfig(model="history")
+    for model in ("history", "leaky"):
+        with pytest.raises(ParameterError, match=re.escape("--model history|leaky --learner onestep")):
+            TrainConfig(model=model)
 
 
 def _silences(laughing: np.ndarray) -> np.ndarray:

@@ -19,9 +19,9 @@ __all__ = ["TrainConfig"]
 class TrainConfig:
     """One training run: the model, the learner, the fold and the budget."""
 
-    model: Literal["linear", "mlp", "fc-lstm", "lstm2", "supervised", "history"] = "mlp"
-    """a Q-network, or the supervised baseline (the MLP with softmax and cross-entropy), or the history
-    network the onestep learner fits (the two go together)"""
+    model: Literal["linear", "mlp", "fc-lstm", "lstm2", "supervised", "history", "leaky"] = "mlp"
+    """a Q-network, or the supervised baseline (the MLP with softmax and cross-entropy), or the history or
+    leaky network the onestep learner fits (those two and that learner go together)"""
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     fold: int = 0
     """the dataset's fold: trains on its training split, its test split gives the test metrics"""
@@ -58,14 +58,14 @@ class TrainConfig:
     and discount accumulate over its length; feed-forward networks, trained alone: docs/kinds.md)"""
 
     def __post_init__(self) -> None:
-        if self.model not in ("linear", "mlp", "fc-lstm", "lstm2", "supervised", "history"):
+        if self.model not in ("linear", "mlp", "fc-lstm", "lstm2", "supervised", "history", "leaky"):
             raise ParameterError(
-                f"TrainConfig.model={self.model!r} must be linear|mlp|fc-lstm|lstm2|supervised|history"
+                f"TrainConfig.model={self.model!r} must be linear|mlp|fc-lstm|lstm2|supervised|history|leaky"
             )
-        if (self.model == "history") != (self.learner.kind == "onestep"):
+        if (self.model in ("history", "leaky")) != (self.learner.kind == "onestep"):
             raise ParameterError(
                 f"TrainConfig: model={self.model!r} with learner {self.learner.kind!r}: the onestep learner "
-                "fits the history model and nothing else fits it (--model history --learner onestep)"
+                "fits the history or leaky model and nothing else fits them (--model history|leaky --learner onestep)"
             )
         for name in ("samples", "batch", "sequences", "seq_len", "target_update", "eval_every", "eval_rows"):
             if getattr(self, name) < 1:

@@ -1,4 +1,4 @@
-"""The Q-networks of docs/design.md: Linear, MLP 209-100-25-2, FC-LSTM and LSTM-2, and the history net.
+"""The Q-networks of docs/design.md: Linear, MLP 209-100-25-2, FC-LSTM and LSTM-2, the history and leaky nets.
 
 Every network normalises its raw input with the fold's training-split statistics, held as buffers,
 so a saved model takes raw states. Feed-forward networks map (..., 209) to (..., 2); recurrent ones
@@ -10,6 +10,13 @@ dataset row's state already hears the step's own action). Its state, batch on ax
 is a shift register of the last :data:`HISTORY_DEPTH` normalised inputs (1, B, depth, inputs) and a
 flag (1, B, 1) that a stream has begun; a stream's first input fills the register, so a lag
 further back than the stream reaches reads its first state.
+
+The *leaky* network (also fitted by ``learn/_onestep.py``) is a linear recurrent network: a bank of
+leaky integrators, one per time constant of :data:`LEAKY_TIMES_S`, m_t = a m_{t-1} + (1 - a) z_t with
+a = exp(-step / tau) (a diagonal linear recurrence, as in state-space and reservoir models), and a
+linear read-out of the input one step back and of each integrator one step back. Its memory is its
+own state over the whole dialog, not a window. Its state is a register (1, B, 1 + taus, inputs): the
+input one step back, then the integrators; and the flag. A stream's first input fills the register.
 """
 
 from __future__ import annotations
@@ -22,12 +29,25 @@ from torch import nn
 
 from backchannel.errors import ParameterError
 
-__all__ = ["HISTORY_DEPTH", "HISTORY_LAGS", "NETWORKS", "NetworkConfig", "QNetwork", "make_network"]
+__all__ = [
+    "HISTORY_DEPTH",
+    "HISTORY_LAGS",
+    "LEAKY_TIMES_S",
+    "NETWORKS",
+    "NetworkConfig",
+    "QNetwork",
+    "leaky_decays",
+    "make_network",
+]
 
-NETWORKS = ("linear", "mlp", "fc-lstm", "lstm2", "history")
+NETWORKS = ("linear", "mlp", "fc-lstm", "lstm2", "history", "leaky")
 HISTORY_LAGS = (1, 41, 81, 121, 161)
 """the history network's inputs, in steps back: the step before and 1, 2, 3, 4 s (40 steps) before it"""
 HISTORY_DEPTH = HISTORY_LAGS[-1]
+LEAKY_TIMES_S = (0.5, 1.0, 2.0, 4.0)
+"""the leaky network's time constants, in seconds"""
+_CHUNK = 64
+"""steps a leaky network integrates with one matrix product"""
 State = tuple[torch.Tensor, torch.Tensor]
 
 
@@ -35,9 +55,10 @@ State = tuple[torch.Tensor, torch.Tensor]
 class NetworkConfig:
     """Which network, and its sizes (the paper's by default)."""
 
-    kind: Literal["linear", "mlp", "fc-lstm", "lstm2", "history"] = "mlp"
+    kind: Literal["linear", "mlp", "fc-lstm", "lstm2", "history", "leaky"] = "mlp"
     """linear (209-2), mlp (209-100-25-2, ReLU), fc-lstm (LSTM 100 in place of the first FC layer),
-    lstm2 (LSTM 25 in place of the second), history (linear in the states of :data:`HISTORY_LAGS`)"""
+    lstm2 (LSTM 25 in place of the second), history (linear in the states of :data:`HISTORY_LAGS`),
+    leaky (linear in leaky integrators of the states, :data:`LEAKY_TIMES_S`)"""
     inputs: int = 209
     hidden1: int = 100
     hidden2: int = 25
@@ -51,12 +72,19 @@ class NetworkConfig:
 
     @property
     def recurrent(self) -> bool:
-        return self.kind in ("fc-lstm", "lstm2", "history")
+        return self.kind in ("fc-lstm", "lstm2", "history", "leaky")
+
+    @property
+    def width(self) -> int:
+        """The inputs of a linear read-out (history, leaky): the states it reads, each ``inputs`` wide."""
+        return self.inputs * (len(HISTORY_LAGS) if self.kind == "history" else 1 + len(LEAKY_TIMES_S))
 
     def state_shapes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """The shapes of a recurrent network's two state tensors per stream (the axis of batch left out)."""
         if self.kind == "history":
             return (1, HISTORY_DEPTH, self.inputs), (1, 1)
+        if self.kind == "leaky":
+            return (1, 1 + len(LEAKY_TIMES_S), self.inputs), (1, 1)
         hidden = self.hidden1 if self.kind == "fc-lstm" else self.hidden2
         return (1, hidden), (1, hidden)
 
@@ -77,8 +105,8 @@ class QNetwork(nn.Module):
         c = config
         if c.kind == "linear":
             self.body = nn.Linear(c.inputs, c.actions)
-        elif c.kind == "history":
-            self.body = nn.Linear(len(HISTORY_LAGS) * c.inputs, c.actions)
+        elif c.kind in ("history", "leaky"):
+            self.body = nn.Linear(c.width, c.actions)
         elif c.kind == "mlp":
             self.body = nn.Sequential(
                 nn.Linear(c.inputs, c.hidden1),
@@ -94,6 +122,9 @@ class QNetwork(nn.Module):
             self.pre = nn.Sequential(nn.Linear(c.inputs, c.hidden1), nn.ReLU())
             self.lstm = nn.LSTM(c.hidden1, c.hidden2, batch_first=True)
             self.head = nn.Linear(c.hidden2, c.actions)
+        if c.kind == "leaky":  # a = exp(-step / tau) at 40 Hz; a fit on another step sets its own
+            self.decay: torch.Tensor
+            self.register_buffer("decay", leaky_decays(0.025))
 
     @property
     def recurrent(self) -> bool:
@@ -117,6 +148,8 @@ class QNetwork(nn.Module):
             )
         if self.config.kind == "history":
             return self._history(z, state)
+        if self.config.kind == "leaky":
+            return self._leaky(z, state)
         h, new = self.lstm(z if self.config.kind == "fc-lstm" else self.pre(z), state)
         out: torch.Tensor = self.head(h)
         return out, new
@@ -133,6 +166,49 @@ class QNetwork(nn.Module):
         lagged = torch.cat([seq[:, HISTORY_DEPTH - lag : -lag] for lag in HISTORY_LAGS], dim=2)
         q: torch.Tensor = self.body(lagged)
         return q, (seq[None, :, -HISTORY_DEPTH:], torch.ones_like(begun[None, :, :, 0]))
+
+    def _leaky(self, z: torch.Tensor, state: State | None) -> tuple[torch.Tensor, State]:
+        """The leaky network over normalised (B, L, inputs): the read-out sees the register, then it takes z."""
+        taus = len(LEAKY_TIMES_S)
+        if state is None:
+            register = z.new_zeros(z.shape[0], 1 + taus, z.shape[2])
+            begun = z.new_zeros(z.shape[0], 1, 1)
+        else:
+            register, begun = state[0][0], state[1][0][:, :, None]
+        register = torch.where(begun > 0, register, z[:, :1].expand_as(register))
+        means = _integrate(z, register[:, 1:], self.decay)  # (B, L, taus, inputs): through each step
+        before = torch.cat([register[:, None, 1:], means[:, :-1]], dim=1)  # through the step before
+        inputs = torch.cat([torch.cat([register[:, :1], z[:, :-1]], dim=1), before.flatten(2)], dim=2)
+        q: torch.Tensor = self.body(inputs)
+        new = torch.cat([z[:, -1:], means[:, -1]], dim=1)
+        return q, (new[None], torch.ones_like(begun[None, :, :, 0]))
+
+
+def leaky_decays(step_s: float) -> torch.Tensor:
+    """a = exp(-step / tau) of each of :data:`LEAKY_TIMES_S`."""
+    return torch.exp(-step_s / torch.tensor(LEAKY_TIMES_S, dtype=torch.float64)).float()
+
+
+def _integrate(z: torch.Tensor, start: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
+    """(B, L, J, D): m_t = a_j m_{t-1} + (1 - a_j) z_t from m_{-1} = ``start`` (B, J, D), :data:`_CHUNK` steps
+    per matrix product (a short sequence in one, so that a graph traced on one takes any length)."""
+    if z.shape[1] <= _CHUNK:
+        return _integrate_block(z, start, decay)
+    out, m = [], start
+    for first in range(0, z.shape[1], _CHUNK):
+        out.append(_integrate_block(z[:, first : first + _CHUNK], m, decay))
+        m = out[-1][:, -1]
+    return torch.cat(out, dim=1)
+
+
+def _integrate_block(x: torch.Tensor, start: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
+    """One block of :func:`_integrate`: y_p = sum_q<=p (1 - a) a^(p-q) x_q + a^(p+1) start."""
+    i = torch.arange(x.shape[1], device=x.device)
+    gap = i[:, None] - i[None, :]
+    a = decay[:, None, None]
+    weights = (1 - a) * a ** gap.clamp(min=0) * (gap >= 0)  # (J, C, C)
+    carry = decay[None, :] ** (i[:, None] + 1)  # (C, J)
+    return torch.einsum("jpq,bqd->bpjd", weights, x) + carry[None, :, :, None] * start[:, None]
 
 
 def make_network(config: NetworkConfig | str) -> QNetwork:

@@ -1,12 +1,14 @@
-r"""The one-step learner (``--model history --learner onestep``): the behaviour improved where it has support.
+r"""The one-step learner (``--model history|leaky --learner onestep``): the behaviour improved where it has support.
 
 Fitted in closed form on one fold's training split, reward only (no hidden label is read), as
 ``docs/learning.md`` ("Learning to beat the recorded behaviour") measured it:
 
 - **rows**: the *ready* rows of the bout gate over the logged actions (no bout under way, some kind's
   gap passed) that have a full look-ahead: every logged onset and every ``stride``-th other one;
-- **inputs** :math:`h`: the states :data:`~backchannel.learn._networks.HISTORY_LAGS` steps back
-  (one step and 1-4 s before it), normalised by the fold's statistics;
+- **inputs** :math:`h`, normalised by the fold's statistics: for the history network the states
+  :data:`~backchannel.learn._networks.HISTORY_LAGS` steps back (one step and 1-4 s before it); for the
+  leaky network the state one step back and its leaky integrators one step back
+  (:data:`~backchannel.learn._networks.LEAKY_TIMES_S`), a recurrent memory over the whole dialog;
 - **outcome**: the user's connection events in the ``lookahead_s`` from the row (``events.npy``);
 - **behaviour** :math:`\hat\pi_b`: L2 logistic regression of the kind started (none the reference class;
   for laughs alone scikit-learn's binary objective, :math:`\tfrac12\lVert w\rVert^2 + C \sum
@@ -17,7 +19,7 @@ Fitted in closed form on one fold's training split, reward only (no hidden label
 - **score** :math:`\log\hat\pi_b(k)/\hat\pi_b(\text{none}) + \hat A_k(h) / (\beta\,\operatorname{sd}\hat A_k)`:
   the advantage-weighted behaviour policy :math:`\pi \propto \pi_b e^{A/\beta}` (Brandfonbrener et al. 2021).
 
-Every part is linear in :math:`h`, so the fit is one history network whose Q is (0, score_1 - offset,
+Every part is linear in :math:`h`, so the fit is one history (or leaky) network whose Q is (0, score_1 - offset,
 …): the advantage Q(k) - Q(none) is kind k's score, and the offset (the ``share`` quantile of the best
 allowed score over the training ready rows) makes the greedy choice the top ``share`` of them.
 """
@@ -36,13 +38,14 @@ import torch
 from backchannel.actions import ActionModel, gate_trace
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
-from backchannel.learn._networks import HISTORY_LAGS, NetworkConfig, QNetwork
+from backchannel.learn._networks import HISTORY_LAGS, NetworkConfig, QNetwork, leaky_decays
 
 __all__ = [
     "OnestepConfig",
     "OnestepFit",
     "Rows",
     "auc",
+    "decision_inputs",
     "fit_onestep",
     "grouped_lambda",
     "logistic",
@@ -79,13 +82,14 @@ class OnestepConfig:
 
 @dataclass(frozen=True)
 class Rows:
-    """Ready rows of a split: normalised history inputs, the code started there (0: none), outcome, trajectory."""
+    """Ready rows of a split: the network's inputs, the code started there (0: none), outcome, trajectory, step."""
 
     z: np.ndarray  # (N, lags * 209) float32
     code: np.ndarray  # (N,) int: the kind whose bout the behaviour started there, 0 none
     allowed: np.ndarray  # (N, K) bool: the kinds the gate allowed there
     outcome: np.ndarray  # (N,) float64
-    group: np.ndarray  # (N,) int
+    group: np.ndarray  # (N,) int: the trajectory's index in the split
+    step: np.ndarray  # (N,) int: the row's step in its trajectory
 
     @property
     def onset(self) -> np.ndarray:
@@ -100,9 +104,10 @@ def ready_rows(
     std: np.ndarray,
     config: OnestepConfig,
     rng: np.random.Generator,
+    network: str = "history",
 ) -> Rows:
     """The rows of ``trajectories`` that enter the fit (see the module docstring)."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("z", "code", "allowed", "outcome", "group")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("z", "code", "allowed", "outcome", "group", "step")}
     for k, t in enumerate(trajectories):
         horizon = int(round(config.lookahead_s / t.step_s))
         a = np.asarray(ds.actions[t.rows], np.int64)
@@ -115,12 +120,27 @@ def ready_rows(
         usable = ready & (i >= 1) & (i + horizon <= t.length) & ((a == 0) | (code > 0))
         idx = np.flatnonzero(usable & ((code > 0) | ((i + rng.integers(config.stride)) % config.stride == 0)))
         z = (np.asarray(ds.states[t.rows], np.float32) - mean) / std
-        parts["z"].append(np.concatenate([z[np.maximum(idx - lag, 0)] for lag in HISTORY_LAGS], axis=1))
+        parts["z"].append(decision_inputs(z, idx, network, t.step_s))
         parts["code"].append(code[idx])
         parts["allowed"].append(allowed[idx])
         parts["outcome"].append(events[idx + horizon] - events[idx])
         parts["group"].append(np.full(len(idx), k))
+        parts["step"].append(idx)
     return Rows(**{k: np.concatenate(v) for k, v in parts.items()})
+
+
+def decision_inputs(z: np.ndarray, idx: np.ndarray, network: str, step_s: float) -> np.ndarray:
+    """What the ``network``'s read-out sees at rows ``idx`` (each >= 1) of one trajectory's normalised
+    states ``z`` (L, D), as the network computes it when run over the trajectory: (len(idx), width) float32."""
+    if network == "history":
+        return np.concatenate([z[np.maximum(idx - lag, 0)] for lag in HISTORY_LAGS], axis=1)
+    from scipy.signal import lfilter
+
+    inputs = [z[idx - 1]]
+    for a in leaky_decays(step_s).double().numpy():  # m_t = a m_{t-1} + (1 - a) z_t from m_{-1} = z_0
+        means = lfilter([1 - a], [1, -a], z, axis=0, zi=a * z[:1].astype(np.float64))[0]
+        inputs.append(means[idx - 1].astype(np.float32))
+    return np.concatenate(inputs, axis=1)
 
 
 def _with_one(z: np.ndarray) -> np.ndarray:
@@ -224,8 +244,10 @@ def fit_onestep(
     *,
     seed: int = 0,
     config: OnestepConfig | None = None,
+    network: str = "history",
 ) -> OnestepFit:
-    """Fit the one-step learner on ``train_split``; measure its behaviour model on ``test_split``."""
+    """Fit the one-step learner's ``network`` (history or leaky) on ``train_split``; measure its behaviour
+    model on ``test_split``."""
     c = config or OnestepConfig()
     rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train_split])
     lengths = np.array([t.length for t in train_split])
@@ -234,7 +256,7 @@ def fit_onestep(
     )
     mean, std = ds.normalization(fold)
     mean, std = np.asarray(mean, np.float32), np.maximum(np.asarray(std, np.float32), 1e-6)
-    train = ready_rows(ds, train_split, model, mean, std, c, np.random.default_rng(seed))
+    train = ready_rows(ds, train_split, model, mean, std, c, np.random.default_rng(seed), network)
     counts = np.bincount(train.code, minlength=model.k + 1)
     if counts[1:].sum() < 10 or counts[0] < 10:
         raise ParameterError(
@@ -243,8 +265,8 @@ def fit_onestep(
         )
     score, fitted = _scores(train, c)
     offset = float(np.quantile(_best(score, train)[~train.onset], 1 - c.share))
-    net = _network(score, offset, mean, std)
-    test = ready_rows(ds, test_split, model, mean, std, c, np.random.default_rng(seed + 1))
+    net = _network(network, score, offset, mean, std, train_split[0].step_s)
+    test = ready_rows(ds, test_split, model, mean, std, c, np.random.default_rng(seed + 1), network)
     behaviour = fitted.pop("behaviour")
     measured = {
         "rows": int(len(train.code)),
@@ -317,10 +339,14 @@ def _best(score: np.ndarray, rows: Rows) -> np.ndarray:
     return np.asarray(np.where(rows.allowed, np.stack([_linear(w, rows.z) for w in score], 1), -np.inf).max(1))
 
 
-def _network(score: np.ndarray, offset: float, mean: np.ndarray, std: np.ndarray) -> QNetwork:
-    """The history network whose Q is (0, score_1 - offset, ..., score_K - offset)."""
-    net = QNetwork(NetworkConfig(kind="history", inputs=len(mean), actions=len(score) + 1))
+def _network(
+    network: str, score: np.ndarray, offset: float, mean: np.ndarray, std: np.ndarray, step_s: float
+) -> QNetwork:
+    """The history or leaky network whose Q is (0, score_1 - offset, ..., score_K - offset)."""
+    net = QNetwork(NetworkConfig(kind=network, inputs=len(mean), actions=len(score) + 1))  # type: ignore[arg-type]
     net.set_normalization(torch.from_numpy(mean), torch.from_numpy(std))
+    if network == "leaky":
+        net.decay.copy_(leaky_decays(step_s))
     body = net.body
     assert isinstance(body, torch.nn.Linear)
     with torch.no_grad():

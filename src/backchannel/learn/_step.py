@@ -5,8 +5,9 @@ hundred rows, for thousands of steps. For inputs that small, a PyTorch module's 
 than its arithmetic (an ``nn.LSTM`` step of 8 rows: about 250 µs, the same step here: about 60 µs),
 so :class:`NetworkStep` runs the network's own weights as NumPy float32 matrix products instead. It
 computes the function :class:`~backchannel.learn.QNetwork` computes (the normalisation inside, the
-layers, PyTorch's LSTM gate order i, f, g, o; the history network's shift register), equal to it to
-float32 rounding (a test steps it against the network's forward over whole sequences).
+layers, PyTorch's LSTM gate order i, f, g, o; the history network's shift register, the leaky
+network's integrators), equal to it to float32 rounding (a test steps it against the network's forward
+over whole sequences).
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ class NetworkStep:
         def dense(prefix: str) -> tuple[np.ndarray, np.ndarray]:
             return np.ascontiguousarray(weights[f"{prefix}.weight"].T), weights[f"{prefix}.bias"]
 
-        if self.kind in ("linear", "history"):
+        self.decay = weights.get("decay", np.zeros(0, np.float32))[None, :, None]
+        if self.kind in ("linear", "history", "leaky"):
             self.layers = [dense("body")]
         elif self.kind == "mlp":
             self.layers = [dense("body.0"), dense("body.2"), dense("body.4")]
@@ -51,13 +53,17 @@ class NetworkStep:
 
     @property
     def recurrent(self) -> bool:
-        return self.kind in ("fc-lstm", "lstm2", "history")
+        return self.kind in ("fc-lstm", "lstm2", "history", "leaky")
 
     def reset(self, n: int) -> None:
         """N streams from a zero state (the history network: an empty register, a ring of its depth)."""
         if self.kind == "history":
             self.h = np.zeros((n, HISTORY_DEPTH, self.width), np.float32)
             self.at = 0  # the ring's slot of the input one step back
+            self.begun = False
+            return
+        if self.kind == "leaky":
+            self.h = np.zeros((n, 1 + self.decay.shape[1], self.width), np.float32)
             self.begun = False
             return
         self.h = np.zeros((n, self.hidden), np.float32)
@@ -74,6 +80,16 @@ class NetworkStep:
         self.h[:, self.at] = z
         return lagged
 
+    def _leaky(self, z: np.ndarray) -> np.ndarray:
+        """The leaky network's inputs of this step (N, (1 + taus) * inputs); the register then takes ``z``."""
+        if not self.begun:
+            self.h[:] = z[:, None]
+            self.begun = True
+        inputs = self.h.reshape(len(z), -1).copy()
+        self.h[:, 0] = z
+        self.h[:, 1:] = self.decay * self.h[:, 1:] + (1 - self.decay) * z[:, None]
+        return inputs
+
     def step(self, states: np.ndarray) -> np.ndarray:
         """Q-values (N, actions) of one step's raw states (N, inputs); a recurrent network's memory advances."""
         x = (np.asarray(states, np.float32) - self.mean) / self.std
@@ -81,6 +97,8 @@ class NetworkStep:
             raise ParameterError(f"NetworkStep holds {len(self.h)} streams, stepped with {len(x)} rows")
         if self.kind == "history":
             x = self._history(x)
+        elif self.kind == "leaky":
+            x = self._leaky(x)
         elif self.recurrent:
             for w, b in self.pre:
                 x = np.maximum(x @ w + b, 0.0)

@@ -415,7 +415,7 @@ def _onestep_run(
     started = time.perf_counter()
     ds = Dataset(dataset_path)
     train_split, test_split = checked_splits(ds, config)
-    fit = fit_onestep(ds, train_split, test_split, config.fold, seed=config.seed)
+    fit = fit_onestep(ds, train_split, test_split, config.fold, seed=config.seed, network=config.model)
     root.mkdir(parents=True, exist_ok=True)
     atomic_write_text(root / "config.json", json.dumps(config.to_dict(), indent=1, sort_keys=True) + "\n")
     atomic_write_text(root / "fit.json", json.dumps(fit.measured, indent=1, sort_keys=True) + "\n")

@@ -68,6 +68,7 @@ MODELS = (
     RunSpec("fc-lstm-80-cql", "fc-lstm", "cql", 80, section="conservative"),
     RunSpec("fc-lstm-80-bcq", "fc-lstm", "bcq", 80, section="conservative"),
     RunSpec("onestep", "history", "onestep", section="conservative"),
+    RunSpec("onestep-leaky", "leaky", "onestep", section="conservative"),
 )
 
 KIND_MODELS = (

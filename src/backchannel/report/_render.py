@@ -257,9 +257,10 @@ def _deployed_summary(evaluations: Sequence[Evaluation]) -> str:
 _Z95 = 1.959963984540054
 _MEMORYLESS = ("mlp", "linear", "supervised")
 _MEMORY = {
-    "fc-lstm": "recurrent",
-    "lstm2": "recurrent",
+    "fc-lstm": "recurrent (LSTM)",
+    "lstm2": "recurrent (LSTM)",
     "history": "4 s of past states",
+    "leaky": "recurrent (leaky integrators)",
     "mlp": "none",
     "linear": "none",
     "supervised": "none",
@@ -286,7 +287,12 @@ def _memory_question(exp: _Experiment) -> Section:
     )
     means = {name: _mean_gain(g) for name, g in gains.items() if len(g) == len(exp.evaluations)}
     kind_of = {spec.name: spec.model for spec in exp.config.models}
-    families = (("recurrent", ("fc-lstm", "lstm2")), ("4 s history", ("history",)), ("memoryless", _MEMORYLESS))
+    families = (
+        ("recurrent (LSTM)", ("fc-lstm", "lstm2")),
+        ("recurrent (leaky integrators)", ("leaky",)),
+        ("4 s history", ("history",)),
+        ("memoryless", _MEMORYLESS),
+    )
     for label, kinds in families:
         mine = {n: m for n, m in means.items() if kind_of.get(n) in kinds}
         if mine:
