@@ -18,7 +18,8 @@
 3. **Fair shares** (``--fair 20,4``): on each server, 20 real-time streams alone, then beside 4
    free-paced clients that send 200 ms frames as fast as the server takes them and read every answer.
 
-The network is an untrained FC-LSTM of the paper's size (the cost does not depend on the weights).
+The network is an untrained FC-LSTM of the paper's size by default (the cost does not depend on the
+weights); ``--network history`` or ``leaky`` serves the onestep learner's networks instead.
 Prints a table; ``--json PATH`` also writes the figures; ``--plot PATH`` the ramp figure.
 """
 
@@ -45,8 +46,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _speech import speech  # noqa: E402
 
 
-def model_folder(root: Path) -> Path:
-    """An untrained FC-LSTM saved as a self-sufficient model folder (the agent spec inside)."""
+def model_folder(root: Path, network: str = "fc-lstm") -> Path:
+    """An untrained network (the FC-LSTM by default) saved as a self-sufficient model folder (the agent spec
+    inside): the cost of a step does not depend on the weights."""
     import torch
 
     from backchannel.actions import ActionModel
@@ -54,7 +56,7 @@ def model_folder(root: Path) -> Path:
     from backchannel.learn import make_network, save_network
 
     torch.manual_seed(0)
-    net = make_network("fc-lstm")
+    net = make_network(network)
     spec = {
         "features": config_to_dict(FeatureConfig()),
         "feature_config_hash": config_hash(FeatureConfig()),
@@ -391,6 +393,9 @@ def main() -> None:
     parser.add_argument("--plot", type=Path, default=None)
     parser.add_argument("--emit", choices=["all", "changes"], default="all", help="what the sessions ask to be sent")
     parser.add_argument("--skip-single", action="store_true", help="only the servers")
+    parser.add_argument(
+        "--network", default="fc-lstm", help="the served network: fc-lstm, lstm2, mlp, history or leaky (onestep's)"
+    )
     args = parser.parse_args()
     from backchannel.agent import export_onnx
 
@@ -399,7 +404,7 @@ def main() -> None:
     realtime, free = (int(x) for x in args.fair.split(","))
     servers: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        run = model_folder(Path(tmp))
+        run = model_folder(Path(tmp), args.network)
         onnx = Path(tmp) / "m.onnx"
         export_onnx(run, onnx, check_steps=200)
         single: dict[str, dict[str, float]] = {}
