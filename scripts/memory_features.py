@@ -12,6 +12,7 @@ import argparse
 import time
 
 import numpy as np
+import torch
 
 import backchannel.learn._networks as networks
 from backchannel.actions import ActionModel
@@ -21,7 +22,7 @@ from backchannel.learn import _onestep as onestep
 
 
 def labelled_rows(ds: Dataset, trajectories, model, mean, std, network, seed):  # type: ignore[no-untyped-def]
-    """The fit's rows of ``trajectories`` and the hidden label at each."""
+    """The fit's rows of ``trajectories`` (drawn as ``fit_onestep`` draws its test rows) and the hidden label at each."""
     rows = onestep.ready_rows(
         ds, trajectories, model, mean, std, onestep.OnestepConfig(), np.random.default_rng(seed), network
     )
@@ -39,23 +40,22 @@ def main() -> None:
     ds = Dataset(args.dataset)
     train_split, test_split = ds.split(args.fold, "train"), ds.split(args.fold, "test")
     rows = Dataset.rows(train_split)
-    model = ActionModel.fit(np.asarray(ds.actions[rows]), np.array([t.length for t in train_split]))
+    lengths = np.array([t.length for t in train_split])  # the action model fit_onestep fits
+    model = ActionModel.fit(np.asarray(ds.actions[rows]), lengths, ds.agent_speaking(rows), config=ds.kinds)
     mean, std = (np.asarray(v, np.float32) for v in ds.normalization(args.fold))
     std = np.maximum(std, 1e-6)
     for network in ("history", "leaky"):
         started = time.perf_counter()
-        train, _ = labelled_rows(ds, train_split, model, mean, std, network, 0)
+        fit = onestep.fit_onestep(ds, train_split, test_split, args.fold, network=network)
         test, opened = labelled_rows(ds, test_split, model, mean, std, network, 1)
-        score, fitted = onestep._scores(train, onestep.OnestepConfig())
-        offset = float(np.quantile(onestep._best(score, train)[~train.onset], 1 - onestep.OnestepConfig().share))
-        held = onestep._best(score, test)
-        chosen = held[~test.onset] >= offset
-        behaviour = fitted["behaviour"]
+        with torch.no_grad():
+            score = fit.net.body(torch.from_numpy(test.z)).numpy()[:, 1]  # Q(laugh) - Q(none), greedy above 0
+        chosen = score[~test.onset] > 0
+        m = fit.measured
         print(
-            f"fold {args.fold} {network}: {train.z.shape[1]} inputs, held-out AUC for the opportunities "
-            f"{onestep.auc(opened, held):.3f}, greedy's picks in one {opened[~test.onset][chosen].mean():.0%}, "
-            f"behaviour AUC train {onestep.auc(train.onset, -onestep._none_logit(behaviour, train.z)):.3f} "
-            f"held out {onestep.auc(test.onset, -onestep._none_logit(behaviour, test.z)):.3f} "
+            f"fold {args.fold} {network}: {test.z.shape[1]} inputs, held-out AUC for the opportunities "
+            f"{onestep.auc(opened, score):.3f}, greedy's picks in one {opened[~test.onset][chosen].mean():.0%}, "
+            f"behaviour AUC train {m['behaviour_auc_train']:.3f} held out {m['behaviour_auc_test']:.3f} "
             f"({time.perf_counter() - started:.0f} s)"
         )
 

@@ -16,16 +16,7 @@ import dataclasses
 from pathlib import Path
 
 from backchannel.evaluate import Evaluation, load_results, run_selections, select_policy
-
-FAMILIES = {
-    "fc-lstm": "recurrent, LSTM",
-    "lstm2": "recurrent, LSTM",
-    "leaky": "recurrent, leaky",
-    "history": "4 s history",
-    "mlp": "memoryless",
-    "linear": "memoryless",
-    "supervised": "memoryless",
-}
+from backchannel.report._render import _MEMORY
 
 
 def merged(evaluation: Evaluation, extra: dict[str, Evaluation]) -> Evaluation:
@@ -43,7 +34,7 @@ def fold_lines(evaluation: Evaluation) -> list[str]:
         acting = evaluation.runs[name].policies[pick.policy].deployed_acting
         if acting is None or acting.gain is None or acting.gain_sem is None:
             continue
-        family = FAMILIES.get(evaluation.runs[name].model, evaluation.runs[name].model)
+        family = _MEMORY.get(evaluation.runs[name].model, evaluation.runs[name].model).replace("none", "memoryless")
         row = (acting.gain, 1.959963984540054 * acting.gain_sem, f"{name} {pick.policy}", acting.count)
         if family not in best or row[0] > best[family][0]:
             best[family] = row

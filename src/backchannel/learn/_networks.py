@@ -36,6 +36,7 @@ __all__ = [
     "NETWORKS",
     "NetworkConfig",
     "QNetwork",
+    "integrate",
     "leaky_decays",
     "make_network",
 ]
@@ -76,8 +77,12 @@ class NetworkConfig:
 
     @property
     def width(self) -> int:
-        """The inputs of a linear read-out (history, leaky): the states it reads, each ``inputs`` wide."""
-        return self.inputs * (len(HISTORY_LAGS) if self.kind == "history" else 1 + len(LEAKY_TIMES_S))
+        """The inputs of the first layer: for the read-outs of history and leaky, every state they read."""
+        if self.kind == "history":
+            return self.inputs * len(HISTORY_LAGS)
+        if self.kind == "leaky":
+            return self.inputs * (1 + len(LEAKY_TIMES_S))
+        return self.inputs
 
     def state_shapes(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """The shapes of a recurrent network's two state tensors per stream (the axis of batch left out)."""
@@ -176,7 +181,7 @@ class QNetwork(nn.Module):
         else:
             register, begun = state[0][0], state[1][0][:, :, None]
         register = torch.where(begun > 0, register, z[:, :1].expand_as(register))
-        means = _integrate(z, register[:, 1:], self.decay)  # (B, L, taus, inputs): through each step
+        means = integrate(z, register[:, 1:], self.decay)  # (B, L, taus, inputs): through each step
         before = torch.cat([register[:, None, 1:], means[:, :-1]], dim=1)  # through the step before
         inputs = torch.cat([torch.cat([register[:, :1], z[:, :-1]], dim=1), before.flatten(2)], dim=2)
         q: torch.Tensor = self.body(inputs)
@@ -189,7 +194,7 @@ def leaky_decays(step_s: float) -> torch.Tensor:
     return torch.exp(-step_s / torch.tensor(LEAKY_TIMES_S, dtype=torch.float64)).float()
 
 
-def _integrate(z: torch.Tensor, start: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
+def integrate(z: torch.Tensor, start: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
     """(B, L, J, D): m_t = a_j m_{t-1} + (1 - a_j) z_t from m_{-1} = ``start`` (B, J, D), :data:`_CHUNK` steps
     per matrix product (a short sequence in one, so that a graph traced on one takes any length)."""
     if z.shape[1] <= _CHUNK:
@@ -202,7 +207,7 @@ def _integrate(z: torch.Tensor, start: torch.Tensor, decay: torch.Tensor) -> tor
 
 
 def _integrate_block(x: torch.Tensor, start: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
-    """One block of :func:`_integrate`: y_p = sum_q<=p (1 - a) a^(p-q) x_q + a^(p+1) start."""
+    """One block of :func:`integrate`: y_p = sum_q<=p (1 - a) a^(p-q) x_q + a^(p+1) start."""
     i = torch.arange(x.shape[1], device=x.device)
     gap = i[:, None] - i[None, :]
     a = decay[:, None, None]

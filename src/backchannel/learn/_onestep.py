@@ -38,7 +38,7 @@ import torch
 from backchannel.actions import ActionModel, gate_trace
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
-from backchannel.learn._networks import HISTORY_LAGS, NetworkConfig, QNetwork, leaky_decays
+from backchannel.learn._networks import HISTORY_LAGS, NetworkConfig, QNetwork, integrate, leaky_decays
 
 __all__ = [
     "OnestepConfig",
@@ -134,13 +134,11 @@ def decision_inputs(z: np.ndarray, idx: np.ndarray, network: str, step_s: float)
     states ``z`` (L, D), as the network computes it when run over the trajectory: (len(idx), width) float32."""
     if network == "history":
         return np.concatenate([z[np.maximum(idx - lag, 0)] for lag in HISTORY_LAGS], axis=1)
-    from scipy.signal import lfilter
-
-    inputs = [z[idx - 1]]
-    for a in leaky_decays(step_s).double().numpy():  # m_t = a m_{t-1} + (1 - a) z_t from m_{-1} = z_0
-        means = lfilter([1 - a], [1, -a], z, axis=0, zi=a * z[:1].astype(np.float64))[0]
-        inputs.append(means[idx - 1].astype(np.float32))
-    return np.concatenate(inputs, axis=1)
+    x = torch.from_numpy(np.ascontiguousarray(z, np.float32))[None]
+    decay = leaky_decays(step_s)
+    with torch.no_grad():  # the network's own integrators, from m_(-1) = z_0 as a stream starts
+        means = integrate(x, x[:, :1].expand(1, len(decay), x.shape[2]), decay)[0].numpy()
+    return np.concatenate([z[idx - 1], means[idx - 1].reshape(len(idx), -1)], axis=1)
 
 
 def _with_one(z: np.ndarray) -> np.ndarray:
