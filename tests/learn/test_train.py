@@ -13,7 +13,16 @@ import torch
 
 from backchannel import CheckpointError
 from backchannel.dataset import Dataset, build_dataset
-from backchannel.learn import METRICS, LearnerConfig, TrainConfig, bellman_residual, load_policy, train
+from backchannel.learn import (
+    METRICS,
+    LearnerConfig,
+    NetworkConfig,
+    TrainConfig,
+    bellman_residual,
+    load_policy,
+    make_network,
+    train,
+)
 from backchannel.learn._run import resumable
 from backchannel.sim import SimConfig, simulate_corpus
 
@@ -76,6 +85,35 @@ def test_every_model_and_learner_trains(dataset: Path, tmp_path: Path, model: st
     x = torch.from_numpy(np.array(ds.states[:50]))
     q = policy(x[None] if policy.recurrent else x)[0]
     assert q.shape[-1] == 2  # raw states in: the normalisation travels inside the model
+
+
+@pytest.mark.parametrize("kind", ["mlp", "fc-lstm"])
+@pytest.mark.parametrize("limit", [10**9, 700])
+def test_bellman_residual_is_equation_5_over_the_rows_it_keeps(dataset: Path, kind: str, limit: int) -> None:
+    """Against a plain loop: Q of every row of each dialog in one pass, the taken action's Q, r + gamma max Q'
+    of the next row; a limit keeps every stride-th row (memoryless) or every stride-th dialog (recurrent)."""
+    torch.manual_seed(0)
+    net = make_network(NetworkConfig(kind=kind, inputs=209, actions=2)).eval()  # type: ignore[arg-type]
+    ds = Dataset(dataset)
+    split = ds.split(0, "train")
+    total = sum(t.length - 1 for t in split)
+    stride = -(-total // limit)
+    assert (stride > 1) == (limit < 10**9)
+    kept = split[::stride] if kind == "fc-lstm" else split
+    row_stride = 1 if kind == "fc-lstm" else stride
+    taken, target = [], []
+    with torch.no_grad():
+        for t in kept:
+            x = torch.from_numpy(np.array(ds.states[t.rows], np.float32))
+            q = (net(x[None])[0][0] if net.recurrent else net(x)[0]).double().numpy()
+            keep = np.arange(0, t.length - 1, row_stride)
+            actions = np.asarray(ds.actions[t.rows])[keep].astype(int)
+            taken.append(q[keep, actions])
+            target.append(np.asarray(ds.rewards[t.rows])[keep] + 0.99 * q[keep + 1].max(axis=1))
+    residual, mean_q = bellman_residual(net, ds, split, gamma=0.99, limit=limit)
+    expected = np.mean((np.concatenate(taken) - np.concatenate(target)) ** 2)
+    assert residual == pytest.approx(expected, rel=1e-5)
+    assert mean_q == pytest.approx(np.mean(np.concatenate(taken)), rel=1e-5, abs=1e-7)
 
 
 def test_q_values_grow_towards_the_return_scale(dataset: Path, tmp_path: Path) -> None:

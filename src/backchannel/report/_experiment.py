@@ -127,6 +127,7 @@ class Experiment:
     lr: float = 3e-4
     target_sync_samples: int = 25_600
     seed: int = 0
+    eval_rows: int = TrainConfig.eval_rows
 
     @staticmethod
     def runs(dataset: str) -> str:
@@ -144,6 +145,7 @@ class Experiment:
             lr=self.lr,
             target_update=spec.target_update(self.target_sync_samples),
             eval_every=self.eval_every,
+            eval_rows=self.eval_rows,
             transitions=spec.transitions,  # type: ignore[arg-type]
             seed=self.seed,
         )
@@ -165,6 +167,8 @@ class ReproduceConfig:
     samples: int = 1_000_000
     """training transitions per run"""
     eval_every: int = 100_000
+    eval_rows: int = TrainConfig.eval_rows
+    """rows of each split behind a learning curve's point (a recurrent network's: whole dialogs, spread evenly)"""
     lr: float = 3e-4
     target_sync_samples: int = 25_600
     """training samples between hard target syncs (MLP: every 100 updates of 256; FC-LSTM: every 10 of 32 x 80)"""
@@ -201,6 +205,7 @@ class ReproduceConfig:
             folds=(0, 1),
             samples=200_000,
             eval_every=20_000,
+            eval_rows=20_000,
             truth_per_trajectory=8,
             truth_fractions=(0.05, 0.2),
             truth_folds=(0,),
@@ -244,7 +249,12 @@ class ReproduceConfig:
         unknown = sorted(set(self.experiments) - {"paper", "kinds"})
         if unknown:
             raise ParameterError(f"ReproduceConfig.experiments: unknown {unknown}; known: paper, kinds")
-        common: dict[str, Any] = {"lr": self.lr, "target_sync_samples": self.target_sync_samples, "seed": self.seed}
+        common: dict[str, Any] = {
+            "lr": self.lr,
+            "target_sync_samples": self.target_sync_samples,
+            "seed": self.seed,
+            "eval_rows": self.eval_rows,
+        }
         found = []
         if "paper" in self.experiments:
             protocol = Stage("eval-paper", "dataset", self.paper_protocol())
@@ -334,6 +344,8 @@ def train_command(config: TrainConfig, dataset: str, out: str) -> str:
     line += f" --samples {c.samples} --lr {c.lr:g} --target-update {c.target_update} --eval-every {c.eval_every}"
     if c.recurrent:
         line += f" --seq-len {c.seq_len}"
+    if c.eval_rows != default.eval_rows:
+        line += f" --eval-rows {c.eval_rows}"
     if c.seed != default.seed:
         line += f" --seed {c.seed}"
     return f"{line} --out {out}"
