@@ -18,9 +18,9 @@ import numpy as np
 from backchannel import StreamingExtractor, extract_states
 from backchannel.corpus import format_summary, read_corpus, summarize
 from backchannel.sim import (
-    AlwaysNever,
     Estimate,
-    OraclePolicy,
+    Never,
+    Oracle,
     RandomBouts,
     RestrictedOracle,
     SimConfig,
@@ -65,10 +65,10 @@ def main() -> None:
 
     truth = dataclasses.replace(SimConfig(), minutes=3.0)
     policies = {
-        "never laugh": AlwaysNever(),
+        "never laugh": Never(),
         "recorded behaviour": None,
         "random 1.5 % of steps": RandomBouts(truth),
-        "oracle": OraclePolicy(truth),
+        "oracle": Oracle(truth),
         "oracle, last 1 s of cue only": RestrictedOracle(truth),
     }
     print("\ntrue value of laugh policies (discounted 200-step return, deployed over 30 simulated dialogs of 3 min):")

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
+from backchannel.actions import ActionModel, ActionsConfig, gate_trace
 from backchannel.dataset import Dataset
 from backchannel.evaluate import OnsetConfig, OPEConfig, OPEData, resolved_concordance, spearman
 from backchannel.evaluate._onset import _log_loss, fit_onset_hazard, onset_features
@@ -39,7 +39,7 @@ def main(work: str, fold: int) -> None:
     tr, te = rows_of(train), rows_of(test)
     ltr, lte = np.array([t.length for t in train]), np.array([t.length for t in test])
     atr, ate = np.asarray(ds.actions[tr]), np.asarray(ds.actions[te]).astype(np.int64)
-    model = ActionModel.fit(atr, ltr, config=ActionModelConfig(), step_s=test[0].step_s)
+    model = ActionModel.fit(atr, ltr, config=ActionsConfig(), step_s=test[0].step_s)
     e1, s1 = gate_trace(atr, ltr)
     r1 = (e1 == 0) & (s1 >= model.gap)
     e2, s2 = gate_trace(ate, lte)

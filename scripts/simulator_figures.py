@@ -20,9 +20,9 @@ import numpy as np  # noqa: E402
 
 from backchannel.corpus import plot_dialog, read_corpus  # noqa: E402
 from backchannel.sim import (  # noqa: E402
-    AlwaysNever,
     Estimate,
-    OraclePolicy,
+    Never,
+    Oracle,
     RandomBouts,
     RestrictedOracle,
     SimConfig,
@@ -96,10 +96,10 @@ def main() -> None:
     plt.close(fig)
 
     policies = {
-        "(1) never laugh": AlwaysNever(),
+        "(1) never laugh": Never(),
         "(2) recorded behaviour": None,
         "(3) random bouts, 1.5 % of steps": RandomBouts(c),
-        "(4) oracle (sees opportunities)": OraclePolicy(c),
+        "(4) oracle (sees opportunities)": Oracle(c),
         "(5) oracle limited to the last 1 s of cue": RestrictedOracle(c),
     }
     v = {name: deployed_values(p, config=c, dialogs=n, seed=1) for name, p in policies.items()}

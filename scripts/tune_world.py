@@ -20,7 +20,7 @@ import sys
 
 import numpy as np
 
-from backchannel.sim import AlwaysNever, OraclePolicy, RandomBouts, SimConfig, World, deployed_values_many
+from backchannel.sim import Never, Oracle, RandomBouts, SimConfig, World, deployed_values_many
 from backchannel.sim._people import session_persons
 
 
@@ -30,10 +30,10 @@ def measure(**overrides: float) -> None:
     world = World(c, [session_persons(c, 0, i % c.sessions) for i in range(n)], list(range(n)))
     laugh = np.array([world.step().laughing for _ in range(c.n_steps)])
     policies = {
-        "never": AlwaysNever(),
+        "never": Never(),
         "recorded": None,
         "random": RandomBouts(c, fraction=float(laugh.mean())),
-        "oracle": OraclePolicy(c),
+        "oracle": Oracle(c),
     }
     values = deployed_values_many(list(policies.values()), config=c, dialogs=40, seed=1).mean(axis=1)
     recorded = values[1]

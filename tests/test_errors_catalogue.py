@@ -1569,17 +1569,11 @@ def _(m: Materials, tmp: Path) -> Setup:
 # ------------------------------------------------------------------------------------------- report
 
 
-@case("beyond-laughs-out-is-file", "beyond-laughs", "--out is a file", "must be a folder")
-def _(m: Materials, tmp: Path) -> Setup:
-    (tmp / "f").write_text("keep\n")
-    return Setup(["beyond-laughs", "--out", str(tmp / "f")], tmp / "f")
-
-
-@case("beyond-laughs-out-other", "beyond-laughs", "--out holds something else", "holds no reproduce experiment")
+@case("reproduce-out-other", "reproduce", "--out holds something else", "holds no reproduce experiment")
 def _(m: Materials, tmp: Path) -> Setup:
     (tmp / "other").mkdir()
     (tmp / "other" / "notes.txt").write_text("keep\n")
-    return Setup(["beyond-laughs", "--out", str(tmp / "other")], tmp / "other", tmp / "other")
+    return Setup(["reproduce", "--experiment", "kinds", "--out", str(tmp / "other")], tmp / "other", tmp / "other")
 
 
 @case(

@@ -176,11 +176,6 @@ class ActionsConfig:
         return value
 
     @property
-    def kind(self) -> str:
-        """Deprecated: the ``model`` (bout|step), as ``ActionModelConfig.kind`` named it."""
-        return self.model
-
-    @property
     def multi(self) -> bool:
         """More than the paper's single laugh action."""
         return self.actions != ("laugh",)
@@ -516,11 +511,6 @@ class ActionModel:
         return len(self.config.actions)
 
     @property
-    def kinds(self) -> ActionsConfig:
-        """Deprecated: the config (``KindModel.kinds`` held its kinds part)."""
-        return self.config
-
-    @property
     def names(self) -> tuple[str, ...]:
         return self.config.names
 
@@ -804,11 +794,3 @@ class Gate:
     def laugh_probability(self, onset: np.ndarray) -> np.ndarray:
         """pi(laugh now) per row of a one-kind gate."""
         return self.model.laugh_probability(onset, self.elapsed, self.silent)
-
-
-# deprecated names of the two models this module merges (one release)
-ActionModelConfig = ActionsConfig
-KindsConfig = ActionsConfig
-KindModel = ActionModel
-BoutGate = Gate
-KindGate = Gate

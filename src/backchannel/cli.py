@@ -720,7 +720,6 @@ def export_command(run: Path, fmt: str, out: Path) -> None:
     default=None,
     help="paper: laughs, the paper's models (the default); kinds: five backchannel kinds beside laughs alone; all.",
 )
-@click.option("--kinds", is_flag=True, hidden=True, help="Deprecated: --experiment all.")
 @click.option(
     "--config",
     "config_file",
@@ -735,7 +734,6 @@ def reproduce_command(
     out: Path,
     workers: int | None,
     experiment: str | None,
-    kinds: bool,
     config_file: Path | None,
 ) -> None:
     """The experiments, end to end: dataset, 5 folds x every model, evaluation, ground truth, the report."""
@@ -751,34 +749,12 @@ def reproduce_command(
         config = ReproduceConfig.from_toml(config_file)
     else:
         config = ReproduceConfig.quick(corpus) if quick else ReproduceConfig.full()
-    chosen = experiment or ("all" if kinds else None)
-    if chosen is not None:
-        config = dataclasses.replace(config, experiments=EXPERIMENTS[chosen])
+    if experiment is not None:
+        config = dataclasses.replace(config, experiments=EXPERIMENTS[experiment])
     _check_workers(workers)
     index = reproduce(
         out, corpus=corpus, config=config, log=lambda m: click.echo(m, err=True), progress=True, workers=workers
     )
-    click.echo(f"wrote {index} and {out / 'report.md'}", err=True)
-
-
-@cli.command("beyond-laughs")
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="REPORT folder (rerun to resume).")
-@click.option("--quick", is_flag=True, help="A small world and short runs, 2 folds: the whole section in minutes.")
-@click.option("--workers", type=int, default=None, help="Processes (default: all cores).")
-@_ray_option
-def beyond_laughs_command(out: Path, quick: bool, workers: int | None) -> None:
-    """Deprecated (kept for one release): ``reproduce --experiment kinds``, the same experiment.
-
-    Policies choosing among laugh, nod, head shake, smile and "mm-hmm" in the simulated world of five
-    kinds, beside laughs alone; writes OUT/report.md and OUT/index.html.
-    """
-    import dataclasses
-
-    from backchannel.report import ReproduceConfig, reproduce
-
-    _check_workers(workers)
-    config = dataclasses.replace(ReproduceConfig.quick() if quick else ReproduceConfig.full(), experiments=("kinds",))
-    index = reproduce(out, config=config, log=lambda m: click.echo(m, err=True), progress=True, workers=workers)
     click.echo(f"wrote {index} and {out / 'report.md'}", err=True)
 
 

@@ -13,7 +13,7 @@ import pytest
 
 from backchannel.cli import cli
 from backchannel.errors import ParameterError
-from backchannel.report import KIND_MODELS, KindsExperiment, ReproduceConfig
+from backchannel.report import KIND_MODELS, ReproduceConfig
 
 
 def _parsed(line: str) -> dict[str, Any]:
@@ -69,9 +69,3 @@ def test_a_bad_choice_of_experiments_is_refused_before_any_work() -> None:
         replace(ReproduceConfig(), experiments=("laughs",)).plan()
     with pytest.raises(click.BadParameter):
         _parsed("backchannel reproduce --experiment laughs --out R")
-
-
-def test_beyond_laughs_is_reproduce_of_the_kinds_experiment() -> None:
-    command = cli.commands["beyond-laughs"]
-    assert "reproduce --experiment kinds" in (command.help or "") and "one release" in (command.help or "")
-    assert KindsExperiment().models == KIND_MODELS

@@ -18,12 +18,12 @@ from backchannel.corpus import read_corpus, summarize
 from backchannel.sim import (
     ENV_ID,
     HIDDEN,
-    AlwaysNever,
     BackchannelEnv,
     BackchannelVectorEnv,
     CallablePolicy,
     Estimate,
-    OraclePolicy,
+    Never,
+    Oracle,
     RandomBouts,
     SimConfig,
     branch_value,
@@ -223,8 +223,8 @@ def test_branch_rollouts_of_the_recorded_behaviour_match_the_recording() -> None
     gap = Estimate.of(diffs)
     assert gap.low < 0 < gap.high, gap
     dialogs, many = list(range(8)), [starts] * 8
-    oracle = branch_values(OraclePolicy(c), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
-    never = branch_values(AlwaysNever(), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
+    oracle = branch_values(Oracle(c), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
+    never = branch_values(Never(), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
     gain = np.concatenate([o.values.mean(1) - n.values.mean(1) for o, n in zip(oracle, never, strict=True)])
     assert Estimate.of(gain).low > 0
 
@@ -233,8 +233,8 @@ def test_several_policies_sharing_one_recording_pass_get_what_each_gets_alone() 
     c = SimConfig(dialogs=3, minutes=1.0)
     starts = [np.arange(80, c.n_steps - 300, 301)] * 3
     kw = {"config": c, "seed": 5, "dialogs": [0, 1, 2], "starts": starts, "rollouts": 2}
-    together = branch_values_many([OraclePolicy(c), None, AlwaysNever()], **kw)
-    for policy, result in zip([OraclePolicy(c), None, AlwaysNever()], together, strict=True):
+    together = branch_values_many([Oracle(c), None, Never()], **kw)
+    for policy, result in zip([Oracle(c), None, Never()], together, strict=True):
         alone = branch_values(policy, **kw)
         for a, b in zip(alone, result, strict=True):
             assert np.array_equal(a.values, b.values) and np.array_equal(a.recorded, b.recorded)
@@ -253,10 +253,10 @@ def test_rollouts_sharing_streams_get_what_each_gets_in_its_own() -> None:
     def policies() -> list[object]:
         return [
             None,
-            AlwaysNever(),
+            Never(),
             RandomBouts(c, fraction=0.05, seed=1),
             RandomBouts(c, fraction=0.4, seed=1),
-            OraclePolicy(c),
+            Oracle(c),
             lambda obs: 1 / (1 + np.exp(-(obs @ weights) - 2)),  # watches the states
         ]
 
@@ -328,7 +328,7 @@ def test_several_deployed_policies_in_one_world_get_what_each_gets_alone() -> No
     def listening() -> CallablePolicy:  # hears the user's microphone: laughs while MFCC 1's mean is high
         return CallablePolicy(lambda obs: np.where(obs[:, 11] > np.median(obs[:, 11]), 0.3, 0.01))
 
-    makers = [listening, lambda: None, AlwaysNever, lambda: OraclePolicy(c)]
+    makers = [listening, lambda: None, Never, lambda: Oracle(c)]
     kw = {"config": c, "dialogs": 3, "seed": 4, "sessions": [2], "agent": 0}
     together = deployed_values_many([m() for m in makers], **kw)
     assert together.shape == (4, 3)
@@ -344,7 +344,7 @@ def test_both_roles_in_one_deployed_world_draw_what_one_world_per_role_draws() -
     c = SimConfig(dialogs=4, minutes=0.5)
 
     def policies() -> list[object]:
-        return [None, AlwaysNever(), RandomBouts(c, fraction=0.1), OraclePolicy(c)]
+        return [None, Never(), RandomBouts(c, fraction=0.1), Oracle(c)]
 
     kw = {"config": c, "seed": 3, "sessions": [0, 1]}
     first = deployed_values_many(policies(), dialogs=4, agent=0, **kw)

@@ -9,9 +9,9 @@ import pytest
 
 from backchannel import ParameterError
 from backchannel.sim import (
-    AlwaysNever,
     Estimate,
-    OraclePolicy,
+    Never,
+    Oracle,
     RandomBouts,
     RestrictedOracle,
     SimConfig,
@@ -87,10 +87,10 @@ def test_humour_cue_comes_before_the_opportunity(recorded) -> None:
 def policy_values() -> dict[str, np.ndarray]:
     c = SimConfig()
     policies = {
-        "never": AlwaysNever(),
+        "never": Never(),
         "recorded": None,
         "random": RandomBouts(c),
-        "oracle": OraclePolicy(c),
+        "oracle": Oracle(c),
         "restricted": RestrictedOracle(c),
     }
     return {name: deployed_values(p, config=c, dialogs=60, seed=1) for name, p in policies.items()}

@@ -29,7 +29,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from backchannel.actions import KindsConfig
+from backchannel.actions import ActionsConfig
 from backchannel.dataset._manifest import FORMAT, VERSION, Manifest, Trajectory
 from backchannel.dataset._rows import ShardedRows
 from backchannel.errors import CheckpointError, DataError, ParameterError
@@ -184,7 +184,7 @@ class Dataset:
         """(n, dim) float32 as read: a memory map, or :class:`ShardedRows` for shards or float16"""
         self.actions = self._open("actions.npy", (n,), np.uint8)
         self.rewards = self._open("rewards.npy", (n,), np.float32)
-        self.kinds = self._config_table("kinds", KindsConfig.from_dict, KindsConfig())
+        self.kinds = self._config_table("kinds", ActionsConfig.from_dict, ActionsConfig())
         """the agent's backchannel kinds (``[kinds]`` of the config; laughs alone when absent)"""
         # cheap to read whole (a byte and a float per row), and a wrong value would index past Q's
         # actions or poison every return; the states (209 floats per row) are left to the training loop

@@ -37,13 +37,9 @@ from backchannel.sim._world import EventLog, PersonParams, StepOut, World, behav
 
 register_envs()
 
-AlwaysNever = Never  # deprecated names of the laugh-only references (one release)
-OraclePolicy = Oracle
-
 __all__ = [
     "ENV_ID",
     "HIDDEN",
-    "AlwaysNever",
     "BackchannelEnv",
     "BackchannelVectorEnv",
     "BoutPolicy",
@@ -52,7 +48,6 @@ __all__ = [
     "EventLog",
     "Never",
     "Oracle",
-    "OraclePolicy",
     "PersonParams",
     "PolicyView",
     "RandomBouts",

@@ -678,11 +678,11 @@ def behavior_laugh_propensity(
     0 once the agent laughed since it) combined with the spontaneous rate. This is exactly the rule
     the world draws the behaviour's laughs with (the oracle of ``evaluate --behavior oracle``).
     """
-    from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
+    from backchannel.actions import ActionModel, ActionsConfig, gate_trace
 
     c = config
     model = ActionModel(
-        ActionModelConfig(lengths="lognormal", median_s=c.laugh_median_s, sigma=0.35, min_gap_s=c.laugh_merge_s),
+        ActionsConfig(lengths="lognormal", median_s=c.laugh_median_s, sigma=0.35, min_gap_s=c.laugh_merge_s),
         c.step_s,
     )
     a = np.asarray(actions, np.uint8)
