@@ -6,7 +6,7 @@ the fold's training statistics; ``--synthetic`` draws clustered, correlated 209-
 size instead (a Gaussian mixture on a 24-dim latent space with per-dimension scales). ``--scale``
 keeps that fraction of the training and test states.
 
-1. The chosen configuration end to end (``fit_behavior`` + ``laugh_probability`` on every test state)
+1. The chosen configuration end to end (``fit_behavior`` + ``action_probabilities`` on every test state)
    on 2 threads, wall-clock against the goal (<= 300 s for 2.4 M + 0.6 M states, recall@k >= 0.95),
    plus its calibration on the test states for a few prior strengths.
 2. Candidates on the same standardised states, k = 100: exact search (faiss flat, BLAS), faiss HNSW,

@@ -9,7 +9,7 @@
    (no observations needed) and an observation-driven policy (the streaming states).
 4. Ground truth (a), deployed: 10 observation-driven policies over the same new dialogs of 4.5
    minutes, as rows of one world (``deployed_values_many``, what ``evaluate --truth`` does) against
-   one policy alone (``deployed_values``), per dialog-step.
+   one policy alone, per dialog-step.
 5. Ground truth (b) of many policies at once, as ``evaluate --truth`` runs it (``branch_values_many``):
    rollouts that share a history share one stream of the world, voices and extractor, against one
    row per rollout (``share_streams=False``, the same values bit for bit), in the same run.
@@ -29,16 +29,14 @@ from typing import Any
 import numpy as np
 
 from backchannel.sim import (
-    AlwaysNever,
     BackchannelEnv,
     BackchannelVectorEnv,
-    OraclePolicy,
+    Never,
+    Oracle,
     PolicyView,
     RandomBouts,
     SimConfig,
-    branch_values,
     branch_values_many,
-    deployed_values,
     deployed_values_many,
     simulate_corpus,
 )
@@ -100,12 +98,12 @@ def main() -> None:
         f"steps/s ({vector_rate / single_rate:.1f}x; goal >= 5,000 per core)"
     )
 
-    for name, policy, rollouts in (("oracle", OraclePolicy(config), 4), ("observation policy", LoudnessPolicy(), 1)):
+    for name, policy, rollouts in (("oracle", Oracle(config), 4), ("observation policy", LoudnessPolicy(), 1)):
         per_dialog = args.branches // 10
         start = time.perf_counter()
         starts = [np.linspace(100, config.n_steps - 300, per_dialog).astype(int) for _ in range(10)]
-        results = branch_values(
-            policy, config=config, seed=0, dialogs=list(range(10)), starts=starts, rollouts=rollouts
+        (results,) = branch_values_many(
+            [policy], config=config, seed=0, dialogs=list(range(10)), starts=starts, rollouts=rollouts
         )
         seconds = time.perf_counter() - start
         n = sum(r.values.shape[0] for r in results)
@@ -113,7 +111,7 @@ def main() -> None:
 
     n, default = args.deployed_dialogs, SimConfig()
     start = time.perf_counter()
-    deployed_values(LoudnessPolicy(), config=default, dialogs=n, seed=1)
+    deployed_values_many([LoudnessPolicy()], config=default, dialogs=n, seed=1)
     alone = (time.perf_counter() - start) / (n * default.n_steps)
     start = time.perf_counter()
     deployed_values_many([LoudnessPolicy(200 + 10 * i) for i in range(10)], config=default, dialogs=n, seed=1)
@@ -126,8 +124,8 @@ def main() -> None:
     def policies() -> list[object]:
         return [
             None,
-            AlwaysNever(),
-            OraclePolicy(config),
+            Never(),
+            Oracle(config),
             *(RandomBouts(config, fraction=f, seed=1) for f in (0.01, 0.04, 0.2)),
             *(LoudnessPolicy(240 + 20 * i) for i in range(6)),
         ]

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from backchannel.actions import ActionModel, gate_trace
 from backchannel.dataset import Dataset
-from backchannel.evaluate._targets import GatedPolicy, ReferenceOnset
+from backchannel.evaluate._targets import ReferencePolicy
 from backchannel.evaluate._truth import opportunity_open, simulated_origin, true_deployed_values
 from backchannel.sim import Estimate, deployed_values_many
 
@@ -84,7 +84,7 @@ def fold_data(ds: Dataset, fold: int, part: str, *, stride: int, lookahead_s: fl
     for k, t in enumerate(tqdm(trajectories, desc=f"fold {fold} {part} rows", unit="trajectory")):
         a = np.asarray(ds.actions[t.rows])
         _, elapsed, silent = gate_trace(a, np.array([t.length]))
-        ready = (elapsed == 0) & (silent >= model.gap)
+        ready = (elapsed == 0) & (silent >= model.gaps[0])
         onset = ready & (a > 0)
         n_onsets += int(onset.sum())
         cum = np.concatenate([[0], np.cumsum(ds.connection_events(np.arange(t.offset, t.offset + t.length)))])
@@ -319,7 +319,7 @@ class HistoryPolicy:
 class Counted:
     """A gated policy that counts its onsets and those inside one of the user's opportunities."""
 
-    def __init__(self, policy: GatedPolicy) -> None:
+    def __init__(self, policy: ReferencePolicy) -> None:
         self.policy = policy
         self.needs_observation = policy.needs_observation
 
@@ -421,8 +421,8 @@ def main() -> None:
     refractory = int(round(args.refractory / 0.025))
     model = train.model
     counted = [
-        Counted(GatedPolicy(model, ReferenceOnset(model, "oracle"))),
-        Counted(GatedPolicy(model, ReferenceOnset(model, "never"))),
+        Counted(ReferencePolicy(model, "oracle")),
+        Counted(ReferencePolicy(model, "never")),
     ]
     names = ["oracle", "never"]
     for fit in learned:

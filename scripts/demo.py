@@ -24,7 +24,7 @@ from backchannel.sim import (
     RandomBouts,
     RestrictedOracle,
     SimConfig,
-    deployed_values,
+    deployed_values_many,
     simulate_corpus,
 )
 
@@ -72,7 +72,7 @@ def main() -> None:
         "oracle, last 1 s of cue only": RestrictedOracle(truth),
     }
     print("\ntrue value of laugh policies (discounted 200-step return, deployed over 30 simulated dialogs of 3 min):")
-    values = {name: deployed_values(p, config=truth, dialogs=30, seed=1) for name, p in policies.items()}
+    values = {name: deployed_values_many([p], config=truth, dialogs=30, seed=1)[0] for name, p in policies.items()}
     for name, v in values.items():
         gap = v - values["recorded behaviour"]
         versus = "" if name == "recorded behaviour" else f"   minus recorded {Estimate.of(gap)}"

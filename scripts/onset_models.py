@@ -41,9 +41,9 @@ def main(work: str, fold: int) -> None:
     atr, ate = np.asarray(ds.actions[tr]), np.asarray(ds.actions[te]).astype(np.int64)
     model = ActionModel.fit(atr, ltr, config=ActionsConfig(), step_s=test[0].step_s)
     e1, s1 = gate_trace(atr, ltr)
-    r1 = (e1 == 0) & (s1 >= model.gap)
+    r1 = (e1 == 0) & (s1 >= model.gaps[0])
     e2, s2 = gate_trace(ate, lte)
-    r2 = (e2 == 0) & (s2 >= model.gap)
+    r2 = (e2 == 0) & (s2 >= model.gaps[0])
     mean, std = ds.normalization(fold)
     held = (np.repeat(np.arange(len(train)), ltr) >= int(0.8 * len(train)))[r1]
     x = onset_features(np.asarray(ds.states[tr[r1]]), s1[r1], mean, std)
@@ -80,7 +80,7 @@ def main(work: str, fold: int) -> None:
     rewards = np.asarray(ds.rewards[te], np.float64)
     window = ds.reward_config.window_steps(test[0].step_s)
     opc = OPEConfig(n_bootstrap=0, window=window, window_s=ds.reward_config.window_s)
-    cont = model.continuation[np.minimum(e2, model.max_steps)]
+    cont = model.continuations[1][np.minimum(e2, model.max_steps)]
     print(f"\ncausal WIS against the truth over {len(truth)} policies")
     for name, p in hazards.items():
         pb = np.clip(p if name == "oracle" else np.where(e2 > 0, cont, p), 1e-9, 1 - 1e-9)

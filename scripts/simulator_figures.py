@@ -27,7 +27,7 @@ from backchannel.sim import (  # noqa: E402
     RestrictedOracle,
     SimConfig,
     World,
-    deployed_values,
+    deployed_values_many,
     simulate_corpus,
     window_values,
 )
@@ -102,7 +102,7 @@ def main() -> None:
         "(4) oracle (sees opportunities)": Oracle(c),
         "(5) oracle limited to the last 1 s of cue": RestrictedOracle(c),
     }
-    v = {name: deployed_values(p, config=c, dialogs=n, seed=1) for name, p in policies.items()}
+    v = {name: deployed_values_many([p], config=c, dialogs=n, seed=1)[0] for name, p in policies.items()}
     base = v["(2) recorded behaviour"]
     print("\n| policy | true value (deployed, 95 % CI) | minus recorded (paired, 95 % CI) |")
     print("|---|---|---|")

@@ -69,16 +69,17 @@ def test_one_kind_is_the_laugh_closed_form() -> None:
                 run = 0
     counts = np.bincount(runs, minlength=max_steps + 1) + 0.5 * prior
     counts[0] = 0.0
-    np.testing.assert_allclose(model.laugh_lengths.pmf, counts / counts.sum(), rtol=1e-12)
-    cont = _plain_continuation(model.laugh_lengths.pmf)
-    np.testing.assert_allclose(model.continuation, cont, rtol=1e-12)
+    np.testing.assert_allclose(model.lengths[0].pmf, counts / counts.sum(), rtol=1e-12)
+    cont = _plain_continuation(model.lengths[0].pmf)
+    np.testing.assert_allclose(model.continuations[1], cont, rtol=1e-12)
     choose = rng.random(len(actions)) < 0.3
     h0, lam, eps = model.base_onset[0], c.onset_rate, c.explore
     want = [
         cont[min(e, max_steps)] if e > 0 else ((1 - eps) * lam * ch + eps * h0 if s >= gap else 0.0)
         for e, s, ch in zip(elapsed, silent, choose, strict=True)
     ]
-    np.testing.assert_allclose(model.target_laugh(choose, actions, lengths), want, rtol=1e-12, atol=1e-15)
+    target = model.target_probabilities(choose.astype(np.int64), actions, lengths)
+    np.testing.assert_allclose(target[:, 1], want, rtol=1e-12, atol=1e-15)
     current, e, s = gate_trace(actions, lengths)
     np.testing.assert_array_equal(e, elapsed)
     np.testing.assert_array_equal(s, silent)
@@ -87,13 +88,14 @@ def test_one_kind_is_the_laugh_closed_form() -> None:
     np.testing.assert_allclose(probs[:, 1], want, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(probs.sum(axis=1), 1.0)
     step = ActionModel(ActionsConfig(model="step"))  # the paper's per-step policy: 0.95 on the choice
-    np.testing.assert_array_equal(step.target_laugh(choose, actions, lengths), np.where(choose, 0.95, 0.05))
+    step_pi = step.target_probabilities(choose.astype(np.int64), actions, lengths)[:, 1]
+    np.testing.assert_array_equal(step_pi, np.where(choose, 0.95, 0.05))
 
 
 def test_one_kind_acts_as_the_plain_laugh_gate() -> None:
     """Drawn (draw), stepped (Gate) and realised offline (the compiled loop), one kind laughs where u < p."""
     model = ActionModel(ActionsConfig(lengths="lognormal", median_s=0.3, min_gap_s=0.2))
-    cont, gap = _plain_continuation(model.laugh_lengths.pmf), round(0.2 / 0.025)
+    cont, gap = _plain_continuation(model.lengths[0].pmf), round(0.2 / 0.025)
     n, steps = 4, 600
     onset = np.random.default_rng(5).random((n, steps)) * 0.2
     u = np.random.default_rng(7).random(n * steps)  # the realised loop's uniforms, row after row
@@ -104,13 +106,12 @@ def test_one_kind_acts_as_the_plain_laugh_gate() -> None:
             p = cont[min(e, model.max_steps)] if e > 0 else (onset[row, t] if s >= gap else 0.0)
             want[row, t] = u[row * steps + t] < p
             e, s = (e + 1, 0) if want[row, t] else (0, min(s + 1, NEVER))
-    got = model.realised_laughing(onset.reshape(-1), np.full(n, steps), seed=7)
+    got = model.realised(onset.reshape(-1), np.full(n, steps), seed=7) > 0
     np.testing.assert_array_equal(got.reshape(n, steps), want)
     gate, stepped = Gate(model), np.zeros((n, steps), bool)
     gate.reset(n)
     for t in range(steps):
         p = gate.probabilities(onset[:, t])
-        np.testing.assert_allclose(p[:, 1], gate.laugh_probability(onset[:, t]))
         stepped[:, t] = draw(p, u.reshape(n, steps)[:, t]) == 1
         gate.observe(stepped[:, t])
     np.testing.assert_array_equal(stepped, want)
@@ -124,8 +125,8 @@ def test_old_laugh_and_kind_dicts_load_as_one_model() -> None:
     laugh = ActionModel.from_dict(
         {"config": old_config, "step_s": 0.025, "lengths": {"pmf": list(pmf)}, "base_onset": 0.002}
     )
-    assert laugh.k == 1 and laugh.gap == 20 and laugh.base_onset == (0.002,) and laugh.config.model == "bout"
-    np.testing.assert_array_equal(laugh.laugh_lengths.pmf, pmf)
+    assert laugh.k == 1 and laugh.gaps[0] == 20 and laugh.base_onset == (0.002,) and laugh.config.model == "bout"
+    np.testing.assert_array_equal(laugh.lengths[0].pmf, pmf)
     assert ActionModel.from_dict(laugh.to_dict()).to_dict() == laugh.to_dict()
     kinds = {"type": "KindsConfig", "actions": ["laugh", "nod"], "priority": ["laugh", "nod"]}
     kinds |= {"while_speaking": ["laugh"], "min_gap_s": [], "median_s": []}
@@ -148,7 +149,7 @@ def test_gate_stepping_equals_the_trace() -> None:
         choice = rng.integers(0, 4, n)
         p = gate.probabilities(model.chosen_onset(choice) * 3, speaking[:, t])
         np.testing.assert_allclose(p.sum(axis=1), 1.0)
-        a = model.act(p, rng.random(n))
+        a = draw(p, rng.random(n))
         assert np.all(p[np.arange(n), a] > 0)
         codes[:, t] = a
         gate.observe(a)

@@ -644,10 +644,6 @@ class ActionModel:
         current, elapsed, silent = gate_trace(codes, lengths)
         return self.probabilities(self.target_onset(choice), current, elapsed, silent, speaking)
 
-    def act(self, probabilities: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """(N,) int codes drawn from (N, K + 1) probabilities with uniforms ``u`` (:func:`draw`)."""
-        return draw(probabilities, u)
-
     def realised_actions(
         self,
         choose: Callable[[np.ndarray, np.ndarray], np.ndarray],
@@ -675,6 +671,14 @@ class ActionModel:
             onset[:, i] = np.where(allowed, mixed, 0.0)
         return self._realise(onset, levels, lengths, seed)
 
+    def realised(self, onset: np.ndarray, lengths: np.ndarray, *, seed: int = 0) -> np.ndarray:
+        """(N,) the codes of a policy with onset probabilities ``onset`` (N, K) at every row, acting through
+        the gate over concatenated trajectories ``lengths``: how often it would really act."""
+        levels = np.unique(self.gaps)
+        allowed = self.gaps[None, :] <= levels[:, None]  # (levels, K)
+        table = np.where(allowed[None], _onsets(onset, int(np.sum(lengths)), self.k)[:, None, :], 0.0)
+        return self._realise(np.ascontiguousarray(table), levels, lengths, seed)
+
     def shares_of(self, codes: np.ndarray) -> np.ndarray:
         """(K + 1,) the share of steps in each action of ``codes`` (say, :meth:`realised_actions`)."""
         codes = np.asarray(codes, np.int64)
@@ -685,46 +689,6 @@ class ActionModel:
         u = np.random.default_rng(seed).random(len(onset))
         _act(onset, np.asarray(levels, np.int64), u, np.ascontiguousarray(lengths, np.int64), self.continuations, out)
         return out
-
-    # the laugh conveniences: one kind, thin views of the general model
-
-    def _laugh(self) -> int:
-        if self.k != 1:
-            raise ParameterError(f"a laugh-only view of an action model of {self.k} kinds {self.config.actions}")
-        return 0
-
-    @property
-    def laugh_lengths(self) -> LaughLengths:
-        """The one kind's lengths."""
-        return self.lengths[self._laugh()]
-
-    @property
-    def gap(self) -> int:
-        """The one kind's minimum gap in steps."""
-        return int(self.gaps[self._laugh()])
-
-    @property
-    def continuation(self) -> np.ndarray:
-        """(width,) the one kind's continuation probability by steps into the bout."""
-        return np.asarray(self.continuations[self._laugh() + 1])
-
-    def laugh_probability(self, onset: np.ndarray, elapsed: np.ndarray, silent: np.ndarray) -> np.ndarray:
-        """pi(laugh | h_t) of one kind from its onset probability at ready steps and the gate's (elapsed, silent)."""
-        self._laugh()
-        elapsed = np.asarray(elapsed, np.int64)
-        return np.asarray(self.probabilities(onset, (elapsed > 0).astype(np.int64), elapsed, silent)[:, 1])
-
-    def target_laugh(self, choose: np.ndarray, actions: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-        """pi(laugh | h_t) of a one-kind target policy at every logged row, given its choice there."""
-        self._laugh()
-        return np.asarray(self.target_probabilities(np.asarray(choose, np.int64), actions, lengths)[:, 1])
-
-    def realised_laughing(self, onset: np.ndarray, lengths: np.ndarray, *, seed: int = 0) -> np.ndarray:
-        """The laughs (bool per row) of a one-kind policy with onset probability ``onset`` at every row,
-        acting through the gate over concatenated trajectories ``lengths``: how often it would really laugh."""
-        n = int(np.sum(lengths))
-        table = np.ascontiguousarray(_onsets(onset, n, self._laugh() + 1)).reshape(n, 1, 1)
-        return self._realise(table, self.gaps, lengths, seed) > 0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -770,11 +734,6 @@ class Gate:
         """(N,) rows that may start some bout now (no bout under way, the shortest gap passed)."""
         return np.asarray((self.current == 0) & (self.silent >= self.model.gaps.min()))
 
-    @property
-    def laughing(self) -> np.ndarray:
-        """(N,) rows inside a bout (with one kind: laughing)."""
-        return np.asarray(self.current > 0)
-
     def allowed(self, speaking: np.ndarray | None = None) -> np.ndarray:
         """(N, K) the kinds each row may start now (:meth:`ActionModel.ready`)."""
         return self.model.ready(self.current, self.silent, speaking)
@@ -790,7 +749,3 @@ class Gate:
     def probabilities(self, onset: np.ndarray, speaking: np.ndarray | None = None) -> np.ndarray:
         """(N, K + 1) pi(a now) per row (see :meth:`ActionModel.probabilities`)."""
         return self.model.probabilities(onset, self.current, self.elapsed, self.silent, speaking)
-
-    def laugh_probability(self, onset: np.ndarray) -> np.ndarray:
-        """pi(laugh now) per row of a one-kind gate."""
-        return self.model.laugh_probability(onset, self.elapsed, self.silent)

@@ -82,7 +82,7 @@ def test_laughs_follow_the_action_model(runs: dict[str, Path]) -> None:
     ends = np.flatnonzero(np.diff(np.concatenate([laughing.astype(int), [0]])) == -1)
     assert len(starts) >= 3
     assert [x.step for x in d if x.onset] == list(starts)
-    gap = agent.actions.gap
+    gap = int(agent.actions.gaps[0])
     assert np.all(starts[1:] - ends[:-1] - 1 >= gap)  # never within the minimum gap of the last laugh
     lengths = ends - starts + 1
     assert np.all(lengths <= agent.actions.max_steps)
@@ -95,7 +95,7 @@ def test_the_model_folder_travels_without_the_dataset(runs: dict[str, Path], tmp
     meta["dataset"] = str(tmp_path / "gone")
     (moved / "model" / "model.json").write_text(json.dumps(meta))
     model = load_agent_model(moved)
-    assert model.features.sample_rate == 16000 and model.actions.gap > 0
+    assert model.features.sample_rate == 16000 and model.actions.gaps[0] > 0
     # an older folder without the agent spec and without its dataset: a clear error
     del meta["agent"]
     (moved / "model" / "model.json").write_text(json.dumps(meta))

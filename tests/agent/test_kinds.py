@@ -16,7 +16,7 @@ from starlette.testclient import TestClient
 
 from agent_fixtures import serve, user_audio
 from backchannel import CheckpointError
-from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig, Gate
+from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig, Gate, draw
 from backchannel.agent import Agent, Client, create_app, export_onnx, load_agent_model
 from backchannel.features import extract_states
 from backchannel.learn import Choice, load_network
@@ -71,7 +71,7 @@ def reference(kinds: ActionModel, q: list[np.ndarray | None], speaking: np.ndarr
         choice = np.zeros(1, np.int64)
         if values is not None:
             choice = choose.choose(values[None], kinds.ready(gate.current, gate.silent, talk))
-        code = kinds.act(gate.probabilities(kinds.chosen_onset(choice), talk), np.array([draws.random()]))
+        code = draw(gate.probabilities(kinds.chosen_onset(choice), talk), np.array([draws.random()]))
         out.append(int(code[0]))
     return out
 

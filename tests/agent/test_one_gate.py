@@ -35,7 +35,7 @@ def old_laugh_agent(model: ActionModel, q: list[np.ndarray | None], speaking: np
     exceeds ``threshold`` and the agent does not speak; a laugh continues with its lengths' hazard and starts
     only at a ready step with the onset rate; one uniform per step (seed 3)."""
     rng, laughing, elapsed, silent, out = np.random.default_rng(3), False, 0, NEVER, []
-    cont, onset = [float(p) for p in model.continuation], model.config.onset_rate
+    cont, onset = [float(p) for p in model.continuations[1]], model.config.onset_rate
     for t, v in enumerate(q):
         score = math.nan if v is None else 0.5 * (1.0 + math.tanh(0.5 * (v[1] - v[0])))
         chosen = v is not None and not speaking[t] and score > threshold
@@ -43,7 +43,7 @@ def old_laugh_agent(model: ActionModel, q: list[np.ndarray | None], speaking: np
         if elapsed > 0:
             p = cont[min(elapsed, model.max_steps)]
         else:
-            p = onset if chosen and silent >= model.gap else 0.0
+            p = onset if chosen and silent >= model.gaps[0] else 0.0
         laughing = bool(rng.random() < p)
         out.append(laughing)
     return out

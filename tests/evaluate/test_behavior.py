@@ -56,7 +56,7 @@ def test_knn_recovers_a_known_logging_policy(world, index):
     # i.i.d. logging: the default alpha is sized for runs of near-identical neighbours, a small one fits here
     config = BehaviorConfig(k=100, prior_strength=1.0, index=index, pca_dims=16, progress=False)
     model = fit_behavior(world["x"], world["a"], mean=world["mean"], std=world["std"], config=config)
-    estimate = model.laugh_probability(world["q"])
+    estimate = model.action_probabilities(world["q"])[:, 0]
     error = np.abs(estimate - world["p"]).mean()
     base_error = np.abs(world["a"].mean() - world["p"]).mean()
     assert error < 0.04, error
@@ -70,7 +70,7 @@ def test_probabilities_are_never_0_or_1(rng):
     cfg = BehaviorConfig(k=10, index="flat", progress=False)
     for actions in (certain, np.zeros(5000, np.uint8), np.ones(5000, np.uint8)):
         model = fit_behavior(x, actions, mean=np.zeros(3), std=np.ones(3), config=cfg)
-        p = model.laugh_probability(np.array([[4.0, 0, 0], [-4.0, 0, 0], [0.0, 0, 0]], np.float32))
+        p = model.action_probabilities(np.array([[4.0, 0, 0], [-4.0, 0, 0], [0.0, 0, 0]], np.float32))[:, 0]
         assert p.dtype == np.float64
         assert np.all((p > 0) & (p < 1)), p
         assert 0 < model.base_rate < 1
@@ -124,9 +124,11 @@ def test_memory_map_and_rows_give_the_training_subset(world, tmp_path):
     a = world["a"][:6000]
     via_rows = fit_behavior(mm, a[rows], mean=world["mean"], std=world["std"], config=cfg, rows=rows)
     copied = fit_behavior(world["x"][1000:6000], a[1000:], mean=world["mean"], std=world["std"], config=cfg)
-    np.testing.assert_allclose(via_rows.laugh_probability(world["q"]), copied.laugh_probability(world["q"]))
     np.testing.assert_allclose(
-        via_rows.laugh_probability(mm, rows=np.arange(50)), copied.laugh_probability(world["x"][:50])
+        via_rows.action_probabilities(world["q"])[:, 0], copied.action_probabilities(world["q"])[:, 0]
+    )
+    np.testing.assert_allclose(
+        via_rows.action_probabilities(mm, rows=np.arange(50))[:, 0], copied.action_probabilities(world["x"][:50])[:, 0]
     )
 
 
@@ -225,9 +227,9 @@ def test_bad_inputs_are_named(world):
         fit(x, a, mean=mean, std=std, config=BehaviorConfig(k=5, nlist=4096, progress=False))
     model = fit(x, a, mean=mean, std=std, config=BehaviorConfig(k=5, index="flat", progress=False))
     with pytest.raises(ParameterError, match=r"states \(4, 29\) must be \(n, 30\)"):
-        model.laugh_probability(x[:4, :29])
+        model.action_probabilities(x[:4, :29])[:, 0]
     with pytest.raises(ParameterError, match=r"rows must be a 1-D array of row numbers in \[0, 2000\)"):
-        model.laugh_probability(x, rows=np.array([2000]))
+        model.action_probabilities(x, rows=np.array([2000]))[:, 0]
     with pytest.raises(ParameterError, match=r"bins=0 must be >= 1"):
         calibration(np.array([0.5]), np.array([1]), bins=0)
     with pytest.raises(ParameterError, match=r"p must be probabilities in \[0, 1\]"):
@@ -247,4 +249,6 @@ def test_each_kinds_share_of_the_neighbours_and_one_kind_is_the_laugh_probabilit
         expected = ((codes[ids] == code).sum(axis=1) + 2.0 * base) / (20 + 2.0)
         np.testing.assert_allclose(p[:, code - 1], expected, rtol=1e-12)
     laughs = fit_behavior(x, (codes == 1).astype(np.uint8), mean=np.zeros(3), std=np.ones(3), config=config)
-    assert np.array_equal(laughs.action_probabilities(x[:500])[:, 0], laughs.laugh_probability(x[:500]))
+    base = (np.sum(codes == 1) + 1) / (len(codes) + 2)  # one kind: the laugh rate over laugh and none
+    expected = ((codes[ids] == 1).sum(axis=1) + 2.0 * base) / (20 + 2.0)
+    np.testing.assert_allclose(laughs.action_probabilities(x[:500])[:, 0], expected, rtol=1e-12)

@@ -38,10 +38,10 @@ def simulate(rng, n: int, length: int, switch: int | None = None, target=None):
     quiet_until = np.zeros(n, np.int64)
     for t in range(length):
         fn = target if switch is not None and switch <= t < switch + H else behavior_onset
-        p = gate.laugh_probability(fn(x[:, t]))
+        p = gate.probabilities(fn(x[:, t]))[:, 1]
         probs[:, t] = p
         a = rng.random(n) < p
-        onset = a & ~gate.laughing
+        onset = a & (gate.current == 0)
         gate.observe(a)
         acts[:, t] = a
         quiet_until = np.where(onset & (x[:, t] <= 0.5), t + 40, quiet_until)
@@ -71,7 +71,7 @@ def toy():
     config = OPEConfig(horizon=H, gamma=GAMMA, window=W, window_s=W * STEP, n_bootstrap=0)
     truth, est = [], {"step_wis": [], "causal_wis": []}
     for fn in targets().values():
-        pi = MODEL.laugh_probability(fn(x.reshape(-1)), elapsed, silent)
+        pi = MODEL.probabilities(fn(x.reshape(-1)), (elapsed > 0).astype(np.int64), elapsed, silent)[:, 1]
         behavior = np.clip(probs.reshape(-1), 1e-9, 1 - 1e-9)
         data = OPEData.binary(rewards, acts.reshape(-1), pi, behavior, lengths, events=events.reshape(-1))
         est["step_wis"].append(step_wis(data, config).value)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from backchannel.errors import ParameterError
-from backchannel.evaluate import FQEConfig, fit_fqe, fit_fqe_many
+from backchannel.evaluate import FQEConfig, fit_fqe_many
 
 P = np.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.2], [0.3, 0.0, 0.7]])  # actions do not move the chain
 R = np.array([[0.1, 0.0, 0.3, -0.2], [0.2, 1.0, 0.0, 0.5], [0.0, -0.5, 0.4, 0.1]])  # r(s, a), 4 actions
@@ -55,7 +55,7 @@ def test_fqe_recovers_the_q_of_a_policy_over_four_actions() -> None:
         q_true = closed_form_q(pi, gamma)
         error = np.abs(q_fit - q_true[s]).max(axis=0)
         assert np.all(error < 0.05 * np.abs(q_true).max()), (error, q_true)
-    with pytest.raises(ParameterError, match=r"expected \(N, A\)"):
-        fit_fqe(data, spans, pis[0, s].ravel())
+    with pytest.raises(ParameterError, match=r"expected \(policies, \d+, A\)"):
+        fit_fqe_many(data, spans, pis[0, s])
     with pytest.raises(ParameterError, match="log action 3; target_probs has 3 actions"):
-        fit_fqe(data, spans, pis[0, s, :3])
+        fit_fqe_many(data, spans, pis[:1, s, :3])

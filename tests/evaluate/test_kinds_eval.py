@@ -17,7 +17,7 @@ from backchannel.dataset import Dataset, DatasetConfig, build_dataset
 from backchannel.errors import ParameterError
 from backchannel.evaluate import EvaluateConfig, FQEConfig, OPEConfig, evaluate_runs, load_results
 from backchannel.evaluate._ope import ESTIMATORS, OPEData
-from backchannel.learn import LearnerConfig, TrainConfig, laugh_scores, load_policy, q_values, train
+from backchannel.learn import LearnerConfig, TrainConfig, load_policy, q_values, scores, train
 from backchannel.sim import SimConfig, simulate_corpus
 
 
@@ -147,7 +147,7 @@ def test_the_one_kind_pipeline_is_the_laugh_rule(trained: tuple[Path, Path, Path
     actions = np.asarray(ds.actions[rows], np.int64)
     q = q_values(load_policy(laugh_run), ds, test)
     model = ActionModel.from_dict(dict(results.action_model))
-    expected = model.target_laugh(laugh_scores(q) > 0.5, actions, lengths)
+    expected = model.target_probabilities((scores(q[:, 1] - q[:, 0]) > 0.5).astype(np.int64), actions, lengths)[:, 1]
     with gzip.open(tmp_path / "steps.csv.gz", "rt") as f:
         steps = list(csv.DictReader(f))
     written = np.array([float(r[f"{laugh_run.name}:greedy"]) for r in steps])

@@ -10,7 +10,7 @@ import torch
 
 from backchannel import ParameterError
 from backchannel.dataset import ArrayTrajectory, Dataset, dataset_from_arrays
-from backchannel.evaluate._fqe import FQEConfig, fit_fqe, fit_fqe_many
+from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.learn import NetworkConfig, QNetwork, q_values
 
 
@@ -38,15 +38,16 @@ def test_fqe_recovers_the_closed_form_q_of_the_target_policy(tmp_path: Path) -> 
     q_true = R + gamma * (P @ v)[:, None]
     s = ds.states[:].argmax(axis=1)
     probs = np.stack([1 - pi[s], pi[s]], axis=1)
-    q = fit_fqe(ds, ds.trajectories, probs, FQEConfig(updates=3000, gamma=gamma, lr=3e-3, target_update=100))
+    config = FQEConfig(updates=3000, gamma=gamma, lr=3e-3, target_update=100)
+    (q,) = fit_fqe_many(ds, ds.trajectories, probs[None], config)
     error = np.abs(q - q_true[s]).max(axis=0)
     assert np.all(error < 0.05 * np.abs(q_true).max()), (error, q_true)
     with pytest.raises(ParameterError, match="expected"):
-        fit_fqe(ds, ds.trajectories, probs[:-1])
+        fit_fqe_many(ds, ds.trajectories, probs[None, :-1])
 
 
 def test_stacked_fqe_is_each_policys_fqe_alone(tmp_path: Path) -> None:
-    """fit_fqe_many's fits equal fit_fqe of each policy in turn (over target syncs), and do not mix.
+    """fit_fqe_many's fits equal the fit of each policy alone in turn (over target syncs), and do not mix.
 
     Longer fits drift apart by rounding (training amplifies it), so the comparison is over 30 updates.
     """
@@ -59,7 +60,7 @@ def test_stacked_fqe_is_each_policys_fqe_alone(tmp_path: Path) -> None:
     many = fit_fqe_many(ds, ds.trajectories, pis, config)
     assert many.shape == (3, n, 2)
     for p in range(3):
-        alone = fit_fqe(ds, ds.trajectories, pis[p], config)
+        (alone,) = fit_fqe_many(ds, ds.trajectories, pis[p : p + 1], config)
         assert np.allclose(many[p], alone, rtol=1e-5, atol=1e-5), np.abs(many[p] - alone).max()
     assert np.abs(many[0] - many[2]).max() > 1e-3  # the fits' targets really differ
     with pytest.raises(ParameterError, match="expected \\(policies"):

@@ -8,13 +8,13 @@ import torch
 
 from backchannel import ParameterError
 from backchannel.actions import ACTION_KINDS, ActionModel, ActionsConfig, gate_trace
-from backchannel.learn import Choice, NetworkConfig, NetworkPolicy, QNetwork, laugh_scores, target_policies
+from backchannel.learn import Choice, NetworkConfig, NetworkPolicy, QNetwork, scores, target_policies
 
 
 def test_laugh_score_is_the_softmax_of_q() -> None:
     q = np.array([[0.0, 0.0], [1.0, 3.0], [800.0, -800.0]])
     expected = np.exp(q[:, 1] - q.max(1)) / np.exp(q - q.max(1, keepdims=True)).sum(1)
-    assert np.allclose(laugh_scores(q), expected)
+    assert np.allclose(scores(q[:, 1] - q[:, 0]), expected)
 
 
 @pytest.mark.parametrize("k", [1, 5])
@@ -40,7 +40,7 @@ def _laugh_reference(q: np.ndarray, ready: np.ndarray, model: ActionModel, fract
     the score of the k-th most laugh-minded ready row, k the share of ready rows that keeps ``fraction``
     of the steps laughing (one laugh of mean length L, the gap G and a wait 1 / h: f = L / (L + G + 1 / h))."""
     score = 0.5 * (1 + np.tanh(0.5 * (q[:, 1] - q[:, 0])))
-    wait = model.laugh_lengths.mean * (1 - fraction) / fraction - model.gap
+    wait = model.lengths[0].mean * (1 - fraction) / fraction - model.gaps[0]
     share = min(1.0, 1.0 / max(wait, 1.0) / model.config.onset_rate)
     pool = np.sort(score[ready])[::-1]
     return score >= pool[max(1, round(share * len(pool))) - 1]
@@ -62,9 +62,9 @@ def test_one_kind_rate_policies_decide_as_the_laugh_rule(scale: float) -> None:
         expected = _laugh_reference(q, allowed[:, 0], model, f)
         assert np.array_equal(policy.choose(q) > 0, expected)
         pi = model.target_probabilities(policy.choose(q, allowed), codes, lengths)
-        assert np.array_equal(pi[:, 1], model.target_laugh(expected, codes, lengths))
+        assert np.array_equal(pi[:, 1], model.target_probabilities(expected.astype(np.int64), codes, lengths)[:, 1])
     if scale > 1:
-        assert (laugh_scores(q) == 1.0).sum() > 0.05 * n
+        assert (scores(q[:, 1] - q[:, 0]) == 1.0).sum() > 0.05 * n
 
 
 class _View:

@@ -27,7 +27,6 @@ from backchannel.sim import (
     RandomBouts,
     SimConfig,
     branch_value,
-    branch_values,
     branch_values_many,
     simulate_corpus,
 )
@@ -223,8 +222,8 @@ def test_branch_rollouts_of_the_recorded_behaviour_match_the_recording() -> None
     gap = Estimate.of(diffs)
     assert gap.low < 0 < gap.high, gap
     dialogs, many = list(range(8)), [starts] * 8
-    oracle = branch_values(Oracle(c), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
-    never = branch_values(Never(), config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)
+    oracle = branch_values_many([Oracle(c)], config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)[0]
+    never = branch_values_many([Never()], config=c, seed=2, dialogs=dialogs, starts=many, rollouts=4)[0]
     gain = np.concatenate([o.values.mean(1) - n.values.mean(1) for o, n in zip(oracle, never, strict=True)])
     assert Estimate.of(gain).low > 0
 
@@ -235,7 +234,7 @@ def test_several_policies_sharing_one_recording_pass_get_what_each_gets_alone() 
     kw = {"config": c, "seed": 5, "dialogs": [0, 1, 2], "starts": starts, "rollouts": 2}
     together = branch_values_many([Oracle(c), None, Never()], **kw)
     for policy, result in zip([Oracle(c), None, Never()], together, strict=True):
-        alone = branch_values(policy, **kw)
+        (alone,) = branch_values_many([policy], **kw)
         for a, b in zip(alone, result, strict=True):
             assert np.array_equal(a.values, b.values) and np.array_equal(a.recorded, b.recorded)
 
@@ -321,7 +320,7 @@ def test_env_observation_is_the_extractors_state_of_the_user_microphone() -> Non
 
 def test_several_deployed_policies_in_one_world_get_what_each_gets_alone() -> None:
     """Rows of one world, but each policy its own dialogs' randomness and its own action draws."""
-    from backchannel.sim import deployed_values, deployed_values_many
+    from backchannel.sim import deployed_values_many
 
     c = SimConfig(dialogs=4, minutes=0.75)
 
@@ -333,7 +332,7 @@ def test_several_deployed_policies_in_one_world_get_what_each_gets_alone() -> No
     together = deployed_values_many([m() for m in makers], **kw)
     assert together.shape == (4, 3)
     for make, row in zip(makers, together, strict=True):
-        np.testing.assert_array_equal(deployed_values(make(), **kw), row)
+        np.testing.assert_array_equal(deployed_values_many([make()], **kw)[0], row)
     assert not np.array_equal(together[0], together[2])  # the listening policy acts
 
 

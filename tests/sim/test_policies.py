@@ -55,7 +55,7 @@ def test_never_and_a_general_policy_keep_their_world_codes() -> None:
 def test_random_bouts_of_one_kind_start_at_the_closed_form_rate(fraction: float) -> None:
     c = SimConfig()
     policy = RandomBouts(c, fraction=fraction)
-    pmf = policy.model.laugh_lengths.pmf
+    pmf = policy.model.lengths[0].pmf
     mean = float(np.dot(np.arange(len(pmf)), pmf))
     gap = round(c.laugh_merge_s / c.step_s)
     assert policy.rate == pytest.approx(1.0 / max(1.0, mean * (1 - fraction) / fraction - gap), rel=1e-12)

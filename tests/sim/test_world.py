@@ -16,7 +16,7 @@ from backchannel.sim import (
     RestrictedOracle,
     SimConfig,
     World,
-    deployed_values,
+    deployed_values_many,
     window_values,
 )
 from backchannel.sim._people import session_persons
@@ -93,7 +93,7 @@ def policy_values() -> dict[str, np.ndarray]:
         "oracle": Oracle(c),
         "restricted": RestrictedOracle(c),
     }
-    return {name: deployed_values(p, config=c, dialogs=60, seed=1) for name, p in policies.items()}
+    return {name: deployed_values_many([p], config=c, dialogs=60, seed=1)[0] for name, p in policies.items()}
 
 
 @pytest.mark.parametrize(

@@ -29,7 +29,7 @@ from backchannel.evaluate._evaluate import (
     write_results,
 )
 from backchannel.evaluate._figures import plot_ope_protocols, plot_ope_sweep
-from backchannel.evaluate._fqe import FQEConfig, fit_fqe, fit_fqe_many
+from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._onset import OnsetConfig, OnsetHazard, fit_onset_hazard, fit_onset_model
 from backchannel.evaluate._ope import (
     DOUBLY_ROBUST,
@@ -46,10 +46,8 @@ from backchannel.evaluate._ope import (
 )
 from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, Selection, TruthResult
 from backchannel.evaluate._selection import recommendation, run_selections, select_policy
-from backchannel.learn import DEFAULT_FRACTIONS, NetworkPolicy, laugh_scores, q_values, target_policies
 
 __all__ = [
-    "DEFAULT_FRACTIONS",
     "Deployment",
     "DOUBLY_ROBUST",
     "ESTIMATORS",
@@ -65,7 +63,6 @@ __all__ = [
     "EvaluateConfig",
     "FQEConfig",
     "FoldBehavior",
-    "NetworkPolicy",
     "OPEConfig",
     "OnsetConfig",
     "OnsetHazard",
@@ -78,18 +75,15 @@ __all__ = [
     "evaluate_runs",
     "exact_neighbours",
     "fit_behavior",
-    "fit_fqe",
     "fit_fqe_many",
     "fit_onset_hazard",
     "fit_onset_model",
-    "laugh_scores",
     "load_results",
     "per_decision_dr",
     "per_decision_is",
     "plot_ope_protocols",
     "plot_ope_sweep",
     "plot_calibration",
-    "q_values",
     "recall_at_k",
     "recommendation",
     "run_selections",
@@ -99,7 +93,6 @@ __all__ = [
     "spearman",
     "spearman_ceiling",
     "step_wis",
-    "target_policies",
     "trajectory_wis",
     "truth_table",
     "weighted_dr",

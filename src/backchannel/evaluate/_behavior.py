@@ -210,7 +210,7 @@ class BehaviorModel:
     >>> a = (x[:, 0] > 1).astype(np.uint8)
     >>> cfg = BehaviorConfig(k=20, prior_strength=1.0, index="flat", progress=False)
     >>> model = fit_behavior(x, a, mean=np.zeros(3), std=np.ones(3), config=cfg)
-    >>> p = model.laugh_probability(np.array([[2.0, 0, 0], [-2.0, 0, 0]], np.float32))
+    >>> p = model.action_probabilities(np.array([[2.0, 0, 0], [-2.0, 0, 0]], np.float32))[:, 0]
     >>> bool(p[0] > 0.8 and p[1] < 0.02)
     True
     """
@@ -309,19 +309,14 @@ class BehaviorModel:
         laughs = np.where(valid, self.actions[np.where(valid, ids, 0)], 0).sum(axis=1, dtype=np.int64)
         return laughs, valid.sum(axis=1, dtype=np.int64)
 
-    def laugh_probability(self, states: np.ndarray | ShardedRows, *, rows: np.ndarray | None = None) -> np.ndarray:
-        """pi_b(laugh | s) for each state, (n,) float64 strictly inside (0, 1); see :class:`BehaviorConfig`.
-
-        Arguments as :meth:`neighbours`.
-        """
-        laughs, found = self.neighbour_counts(states, rows=rows)
-        return smoothed_probability(laughs, found, base_rate=self.base_rate, prior_strength=self.config.prior_strength)
-
     def action_probabilities(
         self, states: np.ndarray | ShardedRows, *, rows: np.ndarray | None = None, kinds: int = 1
     ) -> np.ndarray:
-        """(n, kinds) pi_b(kind k | s): each kind's share of the neighbours, shrunk towards its training
-        share (Laplace-smoothed over none and the kinds); for one kind :meth:`laugh_probability`."""
+        """(n, kinds) pi_b(kind k | s), strictly inside (0, 1): each kind's share of the neighbours, shrunk
+        towards its training share (Laplace-smoothed over none and the kinds); see :class:`BehaviorConfig`.
+
+        Arguments as :meth:`neighbours`.
+        """
         ids, _ = self.neighbours(states, rows=rows)
         valid = ids >= 0
         codes = np.where(valid, self.actions[np.where(valid, ids, 0)], 0)
@@ -688,7 +683,7 @@ def behavior_for_fold(dataset: Dataset, fold: int, config: BehaviorConfig = Beha
     model = fit_behavior(
         dataset.states, np.asarray(dataset.actions[train]), mean=mean, std=std, config=config, rows=train
     )
-    probability = model.laugh_probability(dataset.states, rows=test)
+    probability = model.action_probabilities(dataset.states, rows=test)[:, 0]
     return FoldBehavior(
         model=model,
         rows=test,

@@ -43,7 +43,7 @@ from backchannel.evaluate._results import (
     TruthResult,
 )
 from backchannel.evaluate._selection import run_selections, select_policy, with_selection
-from backchannel.evaluate._targets import GatedPolicy, Reference, ReferenceOnset
+from backchannel.evaluate._targets import Reference, ReferencePolicy
 from backchannel.learn import DEFAULT_FRACTIONS, Choice, NetworkPolicy, load_policy, q_values, target_policies
 
 if TYPE_CHECKING:
@@ -493,7 +493,7 @@ def _references(s: _Split, model: ActionModel, *, ceilings: bool) -> list[Refere
             name,
             None if onset is None else model.probabilities(onset, s.current, s.elapsed, s.silent, s.speaking),
             onset,
-            lambda deterministic=False, kind=kinds[name]: GatedPolicy(model, ReferenceOnset(model, kind)),  # type: ignore[misc]
+            lambda deterministic=False, kind=kinds[name]: ReferencePolicy(model, kind),  # type: ignore[misc]
         )
         for name, onset in onsets.items()
     ] + (_ceilings(s, model) if ceilings else [])
@@ -519,7 +519,7 @@ def _reference_candidates(references: Sequence[Reference], s: _Split, model: Act
         if ref.pi is None:
             continue
         fraction = (
-            float(np.mean(model.realised_laughing(ref.onset, s.lengths)))
+            float(np.mean(model.realised(ref.onset, s.lengths) > 0))
             if model.k == 1 and ref.onset is not None
             else float("nan")
         )

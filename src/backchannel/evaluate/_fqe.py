@@ -19,7 +19,7 @@ bootstrap does not have to climb from 0 over hundreds of target syncs.
 :func:`fit_fqe_many` fits the Q-functions of several target policies on the same trajectories as
 one stacked model (:class:`~backchannel.learn.StackedQNetwork`): every fit starts from the same
 seed, so they share the initial weights and the sampled rows, and only their targets differ (one
-evaluation scores every run's greedy policy; issue 15). :func:`fit_fqe` is the same fit for one policy.
+evaluation scores every run's greedy policy; issue 15). One policy is a stack of one.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import ParameterError
 from backchannel.learn import NetworkConfig, QNetwork, StackedQNetwork
 
-__all__ = ["FQEConfig", "fit_fqe", "fit_fqe_many"]
+__all__ = ["FQEConfig", "fit_fqe_many"]
 
 
 @dataclass(frozen=True)
@@ -85,27 +85,6 @@ def _start(states: np.ndarray, rewards: torch.Tensor, gamma: float, actions: int
     return net
 
 
-def fit_fqe(
-    dataset: Dataset,
-    trajectories: Sequence[Trajectory],
-    target_probs: np.ndarray,
-    config: FQEConfig | None = None,
-    *,
-    progress: Callable[[int], None] | None = None,
-) -> np.ndarray:
-    """q̂(s, a) (N, A) of the target policy at every row of ``trajectories`` (concatenated in order).
-
-    ``target_probs`` (N, A) is π(a | s) of every action at those rows (for a laugh policy,
-    ``np.stack([1 - p, p], axis=1)``). A trajectory's last row is a truncation: it never starts a
-    tuple. The fit of :func:`fit_fqe_many` for one policy.
-    """
-    target_probs = np.asarray(target_probs)
-    if target_probs.ndim != 2:
-        raise ParameterError(f"target_probs has shape {target_probs.shape}, expected (N, A) for these trajectories")
-    q: np.ndarray = fit_fqe_many(dataset, trajectories, target_probs[None], config, progress=progress)[0]
-    return q
-
-
 def fit_fqe_many(
     dataset: Dataset,
     trajectories: Sequence[Trajectory],
@@ -116,8 +95,9 @@ def fit_fqe_many(
 ) -> np.ndarray:
     """q̂(s, a) (P, N, A) of P target policies, ``target_probs`` (P, N, A) = π_p(a | s), fitted together.
 
-    Each fit is :func:`fit_fqe` of its policy alone (same seed, rows and initial weights), stacked:
-    one batched update for all P per step. The probabilities are used in float32.
+    Each fit is that of its policy alone (same seed, rows and initial weights), stacked: one batched
+    update for all P per step; for one laugh policy ``target_probs`` is ``np.stack([1 - p, p], axis=1)[None]``.
+    A trajectory's last row is a truncation: it never starts a tuple. The probabilities are used in float32.
     """
     c = config or FQEConfig()
     n = sum(t.length for t in trajectories)

@@ -2,7 +2,7 @@
 
 Each is a :class:`Reference`: its name, pi(a | h_t) at the logged test rows (what the estimators see;
 None: replayed by the truth only) and a factory of the simulator policy that acts as it is evaluated
-(:class:`GatedPolicy`, through the same gate). A new reference is one more entry of that list.
+(:class:`ReferencePolicy`, through the same gate). A new reference is one more entry of that list.
 """
 
 from __future__ import annotations
@@ -12,16 +12,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from backchannel.actions import ACTION_KINDS, ActionModel, Gate
+from backchannel.actions import ACTION_KINDS, ActionModel
 from backchannel.errors import ParameterError
+from backchannel.sim import BoutPolicy, PolicyView
 
-__all__ = ["GatedPolicy", "Reference", "ReferenceOnset"]
+__all__ = ["Reference", "ReferencePolicy"]
 
 _LAUGH = ACTION_KINDS.index("laugh") + 1
 
 
-class ReferenceOnset:
-    """The onset probabilities (N, K) of a reference policy at ready steps (picklable, for the truth's processes).
+class ReferencePolicy(BoutPolicy):
+    """A reference policy acting through the gate (a SimPolicy, picklable for the truth's processes), so that
+    it acts in the simulator exactly as it is evaluated; its onset probabilities (N, K) at ready steps are
 
     ``never``: exploration alone; ``random``: the data's onset rates; ``oracle``: the target mixture on the
     kind the user's open opportunity asks for (a laugh, or the opening's kind; only the simulator's hidden
@@ -30,45 +32,23 @@ class ReferenceOnset:
 
     def __init__(self, model: ActionModel, kind: str) -> None:
         if kind not in ("never", "random", "oracle"):
-            raise ParameterError(f"ReferenceOnset kind={kind!r} must be never|random|oracle")
-        self.model, self.kind = model, kind
+            raise ParameterError(f"ReferencePolicy kind={kind!r} must be never|random|oracle")
+        super().__init__(model=model)
+        self.kind = kind
 
-    def __call__(self, view: object) -> np.ndarray:
-        user = view.user  # type: ignore[attr-defined]
+    def onset(self, view: PolicyView) -> np.ndarray:
+        user = view.user
         n, model = len(user), self.model
         if self.kind == "never":
             return model.target_onset(np.zeros(n, np.int64))
         if self.kind == "random":
             return np.broadcast_to(model.h0, (n, model.k)).copy()
-        hidden = view.hidden  # type: ignore[attr-defined]
+        hidden = view.hidden
         rows = np.arange(n)
         wanted = np.where(hidden.opportunity[rows, user], _LAUGH, 0)
         if hidden.opening is not None:
             wanted = np.where(wanted == 0, hidden.opening[rows, user], wanted)
         return model.target_onset(model.own_codes(wanted))
-
-
-class GatedPolicy:
-    """A reference policy acting through the gate: ``onset(view) -> (N, K)`` at ready steps (a SimPolicy).
-
-    The oracle, random bouts and never are these, so that they act in the simulator exactly as they
-    are evaluated.
-    """
-
-    needs_observation = False
-
-    def __init__(self, model: ActionModel, onset: Callable[[object], np.ndarray]) -> None:
-        self.model, self.onset = model, onset
-        self.gate = Gate(model)
-        self.world_codes = model.world_codes
-
-    def reset(self, n: int) -> None:
-        self.gate.reset(n)
-
-    def __call__(self, view: object) -> np.ndarray:
-        self.gate.observe(self.model.own_codes(view.agent_doing))  # type: ignore[attr-defined]
-        speaking = np.asarray(view.agent_speaking, np.bool_)  # type: ignore[attr-defined]
-        return self.gate.probabilities(np.asarray(self.onset(view), np.float64), speaking)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 A dataset built from the simulated corpus remembers the corpus it came from; the corpus remembers
 the world (``SimConfig`` and seed) that recorded it. So the same windows that the estimators weigh
-can be *replayed*: :func:`backchannel.sim.branch_values` copies the world at a window's first step,
+can be *replayed*: :func:`backchannel.sim.branch_values_many` copies the world at a window's first step,
 lets the target policy act (hearing the user's audio through the streaming extractor, the network
 stepping its recurrent state) for H steps, and sums the discounted pace that follows. The mean over
 a sample of start points estimates the mean over all windows, which is what step-wise WIS claims.

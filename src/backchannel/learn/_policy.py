@@ -36,8 +36,6 @@ __all__ = [
     "DEFAULT_FRACTIONS",
     "Choice",
     "NetworkPolicy",
-    "greedy_kind",
-    "laugh_scores",
     "onset_fraction",
     "q_values",
     "scores",
@@ -51,11 +49,6 @@ DEFAULT_FRACTIONS = (0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.2, 0.3, 0.5)
 def scores(advantage: np.ndarray) -> np.ndarray:
     """sigmoid(A), computed stably as 0.5 (1 + tanh(A / 2)); 0 where A is -inf (no kind allowed)."""
     return np.asarray(0.5 * (1.0 + np.tanh(0.5 * np.asarray(advantage, np.float64))))
-
-
-def laugh_scores(q: np.ndarray) -> np.ndarray:
-    """softmax(Q)[laugh] of Q (N, 2)."""
-    return scores(np.asarray(q[:, 1] - q[:, 0], np.float64))
 
 
 @torch.no_grad()
@@ -110,11 +103,6 @@ class Choice:
 
     def to_dict(self) -> dict[str, object]:
         return {"name": self.name, "kind": self.kind, "threshold": self.threshold, "only": self.only}
-
-
-def greedy_kind(q: np.ndarray, allowed: np.ndarray) -> np.ndarray:
-    """(N,) the greedy action code of Q (N, K + 1) among the kinds ``allowed`` (N, K) now (none always is)."""
-    return Choice("greedy").choose(q, allowed)
 
 
 def onset_fraction(fraction: float, model: ActionModel) -> float:

@@ -33,10 +33,8 @@ __all__ = [
     "BranchResult",
     "Estimate",
     "branch_value",
-    "branch_values",
     "branch_values_many",
     "deployed_value",
-    "deployed_values",
     "deployed_values_many",
     "reward_of",
     "user_events",
@@ -106,42 +104,8 @@ def deployed_value(
     """(a) The policy laughs for person 1 over whole dialogs (person 0 is the user); ``None`` runs the
     recorded behaviour. The mean over dialogs of the mean window value, with a 95 % interval over
     dialogs (independent samples)."""
-    return Estimate.of(deployed_values(policy, config=config, dialogs=dialogs, seed=seed, horizon=horizon, gamma=gamma))
-
-
-def deployed_values(
-    policy: SimPolicy | None,
-    *,
-    config: SimConfig | None = None,
-    dialogs: int = 40,
-    seed: int = 0,
-    horizon: int = 200,
-    gamma: float = 0.99,
-    sessions: Sequence[int] | None = None,
-    agent: int = 1,
-    first_dialog: int = 0,
-    reward: RewardConfig | None = None,
-    features: FeatureConfig | None = None,
-) -> np.ndarray:
-    """Per dialog, the mean window value of ``policy`` deployed (see :func:`deployed_value`).
-
-    The same ``seed`` gives the same dialogs (persons and random numbers) for every policy, so
-    differences between policies are paired: compare them with :meth:`Estimate.of` of the
-    differences, whose intervals are far narrower than those of the values themselves."""
-    values: np.ndarray = deployed_values_many(
-        [policy],
-        config=config,
-        dialogs=dialogs,
-        seed=seed,
-        horizon=horizon,
-        gamma=gamma,
-        sessions=sessions,
-        agent=agent,
-        first_dialog=first_dialog,
-        reward=reward,
-        features=features,
-    )[0]
-    return values
+    values = deployed_values_many([policy], config=config, dialogs=dialogs, seed=seed, horizon=horizon, gamma=gamma)
+    return Estimate.of(values[0])
 
 
 @dataclass
@@ -237,7 +201,9 @@ def deployed_values_many(
     reward: RewardConfig | None = None,
     features: FeatureConfig | None = None,
 ) -> np.ndarray:
-    """(policies, dialogs): :func:`deployed_values` of several policies, run as rows of one world.
+    """(policies, dialogs): per dialog, the mean window value of each policy deployed (see
+    :func:`deployed_value`), the policies run as rows of one world. The same ``seed`` gives the same
+    dialogs for every policy, so differences are paired: :meth:`Estimate.of` of the differences.
 
     Dialog ``i`` is between the persons of session ``sessions[i % len(sessions)]`` (by default
     ``i % config.sessions``); person ``agent`` (one for all dialogs, or one per dialog) is controlled
@@ -374,10 +340,10 @@ def branch_value(
     window of the last step has passed. The value is ``sum_k gamma^k pace(t + k)``, pace future-aligned
     and truncated at the dialog end, exactly the quantity step-wise WIS estimates from the recording.
     ``policy=None`` runs the recorded behaviour model from t on (its rollouts average to the
-    recording's own value). Several dialogs at once: :func:`branch_values` (much faster).
+    recording's own value). Several dialogs and policies at once: :func:`branch_values_many` (much faster).
     """
-    return branch_values(
-        policy,
+    return branch_values_many(
+        [policy],
         config=config,
         seed=seed,
         dialogs=[dialog],
@@ -387,38 +353,7 @@ def branch_value(
         horizon=horizon,
         gamma=gamma,
         warm_up=warm_up,
-    )[0]
-
-
-def branch_values(
-    policy: SimPolicy | None,
-    *,
-    config: SimConfig | None = None,
-    seed: int = 0,
-    dialogs: Sequence[int],
-    agent: int = 1,
-    starts: Sequence[Sequence[int] | np.ndarray],
-    rollouts: int = 4,
-    horizon: int = 200,
-    gamma: float = 0.99,
-    warm_up: int = 40,
-    features: FeatureConfig | None = None,
-) -> list[BranchResult]:
-    """:func:`branch_value` for several dialogs in one vectorised run; one result per dialog (``features``:
-    as :func:`branch_values_many` takes it)."""
-    return branch_values_many(
-        [policy],
-        config=config,
-        seed=seed,
-        dialogs=dialogs,
-        agent=agent,
-        starts=starts,
-        rollouts=rollouts,
-        horizon=horizon,
-        gamma=gamma,
-        warm_up=warm_up,
-        features=features,
-    )[0]
+    )[0][0]
 
 
 def branch_values_many(
@@ -438,7 +373,8 @@ def branch_values_many(
     share_streams: bool = True,
     features: FeatureConfig | None = None,
 ) -> list[list[BranchResult]]:
-    """:func:`branch_values` for several policies at once: one recording pass shared by all of them.
+    """:func:`branch_value` for several dialogs (one vectorised run) and policies at once: one recording
+    pass shared by all of them.
 
     Returns, per policy, one result per dialog. The rollouts of different policies are rows of one
     vectorised world; each policy sees (and is reset for) its own rows only, with the same fresh

@@ -702,4 +702,4 @@ def behavior_laugh_propensity(
     pending = ~responded & (k >= 0) & (k < len(hazard))
     h = np.where(pending, hazard[np.clip(k, 0, len(hazard) - 1)], 0.0)
     h = 1.0 - (1.0 - h) * (1.0 - c.spontaneous_rate * c.step_s)
-    return model.laugh_probability(h, elapsed, silent)
+    return np.asarray(model.probabilities(h, (elapsed > 0).astype(np.int64), elapsed, silent)[:, 1])
