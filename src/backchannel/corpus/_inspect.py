@@ -19,6 +19,7 @@ import numpy as np
 from backchannel.actions import ACTION_KINDS as KIND_NAMES
 from backchannel.actions import CORPUS_EVENT, step_span
 from backchannel.corpus._model import EVENT_KINDS, Corpus, Dialog, EventKind, Speaker
+from backchannel.reward import CE_KINDS as CONNECTION_EVENT_KINDS  # the reward's connection events
 
 __all__ = [
     "ABSENT",
@@ -38,8 +39,6 @@ __all__ = [
 
 SCHEMA = "backchannel.corpus.inspect/1"
 STEP_S = 0.025
-CONNECTION_EVENT_KINDS = ("mutual_gaze", "adjacency_pair", "laugh", "smile", "nod", "head_shake")
-"""The connection events of the reward (docs/design.md): mutual facial gaze, adjacency pairs, backchannels."""
 
 ACTION_EVENT_KIND: Mapping[str, EventKind] = MappingProxyType(CORPUS_EVENT)
 """The policy's backchannel action kinds and the corpus event kind each is learned from. ``verbal`` is the

@@ -166,20 +166,11 @@ then the same bytes however many processes made it"""
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
     """Spearman's rank correlation (average ranks for ties); nan with fewer than 3 pairs."""
-    a, b = np.asarray(x, float), np.asarray(y, float)
-    if len(a) < 3:
+    from scipy.stats import rankdata
+
+    if len(x) < 3:
         return float("nan")
-
-    def rank(v: np.ndarray) -> np.ndarray:
-        order = np.argsort(v, kind="stable")
-        r = np.empty(len(v))
-        r[order] = np.arange(len(v))
-        for value in np.unique(v):  # ties share their mean rank
-            tied = v == value
-            r[tied] = r[tied].mean()
-        return r
-
-    ra, rb = rank(a), rank(b)
+    ra, rb = rankdata(np.asarray(x, float)) - 1, rankdata(np.asarray(y, float)) - 1  # 0-based mean ranks
     if ra.std() == 0 or rb.std() == 0:
         return float("nan")
     return float(np.corrcoef(ra, rb)[0, 1])
@@ -224,10 +215,6 @@ def _split_half(values: np.ndarray) -> float:
     return spearman(values[..., :half].mean(axis=(1, 2)), values[..., half:].mean(axis=(1, 2)))
 
 
-def _rows(trajectories: Sequence[Trajectory]) -> np.ndarray:
-    return np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
-
-
 @dataclass(frozen=True)
 class _Split:
     """The fold's test split as every stage reads it: the logged rows, and the gate's state at each."""
@@ -256,7 +243,7 @@ class _Split:
 
 def _split(ds: Dataset, fold: int, c: EvaluateConfig, truth: bool) -> _Split:
     test = ds.split(fold, "test")
-    rows = _rows(test)
+    rows = Dataset.rows(test)
     lengths = np.array([t.length for t in test])
     codes = np.asarray(ds.actions[rows], np.int64)
     causal = any(e.startswith("causal") for e in c.estimators)
@@ -287,7 +274,7 @@ def _action_model(s: _Split, config: ActionsConfig) -> ActionModel:
     parts: dict[str, Any] = {p: getattr(kinds, p) for p in ("actions", "priority", "while_speaking")}
     parts |= {p: getattr(kinds, p) for p in ("min_gap_s", "median_s") if getattr(config, p) == ()}
     train = s.ds.split(s.fold, "train") or s.test
-    rows = _rows(train)
+    rows = Dataset.rows(train)
     return ActionModel.fit(
         np.asarray(s.ds.actions[rows]),
         np.array([t.length for t in train]),
@@ -328,7 +315,7 @@ def _propensity(s: _Split, model: ActionModel, c: EvaluateConfig, root: Path, lo
         log(f"behavior policy: cached {cache.name}")
     elif c.behavior_source == "knn":  # the paper's: pi_b of each kind at every step, over every training state
         train = s.ds.split(s.fold, "train")
-        train_rows = _rows(train)
+        train_rows = Dataset.rows(train)
         mean, std = s.ds.normalization(s.fold)
         log(f"behavior policy: {c.behavior.k} nearest neighbours over {len(train_rows):,} training states")
         codes = np.asarray(s.ds.actions[train_rows])
@@ -667,23 +654,18 @@ def _truths(
         _save_truth(root / cache, v, names, replay.points, replay.key)
     behaviour_replay = v[0].mean(axis=-1)
 
-    def summary(values: np.ndarray, unit: str = "windows", behaviour_dialogs: np.ndarray | None = None) -> TruthResult:
-        if unit == "dialogs":
-            return _deployed_truth(values, behaviour_dialogs)
+    def summary(values: np.ndarray) -> TruthResult:
         per = values.mean(axis=-1) if values.ndim > 1 else values
-        sem = _sem(per)
         gain = per - behaviour_replay
-        gain_sem = _sem(gain)
-        return TruthResult(
-            float(behaviour + gain.mean()), gain_sem, len(per), unit, float(gain.mean()), float(per.mean()), sem
-        )
+        mean = float(gain.mean())
+        return TruthResult(float(behaviour + mean), _sem(gain), len(per), "windows", mean, float(per.mean()), _sem(per))
 
     labels = ["behavior"] + [x.label for x in replay.window] + list(replay.extra)
     out: dict[str, dict[str, TruthResult]] = {label: {"truth": summary(x)} for label, x in zip(labels, v, strict=True)}
     for key, d in zip(("deployed", "deployed_acting"), deployed, strict=False):
-        out.setdefault("behavior", {})[key] = summary(d[0], "dialogs")
+        out.setdefault("behavior", {})[key] = _deployed_truth(d[0], None)
         for x, values in zip(replay.deployed, d[1:], strict=True):  # each paired with the behaviour's dialogs
-            out.setdefault(x.label, {})[key] = summary(values, "dialogs", d[0])
+            out.setdefault(x.label, {})[key] = _deployed_truth(values, d[0])
     return out, v[: 1 + len(replay.window)]
 
 

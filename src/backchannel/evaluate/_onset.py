@@ -297,7 +297,7 @@ class _Trace:
 
 
 def _trace(ds: Dataset, trajectories: Sequence[Trajectory], model: ActionModel) -> _Trace:
-    rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
+    rows = ds.rows(trajectories)
     codes = np.asarray(ds.actions[rows], np.int64)
     current, _, silent = gate_trace(codes, np.array([t.length for t in trajectories]))
     speaking = ds.agent_speaking(rows)

@@ -65,7 +65,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any, Literal, Protocol
@@ -667,7 +667,7 @@ def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     >>> step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0)).value  # 1.25 + 0.5 * 2.5
     2.5
     """
-    return _run(data, config, _plan_step_wis(data, config or OPEConfig()))
+    return _run(data, config, _plan("step_wis", data, config or OPEConfig()))
 
 
 def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -678,7 +678,7 @@ def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     With ``partial_windows='truncate'`` a cut window's weight is its rho at its own last step,
     normalised at each t over the windows alive at t. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan_trajectory_wis(data, config or OPEConfig()))
+    return _run(data, config, _plan("trajectory_wis", data, config or OPEConfig()))
 
 
 def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -690,7 +690,7 @@ def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult
     with the spread of rho_t, which at 40 Hz is huge: prefer the weighted estimators. ``inf``
     when the estimate is beyond float64. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan_per_decision_is(data, config or OPEConfig()))
+    return _run(data, config, _plan("per_decision_is", data, config or OPEConfig()))
 
 
 def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -706,7 +706,7 @@ def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     :math:`\hat q` removes most of the weights' variance; a bad one costs little (consistent
     like step-WIS). Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan_weighted_dr(data, config or OPEConfig()))
+    return _run(data, config, _plan("weighted_dr", data, config or OPEConfig()))
 
 
 def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -716,7 +716,7 @@ def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult
     the true behaviour policy, whatever ``data.q_hat``; with the true Q its variance is that of the
     transitions alone. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan_per_decision_dr(data, config or OPEConfig()))
+    return _run(data, config, _plan("per_decision_dr", data, config or OPEConfig()))
 
 
 def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -727,7 +727,7 @@ def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     (paper: "the batch data consists of an average value of 21.47"). ``data.target_taken`` is not
     used. Interval as in :func:`step_wis`; the ESS is the number of windows.
     """
-    return _run(data, config, _plan_behavior_value(data, config or OPEConfig()))
+    return _run(data, config, _plan("behavior_value", data, config or OPEConfig()))
 
 
 def _causal_terms(
@@ -771,7 +771,7 @@ def causal_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     the value that the simulator's window truth measures; interval as in :func:`step_wis`.
     """
     c = config or OPEConfig()
-    return _run(data, c, _plan_causal_wis(data, c))
+    return _run(data, c, _plan("causal_wis", data, c))
 
 
 def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -785,7 +785,7 @@ def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     variance. ``data.events`` and ``data.q_hat`` must be set.
     """
     c = config or OPEConfig()
-    return _run(data, c, _plan_causal_wdr(data, c))
+    return _run(data, c, _plan("causal_wdr", data, c))
 
 
 ESTIMATORS: dict[str, OPEEstimator] = {
@@ -804,53 +804,21 @@ DOUBLY_ROBUST = ("causal_wdr", "weighted_dr", "per_decision_dr")
 """The estimators that need OPEData.q_hat (and target_probs)."""
 
 
-def _plan_step_wis(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("step_wis", ((STEP, data.rewards),), True, data.log_ratios)
-
-
-def _plan_trajectory_wis(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("trajectory_wis", ((FINAL, data.rewards),), True, data.log_ratios)
-
-
-def _plan_per_decision_is(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("per_decision_is", ((STEP, data.rewards),), False, data.log_ratios)
-
-
-def _plan_behavior_value(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("behavior_value", ((STEP, data.rewards),), True, np.zeros(data.n_steps))
-
-
-def _plan_weighted_dr(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("weighted_dr", _dr_terms(data, "weighted_dr"), True, data.log_ratios)
-
-
-def _plan_per_decision_dr(data: OPEData, config: OPEConfig) -> _Plan:
-    return _Plan("per_decision_dr", _dr_terms(data, "per_decision_dr"), False, data.log_ratios)
-
-
-def _plan_causal_wis(data: OPEData, config: OPEConfig) -> _Plan:
-    terms, discounts = _causal_terms(data, config, "causal_wis")
-    return _Plan("causal_wis", tuple(terms), True, data.log_ratios, tuple(discounts))
-
-
-def _plan_causal_wdr(data: OPEData, config: OPEConfig) -> _Plan:
-    terms, discounts = _causal_terms(data, config, "causal_wdr")
-    taken, v_hat = data._control_variate("causal_wdr")
-    terms += [(STEP, -taken), (PREVIOUS, v_hat)]
-    discounts += [None, None]  # type: ignore[list-item]
-    return _Plan("causal_wdr", tuple(terms), True, data.log_ratios, tuple(discounts))
-
-
-_PLANS: dict[str, Callable[[OPEData, OPEConfig], _Plan]] = {
-    "causal_wis": _plan_causal_wis,
-    "causal_wdr": _plan_causal_wdr,
-    "step_wis": _plan_step_wis,
-    "trajectory_wis": _plan_trajectory_wis,
-    "per_decision_is": _plan_per_decision_is,
-    "weighted_dr": _plan_weighted_dr,
-    "per_decision_dr": _plan_per_decision_dr,
-    "behavior_value": _plan_behavior_value,
-}
+def _plan(name: str, data: OPEData, config: OPEConfig) -> _Plan:
+    """Estimator ``name`` as its terms: which log-weight kind weighs which values (and with which discounts)."""
+    if name in ("causal_wis", "causal_wdr"):
+        terms, discounts = _causal_terms(data, config, name)
+        if name == "causal_wdr":
+            taken, v_hat = data._control_variate(name)
+            terms += [(STEP, -taken), (PREVIOUS, v_hat)]
+            discounts += [None, None]  # type: ignore[list-item]
+        return _Plan(name, tuple(terms), True, data.log_ratios, tuple(discounts))
+    if name in ("weighted_dr", "per_decision_dr"):
+        return _Plan(name, _dr_terms(data, name), name == "weighted_dr", data.log_ratios)
+    if name == "behavior_value":
+        return _Plan(name, ((STEP, data.rewards),), True, np.zeros(data.n_steps))
+    kind = FINAL if name == "trajectory_wis" else STEP
+    return _Plan(name, ((kind, data.rewards),), name != "per_decision_is", data.log_ratios)
 
 
 def estimate_many(data: OPEData, config: OPEConfig | None, names: Sequence[str]) -> dict[str, OPEResult]:
@@ -862,10 +830,10 @@ def estimate_many(data: OPEData, config: OPEConfig | None, names: Sequence[str])
     computed once per set of ratios: for the seven estimators ``evaluate`` runs, 4 passes instead of 13.
     """
     c = config or OPEConfig()
-    unknown = [name for name in names if name not in _PLANS]
+    unknown = [name for name in names if name not in ESTIMATORS]
     if unknown:
-        raise ParameterError(f"unknown estimator(s) {', '.join(unknown)}; choose among {', '.join(_PLANS)}")
-    plans = {name: _PLANS[name](data, c) for name in names}
+        raise ParameterError(f"unknown estimator(s) {', '.join(unknown)}; choose among {', '.join(ESTIMATORS)}")
+    plans = {name: _plan(name, data, c) for name in names}
     ratios: dict[int, np.ndarray] = {}
     groups: dict[tuple[int, int], list[np.ndarray]] = {}
     for plan in plans.values():

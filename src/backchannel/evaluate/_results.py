@@ -55,6 +55,26 @@ def _number(value: Any) -> float:
     return math.nan if value is None else float(value)
 
 
+def _present(record: object, keys: tuple[str, ...]) -> dict[str, Any]:
+    """The fields ``keys`` of ``record`` that are not None (what ``to_dict`` writes of its optional fields)."""
+    return {k: getattr(record, k) for k in keys if getattr(record, k) is not None}
+
+
+def _truths(record: object, keys: tuple[str, ...]) -> dict[str, Any]:
+    return {k: v.to_dict() for k, v in _present(record, keys).items()}
+
+
+def _read_truths(data: Mapping[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
+    return {k: TruthResult.from_dict(data[k]) if k in data else None for k in keys}
+
+
+_TRUTH_EXTRAS = ("gain", "sampled_windows_value", "sampled_windows_sem", "gain_sem")
+_POLICY_NUMBERS = ("chosen_fraction", "requested_fraction", "onsets_per_ready_step", "onsets_per_minute", "threshold")
+_POLICY_TRUTHS = ("truth", "deployed", "deployed_acting")
+_BEHAVIOR_FITS = ("source", "calibration", "onset_calibration", "onset_model")
+_EVALUATION_EXTRAS = ("test_trajectories", "config", "truth_quality", "truth_table", "headline_vs_truth")
+
+
 @dataclass(frozen=True)
 class TruthResult:
     """A policy's true value in the simulated world: on the evaluation's windows or deployed over new dialogs.
@@ -80,10 +100,7 @@ class TruthResult:
         out: dict[str, Any] = {"value": self.value, "sem": self.sem}
         if self.count is not None:
             out[self.unit] = self.count
-        for key in ("gain", "sampled_windows_value", "sampled_windows_sem", "gain_sem"):
-            if getattr(self, key) is not None:
-                out[key] = getattr(self, key)
-        return out
+        return out | _present(self, _TRUTH_EXTRAS)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TruthResult:
@@ -93,15 +110,8 @@ class TruthResult:
             sem=_number(data.get("sem")),
             count=data.get(unit),
             unit=unit,
-            gain=data.get("gain"),
-            sampled_windows_value=data.get("sampled_windows_value"),
-            sampled_windows_sem=data.get("sampled_windows_sem"),
-            gain_sem=data.get("gain_sem"),
+            **{k: data.get(k) for k in _TRUTH_EXTRAS},
         )
-
-
-def _truth(data: Mapping[str, Any], key: str) -> TruthResult | None:
-    return TruthResult.from_dict(data[key]) if key in data else None
 
 
 @dataclass(frozen=True)
@@ -134,18 +144,9 @@ class PolicyResult:
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"kind": self.kind, "fraction": self.fraction}
         out["estimates"] = {k: v.to_dict() for k, v in self.estimates.items()}
-        for key in ("chosen_fraction", "requested_fraction", "onsets_per_ready_step", "onsets_per_minute", "threshold"):
-            if getattr(self, key) is not None:
-                out[key] = getattr(self, key)
-        if self.realised_share is not None:
-            out["realised_share"] = dict(self.realised_share)
-        if self.choice is not None:
-            out["choice"] = dict(self.choice)
-        for key in ("truth", "deployed", "deployed_acting"):
-            value = getattr(self, key)
-            if value is not None:
-                out[key] = value.to_dict()
-        return out
+        out |= _present(self, _POLICY_NUMBERS)
+        out |= {k: dict(v) for k, v in _present(self, ("realised_share", "choice")).items()}
+        return out | _truths(self, _POLICY_TRUTHS)
 
     @classmethod
     def from_dict(cls, name: str, data: Mapping[str, Any]) -> PolicyResult:
@@ -160,16 +161,10 @@ class PolicyResult:
             kind=kind,
             estimates={k: estimate_from_dict(v) for k, v in data["estimates"].items()},
             fraction=_number(fraction),
-            chosen_fraction=data.get("chosen_fraction"),
-            requested_fraction=data.get("requested_fraction"),
-            onsets_per_ready_step=data.get("onsets_per_ready_step"),
-            onsets_per_minute=data.get("onsets_per_minute"),
-            threshold=data.get("threshold"),
             realised_share=share,
             choice=choice,
-            truth=_truth(data, "truth"),
-            deployed=_truth(data, "deployed"),
-            deployed_acting=_truth(data, "deployed_acting"),
+            **{k: data.get(k) for k in _POLICY_NUMBERS},
+            **_read_truths(data, _POLICY_TRUTHS),
         )
 
 
@@ -230,22 +225,14 @@ class BehaviorResult:
             out |= {"onset_calibration": self.onset_calibration}
         if self.source is not None or self.onset_model is not None:
             out["onset_model"] = self.onset_model
-        for key in ("truth", "deployed"):
-            value = getattr(self, key)
-            if value is not None:
-                out[key] = value.to_dict()
-        return out
+        return out | _truths(self, ("truth", "deployed"))
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> BehaviorResult:
         return cls(
             value=estimate_from_dict(data["value"]),
-            source=data.get("source"),
-            calibration=data.get("calibration"),
-            onset_calibration=data.get("onset_calibration"),
-            onset_model=data.get("onset_model"),
-            truth=_truth(data, "truth"),
-            deployed=_truth(data, "deployed"),
+            **{k: data.get(k) for k in _BEHAVIOR_FITS},
+            **_read_truths(data, ("truth", "deployed")),
         )
 
 
@@ -403,8 +390,7 @@ class Evaluation:
         }
         if self.actions == ("none", "laugh"):
             out["data_laugh_fraction"] = self.data_action_fraction  # the paper's figure, kept for old readers
-        optional = ("test_trajectories", "config", "truth_quality", "truth_table", "headline_vs_truth")
-        out |= {k: getattr(self, k) for k in optional if getattr(self, k) is not None}
+        out |= _present(self, _EVALUATION_EXTRAS)
         if self.extra_truth is not None:
             out["extra_truth"] = {k: v.to_dict() for k, v in self.extra_truth.items()}
         out["selected"] = None if self.selected is None else self.selected.to_dict()
@@ -428,11 +414,7 @@ class Evaluation:
             behavior=BehaviorResult.from_dict(data["behavior"]),
             runs={k: RunResult.from_dict(k, v) for k, v in data["runs"].items()},
             action_model=data.get("action_model") or data.get("kind_model") or {},
-            test_trajectories=data.get("test_trajectories"),
-            config=data.get("config"),
-            truth_quality=data.get("truth_quality"),
-            truth_table=data.get("truth_table"),
-            headline_vs_truth=data.get("headline_vs_truth"),
+            **{k: data.get(k) for k in _EVALUATION_EXTRAS},
             extra_truth=None if extra is None else {k: TruthResult.from_dict(v) for k, v in extra.items()},
             selected=Selection.from_dict(data["selected"]) if data.get("selected") else None,
         )

@@ -327,7 +327,8 @@ class TruthJob:
     evaluation's own work (the behaviour policy, fitted-Q evaluation, the estimators) runs meanwhile;
     :meth:`result` waits for them. The values are the same wherever they are computed (the
     simulator's randomness is its own, seeded per dialog and window). An evaluation that fails
-    first stops the process (:meth:`close`). With nothing to replay no process is started.
+    first stops the process (:meth:`close`). With nothing to replay no process is started. ``settings``:
+    rollouts, dialogs, horizon, gamma, reward, features and progress, as the two truths take them.
     """
 
     def __init__(
@@ -338,25 +339,11 @@ class TruthJob:
         points: TruthPoints,
         origin: SimulatedOrigin,
         *,
-        rollouts: int,
-        dialogs: int,
-        horizon: int,
-        gamma: float,
-        reward: RewardConfig | None,
-        features: FeatureConfig | None = None,
-        progress: bool = False,
         background: bool = False,
+        **settings: Any,
     ) -> None:
         self._args = (window, deployed, trajectories, points, origin)
-        self._kwargs: dict[str, Any] = {
-            "rollouts": rollouts,
-            "dialogs": dialogs,
-            "horizon": horizon,
-            "gamma": gamma,
-            "reward": reward,
-            "features": features,
-            "progress": progress,
-        }
+        self._kwargs = settings
         self._pool: Any = None
         self._pending: Any = None
         if background and (window is not None or deployed):

@@ -185,7 +185,7 @@ class DecisionSampler:
 
     def __init__(self, dataset: Dataset, trajectories: list[Trajectory], batch: int, gamma: float) -> None:
         self.dataset = dataset
-        rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
+        rows = Dataset.rows(trajectories)
         lengths = np.array([t.length for t in trajectories])
         local, nxt, self.returns, self.discounts = decision_transitions(
             np.asarray(dataset.actions[rows]), np.asarray(dataset.rewards[rows]), lengths, gamma

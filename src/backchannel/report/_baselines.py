@@ -53,7 +53,7 @@ def _choice(name: str, kind: str, threshold: float | None, model: ActionModel) -
 def _action_model(ds: Dataset, fold: int) -> ActionModel:
     """The action model of several kinds of the fold's training split (each kind's lengths and onset rate)."""
     train = ds.split(fold, "train")
-    rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train])
+    rows = Dataset.rows(train)
     lengths = np.array([t.length for t in train])
     return ActionModel.fit(
         np.asarray(ds.actions[rows]), lengths, ds.agent_speaking(rows), config=ds.kinds, step_s=train[0].step_s
