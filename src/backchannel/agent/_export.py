@@ -96,7 +96,7 @@ def export_onnx(run: str | os.PathLike[str], out: str | os.PathLike[str], *, che
         entry.key, entry.value = METADATA_KEY, json.dumps(spec, sort_keys=True)
         onnx.checker.check_model(proto)
         onnx.save(proto, tmp)
-        difference = _check(tmp, net, recurrent, check_steps)
+        difference = _check(tmp, net, check_steps)
         if difference > 1e-5:
             raise CheckpointError(f"{target}: the exported graph differs from PyTorch by {difference:.2e} (> 1e-5)")
     return {
@@ -108,7 +108,7 @@ def export_onnx(run: str | os.PathLike[str], out: str | os.PathLike[str], *, che
     }
 
 
-def _check(path: str, net: torch.nn.Module, recurrent: bool, steps: int) -> float:
+def _check(path: str, net: torch.nn.Module, steps: int) -> float:
     """max |Q_onnx - Q_torch| over ``steps`` random states fed one at a time to two streams, state carried."""
     from backchannel.agent._model import OnnxBackend
 

@@ -555,7 +555,6 @@ class _Replay:
 
 def _start_truth(
     s: _Split,
-    model: ActionModel,
     replay: _Replay,
     c: EvaluateConfig,
     *,
@@ -796,7 +795,7 @@ def _evaluate(
         window = [x for x in candidates if x.replay]
         deployed = [x for x in candidates if x.record.kind == "greedy" or x.record.name.startswith("ceiling-")]
         replay = _plan_truth(s, model, window, deployed, extra, c, root, "truth_windows.npz", log)
-        job = _start_truth(s, model, replay, c, background=c.truth_workers > 1)
+        job = _start_truth(s, replay, c, background=c.truth_workers > 1)
         cleanup.callback(job.close)
     # 3. the behaviour, 4. the estimates
     b = _behaviour(s, model, c, root, log)
@@ -887,7 +886,7 @@ def _referee_picks(
         return
     log(f"ground truth: {len(labels)} picks by off-policy evaluation, {len(window)} replayed, {len(deployed)} deployed")
     again = _plan_truth(s, model, window, deployed, {}, c, root, "truth_pick.npz", log)
-    job = _start_truth(s, model, again, c, background=False)
+    job = _start_truth(s, again, c, background=False)
     found, _ = _truths(job, again, evaluation.behavior.value.value, root, "truth_pick.npz")
     for label in {x.label for x in window + deployed}:
         mine = truths.setdefault(label, {})
