@@ -18,13 +18,13 @@ import numpy as np
 from backchannel import StreamingExtractor, extract_states
 from backchannel.corpus import format_summary, read_corpus, summarize
 from backchannel.sim import (
-    AlwaysNever,
     Estimate,
-    OraclePolicy,
+    Never,
+    Oracle,
     RandomBouts,
     RestrictedOracle,
     SimConfig,
-    deployed_values,
+    deployed_values_many,
     simulate_corpus,
 )
 
@@ -65,14 +65,14 @@ def main() -> None:
 
     truth = dataclasses.replace(SimConfig(), minutes=3.0)
     policies = {
-        "never laugh": AlwaysNever(),
+        "never laugh": Never(),
         "recorded behaviour": None,
         "random 1.5 % of steps": RandomBouts(truth),
-        "oracle": OraclePolicy(truth),
+        "oracle": Oracle(truth),
         "oracle, last 1 s of cue only": RestrictedOracle(truth),
     }
     print("\ntrue value of laugh policies (discounted 200-step return, deployed over 30 simulated dialogs of 3 min):")
-    values = {name: deployed_values(p, config=truth, dialogs=30, seed=1) for name, p in policies.items()}
+    values = {name: deployed_values_many([p], config=truth, dialogs=30, seed=1)[0] for name, p in policies.items()}
     for name, v in values.items():
         gap = v - values["recorded behaviour"]
         versus = "" if name == "recorded behaviour" else f"   minus recorded {Estimate.of(gap)}"

@@ -9,14 +9,14 @@ import pytest
 
 from backchannel import ParameterError
 from backchannel.sim import (
-    AlwaysNever,
     Estimate,
-    OraclePolicy,
+    Never,
+    Oracle,
     RandomBouts,
     RestrictedOracle,
     SimConfig,
     World,
-    deployed_values,
+    deployed_values_many,
     window_values,
 )
 from backchannel.sim._people import session_persons
@@ -87,13 +87,13 @@ def test_humour_cue_comes_before_the_opportunity(recorded) -> None:
 def policy_values() -> dict[str, np.ndarray]:
     c = SimConfig()
     policies = {
-        "never": AlwaysNever(),
+        "never": Never(),
         "recorded": None,
         "random": RandomBouts(c),
-        "oracle": OraclePolicy(c),
+        "oracle": Oracle(c),
         "restricted": RestrictedOracle(c),
     }
-    return {name: deployed_values(p, config=c, dialogs=60, seed=1) for name, p in policies.items()}
+    return {name: deployed_values_many([p], config=c, dialogs=60, seed=1)[0] for name, p in policies.items()}
 
 
 @pytest.mark.parametrize(

@@ -43,7 +43,7 @@ from backchannel.evaluate._results import (
     TruthResult,
 )
 from backchannel.evaluate._selection import run_selections, select_policy, with_selection
-from backchannel.evaluate._targets import GatedPolicy, Reference, ReferenceOnset
+from backchannel.evaluate._targets import Reference, ReferencePolicy
 from backchannel.learn import DEFAULT_FRACTIONS, Choice, NetworkPolicy, load_policy, q_values, target_policies
 
 if TYPE_CHECKING:
@@ -166,20 +166,11 @@ then the same bytes however many processes made it"""
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
     """Spearman's rank correlation (average ranks for ties); nan with fewer than 3 pairs."""
-    a, b = np.asarray(x, float), np.asarray(y, float)
-    if len(a) < 3:
+    from scipy.stats import rankdata
+
+    if len(x) < 3:
         return float("nan")
-
-    def rank(v: np.ndarray) -> np.ndarray:
-        order = np.argsort(v, kind="stable")
-        r = np.empty(len(v))
-        r[order] = np.arange(len(v))
-        for value in np.unique(v):  # ties share their mean rank
-            tied = v == value
-            r[tied] = r[tied].mean()
-        return r
-
-    ra, rb = rank(a), rank(b)
+    ra, rb = rankdata(np.asarray(x, float)) - 1, rankdata(np.asarray(y, float)) - 1  # 0-based mean ranks
     if ra.std() == 0 or rb.std() == 0:
         return float("nan")
     return float(np.corrcoef(ra, rb)[0, 1])
@@ -224,10 +215,6 @@ def _split_half(values: np.ndarray) -> float:
     return spearman(values[..., :half].mean(axis=(1, 2)), values[..., half:].mean(axis=(1, 2)))
 
 
-def _rows(trajectories: Sequence[Trajectory]) -> np.ndarray:
-    return np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
-
-
 @dataclass(frozen=True)
 class _Split:
     """The fold's test split as every stage reads it: the logged rows, and the gate's state at each."""
@@ -256,7 +243,7 @@ class _Split:
 
 def _split(ds: Dataset, fold: int, c: EvaluateConfig, truth: bool) -> _Split:
     test = ds.split(fold, "test")
-    rows = _rows(test)
+    rows = Dataset.rows(test)
     lengths = np.array([t.length for t in test])
     codes = np.asarray(ds.actions[rows], np.int64)
     causal = any(e.startswith("causal") for e in c.estimators)
@@ -287,7 +274,7 @@ def _action_model(s: _Split, config: ActionsConfig) -> ActionModel:
     parts: dict[str, Any] = {p: getattr(kinds, p) for p in ("actions", "priority", "while_speaking")}
     parts |= {p: getattr(kinds, p) for p in ("min_gap_s", "median_s") if getattr(config, p) == ()}
     train = s.ds.split(s.fold, "train") or s.test
-    rows = _rows(train)
+    rows = Dataset.rows(train)
     return ActionModel.fit(
         np.asarray(s.ds.actions[rows]),
         np.array([t.length for t in train]),
@@ -328,7 +315,7 @@ def _propensity(s: _Split, model: ActionModel, c: EvaluateConfig, root: Path, lo
         log(f"behavior policy: cached {cache.name}")
     elif c.behavior_source == "knn":  # the paper's: pi_b of each kind at every step, over every training state
         train = s.ds.split(s.fold, "train")
-        train_rows = _rows(train)
+        train_rows = Dataset.rows(train)
         mean, std = s.ds.normalization(s.fold)
         log(f"behavior policy: {c.behavior.k} nearest neighbours over {len(train_rows):,} training states")
         codes = np.asarray(s.ds.actions[train_rows])
@@ -493,7 +480,7 @@ def _references(s: _Split, model: ActionModel, *, ceilings: bool) -> list[Refere
             name,
             None if onset is None else model.probabilities(onset, s.current, s.elapsed, s.silent, s.speaking),
             onset,
-            lambda deterministic=False, kind=kinds[name]: GatedPolicy(model, ReferenceOnset(model, kind)),  # type: ignore[misc]
+            lambda deterministic=False, kind=kinds[name]: ReferencePolicy(model, kind),  # type: ignore[misc]
         )
         for name, onset in onsets.items()
     ] + (_ceilings(s, model) if ceilings else [])
@@ -519,7 +506,7 @@ def _reference_candidates(references: Sequence[Reference], s: _Split, model: Act
         if ref.pi is None:
             continue
         fraction = (
-            float(np.mean(model.realised_laughing(ref.onset, s.lengths)))
+            float(np.mean(model.realised(ref.onset, s.lengths) > 0))
             if model.k == 1 and ref.onset is not None
             else float("nan")
         )
@@ -568,7 +555,6 @@ class _Replay:
 
 def _start_truth(
     s: _Split,
-    model: ActionModel,
     replay: _Replay,
     c: EvaluateConfig,
     *,
@@ -667,23 +653,18 @@ def _truths(
         _save_truth(root / cache, v, names, replay.points, replay.key)
     behaviour_replay = v[0].mean(axis=-1)
 
-    def summary(values: np.ndarray, unit: str = "windows", behaviour_dialogs: np.ndarray | None = None) -> TruthResult:
-        if unit == "dialogs":
-            return _deployed_truth(values, behaviour_dialogs)
+    def summary(values: np.ndarray) -> TruthResult:
         per = values.mean(axis=-1) if values.ndim > 1 else values
-        sem = _sem(per)
         gain = per - behaviour_replay
-        gain_sem = _sem(gain)
-        return TruthResult(
-            float(behaviour + gain.mean()), gain_sem, len(per), unit, float(gain.mean()), float(per.mean()), sem
-        )
+        mean = float(gain.mean())
+        return TruthResult(float(behaviour + mean), _sem(gain), len(per), "windows", mean, float(per.mean()), _sem(per))
 
     labels = ["behavior"] + [x.label for x in replay.window] + list(replay.extra)
     out: dict[str, dict[str, TruthResult]] = {label: {"truth": summary(x)} for label, x in zip(labels, v, strict=True)}
     for key, d in zip(("deployed", "deployed_acting"), deployed, strict=False):
-        out.setdefault("behavior", {})[key] = summary(d[0], "dialogs")
+        out.setdefault("behavior", {})[key] = _deployed_truth(d[0], None)
         for x, values in zip(replay.deployed, d[1:], strict=True):  # each paired with the behaviour's dialogs
-            out.setdefault(x.label, {})[key] = summary(values, "dialogs", d[0])
+            out.setdefault(x.label, {})[key] = _deployed_truth(values, d[0])
     return out, v[: 1 + len(replay.window)]
 
 
@@ -814,7 +795,7 @@ def _evaluate(
         window = [x for x in candidates if x.replay]
         deployed = [x for x in candidates if x.record.kind == "greedy" or x.record.name.startswith("ceiling-")]
         replay = _plan_truth(s, model, window, deployed, extra, c, root, "truth_windows.npz", log)
-        job = _start_truth(s, model, replay, c, background=c.truth_workers > 1)
+        job = _start_truth(s, replay, c, background=c.truth_workers > 1)
         cleanup.callback(job.close)
     # 3. the behaviour, 4. the estimates
     b = _behaviour(s, model, c, root, log)
@@ -905,7 +886,7 @@ def _referee_picks(
         return
     log(f"ground truth: {len(labels)} picks by off-policy evaluation, {len(window)} replayed, {len(deployed)} deployed")
     again = _plan_truth(s, model, window, deployed, {}, c, root, "truth_pick.npz", log)
-    job = _start_truth(s, model, again, c, background=False)
+    job = _start_truth(s, again, c, background=False)
     found, _ = _truths(job, again, evaluation.behavior.value.value, root, "truth_pick.npz")
     for label in {x.label for x in window + deployed}:
         mine = truths.setdefault(label, {})

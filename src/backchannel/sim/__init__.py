@@ -24,10 +24,8 @@ from backchannel.sim._policies import (
 from backchannel.sim._truth import (
     Estimate,
     branch_value,
-    branch_values,
     branch_values_many,
     deployed_value,
-    deployed_values,
     deployed_values_many,
     reward_of,
     user_events,
@@ -37,13 +35,9 @@ from backchannel.sim._world import EventLog, PersonParams, StepOut, World, behav
 
 register_envs()
 
-AlwaysNever = Never  # deprecated names of the laugh-only references (one release)
-OraclePolicy = Oracle
-
 __all__ = [
     "ENV_ID",
     "HIDDEN",
-    "AlwaysNever",
     "BackchannelEnv",
     "BackchannelVectorEnv",
     "BoutPolicy",
@@ -52,7 +46,6 @@ __all__ = [
     "EventLog",
     "Never",
     "Oracle",
-    "OraclePolicy",
     "PersonParams",
     "PolicyView",
     "RandomBouts",
@@ -67,10 +60,8 @@ __all__ = [
     "reward_of",
     "user_events",
     "branch_value",
-    "branch_values",
     "branch_values_many",
     "deployed_value",
-    "deployed_values",
     "deployed_values_many",
     "dialog_ids",
     "register_envs",

@@ -678,11 +678,11 @@ def behavior_laugh_propensity(
     0 once the agent laughed since it) combined with the spontaneous rate. This is exactly the rule
     the world draws the behaviour's laughs with (the oracle of ``evaluate --behavior oracle``).
     """
-    from backchannel.actions import ActionModel, ActionModelConfig, gate_trace
+    from backchannel.actions import ActionModel, ActionsConfig, gate_trace
 
     c = config
     model = ActionModel(
-        ActionModelConfig(lengths="lognormal", median_s=c.laugh_median_s, sigma=0.35, min_gap_s=c.laugh_merge_s),
+        ActionsConfig(lengths="lognormal", median_s=c.laugh_median_s, sigma=0.35, min_gap_s=c.laugh_merge_s),
         c.step_s,
     )
     a = np.asarray(actions, np.uint8)
@@ -702,4 +702,4 @@ def behavior_laugh_propensity(
     pending = ~responded & (k >= 0) & (k < len(hazard))
     h = np.where(pending, hazard[np.clip(k, 0, len(hazard) - 1)], 0.0)
     h = 1.0 - (1.0 - h) * (1.0 - c.spontaneous_rate * c.step_s)
-    return model.laugh_probability(h, elapsed, silent)
+    return np.asarray(model.probabilities(h, (elapsed > 0).astype(np.int64), elapsed, silent)[:, 1])
