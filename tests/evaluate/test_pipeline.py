@@ -243,6 +243,43 @@ def test_a_truth_that_fails_beside_fails_the_evaluation_as_it_would_inline(train
     assert idle._pool is None and idle.result() == (None, [])
 
 
+def test_a_truth_split_over_two_processes_is_the_truth_computed_in_one(trained) -> None:
+    """``beside``: the last deployed list in a process beside, the rest here; the same values as all inline."""
+    from backchannel.evaluate._truth import TruthJob, truth_points
+    from backchannel.sim import Never, RandomBouts
+
+    dataset, _ = trained
+    ds = Dataset(dataset)
+    test, origin = ds.split(0, "test"), simulated_origin(ds)
+    points = truth_points(test, origin, per_trajectory=1, horizon=40, seed=0)
+
+    def job(beside: bool) -> TruthJob:
+        def policies(fraction: float) -> list:
+            return [None, Never(), RandomBouts(origin.config, fraction=fraction)]
+
+        return TruthJob(
+            policies(0.1),
+            [policies(0.1), policies(0.3)],
+            test,
+            points,
+            origin,
+            rollouts=1,
+            dialogs=1,
+            horizon=40,
+            gamma=0.99,
+            reward=ds.reward_config,
+            beside=beside,
+        )
+
+    split = job(beside=True)
+    assert split._pool is not None  # the process beside is started at once
+    (v, d), (w, e) = split.result(), job(beside=False).result()
+    assert split._pool is None and v is not None and w is not None
+    assert np.array_equal(v, w) and len(d) == len(e) == 2
+    assert all(np.array_equal(a, b) for a, b in zip(d, e, strict=True))
+    assert not np.array_equal(d[0][2], d[1][2])  # the two lists differ, so their order is checked
+
+
 def test_the_truth_needs_the_simulated_corpus(trained, tmp_path: Path) -> None:
     from backchannel import DataError
     from backchannel.dataset import Dataset

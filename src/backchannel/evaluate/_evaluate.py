@@ -559,6 +559,7 @@ def _start_truth(
     c: EvaluateConfig,
     *,
     background: bool,
+    beside: bool = False,
 ) -> TruthJob:
     window = [None] + [x.sim_policy(False) for x in replay.window] + list(replay.extra.values())
     deployed = [[None] + [x.sim_policy(det) for x in replay.deployed] for det in (False, True)]
@@ -570,6 +571,7 @@ def _start_truth(
         replay.points,
         dialogs=c.deployed_dialogs,
         background=background,
+        beside=beside,
     )
 
 
@@ -582,9 +584,11 @@ def _truth_job(
     *,
     dialogs: int,
     background: bool = False,
+    beside: bool = False,
 ) -> TruthJob:
     """The truth of ``window`` (replayed on ``points``) and ``deployed`` (over ``dialogs`` new dialogs per test
-    session and role), as the simulator of the split's corpus gives it."""
+    session and role), as the simulator of the split's corpus gives it (``background``, ``beside``: as
+    :class:`~backchannel.evaluate._truth.TruthJob` takes them)."""
     from backchannel.evaluate._truth import TruthJob, dataset_features
 
     assert s.origin is not None
@@ -602,6 +606,7 @@ def _truth_job(
         features=dataset_features(s.ds),
         progress=c.progress,
         background=background,
+        beside=beside,
     )
 
 
@@ -886,7 +891,7 @@ def _referee_picks(
         return
     log(f"ground truth: {len(labels)} picks by off-policy evaluation, {len(window)} replayed, {len(deployed)} deployed")
     again = _plan_truth(s, model, window, deployed, {}, c, root, "truth_pick.npz", log)
-    job = _start_truth(s, again, c, background=False)
+    job = _start_truth(s, again, c, background=False, beside=True)  # nothing else runs meanwhile: two cores
     found, _ = _truths(job, again, evaluation.behavior.value.value, root, "truth_pick.npz")
     for label in {x.label for x in window + deployed}:
         mine = truths.setdefault(label, {})

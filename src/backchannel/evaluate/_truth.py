@@ -325,7 +325,9 @@ class TruthJob:
 
     ``background=True`` starts them at once in a spawned process of one thread, so that the
     evaluation's own work (the behaviour policy, fitted-Q evaluation, the estimators) runs meanwhile;
-    :meth:`result` waits for them. The values are the same wherever they are computed (the
+    :meth:`result` waits for them. ``beside=True`` (with nothing else to do meanwhile) splits the job
+    over two cores: the last deployed list in such a process, the window truth and the other lists in
+    :meth:`result`. The values are the same wherever they are computed (the
     simulator's randomness is its own, seeded per dialog and window). An evaluation that fails
     first stops the process (:meth:`close`). With nothing to replay no process is started. ``settings``:
     rollouts, dialogs, horizon, gamma, reward, features and progress, as the two truths take them.
@@ -340,34 +342,44 @@ class TruthJob:
         origin: SimulatedOrigin,
         *,
         background: bool = False,
+        beside: bool = False,
         **settings: Any,
     ) -> None:
-        self._args = (window, deployed, trajectories, points, origin)
+        rest = (trajectories, points, origin)
+        self._here: tuple[Any, ...] | None = (window, deployed, *rest)
         self._kwargs = settings
         self._pool: Any = None
         self._pending: Any = None
         if background and (window is not None or deployed):
-            import multiprocessing
-            import os
+            self._start((window, deployed, *rest))
+            self._here = None
+        elif beside and (window is not None or len(deployed) > 1) and deployed:
+            self._start((None, deployed[-1:], *rest))
+            self._here = (window, deployed[:-1], *rest)
 
-            from backchannel._workers import pool_worker
+    def _start(self, args: tuple[Any, ...]) -> None:
+        import multiprocessing
+        import os
 
-            self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=pool_worker, initargs=(os.getpid(),))
-            self._pending = self._pool.apply_async(_window_and_deployed, self._args, self._kwargs)
+        from backchannel._workers import pool_worker
+
+        self._pool = multiprocessing.get_context("spawn").Pool(1, initializer=pool_worker, initargs=(os.getpid(),))
+        self._pending = self._pool.apply_async(_window_and_deployed, args, self._kwargs)
 
     def result(self) -> tuple[np.ndarray | None, list[np.ndarray]]:
         """(window values or None, deployed values per list), as from :func:`true_window_values` and so on."""
-        if self._pool is None:
-            return _window_and_deployed(*self._args, **self._kwargs)
         try:
-            out: tuple[np.ndarray | None, list[np.ndarray]] = self._pending.get()
+            v, d = (None, []) if self._here is None else _window_and_deployed(*self._here, **self._kwargs)
+            if self._pool is None:
+                return v, d
+            w, e = self._pending.get()
         except BaseException:
             self.close()
             raise
         self._pool.close()
         self._pool.join()
         self._pool = None
-        return out
+        return (w if v is None else v), d + e
 
     def close(self) -> None:
         """Stop the background process, if any is left (its work is lost)."""
