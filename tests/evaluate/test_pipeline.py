@@ -7,6 +7,7 @@ import dataclasses
 import gzip
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -199,77 +200,55 @@ def test_a_truth_replayed_beside_the_estimators_gives_what_it_gives_inline(train
     assert (tmp_path / "a" / "steps.csv.gz").read_bytes() == (tmp_path / "b" / "steps.csv.gz").read_bytes()
 
 
-def test_a_truth_that_fails_beside_fails_the_evaluation_as_it_would_inline(trained) -> None:
+def _small_truth(dataset: Path, window: Any, deployed: list, **mode: bool) -> Any:
+    """A TruthJob over fold 0's test split: one window a trajectory, one rollout, one dialog per session."""
     from backchannel.evaluate._truth import TruthJob, truth_points
 
-    dataset, _ = trained
     ds = Dataset(dataset)
     test, origin = ds.split(0, "test"), simulated_origin(ds)
     points = truth_points(test, origin, per_trajectory=1, horizon=40, seed=0)
+    return TruthJob(
+        window,
+        deployed,
+        test,
+        points,
+        origin,
+        rollouts=1,
+        dialogs=1,
+        horizon=40,
+        gamma=0.99,
+        reward=ds.reward_config,
+        **mode,
+    )
+
+
+def test_a_truth_that_fails_beside_fails_the_evaluation_as_it_would_inline(trained) -> None:
+    dataset, _ = trained
     errors = []
     for background in (False, True):
-        job = TruthJob(
-            ["not a policy"],  # type: ignore[list-item]
-            [],
-            test,
-            points,
-            origin,
-            rollouts=1,
-            dialogs=0,
-            horizon=40,
-            gamma=0.99,
-            reward=ds.reward_config,
-            background=background,
-        )
+        job = _small_truth(dataset, ["not a policy"], [], background=background)
         with pytest.raises(Exception) as caught:
             job.result()
         errors.append((type(caught.value), str(caught.value)))
         assert job._pool is None  # the process beside is gone
     assert errors[0] == errors[1]
     # nothing to replay (the window truth cached, no deployed truth): no process is started for it
-    idle = TruthJob(
-        None,
-        [],
-        test,
-        points,
-        origin,
-        rollouts=1,
-        dialogs=0,
-        horizon=40,
-        gamma=0.99,
-        reward=ds.reward_config,
-        background=True,
-    )
+    idle = _small_truth(dataset, None, [], background=True)
     assert idle._pool is None and idle.result() == (None, [])
 
 
 def test_a_truth_split_over_two_processes_is_the_truth_computed_in_one(trained) -> None:
     """``beside``: the last deployed list in a process beside, the rest here; the same values as all inline."""
-    from backchannel.evaluate._truth import TruthJob, truth_points
     from backchannel.sim import Never, RandomBouts
 
     dataset, _ = trained
-    ds = Dataset(dataset)
-    test, origin = ds.split(0, "test"), simulated_origin(ds)
-    points = truth_points(test, origin, per_trajectory=1, horizon=40, seed=0)
+    world = simulated_origin(Dataset(dataset)).config
 
-    def job(beside: bool) -> TruthJob:
-        def policies(fraction: float) -> list:
-            return [None, Never(), RandomBouts(origin.config, fraction=fraction)]
+    def policies(fraction: float) -> list:
+        return [None, Never(), RandomBouts(world, fraction=fraction)]
 
-        return TruthJob(
-            policies(0.1),
-            [policies(0.1), policies(0.3)],
-            test,
-            points,
-            origin,
-            rollouts=1,
-            dialogs=1,
-            horizon=40,
-            gamma=0.99,
-            reward=ds.reward_config,
-            beside=beside,
-        )
+    def job(beside: bool) -> Any:
+        return _small_truth(dataset, policies(0.1), [policies(0.1), policies(0.3)], beside=beside)
 
     split = job(beside=True)
     assert split._pool is not None  # the process beside is started at once

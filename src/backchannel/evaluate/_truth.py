@@ -353,7 +353,7 @@ class TruthJob:
         if background and (window is not None or deployed):
             self._start((window, deployed, *rest))
             self._here = None
-        elif beside and (window is not None or len(deployed) > 1) and deployed:
+        elif beside and deployed and (window is not None or len(deployed) > 1):  # work left for here too
             self._start((None, deployed[-1:], *rest))
             self._here = (window, deployed[:-1], *rest)
 
