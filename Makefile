@@ -9,7 +9,7 @@ RUN_STAMP := $(VENV)/.installed-run-$(HASH)
 STAMP  := $(VENV)/.installed-dev-$(HASH)
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test test-fast bench lint format typecheck system-deps browser-deps cluster-deps peers pipecat clean
+.PHONY: demo test test-fast test-deps bench lint format typecheck system-deps test-system-deps apt-deps peers pipecat clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -71,28 +71,29 @@ $(SCOPE_STAMP):
 
 # espeak-ng speaks the real synthetic speech that the tests, the demo and the benchmarks analyse.
 system-deps:
-	@command -v espeak-ng >/dev/null 2>&1 || { \
-		echo "installing espeak-ng (apt)"; \
-		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq espeak-ng >/dev/null; }
+	@$(MAKE) --no-print-directory apt-deps TOOLS="espeak-ng:espeak-ng"
 
-# Debian's chromium: the real browser that the browser demo's test drives through Playwright (which
-# is installed without downloading browsers of its own; the test launches this one by its path).
-# Debian's firefox-esr, driven through Marionette, with PulseAudio for the null sink its audio graph
-# needs to run on a machine without a sound card.
-browser-deps:
-	@command -v chromium >/dev/null 2>&1 || { \
-		echo "installing chromium (apt)"; \
-		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq chromium >/dev/null; }
-	@{ command -v firefox-esr >/dev/null 2>&1 && command -v pulseaudio >/dev/null 2>&1; } || { \
-		echo "installing firefox-esr and pulseaudio (apt)"; \
-		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq firefox-esr pulseaudio >/dev/null; }
+# What the tests run besides Python, as command:package. Debian's chromium: the real browser that the browser
+# demo's test drives through Playwright (installed without browsers of its own; the test launches this one by
+# its path). Debian's firefox-esr, driven through Marionette, with PulseAudio for the null sink its audio
+# graph needs on a machine without a sound card. iproute2's ip: the Ray cluster test runs its two nodes in a
+# network namespace whose only interface is loopback (Ray's servers bind every interface they see).
+TEST_TOOLS := espeak-ng:espeak-ng chromium:chromium firefox-esr:firefox-esr pulseaudio:pulseaudio ip:iproute2
 
-# iproute2's ip: the Ray cluster test runs its two nodes in a network namespace whose only interface
-# is loopback (Ray's servers bind every interface they see).
-cluster-deps:
-	@command -v ip >/dev/null 2>&1 || { \
-		echo "installing iproute2 (apt)"; \
-		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq iproute2 >/dev/null; }
+test-system-deps:
+	@$(MAKE) --no-print-directory apt-deps TOOLS="$(TEST_TOOLS)"
+
+# one apt-get for every missing command of TOOLS (two at once would wait on dpkg's lock)
+apt-deps:
+	@missing=$$(for tool in $(TOOLS); do command -v $${tool%%:*} >/dev/null 2>&1 || echo $${tool#*:}; done); \
+	if [ -n "$$missing" ]; then \
+		echo "installing" $$missing "(apt)"; \
+		$(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq $$missing >/dev/null; fi
+
+# Everything the tests need: the three environments and apt side by side (make -j4; installing is much
+# unpacking, which overlaps well even on 2 cores).
+test-deps:
+	@$(MAKE) --no-print-directory -j4 $(STAMP) $(PEERS_STAMP) $(PIPECAT_STAMP) test-system-deps
 
 # the main job: the paper's experiment on a small simulated corpus, every figure (demo-output/index.html)
 demo: $(RUN_STAMP) system-deps
@@ -102,16 +103,16 @@ demo: $(RUN_STAMP) system-deps
 # in one process so that its module fixtures are built once; 27 min serial, 16 min on 2 cores (README)
 PARALLEL := -n logical --maxprocesses=4 --dist loadfile
 
-test: $(STAMP) $(PEERS_STAMP) $(PIPECAT_STAMP) system-deps browser-deps cluster-deps
+test: test-deps
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 	$(BIN)/pytest $(PARALLEL)
 
-test-fast: $(STAMP) $(PIPECAT_STAMP) system-deps browser-deps cluster-deps
+test-fast: test-deps
 	$(BIN)/pytest $(PARALLEL) -m "not slow" -x -q
 
-bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) $(PIPECAT_STAMP) system-deps cluster-deps
+bench: test-deps $(SCOPE_STAMP)
 	$(BIN)/python benchmarks/features.py
 	$(BIN)/python benchmarks/corpus.py
 	$(BIN)/python benchmarks/sim.py

@@ -30,8 +30,8 @@ THRESHOLD = 0.0  # the policy chooses to laugh at every state: the onsets are th
 SECONDS = 6.0  # of decisions the test waits for (real time: the page streams at the microphone's pace)
 
 playwright_api = pytest.importorskip("playwright.sync_api", reason="Playwright is installed by `make test`")
-if shutil.which(CHROMIUM) is None:  # `make test` installs it (system-deps); elsewhere the test cannot run
-    pytest.skip(f"no Chromium at {CHROMIUM} (make system-deps installs it)", allow_module_level=True)
+if shutil.which(CHROMIUM) is None:  # `make test` installs it (test-system-deps); elsewhere the test cannot run
+    pytest.skip(f"no Chromium at {CHROMIUM} (make test-system-deps installs it)", allow_module_level=True)
 
 
 @pytest.fixture

@@ -30,8 +30,8 @@ SECONDS = 6.0  # of decisions the test waits for (real time: the page streams at
 THRESHOLD = 0.0  # the policy chooses to laugh at every state: the onsets are the gate's and the draws'
 
 marionette = pytest.importorskip("marionette_driver.marionette", reason="marionette_driver is installed by `make test`")
-if FIREFOX is None or shutil.which("pulseaudio") is None:  # `make test` installs both (browser-deps)
-    pytest.skip("no firefox-esr or pulseaudio (make browser-deps installs them)", allow_module_level=True)
+if FIREFOX is None or shutil.which("pulseaudio") is None:  # `make test` installs both (test-system-deps)
+    pytest.skip("no firefox-esr or pulseaudio (make test-system-deps installs them)", allow_module_level=True)
 
 
 def free_port() -> int:
