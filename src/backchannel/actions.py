@@ -55,7 +55,7 @@ import numba
 import numpy as np
 
 from backchannel.config import config_from_dict, config_to_dict
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 
 if TYPE_CHECKING:
     from backchannel.corpus._model import EventKind
@@ -493,8 +493,7 @@ class ActionModel:
             object.__setattr__(self, "base_onset", (0.0005,) * k)
         if len(self.lengths) != k or len(self.base_onset) != k:
             raise ParameterError(f"ActionModel needs lengths and base_onset for each of the {k} kinds")
-        if not all(0 < h < 1 for h in self.base_onset):
-            raise ParameterError(f"ActionModel.base_onset={self.base_onset!r} must lie in (0, 1)")
+        field_error_if(not all(0 < h < 1 for h in self.base_onset), self, "base_onset", "must lie in (0, 1)")
         width = max(len(x.pmf) for x in self.lengths)
         cont = np.zeros((k + 1, width))
         for i, x in enumerate(self.lengths):

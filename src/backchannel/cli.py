@@ -44,6 +44,25 @@ def _check_workers(workers: int | None) -> None:
         raise ParameterError(f"--workers {workers}: expected a number of processes >= 1 (or none: all cores)")
 
 
+def _workers(what: str = "the output does", processes: str = "Processes") -> Callable[..., Any]:
+    """``--workers``: processes (default: all cores), on which ``what`` does not depend."""
+    return click.option(
+        "--workers", type=int, default=None, help=f"{processes} (default: all cores); {what} not depend on it."
+    )
+
+
+def _config_file(help: str) -> Callable[..., Any]:
+    """``--config FILE.toml``: the settings as TOML, instead of the options that spell them."""
+    return click.option(
+        "--config", "config_file", type=click.Path(path_type=Path, dir_okay=False), default=None, help=help
+    )
+
+
+_BACKEND = click.option(
+    "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True, help="Run-time."
+)
+
+
 def _ray_option(command: Callable[..., Any]) -> Callable[..., Any]:
     """``--ray ADDRESS``: the command's pieces of work as Ray tasks on that cluster (docs/scale.md)."""
 
@@ -196,9 +215,7 @@ def _world_settings() -> list[click.Option]:
 @simulate.command("corpus", cls=SettingsCommand, settings=_world_settings)
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option(
-    "--workers", type=int, default=None, help="Processes (default: all cores); the output does not depend on it."
-)
+@_workers()
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it is a simulated corpus (nothing else is deleted).")
 @_ray_option
 def simulate_corpus_command(out: Path, seed: int, workers: int | None, overwrite: bool, **settings: Any) -> None:
@@ -288,9 +305,7 @@ def dataset() -> None:
     default=None,
     help="TOML with [features], [reward] tables and folds = session|speaker.",
 )
-@click.option(
-    "--workers", type=int, default=None, help="Processes (default: all cores); the output does not depend on it."
-)
+@_workers()
 @click.option("--strict", is_flag=True, help="Corpus problems and missing connection-event kinds are errors.")
 @click.option(
     "--shard-rows",
@@ -428,19 +443,10 @@ _PRODUCT = ("model", "learner.kind", "fold", "seed")
     help="RUN folder; with several models, learners, folds or seeds, the RUNS folder that holds one "
     "MODEL-LEARNER-foldK-seedS RUN per combination.",
 )
-@click.option(
-    "--config",
-    "config_file",
-    type=click.Path(path_type=Path, dir_okay=False),
-    default=None,
-    help="One run's settings as TOML (TrainConfig.to_toml); then none of the options from --model to --transitions.",
+@_config_file(
+    "One run's settings as TOML (TrainConfig.to_toml); then none of the options from --model to --transitions."
 )
-@click.option(
-    "--workers",
-    type=int,
-    default=None,
-    help="Processes for a product of runs (default: all cores); the RUN folders do not depend on it.",
-)
+@_workers("the RUN folders do", "Processes for a product of runs")
 @click.option("--resume", is_flag=True, help="Continue RUN from its last checkpoint.")
 @_ray_option
 def train_command(
@@ -519,13 +525,9 @@ _EVALUATE = {
     help="Also the true values (simulated corpus): branch rollouts of the same windows, and the greedy "
     "policies deployed over whole new dialogs.",
 )
-@click.option(
-    "--config",
-    "config_file",
-    type=click.Path(path_type=Path, dir_okay=False),
-    default=None,
-    help="The settings as TOML (every evaluation writes its own: EVAL/evaluate.toml); then none of the "
-    "options from --horizon to --deployed.",
+@_config_file(
+    "The settings as TOML (every evaluation writes its own: EVAL/evaluate.toml); then none of the "
+    "options from --horizon to --deployed."
 )
 @_ray_option
 def evaluate_command(
@@ -588,9 +590,7 @@ def agent() -> None:
 )
 @click.option("--min-gap", "min_gap_s", type=float, default=None, help="Seconds after a bout (default: model's).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the onset and length draws.")
-@click.option(
-    "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True, help="Run-time."
-)
+@_BACKEND
 def agent_run_command(
     model: Path,
     audio: Path,
@@ -626,9 +626,7 @@ def agent_run_command(
 )
 @click.option("--start-timeout", "start_timeout_s", type=click.FloatRange(min=0, min_open=True), default=10.0)
 @click.option("--lifetime", "lifetime_s", type=float, default=None, help="Stop after this many seconds.")
-@click.option(
-    "--backend", type=click.Choice(["auto", "torch", "onnx"]), default="auto", show_default=True, help="Run-time."
-)
+@_BACKEND
 @click.option(
     "--demo",
     is_flag=True,
@@ -711,22 +709,14 @@ def export_command(run: Path, fmt: str, out: Path) -> None:
 )
 @click.option("--quick", is_flag=True, help="A small simulated corpus and short runs: every figure in minutes.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="REPORT folder (rerun to resume).")
-@click.option(
-    "--workers", type=int, default=None, help="Processes (default: all cores); the report does not depend on it."
-)
+@_workers("the report does")
 @click.option(
     "--experiment",
     type=click.Choice(["paper", "kinds", "all"]),
     default=None,
     help="paper: laughs, the paper's models (the default); kinds: five backchannel kinds beside laughs alone; all.",
 )
-@click.option(
-    "--config",
-    "config_file",
-    type=click.Path(path_type=Path, dir_okay=False),
-    default=None,
-    help="The experiment's size as TOML (each REPORT keeps its own: REPORT/work/reproduce.toml).",
-)
+@_config_file("The experiment's size as TOML (each REPORT keeps its own: REPORT/work/reproduce.toml).")
 @_ray_option
 def reproduce_command(
     corpus: str,

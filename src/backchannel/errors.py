@@ -17,7 +17,7 @@ Messages name the file and the place, what was expected and what was found, for 
 
 from __future__ import annotations
 
-__all__ = ["BackchannelError", "CheckpointError", "DataError", "ParameterError"]
+__all__ = ["BackchannelError", "CheckpointError", "DataError", "ParameterError", "field_error_if"]
 
 
 class BackchannelError(Exception):
@@ -37,3 +37,9 @@ class DataError(BackchannelError):
 
 class CheckpointError(BackchannelError):
     """A stored artefact (dataset, checkpoint, report) is corrupt or from another version."""
+
+
+def field_error_if(condition: bool, config: object, field: str, must: str) -> None:
+    """Raise ``ParameterError("Config.field=<value> <must>")`` where ``condition`` holds (a config's check)."""
+    if condition:
+        raise ParameterError(f"{type(config).__name__}.{field}={getattr(config, field)!r} {must}")

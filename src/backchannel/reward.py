@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 
 from backchannel.config import config_from_dict, config_to_dict
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 
 __all__ = [
     "BACKCHANNEL_KINDS",
@@ -82,8 +82,7 @@ class RewardConfig:
             raise ParameterError(f"RewardConfig.whose={self.whose!r} must be environment|both|agent")
         if self.alignment not in ("future", "past", "centered"):
             raise ParameterError(f"RewardConfig.alignment={self.alignment!r} must be future|past|centered")
-        if not self.window_s > 0:
-            raise ParameterError(f"RewardConfig.window_s={self.window_s!r} must be > 0")
+        field_error_if(not self.window_s > 0, self, "window_s", "must be > 0")
         if self.adjacency_gap_s < 0 or self.laugh_merge_s < 0:
             raise ParameterError("RewardConfig.adjacency_gap_s and laugh_merge_s must be >= 0")
 

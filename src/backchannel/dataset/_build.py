@@ -49,7 +49,7 @@ from backchannel.dataset._store import (
     remove_store,
 )
 from backchannel.dataset._writer import StoreWriter, write_json, write_npz
-from backchannel.errors import BackchannelError, DataError, ParameterError
+from backchannel.errors import BackchannelError, DataError, ParameterError, field_error_if
 from backchannel.features import extract_states
 
 __all__ = ["DatasetConfig", "build_dataset", "corpus_fingerprint", "missing_kinds"]
@@ -71,8 +71,7 @@ class DatasetConfig:
     """the states' layout on disk (``[store] shard_rows``, ``states = "float16"``); one float32 file by default"""
 
     def __post_init__(self) -> None:
-        if self.folds not in ("session", "speaker"):
-            raise ParameterError(f"DatasetConfig.folds={self.folds!r} must be session|speaker")
+        field_error_if(self.folds not in ("session", "speaker"), self, "folds", "must be session|speaker")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready; ``kinds`` only when it is more than laughs, so a laugh dataset keeps its identity

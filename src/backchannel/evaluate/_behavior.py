@@ -21,7 +21,7 @@ import numpy as np
 
 from backchannel._io import atomic_savefig
 from backchannel._standardize import standardize
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 
 if TYPE_CHECKING:
     from backchannel.dataset import Dataset, ShardedRows
@@ -97,25 +97,20 @@ class BehaviorConfig:
     """show progress bars while adding and searching"""
 
     def __post_init__(self) -> None:
-        if self.k < 1:
-            raise ParameterError(f"BehaviorConfig.k={self.k!r} must be >= 1")
+        field_error_if(self.k < 1, self, "k", "must be >= 1")
         if not (math.isfinite(self.prior_strength) and self.prior_strength > 0):
             raise ParameterError(
                 f"BehaviorConfig.prior_strength={self.prior_strength!r} must be > 0 (0 would allow pi_b = 0 or 1)"
             )
-        if self.index not in INDEXES:
-            raise ParameterError(f"BehaviorConfig.index={self.index!r} must be one of {'|'.join(INDEXES)}")
+        field_error_if(self.index not in INDEXES, self, "index", f"must be one of {'|'.join(INDEXES)}")
         for name in ("pca_dims", "nlist", "pq_m"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ParameterError(f"BehaviorConfig.{name}={value!r} must be >= 1 (or None)")
+            field_error_if(
+                getattr(self, name) is not None and getattr(self, name) < 1, self, name, "must be >= 1 (or None)"
+            )
         for name in ("nprobe", "train_sample", "chunk"):
-            if getattr(self, name) < 1:
-                raise ParameterError(f"BehaviorConfig.{name}={getattr(self, name)!r} must be >= 1")
-        if not self.refine_factor >= 1:
-            raise ParameterError(f"BehaviorConfig.refine_factor={self.refine_factor!r} must be >= 1")
-        if self.threads < 0:
-            raise ParameterError(f"BehaviorConfig.threads={self.threads!r} must be >= 0 (0: all cores)")
+            field_error_if(getattr(self, name) < 1, self, name, "must be >= 1")
+        field_error_if(not self.refine_factor >= 1, self, "refine_factor", "must be >= 1")
+        field_error_if(self.threads < 0, self, "threads", "must be >= 0 (0: all cores)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -30,7 +30,7 @@ from backchannel._io import atomic_binary, atomic_text, atomic_write_text
 from backchannel._records import read_toml, to_toml
 from backchannel.actions import ActionModel, ActionsConfig, gate_trace
 from backchannel.dataset import Dataset, Trajectory
-from backchannel.errors import BackchannelError, CheckpointError, ParameterError
+from backchannel.errors import BackchannelError, CheckpointError, ParameterError, field_error_if
 from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_behavior, plot_calibration
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._onset import OnsetConfig, fit_onset_model
@@ -133,16 +133,13 @@ class EvaluateConfig:
     def __post_init__(self) -> None:
         if self.behavior_source not in ("bout", "knn", "oracle"):
             raise ParameterError(f"EvaluateConfig.behavior_source={self.behavior_source!r} must be bout|knn|oracle")
-        if self.headline not in self.estimators:
-            raise ParameterError(f"EvaluateConfig.headline={self.headline!r} is not among the estimators")
+        field_error_if(self.headline not in self.estimators, self, "headline", "is not among the estimators")
         for name in ("deployed_dialogs", "selected_dialogs"):
-            if getattr(self, name) < 0:
-                raise ParameterError(f"EvaluateConfig.{name}={getattr(self, name)!r} must be >= 0")
+            field_error_if(getattr(self, name) < 0, self, name, "must be >= 0")
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
         if unknown:
             raise ParameterError(f"unknown estimator(s) {unknown}; known: {', '.join(ESTIMATORS)}")
-        if self.dr_policies not in ("greedy", "all"):
-            raise ParameterError(f"EvaluateConfig.dr_policies={self.dr_policies!r} must be greedy|all")
+        field_error_if(self.dr_policies not in ("greedy", "all"), self, "dr_policies", "must be greedy|all")
         missing = [f for f in self.truth_fractions if f not in self.fractions]
         if missing:
             raise ParameterError(f"truth_fractions {missing} are not in the sweep {self.fractions}")

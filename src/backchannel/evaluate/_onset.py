@@ -34,7 +34,7 @@ import torch
 
 from backchannel._standardize import standardize
 from backchannel.actions import ActionModel, gate_trace
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 from backchannel.evaluate._behavior import BehaviorConfig, fit_behavior
 
 if TYPE_CHECKING:
@@ -66,22 +66,18 @@ class OnsetConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.model not in ONSET_MODELS:
-            raise ParameterError(f"OnsetConfig.model={self.model!r} must be one of {'|'.join(ONSET_MODELS)}")
-        if not 0 < self.validation_share < 1:
-            raise ParameterError(f"OnsetConfig.validation_share={self.validation_share!r} must be in (0, 1)")
+        field_error_if(self.model not in ONSET_MODELS, self, "model", f"must be one of {'|'.join(ONSET_MODELS)}")
+        field_error_if(not 0 < self.validation_share < 1, self, "validation_share", "must be in (0, 1)")
         for name in ("mlp_hidden", "mlp_epochs", "batch"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ParameterError(f"OnsetConfig.{name}={value!r} must be an integer >= 1")
+            whole = isinstance(getattr(self, name), int) and not isinstance(getattr(self, name), bool)
+            field_error_if(not whole or getattr(self, name) < 1, self, name, "must be an integer >= 1")
         penalties = tuple(self.logistic_l2)
         if not penalties or not all(math.isfinite(v) and v >= 0 for v in penalties):
             raise ParameterError(f"OnsetConfig.logistic_l2={self.logistic_l2!r} must be one or more values >= 0")
         object.__setattr__(self, "logistic_l2", tuple(float(v) for v in penalties))
         if not (math.isfinite(self.mlp_weight_decay) and self.mlp_weight_decay >= 0):
             raise ParameterError(f"OnsetConfig.mlp_weight_decay={self.mlp_weight_decay!r} must be >= 0")
-        if not (math.isfinite(self.mlp_lr) and self.mlp_lr > 0):
-            raise ParameterError(f"OnsetConfig.mlp_lr={self.mlp_lr!r} must be > 0")
+        field_error_if(not (math.isfinite(self.mlp_lr) and self.mlp_lr > 0), self, "mlp_lr", "must be > 0")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

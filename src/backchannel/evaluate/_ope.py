@@ -72,7 +72,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 from backchannel.evaluate._ope_kernels import (
     FINAL,
     PREVIOUS,
@@ -141,23 +141,17 @@ class OPEConfig:
     """... as is one whose ten largest window weights carry more than this share"""
 
     def __post_init__(self) -> None:
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
-            raise ParameterError(f"OPEConfig.horizon={self.horizon!r} must be an integer >= 1")
-        if not (isinstance(self.gamma, int | float) and 0 < self.gamma <= 1):
-            raise ParameterError(f"OPEConfig.gamma={self.gamma!r} must be in (0, 1]")
-        if self.partial_windows not in ("drop", "truncate"):
-            raise ParameterError(f"OPEConfig.partial_windows={self.partial_windows!r} must be 'drop' or 'truncate'")
-        if isinstance(self.n_bootstrap, bool) or not isinstance(self.n_bootstrap, int) or self.n_bootstrap < 0:
-            raise ParameterError(f"OPEConfig.n_bootstrap={self.n_bootstrap!r} must be an integer >= 0")
-        if not (isinstance(self.confidence, int | float) and 0 < self.confidence < 1):
-            raise ParameterError(f"OPEConfig.confidence={self.confidence!r} must be in (0, 1)")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ParameterError(f"OPEConfig.seed={self.seed!r} must be an integer >= 0")
-
-        if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
-            raise ParameterError(f"OPEConfig.window={self.window!r} must be an integer >= 1")
-        if not self.window_s > 0:
-            raise ParameterError(f"OPEConfig.window_s={self.window_s!r} must be > 0")
+        for name, least in (("horizon", 1), ("n_bootstrap", 0), ("seed", 0), ("window", 1)):
+            value = getattr(self, name)
+            whole = isinstance(value, int) and not isinstance(value, bool)
+            field_error_if(not whole or value < least, self, name, f"must be an integer >= {least}")
+        discount = isinstance(self.gamma, int | float) and 0 < self.gamma <= 1
+        field_error_if(not discount, self, "gamma", "must be in (0, 1]")
+        partial = self.partial_windows not in ("drop", "truncate")
+        field_error_if(partial, self, "partial_windows", "must be 'drop' or 'truncate'")
+        confident = isinstance(self.confidence, int | float) and 0 < self.confidence < 1
+        field_error_if(not confident, self, "confidence", "must be in (0, 1)")
+        field_error_if(not self.window_s > 0, self, "window_s", "must be > 0")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from backchannel._records import read_toml, to_toml
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 from backchannel.learn._losses import LearnerConfig
 
 __all__ = ["TrainConfig"]
@@ -68,22 +68,15 @@ class TrainConfig:
                 "fits the history or leaky model and nothing else fits them (--model history|leaky --learner onestep)"
             )
         for name in ("samples", "batch", "sequences", "seq_len", "target_update", "eval_every", "eval_rows"):
-            if getattr(self, name) < 1:
-                raise ParameterError(f"TrainConfig.{name}={getattr(self, name)!r} must be >= 1")
-        if self.checkpoint_interval < 1:
-            raise ParameterError(f"TrainConfig.checkpoint_every={self.checkpoint_every!r} must be >= 1")
-        if not 0 <= self.burn_in < self.seq_len:
-            raise ParameterError(f"TrainConfig.burn_in={self.burn_in!r} must be in [0, seq_len)")
-        if not 0 <= self.polyak <= 1:
-            raise ParameterError(f"TrainConfig.polyak={self.polyak!r} must be in [0, 1]")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ParameterError(f"TrainConfig.lr={self.lr!r} must be a finite number > 0")
+            field_error_if(getattr(self, name) < 1, self, name, "must be >= 1")
+        field_error_if(self.checkpoint_interval < 1, self, "checkpoint_every", "must be >= 1")
+        field_error_if(not 0 <= self.burn_in < self.seq_len, self, "burn_in", "must be in [0, seq_len)")
+        field_error_if(not 0 <= self.polyak <= 1, self, "polyak", "must be in [0, 1]")
+        field_error_if(not (math.isfinite(self.lr) and self.lr > 0), self, "lr", "must be a finite number > 0")
         if not (math.isfinite(self.laugh_weight) and self.laugh_weight > 0):
             raise ParameterError(f"TrainConfig.laugh_weight={self.laugh_weight!r} must be a finite number > 0")
-        if self.fold < 0:
-            raise ParameterError(f"TrainConfig.fold={self.fold!r} must be >= 0")
-        if self.transitions not in ("step", "decision"):
-            raise ParameterError(f"TrainConfig.transitions={self.transitions!r} must be step|decision")
+        field_error_if(self.fold < 0, self, "fold", "must be >= 0")
+        field_error_if(self.transitions not in ("step", "decision"), self, "transitions", "must be step|decision")
         if self.transitions == "decision" and self.recurrent:
             raise ParameterError("TrainConfig.transitions='decision' is for feed-forward networks (linear, mlp)")
 

@@ -32,7 +32,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 
 __all__ = ["LEARNERS", "LearnerConfig", "Losses", "StackedLosses", "q_loss", "supervised_loss", "td_target"]
 
@@ -56,16 +56,11 @@ class LearnerConfig:
     """BCQ keeps actions whose imitation probability is at least this fraction of the most likely's"""
 
     def __post_init__(self) -> None:
-        if self.kind not in LEARNERS:
-            raise ParameterError(f"LearnerConfig.kind={self.kind!r} must be one of {', '.join(LEARNERS)}")
-        if not 0 <= self.gamma < 1:
-            raise ParameterError(f"LearnerConfig.gamma={self.gamma!r} must be in [0, 1)")
-        if self.td_loss not in ("mse", "huber"):
-            raise ParameterError(f"LearnerConfig.td_loss={self.td_loss!r} must be mse|huber")
-        if not self.cql_alpha >= 0:
-            raise ParameterError(f"LearnerConfig.cql_alpha={self.cql_alpha!r} must be >= 0")
-        if not 0 <= self.bcq_threshold <= 1:
-            raise ParameterError(f"LearnerConfig.bcq_threshold={self.bcq_threshold!r} must be in [0, 1]")
+        field_error_if(self.kind not in LEARNERS, self, "kind", f"must be one of {', '.join(LEARNERS)}")
+        field_error_if(not 0 <= self.gamma < 1, self, "gamma", "must be in [0, 1)")
+        field_error_if(self.td_loss not in ("mse", "huber"), self, "td_loss", "must be mse|huber")
+        field_error_if(not self.cql_alpha >= 0, self, "cql_alpha", "must be >= 0")
+        field_error_if(not 0 <= self.bcq_threshold <= 1, self, "bcq_threshold", "must be in [0, 1]")
 
 
 @dataclass(frozen=True)

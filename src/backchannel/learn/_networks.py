@@ -27,7 +27,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 
 __all__ = [
     "HISTORY_DEPTH",
@@ -66,8 +66,7 @@ class NetworkConfig:
     actions: int = 2
 
     def __post_init__(self) -> None:
-        if self.kind not in NETWORKS:
-            raise ParameterError(f"NetworkConfig.kind={self.kind!r} must be one of {', '.join(NETWORKS)}")
+        field_error_if(self.kind not in NETWORKS, self, "kind", f"must be one of {', '.join(NETWORKS)}")
         if min(self.inputs, self.hidden1, self.hidden2, self.actions) < 1:
             raise ParameterError("NetworkConfig sizes must be >= 1")
 

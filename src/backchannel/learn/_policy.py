@@ -28,7 +28,7 @@ import torch
 
 from backchannel.actions import ActionModel, Gate
 from backchannel.dataset import Dataset, Trajectory
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 from backchannel.learn._networks import QNetwork
 from backchannel.learn._step import NetworkStep
 
@@ -81,8 +81,7 @@ class Choice:
     """rate: the share of the steps in a bout asked for"""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("greedy", "rate"):
-            raise ParameterError(f"Choice.kind={self.kind!r} must be greedy|rate")
+        field_error_if(self.kind not in ("greedy", "rate"), self, "kind", "must be greedy|rate")
 
     def best(self, q: np.ndarray, allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(the best allowed code (N,), its advantage (N,), -inf where no kind is allowed)."""

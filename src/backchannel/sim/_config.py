@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from backchannel.config import config_from_dict, config_to_dict
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 
 __all__ = ["SimConfig"]
 
@@ -223,8 +223,7 @@ class SimConfig:
             )
         if self.sessions < 1 or self.dialogs < 1:
             raise ParameterError(f"SimConfig.sessions={self.sessions!r} and dialogs={self.dialogs!r} must be >= 1")
-        if self.minutes * 60 < 2 * self.reward_window_s / 15:
-            raise ParameterError(f"SimConfig.minutes={self.minutes!r} is too short for a dialog")
+        field_error_if(self.minutes * 60 < 2 * self.reward_window_s / 15, self, "minutes", "is too short for a dialog")
         if self.sample_rate * self.step_s != int(self.sample_rate * self.step_s):
             raise ParameterError(f"SimConfig.step_s={self.step_s!r} must be a whole number of samples")
         for name in (
@@ -235,8 +234,7 @@ class SimConfig:
             "laugh_median_s",
             "step_s",
         ):
-            if getattr(self, name) <= 0:
-                raise ParameterError(f"SimConfig.{name}={getattr(self, name)!r} must be > 0")
+            field_error_if(getattr(self, name) <= 0, self, name, "must be > 0")
 
     @property
     def multi(self) -> bool:
