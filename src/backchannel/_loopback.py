@@ -56,8 +56,7 @@ class LoopbackCluster:
         subprocess.run(["ip", "netns", "add", self.namespace], check=True)
         subprocess.run(["ip", "netns", "exec", self.namespace, "ip", "link", "set", "lo", "up"], check=True)
         self._watchdog = subprocess.Popen(
-            [sys.executable, "-c", _WATCHDOG, str(os.getpid()), self.namespace, str(lifetime_s)],
-            start_new_session=True,
+            [sys.executable, "-c", _WATCHDOG, str(os.getpid()), self.namespace, str(lifetime_s)], start_new_session=True
         )
         self.temp = Path(tempfile.mkdtemp(prefix="bcray", dir="/tmp"))  # short: Ray's socket paths live under it
         try:

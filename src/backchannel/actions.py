@@ -402,12 +402,7 @@ def _trace(
 
 @numba.njit(cache=True)
 def _act(
-    onset: np.ndarray,
-    levels: np.ndarray,
-    u: np.ndarray,
-    lengths: np.ndarray,
-    cont: np.ndarray,
-    out: np.ndarray,
+    onset: np.ndarray, levels: np.ndarray, u: np.ndarray, lengths: np.ndarray, cont: np.ndarray, out: np.ndarray
 ) -> None:  # pragma: no cover - compiled
     """Act through the gate: ``onset`` (N, L, K) at each row for the ready level l (silent >= levels[l])."""
     width = cont.shape[1]

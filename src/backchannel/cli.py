@@ -719,12 +719,7 @@ def export_command(run: Path, fmt: str, out: Path) -> None:
 @_config_file("The experiment's size as TOML (each REPORT keeps its own: REPORT/work/reproduce.toml).")
 @_ray_option
 def reproduce_command(
-    corpus: str,
-    quick: bool,
-    out: Path,
-    workers: int | None,
-    experiment: str | None,
-    config_file: Path | None,
+    corpus: str, quick: bool, out: Path, workers: int | None, experiment: str | None, config_file: Path | None
 ) -> None:
     """The experiments, end to end: dataset, 5 folds x every model, evaluation, ground truth, the report."""
     import dataclasses

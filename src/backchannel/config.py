@@ -196,19 +196,9 @@ class FeatureConfig:
             self.frame_length,
             f"must be >= hop_length={self.hop_length}",
         )
-        _check(
-            self.n_fft >= self.frame_length,
-            "n_fft",
-            self.n_fft,
-            f"must be >= frame_length={self.frame_length}",
-        )
+        _check(self.n_fft >= self.frame_length, "n_fft", self.n_fft, f"must be >= frame_length={self.frame_length}")
         _check(self.n_mels >= 2, "n_mels", self.n_mels, "must be >= 2")
-        _check(
-            1 <= self.n_mfcc <= self.n_mels,
-            "n_mfcc",
-            self.n_mfcc,
-            f"must be in 1..n_mels={self.n_mels}",
-        )
+        _check(1 <= self.n_mfcc <= self.n_mels, "n_mfcc", self.n_mfcc, f"must be in 1..n_mels={self.n_mels}")
         _check(
             0 <= self.mel_fmin < self.mel_fmax <= self.sample_rate / 2,
             "mel_fmax",

@@ -317,10 +317,7 @@ class _Close(Exception):
 
 
 def _decision_message(
-    d: StepDecision,
-    compute_ms: float,
-    features: dict[str, float] | None,
-    names: tuple[str, ...] = ("none", "laugh"),
+    d: StepDecision, compute_ms: float, features: dict[str, float] | None, names: tuple[str, ...] = ("none", "laugh")
 ) -> str:
     """The ``decision`` message of one :meth:`Stream.step` as JSON text, written directly (the server
     sends 40 a second per session).

@@ -24,16 +24,7 @@ import tomli_w
 
 from backchannel._io import atomic_binary, atomic_folder, remove_temporaries
 from backchannel.corpus._annotations import TierRule, map_annotations, read_annotation_file
-from backchannel.corpus._model import (
-    EVENT_KINDS,
-    AudioSource,
-    Corpus,
-    Dialog,
-    Event,
-    Problem,
-    Speaker,
-    sorted_events,
-)
+from backchannel.corpus._model import EVENT_KINDS, AudioSource, Corpus, Dialog, Event, Problem, Speaker, sorted_events
 from backchannel.errors import DataError
 
 __all__ = [

@@ -29,16 +29,7 @@ import numpy as np
 import soundfile as sf
 
 from backchannel.corpus._head import HeadGestureConfig, detect_head_gestures
-from backchannel.corpus._model import (
-    AudioSource,
-    Corpus,
-    Dialog,
-    Event,
-    Problem,
-    Speaker,
-    UntimedLine,
-    sorted_events,
-)
+from backchannel.corpus._model import AudioSource, Corpus, Dialog, Event, Problem, Speaker, UntimedLine, sorted_events
 from backchannel.errors import DataError
 
 __all__ = ["IemocapConfig", "decide_channels", "find_iemocap_root", "read_iemocap"]

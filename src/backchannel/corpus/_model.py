@@ -20,17 +20,7 @@ from backchannel._io import check_wav_complete
 from backchannel.errors import DataError
 from backchannel.features import check_finite, resample
 
-__all__ = [
-    "EVENT_KINDS",
-    "AudioSource",
-    "Corpus",
-    "Dialog",
-    "Event",
-    "EventKind",
-    "Problem",
-    "Speaker",
-    "UntimedLine",
-]
+__all__ = ["EVENT_KINDS", "AudioSource", "Corpus", "Dialog", "Event", "EventKind", "Problem", "Speaker", "UntimedLine"]
 
 EventKind = Literal["utterance", "laugh", "smile", "nod", "head_shake", "gaze", "backchannel"]
 """What an event is. ``gaze``: the speaker looks at the partner's face; ``backchannel``: a short

@@ -40,14 +40,7 @@ from backchannel.dataset._reward import (
     events_per_step,
     pace,
 )
-from backchannel.dataset._store import (
-    SHARDS,
-    STATE_SHARDS,
-    StoreConfig,
-    check_store_folder,
-    read_marker,
-    remove_store,
-)
+from backchannel.dataset._store import SHARDS, STATE_SHARDS, StoreConfig, check_store_folder, read_marker, remove_store
 from backchannel.dataset._writer import StoreWriter, write_json, write_npz
 from backchannel.errors import BackchannelError, DataError, ParameterError, field_error_if
 from backchannel.features import extract_states
@@ -216,13 +209,7 @@ def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, 
 
 
 def _write_state_shards(
-    root: Path,
-    pieces: list[str],
-    trajectories: list[Trajectory],
-    store: StoreConfig,
-    dim: int,
-    *,
-    n_workers: int,
+    root: Path, pieces: list[str], trajectories: list[Trajectory], store: StoreConfig, dim: int, *, n_workers: int
 ) -> list[StateShard]:
     """The states of the joined trajectories as shards of whole trajectories, each at most
     ``store.shard_rows`` rows; written side by side (each shard one piece of the pool); their manifest entries.
@@ -241,9 +228,7 @@ def _write_state_shards(
     folder.mkdir()
     entries = [
         StateShard(
-            f"{STATE_SHARDS}/{g:05d}",
-            trajectories[members[0]].offset,
-            sum(trajectories[k].length for k in members),
+            f"{STATE_SHARDS}/{g:05d}", trajectories[members[0]].offset, sum(trajectories[k].length for k in members)
         )
         for g, members in enumerate(groups)
     ]
@@ -446,12 +431,7 @@ def _dropped(
 
 
 def _join(
-    root: Path,
-    kept: list[dict[str, Any]],
-    config: DatasetConfig,
-    described: dict[str, Any],
-    *,
-    workers: int | None,
+    root: Path, kept: list[dict[str, Any]], config: DatasetConfig, described: dict[str, Any], *, workers: int | None
 ) -> None:
     """The shards of the ``kept`` trajectories (plan entries with their summaries), in order, as the store."""
     total = sum(int(t["length"]) for t in kept)

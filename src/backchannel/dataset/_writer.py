@@ -140,11 +140,7 @@ class StoreWriter:
         self._files.__exit__(kind, exc, traceback)
 
     def add(
-        self,
-        where: Mapping[str, Any],
-        columns: Mapping[str, np.ndarray],
-        *,
-        sums: StateSums | None = None,
+        self, where: Mapping[str, Any], columns: Mapping[str, np.ndarray], *, sums: StateSums | None = None
     ) -> Trajectory:
         """Write one trajectory's ``columns`` at the next rows; ``where`` names its dialog, session, roles,
         first step and step; ``sums`` of its states when they are not among ``columns``."""

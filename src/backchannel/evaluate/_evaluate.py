@@ -35,13 +35,7 @@ from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_beha
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._onset import OnsetConfig, fit_onset_model
 from backchannel.evaluate._ope import DOUBLY_ROBUST, ESTIMATORS, OPEConfig, OPEData, OPEResult, estimate_many
-from backchannel.evaluate._results import (
-    BehaviorResult,
-    Evaluation,
-    PolicyResult,
-    RunResult,
-    TruthResult,
-)
+from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, TruthResult
 from backchannel.evaluate._selection import run_selections, select_policy, with_selection
 from backchannel.evaluate._targets import Reference, ReferencePolicy
 from backchannel.learn import DEFAULT_FRACTIONS, Choice, NetworkPolicy, load_policy, q_values, target_policies
@@ -550,14 +544,7 @@ class _Replay:
     cached: np.ndarray | None
 
 
-def _start_truth(
-    s: _Split,
-    replay: _Replay,
-    c: EvaluateConfig,
-    *,
-    background: bool,
-    beside: bool = False,
-) -> TruthJob:
+def _start_truth(s: _Split, replay: _Replay, c: EvaluateConfig, *, background: bool, beside: bool = False) -> TruthJob:
     window = [None] + [x.sim_policy(False) for x in replay.window] + list(replay.extra.values())
     deployed = [[None] + [x.sim_policy(det) for x in replay.deployed] for det in (False, True)]
     return _truth_job(

@@ -199,10 +199,7 @@ def _job(function: Callable[..., Any], policies: Sequence[SimPolicy | None], kwa
 
 
 def _run_jobs(
-    function: Callable[..., Any],
-    policies: Sequence[SimPolicy | None],
-    jobs: list[dict[str, Any]],
-    workers: int,
+    function: Callable[..., Any], policies: Sequence[SimPolicy | None], jobs: list[dict[str, Any]], workers: int
 ) -> list[Any]:
     """``function(policies, **job)`` for every job: in this process, or on up to ``workers`` spawned ones."""
     from backchannel._workers import in_parallel, worker_pool

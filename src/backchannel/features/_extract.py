@@ -154,12 +154,7 @@ def extract_file(
         "duration_s": audio.duration,
     }
     return FeatureTable(
-        values=values,
-        names=names,
-        times=times,
-        kind="frames" if frames else "states",
-        config=config,
-        source=source,
+        values=values, names=names, times=times, kind="frames" if frames else "states", config=config, source=source
     )
 
 

@@ -71,8 +71,7 @@ class StreamState:
     def start(cls, config: FeatureConfig) -> StreamState:
         """The state before the first sample of a recording (zeros as its history)."""
         return cls(
-            buffer=np.zeros(config.context, np.float32),
-            history=np.empty((0, config.n_frame_features), np.float32),
+            buffer=np.zeros(config.context, np.float32), history=np.empty((0, config.n_frame_features), np.float32)
         )
 
 

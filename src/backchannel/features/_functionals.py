@@ -17,19 +17,7 @@ from backchannel.errors import ParameterError
 
 __all__ = ["STATISTICS", "window_functionals"]
 
-STATISTICS: tuple[str, ...] = (
-    "mean",
-    "std",
-    "skew",
-    "kurtosis",
-    "range",
-    "min",
-    "max",
-    "q1",
-    "q3",
-    "median",
-    "iqr",
-)
+STATISTICS: tuple[str, ...] = ("mean", "std", "skew", "kurtosis", "range", "min", "max", "q1", "q3", "median", "iqr")
 """Names of the functionals, in the order they appear for each feature."""
 
 # A window whose spread is below this fraction of its largest magnitude is float32 rounding noise:

@@ -32,15 +32,7 @@ from backchannel.errors import ParameterError, field_error_if
 from backchannel.learn._networks import QNetwork
 from backchannel.learn._step import NetworkStep
 
-__all__ = [
-    "DEFAULT_FRACTIONS",
-    "Choice",
-    "NetworkPolicy",
-    "onset_fraction",
-    "q_values",
-    "scores",
-    "target_policies",
-]
+__all__ = ["DEFAULT_FRACTIONS", "Choice", "NetworkPolicy", "onset_fraction", "q_values", "scores", "target_policies"]
 
 DEFAULT_FRACTIONS = (0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.2, 0.3, 0.5)
 """the rate sweep: the share of the steps in a bout, from a third of the data's laugh rate to half"""

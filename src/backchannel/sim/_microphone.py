@@ -56,11 +56,7 @@ class UserMicrophone:
     """
 
     def __init__(
-        self,
-        config: SimConfig,
-        render: RenderState,
-        users: np.ndarray,
-        extractor: BatchStreamingExtractor,
+        self, config: SimConfig, render: RenderState, users: np.ndarray, extractor: BatchStreamingExtractor
     ) -> None:
         check_ears(config, extractor.config)
         self.config = config

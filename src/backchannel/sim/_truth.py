@@ -75,12 +75,7 @@ class Estimate:
 
 
 def window_values(
-    ce: np.ndarray,
-    *,
-    config: SimConfig,
-    horizon: int = 200,
-    gamma: float = 0.99,
-    reward: RewardConfig | None = None,
+    ce: np.ndarray, *, config: SimConfig, horizon: int = 200, gamma: float = 0.99, reward: RewardConfig | None = None
 ) -> np.ndarray:
     """Discounted returns over ``horizon`` steps from every start of one dialog's CE counts.
 

@@ -682,8 +682,7 @@ def behavior_laugh_propensity(
 
     c = config
     model = ActionModel(
-        ActionsConfig(lengths="lognormal", median_s=c.laugh_median_s, sigma=0.35, min_gap_s=c.laugh_merge_s),
-        c.step_s,
+        ActionsConfig(lengths="lognormal", median_s=c.laugh_median_s, sigma=0.35, min_gap_s=c.laugh_merge_s), c.step_s
     )
     a = np.asarray(actions, np.uint8)
     n = len(a)
