@@ -661,17 +661,9 @@ class FoldBehavior:
     """of ``probability`` against the test split's actions"""
 
 
-def _split_rows(dataset: Dataset, fold: int, part: str) -> np.ndarray:
-    trajectories = dataset.split(fold, part)
-    if not trajectories:
-        return np.zeros(0, np.int64)
-    return np.concatenate([np.arange(t.offset, t.offset + t.length, dtype=np.int64) for t in trajectories])
-
-
 def behavior_for_fold(dataset: Dataset, fold: int, config: BehaviorConfig = BehaviorConfig()) -> FoldBehavior:
     """Fit pi_b on fold ``fold``'s training split (its normalisation) and evaluate it on its test split."""
-    train = _split_rows(dataset, fold, "train")
-    test = _split_rows(dataset, fold, "test")
+    train, test = dataset.rows(dataset.split(fold, "train")), dataset.rows(dataset.split(fold, "test"))
     if not len(test):
         raise ParameterError(f"fold {fold} has no test trajectories")
     mean, std = dataset.normalization(fold)

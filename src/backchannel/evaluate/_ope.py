@@ -9,24 +9,9 @@ H - 1 steps. Window i's importance weight at its step t is
 
     \rho_t^{(i)} = \prod_{k=0}^{t} \frac{\pi(a_k \mid s_k)}{\pi_b(a_k \mid s_k)},
 
-and the estimators are (n windows, :math:`w_t^{(i)} = \rho_t^{(i)} / \sum_j \rho_t^{(j)}`,
-:math:`\hat v(s) = \sum_a \pi(a \mid s)\, \hat q(s, a)`):
-
-.. math::
-
-    \hat V_{\text{step-WIS}} = \sum_{t=0}^{H-1} \gamma^t \sum_i w_t^{(i)} r_t^{(i)} \qquad \text{(paper eq. 6)}
-
-    \hat V_{\text{WIS}} = \sum_{t=0}^{H-1} \gamma^t \sum_i
-        \frac{\rho_{H-1}^{(i)}}{\sum_j \rho_{H-1}^{(j)}} r_t^{(i)} \qquad
-    \hat V_{\text{PDIS}} = \frac1n \sum_i \sum_{t=0}^{H-1} \gamma^t \rho_t^{(i)} r_t^{(i)}
-
-    \hat V_{\text{WDR}} = \sum_{t=0}^{H-1} \gamma^t \sum_i \Big( w_t^{(i)}
-        \big(r_t^{(i)} - \hat q(s_t^{(i)}, a_t^{(i)})\big) + w_{t-1}^{(i)}\, \hat v(s_t^{(i)}) \Big),
-        \quad w_{-1}^{(i)} = \tfrac1n
-
-and the per-decision DR is WDR with :math:`w_t = \rho_t / n` (unbiased when :math:`\pi_b` is the true
-behaviour policy, whatever :math:`\hat q`). The behaviour data's own value is step-WIS with
-:math:`\pi = \pi_b`: the mean discounted return of a window.
+and each estimator's docstring gives its formula over the windows (:func:`step_wis`, paper eq. 6, and
+the others of :data:`ESTIMATORS`). The behaviour data's own value is step-WIS with :math:`\pi = \pi_b`:
+the mean discounted return of a window.
 
 **Windows that would run past a trajectory's end** (``OPEConfig.partial_windows``): ``"drop"`` (the
 default) keeps only full windows, starts ``0 .. length - H``, so a trajectory shorter than H gives
@@ -620,6 +605,11 @@ def _dr_terms(data: OPEData, estimator: str) -> tuple[tuple[int, np.ndarray], ..
     return ((STEP, data.rewards - taken), (PREVIOUS, v_hat))
 
 
+def _estimate(name: str, data: OPEData, config: OPEConfig | None) -> OPEResult:
+    c = config or OPEConfig()
+    return _run(data, c, _plan(name, data, c))
+
+
 def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     r"""Step-wise weighted importance sampling, paper eq. 6, over windows of H steps.
 
@@ -661,7 +651,7 @@ def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     >>> step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0)).value  # 1.25 + 0.5 * 2.5
     2.5
     """
-    return _run(data, config, _plan("step_wis", data, config or OPEConfig()))
+    return _estimate("step_wis", data, config)
 
 
 def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -672,7 +662,7 @@ def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     With ``partial_windows='truncate'`` a cut window's weight is its rho at its own last step,
     normalised at each t over the windows alive at t. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan("trajectory_wis", data, config or OPEConfig()))
+    return _estimate("trajectory_wis", data, config)
 
 
 def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -684,7 +674,7 @@ def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult
     with the spread of rho_t, which at 40 Hz is huge: prefer the weighted estimators. ``inf``
     when the estimate is beyond float64. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan("per_decision_is", data, config or OPEConfig()))
+    return _estimate("per_decision_is", data, config)
 
 
 def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -700,7 +690,7 @@ def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     :math:`\hat q` removes most of the weights' variance; a bad one costs little (consistent
     like step-WIS). Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan("weighted_dr", data, config or OPEConfig()))
+    return _estimate("weighted_dr", data, config)
 
 
 def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -710,7 +700,7 @@ def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult
     the true behaviour policy, whatever ``data.q_hat``; with the true Q its variance is that of the
     transitions alone. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan("per_decision_dr", data, config or OPEConfig()))
+    return _estimate("per_decision_dr", data, config)
 
 
 def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -721,7 +711,7 @@ def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     (paper: "the batch data consists of an average value of 21.47"). ``data.target_taken`` is not
     used. Interval as in :func:`step_wis`; the ESS is the number of windows.
     """
-    return _run(data, config, _plan("behavior_value", data, config or OPEConfig()))
+    return _estimate("behavior_value", data, config)
 
 
 def _causal_terms(
@@ -764,8 +754,7 @@ def causal_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     with :math:`w_t` normalised over the windows at t. ``data.events`` must be set. Consistent for
     the value that the simulator's window truth measures; interval as in :func:`step_wis`.
     """
-    c = config or OPEConfig()
-    return _run(data, c, _plan("causal_wis", data, c))
+    return _estimate("causal_wis", data, config)
 
 
 def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -778,8 +767,7 @@ def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     evaluation of the target), so the estimator stays consistent; a good :math:`\hat q` lowers the
     variance. ``data.events`` and ``data.q_hat`` must be set.
     """
-    c = config or OPEConfig()
-    return _run(data, c, _plan("causal_wdr", data, c))
+    return _estimate("causal_wdr", data, config)
 
 
 ESTIMATORS: dict[str, OPEEstimator] = {

@@ -247,7 +247,7 @@ def fit_onestep(
     """Fit the one-step learner's ``network`` (history or leaky) on ``train_split``; measure its behaviour
     model on ``test_split``."""
     c = config or OnestepConfig()
-    rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in train_split])
+    rows = ds.rows(train_split)
     lengths = np.array([t.length for t in train_split])
     model = ActionModel.fit(
         np.asarray(ds.actions[rows]), lengths, ds.agent_speaking(rows), config=ds.kinds, step_s=train_split[0].step_s

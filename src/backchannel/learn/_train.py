@@ -440,7 +440,7 @@ def agent_spec(ds: Dataset, trajectories: Sequence[Trajectory], *, min_gap_s: fl
     step_s = trajectories[0].step_s if trajectories else 0.025
     model = ActionModel(ds.kinds, step_s)
     if trajectories:
-        rows = np.concatenate([np.arange(t.offset, t.offset + t.length) for t in trajectories])
+        rows = ds.rows(trajectories)
         codes, lengths = np.asarray(ds.actions[rows]), np.array([t.length for t in trajectories])
         model = ActionModel.fit(codes, lengths, ds.agent_speaking(rows), config=ds.kinds, step_s=step_s)
     if min_gap_s > 0:

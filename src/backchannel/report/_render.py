@@ -488,43 +488,27 @@ _ESTIMATORS = columns(
 )
 
 
+_ESTIMATOR_CELLS = (
+    "{policies}|{bias:+.3g}|{relative_bias:+.1%}|{rmse:.3g}|{spearman:.2f}|{supported}|{spearman_supported:.2f}|"
+    "{resolved_pairs}|{resolved_concordance:.0%}|{se_over_spread:.2f}|{rmse_over_spread:.2f}|{data_needed:.0f}×"
+)
+"""an estimator's row of _ESTIMATORS after its name and fold, the cells split at |"""
+
+
 def _estimator_rows(evaluation: Evaluation) -> list[tuple[str, ...]]:
-    rows: list[tuple[str, ...]] = []
-    for estimator, t in truth_table(evaluation).items():  # recomputed: older results lack the newer columns
-        rows.append(
-            (
-                estimator,
-                str(evaluation.fold),
-                str(t["policies"]),
-                f"{t['bias']:+.3g}",
-                f"{t['relative_bias']:+.1%}",
-                f"{t['rmse']:.3g}",
-                f"{t['spearman']:.2f}",
-                str(t["supported"]),
-                f"{t['spearman_supported']:.2f}",
-                str(t["resolved_pairs"]),
-                f"{t['resolved_concordance']:.0%}",
-                f"{t['se_over_spread']:.2f}",
-                f"{t['rmse_over_spread']:.2f}",
-                f"{t['data_needed']:.0f}×",
-            )
-        )
-    return rows
+    return [  # the truth table recomputed: older results lack the newer columns
+        (estimator, str(evaluation.fold), *_ESTIMATOR_CELLS.format(**t).split("|"))
+        for estimator, t in truth_table(evaluation).items()
+    ]
 
 
 def _quality_row(evaluation: Evaluation) -> tuple[str, ...]:
     q: Any = evaluation.truth_quality
-    return (
-        str(evaluation.fold),
-        str(q["windows"]),
-        str(q["rollouts"]),
-        str(q["policies"]),
-        f"{q['spread']:.3g}",
-        f"{q['median_sem']:.3g}",
-        f"{q['sem_over_spread']:.2f}",
-        f"{q['split_half_spearman']:.2f}",
-        f"{spearman_ceiling(q['split_half_spearman']):.2f}",
+    ceiling = spearman_ceiling(q["split_half_spearman"])
+    cells = (
+        "{windows}|{rollouts}|{policies}|{spread:.3g}|{median_sem:.3g}|{sem_over_spread:.2f}|{split_half_spearman:.2f}"
     )
+    return (str(evaluation.fold), *cells.format(**q).split("|"), f"{ceiling:.2f}")
 
 
 def _policy_rows(evaluation: Evaluation) -> tuple[list[tuple[str, ...]], list[str]]:

@@ -180,28 +180,13 @@ class SimConfig:
                 continue
             if value < 0 and f.name not in ("gap_mean_s", "noise_floor_db"):
                 raise ParameterError(f"SimConfig.{f.name}={value!r} must be >= 0")
-        for name in (
-            "switch_prob",
-            "hit_prob",
-            "late_prob",
-            "cue_residue_max",
-            "hit_gain",
-            "out_of_place_loss",
-            "ignored_loss",
-            "negative_prob",
-            "pause_prob",
-            "kind_hit_prob",
-            "nod_hit_gain",
-            "shake_hit_gain",
-            "verbal_hit_gain",
-            "smile_hit_gain",
-            "wrong_kind_loss",
-            "misplaced_loss",
-            "negative_cue",
-        ):
-            value = getattr(self, name)
-            if not 0 <= value <= 1:
-                raise ParameterError(f"SimConfig.{name}={value!r} must be a probability in [0, 1]")
+        probabilities = (
+            "switch_prob hit_prob late_prob cue_residue_max hit_gain out_of_place_loss ignored_loss negative_prob "
+            "pause_prob kind_hit_prob nod_hit_gain shake_hit_gain verbal_hit_gain smile_hit_gain wrong_kind_loss "
+            "misplaced_loss negative_cue"
+        )
+        for name in probabilities.split():
+            field_error_if(not 0 <= getattr(self, name) <= 1, self, name, "must be a probability in [0, 1]")
         from backchannel.actions import ACTION_KINDS
 
         if (
@@ -217,23 +202,14 @@ class SimConfig:
                 f"SimConfig.engagement_low={self.engagement_low!r} / engagement_high={self.engagement_high!r} "
                 "must satisfy 0 <= low <= high <= 1"
             )
-        if self.persons_per_session != 2:
-            raise ParameterError(
-                f"SimConfig.persons_per_session={self.persons_per_session!r} must be 2: a dialog has two persons"
-            )
+        two = self.persons_per_session == 2
+        field_error_if(not two, self, "persons_per_session", "must be 2: a dialog has two persons")
         if self.sessions < 1 or self.dialogs < 1:
             raise ParameterError(f"SimConfig.sessions={self.sessions!r} and dialogs={self.dialogs!r} must be >= 1")
         field_error_if(self.minutes * 60 < 2 * self.reward_window_s / 15, self, "minutes", "is too short for a dialog")
         if self.sample_rate * self.step_s != int(self.sample_rate * self.step_s):
             raise ParameterError(f"SimConfig.step_s={self.step_s!r} must be a whole number of samples")
-        for name in (
-            "turn_log_median_s",
-            "syllable_rate",
-            "drift_tau_s",
-            "annoyance_tau_s",
-            "laugh_median_s",
-            "step_s",
-        ):
+        for name in "turn_log_median_s syllable_rate drift_tau_s annoyance_tau_s laugh_median_s step_s".split():
             field_error_if(getattr(self, name) <= 0, self, name, "must be > 0")
 
     @property
