@@ -616,22 +616,20 @@ def agent_run_command(
     click.echo(replay.text(), err=True)
 
 
-@agent.command("serve")
+def _server_settings() -> list[click.Option]:
+    """agent serve's settings options: the limits of ServerConfig a command line sets (the rest: its defaults)."""
+    from backchannel.agent import ServerConfig
+
+    fields = ("token", "max_sessions", "start_timeout_s", "demo")
+    return list(field_options(ServerConfig(), names={"start_timeout_s": "--start-timeout"}, only=fields))
+
+
+@agent.command("serve", cls=SettingsCommand, settings=_server_settings)
 @click.argument("model", metavar="RUN|MODEL.onnx", type=click.Path(path_type=Path))
 @click.option("--host", default="127.0.0.1", show_default=True, help="Interface (beyond loopback needs --token).")
 @click.option("--port", type=click.IntRange(0, 65535), default=8765, show_default=True, help="TCP port (0: any free).")
-@click.option("--token", default=None, help="Secret every client must present (?token= or Authorization: Bearer).")
-@click.option(
-    "--max-sessions", type=click.IntRange(min=1), default=1000, show_default=True, help="Connections at once."
-)
-@click.option("--start-timeout", "start_timeout_s", type=click.FloatRange(min=0, min_open=True), default=10.0)
 @click.option("--lifetime", "lifetime_s", type=float, default=None, help="Stop after this many seconds.")
 @_BACKEND
-@click.option(
-    "--demo",
-    is_flag=True,
-    help="Also serve the browser demo at / (microphone in, laughs / nods / smiles / mm-hmm out).",
-)
 @click.option(
     "--port-file",
     type=click.Path(path_type=Path),
@@ -649,26 +647,24 @@ def agent_serve_command(
     model: Path,
     host: str,
     port: int,
-    token: str | None,
-    max_sessions: int,
-    start_timeout_s: float,
     lifetime_s: float | None,
     backend: str,
-    demo: bool,
     port_file: Path | None,
     workers: int,
+    **settings: Any,
 ) -> None:
     """Serve the agent over WebSocket, protocol bc/1 (docs/agent.md): /ws, /health, /metrics (and, --demo, /)."""
     from backchannel._threads import one_thread
     from backchannel.agent import ServerConfig, load_agent_model, serve
 
     _agent_model(model)
+    (config,) = settings_configs(ServerConfig, None, settings)
     one_thread()  # the server's process: one compute thread per library (PyTorch's pool took a second core)
     loaded = load_agent_model(model, backend=backend)
 
     def ready(bound: int, stop: object) -> None:
         click.echo(f"serving {model} on ws://{host}:{bound}/ws (bc/1); /health, /metrics", err=True)
-        if demo:
+        if config.demo:
             click.echo(f"the browser demo: http://{host}:{bound}/", err=True)
         if port_file is not None:
             from backchannel._io import atomic_write_text
@@ -679,7 +675,7 @@ def agent_serve_command(
         loaded,
         host=host,
         port=port,
-        config=ServerConfig(token=token, max_sessions=max_sessions, start_timeout_s=start_timeout_s, demo=demo),
+        config=config,
         lifetime_s=lifetime_s,
         ready=ready,
         workers=workers,

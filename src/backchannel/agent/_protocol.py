@@ -53,7 +53,7 @@ import numpy as np
 from backchannel.actions import ActionModel
 from backchannel.agent._agent import StepDecision, Stream, _actions, _threshold
 from backchannel.agent._model import AgentModel
-from backchannel.errors import BackchannelError, ParameterError
+from backchannel.errors import BackchannelError, ParameterError, field_error_if
 from backchannel.features import BatchStreamingExtractor, frame_feature_names
 
 __all__ = ["LATENCY_BUCKETS_MS", "PROTOCOL", "Connection", "ServerConfig", "ServerState", "Transport"]
@@ -95,9 +95,13 @@ class ServerConfig:
     sample_rates: tuple[int, int] = (8000, 48000)
     """the input rates accepted (resampled to the features' rate)"""
     demo: bool = False
-    """also serve the browser demo at ``/``"""
+    """also serve the browser demo at ``/`` (microphone in, laughs / nods / smiles / mm-hmm out)"""
     latency_window: int = 20000
     """decisions kept for the latency quantiles of ``/metrics``"""
+
+    def __post_init__(self) -> None:
+        field_error_if(self.max_sessions < 1, self, "max_sessions", "must be >= 1")
+        field_error_if(not self.start_timeout_s > 0, self, "start_timeout_s", "must be > 0")
 
 
 StepResult = tuple[list[np.ndarray | None], np.ndarray]

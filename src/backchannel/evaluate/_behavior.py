@@ -346,12 +346,6 @@ def _check_rows(rows: np.ndarray | None, n: int) -> np.ndarray | None:
     return rows.astype(np.int64, copy=False)
 
 
-def _nlist(config: BehaviorConfig, n: int) -> int:
-    if config.nlist is not None:
-        return config.nlist
-    return max(1, min(1 << round(math.log2(math.sqrt(n))), n // 39))
-
-
 def _make_index(config: BehaviorConfig, dim: int, n: int, faiss: Any) -> tuple[Any, int]:
     """An empty faiss index for ``n`` states of ``dim``, and how many training states it needs (0: none)."""
     if config.index == "flat":
@@ -361,7 +355,7 @@ def _make_index(config: BehaviorConfig, dim: int, n: int, faiss: Any) -> tuple[A
     pq_m = searched if config.pq_m is None else config.pq_m
     if searched % pq_m:
         raise ParameterError(f"BehaviorConfig.pq_m={pq_m} must divide the {searched} searched dimensions")
-    nlist = _nlist(config, n)
+    nlist = max(1, min(1 << round(math.log2(math.sqrt(n))), n // 39)) if config.nlist is None else config.nlist
     sample = min(config.train_sample, n)
     if nlist > sample:
         raise ParameterError(

@@ -600,11 +600,6 @@ def _run(
     )
 
 
-def _dr_terms(data: OPEData, estimator: str) -> tuple[tuple[int, np.ndarray], ...]:
-    taken, v_hat = data._control_variate(estimator)
-    return ((STEP, data.rewards - taken), (PREVIOUS, v_hat))
-
-
 def _estimate(name: str, data: OPEData, config: OPEConfig | None) -> OPEResult:
     c = config or OPEConfig()
     return _run(data, c, _plan(name, data, c))
@@ -796,7 +791,8 @@ def _plan(name: str, data: OPEData, config: OPEConfig) -> _Plan:
             discounts += [None, None]  # type: ignore[list-item]
         return _Plan(name, tuple(terms), True, data.log_ratios, tuple(discounts))
     if name in ("weighted_dr", "per_decision_dr"):
-        return _Plan(name, _dr_terms(data, name), name == "weighted_dr", data.log_ratios)
+        taken, v_hat = data._control_variate(name)
+        return _Plan(name, ((STEP, data.rewards - taken), (PREVIOUS, v_hat)), name == "weighted_dr", data.log_ratios)
     if name == "behavior_value":
         return _Plan(name, ((STEP, data.rewards),), True, np.zeros(data.n_steps))
     kind = FINAL if name == "trajectory_wis" else STEP

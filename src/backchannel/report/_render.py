@@ -27,7 +27,6 @@ from backchannel.evaluate import (
     Deployment,
     Evaluation,
     OPEResult,
-    PolicyResult,
     TruthResult,
     load_results,
     plot_ope_protocols,
@@ -552,10 +551,6 @@ def _policy_rows(evaluation: Evaluation) -> tuple[list[tuple[str, ...]], list[st
     return rows, missed
 
 
-def _with_truth(policies: list[tuple[Any, PolicyResult]]) -> int:
-    return sum(p.truth is not None for _, p in policies)
-
-
 def _ground_truth(exp: _Experiment, figures: Path) -> list[Section]:
     refereed = [e for e in exp.evaluations if e.truth_table is not None]
     if not refereed:
@@ -574,7 +569,7 @@ def _ground_truth(exp: _Experiment, figures: Path) -> list[Section]:
         r, m = _policy_rows(e)
         rows += r
         missed += m
-    counted = sum(_with_truth(list(e.policies())) for e in refereed)
+    counted = sum(p.truth is not None for e in refereed for _, p in e.policies())
     policies = Table(
         columns(
             f"run | policy | laughs | {exp.head} [95 % CI] | true, same windows | inside the CI? | true, deployed | "
