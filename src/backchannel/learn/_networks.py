@@ -160,12 +160,7 @@ class QNetwork(nn.Module):
 
     def _history(self, z: torch.Tensor, state: State | None) -> tuple[torch.Tensor, State]:
         """The history network over normalised (B, L, inputs): every lag read from the register, then z."""
-        if state is None:
-            register = z.new_zeros(z.shape[0], HISTORY_DEPTH, z.shape[2])
-            begun = z.new_zeros(z.shape[0], 1, 1)
-        else:
-            register, begun = state[0][0], state[1][0][:, :, None]
-        register = torch.where(begun > 0, register, z[:, :1].expand_as(register))
+        register, begun = _register(z, state, HISTORY_DEPTH)
         seq = torch.cat([register, z], dim=1)  # (B, depth + L, inputs): position depth + p is z[:, p]
         lagged = torch.cat([seq[:, HISTORY_DEPTH - lag : -lag] for lag in HISTORY_LAGS], dim=2)
         q: torch.Tensor = self.body(lagged)
@@ -173,19 +168,23 @@ class QNetwork(nn.Module):
 
     def _leaky(self, z: torch.Tensor, state: State | None) -> tuple[torch.Tensor, State]:
         """The leaky network over normalised (B, L, inputs): the read-out sees the register, then it takes z."""
-        taus = len(LEAKY_TIMES_S)
-        if state is None:
-            register = z.new_zeros(z.shape[0], 1 + taus, z.shape[2])
-            begun = z.new_zeros(z.shape[0], 1, 1)
-        else:
-            register, begun = state[0][0], state[1][0][:, :, None]
-        register = torch.where(begun > 0, register, z[:, :1].expand_as(register))
+        register, begun = _register(z, state, 1 + len(LEAKY_TIMES_S))
         means = integrate(z, register[:, 1:], self.decay)  # (B, L, taus, inputs): through each step
         before = torch.cat([register[:, None, 1:], means[:, :-1]], dim=1)  # through the step before
         inputs = torch.cat([torch.cat([register[:, :1], z[:, :-1]], dim=1), before.flatten(2)], dim=2)
         q: torch.Tensor = self.body(inputs)
         new = torch.cat([z[:, -1:], means[:, -1]], dim=1)
         return q, (new[None], torch.ones_like(begun[None, :, :, 0]))
+
+
+def _register(z: torch.Tensor, state: State | None, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The memory network's register (B, width, inputs) and whether it has begun (B, 1, 1), from ``state``;
+    a register not yet begun holds the first input z[:, 0] in every slot."""
+    if state is None:
+        register, begun = z.new_zeros(z.shape[0], width, z.shape[2]), z.new_zeros(z.shape[0], 1, 1)
+    else:
+        register, begun = state[0][0], state[1][0][:, :, None]
+    return torch.where(begun > 0, register, z[:, :1].expand_as(register)), begun
 
 
 def leaky_decays(step_s: float) -> torch.Tensor:
