@@ -220,13 +220,8 @@ def _parse_transcription(
         if m:
             untimed.append((m.group("spk"), UntimedLine(m.group("text").strip(), where)))
             continue
-        problems.append(
-            Problem(
-                where,
-                f"expected '<utt> [start-end]: text' or 'F: text', found {line.strip()[:80]!r}; line skipped",
-                "error",
-            )
-        )
+        expected = f"expected '<utt> [start-end]: text' or 'F: text', found {line.strip()[:80]!r}; line skipped"
+        problems.append(Problem(where, expected, "error"))
     if untimed:
         problems.append(Problem(str(path), f"{len(untimed)} untimed line(s) kept as untimed (no times to place them)"))
     return sorted(utterances, key=lambda u: (u.start, u.end, u.utt)), untimed, problems
@@ -241,11 +236,8 @@ def _parse_wdseg(path: Path, offset_frames: int) -> tuple[list[tuple[float, floa
         if not tokens or tokens[0] == "SFrm" or line.strip().startswith("Total score"):
             continue
         if len(tokens) < 4 or not all(re.fullmatch(r"-?\d+", t) for t in tokens[:3]):
-            problems.append(
-                Problem(
-                    f"{path}:{number}", f"expected 'SFrm EFrm SegAScr Word', found {line.strip()[:60]!r}; row skipped"
-                )
-            )
+            expected = f"expected 'SFrm EFrm SegAScr Word', found {line.strip()[:60]!r}; row skipped"
+            problems.append(Problem(f"{path}:{number}", expected))
             continue
         if re.sub(r"\(\d+\)$", "", tokens[3]).upper() == "++LAUGHTER++":
             first, last = int(tokens[0]) + offset_frames, int(tokens[1]) + offset_frames
