@@ -17,6 +17,12 @@ from backchannel.config import FeatureConfig
 
 __all__ = ["Kernels", "hz_to_mel", "kaiser_lowpass", "kernels", "mel_filterbank", "mel_to_hz"]
 
+# Slaney's mel scale: linear (200/3 Hz a mel) below 1 kHz, logarithmic (a step of ln 6.4 / 27) above
+_F_SP = 200.0 / 3
+_MIN_LOG_HZ = 1000.0
+_MIN_LOG_MEL = _MIN_LOG_HZ / _F_SP
+_LOG_STEP = math.log(6.4) / 27.0
+
 
 def hz_to_mel(frequencies: np.ndarray, *, scale: str = "slaney") -> np.ndarray:
     """Convert Hz to mels.
@@ -42,13 +48,8 @@ def hz_to_mel(frequencies: np.ndarray, *, scale: str = "slaney") -> np.ndarray:
     f = np.asarray(frequencies, dtype=np.float64)
     if scale == "htk":
         return 2595.0 * np.log10(1.0 + f / 700.0)
-    f_sp = 200.0 / 3
-    mels = f / f_sp
-    min_log_hz = 1000.0
-    min_log_mel = min_log_hz / f_sp
-    logstep = math.log(6.4) / 27.0
-    log_region = f >= min_log_hz
-    return np.where(log_region, min_log_mel + np.log(np.maximum(f, min_log_hz) / min_log_hz) / logstep, mels)
+    logs = _MIN_LOG_MEL + np.log(np.maximum(f, _MIN_LOG_HZ) / _MIN_LOG_HZ) / _LOG_STEP
+    return np.where(f >= _MIN_LOG_HZ, logs, f / _F_SP)
 
 
 def mel_to_hz(mels: np.ndarray, *, scale: str = "slaney") -> np.ndarray:
@@ -62,11 +63,7 @@ def mel_to_hz(mels: np.ndarray, *, scale: str = "slaney") -> np.ndarray:
     m = np.asarray(mels, dtype=np.float64)
     if scale == "htk":
         return 700.0 * (10.0 ** (m / 2595.0) - 1.0)
-    f_sp = 200.0 / 3
-    min_log_hz = 1000.0
-    min_log_mel = min_log_hz / f_sp
-    logstep = math.log(6.4) / 27.0
-    return np.where(m >= min_log_mel, min_log_hz * np.exp(logstep * (m - min_log_mel)), f_sp * m)
+    return np.where(m >= _MIN_LOG_MEL, _MIN_LOG_HZ * np.exp(_LOG_STEP * (m - _MIN_LOG_MEL)), _F_SP * m)
 
 
 def mel_filterbank(
