@@ -1133,31 +1133,19 @@ def _write_steps(
         raw[raw == 0] = ord(" ")
         return raw if inverse is None else raw[inverse]
 
+    formats = [(trajectory, "%d"), (step, "%d"), (rows, "%d"), (actions, "%d"), (rewards, "%.7g"), (events, "%g")]
+    formats += [(values, "%.7g") for values in (behavior, *columns.values())]
     comma = np.full((1, 1), ord(","), np.uint8)
     newline = np.full((1, 1), ord("\n"), np.uint8)
     # no file name and no time in the gzip header: the same steps give the same bytes (a resumed or
     # repeated evaluation is byte-identical; gzip.open(path) would store the temporary's name and the clock)
     with atomic_binary(path) as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, compresslevel=3, mtime=0) as f:
-        f.write(
-            (
-                ",".join(["trajectory", "step", "row", "action", "reward", "events", f"behavior_{acting}", *columns])
-                + "\n"
-            ).encode()
-        )
+        header = ["trajectory", "step", "row", "action", "reward", "events", f"behavior_{acting}", *columns]
+        f.write((",".join(header) + "\n").encode())
         for lo in range(0, len(rows), 100_000):
             hi = min(len(rows), lo + 100_000)
-            parts = [
-                field(trajectory[lo:hi], "%d"),
-                field(step[lo:hi], "%d"),
-                field(rows[lo:hi], "%d"),
-                field(actions[lo:hi], "%d"),
-                field(rewards[lo:hi], "%.7g"),
-                field(events[lo:hi], "%g"),
-                field(behavior[lo:hi], "%.7g"),
-                *(field(v[lo:hi], "%.7g") for v in columns.values()),
-            ]
             pieces: list[np.ndarray] = []
-            for part in parts:
+            for part in (field(values[lo:hi], fmt) for values, fmt in formats):
                 pieces += [part, np.repeat(comma, hi - lo, axis=0)]
             pieces[-1] = np.repeat(newline, hi - lo, axis=0)
             f.write(np.concatenate(pieces, axis=1).tobytes())
