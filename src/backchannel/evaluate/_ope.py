@@ -159,17 +159,14 @@ def _matrix(name: str, value: Any, n: int, actions: int | None) -> np.ndarray:
     if array.ndim != 2 or array.shape[0] != n or array.shape[1] < 1 or actions not in (None, array.shape[1]):
         a = "A" if actions is None else str(actions)
         raise ParameterError(f"OPEData.{name} has shape {array.shape}; expected (N, A) = ({n}, {a})")
-    bad = ~np.isfinite(array).all(axis=1)
-    if bad.any():
-        row = int(np.argmax(bad))
-        raise ParameterError(f"OPEData.{name} must be finite; found {array[row].tolist()!r} at row {row}")
+    _first_bad(name, ~np.isfinite(array).all(axis=1), array, "finite")
     return array
 
 
 def _first_bad(name: str, bad: np.ndarray, values: np.ndarray, expected: str, owner: str = "OPEData") -> None:
     if bad.any():
         row = int(np.argmax(bad))
-        raise ParameterError(f"{owner}.{name} must be {expected}; found {values[row].item()!r} at row {row}")
+        raise ParameterError(f"{owner}.{name} must be {expected}; found {values[row].tolist()!r} at row {row}")
 
 
 def _action_indices(value: Any, n: int, count: int | None) -> np.ndarray:
@@ -190,10 +187,8 @@ _ROUNDING = 1e-12  # a probability this far outside [0, 1] (1 - a sum of the oth
 def _probabilities(value: Any, n: int) -> np.ndarray:
     """target_probs (N, A) checked: finite, in [0, 1] (to rounding, then clipped), rows summing to 1."""
     probs = _matrix("target_probs", value, n, None)
-    row_bad = ~((probs >= -_ROUNDING) & (probs <= 1 + _ROUNDING)).all(axis=1)
-    if row_bad.any():
-        row = int(np.argmax(row_bad))
-        raise ParameterError(f"OPEData.target_probs must be in [0, 1]; found {probs[row].tolist()!r} at row {row}")
+    inside = np.all((probs >= -_ROUNDING) & (probs <= 1 + _ROUNDING), axis=1)
+    _first_bad("target_probs", ~inside, probs, "in [0, 1]")
     sums = probs.sum(axis=1)
     off = np.abs(sums - 1) > _PROBABILITY_SUM_TOLERANCE
     if off.any():
