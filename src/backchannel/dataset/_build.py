@@ -40,16 +40,9 @@ from backchannel.dataset._reward import (
     events_per_step,
     pace,
 )
-from backchannel.dataset._store import (
-    SHARDS,
-    STATE_SHARDS,
-    StoreConfig,
-    check_store_folder,
-    read_marker,
-    remove_store,
-)
+from backchannel.dataset._store import SHARDS, STATE_SHARDS, StoreConfig, check_store_folder, read_marker, remove_store
 from backchannel.dataset._writer import StoreWriter, write_json, write_npz
-from backchannel.errors import BackchannelError, DataError, ParameterError
+from backchannel.errors import BackchannelError, DataError, ParameterError, field_error_if
 from backchannel.features import extract_states
 
 __all__ = ["DatasetConfig", "build_dataset", "corpus_fingerprint", "missing_kinds"]
@@ -71,8 +64,7 @@ class DatasetConfig:
     """the states' layout on disk (``[store] shard_rows``, ``states = "float16"``); one float32 file by default"""
 
     def __post_init__(self) -> None:
-        if self.folds not in ("session", "speaker"):
-            raise ParameterError(f"DatasetConfig.folds={self.folds!r} must be session|speaker")
+        field_error_if(self.folds not in ("session", "speaker"), self, "folds", "must be session|speaker")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready; ``kinds`` only when it is more than laughs, so a laugh dataset keeps its identity
@@ -217,13 +209,7 @@ def _trajectory(dialog: Dialog, environment: str, agent: str, config_json: str, 
 
 
 def _write_state_shards(
-    root: Path,
-    pieces: list[str],
-    trajectories: list[Trajectory],
-    store: StoreConfig,
-    dim: int,
-    *,
-    n_workers: int,
+    root: Path, pieces: list[str], trajectories: list[Trajectory], store: StoreConfig, dim: int, *, n_workers: int
 ) -> list[StateShard]:
     """The states of the joined trajectories as shards of whole trajectories, each at most
     ``store.shard_rows`` rows; written side by side (each shard one piece of the pool); their manifest entries.
@@ -242,9 +228,7 @@ def _write_state_shards(
     folder.mkdir()
     entries = [
         StateShard(
-            f"{STATE_SHARDS}/{g:05d}",
-            trajectories[members[0]].offset,
-            sum(trajectories[k].length for k in members),
+            f"{STATE_SHARDS}/{g:05d}", trajectories[members[0]].offset, sum(trajectories[k].length for k in members)
         )
         for g, members in enumerate(groups)
     ]
@@ -447,12 +431,7 @@ def _dropped(
 
 
 def _join(
-    root: Path,
-    kept: list[dict[str, Any]],
-    config: DatasetConfig,
-    described: dict[str, Any],
-    *,
-    workers: int | None,
+    root: Path, kept: list[dict[str, Any]], config: DatasetConfig, described: dict[str, Any], *, workers: int | None
 ) -> None:
     """The shards of the ``kept`` trajectories (plan entries with their summaries), in order, as the store."""
     total = sum(int(t["length"]) for t in kept)

@@ -21,7 +21,7 @@ import numpy as np
 
 from backchannel._io import atomic_savefig
 from backchannel._standardize import standardize
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 
 if TYPE_CHECKING:
     from backchannel.dataset import Dataset, ShardedRows
@@ -97,25 +97,20 @@ class BehaviorConfig:
     """show progress bars while adding and searching"""
 
     def __post_init__(self) -> None:
-        if self.k < 1:
-            raise ParameterError(f"BehaviorConfig.k={self.k!r} must be >= 1")
+        field_error_if(self.k < 1, self, "k", "must be >= 1")
         if not (math.isfinite(self.prior_strength) and self.prior_strength > 0):
             raise ParameterError(
                 f"BehaviorConfig.prior_strength={self.prior_strength!r} must be > 0 (0 would allow pi_b = 0 or 1)"
             )
-        if self.index not in INDEXES:
-            raise ParameterError(f"BehaviorConfig.index={self.index!r} must be one of {'|'.join(INDEXES)}")
+        field_error_if(self.index not in INDEXES, self, "index", f"must be one of {'|'.join(INDEXES)}")
         for name in ("pca_dims", "nlist", "pq_m"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ParameterError(f"BehaviorConfig.{name}={value!r} must be >= 1 (or None)")
+            field_error_if(
+                getattr(self, name) is not None and getattr(self, name) < 1, self, name, "must be >= 1 (or None)"
+            )
         for name in ("nprobe", "train_sample", "chunk"):
-            if getattr(self, name) < 1:
-                raise ParameterError(f"BehaviorConfig.{name}={getattr(self, name)!r} must be >= 1")
-        if not self.refine_factor >= 1:
-            raise ParameterError(f"BehaviorConfig.refine_factor={self.refine_factor!r} must be >= 1")
-        if self.threads < 0:
-            raise ParameterError(f"BehaviorConfig.threads={self.threads!r} must be >= 0 (0: all cores)")
+            field_error_if(getattr(self, name) < 1, self, name, "must be >= 1")
+        field_error_if(not self.refine_factor >= 1, self, "refine_factor", "must be >= 1")
+        field_error_if(self.threads < 0, self, "threads", "must be >= 0 (0: all cores)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -351,12 +346,6 @@ def _check_rows(rows: np.ndarray | None, n: int) -> np.ndarray | None:
     return rows.astype(np.int64, copy=False)
 
 
-def _nlist(config: BehaviorConfig, n: int) -> int:
-    if config.nlist is not None:
-        return config.nlist
-    return max(1, min(1 << round(math.log2(math.sqrt(n))), n // 39))
-
-
 def _make_index(config: BehaviorConfig, dim: int, n: int, faiss: Any) -> tuple[Any, int]:
     """An empty faiss index for ``n`` states of ``dim``, and how many training states it needs (0: none)."""
     if config.index == "flat":
@@ -366,7 +355,7 @@ def _make_index(config: BehaviorConfig, dim: int, n: int, faiss: Any) -> tuple[A
     pq_m = searched if config.pq_m is None else config.pq_m
     if searched % pq_m:
         raise ParameterError(f"BehaviorConfig.pq_m={pq_m} must divide the {searched} searched dimensions")
-    nlist = _nlist(config, n)
+    nlist = max(1, min(1 << round(math.log2(math.sqrt(n))), n // 39)) if config.nlist is None else config.nlist
     sample = min(config.train_sample, n)
     if nlist > sample:
         raise ParameterError(
@@ -666,17 +655,9 @@ class FoldBehavior:
     """of ``probability`` against the test split's actions"""
 
 
-def _split_rows(dataset: Dataset, fold: int, part: str) -> np.ndarray:
-    trajectories = dataset.split(fold, part)
-    if not trajectories:
-        return np.zeros(0, np.int64)
-    return np.concatenate([np.arange(t.offset, t.offset + t.length, dtype=np.int64) for t in trajectories])
-
-
 def behavior_for_fold(dataset: Dataset, fold: int, config: BehaviorConfig = BehaviorConfig()) -> FoldBehavior:
     """Fit pi_b on fold ``fold``'s training split (its normalisation) and evaluate it on its test split."""
-    train = _split_rows(dataset, fold, "train")
-    test = _split_rows(dataset, fold, "test")
+    train, test = dataset.rows(dataset.split(fold, "train")), dataset.rows(dataset.split(fold, "test"))
     if not len(test):
         raise ParameterError(f"fold {fold} has no test trajectories")
     mean, std = dataset.normalization(fold)

@@ -30,18 +30,12 @@ from backchannel._io import atomic_binary, atomic_text, atomic_write_text
 from backchannel._records import read_toml, to_toml
 from backchannel.actions import ActionModel, ActionsConfig, gate_trace
 from backchannel.dataset import Dataset, Trajectory
-from backchannel.errors import BackchannelError, CheckpointError, ParameterError
+from backchannel.errors import BackchannelError, CheckpointError, ParameterError, field_error_if
 from backchannel.evaluate._behavior import BehaviorConfig, calibration, fit_behavior, plot_calibration
 from backchannel.evaluate._fqe import FQEConfig, fit_fqe_many
 from backchannel.evaluate._onset import OnsetConfig, fit_onset_model
 from backchannel.evaluate._ope import DOUBLY_ROBUST, ESTIMATORS, OPEConfig, OPEData, OPEResult, estimate_many
-from backchannel.evaluate._results import (
-    BehaviorResult,
-    Evaluation,
-    PolicyResult,
-    RunResult,
-    TruthResult,
-)
+from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, TruthResult
 from backchannel.evaluate._selection import run_selections, select_policy, with_selection
 from backchannel.evaluate._targets import Reference, ReferencePolicy
 from backchannel.learn import DEFAULT_FRACTIONS, Choice, NetworkPolicy, load_policy, q_values, target_policies
@@ -133,16 +127,13 @@ class EvaluateConfig:
     def __post_init__(self) -> None:
         if self.behavior_source not in ("bout", "knn", "oracle"):
             raise ParameterError(f"EvaluateConfig.behavior_source={self.behavior_source!r} must be bout|knn|oracle")
-        if self.headline not in self.estimators:
-            raise ParameterError(f"EvaluateConfig.headline={self.headline!r} is not among the estimators")
+        field_error_if(self.headline not in self.estimators, self, "headline", "is not among the estimators")
         for name in ("deployed_dialogs", "selected_dialogs"):
-            if getattr(self, name) < 0:
-                raise ParameterError(f"EvaluateConfig.{name}={getattr(self, name)!r} must be >= 0")
+            field_error_if(getattr(self, name) < 0, self, name, "must be >= 0")
         unknown = [e for e in self.estimators if e not in ESTIMATORS]
         if unknown:
             raise ParameterError(f"unknown estimator(s) {unknown}; known: {', '.join(ESTIMATORS)}")
-        if self.dr_policies not in ("greedy", "all"):
-            raise ParameterError(f"EvaluateConfig.dr_policies={self.dr_policies!r} must be greedy|all")
+        field_error_if(self.dr_policies not in ("greedy", "all"), self, "dr_policies", "must be greedy|all")
         missing = [f for f in self.truth_fractions if f not in self.fractions]
         if missing:
             raise ParameterError(f"truth_fractions {missing} are not in the sweep {self.fractions}")
@@ -553,14 +544,7 @@ class _Replay:
     cached: np.ndarray | None
 
 
-def _start_truth(
-    s: _Split,
-    replay: _Replay,
-    c: EvaluateConfig,
-    *,
-    background: bool,
-    beside: bool = False,
-) -> TruthJob:
+def _start_truth(s: _Split, replay: _Replay, c: EvaluateConfig, *, background: bool, beside: bool = False) -> TruthJob:
     window = [None] + [x.sim_policy(False) for x in replay.window] + list(replay.extra.values())
     deployed = [[None] + [x.sim_policy(det) for x in replay.deployed] for det in (False, True)]
     return _truth_job(
@@ -1149,31 +1133,19 @@ def _write_steps(
         raw[raw == 0] = ord(" ")
         return raw if inverse is None else raw[inverse]
 
+    formats = [(trajectory, "%d"), (step, "%d"), (rows, "%d"), (actions, "%d"), (rewards, "%.7g"), (events, "%g")]
+    formats += [(values, "%.7g") for values in (behavior, *columns.values())]
     comma = np.full((1, 1), ord(","), np.uint8)
     newline = np.full((1, 1), ord("\n"), np.uint8)
     # no file name and no time in the gzip header: the same steps give the same bytes (a resumed or
     # repeated evaluation is byte-identical; gzip.open(path) would store the temporary's name and the clock)
     with atomic_binary(path) as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, compresslevel=3, mtime=0) as f:
-        f.write(
-            (
-                ",".join(["trajectory", "step", "row", "action", "reward", "events", f"behavior_{acting}", *columns])
-                + "\n"
-            ).encode()
-        )
+        header = ["trajectory", "step", "row", "action", "reward", "events", f"behavior_{acting}", *columns]
+        f.write((",".join(header) + "\n").encode())
         for lo in range(0, len(rows), 100_000):
             hi = min(len(rows), lo + 100_000)
-            parts = [
-                field(trajectory[lo:hi], "%d"),
-                field(step[lo:hi], "%d"),
-                field(rows[lo:hi], "%d"),
-                field(actions[lo:hi], "%d"),
-                field(rewards[lo:hi], "%.7g"),
-                field(events[lo:hi], "%g"),
-                field(behavior[lo:hi], "%.7g"),
-                *(field(v[lo:hi], "%.7g") for v in columns.values()),
-            ]
             pieces: list[np.ndarray] = []
-            for part in parts:
+            for part in (field(values[lo:hi], fmt) for values, fmt in formats):
                 pieces += [part, np.repeat(comma, hi - lo, axis=0)]
             pieces[-1] = np.repeat(newline, hi - lo, axis=0)
             f.write(np.concatenate(pieces, axis=1).tobytes())

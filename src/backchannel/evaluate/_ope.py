@@ -9,24 +9,9 @@ H - 1 steps. Window i's importance weight at its step t is
 
     \rho_t^{(i)} = \prod_{k=0}^{t} \frac{\pi(a_k \mid s_k)}{\pi_b(a_k \mid s_k)},
 
-and the estimators are (n windows, :math:`w_t^{(i)} = \rho_t^{(i)} / \sum_j \rho_t^{(j)}`,
-:math:`\hat v(s) = \sum_a \pi(a \mid s)\, \hat q(s, a)`):
-
-.. math::
-
-    \hat V_{\text{step-WIS}} = \sum_{t=0}^{H-1} \gamma^t \sum_i w_t^{(i)} r_t^{(i)} \qquad \text{(paper eq. 6)}
-
-    \hat V_{\text{WIS}} = \sum_{t=0}^{H-1} \gamma^t \sum_i
-        \frac{\rho_{H-1}^{(i)}}{\sum_j \rho_{H-1}^{(j)}} r_t^{(i)} \qquad
-    \hat V_{\text{PDIS}} = \frac1n \sum_i \sum_{t=0}^{H-1} \gamma^t \rho_t^{(i)} r_t^{(i)}
-
-    \hat V_{\text{WDR}} = \sum_{t=0}^{H-1} \gamma^t \sum_i \Big( w_t^{(i)}
-        \big(r_t^{(i)} - \hat q(s_t^{(i)}, a_t^{(i)})\big) + w_{t-1}^{(i)}\, \hat v(s_t^{(i)}) \Big),
-        \quad w_{-1}^{(i)} = \tfrac1n
-
-and the per-decision DR is WDR with :math:`w_t = \rho_t / n` (unbiased when :math:`\pi_b` is the true
-behaviour policy, whatever :math:`\hat q`). The behaviour data's own value is step-WIS with
-:math:`\pi = \pi_b`: the mean discounted return of a window.
+and each estimator's docstring gives its formula over the windows (:func:`step_wis`, paper eq. 6, and
+the others of :data:`ESTIMATORS`). The behaviour data's own value is step-WIS with :math:`\pi = \pi_b`:
+the mean discounted return of a window.
 
 **Windows that would run past a trajectory's end** (``OPEConfig.partial_windows``): ``"drop"`` (the
 default) keeps only full windows, starts ``0 .. length - H``, so a trajectory shorter than H gives
@@ -72,7 +57,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 from backchannel.evaluate._ope_kernels import (
     FINAL,
     PREVIOUS,
@@ -141,23 +126,17 @@ class OPEConfig:
     """... as is one whose ten largest window weights carry more than this share"""
 
     def __post_init__(self) -> None:
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
-            raise ParameterError(f"OPEConfig.horizon={self.horizon!r} must be an integer >= 1")
-        if not (isinstance(self.gamma, int | float) and 0 < self.gamma <= 1):
-            raise ParameterError(f"OPEConfig.gamma={self.gamma!r} must be in (0, 1]")
-        if self.partial_windows not in ("drop", "truncate"):
-            raise ParameterError(f"OPEConfig.partial_windows={self.partial_windows!r} must be 'drop' or 'truncate'")
-        if isinstance(self.n_bootstrap, bool) or not isinstance(self.n_bootstrap, int) or self.n_bootstrap < 0:
-            raise ParameterError(f"OPEConfig.n_bootstrap={self.n_bootstrap!r} must be an integer >= 0")
-        if not (isinstance(self.confidence, int | float) and 0 < self.confidence < 1):
-            raise ParameterError(f"OPEConfig.confidence={self.confidence!r} must be in (0, 1)")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ParameterError(f"OPEConfig.seed={self.seed!r} must be an integer >= 0")
-
-        if isinstance(self.window, bool) or not isinstance(self.window, int) or self.window < 1:
-            raise ParameterError(f"OPEConfig.window={self.window!r} must be an integer >= 1")
-        if not self.window_s > 0:
-            raise ParameterError(f"OPEConfig.window_s={self.window_s!r} must be > 0")
+        for name, least in (("horizon", 1), ("n_bootstrap", 0), ("seed", 0), ("window", 1)):
+            value = getattr(self, name)
+            whole = isinstance(value, int) and not isinstance(value, bool)
+            field_error_if(not whole or value < least, self, name, f"must be an integer >= {least}")
+        discount = isinstance(self.gamma, int | float) and 0 < self.gamma <= 1
+        field_error_if(not discount, self, "gamma", "must be in (0, 1]")
+        partial = self.partial_windows not in ("drop", "truncate")
+        field_error_if(partial, self, "partial_windows", "must be 'drop' or 'truncate'")
+        confident = isinstance(self.confidence, int | float) and 0 < self.confidence < 1
+        field_error_if(not confident, self, "confidence", "must be in (0, 1)")
+        field_error_if(not self.window_s > 0, self, "window_s", "must be > 0")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -180,17 +159,14 @@ def _matrix(name: str, value: Any, n: int, actions: int | None) -> np.ndarray:
     if array.ndim != 2 or array.shape[0] != n or array.shape[1] < 1 or actions not in (None, array.shape[1]):
         a = "A" if actions is None else str(actions)
         raise ParameterError(f"OPEData.{name} has shape {array.shape}; expected (N, A) = ({n}, {a})")
-    bad = ~np.isfinite(array).all(axis=1)
-    if bad.any():
-        row = int(np.argmax(bad))
-        raise ParameterError(f"OPEData.{name} must be finite; found {array[row].tolist()!r} at row {row}")
+    _first_bad(name, ~np.isfinite(array).all(axis=1), array, "finite")
     return array
 
 
 def _first_bad(name: str, bad: np.ndarray, values: np.ndarray, expected: str, owner: str = "OPEData") -> None:
     if bad.any():
         row = int(np.argmax(bad))
-        raise ParameterError(f"{owner}.{name} must be {expected}; found {values[row].item()!r} at row {row}")
+        raise ParameterError(f"{owner}.{name} must be {expected}; found {values[row].tolist()!r} at row {row}")
 
 
 def _action_indices(value: Any, n: int, count: int | None) -> np.ndarray:
@@ -211,10 +187,8 @@ _ROUNDING = 1e-12  # a probability this far outside [0, 1] (1 - a sum of the oth
 def _probabilities(value: Any, n: int) -> np.ndarray:
     """target_probs (N, A) checked: finite, in [0, 1] (to rounding, then clipped), rows summing to 1."""
     probs = _matrix("target_probs", value, n, None)
-    row_bad = ~((probs >= -_ROUNDING) & (probs <= 1 + _ROUNDING)).all(axis=1)
-    if row_bad.any():
-        row = int(np.argmax(row_bad))
-        raise ParameterError(f"OPEData.target_probs must be in [0, 1]; found {probs[row].tolist()!r} at row {row}")
+    inside = np.all((probs >= -_ROUNDING) & (probs <= 1 + _ROUNDING), axis=1)
+    _first_bad("target_probs", ~inside, probs, "in [0, 1]")
     sums = probs.sum(axis=1)
     off = np.abs(sums - 1) > _PROBABILITY_SUM_TOLERANCE
     if off.any():
@@ -621,9 +595,9 @@ def _run(
     )
 
 
-def _dr_terms(data: OPEData, estimator: str) -> tuple[tuple[int, np.ndarray], ...]:
-    taken, v_hat = data._control_variate(estimator)
-    return ((STEP, data.rewards - taken), (PREVIOUS, v_hat))
+def _estimate(name: str, data: OPEData, config: OPEConfig | None) -> OPEResult:
+    c = config or OPEConfig()
+    return _run(data, c, _plan(name, data, c))
 
 
 def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -667,7 +641,7 @@ def step_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     >>> step_wis(data, OPEConfig(horizon=2, gamma=0.5, n_bootstrap=0)).value  # 1.25 + 0.5 * 2.5
     2.5
     """
-    return _run(data, config, _plan("step_wis", data, config or OPEConfig()))
+    return _estimate("step_wis", data, config)
 
 
 def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -678,7 +652,7 @@ def trajectory_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     With ``partial_windows='truncate'`` a cut window's weight is its rho at its own last step,
     normalised at each t over the windows alive at t. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan("trajectory_wis", data, config or OPEConfig()))
+    return _estimate("trajectory_wis", data, config)
 
 
 def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -690,7 +664,7 @@ def per_decision_is(data: OPEData, config: OPEConfig | None = None) -> OPEResult
     with the spread of rho_t, which at 40 Hz is huge: prefer the weighted estimators. ``inf``
     when the estimate is beyond float64. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan("per_decision_is", data, config or OPEConfig()))
+    return _estimate("per_decision_is", data, config)
 
 
 def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -706,7 +680,7 @@ def weighted_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     :math:`\hat q` removes most of the weights' variance; a bad one costs little (consistent
     like step-WIS). Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan("weighted_dr", data, config or OPEConfig()))
+    return _estimate("weighted_dr", data, config)
 
 
 def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -716,7 +690,7 @@ def per_decision_dr(data: OPEData, config: OPEConfig | None = None) -> OPEResult
     the true behaviour policy, whatever ``data.q_hat``; with the true Q its variance is that of the
     transitions alone. Interval as in :func:`step_wis`.
     """
-    return _run(data, config, _plan("per_decision_dr", data, config or OPEConfig()))
+    return _estimate("per_decision_dr", data, config)
 
 
 def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -727,7 +701,7 @@ def behavior_value(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     (paper: "the batch data consists of an average value of 21.47"). ``data.target_taken`` is not
     used. Interval as in :func:`step_wis`; the ESS is the number of windows.
     """
-    return _run(data, config, _plan("behavior_value", data, config or OPEConfig()))
+    return _estimate("behavior_value", data, config)
 
 
 def _causal_terms(
@@ -770,8 +744,7 @@ def causal_wis(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     with :math:`w_t` normalised over the windows at t. ``data.events`` must be set. Consistent for
     the value that the simulator's window truth measures; interval as in :func:`step_wis`.
     """
-    c = config or OPEConfig()
-    return _run(data, c, _plan("causal_wis", data, c))
+    return _estimate("causal_wis", data, config)
 
 
 def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
@@ -784,8 +757,7 @@ def causal_wdr(data: OPEData, config: OPEConfig | None = None) -> OPEResult:
     evaluation of the target), so the estimator stays consistent; a good :math:`\hat q` lowers the
     variance. ``data.events`` and ``data.q_hat`` must be set.
     """
-    c = config or OPEConfig()
-    return _run(data, c, _plan("causal_wdr", data, c))
+    return _estimate("causal_wdr", data, config)
 
 
 ESTIMATORS: dict[str, OPEEstimator] = {
@@ -814,7 +786,8 @@ def _plan(name: str, data: OPEData, config: OPEConfig) -> _Plan:
             discounts += [None, None]  # type: ignore[list-item]
         return _Plan(name, tuple(terms), True, data.log_ratios, tuple(discounts))
     if name in ("weighted_dr", "per_decision_dr"):
-        return _Plan(name, _dr_terms(data, name), name == "weighted_dr", data.log_ratios)
+        taken, v_hat = data._control_variate(name)
+        return _Plan(name, ((STEP, data.rewards - taken), (PREVIOUS, v_hat)), name == "weighted_dr", data.log_ratios)
     if name == "behavior_value":
         return _Plan(name, ((STEP, data.rewards),), True, np.zeros(data.n_steps))
     kind = FINAL if name == "trajectory_wis" else STEP

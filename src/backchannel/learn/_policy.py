@@ -28,19 +28,11 @@ import torch
 
 from backchannel.actions import ActionModel, Gate
 from backchannel.dataset import Dataset, Trajectory
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 from backchannel.learn._networks import QNetwork
 from backchannel.learn._step import NetworkStep
 
-__all__ = [
-    "DEFAULT_FRACTIONS",
-    "Choice",
-    "NetworkPolicy",
-    "onset_fraction",
-    "q_values",
-    "scores",
-    "target_policies",
-]
+__all__ = ["DEFAULT_FRACTIONS", "Choice", "NetworkPolicy", "onset_fraction", "q_values", "scores", "target_policies"]
 
 DEFAULT_FRACTIONS = (0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.2, 0.3, 0.5)
 """the rate sweep: the share of the steps in a bout, from a third of the data's laugh rate to half"""
@@ -81,8 +73,7 @@ class Choice:
     """rate: the share of the steps in a bout asked for"""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("greedy", "rate"):
-            raise ParameterError(f"Choice.kind={self.kind!r} must be greedy|rate")
+        field_error_if(self.kind not in ("greedy", "rate"), self, "kind", "must be greedy|rate")
 
     def best(self, q: np.ndarray, allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(the best allowed code (N,), its advantage (N,), -inf where no kind is allowed)."""
