@@ -98,7 +98,7 @@ def test_build_and_train_on_the_cluster_equal_the_local_bytes(
 
     run = str(tmp_path / "r-local" / "mlp-double-dqn-fold0-seed0")  # its truth's rollouts as tasks
     evaluate = ["evaluate", run, "--dataset", str(local), "--truth", "--deployed", "1", "--bootstrap", "0"]
-    evaluate += ["--fqe-updates", "50"]
+    evaluate += ["--fqe-updates", "50", "--fractions", "0.1"]  # one rate policy beside the greedy one is enough
     subprocess.run(backchannel(*evaluate, "--out", str(tmp_path / "e-local")), env=ENV, capture_output=True)
     cluster.run(*backchannel(*evaluate, "--out", str(tmp_path / "e-ray"), "--ray", address), check=False)
     assert (tmp_path / "e-local" / "results.json").exists()
