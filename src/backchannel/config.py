@@ -21,7 +21,7 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
-from backchannel.errors import ParameterError
+from backchannel.errors import ParameterError, field_error_if
 
 __all__ = ["FeatureConfig", "config_from_dict", "config_hash", "config_to_dict", "field_docs"]
 
@@ -113,11 +113,6 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def _check(condition: bool, field: str, value: object, must: str) -> None:
-    if not condition:
-        raise ParameterError(f"FeatureConfig.{field}={value!r} {must}")
-
-
 @dataclass(frozen=True)
 class FeatureConfig:
     r"""How audio becomes 19 frame features per 25 ms step and 209-dim states.
@@ -188,46 +183,47 @@ class FeatureConfig:
     """frames in the functional window (40 x 25 ms = the past 1 s)"""
 
     def __post_init__(self) -> None:
-        _check(self.sample_rate >= 8000, "sample_rate", self.sample_rate, "must be >= 8000")
-        _check(self.hop_length > 0, "hop_length", self.hop_length, "must be > 0")
-        _check(
-            self.frame_length >= self.hop_length,
-            "frame_length",
-            self.frame_length,
-            f"must be >= hop_length={self.hop_length}",
+        field_error_if(not (self.sample_rate >= 8000), self, "sample_rate", "must be >= 8000")
+        field_error_if(not (self.hop_length > 0), self, "hop_length", "must be > 0")
+        field_error_if(
+            not (self.frame_length >= self.hop_length), self, "frame_length", f"must be >= hop_length={self.hop_length}"
         )
-        _check(self.n_fft >= self.frame_length, "n_fft", self.n_fft, f"must be >= frame_length={self.frame_length}")
-        _check(self.n_mels >= 2, "n_mels", self.n_mels, "must be >= 2")
-        _check(1 <= self.n_mfcc <= self.n_mels, "n_mfcc", self.n_mfcc, f"must be in 1..n_mels={self.n_mels}")
-        _check(
-            0 <= self.mel_fmin < self.mel_fmax <= self.sample_rate / 2,
+        field_error_if(
+            not (self.n_fft >= self.frame_length), self, "n_fft", f"must be >= frame_length={self.frame_length}"
+        )
+        field_error_if(not (self.n_mels >= 2), self, "n_mels", "must be >= 2")
+        field_error_if(not (1 <= self.n_mfcc <= self.n_mels), self, "n_mfcc", f"must be in 1..n_mels={self.n_mels}")
+        field_error_if(
+            not (0 <= self.mel_fmin < self.mel_fmax <= self.sample_rate / 2),
+            self,
             "mel_fmax",
-            self.mel_fmax,
             f"must satisfy 0 <= mel_fmin={self.mel_fmin} < mel_fmax <= sample_rate/2",
         )
-        _check(self.mel_scale in ("slaney", "htk"), "mel_scale", self.mel_scale, "must be slaney|htk")
-        _check(self.mel_norm in ("slaney", "none"), "mel_norm", self.mel_norm, "must be slaney|none")
-        _check(self.log_floor > 0, "log_floor", self.log_floor, "must be > 0")
-        _check(self.intensity_reference > 0, "intensity_reference", self.intensity_reference, "must be > 0")
-        _check(
-            0 < self.f0_min < self.f0_max <= self.sample_rate / 4,
+        field_error_if(self.mel_scale not in ("slaney", "htk"), self, "mel_scale", "must be slaney|htk")
+        field_error_if(self.mel_norm not in ("slaney", "none"), self, "mel_norm", "must be slaney|none")
+        field_error_if(not (self.log_floor > 0), self, "log_floor", "must be > 0")
+        field_error_if(not (self.intensity_reference > 0), self, "intensity_reference", "must be > 0")
+        field_error_if(
+            not (0 < self.f0_min < self.f0_max <= self.sample_rate / 4),
+            self,
             "f0_max",
-            self.f0_max,
             f"must satisfy 0 < f0_min={self.f0_min} < f0_max <= sample_rate/4",
         )
-        _check(self.pitch_periods >= 1.5, "pitch_periods", self.pitch_periods, "must be >= 1.5")
-        _check(
-            self.pitch_decimation >= 1
-            and self.hop_length % self.pitch_decimation == 0
-            and self.f0_max <= self.sample_rate / self.pitch_decimation / 4,
+        field_error_if(not (self.pitch_periods >= 1.5), self, "pitch_periods", "must be >= 1.5")
+        field_error_if(
+            not (
+                self.pitch_decimation >= 1
+                and self.hop_length % self.pitch_decimation == 0
+                and self.f0_max <= self.sample_rate / self.pitch_decimation / 4
+            ),
+            self,
             "pitch_decimation",
-            self.pitch_decimation,
             "must be >= 1, divide hop_length, and leave f0_max <= (sample_rate / pitch_decimation) / 4",
         )
-        _check(0 < self.voicing_threshold < 1, "voicing_threshold", self.voicing_threshold, "must be in (0, 1)")
-        _check(0 <= self.silence_threshold < 1, "silence_threshold", self.silence_threshold, "must be in [0, 1)")
-        _check(self.octave_cost >= 0, "octave_cost", self.octave_cost, "must be >= 0")
-        _check(self.window_frames >= 2, "window_frames", self.window_frames, "must be >= 2")
+        field_error_if(not (0 < self.voicing_threshold < 1), self, "voicing_threshold", "must be in (0, 1)")
+        field_error_if(not (0 <= self.silence_threshold < 1), self, "silence_threshold", "must be in [0, 1)")
+        field_error_if(not (self.octave_cost >= 0), self, "octave_cost", "must be >= 0")
+        field_error_if(not (self.window_frames >= 2), self, "window_frames", "must be >= 2")
 
     # Derived sizes: computed (once, then cached), never stored, so a config cannot disagree with itself.
 
