@@ -100,7 +100,7 @@ demo: $(RUN_STAMP) system-deps
 	$(BIN)/backchannel reproduce --quick --out demo-output
 
 # one pytest process per logical CPU (at most 4: each test may start processes of its own), a test file's tests
-# in one process so that its module fixtures are built once; 27 min serial, 16 min on 2 cores (README)
+# in one process so that its module fixtures are built once (times: docs/performance.md)
 PARALLEL := -n logical --maxprocesses=4 --dist loadfile
 
 test: test-deps
@@ -112,7 +112,8 @@ test: test-deps
 test-fast: test-deps
 	$(BIN)/pytest $(PARALLEL) -m "not slow" -x -q
 
-bench: test-deps $(SCOPE_STAMP)
+bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) $(PIPECAT_STAMP)
+	@$(MAKE) --no-print-directory apt-deps TOOLS="espeak-ng:espeak-ng ip:iproute2"
 	$(BIN)/python benchmarks/features.py
 	$(BIN)/python benchmarks/corpus.py
 	$(BIN)/python benchmarks/sim.py
