@@ -9,7 +9,7 @@ RUN_STAMP := $(VENV)/.installed-run-$(HASH)
 STAMP  := $(VENV)/.installed-dev-$(HASH)
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test test-fast test-deps bench lint format typecheck system-deps test-system-deps apt-deps peers pipecat clean
+.PHONY: demo test test-fast test-deps bytecode bench lint format typecheck system-deps test-system-deps apt-deps peers pipecat clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -95,24 +95,30 @@ apt-deps:
 test-deps:
 	@$(MAKE) --no-print-directory -j4 $(STAMP) $(PEERS_STAMP) $(PIPECAT_STAMP) test-system-deps
 
+# Where PYTHONDONTWRITEBYTECODE is set, no process caches what it compiles: each of the hundreds a test run
+# or reproduce starts would compile the package again (0.45 s of CPU each). compileall writes it once (the
+# imports still read a module's source when it is newer than its bytecode).
+bytecode: | $(BIN)/python
+	@$(BIN)/python -m compileall -q src tests benchmarks scripts examples >/dev/null
+
 # the main job: the paper's experiment on a small simulated corpus, every figure (demo-output/index.html)
-demo: $(RUN_STAMP) system-deps
+demo: $(RUN_STAMP) system-deps bytecode
 	$(BIN)/backchannel reproduce --quick --out demo-output
 
 # one pytest process per logical CPU (at most 4: each test may start processes of its own), a test file's tests
 # in one process so that its module fixtures are built once (times: docs/performance.md)
 PARALLEL := -n logical --maxprocesses=4 --dist loadfile
 
-test: test-deps
+test: test-deps bytecode
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 	$(BIN)/pytest $(PARALLEL)
 
-test-fast: test-deps
+test-fast: test-deps bytecode
 	$(BIN)/pytest $(PARALLEL) -m "not slow" -x -q
 
-bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) $(PIPECAT_STAMP)
+bench: $(STAMP) $(PEERS_STAMP) $(SCOPE_STAMP) $(PIPECAT_STAMP) bytecode
 	@$(MAKE) --no-print-directory apt-deps TOOLS="espeak-ng:espeak-ng ip:iproute2"
 	$(BIN)/python benchmarks/features.py
 	$(BIN)/python benchmarks/corpus.py

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.fft
+import scipy.special
 
 from backchannel.config import FeatureConfig
 
@@ -120,11 +121,14 @@ def kaiser_lowpass(taps: int, cutoff: float, sample_rate: float, beta: float = 6
     ``scipy.signal.firwin(taps, cutoff, window=("kaiser", beta), fs=sample_rate)`` computed the same
     way, to the same bits (a test compares them): importing scipy.signal costs every process that
     extracts features about 0.6 s (a pool's or a Ray node's worker among them), for one small filter.
+    The window is scipy's, by ``scipy.special.i0``: ``np.kaiser``'s ``np.i0`` differs from it in the last
+    bit on CPUs where numpy's ``exp`` takes another vector path (AVX-512).
     """
     m = np.arange(taps) - 0.5 * (taps - 1)
     band = cutoff / (sample_rate / 2)
     h: np.ndarray = band * np.sinc(band * m)
-    h *= np.kaiser(taps, beta)
+    alpha = (taps - 1) / 2.0
+    h *= scipy.special.i0(beta * np.sqrt(1 - ((np.arange(taps) - alpha) / alpha) ** 2.0)) / scipy.special.i0(beta)
     h /= np.sum(h)
     return h
 
