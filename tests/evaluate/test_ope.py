@@ -471,16 +471,22 @@ def test_the_spearman_ceiling_and_the_data_needed() -> None:
         e = OPEResult("causal_wis", value, value - 1.959964, value + 1.959964, 0.95, 200, 9.0, 9.0, 9, 3, 200, 1.0, "")
         return PolicyResult(name, "rate", {"causal_wis": e}, truth=TruthResult(truth, 0.1))
 
-    run = RunResult("r", "mlp", {"a": record("a", 1.0, 1.0), "b": record("b", 2.5, 2.0)})
+    # and one unsupported policy, ordered wrong against both: counted among all the pairs, not the supported
+    wrong = record("c", 0.0, 3.0)
+    wrong = dataclasses.replace(
+        wrong, estimates={"causal_wis": dataclasses.replace(wrong.estimates["causal_wis"], supported=False)}
+    )
+    run = RunResult("r", "mlp", {"a": record("a", 1.0, 1.0), "b": record("b", 2.5, 2.0), "c": wrong})
     behavior = BehaviorResult(record("b", 0.0, 0.0).estimates["causal_wis"])
     results = Evaluation("d", 0, ("none", "laugh"), {"none": 1.0, "laugh": 0.0}, 9, "causal_wis", behavior, {"r": run})
     t = truth_table(results)["causal_wis"]
-    spread = np.std([1.0, 2.0], ddof=1)
+    spread = np.std([1.0, 2.0, 3.0], ddof=1)
     assert t["se_over_spread"] == pytest.approx(1.0 / spread, rel=1e-5)
-    rmse = np.sqrt((0.0**2 + 0.5**2) / 2)
+    rmse = np.sqrt((0.0**2 + 0.5**2 + 3.0**2) / 3)
     assert t["rmse_over_spread"] == pytest.approx(rmse / spread)
     assert t["data_needed"] == pytest.approx((rmse / spread / 0.25) ** 2)
-    assert t["resolved_pairs"] == 1 and t["resolved_concordance"] == 1.0
+    assert t["resolved_pairs"] == 3 and t["resolved_concordance"] == pytest.approx(1 / 3)
+    assert t["resolved_pairs_supported"] == 1 and t["resolved_concordance_supported"] == 1.0
 
 
 @pytest.mark.parametrize("partial", ["drop", "truncate"])

@@ -992,8 +992,9 @@ def truth_table(evaluation: Evaluation, truth: str = "truth") -> dict[str, Any]:
 
     ``truth`` names the true value: ``truth`` (the same windows, replayed) or ``deployed`` (whole
     new dialogs). Also what ranking can be asked of it: the pairs the truth resolves and the share
-    ordered right (:func:`resolved_concordance`); the estimator's median bootstrap standard error over
-    the supported policies divided by the spread (standard deviation) of the true values
+    ordered right (:func:`resolved_concordance`), over every policy and over the supported ones (what
+    the selection ranks); the estimator's median bootstrap standard error over the supported policies
+    divided by the spread (standard deviation) of the true values
     (``se_over_spread``: what the estimator's own interval claims) and its RMSE against the truth over
     that spread (``rmse_over_spread``: what it achieves); and ``data_needed``, the factor of more test
     data at which the RMSE would fall to a quarter of the spread (the ratio at which the truth itself is
@@ -1013,6 +1014,7 @@ def truth_table(evaluation: Evaluation, truth: str = "truth") -> dict[str, Any]:
         est, tru, ok, sem, est_se = (np.array(x) for x in zip(*values, strict=True))
         ok = ok.astype(bool)
         resolved, concordant = resolved_concordance(est, tru, sem)
+        resolved_supported, concordant_supported = resolved_concordance(est[ok], tru[ok], sem[ok])
         spread = float(np.std(tru, ddof=1)) if len(tru) > 1 else float("nan")
         finite_se = est_se[ok & np.isfinite(est_se)]
         se_over_spread = float(np.median(finite_se) / spread) if len(finite_se) and spread > 0 else float("nan")
@@ -1031,6 +1033,8 @@ def truth_table(evaluation: Evaluation, truth: str = "truth") -> dict[str, Any]:
             "spearman_supported": spearman(est[keep], tru[keep]),
             "resolved_pairs": resolved,
             "resolved_concordance": concordant,
+            "resolved_pairs_supported": resolved_supported,
+            "resolved_concordance_supported": concordant_supported,
             "se_over_spread": se_over_spread,
             "rmse_over_spread": rmse / spread if spread > 0 else float("nan"),
             "data_needed": float(max(1.0, (rmse / spread / 0.25) ** 2)) if spread > 0 else float("nan"),

@@ -483,13 +483,15 @@ def _pm(truth: TruthResult | None) -> str:
 
 _ESTIMATORS = columns(
     "estimator | fold | policies | bias | bias / mean truth | RMSE | Spearman | supported | Spearman, supported | "
-    "pairs the truth resolves | ordered right | bootstrap SE / spread | RMSE / spread | test data needed"
+    "pairs the truth resolves | ordered right | resolved pairs, supported | ordered right, supported | "
+    "bootstrap SE / spread | RMSE / spread | test data needed"
 )
 
 
 _ESTIMATOR_CELLS = (
     "{policies}|{bias:+.3g}|{relative_bias:+.1%}|{rmse:.3g}|{spearman:.2f}|{supported}|{spearman_supported:.2f}|"
-    "{resolved_pairs}|{resolved_concordance:.0%}|{se_over_spread:.2f}|{rmse_over_spread:.2f}|{data_needed:.0f}×"
+    "{resolved_pairs}|{resolved_concordance:.0%}|{resolved_pairs_supported}|{resolved_concordance_supported:.0%}|"
+    "{se_over_spread:.2f}|{rmse_over_spread:.2f}|{data_needed:.0f}×"
 )
 """an estimator's row of _ESTIMATORS after its name and fold, the cells split at |"""
 
