@@ -124,11 +124,11 @@ def kaiser_lowpass(taps: int, cutoff: float, sample_rate: float, beta: float = 6
     The window is scipy's, by ``scipy.special.i0``: ``np.kaiser``'s ``np.i0`` differs from it in the last
     bit on CPUs where numpy's ``exp`` takes another vector path (AVX-512).
     """
-    m = np.arange(taps) - 0.5 * (taps - 1)
+    alpha = (taps - 1) / 2.0
+    m = np.arange(taps) - alpha
     band = cutoff / (sample_rate / 2)
     h: np.ndarray = band * np.sinc(band * m)
-    alpha = (taps - 1) / 2.0
-    h *= scipy.special.i0(beta * np.sqrt(1 - ((np.arange(taps) - alpha) / alpha) ** 2.0)) / scipy.special.i0(beta)
+    h *= scipy.special.i0(beta * np.sqrt(1 - (m / alpha) ** 2.0)) / scipy.special.i0(beta)
     h /= np.sum(h)
     return h
 
