@@ -497,8 +497,8 @@ _ESTIMATOR_CELLS = (
 
 
 def _estimator_rows(evaluation: Evaluation) -> list[tuple[str, ...]]:
-    return [  # the truth table recomputed: older results lack the newer columns
-        (estimator, str(evaluation.fold), *_ESTIMATOR_CELLS.format(**t).split("|"))
+    return [  # the truth table recomputed: older results lack the newer columns; nan (nothing to score) as "–"
+        (estimator, str(evaluation.fold), *("–" if "nan" in c else c for c in _ESTIMATOR_CELLS.format(**t).split("|")))
         for estimator, t in truth_table(evaluation).items()
     ]
 
