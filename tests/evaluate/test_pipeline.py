@@ -18,6 +18,7 @@ from backchannel.evaluate import (
     EvaluateConfig,
     FQEConfig,
     OPEConfig,
+    Selection,
     evaluate_runs,
     load_results,
     run_selections,
@@ -99,6 +100,7 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert pick is not None and results.selected.deployed_gain == pick.gain and results.selected.deployed_dialogs == 2
     assert pick.gain == pytest.approx(pick.value - results.behavior.deployed.value, abs=1e-9)
     assert results.selected.onsets_per_minute is not None and results.selected.onsets_per_minute >= 0
+    _check_the_regrets_interval(results.selected, tmp_path / "eval")
     assert results.headline_estimator == "causal_wis"
     references = results.runs["reference"].policies
     assert set(references) == {"never", "random-bouts", "oracle", "ceiling-now", "ceiling-memory"}
@@ -131,6 +133,23 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     causal = causal_wis(dataclasses.replace(data, events=events), OPEConfig(n_bootstrap=0)).value
     reported = results.runs["fc-lstm"].policies["rate-0.2"].estimates["causal_wis"].value
     assert causal == pytest.approx(reported, rel=1e-5)
+
+
+def _check_the_regrets_interval(s: Selection, folder: Path) -> None:
+    """The regret's interval: the best's and the pick's paired shortfall per window, as the truth's files hold them."""
+    gains = {}
+    for name in ("truth_windows.npz", "truth_pick.npz"):
+        if (folder / name).exists():
+            with np.load(folder / name) as z:
+                v = z["values"].mean(axis=-1)
+                gains |= {str(n): x - v[0] for n, x in zip(z["names"], v, strict=True)}
+    if s.regret is None or s.best is None or s.best_gain is None:
+        assert s.regret_low is None and s.regret_high is None
+        return
+    shortfall = gains[s.best.replace("/", ":")] - gains[f"{s.run}:{s.policy}"]
+    half = 1.959964 * shortfall.std(ddof=1) / np.sqrt(len(shortfall))
+    assert s.regret_low == pytest.approx((shortfall.mean() - half) / s.best_gain, abs=1e-5)
+    assert s.regret_high == pytest.approx((shortfall.mean() + half) / s.best_gain, abs=1e-5)
 
 
 def test_the_recommended_policy_is_deployed_over_its_own_dialogs_as_the_others_are(trained, tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 
 from backchannel.evaluate import (
@@ -129,3 +130,31 @@ def test_a_pick_needs_a_high_lower_end_from_per_decision_is_too() -> None:
         RunResult("os", "mlp", {"rate-0.03": policy("rate-0.03", 22.0, 1.0, gain=0.1)}),
     )
     assert select_policy(alone).run == "cql"
+
+
+def test_the_regret_has_the_interval_of_the_paired_per_window_shortfall() -> None:
+    mlp = RunResult(
+        "mlp",
+        "mlp",
+        {"greedy": policy("greedy", 23.0, 4.0, gain=2.0), "rate-0.05": policy("rate-0.05", 22.0, 1.0, gain=1.0)},
+    )
+    rng = np.random.default_rng(0)
+    best = rng.normal(2.0, 3.0, 400)  # noisy per window, far noisier than their difference
+    pick = best - 1.0 + rng.normal(0.0, 0.5, 400)
+    ev = evaluation(mlp)
+    chosen = select_policy(ev, window_gains={"mlp:greedy": best, "mlp:rate-0.05": pick})
+    assert chosen is not None and chosen.policy == "rate-0.05" and chosen.regret == pytest.approx(0.5)
+    shortfall = best - pick
+    half = 1.959964 * shortfall.std(ddof=1) / np.sqrt(400)
+    assert chosen.regret_low == pytest.approx((shortfall.mean() - half) / 2.0, abs=1e-6)
+    assert chosen.regret_high == pytest.approx((shortfall.mean() + half) / 2.0, abs=1e-6)
+    # paired: a pick that trails the best by the same amount on every window has no spread at all
+    exact = select_policy(ev, window_gains={"mlp:greedy": best, "mlp:rate-0.05": best - 1.0})
+    assert exact is not None and exact.regret_low == pytest.approx(0.5) and exact.regret_high == pytest.approx(0.5)
+    assert "regret 50 % [" in recommendation(dataclasses.replace(ev, selected=chosen))[1]
+    again = Evaluation.from_dict(json.loads(json.dumps(dataclasses.replace(ev, selected=chosen).to_dict())))
+    assert again.selected == chosen
+    assert select_policy(ev).regret_low is None  # no per-window gains: the regret alone
+    best_pick = RunResult("a", "mlp", {"greedy": policy("greedy", 25.0, 1.0, gain=3.0)})
+    top = select_policy(evaluation(best_pick), window_gains={"a:greedy": best})
+    assert top is not None and (top.regret, top.regret_low, top.regret_high) == (0.0, 0.0, 0.0)

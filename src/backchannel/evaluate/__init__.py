@@ -45,7 +45,7 @@ from backchannel.evaluate._ope import (
     weighted_dr,
 )
 from backchannel.evaluate._results import BehaviorResult, Evaluation, PolicyResult, RunResult, Selection, TruthResult
-from backchannel.evaluate._selection import recommendation, run_selections, select_policy
+from backchannel.evaluate._selection import recommendation, regret_text, run_selections, select_policy
 
 __all__ = [
     "Deployment",
@@ -86,6 +86,7 @@ __all__ = [
     "plot_calibration",
     "recall_at_k",
     "recommendation",
+    "regret_text",
     "run_selections",
     "select_policy",
     "resolved_concordance",

@@ -625,9 +625,10 @@ def _plan_truth(
 
 
 def _truths(
-    job: TruthJob, replay: _Replay, behaviour: float, root: Path, cache: str
+    job: TruthJob, replay: _Replay, behaviour: float, root: Path, cache: str, window_gains: dict[str, np.ndarray]
 ) -> tuple[dict[str, dict[str, TruthResult]], np.ndarray]:
-    """Each replayed policy's truths by label (``truth``, ``deployed``, ``deployed_acting``), and the window values.
+    """Each replayed policy's truths by label (``truth``, ``deployed``, ``deployed_acting``), and the window values;
+    each policy's gain over the behaviour per window goes into ``window_gains`` (by label).
 
     The behaviour's value over *every* window is known (the data's mean window return), and each policy's
     rollouts share the behaviour replay's windows and fresh random numbers: so a policy's truth over every
@@ -650,6 +651,7 @@ def _truths(
 
     labels = ["behavior"] + [x.label for x in replay.window] + list(replay.extra)
     out: dict[str, dict[str, TruthResult]] = {label: {"truth": summary(x)} for label, x in zip(labels, v, strict=True)}
+    window_gains |= {label: x.mean(axis=-1) - behaviour_replay for label, x in zip(labels, v, strict=True)}
     for key, d in zip(("deployed", "deployed_acting"), deployed, strict=False):
         out.setdefault("behavior", {})[key] = _deployed_truth(d[0], None)
         for x, values in zip(replay.deployed, d[1:], strict=True):  # each paired with the behaviour's dialogs
@@ -793,9 +795,10 @@ def _evaluate(
         _assemble(s, model, c, b, results, candidates, estimates), dataset=str(dataset_path)
     )
     # 5. the truth's summaries, and the pick's replay where it was not among them
+    window_gains: dict[str, np.ndarray] = {}
     if job is not None and replay is not None:
-        evaluation = _refereed(evaluation, job, replay, s, model, candidates, c, root, log)
-    evaluation = with_selection(evaluation)
+        evaluation = _refereed(evaluation, job, replay, s, model, candidates, c, root, log, window_gains)
+    evaluation = with_selection(evaluation, window_gains)
     _write(root, evaluation, s, b, candidates)
     return evaluation
 
@@ -838,11 +841,13 @@ def _refereed(
     c: EvaluateConfig,
     root: Path,
     log: Callable[[str], None],
+    window_gains: dict[str, np.ndarray],
 ) -> Evaluation:
     """``evaluation`` with the truths, its truth table and quality; the selection's pick replayed (on the
-    same windows, and deployed) where it was not among the replayed policies, so that the truth scores it."""
-    truths, v = _truths(job, replay, evaluation.behavior.value.value, root, "truth_windows.npz")
-    _referee_picks(truths, _with_truths(evaluation, truths), s, model, candidates, c, root, log)
+    same windows, and deployed) where it was not among the replayed policies, so that the truth scores it.
+    Each replayed policy's gain per window goes into ``window_gains``."""
+    truths, v = _truths(job, replay, evaluation.behavior.value.value, root, "truth_windows.npz", window_gains)
+    _referee_picks(truths, window_gains, _with_truths(evaluation, truths), s, model, candidates, c, root, log)
     _deploy_selected(truths, evaluation, s, candidates, replay.points, c, log)  # the pick does not need the truth
     evaluation = _with_truths(evaluation, truths)
     extra = {name: truths[name]["truth"] for name in replay.extra}
@@ -857,6 +862,7 @@ def _refereed(
 
 def _referee_picks(
     truths: dict[str, dict[str, TruthResult]],
+    window_gains: dict[str, np.ndarray],
     evaluation: Evaluation,
     s: _Split,
     model: ActionModel,
@@ -876,7 +882,7 @@ def _referee_picks(
     log(f"ground truth: {len(labels)} picks by off-policy evaluation, {len(window)} replayed, {len(deployed)} deployed")
     again = _plan_truth(s, model, window, deployed, {}, c, root, "truth_pick.npz", log)
     job = _start_truth(s, again, c, background=False, beside=True)  # nothing else runs meanwhile: two cores
-    found, _ = _truths(job, again, evaluation.behavior.value.value, root, "truth_pick.npz")
+    found, _ = _truths(job, again, evaluation.behavior.value.value, root, "truth_pick.npz", window_gains)
     for label in {x.label for x in window + deployed}:
         mine = truths.setdefault(label, {})
         mine.update({k: t for k, t in found[label].items() if k not in mine})

@@ -244,7 +244,8 @@ class Selection:
     ``estimate`` is its headline estimate (``criterion`` says what chose it). Where the simulated world
     refereed the candidates, ``gain`` is the pick's true gain over the recorded behaviour on the same
     windows with its 95 % interval, and ``regret`` the share of the best candidate's true gain that the
-    pick leaves (0: it was the best; regret@1, Fu et al. 2021).
+    pick leaves (0: it was the best; regret@1, Fu et al. 2021), with its 95 % interval where the truth's
+    per-window values were at hand (from the two policies' paired gains on the same windows).
     """
 
     run: str
@@ -266,6 +267,8 @@ class Selection:
     """the candidate of the highest true value (run/policy), where the truth was replayed"""
     best_gain: float | None = None
     regret: float | None = None
+    regret_low: float | None = None
+    regret_high: float | None = None
     deployed_gain: float | None = None
     """the pick acting on its own choice over whole new dialogs (as the agent acts), paired with the
     recorded behaviour over the same dialogs, with its 95 % interval"""
@@ -280,7 +283,18 @@ class Selection:
         out = {k: getattr(self, k) for k in keys}
         out |= {"estimate": self.estimate.to_dict(), "behaviour_estimate": self.behaviour_estimate}
         deployed = ("deployed_gain", "deployed_gain_low", "deployed_gain_high", "deployed_dialogs")
-        for key in ("gain", "gain_low", "gain_high", "best", "best_gain", "regret", *deployed, "onsets_per_minute"):
+        for key in (
+            "gain",
+            "gain_low",
+            "gain_high",
+            "best",
+            "best_gain",
+            "regret",
+            "regret_low",
+            "regret_high",
+            *deployed,
+            "onsets_per_minute",
+        ):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         return out

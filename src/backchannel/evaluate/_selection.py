@@ -14,19 +14,25 @@ of the built-in corpus the headline's lower end alone picked a DQN policy on one
 
 Where the simulated world replayed the candidates on the same windows, the truth says how good the
 choice was: the pick's paired gain over the recorded behaviour with a 95 % interval, and its regret
-against the best candidate, as a share of that candidate's gain (regret@1); and, deployed over whole new
-dialogs acting on its own choice as the agent acts, its gain paired with the behaviour's on the same dialogs.
+against the best candidate, as a share of that candidate's gain (regret@1), with a 95 % interval where the
+per-window gains are given (the two replayed on the same windows: their paired difference, the best's gain
+held fixed; two candidates within the truth's noise of each other give an interval that spans 0); and,
+deployed over whole new dialogs acting on its own choice as the agent acts, its gain paired with the
+behaviour's on the same dialogs.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
+
+import numpy as np
 
 from backchannel.evaluate._ope import OPEResult
 from backchannel.evaluate._results import Evaluation, PolicyResult, RunResult, Selection
 
-__all__ = ["recommendation", "run_selections", "select_policy", "with_selection"]
+__all__ = ["recommendation", "regret_text", "run_selections", "select_policy", "with_selection"]
 
 _Z95 = 1.959963984540054
 CHECK_ESTIMATOR = "per_decision_is"
@@ -43,9 +49,12 @@ def _score(p: PolicyResult, estimator: str) -> float:
     return head if check is None or not math.isfinite(check.value) else min(head, _lower(check))
 
 
-def select_policy(evaluation: Evaluation, run: str | None = None) -> Selection | None:
+def select_policy(
+    evaluation: Evaluation, run: str | None = None, window_gains: Mapping[str, np.ndarray] | None = None
+) -> Selection | None:
     """The recommended policy of ``evaluation``, or of the one ``run`` alone (None when no learned policy has a
-    supported estimate)."""
+    supported estimate); ``window_gains``: each replayed policy's (``run:policy``) gain over the behaviour per
+    window of the truth, for the regret's interval."""
     head = evaluation.headline_estimator
     candidates = [
         (r, p)
@@ -67,7 +76,7 @@ def select_policy(evaluation: Evaluation, run: str | None = None) -> Selection |
         onsets_per_minute=pick.onsets_per_minute,
         criterion=_criterion(head, pick),
     )
-    return _scored(chosen, pick, candidates)
+    return _scored(chosen, pick, candidates, window_gains or {})
 
 
 def _criterion(head: str, pick: PolicyResult) -> str:
@@ -96,7 +105,12 @@ def _gain(p: PolicyResult) -> float | None:
     return None if p.truth is None else p.truth.gain
 
 
-def _scored(chosen: Selection, pick: PolicyResult, candidates: list[tuple[RunResult, PolicyResult]]) -> Selection:
+def _scored(
+    chosen: Selection,
+    pick: PolicyResult,
+    candidates: list[tuple[RunResult, PolicyResult]],
+    window_gains: Mapping[str, np.ndarray],
+) -> Selection:
     """``chosen`` with the truth's verdict, where the pick and the other candidates were replayed."""
     refereed = [(run, p, g) for run, p in candidates if (g := _gain(p)) is not None]
     gain = _gain(pick)
@@ -113,15 +127,36 @@ def _scored(chosen: Selection, pick: PolicyResult, candidates: list[tuple[RunRes
             deployed_gain_high=acting.gain + _Z95 * acting.gain_sem,
             deployed_dialogs=acting.count,
         )
+    best_label = f"{best_run.name}/{best.name}"
+    regret = (best_gain - gain) / best_gain if best_gain > 0 else None
+    interval = _regret_interval(window_gains, f"{chosen.run}:{chosen.policy}", best_label.replace("/", ":"), best_gain)
     return dataclasses.replace(
         chosen,
         gain=gain,
         gain_low=gain - _Z95 * sem,
         gain_high=gain + _Z95 * sem,
-        best=f"{best_run.name}/{best.name}",
+        best=best_label,
         best_gain=best_gain,
-        regret=(best_gain - gain) / best_gain if best_gain > 0 else None,
+        regret=regret,
+        regret_low=None if regret is None or interval is None else interval[0],
+        regret_high=None if regret is None or interval is None else interval[1],
     )
+
+
+def _regret_interval(
+    window_gains: Mapping[str, np.ndarray], pick: str, best: str, best_gain: float
+) -> tuple[float, float] | None:
+    """The 95 % interval of the regret from the best candidate's and the pick's paired gains per window."""
+    if pick == best:
+        return 0.0, 0.0
+    if pick not in window_gains or best not in window_gains or best_gain <= 0:
+        return None
+    shortfall = np.asarray(window_gains[best], np.float64) - np.asarray(window_gains[pick], np.float64)
+    if len(shortfall) < 2:
+        return None
+    half = _Z95 * float(shortfall.std(ddof=1)) / math.sqrt(len(shortfall))
+    mean = float(shortfall.mean())
+    return (mean - half) / best_gain, (mean + half) / best_gain
 
 
 def recommendation(evaluation: Evaluation) -> list[str]:
@@ -137,7 +172,7 @@ def recommendation(evaluation: Evaluation) -> list[str]:
         f"of {e.n_windows}, against the recorded behaviour's {s.behaviour_estimate:.2f}."
     ]
     if s.gain is not None:
-        regret = "" if s.regret is None else f"; regret {100 * s.regret:.0f} % of the best candidate's gain"
+        regret = "" if s.regret is None else f"; regret {regret_text(s)} of the best candidate's gain"
         lines.append(
             f"The simulated world's verdict: a true gain over the behaviour of {s.gain:+.2f} "
             f"[{s.gain_low:+.2f}, {s.gain_high:+.2f}] on the same windows (best candidate {s.best}: "
@@ -158,6 +193,14 @@ def recommendation(evaluation: Evaluation) -> list[str]:
     return lines
 
 
-def with_selection(evaluation: Evaluation) -> Evaluation:
-    """``evaluation`` with its ``selected`` policy."""
-    return dataclasses.replace(evaluation, selected=select_policy(evaluation))
+def regret_text(s: Selection) -> str:
+    """The regret as a share, with its interval where known: ``44 % [-36 %, 124 %]``."""
+    assert s.regret is not None
+    if s.regret_low is None or s.regret_high is None:
+        return f"{100 * s.regret:.0f} %"
+    return f"{100 * s.regret:.0f} % [{100 * s.regret_low:.0f} %, {100 * s.regret_high:.0f} %]"
+
+
+def with_selection(evaluation: Evaluation, window_gains: Mapping[str, np.ndarray] | None = None) -> Evaluation:
+    """``evaluation`` with its ``selected`` policy (``window_gains``: as :func:`select_policy` takes them)."""
+    return dataclasses.replace(evaluation, selected=select_policy(evaluation, window_gains=window_gains))

@@ -31,6 +31,7 @@ from backchannel.evaluate import (
     load_results,
     plot_ope_protocols,
     plot_ope_sweep,
+    regret_text,
     run_selections,
     spearman_ceiling,
     truth_table,
@@ -172,7 +173,7 @@ def _recommended(exp: _Experiment) -> Section:
         gain = "" if s.gain is None else f"{s.gain:+.2f} [{s.gain_low:+.2f}, {s.gain_high:+.2f}]"
         if s.gain is None and e.truth_table is not None:
             gain = "not replayed (the truth replays the greedy and the truth_fractions rate policies)"
-        regret = "" if s.regret is None else f"{100 * s.regret:.0f} % ({s.best}, {s.best_gain:+.2f})"
+        regret = "" if s.regret is None else f"{regret_text(s)} ({s.best}, {s.best_gain:+.2f})"
         support = f"{est.ess_last:.0f} of {est.n_windows} windows"
         rate = "" if s.onsets_per_minute is None else f"{s.onsets_per_minute:.2f}"
         rows.append(
