@@ -141,7 +141,7 @@ def test_evaluate_reads_its_options_as_evaluate_config(
         fractions=(0.05, 0.5),
         truth_fractions=(0.05,),
         estimators=tuple(e for e in default.estimators if not e.endswith("_dr")),
-        headline="causal_wis",
+        headline=default.headline,
         fqe=FQEConfig(),
         allow_other_fold=True,
     )

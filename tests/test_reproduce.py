@@ -119,7 +119,7 @@ def test_reproduce_runs_end_to_end_and_resumes(finished: Finished, capsys: pytes
     results = json.loads((root / "work" / "eval" / "fold0" / "results.json").read_text())
     assert set(results["runs"]) == {"mlp", "fc-lstm-80", "supervised", "mlp-cql", "reference"}
     assert results["runs"]["mlp"]["policies"]["greedy"]["deployed"]["dialogs"] == 2  # one session, both roles
-    assert results["headline_estimator"] == "causal_wis" and "truth_quality" in results
+    assert results["headline_estimator"] == "per_decision_is" and "truth_quality" in results
     assert results["selected"]["run"] in set(results["runs"]) - {"reference"}  # chosen by OPE, among the learned
     paper = json.loads((root / "work" / "eval-paper" / "fold0" / "results.json").read_text())
     assert paper["headline_estimator"] == "step_wis" and paper["action_model"]["config"]["model"] == "step"

@@ -551,15 +551,15 @@ def evaluate_command(
 
 
 def _evaluate_rules(data: dict[str, Any]) -> dict[str, Any]:
-    """evaluate's reading of its options: --fqe-updates 0 is no doubly robust estimator (the headline then
-    causal_wis), and the truth replays the rate policies of EvaluateConfig's truth_fractions that --fractions keeps."""
+    """evaluate's reading of its options: --fqe-updates 0 is no doubly robust estimator (the headline then the
+    default one), and the truth replays the rate policies of EvaluateConfig's truth_fractions that --fractions keeps."""
     from backchannel.evaluate import EvaluateConfig
 
     default = EvaluateConfig()
     if data["fqe"]["updates"] == 0:
         del data["fqe"]
         data["estimators"] = tuple(e for e in default.estimators if not e.endswith("_dr"))
-        data["headline"] = "causal_wis"
+        data["headline"] = default.headline
     data["truth_fractions"] = tuple(f for f in default.truth_fractions if f in data["fractions"])
     return data
 

@@ -450,6 +450,26 @@ def test_resolved_concordance_scores_only_the_pairs_the_truth_tells_apart() -> N
     )
 
 
+def test_paired_resolution_sees_through_the_windows_common_noise() -> None:
+    from backchannel.evaluate import paired_resolved_concordance, resolved_concordance
+
+    rng = np.random.default_rng(1)
+    common = rng.normal(0.0, 3.0, 500)  # each window's own luck, shared by every policy replayed on it
+    gains = np.stack([common, common + 0.2 + rng.normal(0, 0.1, 500), common + 5.0 + rng.normal(0, 0.1, 500)])
+    sems = gains.std(axis=1, ddof=1) / np.sqrt(500)
+    # unpaired, only the pairs with the large gap are resolved; paired, all three are
+    assert resolved_concordance(np.array([1.0, 2.0, 3.0]), gains.mean(axis=1), sems)[0] == 2
+    assert paired_resolved_concordance(np.array([1.0, 2.0, 3.0]), gains) == (3, 1.0)
+    assert paired_resolved_concordance(np.array([2.0, 1.0, 3.0]), gains) == (3, pytest.approx(2 / 3))
+    assert paired_resolved_concordance(np.array([1.0, 1.0, 3.0]), gains) == (3, pytest.approx(2.5 / 3))  # a tie
+    # the closed form of one pair: |mean d| > 2 sd(d) / sqrt(n)
+    d = gains[1] - gains[0]
+    assert abs(d.mean()) > 2 * d.std(ddof=1) / np.sqrt(500)
+    same = np.stack([common, common + rng.normal(0, 0.1, 500)])  # within the noise of their difference
+    found = paired_resolved_concordance(np.array([1.0, 2.0]), same)
+    assert found[0] == 0 and np.isnan(found[1])
+
+
 def test_the_spearman_ceiling_and_the_data_needed() -> None:
     from backchannel.evaluate import (
         BehaviorResult,
@@ -487,6 +507,13 @@ def test_the_spearman_ceiling_and_the_data_needed() -> None:
     assert t["data_needed"] == pytest.approx((rmse / spread / 0.25) ** 2)
     assert t["resolved_pairs"] == 3 and t["resolved_concordance"] == pytest.approx(1 / 3)
     assert t["resolved_pairs_supported"] == 1 and t["resolved_concordance_supported"] == 1.0
+    assert "resolved_pairs_paired" not in t  # no per-window gains: no paired columns
+    # with the per-window gains, the supported pairs judged paired: a and b (gains 1 apart on every window)
+    windows = np.random.default_rng(0).normal(0.0, 5.0, 40)
+    gains = {"r:a": windows + 1.0, "r:b": windows + 2.0, "r:c": windows + 3.0}
+    p = truth_table(results, window_gains=gains)["causal_wis"]
+    assert (p["resolved_pairs_paired"], p["resolved_concordance_paired"]) == (1, 1.0)
+    assert {k: v for k, v in p.items() if "paired" not in k} == pytest.approx(t, nan_ok=True)
 
 
 @pytest.mark.parametrize("partial", ["drop", "truncate"])

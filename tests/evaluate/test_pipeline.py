@@ -21,6 +21,7 @@ from backchannel.evaluate import (
     Selection,
     evaluate_runs,
     load_results,
+    paired_resolved_concordance,
     run_selections,
 )
 from backchannel.evaluate._ope import OPEData, causal_wis, step_wis
@@ -100,8 +101,20 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert pick is not None and results.selected.deployed_gain == pick.gain and results.selected.deployed_dialogs == 2
     assert pick.gain == pytest.approx(pick.value - results.behavior.deployed.value, abs=1e-9)
     assert results.selected.onsets_per_minute is not None and results.selected.onsets_per_minute >= 0
-    _check_the_regrets_interval(results.selected, tmp_path / "eval")
-    assert results.headline_estimator == "causal_wis"
+    gains = _window_gains(tmp_path / "eval")
+    _check_the_regrets_interval(results.selected, gains)
+    # the truth table's paired columns: the supported policies' estimates against their per-window gains
+    supported = [
+        (p.estimates["causal_wis"].value, gains[f"{r.name}:{p.name}"])
+        for r, p in results.policies()
+        if f"{r.name}:{p.name}" in gains and p.estimates["causal_wis"].supported
+    ]
+    expected = paired_resolved_concordance(np.array([v for v, _ in supported]), np.stack([g for _, g in supported]))
+    paired = results.truth_table["causal_wis"]
+    assert (paired["resolved_pairs_paired"], paired["resolved_concordance_paired"]) == pytest.approx(
+        expected, nan_ok=True
+    )
+    assert results.headline_estimator == "per_decision_is"
     references = results.runs["reference"].policies
     assert set(references) == {"never", "random-bouts", "oracle", "ceiling-now", "ceiling-memory"}
     assert references["oracle"].truth is not None
@@ -135,14 +148,19 @@ def test_evaluate_writes_recomputable_results_and_the_truth(trained, tmp_path: P
     assert causal == pytest.approx(reported, rel=1e-5)
 
 
-def _check_the_regrets_interval(s: Selection, folder: Path) -> None:
-    """The regret's interval: the best's and the pick's paired shortfall per window, as the truth's files hold them."""
+def _window_gains(folder: Path) -> dict[str, np.ndarray]:
+    """Each replayed policy's gain over the behaviour per window, as the truth's files hold them."""
     gains = {}
     for name in ("truth_windows.npz", "truth_pick.npz"):
         if (folder / name).exists():
             with np.load(folder / name) as z:
                 v = z["values"].mean(axis=-1)
                 gains |= {str(n): x - v[0] for n, x in zip(z["names"], v, strict=True)}
+    return gains
+
+
+def _check_the_regrets_interval(s: Selection, gains: dict[str, np.ndarray]) -> None:
+    """The regret's interval: the best's and the pick's paired shortfall per window."""
     if s.regret is None or s.best is None or s.best_gain is None:
         assert s.regret_low is None and s.regret_high is None
         return
@@ -179,7 +197,9 @@ def test_the_truth_is_reused_when_only_the_estimation_changes(
     dataset, runs = trained
     # in this process (truth_workers=1), where the replay below is replaced
     # (every policy replayed in the first place: whatever the selection picks, nothing is left to replay)
-    config = dataclasses.replace(small_config(), deployed_dialogs=0, estimators=("causal_wis",), truth_workers=1)
+    config = dataclasses.replace(
+        small_config(), deployed_dialogs=0, estimators=("causal_wis",), headline="causal_wis", truth_workers=1
+    )
     config = dataclasses.replace(config, truth_fractions=config.fractions)
     first = evaluate_runs(runs, dataset, 0, tmp_path / "eval", config, truth=True)
 

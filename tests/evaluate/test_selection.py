@@ -158,3 +158,15 @@ def test_the_regret_has_the_interval_of_the_paired_per_window_shortfall() -> Non
     best_pick = RunResult("a", "mlp", {"greedy": policy("greedy", 25.0, 1.0, gain=3.0)})
     top = select_policy(evaluation(best_pick), window_gains={"a:greedy": best})
     assert top is not None and (top.regret, top.regret_low, top.regret_high) == (0.0, 0.0, 0.0)
+
+
+def test_the_pick_is_the_same_whichever_of_the_two_vouching_estimators_leads() -> None:
+    # "wild": per-decision IS's lower end 23, causal WIS's 18; "sound": both 21
+    wild = with_check(policy("rate-0.1", 20.0, 2.0, gain=-0.3), 24.0, 1.0)
+    sound = with_check(policy("rate-0.03", 22.0, 1.0, gain=0.1), 22.0, 1.0)
+    ev = evaluation(RunResult("cql", "fc-lstm", {"rate-0.1": wild}), RunResult("os", "mlp", {"rate-0.03": sound}))
+    by_causal = select_policy(ev)
+    by_per_decision = select_policy(dataclasses.replace(ev, headline_estimator="per_decision_is"))
+    assert by_causal is not None and by_per_decision is not None
+    assert (by_causal.run, by_causal.policy) == (by_per_decision.run, by_per_decision.policy) == ("os", "rate-0.03")
+    assert by_per_decision.estimator == "per_decision_is" and "causal_wis" in by_per_decision.criterion

@@ -73,8 +73,9 @@ class EvaluateConfig:
         "per_decision_is",
         "weighted_dr",
     )
-    headline: str = "causal_wis"
-    """the estimator the report leads with (results.json ``headline_estimator``)"""
+    headline: str = "per_decision_is"
+    """the estimator the report leads with (results.json ``headline_estimator``): per-decision IS, the
+    unnormalised form of causal WIS, which orders the supported policies best (docs/evaluation.md)"""
     action_model: ActionsConfig = field(default_factory=ActionsConfig)
     """how the target policies act: ``bout`` (onsets, human lengths; the default) or ``step`` (the paper's)"""
     behavior_source: str = "bout"
@@ -855,7 +856,7 @@ def _refereed(
     return dataclasses.replace(
         evaluation,
         truth_quality=_truth_quality(v, window),
-        truth_table=truth_table(evaluation),
+        truth_table=truth_table(evaluation, window_gains=window_gains),
         extra_truth=extra or None,
     )
 
@@ -993,7 +994,9 @@ def _save_truth(path: Path, values: np.ndarray, names: list[str], points: Any, k
         )
 
 
-def truth_table(evaluation: Evaluation, truth: str = "truth") -> dict[str, Any]:
+def truth_table(
+    evaluation: Evaluation, truth: str = "truth", window_gains: Mapping[str, np.ndarray] | None = None
+) -> dict[str, Any]:
     """Per estimator: bias, RMSE and rank correlation of estimates against the truth over all policies.
 
     ``truth`` names the true value: ``truth`` (the same windows, replayed) or ``deployed`` (whole
@@ -1005,16 +1008,22 @@ def truth_table(evaluation: Evaluation, truth: str = "truth") -> dict[str, Any]:
     that spread (``rmse_over_spread``: what it achieves); and ``data_needed``, the factor of more test
     data at which the RMSE would fall to a quarter of the spread (the ratio at which the truth itself is
     asked to rank), if the error shrinks as one over the square root of the data, as a consistent
-    estimator's does."""
+    estimator's does. With ``window_gains`` (each replayed policy's gain per window, by ``run:policy``;
+    the window truth only), the supported pairs are also judged by their paired per-window differences
+    (:func:`paired_resolved_concordance`: ``resolved_pairs_paired``, ``resolved_concordance_paired``)."""
     pairs: dict[str, list[tuple[float, float, bool, float, float]]] = {}
-    for _, policy in evaluation.policies():
+    paired: dict[str, list[tuple[float, np.ndarray]]] = {}
+    for run, policy in evaluation.policies():
         true = getattr(policy, truth)
         if true is None:
             continue
+        gains = None if window_gains is None or truth != "truth" else window_gains.get(f"{run.name}:{policy.name}")
         for estimator, estimate in policy.estimates.items():
             pairs.setdefault(estimator, []).append(
                 (estimate.value, true.value, estimate.supported, true.sem, _bootstrap_se(estimate))
             )
+            if gains is not None and estimate.supported and np.isfinite(estimate.value):
+                paired.setdefault(estimator, []).append((estimate.value, gains))
     table = {}
     for estimator, values in pairs.items():
         est, tru, ok, sem, est_se = (np.array(x) for x in zip(*values, strict=True))
@@ -1045,6 +1054,12 @@ def truth_table(evaluation: Evaluation, truth: str = "truth") -> dict[str, Any]:
             "rmse_over_spread": rmse / spread if spread > 0 else float("nan"),
             "data_needed": float(max(1.0, (rmse / spread / 0.25) ** 2)) if spread > 0 else float("nan"),
         }
+        if estimator in paired:
+            values_and_gains = paired[estimator]
+            found = paired_resolved_concordance(
+                np.array([v for v, _ in values_and_gains]), np.stack([g for _, g in values_and_gains])
+            )
+            table[estimator] |= {"resolved_pairs_paired": found[0], "resolved_concordance_paired": found[1]}
     return table
 
 
@@ -1075,6 +1090,25 @@ def resolved_concordance(estimates: np.ndarray, truths: np.ndarray, sems: np.nda
     if not apart.any():
         return 0, float("nan")
     sign = np.sign(tru[i] - tru[j])[apart] * np.sign(est[i] - est[j])[apart]
+    return int(apart.sum()), float(np.mean(np.where(sign == 0, 0.5, sign > 0)))
+
+
+def paired_resolved_concordance(estimates: np.ndarray, gains: np.ndarray) -> tuple[int, float]:
+    r"""As :func:`resolved_concordance`, for truths replayed on the same windows: ``gains`` (policies, windows)
+    each policy's true gain per window. A pair is resolved when the mean of its per-window difference
+    :math:`d = g_i - g_j` exceeds twice that mean's standard error, :math:`|\bar d| > 2\,s_d / \sqrt n`.
+    The windows' own noise is common to both and cancels, so this resolves pairs that the unpaired test
+    cannot."""
+    est, g = np.asarray(estimates, np.float64), np.asarray(gains, np.float64)
+    i, j = np.triu_indices(len(est), k=1)
+    if not len(i) or g.shape[1] < 2:
+        return 0, float("nan")
+    d = g[i] - g[j]
+    mean = d.mean(axis=1)
+    apart = np.abs(mean) > 2 * d.std(axis=1, ddof=1) / np.sqrt(g.shape[1])
+    if not apart.any():
+        return 0, float("nan")
+    sign = np.sign(mean[apart]) * np.sign(est[i] - est[j])[apart]
     return int(apart.sum()), float(np.mean(np.where(sign == 0, 0.5, sign > 0)))
 
 

@@ -2,12 +2,12 @@
 
 The candidates are the learned policies (every run's greedy and rate policies, not the references)
 whose headline estimate is supported (enough effective windows, no few windows carrying the weight).
-The pick has the highest lower end of the bootstrap interval, the lower of two: the headline estimate's
-and per-decision importance sampling's (where the evaluation ran it). A policy is recommended for what
-the data can vouch for, not for a high estimate with a wide interval, and only for what two estimators
-with different failures vouch for: the headline (causal WIS) is self-normalised, so an estimated pi_b
-that under-predicts the logged onsets somewhere inflates the policies that act there; per-decision IS is
-not normalised (unbiased where pi_b is right) and pays in variance instead. In the full ``reproduce``
+The pick has the highest lower end of the bootstrap interval, the lower of two: per-decision importance
+sampling's and causal WIS's (the headline and the other of the two, where the evaluation ran it). A
+policy is recommended for what the data can vouch for, not for a high estimate with a wide interval,
+and only for what two estimators with different failures vouch for: causal WIS is self-normalised, so an
+estimated pi_b that under-predicts the logged onsets somewhere inflates the policies that act there;
+per-decision IS is not normalised (unbiased where pi_b is right) and pays in variance instead. In the full ``reproduce``
 of the built-in corpus the headline's lower end alone picked a DQN policy on one fold of five (true gain
 -0.33, regret 391 %); the lower of the two picked within 12 % of the best candidate on every fold
 (``docs/learning.md``). Without intervals (``--bootstrap 0``) the estimates themselves decide.
@@ -35,8 +35,14 @@ from backchannel.evaluate._results import Evaluation, PolicyResult, RunResult, S
 __all__ = ["recommendation", "regret_text", "run_selections", "select_policy", "with_selection"]
 
 _Z95 = 1.959963984540054
-CHECK_ESTIMATOR = "per_decision_is"
-"""the second estimator whose lower end a pick must also have high (where the evaluation ran it)"""
+VOUCHING = ("per_decision_is", "causal_wis")
+"""the two estimators whose lower ends a pick must both have high (where the evaluation ran them)"""
+
+
+def check_estimator(headline: str) -> str:
+    """The second estimator whose lower end a pick must also have high: the other of the two vouching ones
+    (per-decision IS for any headline but itself)."""
+    return VOUCHING[1] if headline == VOUCHING[0] else VOUCHING[0]
 
 
 def _lower(e: OPEResult) -> float:
@@ -44,7 +50,7 @@ def _lower(e: OPEResult) -> float:
 
 
 def _score(p: PolicyResult, estimator: str) -> float:
-    check = p.estimates.get(CHECK_ESTIMATOR)
+    check = p.estimates.get(check_estimator(estimator))
     head = _lower(p.estimates[estimator])
     return head if check is None or not math.isfinite(check.value) else min(head, _lower(check))
 
@@ -80,8 +86,9 @@ def select_policy(
 
 
 def _criterion(head: str, pick: PolicyResult) -> str:
-    if CHECK_ESTIMATOR in pick.estimates and CHECK_ESTIMATOR != head:
-        return f"the lower of the lower ends of {head} and {CHECK_ESTIMATOR}, among supported estimates"
+    check = check_estimator(head)
+    if check in pick.estimates:
+        return f"the lower of the lower ends of {head} and {check}, among supported estimates"
     return f"lower end of the {head} interval, among supported estimates"
 
 

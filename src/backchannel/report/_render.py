@@ -485,6 +485,7 @@ def _pm(truth: TruthResult | None) -> str:
 _ESTIMATORS = columns(
     "estimator | fold | policies | bias | bias / mean truth | RMSE | Spearman | supported | Spearman, supported | "
     "pairs the truth resolves | ordered right | resolved pairs, supported | ordered right, supported | "
+    "resolved pairs, supported, paired by window | ordered right, paired | "
     "bootstrap SE / spread | RMSE / spread | test data needed"
 )
 
@@ -492,16 +493,22 @@ _ESTIMATORS = columns(
 _ESTIMATOR_CELLS = (
     "{policies}|{bias:+.3g}|{relative_bias:+.1%}|{rmse:.3g}|{spearman:.2f}|{supported}|{spearman_supported:.2f}|"
     "{resolved_pairs}|{resolved_concordance:.0%}|{resolved_pairs_supported}|{resolved_concordance_supported:.0%}|"
+    "{resolved_pairs_paired}|{resolved_concordance_paired:.0%}|"
     "{se_over_spread:.2f}|{rmse_over_spread:.2f}|{data_needed:.0f}×"
 )
 """an estimator's row of _ESTIMATORS after its name and fold, the cells split at |"""
 
 
 def _estimator_rows(evaluation: Evaluation) -> list[tuple[str, ...]]:
-    return [  # the truth table recomputed: older results lack the newer columns; nan (nothing to score) as "–"
-        (estimator, str(evaluation.fold), *("–" if "nan" in c else c for c in _ESTIMATOR_CELLS.format(**t).split("|")))
-        for estimator, t in truth_table(evaluation).items()
-    ]
+    """The truth table recomputed (older results lack the newer columns), with the paired columns as stored
+    (they need the truth's per-window values); nan (nothing to score) as "–"."""
+    stored: Any = evaluation.truth_table or {}
+    unpaired = {"resolved_pairs_paired": float("nan"), "resolved_concordance_paired": float("nan")}
+    rows = []
+    for estimator, t in truth_table(evaluation).items():
+        cells = _ESTIMATOR_CELLS.format(**(unpaired | stored.get(estimator, {}) | t)).split("|")
+        rows.append((estimator, str(evaluation.fold), *("–" if "nan" in c else c for c in cells)))
+    return rows
 
 
 def _quality_row(evaluation: Evaluation) -> tuple[str, ...]:
