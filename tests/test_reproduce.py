@@ -247,7 +247,8 @@ def test_the_experiment_of_several_kinds_is_the_same_pipeline(kinds: Path, capsy
     assert all("truth" in p for r in results["runs"].values() for p in r["policies"].values())
     expected = set()
     for name, entry in laughs["runs"].items():
-        rates = [(p["estimates"]["causal_wis"], k) for k, p in entry["policies"].items() if p["kind"] == "rate"]
+        head = laughs["headline_estimator"]  # the best rate policy by the headline estimate
+        rates = [(p["estimates"][head], k) for k, p in entry["policies"].items() if p["kind"] == "rate"]
         supported = [x for x in rates if x[0].get("supported", True)] or rates
         expected |= {
             f"laughs only: {name} greedy",
