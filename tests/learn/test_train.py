@@ -275,6 +275,11 @@ def test_resume_needs_a_checkpoint(dataset: Path, tmp_path: Path) -> None:
     empty = tmp_path / "empty"  # a stack makes all its runs' folders, then writes each config.json
     empty.mkdir()
     assert train(dataset, empty, config, resume=True, tensorboard=False)["status"] == "finished"
+    half = tmp_path / "half"  # killed while its config.json was written: only the write's temporary
+    half.mkdir()
+    (half / ".config.json.86w5zu5u.tmp").write_text(json.dumps(config.to_dict())[:50])
+    assert train(dataset, half, config, resume=True, tensorboard=False)["status"] == "finished"
+    assert not list(half.glob(".*.tmp"))
     other = tmp_path / "other"
     other.mkdir()
     (other / "config.json").write_text(json.dumps(small("mlp", lr=0.5).to_dict()))

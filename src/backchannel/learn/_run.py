@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from backchannel._io import atomic_folder, atomic_text, atomic_write_text, previous_folder
+from backchannel._io import atomic_folder, atomic_text, atomic_write_text, is_temporary, previous_folder
 from backchannel.dataset import Dataset, Trajectory
 from backchannel.errors import CheckpointError, ParameterError
 from backchannel.learn._checkpoint import save_network
@@ -196,14 +196,15 @@ def resumable(root: Path, config: TrainConfig) -> dict[str, Any] | None:
 
     A RUN with no checkpoint is an error (nothing to resume: most often a mistyped path), except an
     empty folder or one that holds only the ``config.json`` of this very config (a run killed before
-    its first checkpoint), which starts again from the beginning, as an uninterrupted run would.
+    its first checkpoint), which starts again from the beginning, as an uninterrupted run would; the
+    temporaries of killed writes (a ``config.json`` killed while written, say) do not count.
     """
     where = root / "checkpoint" / "state.json"
     aside = previous_folder(root / "checkpoint")
     if not (root / "checkpoint").is_dir() and aside.is_dir():
         os.replace(aside, root / "checkpoint")  # killed while replacing it: the older checkpoint, complete
     if not (root / "checkpoint").is_dir():
-        if root.is_dir() and not any(root.iterdir()):
+        if root.is_dir() and all(is_temporary(entry.name) for entry in root.iterdir()):
             return None  # made and killed before anything was written (a stack makes its runs' folders first)
         config_path = root / "config.json"
         if config_path.is_file():
