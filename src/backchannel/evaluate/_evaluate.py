@@ -1087,9 +1087,15 @@ def resolved_concordance(estimates: np.ndarray, truths: np.ndarray, sems: np.nda
     est, tru, se = est[keep], tru[keep], se[keep]
     i, j = np.triu_indices(len(tru), k=1)
     apart = np.abs(tru[i] - tru[j]) > 2 * np.sqrt(se[i] ** 2 + se[j] ** 2)
+    return _ordered_right(tru[i] - tru[j], est[i] - est[j], apart)
+
+
+def _ordered_right(true_gap: np.ndarray, estimated_gap: np.ndarray, apart: np.ndarray) -> tuple[int, float]:
+    """The pairs resolved (``apart``) and the share of them whose estimates differ in the truth's direction
+    (ties half)."""
     if not apart.any():
         return 0, float("nan")
-    sign = np.sign(tru[i] - tru[j])[apart] * np.sign(est[i] - est[j])[apart]
+    sign = np.sign(true_gap[apart]) * np.sign(estimated_gap[apart])
     return int(apart.sum()), float(np.mean(np.where(sign == 0, 0.5, sign > 0)))
 
 
@@ -1106,10 +1112,7 @@ def paired_resolved_concordance(estimates: np.ndarray, gains: np.ndarray) -> tup
     d = g[i] - g[j]
     mean = d.mean(axis=1)
     apart = np.abs(mean) > 2 * d.std(axis=1, ddof=1) / np.sqrt(g.shape[1])
-    if not apart.any():
-        return 0, float("nan")
-    sign = np.sign(mean[apart]) * np.sign(est[i] - est[j])[apart]
-    return int(apart.sum()), float(np.mean(np.where(sign == 0, 0.5, sign > 0)))
+    return _ordered_right(mean, est[i] - est[j], apart)
 
 
 def _blank(x: float) -> float | None:

@@ -8,7 +8,7 @@ policy is recommended for what the data can vouch for, not for a high estimate w
 and only for what two estimators with different failures vouch for: causal WIS is self-normalised, so an
 estimated pi_b that under-predicts the logged onsets somewhere inflates the policies that act there;
 per-decision IS is not normalised (unbiased where pi_b is right) and pays in variance instead. In the full ``reproduce``
-of the built-in corpus the headline's lower end alone picked a DQN policy on one fold of five (true gain
+of the built-in corpus causal WIS's lower end alone picked a DQN policy on one fold of five (true gain
 -0.33, regret 391 %); the lower of the two picked within 12 % of the best candidate on every fold
 (``docs/learning.md``). Without intervals (``--bootstrap 0``) the estimates themselves decide.
 
@@ -134,15 +134,15 @@ def _scored(
             deployed_gain_high=acting.gain + _Z95 * acting.gain_sem,
             deployed_dialogs=acting.count,
         )
-    best_label = f"{best_run.name}/{best.name}"
     regret = (best_gain - gain) / best_gain if best_gain > 0 else None
-    interval = _regret_interval(window_gains, f"{chosen.run}:{chosen.policy}", best_label.replace("/", ":"), best_gain)
+    pick_label, best_label = f"{chosen.run}:{chosen.policy}", f"{best_run.name}:{best.name}"
+    interval = _regret_interval(window_gains, pick_label, best_label, best_gain)
     return dataclasses.replace(
         chosen,
         gain=gain,
         gain_low=gain - _Z95 * sem,
         gain_high=gain + _Z95 * sem,
-        best=best_label,
+        best=f"{best_run.name}/{best.name}",
         best_gain=best_gain,
         regret=regret,
         regret_low=None if regret is None or interval is None else interval[0],
